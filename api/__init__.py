@@ -1,0 +1,1 @@
+"""The REST API for PLCs and MES (FastAPI)."""

@@ -1,0 +1,1 @@
+"""Motion primitives, the task-sequence runner and built-in jobs."""
