@@ -1,0 +1,85 @@
+"""The cell's typed errors, each with a stable code that the API reports as is.
+
+::
+
+    Exception
+     └── CellError                      code: INTERNAL
+          ├── ConfigError               VALIDATION_ERROR   bad config, scene or request
+          ├── LimitViolation            LIMIT_VIOLATION    a move beyond joint/speed limits
+          ├── DriverUnavailable         DRIVER_UNAVAILABLE robot or camera link down
+          ├── MarkerNotVisible          MARKER_NOT_VISIBLE the tracker lost the marker
+          ├── NotCalibrated             NOT_CALIBRATED     no Jacobian yet
+          ├── JacobianIllConditioned    JACOBIAN_ILL_CONDITIONED
+          ├── UnstableGain              UNSTABLE_GAIN      h·G·P outside (0, 2)
+          ├── GraspFailed               GRASP_FAILED       the gripper closed on nothing
+          ├── Halted                    HALTED             the halt latch is set
+          ├── Busy                      BUSY               a motion job is running
+          └── TargetUnknown             TARGET_UNKNOWN     no taught target of that name
+
+Drivers own their exceptions and translate them into these at their boundary.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+
+class CellError(Exception):
+    """Base of every error the cell reports to an operator.
+
+    Attributes:
+        code: stable machine-readable code.
+        message: one sentence an operator understands.
+        details: extra facts (names, values, limits), JSON-serialisable.
+    """
+
+    code: ClassVar[str] = "INTERNAL"
+
+    def __init__(self, message: str, **details: Any) -> None:
+        super().__init__(message)
+        self.message = message
+        self.details = details
+
+
+class ConfigError(CellError):
+    code = "VALIDATION_ERROR"
+
+
+class LimitViolation(CellError):
+    code = "LIMIT_VIOLATION"
+
+
+class DriverUnavailable(CellError):
+    code = "DRIVER_UNAVAILABLE"
+
+
+class MarkerNotVisible(CellError):
+    code = "MARKER_NOT_VISIBLE"
+
+
+class NotCalibrated(CellError):
+    code = "NOT_CALIBRATED"
+
+
+class JacobianIllConditioned(CellError):
+    code = "JACOBIAN_ILL_CONDITIONED"
+
+
+class UnstableGain(CellError):
+    code = "UNSTABLE_GAIN"
+
+
+class GraspFailed(CellError):
+    code = "GRASP_FAILED"
+
+
+class Halted(CellError):
+    code = "HALTED"
+
+
+class Busy(CellError):
+    code = "BUSY"
+
+
+class TargetUnknown(CellError):
+    code = "TARGET_UNKNOWN"

@@ -1,0 +1,77 @@
+"""Plain data shared across the cell: frames, detections, joint states.
+
+No behaviour lives here, only the shapes that cross module boundaries. Units: pixels for
+image points, radians and rad/s for joints, seconds for times.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+Image = NDArray[np.uint8]
+
+N_JOINTS = 6
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One camera image.
+
+    Attributes:
+        camera: the camera's configured name.
+        seq: capture sequence number, counting from 0 per camera.
+        t_capture: capture time in seconds on the cell's clock (wall or virtual).
+        image: H×W×3 BGR uint8 image, as a real camera delivers it.
+    """
+
+    camera: str
+    seq: int
+    t_capture: float
+    image: Image
+
+
+@dataclass(frozen=True)
+class MarkerDetection:
+    """The four marker dots found in one image.
+
+    Attributes:
+        points: 4×2 dot centres in pixels, sub-pixel, ordered clockwise from the upper-left
+            dot of the marker (the wide edge of the trapezoid is the top).
+        blob_areas: 4 dot areas in pixels².
+        polygon_fit_px: how far the trapezoid's contour strays from its 4-gon, in pixels.
+        affine_rms_px: RMS residual of the affine fit of the reference dots to these
+            points, in pixels; NaN when no reference is set.
+    """
+
+    points: FloatArray
+    blob_areas: FloatArray
+    polygon_fit_px: float
+    affine_rms_px: float = float("nan")
+
+
+@dataclass(frozen=True)
+class JointState:
+    """The robot's joint state as its driver reports it.
+
+    Attributes:
+        q: joint positions in rad, J1..J6.
+        dq: joint velocities in rad/s.
+        t: time of the reading in seconds on the cell's clock.
+        moving: the controller is executing motion.
+        gripper_closed: the gripper's last commanded state.
+        holding: an object is held by the gripper (known in simulation; on a real cell,
+            what the gripper's sensor says, or False when it has none).
+        faults: driver-reported fault texts; empty when healthy.
+    """
+
+    q: FloatArray
+    dq: FloatArray
+    t: float
+    moving: bool = False
+    gripper_closed: bool = False
+    holding: bool = False
+    faults: tuple[str, ...] = field(default_factory=tuple)

@@ -1,0 +1,115 @@
+"""The two interfaces at the I/O boundary: ``RobotDriver`` and ``Camera``.
+
+The runtime sees only these. The simulated cell (``drivers.sim``) and the ABB driver
+(``drivers.abb``) implement them; tests use those implementations rather than mocks.
+Each driver object owns its device: nothing else writes to its socket or simulator.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+
+from cell.types import FloatArray, Frame, JointState
+
+
+@dataclass(frozen=True)
+class DriverCapabilities:
+    """What a robot driver can do.
+
+    Attributes:
+        streaming: accepts one joint set-point per control tick through ``stream``.
+        max_rate_hz: the highest set-point rate it sustains.
+        gripper: has a gripper that ``set_gripper`` drives.
+        virtual_time: runs on the cell's virtual clock (simulation only).
+    """
+
+    streaming: bool
+    max_rate_hz: float
+    gripper: bool = True
+    virtual_time: bool = False
+
+
+@dataclass(frozen=True)
+class GripperResult:
+    """Outcome of ``set_gripper``.
+
+    Attributes:
+        closed: the gripper's state after the command.
+        holding: an object is now held (None when the gripper cannot tell).
+        reason: why a grasp did not form, or "" when it did or nothing was asked.
+    """
+
+    closed: bool
+    holding: bool | None
+    reason: str = ""
+
+
+class RobotDriver(abc.ABC):
+    """A 6-axis robot: joint positions in rad, velocities in rad/s, times in s."""
+
+    @property
+    @abc.abstractmethod
+    def capabilities(self) -> DriverCapabilities:
+        """What this driver supports."""
+
+    @property
+    @abc.abstractmethod
+    def joint_limits(self) -> tuple[FloatArray, FloatArray]:
+        """(lower, upper) joint limits in rad, as the controller enforces them."""
+
+    @property
+    @abc.abstractmethod
+    def max_joint_speed(self) -> FloatArray:
+        """Per-joint speed limits in rad/s."""
+
+    @abc.abstractmethod
+    async def connect(self) -> None:
+        """Open the link; raises ``DriverUnavailable`` when the robot cannot be reached."""
+
+    @abc.abstractmethod
+    async def close(self) -> None:
+        """Close the link; the robot is left holding its position."""
+
+    @abc.abstractmethod
+    async def state(self) -> JointState:
+        """The latest joint state."""
+
+    @abc.abstractmethod
+    async def move_joints(self, q: FloatArray, duration: float) -> None:
+        """Point-to-point joint move to ``q`` (rad) taking at least ``duration`` s.
+
+        Returns when the robot has arrived. Raises ``LimitViolation`` before any motion
+        when ``q`` is outside the joint limits.
+        """
+
+    @abc.abstractmethod
+    async def stream(self, q: FloatArray) -> None:
+        """Send one joint set-point (rad) for the current control tick."""
+
+    @abc.abstractmethod
+    async def stop(self) -> None:
+        """Stop now and hold the current position."""
+
+    @abc.abstractmethod
+    async def set_gripper(self, closed: bool) -> GripperResult:
+        """Close or open the gripper and report the outcome."""
+
+
+class Camera(abc.ABC):
+    """A camera that delivers BGR uint8 frames.
+
+    ``capture`` blocks until the next frame is there; the runtime calls it from a capture
+    thread of its own and hands frames on through a one-slot mailbox.
+    """
+
+    name: str
+    rate_hz: float
+    resolution: tuple[int, int]  # (width, height) in pixels
+
+    @abc.abstractmethod
+    def capture(self) -> Frame:
+        """The next frame; raises ``DriverUnavailable`` when the camera is gone."""
+
+    def close(self) -> None:  # noqa: B027 - optional hook, most cameras need nothing
+        """Release the device."""
