@@ -1,0 +1,356 @@
+"""Persistence in SQLite (WAL): calibrations, taught targets and job records.
+
+Every write is its own committed transaction, so a record that ``save_*`` returned is on disk
+and survives a restart or a ``kill -9``. WAL mode lets the API read while the runtime writes.
+The store is used from one thread at a time per connection; the runtime owns one ``Store``.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+SCHEMA_VERSION = 1
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS calibrations (
+    id          TEXT PRIMARY KEY,
+    created_at  REAL NOT NULL,
+    cameras     TEXT NOT NULL,      -- JSON list of camera names, in stacking order
+    joints      TEXT NOT NULL,      -- JSON list, the joint pose (rad) where it was taken
+    estimate    TEXT NOT NULL,      -- JSON: J, sigma, diagnostics, reference points
+    active      INTEGER NOT NULL DEFAULT 0
+);
+CREATE TABLE IF NOT EXISTS targets (
+    name        TEXT PRIMARY KEY,
+    created_at  REAL NOT NULL,
+    calibration TEXT,               -- the calibration whose reference image it is relative to
+    cameras     TEXT NOT NULL,      -- JSON list of camera names
+    affine      TEXT NOT NULL,      -- JSON list, 6k algebra coordinates
+    points      TEXT NOT NULL,      -- JSON: per camera 4x2 marker points (px)
+    joints      TEXT NOT NULL       -- JSON list, joint pose (rad) when taught
+);
+CREATE TABLE IF NOT EXISTS jobs (
+    id          TEXT PRIMARY KEY,
+    created_at  REAL NOT NULL,
+    updated_at  REAL NOT NULL,
+    kind        TEXT NOT NULL,
+    request     TEXT NOT NULL,      -- JSON
+    state       TEXT NOT NULL,      -- queued | running | succeeded | failed | cancelled
+    result      TEXT,               -- JSON
+    error       TEXT                -- JSON {code, message, details}
+);
+"""
+
+JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")
+
+
+@dataclass(frozen=True)
+class CalibrationRecord:
+    """A stored Jacobian calibration.
+
+    Attributes:
+        id: unique id.
+        created_at: Unix time (s).
+        cameras: camera names in the order their rows are stacked in J.
+        joints: joint pose (rad) where the test movements started.
+        estimate: the serialised Jacobian estimate (J, σ, diagnostics, reference points).
+        active: this is the calibration the controller uses.
+    """
+
+    id: str
+    created_at: float
+    cameras: list[str]
+    joints: list[float]
+    estimate: dict[str, Any]
+    active: bool
+
+
+@dataclass(frozen=True)
+class TargetRecord:
+    """A taught target: the marker's affine pose per camera, relative to the reference.
+
+    Attributes:
+        name: the operator's name for it.
+        created_at: Unix time (s).
+        calibration: id of the calibration whose reference image it is relative to.
+        cameras: camera names, in stacking order.
+        affine: 6k algebra coordinates (px for translations, rad or ln-scale otherwise).
+        points: per camera, the 4×2 marker points (px) seen when it was taught.
+        joints: the joint pose (rad) when it was taught (for the record, never for control).
+    """
+
+    name: str
+    created_at: float
+    calibration: str | None
+    cameras: list[str]
+    affine: list[float]
+    points: list[list[list[float]]]
+    joints: list[float]
+
+
+@dataclass(frozen=True)
+class JobRecord:
+    """A job: what was asked, where it stands and how it ended.
+
+    Attributes:
+        id: unique id.
+        created_at, updated_at: Unix times (s).
+        kind: ``calibrate``, ``move``, ``steps`` or a task name.
+        request: the request as received.
+        state: one of ``queued``, ``running``, ``succeeded``, ``failed``, ``cancelled``.
+        result: the outcome, when it succeeded.
+        error: ``{code, message, details}``, when it failed or was cancelled.
+    """
+
+    id: str
+    created_at: float
+    updated_at: float
+    kind: str
+    request: dict[str, Any]
+    state: str
+    result: dict[str, Any] | None
+    error: dict[str, Any] | None
+
+
+class Store:
+    """The cell's SQLite database. Open with a path, or ``":memory:"`` for a throwaway."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = str(path)
+        if self.path != ":memory:":
+            Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+        self._db.row_factory = sqlite3.Row
+        self._db.execute("PRAGMA journal_mode=WAL")
+        # FULL: a committed row reaches the disk before the call returns (kill -9 safe).
+        self._db.execute("PRAGMA synchronous=FULL")
+        self._db.execute("PRAGMA foreign_keys=ON")
+        self._db.executescript(_SCHEMA)  # idempotent; executescript commits on its own
+        with self._tx() as db:
+            db.execute(
+                "INSERT OR IGNORE INTO meta (key, value) VALUES ('schema_version', ?)",
+                (str(SCHEMA_VERSION),),
+            )
+
+    def close(self) -> None:
+        """Close the database."""
+        with self._lock:
+            self._db.close()
+
+    @contextmanager
+    def _tx(self) -> Iterator[sqlite3.Connection]:
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                yield self._db
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+            self._db.execute("COMMIT")
+
+    def _query(self, sql: str, args: tuple[Any, ...] = ()) -> list[sqlite3.Row]:
+        with self._lock:
+            return list(self._db.execute(sql, args).fetchall())
+
+    # --- calibrations ----------------------------------------------------------------------
+
+    def save_calibration(
+        self, cameras: list[str], joints: list[float], estimate: dict[str, Any]
+    ) -> CalibrationRecord:
+        """Store a new calibration and make it the active one."""
+        rec = CalibrationRecord(
+            id=uuid.uuid4().hex[:12],
+            created_at=time.time(),
+            cameras=list(cameras),
+            joints=[float(x) for x in joints],
+            estimate=estimate,
+            active=True,
+        )
+        with self._tx() as db:
+            db.execute("UPDATE calibrations SET active = 0 WHERE active = 1")
+            db.execute(
+                "INSERT INTO calibrations (id, created_at, cameras, joints, estimate, active)"
+                " VALUES (?, ?, ?, ?, ?, 1)",
+                (
+                    rec.id,
+                    rec.created_at,
+                    json.dumps(rec.cameras),
+                    json.dumps(rec.joints),
+                    json.dumps(estimate),
+                ),
+            )
+        return rec
+
+    def active_calibration(self) -> CalibrationRecord | None:
+        """The calibration in use, or None before the first one."""
+        rows = self._query("SELECT * FROM calibrations WHERE active = 1")
+        return _calibration(rows[0]) if rows else None
+
+    def get_calibration(self, cal_id: str) -> CalibrationRecord | None:
+        """A calibration by id."""
+        rows = self._query("SELECT * FROM calibrations WHERE id = ?", (cal_id,))
+        return _calibration(rows[0]) if rows else None
+
+    def list_calibrations(self) -> list[CalibrationRecord]:
+        """All calibrations, newest first."""
+        rows = self._query("SELECT * FROM calibrations ORDER BY created_at DESC")
+        return [_calibration(r) for r in rows]
+
+    # --- taught targets --------------------------------------------------------------------
+
+    def save_target(self, target: TargetRecord) -> TargetRecord:
+        """Store a taught target, replacing one of the same name."""
+        with self._tx() as db:
+            db.execute(
+                "INSERT OR REPLACE INTO targets"
+                " (name, created_at, calibration, cameras, affine, points, joints)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (
+                    target.name,
+                    target.created_at,
+                    target.calibration,
+                    json.dumps(target.cameras),
+                    json.dumps(target.affine),
+                    json.dumps(target.points),
+                    json.dumps(target.joints),
+                ),
+            )
+        return target
+
+    def get_target(self, name: str) -> TargetRecord | None:
+        """A taught target by name."""
+        rows = self._query("SELECT * FROM targets WHERE name = ?", (name,))
+        return _target(rows[0]) if rows else None
+
+    def list_targets(self) -> list[TargetRecord]:
+        """All taught targets, by name."""
+        return [_target(r) for r in self._query("SELECT * FROM targets ORDER BY name")]
+
+    def delete_target(self, name: str) -> bool:
+        """Delete a taught target; False when there was none of that name."""
+        with self._tx() as db:
+            cur = db.execute("DELETE FROM targets WHERE name = ?", (name,))
+            return cur.rowcount > 0
+
+    # --- jobs ------------------------------------------------------------------------------
+
+    def create_job(self, kind: str, request: dict[str, Any]) -> JobRecord:
+        """Record a new job in state ``queued``."""
+        now = time.time()
+        job = JobRecord(uuid.uuid4().hex[:12], now, now, kind, request, "queued", None, None)
+        with self._tx() as db:
+            db.execute(
+                "INSERT INTO jobs (id, created_at, updated_at, kind, request, state)"
+                " VALUES (?, ?, ?, ?, ?, 'queued')",
+                (job.id, now, now, kind, json.dumps(request)),
+            )
+        return job
+
+    def update_job(
+        self,
+        job_id: str,
+        state: str,
+        result: dict[str, Any] | None = None,
+        error: dict[str, Any] | None = None,
+    ) -> JobRecord:
+        """Move a job to ``state``, recording its result or error."""
+        if state not in JOB_STATES:
+            raise ValueError(f"unknown job state {state!r}")
+        with self._tx() as db:
+            db.execute(
+                "UPDATE jobs SET state = ?, updated_at = ?, result = ?, error = ? WHERE id = ?",
+                (
+                    state,
+                    time.time(),
+                    None if result is None else json.dumps(result),
+                    None if error is None else json.dumps(error),
+                    job_id,
+                ),
+            )
+        job = self.get_job(job_id)
+        if job is None:
+            raise KeyError(job_id)
+        return job
+
+    def get_job(self, job_id: str) -> JobRecord | None:
+        """A job by id."""
+        rows = self._query("SELECT * FROM jobs WHERE id = ?", (job_id,))
+        return _job(rows[0]) if rows else None
+
+    def list_jobs(self, limit: int = 100) -> list[JobRecord]:
+        """The newest jobs first, at most ``limit``."""
+        rows = self._query(
+            "SELECT * FROM jobs ORDER BY created_at DESC, rowid DESC LIMIT ?", (limit,)
+        )
+        return [_job(r) for r in rows]
+
+    def fail_interrupted_jobs(self) -> list[str]:
+        """Mark jobs left queued or running by a crash as failed; returns their ids.
+
+        Called at start-up: an interrupted job is never resumed silently.
+        """
+        error = json.dumps(
+            {
+                "code": "INTERRUPTED",
+                "message": "the controller stopped while this job was active; it was not resumed",
+                "details": {},
+            }
+        )
+        with self._tx() as db:
+            ids = [
+                r["id"]
+                for r in db.execute("SELECT id FROM jobs WHERE state IN ('queued', 'running')")
+            ]
+            db.execute(
+                "UPDATE jobs SET state = 'failed', error = ?, updated_at = ?"
+                " WHERE state IN ('queued', 'running')",
+                (error, time.time()),
+            )
+        return ids
+
+
+def _calibration(r: sqlite3.Row) -> CalibrationRecord:
+    return CalibrationRecord(
+        id=r["id"],
+        created_at=r["created_at"],
+        cameras=json.loads(r["cameras"]),
+        joints=json.loads(r["joints"]),
+        estimate=json.loads(r["estimate"]),
+        active=bool(r["active"]),
+    )
+
+
+def _target(r: sqlite3.Row) -> TargetRecord:
+    return TargetRecord(
+        name=r["name"],
+        created_at=r["created_at"],
+        calibration=r["calibration"],
+        cameras=json.loads(r["cameras"]),
+        affine=json.loads(r["affine"]),
+        points=json.loads(r["points"]),
+        joints=json.loads(r["joints"]),
+    )
+
+
+def _job(r: sqlite3.Row) -> JobRecord:
+    return JobRecord(
+        id=r["id"],
+        created_at=r["created_at"],
+        updated_at=r["updated_at"],
+        kind=r["kind"],
+        request=json.loads(r["request"]),
+        state=r["state"],
+        result=None if r["result"] is None else json.loads(r["result"]),
+        error=None if r["error"] is None else json.loads(r["error"]),
+    )
