@@ -1,0 +1,101 @@
+"""One clock interface, two implementations: wall time and virtual time.
+
+The runtime schedules everything through ``Clock.now`` and ``Clock.sleep_until``. On wall
+time those are the monotonic clock and ``asyncio.sleep`` against absolute deadlines (so the
+period does not drift). On virtual time, ``sleep_until`` advances the simulated cell to the
+deadline, capturing every camera frame that falls due on the way, so the same runtime code
+runs a 20-second servo in a few seconds of CPU, deterministically.
+"""
+
+from __future__ import annotations
+
+import abc
+import asyncio
+import heapq
+import time
+from collections.abc import Callable
+from typing import Protocol
+
+
+class Clock(abc.ABC):
+    """Seconds on the cell's time base."""
+
+    virtual: bool = False
+
+    @abc.abstractmethod
+    def now(self) -> float:
+        """The current time (s)."""
+
+    @abc.abstractmethod
+    async def sleep_until(self, t: float) -> None:
+        """Return at time ``t`` (s), or at once if it has passed."""
+
+    async def sleep(self, dt: float) -> None:
+        """Sleep for ``dt`` seconds of this clock."""
+        await self.sleep_until(self.now() + dt)
+
+
+class WallClock(Clock):
+    """The monotonic wall clock; deadlines are absolute, so periods never accumulate drift."""
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    async def sleep_until(self, t: float) -> None:
+        delay = t - time.monotonic()
+        if delay > 0.002:
+            # asyncio's timer wakes up late by up to a millisecond; sleep short, then spin.
+            await asyncio.sleep(delay - 0.0015)
+        while time.monotonic() < t:
+            await asyncio.sleep(0)
+
+
+class SimulatedWorld(Protocol):
+    """What virtual time needs of the simulated cell."""
+
+    @property
+    def time(self) -> float: ...
+
+    def advance_to(self, t: float) -> None: ...
+
+
+class VirtualClock(Clock):
+    """Virtual time: the simulated cell's clock, advanced only by ``sleep_until``.
+
+    ``add_periodic(period, callback)`` registers work (a camera capture) that runs at each
+    multiple of ``period``; ``sleep_until`` steps the world to each due time, runs the
+    callbacks, and then steps it to the deadline.
+    """
+
+    virtual = True
+
+    def __init__(self, world: SimulatedWorld) -> None:
+        self._world = world
+        self._due: list[tuple[float, int, float, Callable[[float], None]]] = []
+        self._count = 0
+
+    def now(self) -> float:
+        return self._world.time
+
+    def add_periodic(self, period: float, callback: Callable[[float], None]) -> None:
+        """Run ``callback(t)`` at every ``t`` that is a multiple of ``period`` (s) from now."""
+        self._count += 1
+        heapq.heappush(self._due, (self.now(), self._count, period, callback))
+
+    async def sleep_until(self, t: float) -> None:
+        while self._due and self._due[0][0] <= t:
+            due, n, period, cb = heapq.heappop(self._due)
+            if due + period <= self._world.time:
+                # The world moved on without us (a driver's own point-to-point move):
+                # skip the missed captures rather than render a burst of stale frames.
+                skipped = max(1, int((self._world.time - due) / period))
+                heapq.heappush(self._due, (due + skipped * period, n, period, cb))
+                continue
+            if due > self._world.time:
+                self._world.advance_to(due)
+            cb(due)
+            heapq.heappush(self._due, (due + period, n, period, cb))
+        if t > self._world.time:
+            self._world.advance_to(t)
+        # Let other tasks (the API, job bookkeeping) run between ticks.
+        await asyncio.sleep(0)

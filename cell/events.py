@@ -1,0 +1,78 @@
+"""A small publish/subscribe bus for cell events (state changes, job progress, faults).
+
+Publishing never blocks: each subscriber has a bounded queue, and a subscriber that falls
+behind loses its oldest events (counted in ``dropped``) rather than slowing the loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import time
+from collections.abc import AsyncIterator
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass(frozen=True)
+class CellEvent:
+    """One event.
+
+    Attributes:
+        id: increasing event number.
+        type: ``state``, ``job``, ``fault`` or ``info``.
+        t: Unix time (s).
+        data: JSON-serialisable payload.
+    """
+
+    id: int
+    type: str
+    t: float
+    data: dict[str, Any]
+
+    def as_dict(self) -> dict[str, Any]:
+        """The event as plain JSON data."""
+        return {"id": self.id, "type": self.type, "t": self.t, **self.data}
+
+
+@dataclass
+class _Subscriber:
+    queue: asyncio.Queue[CellEvent]
+    dropped: int = 0
+
+
+@dataclass
+class EventBus:
+    """Fan-out of events to any number of async subscribers, plus a short backlog."""
+
+    backlog: int = 200
+    queue_size: int = 500
+    _ids: itertools.count[int] = field(default_factory=lambda: itertools.count(1))
+    _subs: list[_Subscriber] = field(default_factory=list)
+    _recent: list[CellEvent] = field(default_factory=list)
+
+    def publish(self, type_: str, **data: Any) -> CellEvent:
+        """Send an event to every subscriber without waiting."""
+        ev = CellEvent(next(self._ids), type_, time.time(), data)
+        self._recent.append(ev)
+        del self._recent[: -self.backlog]
+        for sub in self._subs:
+            if sub.queue.full():
+                sub.queue.get_nowait()
+                sub.dropped += 1
+            sub.queue.put_nowait(ev)
+        return ev
+
+    def recent(self) -> list[CellEvent]:
+        """The last events, oldest first."""
+        return list(self._recent)
+
+    async def subscribe(self) -> AsyncIterator[CellEvent]:
+        """Events from now on, until the consumer stops iterating."""
+        sub = _Subscriber(asyncio.Queue(self.queue_size))
+        self._subs.append(sub)
+        try:
+            while True:
+                yield await sub.queue.get()
+        finally:
+            self._subs.remove(sub)

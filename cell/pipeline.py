@@ -1,0 +1,234 @@
+"""From camera frames to the latest marker measurement of each camera.
+
+::
+
+    capture thread ─Frame─▶ one-slot mailbox ─▶ tracker thread ─▶ MeasurementStore
+      (per camera)           (drops counted)     (detect + filter)   (latest + history)
+
+On wall time each camera has a capture thread and a tracker thread (OpenCV releases the
+GIL, so trackers of several cameras run in parallel). On virtual time the clock calls
+``TrackerStage.process`` directly at each frame's capture time: the same stage, another
+scheduler.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from cell.types import FloatArray, Frame, MarkerDetection
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One processed frame of one camera.
+
+    Attributes:
+        camera: camera name.
+        seq: the frame's sequence number.
+        t_capture: capture time (s, cell clock).
+        t_done: when tracking finished (s, cell clock).
+        raw: the tracker's 4×2 points (px), or None when the marker was not found.
+        points: the filtered 4×2 points (px) the controller uses, or None.
+        detection: the tracker's full detection, or None.
+        rejected: the filter rejected this frame (outlier or inconsistent).
+    """
+
+    camera: str
+    seq: int
+    t_capture: float
+    t_done: float
+    raw: FloatArray | None
+    points: FloatArray | None
+    detection: MarkerDetection | None
+    rejected: bool = False
+
+
+class MeasurementStore:
+    """The latest measurement per camera, plus a short history, safe across threads."""
+
+    def __init__(self, cameras: list[str], history: int = 256) -> None:
+        self._lock = threading.Lock()
+        self._latest: dict[str, Measurement | None] = {c: None for c in cameras}
+        self._last_seen: dict[str, Measurement | None] = {c: None for c in cameras}
+        self._history: dict[str, collections.deque[Measurement]] = {
+            c: collections.deque(maxlen=history) for c in cameras
+        }
+        self._changed = threading.Condition(self._lock)
+
+    @property
+    def cameras(self) -> list[str]:
+        """Camera names, in configuration order."""
+        return list(self._latest)
+
+    def put(self, m: Measurement) -> None:
+        """Record a processed frame."""
+        with self._lock:
+            self._latest[m.camera] = m
+            if m.points is not None:
+                self._last_seen[m.camera] = m
+            self._history[m.camera].append(m)
+            self._changed.notify_all()
+
+    def latest(self, camera: str) -> Measurement | None:
+        """The newest processed frame of ``camera``, found or not."""
+        with self._lock:
+            return self._latest[camera]
+
+    def last_seen(self, camera: str) -> Measurement | None:
+        """The newest frame of ``camera`` in which the marker was found."""
+        with self._lock:
+            return self._last_seen[camera]
+
+    def since(self, camera: str, seq: int) -> list[Measurement]:
+        """Frames of ``camera`` with a sequence number above ``seq``, oldest first."""
+        with self._lock:
+            return [m for m in self._history[camera] if m.seq > seq]
+
+    def newest_seq(self, camera: str) -> int:
+        """Sequence number of the newest frame of ``camera`` (−1 before the first)."""
+        with self._lock:
+            m = self._latest[camera]
+            return -1 if m is None else m.seq
+
+
+Detector = Callable[[Frame], tuple[MarkerDetection | None, FloatArray | None, bool]]
+
+
+class TrackerStage:
+    """Runs one camera's tracker and filter on a frame and records the measurement.
+
+    ``detect_and_filter(frame)`` returns (detection, filtered points, rejected). It must
+    not raise; any exception is logged, counted and treated as "not found" so a bad frame
+    never kills a camera thread.
+    """
+
+    def __init__(
+        self,
+        camera: str,
+        detect_and_filter: Detector,
+        store: MeasurementStore,
+        now: Callable[[], float],
+    ) -> None:
+        self.camera = camera
+        self._detect = detect_and_filter
+        self._store = store
+        self._now = now
+        self.errors = 0
+        self.processed = 0
+        self.busy_s = 0.0
+
+    def process(self, frame: Frame) -> Measurement:
+        """Track one frame and store the result."""
+        t0 = time.perf_counter()
+        try:
+            detection, points, rejected = self._detect(frame)
+        except Exception:  # a tracker bug must not stop the camera
+            self.errors += 1
+            log.exception("tracker failed on %s frame %d", self.camera, frame.seq)
+            detection, points, rejected = None, None, False
+        m = Measurement(
+            camera=self.camera,
+            seq=frame.seq,
+            t_capture=frame.t_capture,
+            t_done=self._now(),
+            raw=None if detection is None else np.asarray(detection.points, dtype=float),
+            points=points,
+            detection=detection,
+            rejected=rejected,
+        )
+        self._store.put(m)
+        self.processed += 1
+        self.busy_s += time.perf_counter() - t0
+        return m
+
+
+class Mailbox:
+    """A one-slot 'latest frame' hand-over: a new frame replaces an unread one (a drop)."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._frame: Frame | None = None
+        self._closed = False
+        self.dropped = 0
+        self.delivered = 0
+
+    def put(self, frame: Frame) -> None:
+        """Offer a frame; replaces (and counts as dropped) one not yet taken."""
+        with self._cond:
+            if self._frame is not None:
+                self.dropped += 1
+            self._frame = frame
+            self._cond.notify()
+
+    def take(self, timeout: float | None = None) -> Frame | None:
+        """The newest frame, waiting up to ``timeout`` s; None on timeout or close."""
+        with self._cond:
+            if self._frame is None and not self._closed:
+                self._cond.wait(timeout)
+            frame, self._frame = self._frame, None
+            if frame is not None:
+                self.delivered += 1
+            return frame
+
+    def close(self) -> None:
+        """Wake the reader for shutdown."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+
+class CameraWorker:
+    """Wall time: a capture thread and a tracker thread for one camera."""
+
+    def __init__(self, capture: Callable[[], Frame], stage: TrackerStage) -> None:
+        self._capture = capture
+        self._stage = stage
+        self.camera = stage.camera
+        self.mailbox = Mailbox()
+        self._stop = threading.Event()
+        self.capture_errors = 0
+        self.last_error: str | None = None
+        self._threads = [
+            threading.Thread(
+                target=self._capture_loop, name=f"capture-{stage.camera}", daemon=True
+            ),
+            threading.Thread(target=self._track_loop, name=f"track-{stage.camera}", daemon=True),
+        ]
+
+    def start(self) -> None:
+        """Start both threads."""
+        for t in self._threads:
+            t.start()
+
+    def stop(self) -> None:
+        """Stop both threads and wait for them."""
+        self._stop.set()
+        self.mailbox.close()
+        for t in self._threads:
+            t.join(timeout=2.0)
+
+    def _capture_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                frame = self._capture()
+            except Exception as exc:  # the camera is gone; staleness raises the fault
+                self.capture_errors += 1
+                self.last_error = str(exc)
+                self._stop.wait(0.1)
+                continue
+            self.mailbox.put(frame)
+
+    def _track_loop(self) -> None:
+        while not self._stop.is_set():
+            frame = self.mailbox.take(timeout=0.1)
+            if frame is not None:
+                self._stage.process(frame)

@@ -1,0 +1,976 @@
+"""The asyncio runtime: the coordinator that owns the robot, the cameras and the control loop.
+
+It is the only thing that talks to drivers. The API (and the CLI) call its public coroutines
+and read its state; they never touch a driver. One motion job runs at a time.
+
+::
+
+    cameras ─▶ pipeline (capture thread, tracker, filter) ─▶ MeasurementStore
+                                                                   │
+    job executor ─▶ calibrate / jog / teach / move ─▶ servo loop ◀─┘ (fixed rate h)
+                                                        │  control.step (pure)
+                                                        ▼  safety.limit_command
+                                                    robot.stream(q)
+
+On virtual time (the simulated cell) the clock steps the simulation in lockstep with the
+loop; on wall time it sleeps against absolute deadlines. The same code runs on both.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from cell import control, jacobian, lie, trajectory
+from cell.clock import Clock, VirtualClock
+from cell.config import CellConfig
+from cell.errors import (
+    Busy,
+    CellError,
+    ConfigError,
+    DriverUnavailable,
+    GraspFailed,
+    Halted,
+    JacobianIllConditioned,
+    LimitViolation,
+    MarkerNotVisible,
+    NotCalibrated,
+    TargetUnknown,
+)
+from cell.events import EventBus
+from cell.loopstats import LoopStats
+from cell.pipeline import CameraWorker, MeasurementStore, TrackerStage
+from cell.safety import (
+    DivergenceWatchdog,
+    HaltLatch,
+    OverrunWatchdog,
+    SafetyLimits,
+    check_joint_target,
+    limit_command,
+    stale_cameras,
+)
+from cell.states import Event, State, StateMachine, Transition
+from cell.store import JobRecord, Store, TargetRecord
+from cell.types import FloatArray
+from drivers.base import Camera, RobotDriver
+
+log = logging.getLogger(__name__)
+
+
+class MoveFault(CellError):
+    """A fault raised inside the servo loop; the robot has been told to hold."""
+
+    code = "FAULT"
+
+
+class StaleMeasurement(MoveFault):
+    code = "MARKER_NOT_VISIBLE"
+
+
+class Diverged(MoveFault):
+    code = "DIVERGED"
+
+
+class Overrun(MoveFault):
+    code = "OVERRUN"
+
+
+class MoveTimeout(MoveFault):
+    code = "MOVE_TIMEOUT"
+
+
+@dataclass
+class ServoResult:
+    """How a servo move ended.
+
+    Attributes:
+        residual_px: final RMS distance of the marker dots from their target, over all
+            cameras in use (px).
+        ticks: control ticks run.
+        duration_s: cell time from start to arrival (s).
+        cameras: cameras used at the end (fewer than configured after degradation).
+    """
+
+    residual_px: float
+    ticks: int
+    duration_s: float
+    cameras: list[str]
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain JSON data."""
+        return {
+            "residual_px": self.residual_px,
+            "ticks": self.ticks,
+            "duration_s": self.duration_s,
+            "cameras": self.cameras,
+        }
+
+
+@dataclass
+class _ActiveJob:
+    record: JobRecord
+    task: asyncio.Task[None]
+    progress: dict[str, Any] = field(default_factory=dict)
+
+
+class CellRuntime:
+    """The running cell controller.
+
+    Build it with :meth:`from_config` (the simulated cell) or with explicit drivers, then
+    ``await start()``; ``await close()`` stops it and leaves the robot holding.
+    """
+
+    def __init__(
+        self,
+        config: CellConfig,
+        *,
+        robot: RobotDriver,
+        cameras: dict[str, Camera],
+        clock: Clock,
+        store: Store,
+        detectors: dict[str, Callable[..., Any]],
+        sim: Any | None = None,
+    ) -> None:
+        self.config = config
+        self.robot = robot
+        self.cameras = cameras
+        self.clock = clock
+        self.store = store
+        self.sim = sim
+        self.events = EventBus()
+        self.machine = StateMachine(on_transition=self._on_transition)
+        self.halt_latch = HaltLatch()
+        self.faults: list[dict[str, Any]] = []
+        self.measurements = MeasurementStore(list(cameras))
+        self.stats = LoopStats(1.0 / config.control.rate_hz)
+        self.stages = {
+            name: TrackerStage(name, detectors[name], self.measurements, clock.now)
+            for name in cameras
+        }
+        self._workers: list[CameraWorker] = []
+        self._job: _ActiveJob | None = None
+        self._motion_lock = asyncio.Lock()
+        self._q_cmd: FloatArray | None = None
+        lo, hi = robot.joint_limits
+        self.limits = SafetyLimits(
+            lower=np.asarray(lo, dtype=float),
+            upper=np.asarray(hi, dtype=float),
+            margin=math.radians(config.safety.joint_margin_deg),
+            max_speed=np.asarray(robot.max_joint_speed, dtype=float),
+            max_accel=np.full(6, math.radians(config.safety.max_accel_deg_s2)),
+        )
+        self._started = False
+
+    # --- construction -----------------------------------------------------------------------
+
+    @classmethod
+    def from_config(cls, config: CellConfig, *, store: Store | None = None) -> CellRuntime:
+        """Build the runtime for ``config``; only the simulated robot exists so far."""
+        from cell.tracking import build_detector
+        from drivers.sim import SimCell
+
+        if config.robot.driver != "sim":
+            raise ConfigError(f"robot.driver {config.robot.driver!r} is not available")
+        sim = SimCell.from_config(config)
+        clock: Clock
+        if config.robot.time == "virtual":
+            clock = VirtualClock(sim)
+        else:
+            from cell.clock import WallClock
+
+            clock = WallClock()
+        cams: dict[str, Camera] = {name: sim.cameras[name] for name in sim.camera_names}
+        detectors = {name: build_detector(config, name) for name in cams}
+        return cls(
+            config,
+            robot=sim.robot,
+            cameras=cams,
+            clock=clock,
+            store=store or Store(config.store.path),
+            detectors=detectors,
+            sim=sim,
+        )
+
+    async def start(self) -> None:
+        """Connect the robot, start the cameras, and fail jobs a crash left behind."""
+        interrupted = self.store.fail_interrupted_jobs()
+        for job_id in interrupted:
+            self.events.publish("job", job_id=job_id, state="failed", reason="interrupted")
+        await self.robot.connect()
+        self._q_cmd = (await self.robot.state()).q.copy()
+        if isinstance(self.clock, VirtualClock):
+            vclock = self.clock
+            for name, cam in self.cameras.items():
+                stage = self.stages[name]
+                vclock.add_periodic(1.0 / cam.rate_hz, _virtual_capture(cam, stage))
+            # One frame from every camera, so the status shows the marker at once.
+            await vclock.sleep(1e-6)
+        else:
+            for name, cam in self.cameras.items():
+                worker = CameraWorker(cam.capture, self.stages[name])
+                worker.start()
+                self._workers.append(worker)
+        self._started = True
+        self.events.publish("info", message="cell controller started")
+
+    async def close(self) -> None:
+        """Cancel any job, hold the robot, stop the cameras and close the store."""
+        if self._job is not None and not self._job.task.done():
+            self._job.task.cancel()
+            with contextlib.suppress(BaseException):
+                await self._job.task
+        with contextlib.suppress(Exception):
+            await self.robot.stop()
+        for w in self._workers:
+            w.stop()
+        with contextlib.suppress(Exception):
+            await self.robot.close()
+        for cam in self.cameras.values():
+            cam.close()
+        if self.sim is not None:
+            self.sim.close()
+        self.store.close()
+
+    # --- state ------------------------------------------------------------------------------
+
+    @property
+    def state(self) -> State:
+        """The cell's current state."""
+        return self.machine.state
+
+    def _on_transition(self, tr: Transition) -> None:
+        self.events.publish(
+            "state",
+            source=tr.source.value,
+            target=tr.target.value,
+            event=tr.event.value,
+            reason=tr.reason,
+        )
+
+    def _fault(self, err: CellError) -> None:
+        entry = {"code": err.code, "message": err.message, "t": time.time()}
+        self.faults.append(entry)
+        del self.faults[:-50]
+        self.events.publish("fault", **entry)
+        if self.machine.allowed(Event.FAULT):
+            self.machine.apply(Event.FAULT, err.message)
+
+    async def status(self) -> dict[str, Any]:
+        """State, joints, per-camera marker visibility and age, loop stats, job, faults."""
+        js = await self.robot.state()
+        now = self.clock.now()
+        cams: dict[str, Any] = {}
+        for name in self.cameras:
+            m = self.measurements.latest(name)
+            seen = self.measurements.last_seen(name)
+            stage = self.stages[name]
+            cams[name] = {
+                "marker_visible": m is not None and m.points is not None,
+                "age_ms": None if seen is None else max(0.0, (now - seen.t_capture) * 1e3),
+                "frames": stage.processed,
+                "tracker_errors": stage.errors,
+                "dropped_frames": 0,
+            }
+        for w in self._workers:
+            cams[w.camera]["dropped_frames"] = w.mailbox.dropped
+        cal = self.store.active_calibration()
+        job = None
+        if self._job is not None and not self._job.task.done():
+            job = {
+                "id": self._job.record.id,
+                "kind": self._job.record.kind,
+                "progress": self._job.progress,
+            }
+        return {
+            "state": self.state.value,
+            "halted": self.halt_latch.is_set,
+            "halt_reason": self.halt_latch.reason,
+            "time_s": now,
+            "virtual_time": isinstance(self.clock, VirtualClock),
+            "joints_deg": [math.degrees(x) for x in js.q],
+            "gripper_closed": js.gripper_closed,
+            "holding": js.holding,
+            "cameras": cams,
+            "loop": self.stats.report(),
+            "job": job,
+            "calibration_id": None if cal is None else cal.id,
+            "faults": list(self.faults[-10:]),
+        }
+
+    # --- operator commands ------------------------------------------------------------------
+
+    async def halt(self, reason: str = "stop requested by the operator") -> None:
+        """Halt now: latch the halt, cancel the motion job and tell the robot to stop."""
+        self.halt_latch.set(reason)
+        if self.machine.allowed(Event.HALT) and self.state is not State.HALTED:
+            self.machine.apply(Event.HALT, reason)
+        await self.robot.stop()
+        if self._job is not None and not self._job.task.done():
+            self._job.task.cancel()
+
+    async def reset(self) -> None:
+        """Clear the halt latch and the faults; the cell returns to idle."""
+        if self._job is not None and not self._job.task.done():
+            raise Busy("a job is still running; cancel it before resetting")
+        self.halt_latch.reset()
+        self.faults.clear()
+        if self.state is not State.IDLE:
+            self.machine.apply(Event.RESET, "reset by the operator")
+        self._q_cmd = (await self.robot.state()).q.copy()
+
+    def _check_can_move(self) -> None:
+        if self.halt_latch.is_set:
+            raise Halted(f"the cell is halted ({self.halt_latch.reason}); reset it first")
+        if self.state is State.FAULT:
+            last = self.faults[-1]["message"] if self.faults else "a fault"
+            raise Halted(f"the cell has a fault ({last}); reset it first")
+        if self._motion_lock.locked() or (self._job is not None and not self._job.task.done()):
+            raise Busy("another motion job is running; wait for it or cancel it")
+
+    # --- jobs -------------------------------------------------------------------------------
+
+    def _launch(
+        self,
+        kind: str,
+        request: dict[str, Any],
+        event: Event,
+        body: Callable[[_ActiveJob], Awaitable[dict[str, Any]]],
+    ) -> JobRecord:
+        self._check_can_move()
+        record = self.store.create_job(kind, request)
+        holder: dict[str, _ActiveJob] = {}
+
+        async def run() -> None:
+            active = holder["job"]
+            async with self._motion_lock:
+                try:
+                    self.machine.apply(event, f"{kind} job {record.id}")
+                    self.store.update_job(record.id, "running")
+                    self.events.publish("job", job_id=record.id, kind=kind, state="running")
+                    result = await body(active)
+                except asyncio.CancelledError:
+                    await self._hold()
+                    reason = self.halt_latch.reason or "cancelled by the operator"
+                    self.store.update_job(
+                        record.id,
+                        "cancelled",
+                        error={"code": "CANCELLED", "message": reason, "details": {}},
+                    )
+                    self.events.publish("job", job_id=record.id, state="cancelled")
+                    self._done()
+                    return
+                except CellError as err:
+                    await self._hold()
+                    self.store.update_job(
+                        record.id,
+                        "failed",
+                        error={
+                            "code": err.code,
+                            "message": err.message,
+                            "details": _jsonable(err.details),
+                        },
+                    )
+                    self.events.publish(
+                        "job",
+                        job_id=record.id,
+                        state="failed",
+                        code=err.code,
+                        message=err.message,
+                    )
+                    if isinstance(err, MoveFault | DriverUnavailable):
+                        self._fault(err)
+                    else:
+                        self._done()
+                    return
+                except Exception as exc:  # a bug: fail the job loudly, hold the robot
+                    log.exception("job %s crashed", record.id)
+                    await self._hold()
+                    self.store.update_job(
+                        record.id,
+                        "failed",
+                        error={
+                            "code": "INTERNAL",
+                            "message": f"internal error: {exc}",
+                            "details": {},
+                        },
+                    )
+                    self._fault(CellError(f"internal error in {kind} job: {exc}"))
+                    return
+                self.store.update_job(record.id, "succeeded", result=_jsonable(result))
+                self.events.publish("job", job_id=record.id, state="succeeded")
+                self._done()
+
+        task = asyncio.get_running_loop().create_task(run(), name=f"job-{record.id}")
+        holder["job"] = self._job = _ActiveJob(record, task)
+        return record
+
+    def _done(self) -> None:
+        if self.machine.allowed(Event.DONE):
+            self.machine.apply(Event.DONE, "job finished")
+
+    async def _hold(self) -> None:
+        with contextlib.suppress(Exception):
+            await self.robot.stop()
+        with contextlib.suppress(Exception):
+            self._q_cmd = (await self.robot.state()).q.copy()
+
+    async def wait_job(self, job_id: str) -> JobRecord:
+        """Wait until job ``job_id`` has ended and return its record."""
+        if self._job is not None and self._job.record.id == job_id:
+            with contextlib.suppress(BaseException):
+                await asyncio.shield(self._job.task)
+        job = self.store.get_job(job_id)
+        if job is None:
+            raise KeyError(job_id)
+        return job
+
+    async def cancel_job(self, job_id: str) -> JobRecord:
+        """Stop the job's motion and cancel it; a finished job is returned as it is."""
+        job = self.store.get_job(job_id)
+        if job is None:
+            raise KeyError(job_id)
+        if self._job is not None and self._job.record.id == job_id and not self._job.task.done():
+            self._job.task.cancel()
+            return await self.wait_job(job_id)
+        return job
+
+    # --- calibrate --------------------------------------------------------------------------
+
+    def start_calibration(self) -> JobRecord:
+        """Start the test movements that estimate the Jacobian; returns the job."""
+        return self._launch("calibrate", {}, Event.CALIBRATE, self._calibrate_job)
+
+    async def _calibrate_job(self, job: _ActiveJob) -> dict[str, Any]:
+        return await self._calibrate(job.progress)
+
+    async def _calibrate(self, progress: dict[str, Any]) -> dict[str, Any]:
+        cfg = self.config.calibration
+        q0 = (await self.robot.state()).q.copy()
+        plan = jacobian.CalibrationPlan(step_deg=cfg.step_deg, mode=cfg.mode, frames=cfg.frames)
+        moves = plan.joint_targets(q0, self.limits.safe_lower, self.limits.safe_upper)
+        names = list(self.cameras)
+        still = await self._collect(cfg.frames * 3, names)
+        reference = np.stack([np.mean(still[n], axis=0) for n in names])
+        still_poses = np.stack(
+            [
+                control.affine_pose(reference, np.stack([still[n][i] for n in names]))
+                for i in range(len(still[names[0]]))
+            ]
+        )
+        samples: list[FloatArray] = []
+        for i, q in enumerate(moves):
+            progress.update(step=i + 1, of=len(moves))
+            await self._move_joints(q)
+            pts = await self._collect(cfg.frames, names)
+            mean = np.stack([np.mean(pts[n], axis=0) for n in names])
+            samples.append(control.affine_pose(reference, mean))
+        await self._move_joints(q0)
+        estimate = plan.estimate(q0, moves, samples, still_poses)
+        diag = estimate.diagnostics
+        record_data = {"estimate": estimate.to_dict(), "reference_points": reference.tolist()}
+        cond = float(diag.condition_number)
+        if cond > cfg.max_condition or diag.rank < 6:
+            raise JacobianIllConditioned(
+                f"the Jacobian is ill-conditioned (condition number {cond:.3g}, rank "
+                f"{diag.rank}); move the cameras so they see the marker from more different "
+                "directions",
+                condition_number=cond,
+                rank=diag.rank,
+                warnings=list(diag.warnings),
+            )
+        rec = self.store.save_calibration(names, q0.tolist(), record_data)
+        self.events.publish("info", message="calibrated", calibration_id=rec.id)
+        return {
+            "calibration_id": rec.id,
+            "condition_number": cond,
+            "singular_values": [float(s) for s in diag.singular_values],
+            "warnings": list(diag.warnings),
+        }
+
+    def calibration_info(self) -> dict[str, Any]:
+        """The active calibration: Jacobian, singular values, condition number, weak modes."""
+        rec = self.store.active_calibration()
+        if rec is None:
+            raise NotCalibrated("the cell is not calibrated yet; run a calibration first")
+        est = jacobian.JacobianEstimate.from_dict(rec.estimate["estimate"])
+        d = est.diagnostics
+        return {
+            "id": rec.id,
+            "created_at": rec.created_at,
+            "cameras": rec.cameras,
+            "joints_deg": [math.degrees(x) for x in rec.joints],
+            "jacobian": np.asarray(est.J).tolist(),
+            "sigma": np.asarray(est.sigma).tolist(),
+            "singular_values": [float(s) for s in d.singular_values],
+            "condition_number": float(d.condition_number),
+            "rank": int(d.rank),
+            "weak_modes": list(d.weak_modes),
+            "warnings": list(d.warnings),
+        }
+
+    def _active_calibration(self) -> tuple[list[str], FloatArray, jacobian.JacobianEstimate]:
+        rec = self.store.active_calibration()
+        if rec is None:
+            raise NotCalibrated("the cell is not calibrated yet; run a calibration first")
+        missing = [c for c in rec.cameras if c not in self.cameras]
+        if missing:
+            raise NotCalibrated(
+                f"the active calibration uses cameras {missing} that this cell does not have; "
+                "calibrate again"
+            )
+        ref = np.asarray(rec.estimate["reference_points"], dtype=float)
+        return rec.cameras, ref, jacobian.JacobianEstimate.from_dict(rec.estimate["estimate"])
+
+    # --- jog and teach ----------------------------------------------------------------------
+
+    async def jog(
+        self, joints_deg: list[float] | None = None, delta_deg: list[float] | None = None
+    ) -> dict[str, Any]:
+        """Point-to-point joint move for teaching: absolute ``joints_deg`` or ``delta_deg``.
+
+        Refused before any motion when the target is beyond the limits.
+        """
+        if (joints_deg is None) == (delta_deg is None):
+            raise ConfigError("give exactly one of joints_deg or delta_deg")
+        self._check_can_move()
+        q_now = (await self.robot.state()).q
+        given = joints_deg if joints_deg is not None else delta_deg
+        vals = np.radians(np.asarray(given, dtype=float))
+        q = vals if joints_deg is not None else q_now + vals
+        check_joint_target(self.limits, q, what="the jog target")
+        async with self._motion_lock:
+            await self._move_joints(q)
+            await self._settle()
+        js = await self.robot.state()
+        return {"joints_deg": [math.degrees(x) for x in js.q]}
+
+    async def teach(self, name: str) -> TargetRecord:
+        """Store the current marker image, per camera, as the named affine target."""
+        cameras, ref, _ = self._active_calibration()
+        if self._motion_lock.locked():
+            raise Busy("cannot teach while the robot is moving")
+        pts = await self._collect(self.config.calibration.frames, cameras)
+        mean = np.stack([np.mean(pts[n], axis=0) for n in cameras])
+        affine = control.affine_pose(ref, mean)
+        cal = self.store.active_calibration()
+        js = await self.robot.state()
+        rec = TargetRecord(
+            name=name,
+            created_at=time.time(),
+            calibration=None if cal is None else cal.id,
+            cameras=list(cameras),
+            affine=[float(x) for x in affine],
+            points=mean.tolist(),
+            joints=[float(x) for x in js.q],
+        )
+        self.store.save_target(rec)
+        self.events.publish("info", message=f"taught target {name}")
+        return rec
+
+    # --- move -------------------------------------------------------------------------------
+
+    def start_move(
+        self,
+        *,
+        target: str | None = None,
+        affine: list[float] | None = None,
+        relative: list[float] | None = None,
+        duration_s: float = 3.0,
+        profile: str = "min_jerk",
+    ) -> JobRecord:
+        """Validate a servo move now, then run it as a job; returns the job.
+
+        Raises (before any motion): ``NotCalibrated``, ``TargetUnknown``, ``ConfigError``
+        for a malformed goal, ``UnstableGain`` for gains outside the stability bound.
+        """
+        cameras, ref, est = self._active_calibration()
+        goal = self._goal(cameras, ref, target, affine, relative)
+        ctl = self._controller(est, len(cameras))
+        request = {
+            "target": target,
+            "affine": affine,
+            "relative": relative,
+            "duration_s": duration_s,
+            "profile": profile,
+        }
+
+        async def body(job: _ActiveJob) -> dict[str, Any]:
+            res = await self._servo(cameras, ref, est, ctl, goal, duration_s, profile, job.progress)
+            return res.as_dict()
+
+        return self._launch("move", request, Event.MOVE, body)
+
+    def _goal(
+        self,
+        cameras: list[str],
+        ref: FloatArray,
+        target: str | None,
+        affine: list[float] | None,
+        relative: list[float] | None,
+    ) -> _Goal:
+        given = [x for x in (target, affine, relative) if x is not None]
+        if len(given) != 1:
+            raise ConfigError("give exactly one of target, affine or relative")
+        k = len(cameras)
+        if target is not None:
+            rec = self.store.get_target(target)
+            if rec is None:
+                raise TargetUnknown(f"there is no taught target named {target!r}", name=target)
+            if rec.cameras != cameras:
+                raise NotCalibrated(
+                    f"target {target!r} was taught with cameras {rec.cameras}, but the "
+                    f"calibration uses {cameras}; teach it again"
+                )
+            return _Goal(np.asarray(rec.affine, float), None, np.asarray(rec.points, float))
+        vec = np.asarray(affine if affine is not None else relative, dtype=float)
+        if vec.shape != (6 * k,) or not np.isfinite(vec).all():
+            raise ConfigError(
+                f"an affine goal needs {6 * k} finite numbers (6 per camera, {k} cameras)"
+            )
+        if relative is not None:
+            return _Goal(None, vec, None)
+        return _Goal(vec, None, _points_of(ref, vec))
+
+    def _controller(self, est: jacobian.JacobianEstimate, k: int) -> control.Controller:
+        c = self.config.control
+        g = c.gains.g
+        gmat = None if g is None else np.asarray(g * k if len(g) == 6 else g, dtype=float)
+        if gmat is not None and gmat.shape != (6 * k,):
+            raise ConfigError(f"control.gains.g needs 6 or {6 * k} values")
+        cfg = control.ControllerConfig(
+            h=1.0 / c.rate_hz,
+            p=c.gains.p,
+            i=c.gains.i,
+            d=c.gains.d,
+            gain_matrix=gmat,
+            max_joint_speed=np.full(6, math.radians(c.max_joint_speed_deg_s)),
+            error=c.error,
+            lookahead=c.lookahead_s,
+        )
+        ctl = control.Controller(cfg, est)
+        ctl.check_stability()
+        return ctl
+
+    async def _servo(
+        self,
+        cameras: list[str],
+        ref: FloatArray,
+        est: jacobian.JacobianEstimate,
+        ctl: control.Controller,
+        goal: _Goal,
+        duration_s: float,
+        profile: str,
+        progress: dict[str, Any],
+    ) -> ServoResult:
+        c = self.config.control
+        h = 1.0 / c.rate_hz
+        now_pts = await self._fresh_points(cameras)
+        start = control.affine_pose(ref, now_pts)
+        if goal.relative is not None:
+            goal_vec = _compose_relative(start, goal.relative)
+            goal = _Goal(goal_vec, None, _points_of(ref, goal_vec))
+        assert goal.affine is not None and goal.points is not None
+        traj = trajectory.AffineTrajectory.plan(start, goal.affine, duration_s, profile=profile)
+        q_cmd = (await self.robot.state()).q.copy()
+        v_prev = np.zeros(6)
+        state = ctl.initial_state()
+        dog = DivergenceWatchdog(
+            grow_ticks=self.config.safety.divergence_ticks,
+            factor=self.config.safety.divergence_factor,
+            floor=5.0,
+        )
+        overrun = OverrunWatchdog(self.config.safety.overrun_ticks)
+        stale_s = c.stale_ms / 1e3
+        active = list(range(len(cameras)))
+        t0 = self.clock.now()
+        deadline = t0
+        settled_since: float | None = None
+        ticks = 0
+        residual = math.inf
+        self.stats.restart()
+        while True:
+            deadline += h
+            await self.clock.sleep_until(deadline)
+            tick_start = self.clock.now()
+            self.stats.tick(tick_start, deadline)
+            if self.halt_latch.is_set:
+                raise Halted(f"halted: {self.halt_latch.reason}")
+            w0 = time.perf_counter()
+            # Measurements: a stale or lost camera holds the robot, or is dropped.
+            ages: dict[str, float | None] = {}
+            for i in active:
+                m = self.measurements.latest(cameras[i])
+                ages[cameras[i]] = (
+                    None if m is None or m.points is None else tick_start - m.t_capture
+                )
+            bad = stale_cameras(ages, stale_s)
+            if bad:
+                keep = [i for i in active if cameras[i] not in bad]
+                if c.degrade and keep and ctl.full_rank_with(keep):
+                    active = keep
+                    ctl = ctl.restricted(keep)
+                    state = ctl.initial_state()
+                    self.events.publish(
+                        "fault",
+                        code="CAMERA_DROPPED",
+                        message=f"continuing without camera(s) {bad}",
+                    )
+                else:
+                    await self._hold()
+                    raise StaleMeasurement(
+                        f"no fresh marker measurement from camera(s) {', '.join(bad)} "
+                        f"within {c.stale_ms:g} ms; the robot is holding",
+                        cameras=bad,
+                    )
+            pts = np.stack([self.measurements.latest(cameras[i]).points for i in active])  # type: ignore[union-attr]
+            sub_ref = ref[active]
+            measured = control.affine_pose(sub_ref, pts)
+            t = tick_start - t0
+            ref_now = _rows(traj.sample(t), active)
+            ref_next = _rows(traj.sample(t + h + c.lookahead_s), active)
+            w1 = time.perf_counter()
+            dq, state, _info = ctl.step(state, measured, ref_now, ref_next)
+            w2 = time.perf_counter()
+            try:
+                cmd = limit_command(self.limits, q_cmd, q_cmd + dq, v_prev, h)
+            except LimitViolation:
+                await self._hold()
+                raise
+            await self.robot.stream(cmd.q)
+            q_cmd, v_prev = cmd.q, cmd.velocity
+            self._q_cmd = q_cmd
+            w3 = time.perf_counter()
+            ticks += 1
+            residual = _rms(pts - goal.points[active])
+            tracking = _rms(pts - _points_of(sub_ref, ref_now))
+            reason = dog.update(tracking)
+            if reason is not None:
+                await self._hold()
+                raise Diverged(f"the move diverged: {reason}; the robot is holding")
+            self.stats.stage("measure", w1 - w0)
+            self.stats.stage("control", w2 - w1)
+            self.stats.stage("command", w3 - w2)
+            if not self.clock.virtual and self.clock.now() - tick_start > h:
+                self.stats.overrun()
+                why = overrun.update(True)
+                if why is not None:
+                    await self._hold()
+                    raise Overrun(why)
+            else:
+                overrun.update(False)
+            progress.update(t=t, residual_px=residual, tracking_px=tracking, ticks=ticks)
+            if t >= traj.duration:
+                if residual < c.converge_px:
+                    settled_since = tick_start if settled_since is None else settled_since
+                    if tick_start - settled_since >= c.settle_s:
+                        break
+                else:
+                    settled_since = None
+                if t > traj.duration + c.timeout_s:
+                    await self._hold()
+                    raise MoveTimeout(
+                        f"the move did not converge within {c.timeout_s:g} s after its "
+                        f"trajectory ended (residual {residual:.2f} px)",
+                        residual_px=residual,
+                    )
+        await self._hold()
+        return ServoResult(residual, ticks, self.clock.now() - t0, [cameras[i] for i in active])
+
+    # --- gripper ----------------------------------------------------------------------------
+
+    async def grip(self, closed: bool) -> dict[str, Any]:
+        """Close or open the gripper; a close that grasps nothing raises ``GraspFailed``."""
+        self._check_can_move()
+        res = await self.robot.set_gripper(closed)
+        if closed and res.holding is False:
+            raise GraspFailed(f"the gripper closed on nothing: {res.reason}")
+        return {"closed": res.closed, "holding": res.holding, "reason": res.reason}
+
+    # --- steps ------------------------------------------------------------------------------
+
+    def start_steps(self, steps: list[dict[str, Any]]) -> JobRecord:
+        """Run a sequence of steps (calibrate, jog, teach, move, wait, grip) as one job."""
+        if not steps:
+            raise ConfigError("a job needs at least one step")
+        for i, step in enumerate(steps):
+            kind = step.get("step")
+            if kind not in _STEP_KINDS:
+                raise ConfigError(
+                    f"step {i + 1}: unknown step {kind!r}; known: {', '.join(_STEP_KINDS)}"
+                )
+
+        async def body(job: _ActiveJob) -> dict[str, Any]:
+            results = []
+            for i, step in enumerate(steps):
+                job.progress.update(step=i + 1, of=len(steps), kind=step["step"])
+                self.events.publish(
+                    "job",
+                    job_id=job.record.id,
+                    state="running",
+                    step=i + 1,
+                    of=len(steps),
+                    kind=step["step"],
+                )
+                results.append(await self._run_step(step))
+            return {"steps": results}
+
+        return self._launch("steps", {"steps": steps}, Event.RUN_TASK, body)
+
+    async def _run_step(self, step: dict[str, Any]) -> dict[str, Any]:
+        kind = step["step"]
+        if kind == "calibrate":
+            return await self._calibrate({})
+        if kind == "jog":
+            q_now = (await self.robot.state()).q
+            if "joints_deg" in step:
+                q = np.radians(np.asarray(step["joints_deg"], float))
+            else:
+                q = q_now + np.radians(np.asarray(step["delta_deg"], float))
+            check_joint_target(self.limits, q, what="the jog target")
+            await self._move_joints(q)
+            await self._settle()
+            return {"joints_deg": [math.degrees(x) for x in (await self.robot.state()).q]}
+        if kind == "teach":
+            rec = await self.teach(step["name"])
+            return {"name": rec.name}
+        if kind == "move":
+            cameras, ref, est = self._active_calibration()
+            goal = self._goal(
+                cameras, ref, step.get("target"), step.get("affine"), step.get("relative")
+            )
+            ctl = self._controller(est, len(cameras))
+            res = await self._servo(
+                cameras,
+                ref,
+                est,
+                ctl,
+                goal,
+                float(step.get("duration_s", 3.0)),
+                str(step.get("profile", "min_jerk")),
+                {},
+            )
+            return res.as_dict()
+        if kind == "wait":
+            await self.clock.sleep(float(step["seconds"]))
+            return {"waited_s": float(step["seconds"])}
+        if kind == "grip":
+            res = await self.robot.set_gripper(bool(step["closed"]))
+            if step["closed"] and res.holding is False:
+                raise GraspFailed(f"the gripper closed on nothing: {res.reason}")
+            return {"closed": res.closed, "holding": res.holding}
+        raise ConfigError(f"unknown step {kind!r}")
+
+    # --- helpers ----------------------------------------------------------------------------
+
+    async def _move_joints(self, q: FloatArray) -> None:
+        q_now = (await self.robot.state()).q
+        speed = math.radians(self.config.control.max_joint_speed_deg_s)
+        duration = max(0.2, float(np.max(np.abs(q - q_now))) / speed)
+        await self.robot.move_joints(q, duration)
+        self._q_cmd = np.asarray(q, dtype=float).copy()
+
+    async def _settle(self) -> None:
+        await self.clock.sleep(0.25)
+
+    async def _collect(self, n: int, cameras: list[str]) -> dict[str, list[FloatArray]]:
+        """Wait for ``n`` new raw marker detections from each camera, robot standing still."""
+        await self._settle()
+        start = {c: self.measurements.newest_seq(c) for c in cameras}
+        rate = min(self.cameras[c].rate_hz for c in cameras)
+        limit = self.clock.now() + 3.0 * n / rate + 1.0
+        while True:
+            got = {
+                c: [m.raw for m in self.measurements.since(c, start[c]) if m.raw is not None]
+                for c in cameras
+            }
+            if all(len(v) >= n for v in got.values()):
+                return {c: v[:n] for c, v in got.items()}
+            if self.clock.now() > limit:
+                missing = [c for c, v in got.items() if len(v) < n]
+                raise MarkerNotVisible(
+                    f"the marker is not visible in camera(s) {', '.join(missing)}",
+                    cameras=missing,
+                )
+            await self.clock.sleep(0.5 / rate)
+
+    async def _fresh_points(self, cameras: list[str]) -> FloatArray:
+        pts = []
+        for c in cameras:
+            m = self.measurements.latest(c)
+            if m is None or m.points is None:
+                await self._collect(1, [c])
+                m = self.measurements.latest(c)
+            if m is None or m.points is None:
+                raise MarkerNotVisible(f"the marker is not visible in camera {c}", cameras=[c])
+            pts.append(m.points)
+        return np.stack(pts)
+
+    def truth(self) -> dict[str, Any]:
+        """Simulation only: the simulator's ground truth (see ``drivers.sim``)."""
+        if self.sim is None:
+            raise DriverUnavailable("ground truth exists only on the simulated cell")
+        out: dict[str, Any] = self.sim.truth()
+        return out
+
+
+@dataclass(frozen=True)
+class _Goal:
+    affine: FloatArray | None
+    relative: FloatArray | None
+    points: FloatArray | None
+
+
+_STEP_KINDS = ("calibrate", "jog", "teach", "move", "wait", "grip")
+
+
+def _virtual_capture(cam: Camera, stage: TrackerStage) -> Callable[[float], None]:
+    def capture(_t: float) -> None:
+        try:
+            frame = cam.capture()
+        except Exception:  # a lost camera shows up as a stale measurement
+            log.exception("camera %s failed", cam.name)
+            return
+        stage.process(frame)
+
+    return capture
+
+
+def _rows(v: FloatArray, active: list[int]) -> FloatArray:
+    return np.concatenate([v[6 * i : 6 * i + 6] for i in active])
+
+
+def _points_of(ref: FloatArray, vec: FloatArray) -> FloatArray:
+    """Marker points (k, 4, 2) that the affine pose ``vec`` (6k) gives the reference."""
+    return control.points_from_pose(ref, vec)
+
+
+def _compose_relative(start: FloatArray, rel: FloatArray) -> FloatArray:
+    """Goal = exp(rel)·exp(start) per camera, back in algebra coordinates."""
+    out = []
+    for i in range(0, start.size, 6):
+        out.append(lie.log(lie.compose(lie.exp(rel[i : i + 6]), lie.exp(start[i : i + 6]))))
+    return np.concatenate(out)
+
+
+def _rms(d: FloatArray) -> float:
+    return float(np.sqrt(np.mean(np.sum(np.square(d), axis=-1))))
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.floating | np.integer):
+        return x.item()
+    return x
