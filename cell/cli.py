@@ -35,6 +35,10 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="run the main job on the simulated cell")
     demo.set_defaults(func=_cmd_demo)
 
+    from cell import local
+
+    local.add_commands(sub)
+
     bench = sub.add_parser("bench", help="run a benchmark and print its figures")
     bench.add_argument("name", choices=[*BENCHMARKS, "all"], help="which benchmark")
     bench.set_defaults(func=_cmd_bench)

@@ -72,6 +72,7 @@ class ControlConfig(_Section):
     )
     settle_s: float = Field(0.5, ge=0, description="how long the residual must stay low")
     timeout_s: float = Field(30.0, gt=0, description="a move not arrived by then fails")
+    broyden: bool = Field(False, description="refine the Jacobian online while moving")
     degrade: bool = Field(False, description="carry on with the remaining cameras when one is lost")
     realtime_priority: bool = Field(
         False, description="wall time only: run the loop in a SCHED_FIFO thread if allowed"

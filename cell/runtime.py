@@ -454,45 +454,51 @@ class CellRuntime:
     async def _calibrate(self, progress: dict[str, Any]) -> dict[str, Any]:
         cfg = self.config.calibration
         q0 = (await self.robot.state()).q.copy()
-        plan = jacobian.CalibrationPlan(step_deg=cfg.step_deg, mode=cfg.mode, frames=cfg.frames)
-        moves = plan.joint_targets(q0, self.limits.safe_lower, self.limits.safe_upper)
-        names = list(self.cameras)
-        still = await self._collect(cfg.frames * 3, names)
-        reference = np.stack([np.mean(still[n], axis=0) for n in names])
-        still_poses = np.stack(
-            [
-                control.affine_pose(reference, np.stack([still[n][i] for n in names]))
-                for i in range(len(still[names[0]]))
-            ]
+        steps = cfg.step_deg if isinstance(cfg.step_deg, list) else [cfg.step_deg] * 6
+        plan = jacobian.CalibrationPlan(
+            steps_deg=tuple(float(x) for x in steps),
+            central=cfg.mode == "central",
+            frames=cfg.frames,
+            start_frames=max(cfg.frames, 10),
         )
+        stops = plan.stops(q0, self.limits.safe_lower, self.limits.safe_upper)
+        names = list(self.cameras)
+        meter: control.AffinePoseMeter | None = None
         samples: list[FloatArray] = []
-        for i, q in enumerate(moves):
-            progress.update(step=i + 1, of=len(moves))
-            await self._move_joints(q)
-            pts = await self._collect(cfg.frames, names)
-            mean = np.stack([np.mean(pts[n], axis=0) for n in names])
-            samples.append(control.affine_pose(reference, mean))
-        await self._move_joints(q0)
-        estimate = plan.estimate(q0, moves, samples, still_poses)
+        reached: list[FloatArray] = []
+        for i, stop in enumerate(stops):
+            progress.update(stop=i + 1, of=len(stops))
+            if i > 0:
+                await self._move_joints(stop.q)
+            pts = await self._collect(stop.frames, names)
+            frames = [np.stack([pts[n][f] for n in names]) for f in range(stop.frames)]
+            if meter is None:
+                # The first stop is the start pose: its mean image is the reference image.
+                reference = np.mean(frames, axis=0)
+                meter = control.AffinePoseMeter(reference)
+            samples.append(np.stack([meter(f) for f in frames]))
+            reached.append((await self.robot.state()).q.copy())
+        assert meter is not None
+        estimate = jacobian.estimate_from_stops(stops, samples, reached)
         diag = estimate.diagnostics
-        record_data = {"estimate": estimate.to_dict(), "reference_points": reference.tolist()}
         cond = float(diag.condition_number)
-        if cond > cfg.max_condition or diag.rank < 6:
+        if not math.isfinite(cond) or cond > cfg.max_condition or diag.rank < 6:
             raise JacobianIllConditioned(
                 f"the Jacobian is ill-conditioned (condition number {cond:.3g}, rank "
-                f"{diag.rank}); move the cameras so they see the marker from more different "
-                "directions",
-                condition_number=cond,
+                f"{diag.rank}); place the cameras so they see the marker from more "
+                "different directions",
+                condition_number=cond if math.isfinite(cond) else None,
                 rank=diag.rank,
-                warnings=list(diag.warnings),
+                warnings=[w.to_dict() for w in diag.warnings],
             )
-        rec = self.store.save_calibration(names, q0.tolist(), record_data)
+        record = {"estimate": estimate.to_dict(), "reference_points": meter.reference.tolist()}
+        rec = self.store.save_calibration(names, q0.tolist(), record)
         self.events.publish("info", message="calibrated", calibration_id=rec.id)
         return {
             "calibration_id": rec.id,
             "condition_number": cond,
-            "singular_values": [float(s) for s in diag.singular_values],
-            "warnings": list(diag.warnings),
+            "singular_values": diag.singular_values.tolist(),
+            "warnings": [w.to_dict() for w in diag.warnings],
         }
 
     def calibration_info(self) -> dict[str, Any]:
@@ -501,19 +507,20 @@ class CellRuntime:
         if rec is None:
             raise NotCalibrated("the cell is not calibrated yet; run a calibration first")
         est = jacobian.JacobianEstimate.from_dict(rec.estimate["estimate"])
-        d = est.diagnostics
+        d = est.diagnostics.to_dict()
         return {
             "id": rec.id,
             "created_at": rec.created_at,
             "cameras": rec.cameras,
             "joints_deg": [math.degrees(x) for x in rec.joints],
-            "jacobian": np.asarray(est.J).tolist(),
-            "sigma": np.asarray(est.sigma).tolist(),
-            "singular_values": [float(s) for s in d.singular_values],
-            "condition_number": float(d.condition_number),
-            "rank": int(d.rank),
-            "weak_modes": list(d.weak_modes),
-            "warnings": list(d.warnings),
+            "jacobian": est.jacobian.tolist(),
+            "sigma": est.sigma.tolist(),
+            "singular_values": d["singular_values"],
+            "condition_number": d["condition_number"],
+            "rank": d["rank"],
+            "weak_modes": d["weak_modes"],
+            "warnings": d["warnings"],
+            "diagnostics": d,
         }
 
     def _active_calibration(self) -> tuple[list[str], FloatArray, jacobian.JacobianEstimate]:
@@ -639,25 +646,29 @@ class CellRuntime:
             return _Goal(None, vec, None)
         return _Goal(vec, None, _points_of(ref, vec))
 
-    def _controller(self, est: jacobian.JacobianEstimate, k: int) -> control.Controller:
+    def _controller(
+        self, est: jacobian.JacobianEstimate, k: int, rows: list[int] | None = None
+    ) -> control.Controller:
+        """The controller for ``est``; raises ``UnstableGain`` before any motion."""
         c = self.config.control
-        g = c.gains.g
-        gmat = None if g is None else np.asarray(g * k if len(g) == 6 else g, dtype=float)
-        if gmat is not None and gmat.shape != (6 * k,):
-            raise ConfigError(f"control.gains.g needs 6 or {6 * k} values")
-        cfg = control.ControllerConfig(
+        g = c.gains.g or [1.0] * 6
+        gmat = np.asarray(g * k if len(g) == 6 else g, dtype=float)
+        if gmat.shape != (6 * k,):
+            raise ConfigError(f"control.gains.g needs 6 or {6 * k} values, got {len(g)}")
+        if rows is not None:
+            gmat = gmat[rows]
+        cfg = control.ControlConfig(
             h=1.0 / c.rate_hz,
+            max_joint_speed=(math.radians(c.max_joint_speed_deg_s),) * 6,
             p=c.gains.p,
             i=c.gains.i,
             d=c.gains.d,
-            gain_matrix=gmat,
-            max_joint_speed=np.full(6, math.radians(c.max_joint_speed_deg_s)),
+            gain_matrix=tuple(float(x) for x in gmat),
+            lookahead_s=c.lookahead_s,
             error=c.error,
-            lookahead=c.lookahead_s,
+            broyden=control.BroydenConfig(enabled=c.broyden),
         )
-        ctl = control.Controller(cfg, est)
-        ctl.check_stability()
-        return ctl
+        return control.Controller(cfg, est)
 
     async def _servo(
         self,
@@ -670,15 +681,25 @@ class CellRuntime:
         profile: str,
         progress: dict[str, Any],
     ) -> ServoResult:
+        """Servo the marker image along a geodesic to ``goal`` and hold until it settles.
+
+        Every tick: latest measurements (stale → hold and fault, or degrade), affine pose,
+        one pure controller step, safety limiting, one streamed set-point. Raises a
+        ``MoveFault`` (robot holding) on a stale camera, divergence, overrun or timeout.
+        """
         c = self.config.control
         h = 1.0 / c.rate_hz
+        active = list(range(len(cameras)))
+        meter = control.AffinePoseMeter(ref)
         now_pts = await self._fresh_points(cameras)
-        start = control.affine_pose(ref, now_pts)
+        start = meter(now_pts)
         if goal.relative is not None:
             goal_vec = _compose_relative(start, goal.relative)
             goal = _Goal(goal_vec, None, _points_of(ref, goal_vec))
         assert goal.affine is not None and goal.points is not None
-        traj = trajectory.AffineTrajectory.plan(start, goal.affine, duration_s, profile=profile)
+        prof = "ramp" if profile == "ramp" else "min_jerk"
+        traj = trajectory.AffineTrajectory.line(start, goal.affine, duration_s, profile=prof)
+        goal_pts = goal.points
         q_cmd = (await self.robot.state()).q.copy()
         v_prev = np.zeros(6)
         state = ctl.initial_state()
@@ -689,7 +710,7 @@ class CellRuntime:
         )
         overrun = OverrunWatchdog(self.config.safety.overrun_ticks)
         stale_s = c.stale_ms / 1e3
-        active = list(range(len(cameras)))
+        last_seq = {name: -1 for name in cameras}
         t0 = self.clock.now()
         deadline = t0
         settled_since: float | None = None
@@ -704,38 +725,42 @@ class CellRuntime:
             if self.halt_latch.is_set:
                 raise Halted(f"halted: {self.halt_latch.reason}")
             w0 = time.perf_counter()
-            # Measurements: a stale or lost camera holds the robot, or is dropped.
-            ages: dict[str, float | None] = {}
-            for i in active:
-                m = self.measurements.latest(cameras[i])
-                ages[cameras[i]] = (
-                    None if m is None or m.points is None else tick_start - m.t_capture
-                )
+            # The newest accepted measurement per camera; its age decides staleness.
+            ms = {cameras[i]: self.measurements.last_seen(cameras[i]) for i in active}
+            ages = {name: None if m is None else tick_start - m.t_capture for name, m in ms.items()}
             bad = stale_cameras(ages, stale_s)
             if bad:
                 keep = [i for i in active if cameras[i] not in bad]
-                if c.degrade and keep and ctl.full_rank_with(keep):
+                rows = [6 * i + r for i in keep for r in range(6)]
+                sub = _restrict(est, rows) if keep else None
+                if c.degrade and sub is not None and sub.diagnostics.rank == 6:
                     active = keep
-                    ctl = ctl.restricted(keep)
+                    ctl = self._controller(sub, len(keep), rows)
                     state = ctl.initial_state()
+                    meter = control.AffinePoseMeter(ref[active])
                     self.events.publish(
                         "fault",
                         code="CAMERA_DROPPED",
-                        message=f"continuing without camera(s) {bad}",
+                        message=f"camera(s) {', '.join(bad)} lost; continuing without them",
                     )
-                else:
-                    await self._hold()
-                    raise StaleMeasurement(
-                        f"no fresh marker measurement from camera(s) {', '.join(bad)} "
-                        f"within {c.stale_ms:g} ms; the robot is holding",
-                        cameras=bad,
+                    continue
+                await self._hold()
+                lost = [n for n in bad if _marker_lost(self.measurements.latest(n))]
+                raise StaleMeasurement(
+                    (
+                        f"the marker is lost in camera(s) {', '.join(lost)}"
+                        if lost
+                        else f"no fresh marker measurement from camera(s) {', '.join(bad)} "
+                        f"within {c.stale_ms:g} ms"
                     )
-            pts = np.stack([self.measurements.latest(cameras[i]).points for i in active])  # type: ignore[union-attr]
-            sub_ref = ref[active]
-            measured = control.affine_pose(sub_ref, pts)
+                    + "; the robot is holding",
+                    cameras=bad,
+                )
+            pts = np.stack([ms[cameras[i]].points for i in active])  # type: ignore[union-attr]
+            measured = meter(pts)
             t = tick_start - t0
             ref_now = _rows(traj.sample(t), active)
-            ref_next = _rows(traj.sample(t + h + c.lookahead_s), active)
+            ref_next = _rows(traj.sample(ctl.feed_forward_time(t)), active)
             w1 = time.perf_counter()
             dq, state, _info = ctl.step(state, measured, ref_now, ref_next)
             w2 = time.perf_counter()
@@ -745,12 +770,18 @@ class CellRuntime:
                 await self._hold()
                 raise
             await self.robot.stream(cmd.q)
+            t_cmd = self.clock.now()
             q_cmd, v_prev = cmd.q, cmd.velocity
             self._q_cmd = q_cmd
             w3 = time.perf_counter()
+            for name, m in ms.items():
+                if m is not None and m.seq != last_seq[name]:
+                    last_seq[name] = m.seq
+                    self.stats.stage("capture_to_command", t_cmd - m.t_capture)
             ticks += 1
-            residual = _rms(pts - goal.points[active])
-            tracking = _rms(pts - _points_of(sub_ref, ref_now))
+            sub_goal = goal_pts[active]
+            residual = _rms(pts - sub_goal)
+            tracking = _rms(pts - _points_of(ref[active], ref_now))
             reason = dog.update(tracking)
             if reason is not None:
                 await self._hold()
@@ -758,7 +789,7 @@ class CellRuntime:
             self.stats.stage("measure", w1 - w0)
             self.stats.stage("control", w2 - w1)
             self.stats.stage("command", w3 - w2)
-            if not self.clock.virtual and self.clock.now() - tick_start > h:
+            if not self.clock.virtual and time.perf_counter() - w0 > h:
                 self.stats.overrun()
                 why = overrun.update(True)
                 if why is not None:
@@ -943,13 +974,30 @@ def _virtual_capture(cam: Camera, stage: TrackerStage) -> Callable[[float], None
     return capture
 
 
+def _marker_lost(m: Any) -> bool:
+    return m is None or m.raw is None
+
+
 def _rows(v: FloatArray, active: list[int]) -> FloatArray:
     return np.concatenate([v[6 * i : 6 * i + 6] for i in active])
 
 
 def _points_of(ref: FloatArray, vec: FloatArray) -> FloatArray:
     """Marker points (k, 4, 2) that the affine pose ``vec`` (6k) gives the reference."""
-    return control.points_from_pose(ref, vec)
+    return control.pose_points(ref, vec)
+
+
+def _restrict(est: jacobian.JacobianEstimate, rows: list[int]) -> jacobian.JacobianEstimate:
+    """The estimate restricted to some cameras' rows (graceful degradation)."""
+    return jacobian.JacobianEstimate(
+        jacobian=est.jacobian[rows],
+        sigma=est.sigma[rows],
+        weighting=est.weighting,
+        damping=est.damping,
+        q0=est.q0,
+        excitation=est.excitation,
+        movements=est.movements,
+    )
 
 
 def _compose_relative(start: FloatArray, rel: FloatArray) -> FloatArray:
