@@ -18,6 +18,7 @@ import numpy as np
 
 BENCHMARKS: dict[str, str] = {
     "lie": "cell.bench:bench_lie",
+    "sim": "drivers.sim.tools:bench_sim",
 }
 
 

@@ -23,6 +23,20 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return bench.run(args.name)
 
 
+def _cmd_sim_snapshot(args: argparse.Namespace) -> int:
+    from cell.errors import ConfigError
+    from drivers.sim.tools import snapshot
+
+    try:
+        paths = snapshot(args.scene, args.out, seed=args.seed)
+    except ConfigError as exc:
+        print(f"cell sim snapshot: {exc.message}", file=sys.stderr)
+        return 2
+    for path in paths:
+        print(path)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser for every ``cell`` sub-command."""
     from cell.bench import BENCHMARKS
@@ -38,6 +52,14 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="run a benchmark and print its figures")
     bench.add_argument("name", choices=[*BENCHMARKS, "all"], help="which benchmark")
     bench.set_defaults(func=_cmd_bench)
+
+    sim = sub.add_parser("sim", help="the simulated cell")
+    sim_sub = sim.add_subparsers(dest="sim_command", required=True, metavar="SIM_COMMAND")
+    snap = sim_sub.add_parser("snapshot", help="write one PNG per camera at the home pose")
+    snap.add_argument("--scene", default=None, help="YAML scene file (default: built-in scene)")
+    snap.add_argument("--out", required=True, help="directory for <camera>.png")
+    snap.add_argument("--seed", type=int, default=0, help="random seed (camera noise)")
+    snap.set_defaults(func=_cmd_sim_snapshot)
     return parser
 
 

@@ -1,0 +1,993 @@
+"""The simulated cell: arm, gripper, marker, table, dice and cameras in one pybullet world.
+
+:class:`SimCell` owns a pybullet client of its own (``p.DIRECT``, every call passes its
+``physicsClientId``), so several cells live side by side in one process. Physics runs at
+240 Hz on a virtual clock that only :meth:`SimCell.advance_to` and :meth:`SimCell.step`
+move; in ``realtime`` pacing the clock follows the wall clock instead. The arm is driven
+kinematically by :class:`~drivers.sim.motion.JointServo`, which enforces the speed and
+acceleration limits that pybullet ignores; dice and clutter are ordinary rigid bodies.
+
+Between two physics steps the arm is shown where the servo puts it at the requested time
+(linear within the 1/240 s step), so cameras render exactly at the times asked for.
+
+Every pybullet call happens under one lock: a capture thread and the asyncio loop may use
+the same cell.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import math
+import os
+import tempfile
+import threading
+import time as _time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final, Literal
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+import pybullet as p
+
+from cell.errors import ConfigError, DriverUnavailable, LimitViolation
+from cell.types import FloatArray, Image
+from drivers.base import GripperResult
+from drivers.sim import model
+from drivers.sim.motion import JointServo, PointToPoint
+from drivers.sim.optics import PinholeCamera
+from drivers.sim.scene import COLOURS, CameraConfig, ObjectConfig, SceneConfig, load_scene
+
+PHYSICS_HZ: Final = 240
+DT: Final = 1.0 / PHYSICS_HZ
+
+GRASP_CENTRE_TOL_M: Final = 0.005
+GRASP_SQUARE_TOL_DEG: Final = 8.0
+FINGER_SPEED_M_S: Final = 0.10
+FINGER_CLEARANCE_M: Final = 0.0005
+DICE_DENSITY: Final = 700.0  # kg/m³, wood
+CLUTTER_DENSITY: Final = 300.0
+
+# Lighting for the TinyRenderer: a light above and in front of the robot.
+_LIGHT: Final[dict[str, Any]] = {
+    "lightDirection": [2.0, -0.6, 3.0],
+    "lightColor": [1.0, 1.0, 1.0],
+    "lightDistance": 6.0,
+    "lightAmbientCoeff": 0.55,
+    "lightDiffuseCoeff": 0.45,
+    "lightSpecularCoeff": 0.0,
+}
+_FLOOR_RGBA: Final = (0.32, 0.33, 0.34, 1.0)
+_WALL_RGBA: Final = (0.55, 0.55, 0.52, 1.0)
+_BLUE: Final = (0.05, 0.15, 1.0, 1.0)
+_RED: Final = (1.0, 0.05, 0.05, 1.0)
+# Decals sit this far (m) in front of the plate so the depth buffer keeps them apart.
+_TRAPEZOID_LIFT: Final = 0.0006
+_DOT_LIFT: Final = 0.0012
+
+
+def _cube_rotations() -> FloatArray:
+    """The 24 proper rotations that map a cube onto itself (signed permutation matrices)."""
+    out = []
+    for perm in ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0)):
+        for signs in np.ndindex(2, 2, 2):
+            m = np.zeros((3, 3))
+            for row, col in enumerate(perm):
+                m[row, col] = 1.0 if signs[row] == 0 else -1.0
+            if np.linalg.det(m) > 0:
+                out.append(m)
+    return np.array(out)
+
+
+_CUBE_ROTATIONS: Final = _cube_rotations()
+
+
+def squareness_deg(r_rel: FloatArray) -> tuple[float, FloatArray]:
+    """Angle (deg) from ``r_rel`` to the nearest cube symmetry, and that symmetry's rotation.
+
+    ``r_rel`` is a dice's orientation in the tool frame; 0° means its faces are square to
+    the fingers.
+    """
+    best, best_s = 180.0, np.eye(3)
+    for s in _CUBE_ROTATIONS:
+        c = (np.trace(s.T @ r_rel) - 1.0) / 2.0
+        ang = math.degrees(math.acos(max(-1.0, min(1.0, c))))
+        if ang < best:
+            best, best_s = ang, s
+    return best, best_s
+
+
+def _pose(pos: Any, orn: Any) -> FloatArray:
+    t = np.eye(4)
+    t[:3, :3] = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+    t[:3, 3] = pos
+    return t
+
+
+def _quat(r: FloatArray) -> list[float]:
+    """xyzw quaternion of a rotation matrix."""
+    m = r
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0:
+        s = math.sqrt(tr + 1.0) * 2
+        w, x, y, z = (
+            0.25 * s,
+            (m[2, 1] - m[1, 2]) / s,
+            (m[0, 2] - m[2, 0]) / s,
+            (m[1, 0] - m[0, 1]) / s,
+        )
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
+        w, x, y, z = (
+            (m[2, 1] - m[1, 2]) / s,
+            0.25 * s,
+            (m[0, 1] + m[1, 0]) / s,
+            (m[0, 2] + m[2, 0]) / s,
+        )
+    elif m[1, 1] > m[2, 2]:
+        s = math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
+        w, x, y, z = (
+            (m[0, 2] - m[2, 0]) / s,
+            (m[0, 1] + m[1, 0]) / s,
+            0.25 * s,
+            (m[1, 2] + m[2, 1]) / s,
+        )
+    else:
+        s = math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
+        w, x, y, z = (
+            (m[1, 0] - m[0, 1]) / s,
+            (m[0, 2] + m[2, 0]) / s,
+            (m[1, 2] + m[2, 1]) / s,
+            0.25 * s,
+        )
+    return [float(x), float(y), float(z), float(w)]
+
+
+@dataclass
+class _SimObject:
+    name: str
+    kind: Literal["dice", "clutter"]
+    body: int
+    size: tuple[float, float, float]
+    color: tuple[float, float, float]
+
+
+@dataclass
+class _Gripper:
+    """Finger state: each finger's travel from the centre line (m) and what is held."""
+
+    position: float
+    target: float
+    closed: bool = False
+    held: _SimObject | None = None
+    constraint: int | None = None
+    pending: _SimObject | None = None  # a grasp that forms when the fingers arrive
+    pending_pose: FloatArray | None = None  # the held object's pose in the TCP frame
+    result: GripperResult = field(default_factory=lambda: GripperResult(False, False, ""))
+
+
+@dataclass
+class _SimCameraState:
+    config: CameraConfig
+    pinhole: PinholeCamera
+    view: list[float]
+    projection: list[float]
+    rng: np.random.Generator
+    static_bgr: Image = field(default_factory=lambda: np.zeros((0, 0, 3), np.uint8))
+    static_depth: npt.NDArray[np.float32] = field(
+        default_factory=lambda: np.zeros((0, 0), np.float32)
+    )
+
+
+class SimCell:
+    """The simulated cell. See the module docstring; build it with :meth:`from_scene`.
+
+    Args:
+        scene: the validated scene.
+        seed: seeds every random draw (camera noise); same seed, same images.
+        pacing: ``virtual`` (the clock moves only when asked) or ``realtime`` (the clock
+            follows the wall clock; cameras pace to their ``rate_hz``).
+    """
+
+    def __init__(
+        self,
+        scene: SceneConfig,
+        *,
+        seed: int = 0,
+        pacing: Literal["virtual", "realtime"] = "virtual",
+    ) -> None:
+        if pacing not in ("virtual", "realtime"):
+            raise ConfigError(
+                f"pacing: must be 'virtual' or 'realtime', not {pacing!r}",
+                key="pacing",
+                reason="unknown pacing",
+            )
+        self.scene = scene
+        self.seed = int(seed)
+        self.pacing = pacing
+        self.params = model.IRB2000
+        self._lock = threading.RLock()
+        self._closed = False
+        self._steps = 0
+        self._time = 0.0
+        self._presented: float | None = None  # the time the arm is shown at, off the grid
+        self._marker_state = "dirty"  # "clean": decals on the plate, un-jittered
+        self._wall0 = _time.monotonic()
+        cid = p.connect(p.DIRECT)
+        if cid < 0:
+            raise DriverUnavailable("the pybullet simulator could not be started")
+        self._cid = cid
+        try:
+            self._build()
+        except BaseException:
+            p.disconnect(physicsClientId=cid)
+            raise
+
+    @classmethod
+    def from_scene(
+        cls,
+        path_or_none: str | Path | SceneConfig | None = None,
+        *,
+        seed: int = 0,
+        pacing: Literal["virtual", "realtime"] = "virtual",
+    ) -> SimCell:
+        """A cell from a YAML scene file, a ``SceneConfig``, or ``None`` for the default."""
+        scene = path_or_none if isinstance(path_or_none, SceneConfig) else load_scene(path_or_none)
+        return cls(scene, seed=seed, pacing=pacing)
+
+    # --- construction -------------------------------------------------------------
+
+    def _build(self) -> None:
+        cid = self._cid
+        p.setGravity(0.0, 0.0, -9.81, physicsClientId=cid)
+        p.setTimeStep(DT, physicsClientId=cid)
+        p.setPhysicsEngineParameter(deterministicOverlappingPairs=1, physicsClientId=cid)
+        self._static_visuals: list[int] = []
+        self._build_room()
+        self._build_table()
+        self._cams: dict[str, _SimCameraState] = {}
+        for i, cam in enumerate(self.scene.cameras):
+            pin = cam.pinhole()
+            state = _SimCameraState(
+                config=cam,
+                pinhole=pin,
+                view=pin.view_matrix(),
+                projection=pin.projection_matrix(),
+                rng=np.random.default_rng([self.seed, i]),
+            )
+            state.static_bgr, state.static_depth = self._raw_render(state)
+            self._cams[cam.name] = state
+        # The static layer is in every camera's backdrop now; hide it from the renderer
+        # (physics still collides with it) so that each frame draws only what moves.
+        for body in self._static_visuals:
+            rgba = p.getVisualShapeData(body, physicsClientId=cid)[0][7]
+            p.changeVisualShape(body, -1, rgbaColor=[*rgba[:3], 0.0], physicsClientId=cid)
+        self._build_robot()
+        self._build_marker()
+        self._objects: dict[str, _SimObject] = {}
+        for obj in self.scene.objects:
+            self._objects[obj.name] = self._build_object(obj)
+        from drivers.sim.driver import SimCamera, SimRobot
+
+        self.robot = SimRobot(self)
+        self.cameras = {name: SimCamera(self, name) for name in self._cams}
+        # let the objects settle onto the table before anyone looks; the clock stays at 0
+        for _ in range(PHYSICS_HZ // 4):
+            p.stepSimulation(physicsClientId=cid)
+        self._apply_robot(self._servo.q, np.zeros(6))
+
+    def _static_box(
+        self,
+        half: tuple[float, float, float],
+        pos: tuple[float, float, float],
+        rgba: tuple[float, ...],
+        collide: bool = True,
+    ) -> int:
+        cid = self._cid
+        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=rgba, physicsClientId=cid)
+        col = (
+            p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
+            if collide
+            else -1
+        )
+        body = int(p.createMultiBody(0.0, col, vis, basePosition=pos, physicsClientId=cid))
+        self._static_visuals.append(body)
+        return body
+
+    def _build_room(self) -> None:
+        self._static_box((6.0, 6.0, 0.05), (0.0, 0.0, -0.05), _FLOOR_RGBA)
+        self._static_box((0.05, 6.0, 2.0), (-2.0, 0.0, 2.0), _WALL_RGBA, collide=False)
+        # the robot's pedestal never moves: it belongs to the static layer
+        self._static_box((0.30, 0.30, 0.10), (0.0, 0.0, 0.10), model.DARK_GREY, collide=False)
+
+    def _build_table(self) -> None:
+        t = self.scene.table
+        (cx, cy), (sx, sy), h = t.position, t.size_m, t.height_m
+        rgba = (*t.color, 1.0)
+        thick = 0.04
+        self._table = self._static_box((sx / 2, sy / 2, thick / 2), (cx, cy, h - thick / 2), rgba)
+        leg = 0.03
+        for ex in (-1, 1):
+            for ey in (-1, 1):
+                pos = (cx + ex * (sx / 2 - leg), cy + ey * (sy / 2 - leg), (h - thick) / 2)
+                self._static_box((leg, leg, (h - thick) / 2), pos, rgba, collide=False)
+
+    def _build_robot(self) -> None:
+        cid = self._cid
+        fd, name = tempfile.mkstemp(suffix=".urdf", prefix="irb2000_")
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as f:
+                f.write(model.urdf(self.params))
+            self._robot = int(p.loadURDF(name, useFixedBase=True, physicsClientId=cid))
+        finally:
+            os.unlink(name)
+        links: dict[str, int] = {}
+        joints: dict[str, int] = {}
+        for i in range(p.getNumJoints(self._robot, physicsClientId=cid)):
+            info = p.getJointInfo(self._robot, i, physicsClientId=cid)
+            joints[info[1].decode()] = i
+            links[info[12].decode()] = i
+        self._links = links
+        self._arm_idx = [joints[j] for j in model.ARM_JOINTS]
+        self._finger_idx = [joints[j] for j in model.FINGER_JOINTS]
+        self._driven = self._arm_idx + self._finger_idx
+        rc = self.scene.robot
+        amax = (
+            np.radians(rc.max_accel_deg_s2)
+            if rc.max_accel_deg_s2 is not None
+            else self.params.max_accel
+        )
+        self._servo = JointServo(
+            self.params.home, self.params.max_speed, amax, rc.time_constant_s, DT, rc.motion
+        )
+        self._trajectory: PointToPoint | None = None
+        self._gripper = _Gripper(
+            position=self.params.max_opening / 2, target=self.params.max_opening / 2
+        )
+        self._apply_robot(self._servo.q, np.zeros(6))
+
+    def _build_marker(self) -> None:
+        """The trapezoid and dots as flat meshes, kept on the plate's face (see _sync_marker)."""
+        cid = self._cid
+        lay = model.marker_layout(self.params)
+        c = lay.corners_uv
+        verts = [[float(c[i, 0]), float(c[i, 1]), _TRAPEZOID_LIFT] for i in (0, 1, 2, 3)]
+        # counter-clockwise seen from the front (+z of the marker frame)
+        vis = p.createVisualShape(
+            p.GEOM_MESH,
+            vertices=verts,
+            indices=[0, 3, 2, 0, 2, 1],
+            rgbaColor=_BLUE,
+            normals=[[0.0, 0.0, 1.0]] * 4,
+            physicsClientId=cid,
+        )
+        self._trapezoid = int(p.createMultiBody(0.0, -1, vis, physicsClientId=cid))
+        n = 32
+        ang = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
+        disc = [[0.0, 0.0, _DOT_LIFT]] + [
+            [lay.dot_radius * math.cos(a), lay.dot_radius * math.sin(a), _DOT_LIFT] for a in ang
+        ]
+        idx: list[int] = []
+        for i in range(n):
+            idx += [0, 1 + i, 1 + (i + 1) % n]
+        self._dots = []
+        for _ in range(4):
+            dvis = p.createVisualShape(
+                p.GEOM_MESH,
+                vertices=disc,
+                indices=idx,
+                rgbaColor=_RED,
+                normals=[[0.0, 0.0, 1.0]] * len(disc),
+                physicsClientId=cid,
+            )
+            self._dots.append(int(p.createMultiBody(0.0, -1, dvis, physicsClientId=cid)))
+        self._dots_uv = lay.dots_uv
+        # the marker frame in the plate link's frame
+        gripper_plate = model.transform(
+            None,
+            model.plate_front_offset(self.params) - np.array([self.params.plate_size[0] / 2, 0, 0]),
+        )
+        self._plate_marker = np.linalg.inv(gripper_plate) @ model.marker_frame_in_flange_tool(
+            self.params
+        )
+
+    def _build_object(self, obj: ObjectConfig) -> _SimObject:
+        cid = self._cid
+        half = [s / 2 for s in obj.size_m]
+        rgba = (*obj.color, 1.0)
+        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=rgba, physicsClientId=cid)
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
+        density = DICE_DENSITY if obj.kind == "dice" else CLUTTER_DENSITY
+        mass = density * float(np.prod(obj.size_m))
+        orn = p.getQuaternionFromEuler([0.0, 0.0, math.radians(obj.yaw_deg)])
+        body = int(
+            p.createMultiBody(
+                mass, col, vis, basePosition=obj.position, baseOrientation=orn, physicsClientId=cid
+            )
+        )
+        p.changeDynamics(
+            body,
+            -1,
+            lateralFriction=0.8,
+            spinningFriction=0.001,
+            rollingFriction=0.0001,
+            restitution=0.0,
+            physicsClientId=cid,
+        )
+        return _SimObject(obj.name, obj.kind, body, obj.size_m, obj.color)
+
+    # --- properties ---------------------------------------------------------------
+
+    @property
+    def time(self) -> float:
+        """The cell's clock, s (virtual, or wall time since start in realtime pacing)."""
+        return self._time
+
+    @property
+    def home_q(self) -> FloatArray:
+        """The home pose, rad."""
+        return self.params.home.copy()
+
+    @property
+    def joint_limits(self) -> tuple[FloatArray, FloatArray]:
+        """(lower, upper) joint limits, rad."""
+        return self.params.limits
+
+    @property
+    def max_joint_speed(self) -> FloatArray:
+        """Per-joint speed limits, rad/s."""
+        return self.params.max_speed.copy()
+
+    @property
+    def max_joint_accel(self) -> FloatArray:
+        """Per-joint acceleration limits in force, rad/s²."""
+        return self._servo.amax.copy()
+
+    @property
+    def camera_names(self) -> list[str]:
+        """The cameras' names, in scene order."""
+        return list(self._cams)
+
+    @property
+    def physics_client(self) -> int:
+        """The pybullet client id (for tests that inspect the world)."""
+        return int(self._cid)
+
+    def camera_model(self, name: str) -> PinholeCamera:
+        """The ideal pinhole model of a camera (intrinsics and pose)."""
+        return self._cam(name).pinhole
+
+    def _cam(self, name: str) -> _SimCameraState:
+        try:
+            return self._cams[name]
+        except KeyError:
+            raise ConfigError(
+                f"camera: no camera named {name!r}; cameras are {', '.join(self._cams)}",
+                key="camera",
+                reason="unknown camera",
+            ) from None
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise DriverUnavailable("the simulated cell has been closed")
+
+    # --- kinematic robot ----------------------------------------------------------
+
+    def _apply_robot(self, q: FloatArray, dq: FloatArray) -> None:
+        cid, rid = self._cid, self._robot
+        g = self._gripper
+        for k, j in enumerate(self._arm_idx):
+            p.resetJointState(rid, j, float(q[k]), float(dq[k]), physicsClientId=cid)
+        for j in self._finger_idx:
+            p.resetJointState(rid, j, g.position, 0.0, physicsClientId=cid)
+        self._marker_state = "dirty"
+
+    def _validate_q(self, q: Any, what: str) -> FloatArray:
+        arr = np.asarray(q, dtype=float)
+        if arr.shape != (6,) or not np.all(np.isfinite(arr)):
+            raise LimitViolation(
+                f"{what}: needs 6 finite joint angles in rad, got {q!r}",
+                joints=np.asarray(q).tolist() if np.size(q) < 32 else None,
+            )
+        lo, hi = self.joint_limits
+        bad = np.nonzero((arr < lo - 1e-9) | (arr > hi + 1e-9))[0]
+        if len(bad):
+            j = int(bad[0])
+            raise LimitViolation(
+                f"{what}: J{j + 1} = {math.degrees(arr[j]):.2f}° is outside its range "
+                f"{math.degrees(lo[j]):.0f}..{math.degrees(hi[j]):.0f}°",
+                joint=j + 1,
+                value_deg=math.degrees(arr[j]),
+                limits_deg=[math.degrees(lo[j]), math.degrees(hi[j])],
+            )
+        return arr
+
+    def set_joints(self, q: FloatArray) -> None:
+        """Teleport the arm to ``q`` (rad), at rest, set-point there too; a held object follows.
+
+        Synchronous and instantaneous, for tests and benchmarks. Raises ``LimitViolation``
+        outside the joint limits.
+        """
+        q = self._validate_q(q, "set_joints")
+        with self._lock:
+            self._check_open()
+            self._trajectory = None
+            self._servo.reset(q)
+            self._apply_robot(q, np.zeros(6))
+            self._presented = None
+            g = self._gripper
+            if g.held is not None and g.pending_pose is not None:
+                t = self._link_pose("tcp") @ g.pending_pose
+                p.resetBasePositionAndOrientation(
+                    g.held.body, t[:3, 3].tolist(), _quat(t[:3, :3]), physicsClientId=self._cid
+                )
+                p.resetBaseVelocity(g.held.body, [0, 0, 0], [0, 0, 0], physicsClientId=self._cid)
+
+    def command(self, q: FloatArray) -> None:
+        """Set the servo's set-point to ``q`` (rad); the arm moves as the clock advances."""
+        q = self._validate_q(q, "set-point")
+        with self._lock:
+            self._check_open()
+            self._trajectory = None
+            self._servo.target = q.copy()
+
+    def start_move(self, q: FloatArray, duration: float) -> float:
+        """Start a point-to-point move to ``q`` (rad) of at least ``duration`` s.
+
+        Returns the move's actual duration: at least ``duration``, longer when the speed
+        or acceleration limits ask for it.
+        """
+        q = self._validate_q(q, "move_joints")
+        if not math.isfinite(duration) or duration < 0:
+            raise LimitViolation(f"move_joints: duration must be ≥ 0 s, got {duration!r}")
+        with self._lock:
+            self._check_open()
+            q0 = self._servo.q.copy()
+            t_min = PointToPoint.min_duration(q - q0, self._servo.vmax, self._servo.amax)
+            dur = max(float(duration), t_min)
+            if self._servo.mode == "instant":
+                self._trajectory = None
+                self._servo.target = q.copy()
+            else:
+                self._trajectory = PointToPoint(q0, q.copy(), self._steps * DT, dur)
+            return dur
+
+    def move_done(self) -> bool:
+        """Whether the current move (or set-point) has been reached and the arm rests."""
+        with self._lock:
+            traj_done = self._trajectory is None or self._trajectory.done(self._steps * DT)
+            if self._trajectory is not None and traj_done:
+                self._servo.target = self._trajectory.q1.copy()
+            return traj_done and self._servo.settled
+
+    def halt(self) -> None:
+        """Stop: brake at full deceleration and hold where the arm comes to rest."""
+        with self._lock:
+            self._trajectory = None
+            self._servo.target = self._servo.stopping_point()
+
+    # --- gripper ------------------------------------------------------------------
+
+    def _link_pose(self, link: str) -> FloatArray:
+        s = p.getLinkState(
+            self._robot, self._links[link], computeForwardKinematics=1, physicsClientId=self._cid
+        )
+        return _pose(s[4], s[5])
+
+    def _body_pose(self, body: int) -> FloatArray:
+        pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=self._cid)
+        return _pose(pos, orn)
+
+    def command_gripper(self, closed: bool) -> None:
+        """Start closing or opening the gripper; the result is known when the fingers stop.
+
+        Closing decides at once whether a grasp forms: only for a dice whose centre lies
+        within 5 mm of the grasp point (TCP) and whose faces are within 8° of square to
+        the fingers. Otherwise the fingers close onto whatever is between them (or fully)
+        and nothing is held.
+        """
+        with self._lock:
+            self._check_open()
+            self._restore_grid_state()
+            g = self._gripper
+            if closed:
+                g.result = self._plan_grasp()
+            else:
+                self._release()
+                g.target = self.params.max_opening / 2
+                g.closed = False
+                g.result = GripperResult(closed=False, holding=False, reason="")
+            if self._servo.mode == "instant":
+                g.position = g.target
+                self._finish_gripper()
+                self._apply_robot(self._servo.q, self._servo.dq)
+
+    def _plan_grasp(self) -> GripperResult:
+        g = self._gripper
+        if g.held is not None:
+            return GripperResult(True, True, "")
+        if g.closed:
+            return GripperResult(True, False, "the gripper is already closed")
+        g.closed = True
+        tcp = self._link_pose("tcp")
+        inv = np.linalg.inv(tcp)
+        best: tuple[float, _SimObject, FloatArray] | None = None
+        reach = self.params.max_opening / 2
+        tip = self.params.body_size[2] + self.params.finger_length - self.params.tool_length
+        for obj in self._objects.values():
+            rel = inv @ self._body_pose(obj.body)
+            x, y, z = rel[:3, 3]
+            h = max(obj.size) / 2
+            between = (
+                abs(y) < reach
+                and abs(x) < self.params.finger_depth / 2 + h
+                and -self.params.finger_length + tip - h < z < tip + h
+            )
+            if between and (best is None or np.linalg.norm(rel[:3, 3]) < best[0]):
+                best = (float(np.linalg.norm(rel[:3, 3])), obj, rel)
+        if best is None:
+            g.target = 0.0
+            return GripperResult(True, False, "nothing between the fingers")
+        off, obj, rel = best
+        # half the object's extent along the fingers' closing direction (tool y)
+        extent_y = 0.5 * float(np.abs(rel[1, :3]) @ np.array(obj.size))
+        y = float(rel[1, 3])
+        if obj.kind != "dice":
+            g.target = self._contact_target(y, extent_y)
+            return GripperResult(True, False, f"{obj.name} is clutter, not a dice")
+        ang, sym = squareness_deg(rel[:3, :3])
+        if off > GRASP_CENTRE_TOL_M:
+            g.target = self._contact_target(y, extent_y)
+            return GripperResult(
+                True,
+                False,
+                f"{obj.name} is {off * 1000:.1f} mm from the grasp point "
+                f"(tolerance {GRASP_CENTRE_TOL_M * 1000:.0f} mm)",
+            )
+        if ang > GRASP_SQUARE_TOL_DEG:
+            g.target = self._contact_target(y, extent_y)
+            return GripperResult(
+                True,
+                False,
+                f"{obj.name} is {ang:.1f}° from square to the fingers "
+                f"(tolerance {GRASP_SQUARE_TOL_DEG:.0f}°)",
+            )
+        # a parallel gripper centres the dice between its fingers and squares it
+        held = np.eye(4)
+        held[:3, :3] = sym
+        held[:3, 3] = [rel[0, 3], 0.0, rel[2, 3]]
+        g.pending = obj
+        g.pending_pose = held
+        g.target = obj.size[0] / 2 + FINGER_CLEARANCE_M
+        for link in ("gripper", "plate", "finger_left", "finger_right", "tcp", "link6"):
+            p.setCollisionFilterPair(
+                self._robot, obj.body, self._links[link], -1, 0, physicsClientId=self._cid
+            )
+        return GripperResult(True, True, "")
+
+    def _contact_target(self, y: float, extent: float) -> float:
+        """Finger travel that stops both fingers just short of an object at ``y`` (tool)."""
+        left = y + extent + FINGER_CLEARANCE_M  # the +y finger meets the object's +y face
+        right = -(y - extent) + FINGER_CLEARANCE_M
+        return float(np.clip(max(left, right), 0.0, self.params.max_opening / 2))
+
+    def _finish_gripper(self) -> None:
+        g = self._gripper
+        if g.pending is None:
+            return
+        obj, rel = g.pending, g.pending_pose
+        assert rel is not None
+        g.constraint = int(
+            p.createConstraint(
+                self._robot,
+                self._links["tcp"],
+                obj.body,
+                -1,
+                p.JOINT_FIXED,
+                [0, 0, 0],
+                parentFramePosition=rel[:3, 3].tolist(),
+                childFramePosition=[0, 0, 0],
+                parentFrameOrientation=_quat(rel[:3, :3]),
+                physicsClientId=self._cid,
+            )
+        )
+        p.changeConstraint(g.constraint, maxForce=200.0, physicsClientId=self._cid)
+        g.held, g.pending = obj, None
+
+    def _release(self) -> None:
+        g = self._gripper
+        if g.constraint is not None:
+            p.removeConstraint(g.constraint, physicsClientId=self._cid)
+        obj = g.held or g.pending
+        if obj is not None:
+            for link in ("gripper", "plate", "finger_left", "finger_right", "tcp", "link6"):
+                p.setCollisionFilterPair(
+                    self._robot, obj.body, self._links[link], -1, 1, physicsClientId=self._cid
+                )
+        g.held = g.pending = None
+        g.constraint = None
+        g.pending_pose = None
+
+    def gripper_done(self) -> bool:
+        """Whether the fingers have reached their target."""
+        with self._lock:
+            return self._gripper.position == self._gripper.target
+
+    def gripper_result(self) -> GripperResult:
+        """The outcome of the last gripper command (final once ``gripper_done``)."""
+        with self._lock:
+            return self._gripper.result
+
+    def set_gripper(self, closed: bool) -> GripperResult:
+        """Close or open the gripper and advance the clock until the fingers stop (virtual)."""
+        self.command_gripper(closed)
+        while not self.gripper_done():
+            self.step(DT)
+        return self.gripper_result()
+
+    @property
+    def holding(self) -> str | None:
+        """The name of the held object, or None."""
+        h = self._gripper.held
+        return h.name if h is not None else None
+
+    @property
+    def gripper_closed(self) -> bool:
+        """The gripper's last commanded state."""
+        return self._gripper.closed
+
+    # --- the clock ----------------------------------------------------------------
+
+    def _physics_step(self) -> None:
+        cid = self._cid
+        if self._trajectory is not None:
+            self._servo.target = self._trajectory.at((self._steps + 1) * DT)
+        self._servo.step()
+        g = self._gripper
+        if g.position != g.target:
+            d = FINGER_SPEED_M_S * DT
+            g.position = (
+                g.target
+                if abs(g.target - g.position) <= d
+                else (g.position + math.copysign(d, g.target - g.position))
+            )
+            if g.position == g.target:
+                self._finish_gripper()
+        v = self._servo.dq
+        p.setJointMotorControlArray(
+            self._robot,
+            self._arm_idx,
+            p.VELOCITY_CONTROL,
+            targetVelocities=v.tolist(),
+            forces=[1e5] * 6,
+            physicsClientId=cid,
+        )
+        p.stepSimulation(physicsClientId=cid)
+        self._apply_robot(self._servo.q, v)
+        self._steps += 1
+
+    def _restore_grid_state(self) -> None:
+        """Put the arm back at the last physics step if it was shown in between."""
+        if self._presented is not None:
+            self._apply_robot(self._servo.q, self._servo.dq)
+            self._presented = None
+
+    def _present(self) -> None:
+        """Show the arm at the clock's exact time, between two physics steps."""
+        t_grid = self._steps * DT
+        frac = (self._time - t_grid) / DT
+        if frac <= 1e-9:
+            self._restore_grid_state()
+            return
+        if self._presented == self._time:
+            return
+        ahead = copy.deepcopy(self._servo)
+        if self._trajectory is not None:
+            ahead.target = self._trajectory.at((self._steps + 1) * DT)
+        ahead.step()
+        q = self._servo.q + frac * (ahead.q - self._servo.q)
+        self._apply_robot(q, ahead.dq)
+        self._presented = self._time
+
+    def advance_to(self, t: float) -> None:
+        """Run physics up to time ``t`` (s) in 240 Hz steps; the clock then reads ``t``."""
+        with self._lock:
+            self._check_open()
+            if not math.isfinite(t) or t < self._time - 1e-12:
+                raise ValueError(f"advance_to: time must not go back (now {self._time}, asked {t})")
+            self._restore_grid_state()
+            while (self._steps + 1) * DT <= t + 1e-12:
+                self._physics_step()
+            self._time = max(t, self._steps * DT)
+
+    def step(self, dt: float = DT) -> None:
+        """Advance the clock by ``dt`` s."""
+        self.advance_to(self._time + dt)
+
+    def sync_wall_clock(self) -> None:
+        """In realtime pacing, bring the clock (and physics) up to the wall clock."""
+        if self.pacing == "realtime":
+            self.advance_to(max(self._time, _time.monotonic() - self._wall0))
+
+    # --- seeing -------------------------------------------------------------------
+
+    def _sync_marker(self, cam: _SimCameraState | None) -> None:
+        """Place the marker decals on the plate, jittered for ``cam`` when it has noise."""
+        noisy = cam is not None and cam.config.noise_px > 0.0
+        if not noisy and self._marker_state == "clean":
+            return
+        cid = self._cid
+        m = self._link_pose("plate") @ self._plate_marker
+        p.resetBasePositionAndOrientation(
+            self._trapezoid, m[:3, 3].tolist(), _quat(m[:3, :3]), physicsClientId=cid
+        )
+        orn = _quat(m[:3, :3])
+        duv = np.zeros((4, 2))
+        if noisy:
+            assert cam is not None
+            duv = self._dot_jitter(cam, m)
+        for i, body in enumerate(self._dots):
+            u, v = self._dots_uv[i] + duv[i]
+            pos = m[:3, :3] @ np.array([u, v, 0.0]) + m[:3, 3]
+            p.resetBasePositionAndOrientation(body, pos.tolist(), orn, physicsClientId=cid)
+        self._marker_state = "noisy" if noisy else "clean"
+
+    def _dot_jitter(self, cam: _SimCameraState, m: FloatArray) -> FloatArray:
+        """Marker-plane offsets (m) that move each dot's image by N(0, noise_px²) px."""
+        pin = cam.pinhole
+        w2c = pin.world_to_camera[:3, :3]
+        out = np.zeros((4, 2))
+        d_px = cam.rng.normal(0.0, cam.config.noise_px, size=(4, 2))
+        for i in range(4):
+            pw = m[:3, :3] @ np.array([*self._dots_uv[i], 0.0]) + m[:3, 3]
+            x, y, z = pin.to_camera(pw[None, :])[0]
+            if z <= 1e-6:
+                continue
+            d_proj = pin.focal_px / z * np.array([[1.0, 0.0, -x / z], [0.0, 1.0, -y / z]])
+            jac = d_proj @ w2c @ m[:3, :2]  # px per m of (u, v)
+            if abs(np.linalg.det(jac)) > 1e-6:
+                out[i] = np.linalg.solve(jac, d_px[i])
+        return out
+
+    def _raw_render(self, cam: _SimCameraState) -> tuple[Image, npt.NDArray[np.float32]]:
+        """What the TinyRenderer draws of the visible bodies: BGR image and depth buffer."""
+        w, h = cam.config.resolution
+        _, _, rgba, depth, _ = p.getCameraImage(
+            w,
+            h,
+            cam.view,
+            cam.projection,
+            renderer=p.ER_TINY_RENDERER,
+            flags=p.ER_NO_SEGMENTATION_MASK,
+            shadow=0,
+            physicsClientId=self._cid,
+            **_LIGHT,
+        )
+        bgr: Image = cv2.cvtColor(
+            np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4), cv2.COLOR_RGBA2BGR
+        ).astype(np.uint8, copy=False)
+        return bgr, np.asarray(depth, dtype=np.float32).reshape(h, w)
+
+    def render(self, camera_name: str) -> Image:
+        """The camera's image at the current time: H×W×3 BGR uint8.
+
+        The moving bodies are drawn over the camera's pre-rendered static layer (room,
+        table, pedestal), pixel by pixel by depth: the same picture as drawing everything,
+        at a fraction of the TinyRenderer's cost.
+        """
+        cam = self._cam(camera_name)
+        with self._lock:
+            self._check_open()
+            self._present()
+            self._sync_marker(cam)
+            moving, depth = self._raw_render(cam)
+        nearer = (depth < cam.static_depth).view(np.uint8)
+        out = cam.static_bgr.copy()
+        cv2.copyTo(moving, nearer, out)
+        if cam.config.brightness != 1.0:
+            out = cv2.convertScaleAbs(out, alpha=cam.config.brightness).astype(np.uint8, copy=False)
+        return out
+
+    def truth(self) -> dict[str, Any]:
+        """Ground truth at the current time, noise-free.
+
+        Keys: ``time`` (s); ``joints`` (6, rad); ``tool_pose`` (4×4, TCP in world);
+        ``marker_world`` (4×3, dot centres, m, tracker order); ``marker_normal`` (3);
+        ``marker_px`` {camera: 4×2 exact pinhole projections, px}; ``marker_in_view``
+        {camera: bool}; ``dice`` and ``clutter`` {name: {pose 4×4, size_m, color}};
+        ``gripper`` {closed, opening_m, holding}; ``cameras`` {name: {K, pose}}.
+        """
+        with self._lock:
+            self._check_open()
+            self._present()
+            q = self._joint_positions()
+            tool = self._link_pose("tcp")
+            m = self._link_pose("plate") @ self._plate_marker
+            # the dots' own surface, which sits _DOT_LIFT in front of the plate
+            dots = np.column_stack([self._dots_uv, np.full(4, _DOT_LIFT)]) @ m[:3, :3].T + m[:3, 3]
+            objects: dict[str, dict[str, dict[str, Any]]] = {"dice": {}, "clutter": {}}
+            for obj in self._objects.values():
+                objects[obj.kind][obj.name] = {
+                    "pose": self._body_pose(obj.body),
+                    "size_m": obj.size[0] if obj.kind == "dice" else obj.size,
+                    "color": _colour_name(obj.color),
+                }
+            g = self._gripper
+            t = self._time
+        px = {name: c.pinhole.project(dots) for name, c in self._cams.items()}
+        return {
+            "time": t,
+            "joints": q,
+            "tool_pose": tool,
+            "marker_world": dots,
+            "marker_normal": m[:3, 2].copy(),
+            "marker_px": px,
+            "marker_in_view": {
+                name: bool(
+                    c.pinhole.contains(px[name])
+                    and (c.pinhole.to_camera(dots)[:, 2] > 0).all()
+                    and float(m[:3, 2] @ (c.pinhole.pose[:3, 3] - m[:3, 3])) > 0
+                )
+                for name, c in self._cams.items()
+            },
+            "dice": objects["dice"],
+            "clutter": objects["clutter"],
+            "gripper": {
+                "closed": g.closed,
+                "opening_m": 2 * g.position,
+                "holding": g.held.name if g.held else None,
+            },
+            "cameras": {
+                n: {"K": c.pinhole.intrinsic_matrix, "pose": c.pinhole.pose.copy()}
+                for n, c in self._cams.items()
+            },
+        }
+
+    def _joint_positions(self) -> FloatArray:
+        states = p.getJointStates(self._robot, self._arm_idx, physicsClientId=self._cid)
+        return np.array([s[0] for s in states])
+
+    def joint_state(self) -> tuple[FloatArray, FloatArray]:
+        """Joint positions (rad) and velocities (rad/s) at the current time."""
+        with self._lock:
+            self._check_open()
+            self._present()
+            states = p.getJointStates(self._robot, self._arm_idx, physicsClientId=self._cid)
+            return np.array([s[0] for s in states]), np.array([s[1] for s in states])
+
+    @property
+    def moving(self) -> bool:
+        """Whether the arm is in motion or has a set-point it has not reached."""
+        with self._lock:
+            return not (self._trajectory is None and self._servo.settled)
+
+    def forward_kinematics(self, q: FloatArray) -> FloatArray:
+        """The TCP pose (4×4, world) for ``q`` (rad), from the parameter table, not pybullet."""
+        return model.forward_kinematics(np.asarray(q, dtype=float), self.params)
+
+    def close(self) -> None:
+        """Disconnect the pybullet client; later calls raise ``DriverUnavailable``."""
+        with self._lock:
+            if not self._closed:
+                self._closed = True
+                p.disconnect(physicsClientId=self._cid)
+
+    def __enter__(self) -> SimCell:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        # at interpreter shutdown pybullet may already be gone
+        with contextlib.suppress(Exception):
+            self.close()
+
+
+def _colour_name(rgb: tuple[float, float, float]) -> str | tuple[float, float, float]:
+    for name, c in COLOURS.items():
+        if np.allclose(c, rgb):
+            return name
+    return rgb

@@ -1,0 +1,182 @@
+"""The simulated cell behind the two driver interfaces: ``SimRobot`` and ``SimCamera``.
+
+On virtual time (the default) a command that takes time, ``move_joints`` or
+``set_gripper``, advances the cell's clock itself until it is done, yielding to the event
+loop every 0.1 s of virtual time; ``stream`` only sets the servo's set-point and leaves
+the clock to whoever runs it (``SimCell.advance_to``). In realtime pacing the same
+commands wait on the wall clock while the cell catches its physics up to it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import TYPE_CHECKING
+
+from cell.errors import DriverUnavailable
+from cell.types import FloatArray, Frame, JointState
+from drivers.base import Camera, DriverCapabilities, GripperResult, RobotDriver
+
+if TYPE_CHECKING:
+    from drivers.sim.cell import SimCell
+
+_YIELD_EVERY_STEPS = 24  # 0.1 s of virtual time between yields to the event loop
+_MOVE_TIMEOUT_S = 30.0  # beyond the planned duration; the servo always settles long before
+
+
+class SimRobot(RobotDriver):
+    """The simulated arm as a ``RobotDriver``; joint angles in rad, times on the cell clock."""
+
+    def __init__(self, cell: SimCell) -> None:
+        self._cell = cell
+        self._connected = True
+        self._command_id = 0
+
+    @property
+    def capabilities(self) -> DriverCapabilities:
+        from drivers.sim.cell import PHYSICS_HZ
+
+        return DriverCapabilities(
+            streaming=True,
+            max_rate_hz=float(PHYSICS_HZ),
+            gripper=True,
+            virtual_time=self._cell.pacing == "virtual",
+        )
+
+    @property
+    def joint_limits(self) -> tuple[FloatArray, FloatArray]:
+        return self._cell.joint_limits
+
+    @property
+    def max_joint_speed(self) -> FloatArray:
+        return self._cell.max_joint_speed
+
+    def _check(self) -> None:
+        if not self._connected:
+            raise DriverUnavailable("the simulated robot is not connected; call connect()")
+        self._cell._check_open()
+
+    async def connect(self) -> None:
+        self._cell._check_open()
+        self._connected = True
+
+    async def close(self) -> None:
+        self._connected = False
+
+    async def state(self) -> JointState:
+        self._check()
+        cell = self._cell
+        cell.sync_wall_clock()
+        q, dq = cell.joint_state()
+        return JointState(
+            q=q,
+            dq=dq,
+            t=cell.time,
+            moving=cell.moving,
+            gripper_closed=cell.gripper_closed,
+            holding=cell.holding is not None,
+        )
+
+    async def _wait(self, done: object, command_id: int, t_end: float) -> None:
+        """Advance (virtual) or wait for (realtime) the clock until ``done()`` or superseded."""
+        from drivers.sim.cell import DT
+
+        cell = self._cell
+        n = 0
+        while command_id == self._command_id and cell.time < t_end:
+            if done():  # type: ignore[operator]
+                return
+            if cell.pacing == "virtual":
+                cell.step(DT)
+                n += 1
+                if n % _YIELD_EVERY_STEPS == 0:
+                    await asyncio.sleep(0)
+            else:
+                await asyncio.sleep(DT)
+                cell.sync_wall_clock()
+
+    async def move_joints(self, q: FloatArray, duration: float) -> None:
+        """Point-to-point move to ``q`` (rad) in at least ``duration`` s; returns on arrival.
+
+        The move lasts longer than ``duration`` when the speed and acceleration limits ask
+        for it. A later ``stream``, ``move_joints`` or ``stop`` supersedes it; this call
+        then returns at once. Raises ``LimitViolation`` before any motion.
+        """
+        self._check()
+        cell = self._cell
+        cell.sync_wall_clock()
+        dur = cell.start_move(q, duration)
+        self._command_id += 1
+        cid = self._command_id
+        t0 = cell.time
+        if cell.scene.robot.motion == "instant":
+            # the joints jump; the move still takes the time it was given
+            await self._wait(lambda: False, cid, t0 + max(duration, 0.0) + 1e-9)
+            return
+        await self._wait(lambda: cell.move_done(), cid, t0 + dur + _MOVE_TIMEOUT_S)
+
+    async def stream(self, q: FloatArray) -> None:
+        """Set the servo's set-point (rad) for this tick; the arm follows within its limits."""
+        self._check()
+        self._cell.sync_wall_clock()
+        self._cell.command(q)
+        self._command_id += 1
+
+    async def stop(self) -> None:
+        """Brake at full deceleration and hold where the arm comes to rest."""
+        self._check()
+        self._cell.sync_wall_clock()
+        self._cell.halt()
+        self._command_id += 1
+
+    async def set_gripper(self, closed: bool) -> GripperResult:
+        """Close (grasp) or open (release) and report the outcome once the fingers stop."""
+        self._check()
+        cell = self._cell
+        cell.sync_wall_clock()
+        cell.command_gripper(closed)
+        await self._wait(cell.gripper_done, self._command_id, cell.time + _MOVE_TIMEOUT_S)
+        return cell.gripper_result()
+
+
+class SimCamera(Camera):
+    """One simulated camera as a ``Camera``: renders the cell at its current time.
+
+    On virtual time ``capture`` returns at once with the image at the cell's clock. In
+    realtime pacing it first waits for the camera's next frame time (``rate_hz`` on the
+    wall clock), brings the cell up to the wall clock, then renders.
+    """
+
+    def __init__(self, cell: SimCell, name: str) -> None:
+        cfg = cell._cam(name).config
+        self._cell = cell
+        self.name = name
+        self.rate_hz = float(cfg.rate_hz)
+        self.resolution = (int(cfg.resolution[0]), int(cfg.resolution[1]))
+        self._seq = 0
+        self._next_due: float | None = None
+        self._closed = False
+
+    def capture(self) -> Frame:
+        if self._closed:
+            raise DriverUnavailable(f"camera {self.name!r} has been closed")
+        cell = self._cell
+        cell._check_open()
+        if cell.pacing == "realtime":
+            now = time.monotonic()
+            if self._next_due is None:
+                self._next_due = now
+            if self._next_due > now:
+                time.sleep(self._next_due - now)
+            # a late frame does not cause a burst of catch-up frames
+            self._next_due = max(self._next_due + 1.0 / self.rate_hz, time.monotonic())
+            cell.sync_wall_clock()
+        with cell._lock:
+            image = cell.render(self.name)
+            t = cell.time
+        frame = Frame(camera=self.name, seq=self._seq, t_capture=t, image=image)
+        self._seq += 1
+        return frame
+
+    def close(self) -> None:
+        self._closed = True

@@ -1,0 +1,726 @@
+"""The simulated cell, checked against its parameter table, its renders and its contracts."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pybullet as p
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cell.errors import ConfigError, DriverUnavailable, LimitViolation
+from cell.types import Frame
+from drivers.base import Camera, RobotDriver
+from drivers.sim import (
+    IRB2000,
+    SceneConfig,
+    SimCell,
+    inverse_kinematics,
+    load_scene,
+    model,
+    parse_scene,
+)
+from drivers.sim.cell import DT, squareness_deg
+
+LEFT = {"name": "left", "position": [3.2, -0.96, 1.3], "look_at": [0.9, 0.0, 0.8], "fov_deg": 30}
+RIGHT = {"name": "right", "position": [3.2, 0.96, 1.3], "look_at": [0.9, 0.0, 0.8], "fov_deg": 30}
+
+
+def clean_scene(**extra: Any) -> SceneConfig:
+    """The default set-up with noise-free cameras."""
+    return parse_scene({"cameras": [LEFT, RIGHT], **extra})
+
+
+@pytest.fixture(scope="module")
+def cell() -> Iterator[SimCell]:
+    with SimCell(clean_scene()) as c:
+        yield c
+
+
+def red_blobs(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centroids (N×2, px) and areas of the saturated red blobs in a BGR image."""
+    b, g, r = (img[:, :, i].astype(int) for i in range(3))
+    mask = ((r > 120) & (g < 60) & (b < 60)).astype(np.uint8)
+    n, _, stats, cent = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    return cent[1:n], stats[1:n, cv2.CC_STAT_AREA]
+
+
+def tool_down_over(pos: np.ndarray, yaw_deg: float = 0.0) -> np.ndarray:
+    """A TCP pose at ``pos`` with the tool pointing down, marker normal along +x turned by yaw."""
+    c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
+    t = np.eye(4)
+    t[:3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ np.diag([1.0, -1.0, -1.0])
+    t[:3, 3] = pos
+    return t
+
+
+def run(coro: Any) -> Any:
+    return asyncio.run(coro)
+
+
+# --- the robot model against its table -------------------------------------------------
+
+
+def test_kinematics_carry_the_published_figures() -> None:
+    f = model.joint_frames(np.zeros(6))
+    j2, j3, wc, flange = f[1][:3, 3], f[2][:3, 3], f[4][:3, 3], f[6][:3, 3]
+    assert np.allclose(j2, [0.0, 0.0, 0.78])  # J2 axis 0.78 m above the base
+    assert np.allclose(j3 - j2, [0.0, 0.0, 0.71])  # upper arm 0.71 m
+    assert np.allclose(wc - j3, [0.85, 0.0, 0.125])  # forearm 0.85 m, elbow offset 0.125 m
+    assert np.allclose(flange - wc, [0.15, 0.0, 0.0])  # wrist centre to flange 0.15 m
+    assert np.allclose(np.degrees(IRB2000.max_speed), [150, 150, 150, 360, 360, 450])
+    lo, hi = IRB2000.limits
+    assert np.allclose(np.degrees(hi), [180, 100, 60, 200, 120, 200])
+    assert np.allclose(lo, -hi)
+
+
+def test_urdf_joints_match_the_table(cell: SimCell) -> None:
+    rid, cid = cell._robot, cell.physics_client
+    lo, hi = IRB2000.limits
+    for k, j in enumerate(cell._arm_idx):
+        info = p.getJointInfo(rid, j, physicsClientId=cid)
+        assert info[1].decode() == model.ARM_JOINTS[k]
+        assert info[8] == pytest.approx(lo[k]) and info[9] == pytest.approx(hi[k])
+        assert info[11] == pytest.approx(IRB2000.max_speed[k])
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6))
+def test_pybullet_model_matches_forward_kinematics(cell: SimCell, u: list[float]) -> None:
+    lo, hi = cell.joint_limits
+    q = lo + (np.asarray(u) + 1.0) / 2.0 * (hi - lo)
+    cell.set_joints(q)
+    frames = model.joint_frames(q)
+    for link, frame in (
+        ("link2", frames[1]),
+        ("link3", frames[2]),
+        ("link5", frames[4]),
+        ("tcp", frames[7]),
+    ):
+        pose = cell._link_pose(link)
+        assert np.allclose(pose[:3, 3], frame[:3, 3], atol=1e-6)
+        assert np.allclose(pose[:3, :3], frame[:3, :3], atol=1e-6)
+    assert np.allclose(cell.truth()["tool_pose"], cell.forward_kinematics(q), atol=1e-6)
+    assert np.allclose(cell.truth()["joints"], q, atol=1e-9)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.floats(-0.4, 0.4), min_size=6, max_size=6))
+def test_inverse_kinematics_inverts_forward_kinematics(d: list[float]) -> None:
+    q = IRB2000.home + np.asarray(d)
+    target = model.forward_kinematics(q)
+    q_back = inverse_kinematics(target, IRB2000.home)
+    assert np.allclose(model.forward_kinematics(q_back), target, atol=1e-6)
+
+
+def test_home_pose_points_the_tool_down_and_the_marker_at_the_cameras(cell: SimCell) -> None:
+    cell.set_joints(cell.home_q)
+    truth = cell.truth()
+    tool = truth["tool_pose"]
+    assert np.allclose(tool[:3, 2], [0.0, 0.0, -1.0], atol=1e-9)  # approach axis down
+    assert np.allclose(truth["marker_normal"], [1.0, 0.0, 0.0], atol=1e-9)
+    centre = truth["marker_world"].mean(axis=0)
+    assert np.linalg.norm(centre - [0.9, 0.0, 0.8]) < 0.02
+    # the long side on top, dot 0 on the viewer's left (−y, seen from +x)
+    w = truth["marker_world"]
+    assert w[0, 2] > w[3, 2] and w[1, 2] > w[2, 2]
+    assert w[0, 1] < w[1, 1] and w[3, 1] < w[2, 1]
+    assert abs(w[1, 1] - w[0, 1]) > abs(w[2, 1] - w[3, 1])
+
+
+def test_marker_dots_sit_inside_the_trapezoid_with_blue_around() -> None:
+    lay = model.marker_layout()
+    corners = lay.corners_uv
+    assert corners[1, 0] - corners[0, 0] == pytest.approx(0.12)
+    for dot in lay.dots_uv:
+        for i in range(4):
+            a, b = corners[i], corners[(i + 1) % 4]
+            edge = (b - a) / np.linalg.norm(b - a)
+            normal = np.array([-edge[1], edge[0]])  # outward for a clockwise polygon
+            dist_inside = -float((dot - a) @ normal)
+            assert dist_inside >= lay.dot_radius + IRB2000.dot_margin - 1e-12
+
+
+# --- cameras: ground truth against the rendered pixels --------------------------------
+
+
+def test_default_scene_shows_the_marker_in_every_camera_at_home() -> None:
+    with SimCell.from_scene(None) as c:
+        assert c.camera_names == ["left", "right"]
+        assert np.allclose(c.joint_state()[0], c.home_q)
+        truth = c.truth()
+        for name in c.camera_names:
+            img = c.render(name)
+            assert img.shape == (480, 640, 3) and img.dtype == np.uint8
+            assert truth["marker_in_view"][name]
+            blobs, areas = red_blobs(img)
+            for uv in truth["marker_px"][name]:
+                d = np.linalg.norm(blobs - uv, axis=1)
+                assert d.min() < 1.0, f"{name}: no red dot at {uv}"
+                assert areas[np.argmin(d)] >= 10  # resolved: well over a few pixels
+            # the dots sit on the blue trapezoid: blue around each dot
+            for uv in truth["marker_px"][name]:
+                x, y = np.round(uv).astype(int)
+                patch = img[y - 6 : y + 7, x - 6 : x + 7].reshape(-1, 3).astype(int)
+                blue = (patch[:, 0] > 120) & (patch[:, 1] < 80) & (patch[:, 2] < 80)
+                assert blue.sum() >= 20
+
+
+def test_truth_projections_agree_with_rendered_dot_centroids(cell: SimCell) -> None:
+    rng = np.random.default_rng(7)
+    worst = 0.0
+    for _ in range(8):
+        cell.set_joints(cell.home_q + rng.normal(0.0, 0.05, 6))
+        truth = cell.truth()
+        for name in cell.camera_names:
+            blobs, _ = red_blobs(cell.render(name))
+            uv = truth["marker_px"][name]
+            for i in range(4):
+                worst = max(worst, float(np.linalg.norm(blobs - uv[i], axis=1).min()))
+    assert worst < 0.5
+
+
+def test_camera_pose_by_orbit_matches_position_and_focal_matches_fov() -> None:
+    by_pos = parse_scene({"cameras": [LEFT]}).cameras[0]
+    eye = np.array(LEFT["position"]) - np.array(LEFT["look_at"])
+    dist = float(np.linalg.norm(eye))
+    orbit = {
+        "name": "left",
+        "look_at": LEFT["look_at"],
+        "distance": dist,
+        "azimuth": math.degrees(math.atan2(eye[1], eye[0])),
+        "elevation": math.degrees(math.asin(eye[2] / dist)),
+        "focal_px": 240.0 / math.tan(math.radians(15.0)),
+    }
+    by_orbit = parse_scene({"cameras": [orbit]}).cameras[0]
+    a, b = by_pos.pinhole(), by_orbit.pinhole()
+    assert np.allclose(a.pose, b.pose, atol=1e-9)
+    assert a.focal_px == pytest.approx(b.focal_px)
+
+
+def test_any_number_of_cameras_and_resolutions() -> None:
+    cams = [
+        {**LEFT, "resolution": [320, 240]},
+        {
+            "name": "top",
+            "position": [1.2, 0.0, 3.0],
+            "look_at": [0.9, 0.0, 0.8],
+            "fov_deg": 40,
+            "resolution": [200, 160],
+        },
+        {"name": "side", "distance": 2.0, "azimuth": 80.0, "elevation": 20.0, "fov_deg": 35},
+    ]
+    with SimCell(parse_scene({"cameras": cams})) as c:
+        assert c.camera_names == ["left", "top", "side"]
+        assert c.render("top").shape == (160, 200, 3)
+        assert c.render("left").shape == (240, 320, 3)
+        truth = c.truth()
+        assert all(truth["marker_in_view"][n] for n in ("left", "side"))
+        with pytest.raises(ConfigError, match="no camera named"):
+            c.render("nope")
+
+
+def test_brightness_scales_the_image() -> None:
+    dim = {**RIGHT, "name": "dim", "brightness": 0.5}
+    with SimCell(parse_scene({"cameras": [RIGHT, dim]})) as c:
+        full = c.render("right").astype(float)
+        half = c.render("dim").astype(float)
+        assert np.abs(half - np.round(full * 0.5)).max() <= 1.0
+
+
+def test_noise_px_jitters_each_dot_by_about_that_much() -> None:
+    noisy = {**RIGHT, "name": "noisy", "noise_px": 0.5}
+    with SimCell(parse_scene({"cameras": [RIGHT, noisy]})) as c:
+        truth = c.truth()
+        offsets = {"right": [], "noisy": []}  # type: dict[str, list[np.ndarray]]
+        for _ in range(30):
+            for name in offsets:
+                blobs, _ = red_blobs(c.render(name))
+                for uv in truth["marker_px"][name]:
+                    d = np.linalg.norm(blobs - uv, axis=1)
+                    offsets[name].append(blobs[np.argmin(d)] - uv)
+        # per dot and axis, over the frames
+        still = np.array(offsets["right"]).reshape(30, 4, 2).std(axis=0)
+        moving = np.array(offsets["noisy"]).reshape(30, 4, 2).std(axis=0)
+        assert np.all(still < 1e-9)  # noise-free frames repeat exactly
+        assert 0.35 < float(np.sqrt((moving**2).mean())) < 0.7
+        assert np.all(moving > 0.15)
+
+
+def test_clutter_boxes_are_rendered_in_their_colour() -> None:
+    objects = [
+        {
+            "name": "bluebox",
+            "kind": "clutter",
+            "size_m": [0.08, 0.06, 0.05],
+            "color": "blue",
+            "position": [0.8, -0.25, 0.425],
+        },
+        {
+            "name": "redbox",
+            "kind": "clutter",
+            "size_m": 0.05,
+            "color": "red",
+            "position": [1.0, 0.25, 0.425],
+        },
+    ]
+    with SimCell(clean_scene(objects=objects)) as c:
+        truth = c.truth()
+        assert set(truth["clutter"]) == {"bluebox", "redbox"} and truth["dice"] == {}
+        img = c.render("left")
+        pin = c.camera_model("left")
+        for name, channel in (("bluebox", 0), ("redbox", 2)):
+            x, y = np.round(pin.project(truth["clutter"][name]["pose"][:3, 3])[0]).astype(int)
+            bgr = img[y, x].astype(int)
+            assert bgr[channel] > 120 and bgr[channel] > 2 * max(np.delete(bgr, channel))
+
+
+# --- motion -------------------------------------------------------------------------
+
+
+def _record(c: SimCell, seconds: float) -> np.ndarray:
+    qs = []
+    for _ in range(round(seconds / DT)):
+        c.step(DT)
+        qs.append(c.joint_state()[0])
+    return np.array(qs)
+
+
+def test_speed_and_acceleration_limits_are_honoured() -> None:
+    with SimCell(clean_scene()) as c:
+        lo, hi = c.joint_limits
+        far = np.clip(c.home_q + np.radians([120, -60, -50, 190, -100, 190]), lo, hi)
+        c.command(far)  # one huge set-point step
+        qs = _record(c, 1.5)
+        c.command(c.home_q)  # and reverse mid-flight
+        qs = np.vstack([qs, _record(c, 2.5)])
+        v = np.diff(qs, axis=0) / DT
+        a = np.diff(v, axis=0) / DT
+        assert np.all(np.abs(v) <= c.max_joint_speed * (1 + 1e-6))
+        assert np.all(np.abs(a) <= c.max_joint_accel * (1 + 1e-6))
+        # and the limits are reached on the long moves, not merely respected by a sluggish servo
+        long_moves = [0, 3, 5]
+        assert np.all(np.abs(v).max(axis=0)[long_moves] > 0.99 * c.max_joint_speed[long_moves])
+
+
+def test_move_joints_takes_at_least_its_duration_and_arrives() -> None:
+    with SimCell(clean_scene()) as c:
+        target = c.home_q + np.radians([30, 10, -10, 45, 20, -60])
+        t0 = c.time
+        run(c.robot.move_joints(target, 0.2))  # far too short for the speed limits
+        took = c.time - t0
+        slowest = float(np.max(np.abs(target - c.home_q) / c.max_joint_speed))
+        assert took >= slowest
+        assert np.allclose(c.joint_state()[0], target, atol=1e-5)
+        t1 = c.time
+        run(c.robot.move_joints(target + 0.01, 3.0))  # a short move, slow on request
+        assert c.time - t1 >= 3.0
+
+
+def test_first_order_lag_has_its_time_constant() -> None:
+    scene = clean_scene(robot={"time_constant_s": 0.05, "max_accel_deg_s2": [1e5] * 6})
+    with SimCell(scene) as c:
+        step = np.zeros(6)
+        step[5] = math.radians(1.0)  # a small step: the limiter passes it at once
+        c.command(c.home_q + step)
+        c.advance_to(0.05)
+        frac = (c.joint_state()[0][5] - c.home_q[5]) / step[5]
+        assert frac == pytest.approx(1 - math.exp(-1.0), abs=0.03)
+
+
+def test_instant_motion_jumps_to_the_set_point() -> None:
+    with SimCell(clean_scene(robot={"motion": "instant"})) as c:
+        target = c.home_q + np.radians([40, 5, 5, 90, -30, 120])
+        c.command(target)
+        c.step(DT)
+        assert np.allclose(c.joint_state()[0], target)
+        t0 = c.time
+        run(c.robot.move_joints(c.home_q, 0.5))
+        assert np.allclose(c.joint_state()[0], c.home_q)
+        assert c.time - t0 == pytest.approx(0.5, abs=DT)
+
+
+def test_cameras_render_at_the_exact_time_between_physics_steps() -> None:
+    with SimCell(clean_scene()) as c:
+        c.command(c.home_q + np.radians([60, 0, 0, 0, 0, 0]))
+        c.advance_to(10 * DT)
+        q10 = c.joint_state()[0][0]
+        c.advance_to(10.5 * DT)
+        q_half = c.joint_state()[0][0]
+        assert c.truth()["time"] == pytest.approx(10.5 * DT)
+        c.advance_to(11 * DT)
+        q11 = c.joint_state()[0][0]
+        assert q10 < q_half < q11
+        with pytest.raises(ValueError, match="must not go back"):
+            c.advance_to(5 * DT)
+
+
+# --- determinism --------------------------------------------------------------------
+
+
+def _session(seed: int) -> list[np.ndarray]:
+    with SimCell.from_scene(None, seed=seed) as c:  # the default left camera is noisy
+        images = [c.render("left"), c.render("right")]
+        run(c.robot.move_joints(c.home_q + np.radians([5, 3, -4, 10, 8, -12]), 0.5))
+        run(c.robot.set_gripper(True))
+        c.advance_to(c.time + 0.3)
+        images += [c.render("left"), c.render("right")]
+        truth = c.truth()
+        images.append(np.array([d["pose"] for d in truth["dice"].values()]))
+        return images
+
+
+def test_same_seed_gives_identical_images_and_state() -> None:
+    a, b = _session(3), _session(3)
+    for x, y in zip(a, b, strict=True):
+        assert np.array_equal(x, y)
+    c = _session(4)
+    assert not np.array_equal(a[0], c[0])  # the noisy camera differs with the seed
+    assert np.array_equal(a[1], c[1])  # the noise-free one does not
+
+
+# --- the grasp ----------------------------------------------------------------------
+
+
+def _go(c: SimCell, pose: np.ndarray) -> None:
+    q = inverse_kinematics(pose, c.joint_state()[0])
+    run(c.robot.move_joints(q, 0.5))
+
+
+def _approach(c: SimCell, dice: str, dx: float = 0.0, dz: float = 0.0, yaw: float = 0.0) -> None:
+    pose = c.truth()["dice"][dice]["pose"]
+    centre = pose[:3, 3]
+    dice_yaw = math.degrees(math.atan2(pose[1, 0], pose[0, 0]))
+    _go(c, tool_down_over(centre + np.array([dx, 0.0, 0.12]), dice_yaw + yaw))
+    _go(c, tool_down_over(centre + np.array([dx, 0.0, dz]), dice_yaw + yaw))
+
+
+@pytest.mark.parametrize(
+    ("dx", "dz", "yaw", "holds", "reason"),
+    [
+        (0.0, 0.0, 0.0, True, ""),
+        (0.004, 0.0, 6.0, True, ""),
+        (0.0, 0.003, -7.0, True, ""),
+        (0.007, 0.0, 0.0, False, "mm from the grasp point"),
+        (0.0, 0.0, 12.0, False, "from square to the fingers"),
+        (0.0, 0.0, -10.0, False, "from square to the fingers"),
+    ],
+)
+def test_grasp_forms_only_within_tolerance(
+    dx: float, dz: float, yaw: float, holds: bool, reason: str
+) -> None:
+    with SimCell(clean_scene()) as c:
+        _approach(c, "dice1", dx=dx, dz=dz, yaw=yaw)
+        res = run(c.robot.set_gripper(True))
+        assert res.closed and res.holding is holds
+        assert reason in res.reason
+        z0 = c.truth()["dice"]["dice1"]["pose"][2, 3]
+        _go(c, c.truth()["tool_pose"] @ model.transform(None, (0.0, 0.0, -0.10)))
+        z1 = c.truth()["dice"]["dice1"]["pose"][2, 3]
+        if holds:
+            assert z1 - z0 == pytest.approx(0.10, abs=0.003)
+            assert c.truth()["gripper"]["holding"] == "dice1"
+            state = run(c.robot.state())
+            assert state.holding and state.gripper_closed
+        else:
+            assert abs(z1 - z0) < 0.002  # a miss leaves the dice on the table
+
+
+def test_release_puts_the_dice_down_under_physics() -> None:
+    with SimCell(clean_scene()) as c:
+        _approach(c, "dice1")
+        assert run(c.robot.set_gripper(True)).holding
+        _go(c, c.truth()["tool_pose"] @ model.transform(None, (0.0, 0.0, -0.05)))
+        assert c.truth()["dice"]["dice1"]["pose"][2, 3] > 0.465
+        res = run(c.robot.set_gripper(False))
+        assert not res.closed and not res.holding
+        c.advance_to(c.time + 1.0)
+        pose = c.truth()["dice"]["dice1"]["pose"]
+        assert pose[2, 3] == pytest.approx(0.42, abs=0.002)  # fell 5 cm back onto the table
+        ang, _ = squareness_deg(pose[:3, :3])
+        assert ang < 5.0  # and lies flat
+
+
+def test_closing_on_nothing_says_so(cell: SimCell) -> None:
+    cell.set_joints(cell.home_q)
+    res = cell.set_gripper(True)
+    assert res.closed and res.holding is False and res.reason == "nothing between the fingers"
+    assert cell.truth()["gripper"]["opening_m"] == 0.0
+    assert not cell.set_gripper(False).closed
+
+
+# --- the driver interfaces ----------------------------------------------------------
+
+
+def test_sim_robot_and_cameras_implement_the_interfaces(cell: SimCell) -> None:
+    assert isinstance(cell.robot, RobotDriver)
+    assert all(isinstance(cam, Camera) for cam in cell.cameras.values())
+    caps = cell.robot.capabilities
+    assert caps.streaming and caps.virtual_time and caps.gripper and caps.max_rate_hz == 240
+    assert np.allclose(cell.robot.max_joint_speed, cell.max_joint_speed)
+
+
+def test_state_stream_stop_and_limit_violations() -> None:
+    with SimCell(clean_scene()) as c:
+        r = c.robot
+        run(r.connect())
+        s0 = run(r.state())
+        assert np.allclose(s0.q, c.home_q) and not s0.moving and s0.t == c.time
+        bad = c.home_q.copy()
+        bad[2] = math.radians(75.0)  # J3 beyond ±60°
+        with pytest.raises(LimitViolation, match="J3"):
+            run(r.move_joints(bad, 1.0))
+        with pytest.raises(LimitViolation):
+            run(r.stream(np.full(6, np.nan)))
+        assert c.time == s0.t  # nothing moved, no time passed
+        run(r.stream(c.home_q + 0.3))
+        c.advance_to(c.time + 0.2)
+        s1 = run(r.state())
+        assert s1.moving and np.all(np.abs(s1.dq) > 0)
+        run(r.stop())
+        c.advance_to(c.time + 1.0)
+        s2 = run(r.state())
+        assert not s2.moving and np.allclose(s2.dq, 0.0)
+        assert np.all(np.abs(s2.q - c.home_q)[:3] < 0.29)  # J1..J3 stopped short of the set-point
+        run(r.close())
+        with pytest.raises(DriverUnavailable):
+            run(r.state())
+
+
+def test_camera_capture_gives_frames_on_the_cell_clock(cell: SimCell) -> None:
+    cam = cell.cameras["left"]
+    assert cam.resolution == (640, 480) and cam.rate_hz == 30.0
+    f0 = cam.capture()
+    cell.step(1 / 30)
+    f1 = cam.capture()
+    assert isinstance(f0, Frame) and f0.camera == "left"
+    assert (f0.seq, f1.seq) == (f1.seq - 1, f0.seq + 1)
+    assert f1.t_capture - f0.t_capture == pytest.approx(1 / 30)
+    assert f1.image.shape == (480, 640, 3) and f1.image.dtype == np.uint8
+
+
+def test_realtime_pacing_follows_the_wall_clock() -> None:
+    scene = parse_scene({"cameras": [{**LEFT, "rate_hz": 20, "resolution": [160, 120]}]})
+    with SimCell(scene, pacing="realtime") as c:
+        assert not c.robot.capabilities.virtual_time
+        cam = c.cameras["left"]
+        w0 = time.monotonic()
+        frames = [cam.capture() for _ in range(4)]
+        wall = time.monotonic() - w0
+        gaps = np.diff([f.t_capture for f in frames])
+        assert np.all(gaps >= 1 / 20 - 0.005)  # paced to rate_hz, never faster
+        assert wall >= 3 / 20 - 0.005
+        assert c.time == pytest.approx(frames[-1].t_capture)
+
+
+def test_cells_are_independent_and_close_cleanly() -> None:
+    a = SimCell(clean_scene())
+    b = SimCell(clean_scene())
+    a.set_joints(a.home_q + 0.2)
+    assert np.allclose(b.joint_state()[0], b.home_q)
+    a.close()
+    with pytest.raises(DriverUnavailable):
+        a.render("left")
+    assert b.render("left").shape == (480, 640, 3)
+    b.close()
+    a.close()  # twice is fine
+
+
+# --- bad scenes ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("scene", "key", "words"),
+    [
+        ({"camera": []}, "camera", "unknown key"),
+        ({"cameras": [{**LEFT, "fov": 30}]}, "cameras[0].fov", "unknown key"),
+        ({"cameras": [{**LEFT, "fov_deg": 170}]}, "cameras[0].fov_deg", "less than or equal"),
+        ({"cameras": [{**LEFT, "resolution": [8, 8]}]}, "cameras[0].resolution[0]", "greater"),
+        ({"cameras": [{**LEFT, "noise_px": -1}]}, "cameras[0].noise_px", "greater"),
+        ({"cameras": [{**LEFT, "look_at": [5.0, -0.96, 1.3]}]}, "cameras[0]", "looks away"),
+        (
+            {
+                "cameras": [
+                    {
+                        "name": "x",
+                        "distance": 2.5,
+                        "azimuth": 180,
+                        "elevation": 10,
+                        "look_at": [4.0, 0.0, 0.8],
+                    }
+                ]
+            },
+            "cameras[0]",
+            "looks away",
+        ),
+        ({"cameras": [LEFT, LEFT]}, "cameras", "unique"),
+        (
+            {"objects": [{"name": "d", "kind": "dice", "position": [2.0, 0.0, 0.42]}]},
+            "objects[0].position",
+            "off the table",
+        ),
+        (
+            {"objects": [{"name": "d", "kind": "dice", "position": [0.9, 0.0, 0.3]}]},
+            "objects[0].position",
+            "inside the table",
+        ),
+        (
+            {"objects": [{"name": "d", "kind": "dice", "position": [0.86, 0.0, 0.7]}]},
+            "objects[0].position",
+            "inside the robot",
+        ),
+        (
+            {"objects": [{"name": "d", "kind": "dice", "size_m": 0.2, "position": [0.9, 0, 0.6]}]},
+            "objects[0].size_m",
+            "does not fit the gripper",
+        ),
+        (
+            {
+                "objects": [
+                    {
+                        "name": "d",
+                        "kind": "dice",
+                        "size_m": [0.04, 0.04, 0.05],
+                        "position": [0.9, 0, 0.5],
+                    }
+                ]
+            },
+            "objects[0]",
+            "cube",
+        ),
+        (
+            {"objects": [{"name": "d", "kind": "ball", "position": [0.9, 0, 0.5]}]},
+            "objects[0].kind",
+            "dice",
+        ),
+        ({"objects": [], "table": {"position": [0.3, 0.0]}}, "table.position", "robot's base"),
+        ({"robot": {"motion": "teleport"}}, "robot.motion", "dynamic"),
+        ({"robot": {"time_constant_s": 5}}, "robot.time_constant_s", "less than"),
+    ],
+)
+def test_bad_scenes_name_the_key_and_the_reason(
+    scene: dict[str, Any], key: str, words: str
+) -> None:
+    with pytest.raises(ConfigError) as info:
+        parse_scene(scene)
+    assert info.value.details["key"] == key
+    assert info.value.message.startswith(key + ":")
+    assert words in info.value.message
+    assert info.value.code == "VALIDATION_ERROR"
+
+
+def test_scene_files_load_and_bad_files_are_refused(tmp_path: Path) -> None:
+    design = tmp_path / "cell.yaml"
+    design.write_text(
+        "robot: {driver: sim}\n"
+        "cameras:\n"
+        "  - {name: left, source: sim, position: [3.2, -0.96, 1.3], look_at: [0.9, 0, 0.8],\n"
+        "     fov_deg: 30, resolution: [640, 480], rate_hz: 30, noise_px: 0.1}\n"
+        "objects:\n"
+        "  - {name: dice1, kind: dice, size_m: 0.04, color: green, position: [0.9, -0.3, 0.42]}\n"
+        "control: {rate_hz: 50, gains: {p: 4.0}, stale_ms: 150}\n"
+        "api: {host: 127.0.0.1, port: 8000}\n",
+        encoding="utf-8",
+    )
+    scene = load_scene(design)
+    assert [c.name for c in scene.cameras] == ["left"] and scene.cameras[0].noise_px == 0.1
+    assert [o.name for o in scene.objects] == ["dice1"]
+    assert scene.table == SceneConfig().table  # what the file leaves out is the default
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("cameras: [\n", encoding="utf-8")
+    with pytest.raises(ConfigError, match="not valid YAML at line"):
+        load_scene(broken)
+    with pytest.raises(ConfigError, match="cannot be read"):
+        load_scene(tmp_path / "missing.yaml")
+    listy = tmp_path / "list.yaml"
+    listy.write_text("- 1\n", encoding="utf-8")
+    with pytest.raises(ConfigError, match="must be a mapping"):
+        load_scene(listy)
+
+
+def test_default_scene_is_the_thesis_set_up() -> None:
+    scene = SceneConfig()
+    assert [o.kind for o in scene.objects] == ["dice"] * 3
+    left, right = (c.pinhole() for c in scene.cameras)
+    tool = np.array([0.9, 0.0, 0.8])
+    for cam in (left, right):
+        assert np.linalg.norm(cam.pose[:3, 3] - tool) == pytest.approx(2.5, abs=0.1)
+    a, b = left.pose[:3, 3] - tool, right.pose[:3, 3] - tool
+    angle = math.degrees(math.acos(a @ b / np.linalg.norm(a) / np.linalg.norm(b)))
+    assert angle == pytest.approx(45.0, abs=2.0)
+
+
+# --- the command line ---------------------------------------------------------------
+
+
+def test_cli_snapshot_writes_one_png_per_camera(tmp_path: Path) -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "cell.cli", "sim", "snapshot", "--out", str(tmp_path / "snap")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    for name in ("left", "right"):
+        img = cv2.imread(str(tmp_path / "snap" / f"{name}.png"))
+        assert img is not None and img.shape == (480, 640, 3)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(
+        "cameras: [{name: a, position: [3, 0, 1], look_at: [5, 0, 1]}]\n", encoding="utf-8"
+    )
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cell.cli",
+            "sim",
+            "snapshot",
+            "--scene",
+            str(bad),
+            "--out",
+            str(tmp_path / "x"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 2 and "looks away from the robot" in out.stderr
+
+
+def test_bench_sim_is_registered_and_prints_figures(capsys: pytest.CaptureFixture[str]) -> None:
+    from cell.bench import BENCHMARKS
+
+    assert BENCHMARKS["sim"] == "drivers.sim.tools:bench_sim"
+    from drivers.sim import tools
+
+    figures = tools.bench_sim()
+    assert set(figures) == {"renders_per_s_320x240", "renders_per_s_640x480", "physics_steps_per_s"}
+    assert all(v > 0 for v in figures.values())
+    assert "renders/s at 640×480" in capsys.readouterr().out
+
+
+def test_a_scene_round_trips_through_a_plain_dict() -> None:
+    scene = SceneConfig()
+    data = scene.model_dump()
+    data["objects"].append(
+        {
+            "name": "box",
+            "kind": "clutter",
+            "size_m": 0.05,
+            "color": "blue",
+            "position": [1.2, 0.5, 0.425],
+        }
+    )
+    again = parse_scene(data)
+    assert again.cameras == scene.cameras and again.objects[:3] == scene.objects
+    assert again.objects[3].color == (0.10, 0.20, 0.90)
