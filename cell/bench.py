@@ -82,48 +82,59 @@ def bench_lie() -> dict[str, Any]:
 def bench_control() -> dict[str, Any]:
     """µs per control tick for k = 2 cameras: affine_pose (fit + log) + step (target ≤ 100 µs).
 
-    The Jacobian is a fixed, well-conditioned 12×6 matrix: the tick's cost does not depend
-    on its values. Trajectory sampling is timed separately; the runtime samples twice a tick.
+    The tick is measured twice: with :func:`cell.control.affine_pose` (lie.fit + lie.log
+    per camera) and with :class:`cell.control.AffinePoseMeter` (same numbers, the fixed
+    reference's half of the fit precomputed). The Jacobian is a fixed, well-conditioned
+    12×6 matrix: the tick's cost does not depend on its values. Trajectory sampling and the
+    Broyden-refined step are timed separately; the runtime samples the reference twice a tick.
     """
-    from cell.control import ControlConfig, Controller, affine_pose
+    from cell.control import (
+        AffinePoseMeter,
+        BroydenConfig,
+        ControlConfig,
+        Controller,
+        affine_pose,
+    )
     from cell.jacobian import JacobianEstimate
     from cell.trajectory import AffineTrajectory
 
     rng = np.random.default_rng(0)
     square = np.array([[-60.0, -30.0], [60.0, -30.0], [40.0, 30.0], [-40.0, 30.0]])
     ref = np.stack([square + np.array([300.0, 220.0]), square * 0.9 + np.array([340.0, 240.0])])
-    pts = ref + rng.normal(scale=0.5, size=ref.shape) + [3.0, -2.0]
+    pts = ref + rng.normal(scale=0.5, size=ref.shape) + np.array([3.0, -2.0])
     jac = rng.normal(size=(12, 6)) * np.tile([300.0, 300.0, 0.5, 0.5, 0.3, 0.3], 2)[:, None]
     sigma = np.tile([0.05, 0.05, 0.002, 0.002, 0.002, 0.002], 2)
     est = JacobianEstimate(jacobian=jac, sigma=sigma)
-    cfg = ControlConfig(h=0.02, p=4.0, i=0.5, max_joint_speed=(1.0,) * 6)
-    ctl = Controller(cfg, est)
+    vmax = (1.0,) * 6
+    ctl = Controller(ControlConfig(h=0.02, p=4.0, i=0.5, max_joint_speed=vmax), est)
+    meter = AffinePoseMeter(ref)
     a_now = affine_pose(ref, pts)
     traj = AffineTrajectory.line(np.zeros(12), a_now + 1.0, 5.0)
     r0, r1 = traj.sample(1.0), traj.sample(1.02)
     state = ctl.step(ctl.initial_state(), a_now, r0, r1)[1]
+    group_ctl = Controller(ControlConfig(h=0.02, p=4.0, max_joint_speed=vmax, error="group"), est)
+    broyden = BroydenConfig(enabled=True, min_step_rad=1e-9)
+    b_ctl = Controller(ControlConfig(h=0.02, p=4.0, max_joint_speed=vmax, broyden=broyden), est)
+    b_state = b_ctl.step(b_ctl.initial_state(), a_now, r0, r1, q=np.zeros(6))[1]
+    q_moved = np.full(6, 1e-3)
 
-    def tick() -> None:
-        ctl.step(state, affine_pose(ref, pts), r0, r1)
-
-    group_ctl = Controller(
-        ControlConfig(h=0.02, p=4.0, max_joint_speed=(1.0,) * 6, error="group"), est
-    )
-    tick_us = time_calls(tick) * 1e6
-    pose_us = time_calls(lambda: affine_pose(ref, pts)) * 1e6
-    step_us = time_calls(lambda: ctl.step(state, a_now, r0, r1)) * 1e6
-    group_us = time_calls(lambda: group_ctl.step(state, a_now, r0, r1)) * 1e6
-    sample_us = time_calls(lambda: traj.sample(1.234)) * 1e6
     figures = {
-        "tick_us": tick_us,
-        "affine_pose_us": pose_us,
-        "step_us": step_us,
-        "step_group_error_us": group_us,
-        "trajectory_sample_us": sample_us,
+        "tick_us": time_calls(lambda: ctl.step(state, affine_pose(ref, pts), r0, r1)) * 1e6,
+        "tick_meter_us": time_calls(lambda: ctl.step(state, meter(pts), r0, r1)) * 1e6,
+        "affine_pose_us": time_calls(lambda: affine_pose(ref, pts)) * 1e6,
+        "meter_us": time_calls(lambda: meter(pts)) * 1e6,
+        "step_us": time_calls(lambda: ctl.step(state, a_now, r0, r1)) * 1e6,
+        "step_group_error_us": time_calls(lambda: group_ctl.step(state, a_now, r0, r1)) * 1e6,
+        "step_broyden_update_us": time_calls(lambda: b_ctl.step(b_state, a_now, r0, r1, q=q_moved))
+        * 1e6,
+        "trajectory_sample_us": time_calls(lambda: traj.sample(1.234)) * 1e6,
     }
-    print(f"tick, k=2 (affine_pose + step) : {tick_us:7.2f} µs   (target ≤ 100 µs)")
-    print(f"  affine_pose, k=2              : {pose_us:7.2f} µs")
-    print(f"  step (vector error, PI)       : {step_us:7.2f} µs")
-    print(f"  step (group error)            : {group_us:7.2f} µs")
-    print(f"trajectory sample, k=2          : {sample_us:7.2f} µs")
+    print(f"tick, k=2, affine_pose + step    : {figures['tick_us']:7.2f} µs   (target ≤ 100 µs)")
+    print(f"tick, k=2, AffinePoseMeter + step: {figures['tick_meter_us']:7.2f} µs")
+    print(f"  affine_pose, k=2               : {figures['affine_pose_us']:7.2f} µs")
+    print(f"  AffinePoseMeter, k=2           : {figures['meter_us']:7.2f} µs")
+    print(f"  step (vector error, PI)        : {figures['step_us']:7.2f} µs")
+    print(f"  step (group error)             : {figures['step_group_error_us']:7.2f} µs")
+    print(f"  step with a Broyden update     : {figures['step_broyden_update_us']:7.2f} µs")
+    print(f"trajectory sample, k=2           : {figures['trajectory_sample_us']:7.2f} µs")
     return figures

@@ -173,7 +173,7 @@ class AffinePoseMeter:
         if not np.isfinite(pts).all():
             raise AffineError("the marker points contain NaN or infinite values")
         mats = self._mats.copy()
-        mats[:, :2, :2] = np.einsum("kni,knj->kij", pts, self._gain)
+        mats[:, :2, :2] = np.matmul(pts.transpose(0, 2, 1), self._gain)
         mats[:, :2, 2] = pts.mean(axis=1) - self._centres
         return np.concatenate([lie.log(m) for m in mats])
 
@@ -302,6 +302,14 @@ class ControlConfig:
                 "control.integral_limit must be > 0: a scalar or 6/6k entries",
                 key="control.integral_limit",
             )
+        # Plain tuples and floats, so configs compare, hash and serialise like data.
+        object.__setattr__(self, "max_joint_speed", tuple(float(x) for x in v))
+        object.__setattr__(self, "gain_matrix", tuple(float(x) for x in g))
+        object.__setattr__(
+            self,
+            "integral_limit",
+            float(lim) if lim.ndim == 0 else tuple(float(x) for x in lim),
+        )
         if not (math.isfinite(self.lookahead_s) and self.lookahead_s >= 0.0):
             raise ConfigError(
                 "control.lookahead_s must be a finite number ≥ 0", key="control.lookahead_s"
@@ -330,7 +338,7 @@ def _per_mode(v: FloatArray, k: int, key: str) -> FloatArray:
 # --- stability -----------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class StabilityReport:
     """The outcome of :func:`check_stability`.
 
@@ -446,7 +454,7 @@ def _pid_spectral_radius(kmat: FloatArray, config: ControlConfig) -> float:
 # --- online refinement ---------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class BroydenState:
     """The refined Jacobian and its bookkeeping.
 
@@ -514,7 +522,7 @@ def _initial_covariance(estimate: JacobianEstimate) -> FloatArray:
 # --- the controller ------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ControlState:
     """Everything the law remembers between ticks (one move's worth).
 
@@ -533,7 +541,7 @@ class ControlState:
     broyden: BroydenState | None = None
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class StepInfo:
     """What one tick did, for telemetry.
 
@@ -574,7 +582,7 @@ class Controller:
         self.gains = config.gains_for(self.k)
         self.stability = check_stability(config, estimate, raise_on_failure=verify)
         self._pinv = estimate.pinv
-        self._feedback = estimate.pinv * self.gains[None, :]  # J⁺_W·G
+        self._feedback_h = (config.h * estimate.pinv) * self.gains[None, :]  # h·J⁺_W·G
         self._vmax_h = np.asarray(config.max_joint_speed, dtype=np.float64) * config.h
         lim = np.asarray(config.integral_limit, dtype=np.float64)
         self._ilim = _per_mode(lim, self.k, "control.integral_limit")
@@ -623,15 +631,20 @@ class Controller:
             ConfigError: for vectors of the wrong length or non-finite values.
         """
         n = self.n_modes
-        a = _vec(measured, n, "measured")
-        r = _vec(ref_now, n, "ref_now")
-        rn = _vec(ref_next, n, "ref_next")
+        a = _shaped(measured, n, "measured")
+        r = _shaped(ref_now, n, "ref_now")
+        rn = _shaped(ref_next, n, "ref_next")
         cfg = self.config
         h = cfg.h
 
-        pinv, feedback = self._pinv, self._feedback
+        pinv, feedback_h = self._pinv, self._feedback_h
         bstate = state.broyden
         bstatus = "off"
+        slow_path = cfg.broyden.enabled or cfg.error == "group"
+        if slow_path:
+            # These paths feed the inputs into exp/log and SVDs: check them first.
+            for key, v in (("measured", a), ("ref_now", r), ("ref_next", rn)):
+                _check_finite(v, key)
         if cfg.broyden.enabled:
             if bstate is None:
                 bstate = self.initial_state().broyden
@@ -639,7 +652,7 @@ class Controller:
             q_now = bstate.q_track if q is None else _vec(q, N_JOINTS, "q")
             bstate, bstatus = self._refine(bstate, q_now, a)
             pinv = bstate.pinv
-            feedback = pinv * self.gains[None, :]
+            feedback_h = (h * pinv) * self.gains[None, :]
 
         e = r - a if cfg.error == "vector" else self._group_error(a, r)
         integral = state.integral + e * h
@@ -650,14 +663,20 @@ class Controller:
             u = u + cfg.i * integral
         if cfg.d and state.prev_error is not None:
             u = u + (cfg.d / h) * (e - state.prev_error)
-        dq_fb = (h * feedback) @ u
+        dq_fb = feedback_h @ u
         if cfg.feed_forward:
             prev = r if state.ff_ref is None else state.ff_ref
             dq_ff = pinv @ (rn - prev)
         else:
             dq_ff = np.zeros(N_JOINTS)
         dq = dq_fb + dq_ff
-        ratio = float(np.max(np.abs(dq) / self._vmax_h))
+        ratio = float((np.abs(dq) / self._vmax_h).max())
+        if not math.isfinite(ratio):
+            # NaN and inf reach dq through the matrix products; name the culprit.
+            for key, v in (("measured", a), ("ref_now", r), ("ref_next", rn)):
+                _check_finite(v, key)
+            _check_finite(state.integral, "state.integral")
+            raise ConfigError("the control step produced a non-finite dq", key="state")
         scale = 1.0
         if ratio > 1.0:
             scale = 1.0 / ratio
@@ -719,10 +738,19 @@ class Controller:
         return self.estimate.with_jacobian(state.broyden.jacobian)
 
 
-def _vec(v: ArrayLike | Sequence[float], n: int, key: str) -> FloatArray:
+def _shaped(v: ArrayLike | Sequence[float], n: int, key: str) -> FloatArray:
     a = np.asarray(v, dtype=np.float64)
     if a.shape != (n,):
         raise ConfigError(f"{key} must have {n} entries, got shape {list(a.shape)}", key=key)
+    return a
+
+
+def _check_finite(a: FloatArray, key: str) -> None:
     if not np.isfinite(a).all():
         raise ConfigError(f"{key} contains NaN or infinite values", key=key)
+
+
+def _vec(v: ArrayLike | Sequence[float], n: int, key: str) -> FloatArray:
+    a = _shaped(v, n, key)
+    _check_finite(a, key)
     return a

@@ -103,7 +103,7 @@ def mode_label(index: int) -> str:
 # --- the plan ------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class CalibrationStop:
     """One place the robot stands still during calibration.
 
@@ -257,7 +257,7 @@ class DiagnosticWarning:
         return {"code": self.code, "message": self.message, "details": dict(self.details)}
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class JacobianDiagnostics:
     """How well a Jacobian determines the joints; see the module docstring for the figures.
 
@@ -312,7 +312,7 @@ class JacobianDiagnostics:
         }
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class JacobianEstimate:
     """An estimated image Jacobian with its noise model (thesis §3.4).
 
@@ -546,6 +546,8 @@ def noise_sigma(still: Sequence[ArrayLike], floor: ArrayLike | None = None) -> F
         )
     sigma = np.sqrt(ss / dof)
     fl = np.tile(SIGMA_FLOOR, width // 6) if floor is None else np.asarray(floor, np.float64)
+    if fl.shape != (width,):
+        raise ConfigError(f"the noise floor needs {width} entries", key="sigma_floor")
     return np.asarray(np.maximum(sigma, fl), dtype=np.float64)
 
 
@@ -700,8 +702,6 @@ def _diagnose(est: JacobianEstimate) -> JacobianDiagnostics:
     gram = b.T @ b
     try:
         resolution = np.sqrt(np.clip(np.diag(np.linalg.inv(gram)), 0.0, None))
-        if rank < N_JOINTS:
-            resolution = np.full(N_JOINTS, math.inf)
     except np.linalg.LinAlgError:
         resolution = np.full(N_JOINTS, math.inf)
     mode_snr = np.linalg.norm(b, axis=1)

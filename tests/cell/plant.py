@@ -16,7 +16,9 @@ closes the loop tick by tick with an ideal robot that moves exactly by dq).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -194,7 +196,7 @@ def calibrate(
     plan: CalibrationPlan,
     q0: FloatArray,
     reference: FloatArray,
-    **estimate_options: object,
+    **estimate_options: Any,
 ) -> JacobianEstimate:
     """What the runtime does for /calibrate: visit each stop, average frames, estimate."""
     stops = plan.stops(q0, LOWER, UPPER)
@@ -202,7 +204,7 @@ def calibrate(
         np.stack([affine_pose(reference, plant.observe(stop.q)) for _ in range(stop.frames)])
         for stop in stops
     ]
-    return estimate_from_stops(stops, samples, **estimate_options)  # type: ignore[arg-type]
+    return estimate_from_stops(stops, samples, **estimate_options)
 
 
 def true_jacobian(
@@ -246,7 +248,7 @@ def servo(
     reference: FloatArray,
     target_points: FloatArray,
     ticks: int,
-    ref_at: object = None,
+    ref_at: Callable[[float], FloatArray] | None = None,
     q_feedback: bool = False,
 ) -> ServoRun:
     """Close the loop for ``ticks`` ticks towards fixed target dots (or a trajectory).
@@ -257,7 +259,7 @@ def servo(
     h = controller.config.h
     lookahead = controller.config.lookahead_s
     target_a = affine_pose(reference, target_points)
-    sample = ref_at if callable(ref_at) else (lambda _t: target_a)
+    sample = ref_at if ref_at is not None else (lambda _t: target_a)
     q = np.array(q_start, dtype=float)
     state = controller.initial_state()
     qs, res, infos = [q.copy()], [], []
