@@ -36,17 +36,26 @@ class Clock(abc.ABC):
 
 
 class WallClock(Clock):
-    """The monotonic wall clock; deadlines are absolute, so periods never accumulate drift."""
+    """The monotonic wall clock; deadlines are absolute, so periods never accumulate drift.
+
+    Args:
+        origin: ``time.monotonic()`` value that reads as 0 (e.g. the simulated cell's
+            real-time origin, so frame timestamps and the loop share one time base).
+    """
+
+    def __init__(self, origin: float = 0.0) -> None:
+        self.origin = origin
 
     def now(self) -> float:
-        return time.monotonic()
+        return time.monotonic() - self.origin
 
     async def sleep_until(self, t: float) -> None:
-        delay = t - time.monotonic()
+        target = t + self.origin
+        delay = target - time.monotonic()
         if delay > 0.002:
             # asyncio's timer wakes up late by up to a millisecond; sleep short, then spin.
             await asyncio.sleep(delay - 0.0015)
-        while time.monotonic() < t:
+        while time.monotonic() < target:
             await asyncio.sleep(0)
 
 

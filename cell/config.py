@@ -26,23 +26,14 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from cell.errors import ConfigError
+from drivers.sim.scene import SceneConfig, parse_scene
 
 
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class RobotConfig(_Section):
-    """``robot``: which driver owns the robot, and how the simulated one moves."""
-
-    driver: Literal["sim"] = "sim"
-    motion: Literal["instant", "dynamic"] = "dynamic"
-    time: Literal["virtual", "wall"] = Field(
-        "virtual", description="sim only: virtual time steps the cell in lockstep"
-    )
 
 
 class GainsConfig(_Section):
@@ -150,9 +141,14 @@ class StoreConfig(_Section):
 
 
 class CellConfig(_Section):
-    """The whole file. ``cameras``, ``objects`` and ``table`` are the simulated scene."""
+    """The whole file.
 
-    robot: RobotConfig = RobotConfig()
+    ``robot``, ``cameras``, ``objects`` and ``table`` describe the cell; for the simulated
+    cell they are the scene of :mod:`drivers.sim.scene` (omitted: the built-in cell), and
+    ``robot`` also takes ``time`` (``virtual``, the default, or ``wall``) and ``seed``.
+    """
+
+    robot: dict[str, Any] = Field(default_factory=dict)
     cameras: list[dict[str, Any]] | None = Field(
         None, description="camera list; omitted means the built-in cell's two cameras"
     )
@@ -168,18 +164,46 @@ class CellConfig(_Section):
     telemetry: TelemetryConfig = TelemetryConfig()
     store: StoreConfig = StoreConfig()
 
-    def scene_dict(self) -> dict[str, Any] | None:
-        """The simulated scene's part of the file, or None for the built-in scene."""
-        parts = {
-            k: v
-            for k, v in (
-                ("cameras", self.cameras),
-                ("objects", self.objects),
-                ("table", self.table),
-            )
-            if v is not None
-        }
-        return parts or None
+    @model_validator(mode="after")
+    def _check_cell(self) -> CellConfig:
+        time_mode = self.robot.get("time", "virtual")
+        if time_mode not in ("virtual", "wall"):
+            raise ValueError("robot.time must be 'virtual' or 'wall'")
+        seed = self.robot.get("seed", 0)
+        if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+            raise ValueError("robot.seed must be a whole number ≥ 0")
+        # Validate the scene now, so a bad file fails at load with the key named.
+        self.scene()
+        return self
+
+    @property
+    def time_mode(self) -> Literal["virtual", "wall"]:
+        """``virtual`` (the simulated cell steps in lockstep) or ``wall``."""
+        return "wall" if self.robot.get("time") == "wall" else "virtual"
+
+    @property
+    def seed(self) -> int:
+        """Seed of the simulation's random draws (camera noise)."""
+        return int(self.robot.get("seed", 0))
+
+    @property
+    def driver(self) -> str:
+        """Which robot driver owns the robot (``sim`` only, so far)."""
+        return str(self.robot.get("driver", "sim"))
+
+    def scene(self) -> SceneConfig:
+        """The simulated cell's validated scene.
+
+        Raises:
+            ConfigError: naming the key and the reason.
+        """
+        robot = {k: v for k, v in self.robot.items() if k not in ("time", "seed")}
+        data: dict[str, Any] = {"robot": robot}
+        for key in ("cameras", "objects", "table"):
+            val = getattr(self, key)
+            if val is not None:
+                data[key] = val
+        return parse_scene(data, source="config")
 
 
 _ENV: tuple[tuple[str, tuple[str, ...]], ...] = (
@@ -237,6 +261,8 @@ def parse_config(raw: Mapping[str, Any], where: str = "the configuration") -> Ce
     """
     try:
         return CellConfig.model_validate(dict(raw))
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc.message}", **exc.details) from None
     except ValidationError as exc:
         first = exc.errors()[0]
         key = ".".join(str(p) for p in first["loc"]) or "(top level)"

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from cell import control, jacobian, lie, trajectory
-from cell.clock import Clock, VirtualClock
+from cell.clock import Clock, VirtualClock, WallClock
 from cell.config import CellConfig
 from cell.errors import (
     Busy,
@@ -177,16 +177,11 @@ class CellRuntime:
         from cell.tracking import build_detector
         from drivers.sim import SimCell
 
-        if config.robot.driver != "sim":
-            raise ConfigError(f"robot.driver {config.robot.driver!r} is not available")
-        sim = SimCell.from_config(config)
-        clock: Clock
-        if config.robot.time == "virtual":
-            clock = VirtualClock(sim)
-        else:
-            from cell.clock import WallClock
-
-            clock = WallClock()
+        if config.driver != "sim":
+            raise ConfigError(f"robot.driver {config.driver!r} is not available")
+        pacing = "virtual" if config.time_mode == "virtual" else "realtime"
+        sim = SimCell(config.scene(), seed=config.seed, pacing=pacing)
+        clock: Clock = VirtualClock(sim) if pacing == "virtual" else WallClock(sim.wall_origin)
         cams: dict[str, Camera] = {name: sim.cameras[name] for name in sim.camera_names}
         detectors = {name: build_detector(config, name) for name in cams}
         return cls(

@@ -806,6 +806,11 @@ class SimCell:
         """Advance the clock by ``dt`` s."""
         self.advance_to(self._time + dt)
 
+    @property
+    def wall_origin(self) -> float:
+        """``time.monotonic()`` at the cell's time 0 (realtime pacing's time base)."""
+        return self._wall0
+
     def sync_wall_clock(self) -> None:
         """In realtime pacing, bring the clock (and physics) up to the wall clock."""
         if self.pacing == "realtime":
