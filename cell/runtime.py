@@ -25,7 +25,7 @@ import math
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -179,7 +179,9 @@ class CellRuntime:
 
         if config.driver != "sim":
             raise ConfigError(f"robot.driver {config.driver!r} is not available")
-        pacing = "virtual" if config.time_mode == "virtual" else "realtime"
+        pacing: Literal["virtual", "realtime"] = (
+            "virtual" if config.time_mode == "virtual" else "realtime"
+        )
         sim = SimCell(config.scene(), seed=config.seed, pacing=pacing)
         clock: Clock = VirtualClock(sim) if pacing == "virtual" else WallClock(sim.wall_origin)
         cams: dict[str, Camera] = {name: sim.cameras[name] for name in sim.camera_names}
@@ -692,7 +694,7 @@ class CellRuntime:
             goal_vec = _compose_relative(start, goal.relative)
             goal = _Goal(goal_vec, None, _points_of(ref, goal_vec))
         assert goal.affine is not None and goal.points is not None
-        prof = "ramp" if profile == "ramp" else "min_jerk"
+        prof: Literal["ramp", "min_jerk"] = "ramp" if profile == "ramp" else "min_jerk"
         traj = trajectory.AffineTrajectory.line(start, goal.affine, duration_s, profile=prof)
         goal_pts = goal.points
         q_cmd = (await self.robot.state()).q.copy()
@@ -751,7 +753,7 @@ class CellRuntime:
                     + "; the robot is holding",
                     cameras=bad,
                 )
-            pts = np.stack([ms[cameras[i]].points for i in active])  # type: ignore[union-attr]
+            pts = np.stack([_points(ms[cameras[i]]) for i in active])
             measured = meter(pts)
             t = tick_start - t0
             ref_now = _rows(traj.sample(t), active)
@@ -888,10 +890,10 @@ class CellRuntime:
             await self.clock.sleep(float(step["seconds"]))
             return {"waited_s": float(step["seconds"])}
         if kind == "grip":
-            res = await self.robot.set_gripper(bool(step["closed"]))
-            if step["closed"] and res.holding is False:
-                raise GraspFailed(f"the gripper closed on nothing: {res.reason}")
-            return {"closed": res.closed, "holding": res.holding}
+            grip = await self.robot.set_gripper(bool(step["closed"]))
+            if step["closed"] and grip.holding is False:
+                raise GraspFailed(f"the gripper closed on nothing: {grip.reason}")
+            return {"closed": grip.closed, "holding": grip.holding}
         raise ConfigError(f"unknown step {kind!r}")
 
     # --- helpers ----------------------------------------------------------------------------
@@ -967,6 +969,11 @@ def _virtual_capture(cam: Camera, stage: TrackerStage) -> Callable[[float], None
         stage.process(frame)
 
     return capture
+
+
+def _points(m: Any) -> FloatArray:
+    pts: FloatArray = m.points
+    return pts
 
 
 def _marker_lost(m: Any) -> bool:
