@@ -44,13 +44,33 @@ class MarkerDetection:
         blob_areas: 4 dot areas in pixels².
         polygon_fit_px: how far the trapezoid's contour strays from its 4-gon, in pixels.
         affine_rms_px: RMS residual of the affine fit of the reference dots to these
-            points, in pixels; NaN when no reference is set.
+            points, in pixels; NaN when no reference is set. The tracker fits the marker's
+            nominal dot layout; a per-camera filter with reference points fits those.
     """
 
     points: FloatArray
     blob_areas: FloatArray
     polygon_fit_px: float
     affine_rms_px: float = float("nan")
+
+
+@dataclass(frozen=True)
+class DiceDetection:
+    """One die found in one image.
+
+    Attributes:
+        color: the colour's name, as configured for the dice finder (e.g. "green").
+        center: centre of the die's top face in pixels (where its diagonals cross).
+        corners: 4×2 corners of the visible top face in pixels, clockwise on screen from
+            the corner nearest the image's upper-left; they give the affine frame that
+            teach-by-showing needs.
+        area_px: area of the die's whole silhouette in pixels².
+    """
+
+    color: str
+    center: FloatArray
+    corners: FloatArray
+    area_px: float
 
 
 @dataclass(frozen=True)
