@@ -48,6 +48,7 @@ Errors::
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
@@ -64,6 +65,7 @@ from cell.types import DiceDetection, FloatArray, Image, MarkerDetection
 __all__ = [
     "MARKER_DOTS_MM",
     "DiceConfig",
+    "DotOrder",
     "FilterConfig",
     "FilterStatus",
     "ImageError",
@@ -73,15 +75,17 @@ __all__ = [
     "alpha_lower_bound",
     "check_image",
     "find_dice",
+    "order_dots",
 ]
 
 # Nominal centres of the four dots on the marker plate, mm, x right and y down with the long
-# side on top, in the contract order. Only the shape matters (the fit is affine).
+# side on top, in the contract order: the simulated cell's marker (a 120/80 × 75 mm
+# trapezoid, 14 mm dots ringed by 5 mm of blue). Only the shape matters (the fit is affine).
 MARKER_DOTS_MM: tuple[tuple[float, float], ...] = (
-    (-45.0, -22.0),
-    (45.0, -22.0),
-    (29.0, 22.0),
-    (-29.0, 22.0),
+    (-44.38, -25.5),
+    (44.38, -25.5),
+    (30.78, 25.5),
+    (-30.78, 25.5),
 )
 
 _MIN_IMAGE_SIDE = 8
@@ -91,6 +95,8 @@ _PYR_KSIZE = (5, 5)
 # Epsilons (fractions of the hull perimeter) tried in turn to reduce a hull to 4 vertices.
 _APPROX_EPS = (0.02, 0.04, 0.06, 0.08, 0.11)
 _ERODE_KERNEL = np.ones((3, 3), np.uint8)
+# How far a blob's boundary pixel centres sit inside its true edge, px (see _refine_polygon).
+_EDGE_OFFSET = 0.5
 # _ROLLS[k] lists a cyclic order of four starting at its k-th element.
 _ROLLS = (np.arange(4)[None, :] + np.arange(4)[:, None]) % 4
 
@@ -166,44 +172,103 @@ class TrackerConfig:
 
     def __post_init__(self) -> None:
         s = "tracker."
-        _check(0.0 < self.blue_chroma_min < 1.0, s + "blue_chroma_min", self.blue_chroma_min,
-               "must lie in (0, 1)")  # fmt: skip
-        _check(0 <= self.blue_level_min < 255, s + "blue_level_min", self.blue_level_min,
-               "must lie in [0, 255)")  # fmt: skip
-        _check(self.segment_max_width >= 64, s + "segment_max_width", self.segment_max_width,
-               "must be at least 64 px")  # fmt: skip
-        _check(self.marker_area_min_px > 0, s + "marker_area_min_px", self.marker_area_min_px,
-               "must be positive")  # fmt: skip
-        _check(0.0 < self.marker_area_max_fraction <= 1.0, s + "marker_area_max_fraction",
-               self.marker_area_max_fraction, "must lie in (0, 1]")  # fmt: skip
-        _check(0.0 < self.solidity_min <= 1.0, s + "solidity_min", self.solidity_min,
-               "must lie in (0, 1]")  # fmt: skip
-        _check(self.dot_area_min_px >= 1.0, s + "dot_area_min_px", self.dot_area_min_px,
-               "must be at least 1 px²")  # fmt: skip
+        _check(
+            0.0 < self.blue_chroma_min < 1.0,
+            s + "blue_chroma_min",
+            self.blue_chroma_min,
+            "must lie in (0, 1)",
+        )
+        _check(
+            0 <= self.blue_level_min < 255,
+            s + "blue_level_min",
+            self.blue_level_min,
+            "must lie in [0, 255)",
+        )
+        _check(
+            self.segment_max_width >= 64,
+            s + "segment_max_width",
+            self.segment_max_width,
+            "must be at least 64 px",
+        )
+        _check(
+            self.marker_area_min_px > 0,
+            s + "marker_area_min_px",
+            self.marker_area_min_px,
+            "must be positive",
+        )
+        _check(
+            0.0 < self.marker_area_max_fraction <= 1.0,
+            s + "marker_area_max_fraction",
+            self.marker_area_max_fraction,
+            "must lie in (0, 1]",
+        )
+        _check(
+            0.0 < self.solidity_min <= 1.0,
+            s + "solidity_min",
+            self.solidity_min,
+            "must lie in (0, 1]",
+        )
+        _check(
+            self.dot_area_min_px >= 1.0,
+            s + "dot_area_min_px",
+            self.dot_area_min_px,
+            "must be at least 1 px²",
+        )
         lo_hi = self.dot_area_fraction
-        _check(len(lo_hi) == 2 and 0.0 < lo_hi[0] < lo_hi[1] < 1.0, s + "dot_area_fraction",
-               lo_hi, "must be (min, max) with 0 < min < max < 1")  # fmt: skip
-        _check(self.dot_area_spread_max >= 1.0, s + "dot_area_spread_max",
-               self.dot_area_spread_max, "must be at least 1")  # fmt: skip
-        _check(self.dot_contrast_min > 0.0, s + "dot_contrast_min", self.dot_contrast_min,
-               "must be positive")  # fmt: skip
-        _check(0 <= self.dot_mask_grow_px <= 4, s + "dot_mask_grow_px", self.dot_mask_grow_px,
-               "must lie in [0, 4]")  # fmt: skip
-        _check(0.0 < self.shape_tolerance < 0.5, s + "shape_tolerance", self.shape_tolerance,
-               "must lie in (0, 0.5)")  # fmt: skip
-        _check(0.0 < self.order_gap < 0.5, s + "order_gap", self.order_gap,
-               "must lie in (0, 0.5)")  # fmt: skip
+        _check(
+            len(lo_hi) == 2 and 0.0 < lo_hi[0] < lo_hi[1] < 1.0,
+            s + "dot_area_fraction",
+            lo_hi,
+            "must be (min, max) with 0 < min < max < 1",
+        )
+        _check(
+            self.dot_area_spread_max >= 1.0,
+            s + "dot_area_spread_max",
+            self.dot_area_spread_max,
+            "must be at least 1",
+        )
+        _check(
+            self.dot_contrast_min > 0.0,
+            s + "dot_contrast_min",
+            self.dot_contrast_min,
+            "must be positive",
+        )
+        _check(
+            0 <= self.dot_mask_grow_px <= 4,
+            s + "dot_mask_grow_px",
+            self.dot_mask_grow_px,
+            "must lie in [0, 4]",
+        )
+        _check(
+            0.0 < self.shape_tolerance < 0.5,
+            s + "shape_tolerance",
+            self.shape_tolerance,
+            "must lie in (0, 0.5)",
+        )
+        _check(0.0 < self.order_gap < 0.5, s + "order_gap", self.order_gap, "must lie in (0, 0.5)")
         _check(self.roi_margin >= 0.0, s + "roi_margin", self.roi_margin, "must be >= 0")
         _check(self.roi_margin_px >= 0, s + "roi_margin_px", self.roi_margin_px, "must be >= 0")
         dots = np.asarray(self.marker_dots, dtype=np.float64)
-        _check(dots.shape == (4, 2) and bool(np.all(np.isfinite(dots))), s + "marker_dots",
-               self.marker_dots, "must be four finite (x, y) pairs")  # fmt: skip
-        _check(_signed_area(dots) > 0.0, s + "marker_dots", self.marker_dots,
-               "must run clockwise (x right, y down) from the upper-left dot")  # fmt: skip
+        _check(
+            dots.shape == (4, 2) and bool(np.all(np.isfinite(dots))),
+            s + "marker_dots",
+            self.marker_dots,
+            "must be four finite (x, y) pairs",
+        )
+        _check(
+            _signed_area(dots) > 0.0,
+            s + "marker_dots",
+            self.marker_dots,
+            "must run clockwise (x right, y down) from the upper-left dot",
+        )
         top = float(np.linalg.norm(dots[1] - dots[0]))
         bottom = float(np.linalg.norm(dots[2] - dots[3]))
-        _check(top > 1.05 * bottom, s + "marker_dots", self.marker_dots,
-               "the upper pair of dots must lie wider apart than the lower pair")  # fmt: skip
+        _check(
+            top > 1.05 * bottom,
+            s + "marker_dots",
+            self.marker_dots,
+            "the upper pair of dots must lie wider apart than the lower pair",
+        )
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any]) -> TrackerConfig:
@@ -232,8 +297,8 @@ class _Quad:
     contour: FloatArray  # the blue outline it approximates, full-resolution px
 
     def fit_px(self) -> float:
-        """Largest distance of the blue outline from the 4-gon, px."""
-        return _max_distance_to_polygon(self.contour, self.corners)
+        """RMS distance of the blue outline's vertices from the 4-gon, px."""
+        return _rms_distance_to_polygon(self.contour, self.corners)
 
 
 @dataclass(frozen=True)
@@ -290,10 +355,6 @@ class MarkerTracker:
         self.last_polygon: FloatArray | None = None
         self._prev: FloatArray | None = None
         self._prev_quad: FloatArray | None = None
-        model = np.asarray(self.config.marker_dots, dtype=np.float64)
-        x = np.c_[model, np.ones(4)]
-        # Residual projector of the least-squares affine fit from the layout: r = R·p.
-        self._residual = np.eye(4) - x @ np.linalg.pinv(x)
         g = self.config.dot_mask_grow_px
         self._grow_kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * g + 1,) * 2)
 
@@ -310,8 +371,8 @@ class MarkerTracker:
 
         Returns:
             A detection with ``points`` (4×2 px, contract order), ``blob_areas`` (px² of the
-            thresholded dots), ``polygon_fit_px`` (largest distance of the trapezoid's
-            contour from its 4-gon, px) and ``affine_rms_px`` (RMS residual, px, of the
+            thresholded dots), ``polygon_fit_px`` (RMS distance of the trapezoid's
+            contour vertices from its 4-gon, px) and ``affine_rms_px`` (RMS residual, px, of the
             affine fit of :attr:`TrackerConfig.marker_dots` to the points).
         """
         self.stats.frames += 1
@@ -351,7 +412,7 @@ class MarkerTracker:
             affine_rms_px=found.rms_px,
         )
 
-    def _fail(self, why: str) -> None:
+    def _fail(self, why: str) -> MarkerDetection | None:
         self.last_failure = why
         return None
 
@@ -365,8 +426,8 @@ class MarkerTracker:
         margin = self.config.roi_margin * float(np.max(hi - lo)) + self.config.roi_margin_px
         x0 = max(int(lo[0] - margin), 0)
         y0 = max(int(lo[1] - margin), 0)
-        x1 = min(int(math.ceil(hi[0] + margin)) + 1, w)
-        y1 = min(int(math.ceil(hi[1] + margin)) + 1, h)
+        x1 = min(math.ceil(hi[0] + margin) + 1, w)
+        y1 = min(math.ceil(hi[1] + margin) + 1, h)
         if x1 - x0 < _MIN_IMAGE_SIDE or y1 - y0 < _MIN_IMAGE_SIDE:
             return None, "ROI outside the image"
         return self._search(img, (x0, y0, x1, y1), full=False)
@@ -383,11 +444,11 @@ class MarkerTracker:
         while width > self.config.segment_max_width:
             width = (width + 1) // 2
             level += 1
-        small = crop
+        small: Image = crop
         for _ in range(level):
-            small = cv2.pyrDown(small)
+            small = np.asarray(cv2.pyrDown(small))
         if level == 0:
-            small = cv2.GaussianBlur(crop, _PYR_KSIZE, _PYR_SIGMA)
+            small = np.asarray(cv2.GaussianBlur(crop, _PYR_KSIZE, _PYR_SIGMA))
         quads = self._quads(small, level, (x0, y0), img.shape, box, full)
         if not quads:
             return None, "no marker-sized blue 4-gon"
@@ -432,16 +493,7 @@ class MarkerTracker:
                 )
                 if cut:
                     continue
-            hull = cv2.convexHull(c)
-            peri = cv2.arcLength(hull, True)
-            quad = None
-            for eps in _APPROX_EPS:
-                approx = cv2.approxPolyDP(hull, eps * peri, True)
-                if len(approx) == 4:
-                    quad = approx.reshape(4, 2).astype(np.float64)
-                    break
-                if len(approx) < 4:
-                    break
+            quad = _hull_to_quad(cv2.convexHull(c))
             if quad is None:
                 continue
             quad_area = abs(_signed_area(quad))
@@ -468,10 +520,8 @@ class MarkerTracker:
         mask = cv2.compare(
             chroma, cv2.convertScaleAbs(b, alpha=self.config.blue_chroma_min), cv2.CMP_GT
         )
-        mask = cv2.bitwise_and(
-            mask, cv2.compare(chroma, self.config.blue_level_min, cv2.CMP_GT)
-        )
-        return mask
+        mask = cv2.bitwise_and(mask, _above(chroma, self.config.blue_level_min))
+        return np.asarray(mask)
 
     def _dots(self, img: Image, quad: _Quad) -> tuple[_Found | None, str]:
         """The four red dots inside one candidate 4-gon, ordered, or why not."""
@@ -481,10 +531,10 @@ class MarkerTracker:
         radius = float(np.mean(np.linalg.norm(quad.corners - c, axis=1)))
         # The 4-gon comes from a smoothed, coarse mask: look a little wider at full size.
         poly = c + (quad.corners - c) * (1.0 + 3.0 / max(radius, 1.0))
-        x0 = max(int(math.floor(poly[:, 0].min())) - 1, 0)
-        y0 = max(int(math.floor(poly[:, 1].min())) - 1, 0)
-        x1 = min(int(math.ceil(poly[:, 0].max())) + 2, w)
-        y1 = min(int(math.ceil(poly[:, 1].max())) + 2, h)
+        x0 = max(math.floor(poly[:, 0].min()) - 1, 0)
+        y0 = max(math.floor(poly[:, 1].min()) - 1, 0)
+        x1 = min(math.ceil(poly[:, 0].max()) + 2, w)
+        y1 = min(math.ceil(poly[:, 1].max()) + 2, h)
         crop = img[y0:y1, x0:x1]
         # The plate at full resolution: the blue region that holds the 4-gon's centre, with
         # its holes (the dots, §3.7.5) filled, united with its convex hull shrunk by a pixel
@@ -500,7 +550,7 @@ class MarkerTracker:
         outline = max(holder, key=cv2.contourArea)
         plate = np.zeros(crop.shape[:2], np.uint8)
         cv2.fillConvexPoly(plate, cv2.convexHull(outline), 1)
-        plate = cv2.erode(plate, _ERODE_KERNEL)
+        plate = np.asarray(cv2.erode(plate, _ERODE_KERNEL))
         cv2.drawContours(plate, [outline], -1, 1, thickness=cv2.FILLED)
         sel = plate > 0
         score = crop[..., 2].astype(np.int16) - crop[..., 0].astype(np.int16)
@@ -555,46 +605,108 @@ class MarkerTracker:
     def _order(
         self, cents: FloatArray, areas: FloatArray, quad: _Quad
     ) -> tuple[_Found | None, str]:
-        """Put the dots in the marker's order: clockwise, long parallel side first."""
         cfg = self.config
-        mean = cents.mean(axis=0)
-        ang = np.arctan2(cents[:, 1] - mean[1], cents[:, 0] - mean[0])
-        idx = np.argsort(ang)  # ascending angle with y down: clockwise on screen
-        cyc = cents[idx]
-        cyc_areas = areas[idx]
-        d = cyc[_ROLLS[1]] - cyc
-        dn = d[_ROLLS[1]]
-        if np.any(d[:, 0] * dn[:, 1] - d[:, 1] * dn[:, 0] <= 0.0):
-            return None, "the four dots do not form a convex 4-gon"
-        size = math.sqrt(abs(_signed_area(cyc)))
-        rolled = cyc[_ROLLS]  # rolled[k] starts at cyclic dot k
-        res = np.einsum("ij,kjd->kid", self._residual, rolled)
-        rms = np.sqrt(np.sum(res * res, axis=(1, 2)) / 4.0)
-        ranked = np.argsort(rms)
-        k_geo = int(ranked[0])
-        decisive = rms[ranked[1]] - rms[ranked[0]] >= cfg.order_gap * size
-        k = k_geo
-        by_continuity = False
-        if not decisive:
-            if self._prev is None:
-                return None, "dot order ambiguous (no previous detection to follow)"
-            dist = np.mean(np.linalg.norm(rolled - self._prev, axis=2), axis=1)
-            k = int(np.argmin(dist))
-            if dist[k] > 0.35 * size:
-                return None, "dot order ambiguous and the marker moved too far to follow"
-            by_continuity = True
-        if rms[k] > cfg.shape_tolerance * size:
-            return None, "the four dots do not have the marker's shape"
-        return (
-            _Found(
-                points=rolled[k],
-                areas=cyc_areas[_ROLLS[k]],
-                quad=quad,
-                rms_px=float(rms[k]),
-                by_continuity=by_continuity,
-            ),
-            "",
+        order = order_dots(
+            cents,
+            layout=cfg.marker_dots,
+            previous=self._prev,
+            order_gap=cfg.order_gap,
+            shape_tolerance=cfg.shape_tolerance,
         )
+        if order.points is None or order.index is None:
+            return None, order.reason
+        found = _Found(
+            points=order.points,
+            areas=areas[order.index],
+            quad=quad,
+            rms_px=order.rms_px,
+            by_continuity=order.by_continuity,
+        )
+        return found, ""
+
+
+@dataclass(frozen=True)
+class DotOrder:
+    """Result of :func:`order_dots`.
+
+    Attributes:
+        points: the 4×2 dots in the marker's order, or ``None`` when they cannot be ordered.
+        index: ``points == dots[index]`` for the input ``dots``; ``None`` with ``points``.
+        rms_px: RMS residual (px) of the affine fit of the layout to ``points`` (NaN when
+            not ordered).
+        by_continuity: the order came from the previous detection, not from the geometry.
+        reason: why not, when ``points`` is ``None``; empty otherwise.
+    """
+
+    points: FloatArray | None
+    index: NDArray[np.intp] | None
+    rms_px: float
+    by_continuity: bool
+    reason: str
+
+
+@functools.lru_cache(maxsize=16)
+def _layout_residual(layout: tuple[tuple[float, float], ...]) -> FloatArray:
+    # Residual projector of the least-squares affine fit from the layout: r = R·p.
+    x = np.c_[np.asarray(layout, dtype=np.float64), np.ones(4)]
+    r: FloatArray = np.eye(4) - x @ np.linalg.pinv(x)
+    r.setflags(write=False)
+    return r
+
+
+def order_dots(
+    dots: FloatArray,
+    *,
+    layout: tuple[tuple[float, float], ...] = MARKER_DOTS_MM,
+    previous: FloatArray | None = None,
+    order_gap: float = 0.03,
+    shape_tolerance: float = 0.05,
+) -> DotOrder:
+    """Put four dot centres (4×2 px, any order) in the marker's order.
+
+    The dots are sorted clockwise on screen; of the four cyclic rotations, the one whose
+    affine fit from ``layout`` leaves the smallest residual wins. An affine map keeps the
+    long parallel side long, so only one rotation fits, however the marker is turned.
+    When the best two fits differ by less than ``order_gap`` times the marker's size (the
+    square root of the dots' 4-gon area), the rotation nearest to ``previous`` (4×2 px, the
+    last detection) is taken instead, if it lies within 0.35 sizes. Dots that do not form
+    a convex 4-gon, or whose best fit exceeds ``shape_tolerance`` sizes, are not the marker.
+    """
+    pts = np.asarray(dots, dtype=np.float64)
+    mean = pts.mean(axis=0)
+    ang = np.arctan2(pts[:, 1] - mean[1], pts[:, 0] - mean[0])
+    idx = np.argsort(ang)  # ascending angle with y down: clockwise on screen
+    cyc = pts[idx]
+
+    def fail(why: str) -> DotOrder:
+        return DotOrder(None, None, float("nan"), False, why)
+
+    d = cyc[_ROLLS[1]] - cyc
+    dn = d[_ROLLS[1]]
+    if np.any(d[:, 0] * dn[:, 1] - d[:, 1] * dn[:, 0] <= 0.0):
+        return fail("the four dots do not form a convex 4-gon")
+    size = math.sqrt(abs(_signed_area(cyc)))
+    rolled = cyc[_ROLLS]  # rolled[k] starts at the k-th dot of the cycle
+    res = np.einsum("ij,kjd->kid", _layout_residual(tuple(layout)), rolled)
+    rms = np.sqrt(np.sum(res * res, axis=(1, 2)) / 4.0)
+    ranked = np.argsort(rms)
+    k = int(ranked[0])
+    if rms[k] > shape_tolerance * size:
+        return fail("the four dots do not have the marker's shape")
+    by_continuity = False
+    if rms[ranked[1]] - rms[k] < order_gap * size:
+        if previous is None:
+            return fail("dot order ambiguous, and no previous detection to follow")
+        dist = np.mean(
+            np.linalg.norm(rolled - np.asarray(previous, dtype=np.float64), axis=2), axis=1
+        )
+        k = int(np.argmin(dist))
+        if dist[k] > 0.35 * size:
+            return fail("dot order ambiguous, and the marker moved too far to follow")
+        if rms[k] > shape_tolerance * size:
+            return fail("the four dots do not have the marker's shape")
+        by_continuity = True
+    return DotOrder(rolled[k], idx[_ROLLS[k]], float(rms[k]), by_continuity, "")
 
 
 # --- per-camera filter (§3.7.7) ----------------------------------------------------------
@@ -607,8 +719,9 @@ def alpha_lower_bound(controller_rate_hz: float, camera_rate_hz: float) -> float
     controller period, or the controller sees stale, lagging points. A controller as fast
     as the camera or faster (the default cell: 50 Hz against 30 Hz) leaves only α = 1.
     """
-    _check(controller_rate_hz > 0, "filter.controller_rate_hz", controller_rate_hz,
-           "must be positive")  # fmt: skip
+    _check(
+        controller_rate_hz > 0, "filter.controller_rate_hz", controller_rate_hz, "must be positive"
+    )
     _check(camera_rate_hz > 0, "filter.camera_rate_hz", camera_rate_hz, "must be positive")
     return min(1.0, controller_rate_hz / camera_rate_hz)
 
@@ -637,16 +750,25 @@ class FilterConfig:
     def __post_init__(self) -> None:
         _check(0.0 < self.alpha <= 1.0, "filter.alpha", self.alpha, "must lie in (0, 1]")
         _check(self.max_jump_px > 0, "filter.max_jump_px", self.max_jump_px, "must be positive")
-        _check(self.affine_tol_px > 0, "filter.affine_tol_px", self.affine_tol_px,
-               "must be positive")  # fmt: skip
-        _check(self.reacquire_after >= 1, "filter.reacquire_after", self.reacquire_after,
-               "must be at least 1")  # fmt: skip
+        _check(
+            self.affine_tol_px > 0, "filter.affine_tol_px", self.affine_tol_px, "must be positive"
+        )
+        _check(
+            self.reacquire_after >= 1,
+            "filter.reacquire_after",
+            self.reacquire_after,
+            "must be at least 1",
+        )
 
     def check_rates(self, controller_rate_hz: float, camera_rate_hz: float) -> None:
         """Raise ConfigError (key ``filter.alpha``) when α is below the eq. 3.39 bound."""
         bound = alpha_lower_bound(controller_rate_hz, camera_rate_hz)
-        _check(self.alpha >= bound - 1e-12, "filter.alpha", self.alpha,
-               f"must be at least f_controller / f_camera = {bound:.3g} (thesis eq. 3.39)")  # fmt: skip
+        _check(
+            self.alpha >= bound - 1e-12,
+            "filter.alpha",
+            self.alpha,
+            f"must be at least f_controller / f_camera = {bound:.3g} (thesis eq. 3.39)",
+        )
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any]) -> FilterConfig:
@@ -698,8 +820,12 @@ class MarkerFilter:
     def set_reference(self, points: object) -> None:
         """Set the reference points (4×2 px) of the affine-consistency check."""
         ref = np.asarray(points, dtype=np.float64)
-        _check(ref.shape == (4, 2) and bool(np.all(np.isfinite(ref))), "filter.reference",
-               points, "must be 4×2 finite pixel coordinates")  # fmt: skip
+        _check(
+            ref.shape == (4, 2) and bool(np.all(np.isfinite(ref))),
+            "filter.reference",
+            points,
+            "must be 4×2 finite pixel coordinates",
+        )
         self.reference = ref
 
     def reset(self) -> None:
@@ -785,24 +911,39 @@ class DiceConfig:
     """
 
     hues: tuple[tuple[str, float, float], ...] = DEFAULT_DICE_HUES
-    saturation_min: int = 90
+    saturation_min: int = 120
     value_min: int = 40
     area_px: tuple[float, float] = (40.0, 6000.0)
     solidity_min: float = 0.85
 
     def __post_init__(self) -> None:
         for entry in self.hues:
-            _check(len(entry) == 3 and 0.0 <= entry[1] <= 180.0 and 0.0 <= entry[2] <= 180.0,
-                   "dice.hues", entry, "each entry is (name, hue from, hue to) in 0..180")  # fmt: skip
-        _check(0 <= self.saturation_min < 255, "dice.saturation_min", self.saturation_min,
-               "must lie in [0, 255)")  # fmt: skip
-        _check(0 <= self.value_min < 255, "dice.value_min", self.value_min,
-               "must lie in [0, 255)")  # fmt: skip
+            _check(
+                len(entry) == 3 and 0.0 <= entry[1] <= 180.0 and 0.0 <= entry[2] <= 180.0,
+                "dice.hues",
+                entry,
+                "each entry is (name, hue from, hue to) in 0..180",
+            )
+        _check(
+            0 <= self.saturation_min < 255,
+            "dice.saturation_min",
+            self.saturation_min,
+            "must lie in [0, 255)",
+        )
+        _check(0 <= self.value_min < 255, "dice.value_min", self.value_min, "must lie in [0, 255)")
         a = self.area_px
-        _check(len(a) == 2 and 0.0 < a[0] < a[1], "dice.area_px", a,
-               "must be (min, max) with 0 < min < max")  # fmt: skip
-        _check(0.0 < self.solidity_min <= 1.0, "dice.solidity_min", self.solidity_min,
-               "must lie in (0, 1]")  # fmt: skip
+        _check(
+            len(a) == 2 and 0.0 < a[0] < a[1],
+            "dice.area_px",
+            a,
+            "must be (min, max) with 0 < min < max",
+        )
+        _check(
+            0.0 < self.solidity_min <= 1.0,
+            "dice.solidity_min",
+            self.solidity_min,
+            "must lie in (0, 1]",
+        )
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any]) -> DiceConfig:
@@ -849,10 +990,7 @@ def _find_dice(
     smooth = cv2.GaussianBlur(img, (3, 3), 0)
     hsv = cv2.cvtColor(smooth, cv2.COLOR_BGR2HSV)
     hue, sat, val = cv2.split(hsv)
-    colored = cv2.bitwise_and(
-        cv2.compare(sat, cfg.saturation_min, cv2.CMP_GT),
-        cv2.compare(val, cfg.value_min, cv2.CMP_GT),
-    )
+    colored = cv2.bitwise_and(_above(sat, cfg.saturation_min), _above(val, cfg.value_min))
     marker_pts = [np.asarray(d.points, dtype=np.float64) for d in exclude]
     out: list[DiceDetection] = []
     for name, h0, h1 in cfg.hues:
@@ -864,7 +1002,6 @@ def _find_dice(
                 cv2.inRange(hue, np.array([0.0]), np.array([h1])),
             )
         mask = cv2.bitwise_and(in_hue, colored)
-        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((2, 2), np.uint8))
         contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         for c in contours:
             area = cv2.contourArea(c)
@@ -880,37 +1017,40 @@ def _find_dice(
                 for p in pts
             ):
                 continue
-            top = _top_face(c, hull, val)
+            top = _top_face(c, np.asarray(val))
             if top is None:
                 continue
             top = _order_from_upper_left(top)
             centre = _diagonal_intersection(top)
-            out.append(
-                DiceDetection(color=name, center=centre, corners=top, area_px=float(area))
-            )
+            out.append(DiceDetection(color=name, center=centre, corners=top, area_px=float(area)))
     out.sort(key=lambda d: float(d.center[0]))
     return out
 
 
-def _top_face(contour: NDArray[Any], hull: NDArray[Any], val: NDArray[np.uint8]) -> FloatArray | None:
+def _top_face(contour: NDArray[Any], val: NDArray[np.uint8]) -> FloatArray | None:
     """The top face's 4 corners (px) from a die's silhouette, or ``None``."""
+    pts = contour.reshape(-1, 2).astype(np.float64)
+    hull = cv2.convexHull(contour)
     peri = cv2.arcLength(hull, True)
-    hexagon = None
-    quad = None
-    for eps in (0.02, 0.03, 0.045, 0.06, 0.08, 0.1):
+    for eps in (0.02, 0.03, 0.045, 0.06, 0.08):
         approx = cv2.approxPolyDP(hull, eps * peri, True).reshape(-1, 2).astype(np.float64)
-        if len(approx) == 6 and hexagon is None:
-            hexagon = approx
-        if len(approx) == 4:
-            quad = approx
+        if len(approx) <= 6:
+            if len(approx) == 6:
+                hexagon = _refine_polygon(pts, approx)
+                if _is_cube_hexagon(hexagon):
+                    return _top_from_hexagon(hexagon)
             break
-        if len(approx) < 4:
-            break
-    if hexagon is not None and _is_cube_hexagon(hexagon):
-        return _top_from_hexagon(hexagon)
+    quad = _hull_to_quad(hull)
     if quad is None:
         return None
-    return _top_from_quad(contour, quad, val)
+    top = _upper_face(contour, val)
+    if top is None:
+        return _refine_polygon(pts, quad)  # one uniformly lit face: the top face alone
+    top_hull = cv2.convexHull(top)
+    top_quad = _hull_to_quad(top_hull)
+    if top_quad is None:
+        return None
+    return _refine_polygon(top.reshape(-1, 2).astype(np.float64), top_quad)
 
 
 def _is_cube_hexagon(hexagon: FloatArray) -> bool:
@@ -921,15 +1061,19 @@ def _is_cube_hexagon(hexagon: FloatArray) -> bool:
         return False
     for i in range(3):
         a, b = edges[i], edges[i + 3]
-        if float(a @ b) > -0.8 * lengths[i] * lengths[i + 3]:  # opposite edges antiparallel
+        if float(a @ b) > -0.9 * lengths[i] * lengths[i + 3]:  # opposite edges antiparallel
+            return False
+        if not 0.6 < lengths[i] / lengths[i + 3] < 1.0 / 0.6:
             return False
     return True
 
 
 def _top_from_hexagon(hexagon: FloatArray) -> FloatArray:
-    # The topmost vertex is the far top corner; its two neighbours are the side top corners
-    # and the near top corner, hidden inside the silhouette, closes the parallelogram.
-    i = int(np.argmin(hexagon[:, 1]))
+    # The top face shows three silhouette corners, consecutive and the highest in the image
+    # (smallest y); the near top corner, hidden inside the silhouette, closes the
+    # parallelogram they start.
+    y = hexagon[:, 1]
+    i = int(np.argmin(np.roll(y, 1) + y + np.roll(y, -1)))
     far = hexagon[i]
     left = hexagon[(i - 1) % 6]
     right = hexagon[(i + 1) % 6]
@@ -937,35 +1081,100 @@ def _top_from_hexagon(hexagon: FloatArray) -> FloatArray:
     return np.array([far, right, near, left])
 
 
-def _top_from_quad(contour: NDArray[Any], quad: FloatArray, val: NDArray[np.uint8]) -> FloatArray:
-    """A 4-gon silhouette: top face alone, or a top face above one side face."""
+def _upper_face(contour: NDArray[Any], val: NDArray[np.uint8]) -> NDArray[Any] | None:
+    """The contour of the topmost of several differently lit faces in a silhouette, or None.
+
+    The silhouette's HSV values are clustered into up to three shading levels (1-D k-means;
+    levels closer than 15 grey levels merge). Each level's largest piece is a face, and the
+    face whose centre lies highest in the image is the top face. One level means one face.
+    """
     x, y, w, h = cv2.boundingRect(contour)
-    mask = np.zeros((h, w), np.uint8)
-    cv2.drawContours(mask, [contour - [x, y]], -1, 255, thickness=-1)
-    mask = cv2.erode(mask, np.ones((3, 3), np.uint8))
+    blob = np.zeros((h, w), np.uint8)
+    cv2.drawContours(blob, [contour - [x, y]], -1, 1, thickness=cv2.FILLED)
     v = val[y : y + h, x : x + w].astype(np.float64)
-    rows = np.array([v[r][mask[r] > 0].mean() if np.any(mask[r] > 0) else np.nan for r in range(h)])
-    good = np.flatnonzero(np.isfinite(rows))
-    if good.size < 4:
-        return quad
-    prof = rows[good]
-    jumps = np.abs(np.diff(prof))
-    j = int(np.argmax(jumps))
-    spread = float(prof.max() - prof.min())
-    if jumps[j] < 12.0 or jumps[j] < 0.5 * spread:
-        return quad  # one uniform face: the top face alone
-    split_y = y + 0.5 * (good[j] + good[j + 1])
-    # The quad's upper two corners, and the silhouette's edges cut at the shading edge.
-    q = quad[np.argsort(quad[:, 1])]
-    upper = q[:2][np.argsort(q[:2, 0])]
-    lower = q[2:][np.argsort(q[2:, 0])]
+    inner = cv2.erode(blob, _ERODE_KERNEL) > 0
+    vals = v[inner]
+    if vals.size < 16:
+        return None
+    centres = np.percentile(vals, [10.0, 50.0, 90.0])
+    for _ in range(12):
+        label = np.argmin(np.abs(vals[:, None] - centres[None, :]), axis=1)
+        centres = np.array(
+            [vals[label == k].mean() if np.any(label == k) else centres[k] for k in range(3)]
+        )
+    levels: list[float] = []
+    for c in np.sort(centres):
+        if not levels or c - levels[-1] >= 15.0:
+            levels.append(float(c))
+    if len(levels) < 2:
+        return None
+    lv = np.asarray(levels)
+    face = np.argmin(np.abs(v[..., None] - lv[None, None, :]), axis=2)
+    pieces = []
+    for k in range(len(levels)):
+        cls = ((face == k) & (blob > 0)).astype(np.uint8)
+        cs, _ = cv2.findContours(cls, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        if not cs:
+            continue
+        big = max(cs, key=cv2.contourArea)
+        m = cv2.moments(big)
+        if m["m00"] < 0.1 * vals.size:
+            continue
+        pieces.append((m["m01"] / m["m00"], big))
+    if len(pieces) < 2:
+        return None
+    upper: NDArray[Any] = min(pieces, key=lambda p: p[0])[1] + [x, y]
+    return upper
 
-    def cut(p: FloatArray, r: FloatArray) -> FloatArray:
-        t = (split_y - p[1]) / (r[1] - p[1]) if r[1] != p[1] else 0.0
-        out: FloatArray = p + t * (r - p)
-        return out
 
-    return np.array([upper[0], upper[1], cut(upper[1], lower[1]), cut(upper[0], lower[0])])
+def _refine_polygon(pts: FloatArray, poly: FloatArray) -> FloatArray:
+    """Sub-pixel corners: a line fitted to each side's contour points, lines intersected.
+
+    ``pts`` are the blob's boundary pixel centres, on average half a pixel inside its true
+    edge, so each fitted line is moved out by 0.5 px. A side with too few points keeps its
+    polygon edge.
+    """
+    n = len(poly)
+    centre = poly.mean(axis=0)
+    lines = []
+    for i in range(n):
+        a, b = poly[i], poly[(i + 1) % n]
+        edge = b - a
+        length = float(np.hypot(edge[0], edge[1]))
+        if length <= 0.0:
+            return poly
+        t = edge / length
+        normal = np.array([t[1], -t[0]])
+        if normal @ (a - centre) < 0:
+            normal = -normal  # outward
+        rel = pts - a
+        along = rel @ t
+        across = rel @ normal
+        sel = (
+            (along > 0.2 * length)
+            & (along < 0.8 * length)
+            & (np.abs(across) < max(1.5, 0.1 * length))
+        )
+        if int(sel.sum()) >= 3:
+            q = pts[sel]
+            mean = q.mean(axis=0)
+            _, _, vt = np.linalg.svd(q - mean)
+            direction = vt[0]
+            nrm = np.array([direction[1], -direction[0]])
+            if nrm @ normal < 0:
+                nrm = -nrm
+            lines.append((nrm, float(nrm @ mean) + _EDGE_OFFSET))
+        else:
+            lines.append((normal, float(normal @ a)))
+    out = poly.copy()
+    for i in range(n):
+        (n1, c1), (n2, c2) = lines[i - 1], lines[i]
+        m = np.array([n1, n2])
+        if abs(np.linalg.det(m)) > 0.2:  # sides meeting at more than ~12°
+            corner = np.linalg.solve(m, np.array([c1, c2]))
+            if np.linalg.norm(corner - poly[i]) < 3.0:
+                out[i] = corner
+    return out
 
 
 def _order_from_upper_left(pts: FloatArray) -> FloatArray:
@@ -990,6 +1199,42 @@ def _diagonal_intersection(q: FloatArray) -> FloatArray:
 
 
 # --- geometry helpers ------------------------------------------------------------------
+
+
+def _above(a: NDArray[Any], level: float) -> Image:
+    """255 where the uint8 image ``a`` exceeds ``level``, else 0."""
+    _, out = cv2.threshold(a, level, 255, cv2.THRESH_BINARY)
+    return np.asarray(out, dtype=np.uint8)
+
+
+def _hull_to_quad(hull: NDArray[Any]) -> FloatArray | None:
+    """Four dominant corners of a convex hull (§3.7.4), or ``None`` for fewer than four.
+
+    Douglas–Peucker with growing tolerance first; when it jumps past four vertices (the
+    corners of a small blob are rounded), the vertex cutting the smallest triangle off is
+    dropped until four remain (Visvalingam–Whyatt).
+    """
+    peri = cv2.arcLength(hull, True)
+    more: FloatArray | None = None
+    for eps in _APPROX_EPS:
+        approx = cv2.approxPolyDP(hull, eps * peri, True).reshape(-1, 2).astype(np.float64)
+        if len(approx) == 4:
+            return approx
+        if len(approx) < 4:
+            break
+        more = approx
+    if more is None:
+        return None
+    poly = more
+    while len(poly) > 4:
+        prev = np.roll(poly, 1, axis=0)
+        nxt = np.roll(poly, -1, axis=0)
+        tri = np.abs(
+            (poly - prev)[:, 0] * (nxt - prev)[:, 1] - (poly - prev)[:, 1] * (nxt - prev)[:, 0]
+        )
+        poly = np.delete(poly, int(np.argmin(tri)), axis=0)
+    return poly
+
 
 _GRIDS: dict[tuple[int, int], tuple[FloatArray, FloatArray]] = {}
 
@@ -1016,8 +1261,8 @@ def _signed_area(p: FloatArray) -> float:
     return 0.5 * float(x[:-1] @ y[1:] - x[1:] @ y[:-1] + x[-1] * y[0] - x[0] * y[-1])
 
 
-def _max_distance_to_polygon(pts: FloatArray, poly: FloatArray) -> float:
-    """Largest distance (px) of ``pts`` from the boundary of the convex, clockwise ``poly``.
+def _rms_distance_to_polygon(pts: FloatArray, poly: FloatArray) -> float:
+    """RMS distance (px) of ``pts`` from the boundary of the convex, clockwise ``poly``.
 
     Uses signed distances to the edge lines: exact inside the polygon and next to an edge,
     at most √2 short in the corner regions outside it.
@@ -1029,4 +1274,5 @@ def _max_distance_to_polygon(pts: FloatArray, poly: FloatArray) -> float:
     # Outward normals of a clockwise (y-down) polygon: (ey, −ex) points to the left of the
     # edge on screen, which is outside for a clockwise traversal.
     signed = pts @ normal.T - np.sum(normal * poly, axis=1)
-    return float(np.max(np.abs(np.max(signed, axis=1))))
+    d = np.max(signed, axis=1)
+    return math.sqrt(float(d @ d) / len(d))

@@ -9,6 +9,7 @@ centre, in OpenCV's pixel convention (integer coordinates are pixel centres).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -19,10 +20,11 @@ from numpy.typing import NDArray
 FloatArray = NDArray[np.float64]
 Image = NDArray[np.uint8]
 
-# The marker as drawn here, in mm on the marker plane, x right and y down when upright.
-TRAPEZOID_MM = np.array([[-60.0, -35.0], [60.0, -35.0], [40.0, 35.0], [-40.0, 35.0]])
-DOTS_MM = np.array([[-45.0, -22.0], [45.0, -22.0], [29.0, 22.0], [-29.0, 22.0]])
-DOT_RADIUS_MM = 6.0
+# The marker as drawn here, in mm on the marker plane, x right and y down when upright:
+# the simulated cell's (120/80 × 75 mm trapezoid, 14 mm dots inset 12 mm from the edges).
+TRAPEZOID_MM = np.array([[-60.0, -37.5], [60.0, -37.5], [40.0, 37.5], [-40.0, 37.5]])
+DOTS_MM = np.array([[-44.38066, -25.5], [44.38066, -25.5], [30.78066, 25.5], [-30.78066, 25.5]])
+DOT_RADIUS_MM = 7.0
 
 BLUE = (200.0, 70.0, 35.0)  # BGR
 RED = (40.0, 35.0, 215.0)
@@ -83,10 +85,10 @@ def _composite(
     """Draw filled polygons (image px) onto ``image`` with exact area anti-aliasing."""
     allpts = np.vstack([p for p, _ in shapes])
     h, w = image.shape[:2]
-    x0 = max(int(math.floor(allpts[:, 0].min())) - pad, 0)
-    y0 = max(int(math.floor(allpts[:, 1].min())) - pad, 0)
-    x1 = min(int(math.ceil(allpts[:, 0].max())) + pad, w)
-    y1 = min(int(math.ceil(allpts[:, 1].max())) + pad, h)
+    x0 = max(math.floor(allpts[:, 0].min()) - pad, 0)
+    y0 = max(math.floor(allpts[:, 1].min()) - pad, 0)
+    x1 = min(math.ceil(allpts[:, 0].max()) + pad, w)
+    y1 = min(math.ceil(allpts[:, 1].max()) + pad, h)
     if x1 <= x0 or y1 <= y0:
         return
     s = SUPERSAMPLE
@@ -108,6 +110,11 @@ def background(
     shape: tuple[int, int] = (480, 640), seed: int = 0, texture: float = 12.0
 ) -> FloatArray:
     """A grey table with a smooth shading gradient and some low-contrast texture (float)."""
+    return _background(shape, seed % 16, texture).copy()
+
+
+@functools.lru_cache(maxsize=32)
+def _background(shape: tuple[int, int], seed: int, texture: float) -> FloatArray:
     rng = np.random.default_rng(seed)
     h, w = shape
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
@@ -134,14 +141,14 @@ def draw_quad(image: FloatArray, corners: FloatArray, color: tuple[float, ...]) 
     _composite(image, [(np.asarray(corners, np.float64), color)])
 
 
-def draw_disc(image: FloatArray, center: tuple[float, float], r: float, color: tuple[float, ...]) -> None:
+def draw_disc(
+    image: FloatArray, center: tuple[float, float], r: float, color: tuple[float, ...]
+) -> None:
     """A filled anti-aliased disc (image px)."""
     _composite(image, [(_circle_mm(np.asarray(center), r), color)])
 
 
-def finish(
-    image: FloatArray, brightness: float = 1.0, noise: float = 0.0, seed: int = 0
-) -> Image:
+def finish(image: FloatArray, brightness: float = 1.0, noise: float = 0.0, seed: int = 0) -> Image:
     """Scale brightness, add Gaussian noise (σ in grey levels) and quantise to BGR uint8."""
     out = image * brightness
     if noise > 0:
