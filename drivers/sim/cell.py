@@ -179,6 +179,7 @@ class _SimCameraState:
     static_depth: npt.NDArray[np.float32] = field(
         default_factory=lambda: np.zeros((0, 0), np.float32)
     )
+    covered: bool = False  # fault injection: the lens is covered, the image is black
 
 
 class SimCell:
@@ -883,6 +884,9 @@ class SimCell:
         at a fraction of the TinyRenderer's cost.
         """
         cam = self._cam(camera_name)
+        if cam.covered:
+            w, h = cam.config.resolution
+            return np.zeros((int(h), int(w), 3), np.uint8)
         with self._lock:
             self._check_open()
             self._present()
@@ -894,6 +898,10 @@ class SimCell:
         if cam.config.brightness != 1.0:
             out = cv2.convertScaleAbs(out, alpha=cam.config.brightness).astype(np.uint8, copy=False)
         return out
+
+    def set_covered(self, camera_name: str, covered: bool) -> None:
+        """Fault injection: cover (black image) or uncover a camera's lens."""
+        self._cam(camera_name).covered = bool(covered)
 
     def truth(self) -> dict[str, Any]:
         """Ground truth at the current time, noise-free.
