@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 import pybullet as p
+from scipy.spatial.transform import Rotation
 
 from cell.errors import ConfigError, DriverUnavailable, LimitViolation
 from cell.types import FloatArray, Image
@@ -107,42 +108,8 @@ def _pose(pos: Any, orn: Any) -> FloatArray:
 
 
 def _quat(r: FloatArray) -> list[float]:
-    """xyzw quaternion of a rotation matrix."""
-    m = r
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = math.sqrt(tr + 1.0) * 2
-        w, x, y, z = (
-            0.25 * s,
-            (m[2, 1] - m[1, 2]) / s,
-            (m[0, 2] - m[2, 0]) / s,
-            (m[1, 0] - m[0, 1]) / s,
-        )
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
-        w, x, y, z = (
-            (m[2, 1] - m[1, 2]) / s,
-            0.25 * s,
-            (m[0, 1] + m[1, 0]) / s,
-            (m[0, 2] + m[2, 0]) / s,
-        )
-    elif m[1, 1] > m[2, 2]:
-        s = math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
-        w, x, y, z = (
-            (m[0, 2] - m[2, 0]) / s,
-            (m[0, 1] + m[1, 0]) / s,
-            0.25 * s,
-            (m[1, 2] + m[2, 1]) / s,
-        )
-    else:
-        s = math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
-        w, x, y, z = (
-            (m[1, 0] - m[0, 1]) / s,
-            (m[0, 2] + m[2, 0]) / s,
-            (m[1, 2] + m[2, 1]) / s,
-            0.25 * s,
-        )
-    return [float(x), float(y), float(z), float(w)]
+    """xyzw quaternion (pybullet's order) of a rotation matrix."""
+    return [float(v) for v in Rotation.from_matrix(r).as_quat()]
 
 
 @dataclass
@@ -224,6 +191,7 @@ class SimCell:
         except BaseException:
             p.disconnect(physicsClientId=cid)
             raise
+        self._wall0 = _time.monotonic()  # realtime pacing starts once the cell stands
 
     @classmethod
     def from_scene(

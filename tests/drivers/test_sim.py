@@ -442,13 +442,19 @@ def test_release_puts_the_dice_down_under_physics() -> None:
         assert run(c.robot.set_gripper(True)).holding
         _go(c, c.truth()["tool_pose"] @ model.transform(None, (0.0, 0.0, -0.05)))
         assert c.truth()["dice"]["dice1"]["pose"][2, 3] > 0.465
+        # a teleport carries the held dice along
+        held = np.linalg.inv(c.truth()["tool_pose"]) @ c.truth()["dice"]["dice1"]["pose"]
+        c.set_joints(c.joint_state()[0] + np.radians([3.0, -2.0, 2.0, 0.0, 0.0, 10.0]))
+        c.step(DT)
+        moved = np.linalg.inv(c.truth()["tool_pose"]) @ c.truth()["dice"]["dice1"]["pose"]
+        assert np.allclose(moved, held, atol=1e-3)
         res = run(c.robot.set_gripper(False))
         assert not res.closed and not res.holding
         c.advance_to(c.time + 1.0)
         pose = c.truth()["dice"]["dice1"]["pose"]
         assert pose[2, 3] == pytest.approx(0.42, abs=0.002)  # fell 5 cm back onto the table
-        ang, _ = squareness_deg(pose[:3, :3])
-        assert ang < 5.0  # and lies flat
+        tilt = math.degrees(math.acos(min(1.0, float(np.abs(pose[2, :3]).max()))))
+        assert tilt < 3.0  # and lies flat on a face
 
 
 def test_closing_on_nothing_says_so(cell: SimCell) -> None:
@@ -636,6 +642,8 @@ def test_scene_files_load_and_bad_files_are_refused(tmp_path: Path) -> None:
     assert [c.name for c in scene.cameras] == ["left"] and scene.cameras[0].noise_px == 0.1
     assert [o.name for o in scene.objects] == ["dice1"]
     assert scene.table == SceneConfig().table  # what the file leaves out is the default
+    with SimCell.from_scene(design) as c:
+        assert c.camera_names == ["left"] and list(c.truth()["dice"]) == ["dice1"]
     broken = tmp_path / "broken.yaml"
     broken.write_text("cameras: [\n", encoding="utf-8")
     with pytest.raises(ConfigError, match="not valid YAML at line"):
@@ -724,3 +732,25 @@ def test_a_scene_round_trips_through_a_plain_dict() -> None:
     again = parse_scene(data)
     assert again.cameras == scene.cameras and again.objects[:3] == scene.objects
     assert again.objects[3].color == (0.10, 0.20, 0.90)
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3).filter(
+        lambda v: float(np.linalg.norm(v)) > 1e-3
+    ),
+    st.floats(0.0, 30.0),
+    st.integers(0, 23),
+)
+def test_squareness_is_the_angle_to_the_nearest_cube_symmetry(
+    axis: list[float], angle_deg: float, k: int
+) -> None:
+    from scipy.spatial.transform import Rotation
+
+    from drivers.sim.cell import _CUBE_ROTATIONS
+
+    tilt = Rotation.from_rotvec(np.asarray(axis) / np.linalg.norm(axis) * math.radians(angle_deg))
+    r = tilt.as_matrix() @ _CUBE_ROTATIONS[k]
+    ang, sym = squareness_deg(r)
+    assert ang == pytest.approx(angle_deg, abs=1e-6)
+    assert np.allclose(sym, _CUBE_ROTATIONS[k])
