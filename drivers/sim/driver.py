@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 from cell.errors import DriverUnavailable
@@ -77,14 +78,14 @@ class SimRobot(RobotDriver):
             holding=cell.holding is not None,
         )
 
-    async def _wait(self, done: object, command_id: int, t_end: float) -> None:
+    async def _wait(self, done: Callable[[], bool], command_id: int, t_end: float) -> None:
         """Advance (virtual) or wait for (realtime) the clock until ``done()`` or superseded."""
         from drivers.sim.cell import DT
 
         cell = self._cell
         n = 0
         while command_id == self._command_id and cell.time < t_end:
-            if done():  # type: ignore[operator]
+            if done():
                 return
             if cell.pacing == "virtual":
                 cell.step(DT)

@@ -354,15 +354,6 @@ def _box(size: tuple[float, ...], xyz: tuple[float, ...], rgba: tuple[float, ...
     return f"<visual>{origin}{geom}{_material(rgba)}</visual><collision>{origin}{geom}</collision>"
 
 
-def _cyl(
-    radius: float, length: float, xyz: tuple[float, ...], axis: str, rgba: tuple[float, ...]
-) -> str:
-    rpy = {"x": (0.0, math.pi / 2, 0.0), "y": (math.pi / 2, 0.0, 0.0), "z": (0.0, 0.0, 0.0)}[axis]
-    geom = f'<geometry><cylinder radius="{radius:.6g}" length="{length:.6g}"/></geometry>'
-    origin = f'<origin xyz="{_fmt(xyz)}" rpy="{_fmt(rpy)}"/>'
-    return f"<visual>{origin}{geom}{_material(rgba)}</visual><collision>{origin}{geom}</collision>"
-
-
 def _link(name: str, mass: float, body: str, com: tuple[float, ...] = (0, 0, 0)) -> str:
     i = max(mass * 0.01, 1e-6)  # nominal inertia: the arm is driven kinematically
     inertial = (
