@@ -44,6 +44,10 @@ class LoopStats:
             d = self._stages[name] = collections.deque(maxlen=self.window)
         d.append(seconds)
 
+    def samples(self, stage: str) -> np.ndarray:
+        """The recorded times of one stage (s), oldest first."""
+        return np.asarray(self._stages.get(stage, ()), dtype=np.float64)
+
     def overrun(self) -> None:
         """Count a tick whose work did not finish within its period."""
         self.overruns += 1

@@ -783,7 +783,9 @@ class SimCell:
     def sync_wall_clock(self) -> None:
         """In realtime pacing, bring the clock (and physics) up to the wall clock."""
         if self.pacing == "realtime":
-            self.advance_to(max(self._time, _time.monotonic() - self._wall0))
+            # Under the lock: another thread may advance the clock between read and call.
+            with self._lock:
+                self.advance_to(max(self._time, _time.monotonic() - self._wall0))
 
     # --- seeing -------------------------------------------------------------------
 

@@ -1,0 +1,170 @@
+"""``cell bench runtime``: real-time pacing on wall time, and servo precision on virtual time.
+
+Figures are printed, never asserted. Environment knobs for a quicker run:
+``CELL_BENCH_SECONDS`` (default 60) sets the length of each real-time run.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cell.config import parse_config
+from cell.runtime import CellRuntime
+
+# Joint offsets (deg) from home that move the tool 150 mm and 15.1°.
+TEACH_DELTA_DEG = (5.0, -3.0, 4.0, 10.0, 8.0, 8.0)
+
+
+def tool_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """Position (mm) and orientation (deg) difference of two 4×4 tool poses."""
+    dp = 1000.0 * float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
+    r = a[:3, :3].T @ b[:3, :3]
+    return dp, math.degrees(math.acos(max(-1.0, min(1.0, (float(np.trace(r)) - 1.0) / 2.0))))
+
+
+def _single_camera(azimuth_deg: float) -> list[dict[str, Any]]:
+    return [
+        {
+            "name": "cam",
+            "distance": 2.54,
+            "azimuth": azimuth_deg,
+            "elevation": 11.3,
+            "look_at": [0.9, 0.0, 0.8],
+            "fov_deg": 30,
+            "noise_px": 0.1,
+        }
+    ]
+
+
+async def precision_run(db: Path, cameras: list[dict[str, Any]] | None) -> dict[str, Any]:
+    """Calibrate at home, teach a pose 150 mm / 15° away, go home, servo back.
+
+    Returns the condition number, the final marker residual (px), the tool error against
+    the taught pose from the simulator's truth (mm, deg), or the error that stopped it.
+    """
+    raw: dict[str, Any] = {"store": {"path": str(db)}}
+    if cameras is not None:
+        raw["cameras"] = cameras
+    rt = CellRuntime.from_config(parse_config(raw))
+    await rt.start()
+    out: dict[str, Any] = {}
+    try:
+        cal = await rt.wait_job(rt.start_calibration().id)
+        if cal.state != "succeeded":
+            out["error"] = cal.error
+            return out
+        out["condition_number"] = (cal.result or {}).get("condition_number")
+        out["warnings"] = [w["code"] for w in (cal.result or {}).get("warnings", [])]
+        await rt.jog(delta_deg=list(TEACH_DELTA_DEG))
+        taught = rt.truth()["tool_pose"]
+        await rt.teach("bench")
+        await rt.jog(delta_deg=[-x for x in TEACH_DELTA_DEG])
+        job = await rt.wait_job(rt.start_move(target="bench", duration_s=3.0).id)
+        if job.state != "succeeded":
+            out["error"] = job.error
+            return out
+        dp, da = tool_error(rt.truth()["tool_pose"], taught)
+        out.update(residual_px=(job.result or {})["residual_px"], tool_mm=dp, tool_deg=da)
+        return out
+    finally:
+        await rt.close()
+
+
+async def realtime_run(db: Path, rate_hz: float, seconds: float) -> dict[str, Any]:
+    """Servo on wall time for ``seconds`` at ``rate_hz`` with two cameras at 30 Hz."""
+    raw = {
+        "store": {"path": str(db)},
+        "robot": {"time": "wall"},
+        "control": {"rate_hz": rate_hz, "timeout_s": 5.0},
+    }
+    rt = CellRuntime.from_config(parse_config(raw))
+    await rt.start()
+    try:
+        await asyncio.sleep(0.5)  # the capture threads deliver their first frames
+        # A slow move to a small offset keeps the loop servoing for the whole run.
+        rel = [3.0, -2.0, 0.0, 0.0, 0.0, 0.0] * 2
+        job = rt.start_move(relative=rel, duration_s=seconds)
+        rec = await rt.wait_job(job.id)
+        st = await rt.status()
+        loop = st["loop"]
+        dropped = sum(c["dropped_frames"] for c in st["cameras"].values())
+        frames = sum(c["frames"] for c in st["cameras"].values())
+        lat = rt.stats.samples("capture_to_command")
+        return {
+            "state": rec.state,
+            "error": rec.error,
+            "ticks": loop["ticks"],
+            "period_error_p99_ms": loop.get("period_error_p99_ms"),
+            "period_p50_ms": loop.get("period_p50_ms"),
+            "period_max_ms": loop.get("period_max_ms"),
+            "overruns": loop["overruns"],
+            "latency_p50_ms": float(np.percentile(lat, 50)) * 1e3 if lat.size else None,
+            "latency_p99_ms": float(np.percentile(lat, 99)) * 1e3 if lat.size else None,
+            "frames": frames,
+            "dropped_frames": dropped,
+        }
+    finally:
+        await rt.close()
+
+
+def _fmt(x: Any, unit: str = "", digits: int = 3) -> str:
+    return "n/a" if x is None else f"{x:.{digits}g}{unit}"
+
+
+def bench_runtime() -> dict[str, Any]:
+    """Print the issue #6 figures: real-time pacing at 100 and 250 Hz, servo precision."""
+    seconds = float(os.environ.get("CELL_BENCH_SECONDS", "60"))
+    figures: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        stereo_db = Path(tmp) / "stereo.db"
+        t0 = time.perf_counter()
+        stereo = asyncio.run(precision_run(stereo_db, None))
+        figures["stereo"] = stereo
+        print("servo precision, virtual time, stereo 45° apart at ~2.5 m, target 150 mm / 15°")
+        print(
+            f"  condition number {_fmt(stereo.get('condition_number'))}, residual "
+            f"{_fmt(stereo.get('residual_px'), ' px')} (target < 0.2), tool error "
+            f"{_fmt(stereo.get('tool_mm'), ' mm')} (< 1), "
+            f"{_fmt(stereo.get('tool_deg'), '°')} (< 0.2); "
+            f"{time.perf_counter() - t0:.1f} s wall"
+        )
+        if "error" in stereo:
+            print(f"  stopped: {stereo['error']}")
+        for az in (22.5, 11.0):
+            res = asyncio.run(precision_run(Path(tmp) / f"mono{az}.db", _single_camera(az)))
+            figures[f"mono_{az}"] = res
+            line = f"  single camera at {az}°: condition {_fmt(res.get('condition_number'))}"
+            if "error" in res:
+                err = res["error"] or {}
+                line += f", refused/aborted: {err.get('code')}: {err.get('message')}"
+            else:
+                line += (
+                    f", residual {_fmt(res['residual_px'], ' px')}, tool "
+                    f"{_fmt(res['tool_mm'], ' mm')}, {_fmt(res['tool_deg'], '°')}"
+                )
+            if res.get("warnings"):
+                line += f", warnings {res['warnings']}"
+            print(line)
+        if "error" in stereo:
+            return figures
+        for rate in (100.0, 250.0):
+            res = asyncio.run(realtime_run(stereo_db, rate, seconds))
+            figures[f"realtime_{int(rate)}"] = res
+            print(
+                f"real-time pacing, wall time, {rate:g} Hz control, 2 cameras at 30 Hz, "
+                f"{seconds:g} s: period error p99 {_fmt(res['period_error_p99_ms'], ' ms')} "
+                f"(target ≤ 1), period p50 {_fmt(res['period_p50_ms'], ' ms')}, max "
+                f"{_fmt(res['period_max_ms'], ' ms')}, overruns {res['overruns']}, "
+                f"capture-to-command p50 {_fmt(res['latency_p50_ms'], ' ms')} (≤ 5), p99 "
+                f"{_fmt(res['latency_p99_ms'], ' ms')} (≤ 15), frames {res['frames']}, "
+                f"dropped {res['dropped_frames']}, job {res['state']}"
+            )
+    return figures
