@@ -78,13 +78,21 @@ async def precision_run(db: Path, cameras: list[dict[str, Any]] | None) -> dict[
         await rt.close()
 
 
-async def realtime_run(db: Path, rate_hz: float, seconds: float) -> dict[str, Any]:
-    """Servo on wall time for ``seconds`` at ``rate_hz`` with two cameras at 30 Hz."""
-    raw = {
+async def realtime_run(
+    db: Path, rate_hz: float, seconds: float, cameras: list[dict[str, Any]] | None = None
+) -> dict[str, Any]:
+    """Servo on wall time for ``seconds`` at ``rate_hz`` with two cameras at 30 Hz.
+
+    ``cameras`` replaces the default scene's cameras (it must match the calibration in
+    ``db``).
+    """
+    raw: dict[str, Any] = {
         "store": {"path": str(db)},
         "robot": {"time": "wall"},
         "control": {"rate_hz": rate_hz, "timeout_s": 5.0},
     }
+    if cameras is not None:
+        raw["cameras"] = cameras
     rt = CellRuntime.from_config(parse_config(raw))
     await rt.start()
     try:

@@ -11,7 +11,9 @@ Between two physics steps the arm is shown where the servo puts it at the reques
 (linear within the 1/240 s step), so cameras render exactly at the times asked for.
 
 Every pybullet call happens under one lock: a capture thread and the asyncio loop may use
-the same cell.
+the same cell. In realtime pacing each camera renders in a worker process of its own
+(:mod:`drivers.sim.render_worker`): under the lock the cell only takes a snapshot of what
+moves, so a frame being drawn never stalls the control loop.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from drivers.base import GripperResult
 from drivers.sim import model
 from drivers.sim.motion import JointServo, PointToPoint
 from drivers.sim.optics import PinholeCamera
+from drivers.sim.render_worker import RenderWorker
 from drivers.sim.scene import COLOURS, CameraConfig, ObjectConfig, SceneConfig, load_scene
 
 PHYSICS_HZ: Final = 240
@@ -183,13 +186,17 @@ class SimCell:
         self._presented: float | None = None  # the time the arm is shown at, off the grid
         self._marker_state = "dirty"  # "clean": decals on the plate, un-jittered
         self._wall0 = _time.monotonic()
+        self._renderers: dict[str, RenderWorker] = {}
         cid = p.connect(p.DIRECT)
         if cid < 0:
             raise DriverUnavailable("the pybullet simulator could not be started")
         self._cid = cid
         try:
             self._build()
+            if pacing == "realtime":
+                self._start_renderers()
         except BaseException:
+            self._stop_renderers()
             p.disconnect(physicsClientId=cid)
             raise
         self._wall0 = _time.monotonic()  # realtime pacing starts once the cell stands
@@ -246,6 +253,19 @@ class SimCell:
         for _ in range(PHYSICS_HZ // 4):
             p.stepSimulation(physicsClientId=cid)
         self._apply_robot(self._servo.q, np.zeros(6))
+
+    def _start_renderers(self) -> None:
+        """Realtime pacing: one render worker process per camera, started side by side."""
+        for name in self._cams:
+            self._renderers[name] = RenderWorker(self.scene, self.seed, name)
+        for worker in self._renderers.values():
+            worker.wait_ready()
+
+    def _stop_renderers(self, name: str | None = None) -> None:
+        """Stop the render worker of camera ``name``, or all of them."""
+        for cam, worker in list(self._renderers.items()):
+            if name is None or cam == name:
+                worker.close()
 
     def _static_box(
         self,
@@ -846,28 +866,83 @@ class SimCell:
         ).astype(np.uint8, copy=False)
         return bgr, np.asarray(depth, dtype=np.float32).reshape(h, w)
 
+    def _draw_moving(self, cam: _SimCameraState) -> tuple[Image, npt.NDArray[np.float32]]:
+        """Decals placed for ``cam``, then the moving bodies drawn as the world stands."""
+        self._sync_marker(cam)
+        return self._raw_render(cam)
+
     def render(self, camera_name: str) -> Image:
         """The camera's image at the current time: H×W×3 BGR uint8.
 
         The moving bodies are drawn over the camera's pre-rendered static layer (room,
         table, pedestal), pixel by pixel by depth: the same picture as drawing everything,
-        at a fraction of the TinyRenderer's cost.
+        at a fraction of the TinyRenderer's cost. In realtime pacing the camera's render
+        worker draws it from a snapshot of the world taken now.
         """
+        return self._capture(camera_name)[0]
+
+    def _capture(self, camera_name: str) -> tuple[Image, float]:
+        """The camera's image at the current time and that time (s, cell clock)."""
         cam = self._cam(camera_name)
-        if cam.covered:
-            w, h = cam.config.resolution
-            return np.zeros((int(h), int(w), 3), np.uint8)
+        worker = self._renderers.get(camera_name)
         with self._lock:
             self._check_open()
+            t = self._time
+            if cam.covered:
+                w, h = cam.config.resolution
+                return np.zeros((int(h), int(w), 3), np.uint8), t
             self._present()
-            self._sync_marker(cam)
-            moving, depth = self._raw_render(cam)
-        nearer = (depth < cam.static_depth).view(np.uint8)
-        out = cam.static_bgr.copy()
-        cv2.copyTo(moving, nearer, out)
-        if cam.config.brightness != 1.0:
-            out = cv2.convertScaleAbs(out, alpha=cam.config.brightness).astype(np.uint8, copy=False)
-        return out
+            if worker is not None:
+                snapshot = self._snapshot()
+            else:
+                moving, depth = self._draw_moving(cam)
+        if worker is not None:
+            # outside the lock: the worker draws while physics and the control loop go on
+            return worker.render(snapshot), t
+        return _compose(cam, moving, depth), t
+
+    def _snapshot(self) -> bytes:
+        """What a render worker needs of the world as shown now, as float64 bytes.
+
+        The driven joints' positions (arm, then fingers; rad, m) and every object's base
+        position (m) and xyzw quaternion, in scene order. The caller holds the lock and
+        has called ``_present``.
+        """
+        cid = self._cid
+        vals = [s[0] for s in p.getJointStates(self._robot, self._driven, physicsClientId=cid)]
+        for obj in self._objects.values():
+            pos, orn = p.getBasePositionAndOrientation(obj.body, physicsClientId=cid)
+            vals += [*pos, *orn]
+        return np.array(vals, dtype=np.float64).tobytes()
+
+    def _show_snapshot(self, snapshot: FloatArray) -> None:
+        """Pose this cell's world as another cell's ``_snapshot`` describes, for rendering.
+
+        Only a render worker does this: it leaves the servo and physics as they are.
+        """
+        n = len(self._driven)
+        if snapshot.shape != (n + 7 * len(self._objects),):
+            raise ValueError(
+                f"snapshot: {snapshot.shape} values do not describe this scene's "
+                f"{n} joints and {len(self._objects)} objects"
+            )
+        with self._lock:
+            cid, rid = self._cid, self._robot
+            for k, j in enumerate(self._driven):
+                p.resetJointState(rid, j, float(snapshot[k]), 0.0, physicsClientId=cid)
+            for i, obj in enumerate(self._objects.values()):
+                v = snapshot[n + 7 * i : n + 7 * i + 7]
+                p.resetBasePositionAndOrientation(
+                    obj.body, v[:3].tolist(), v[3:].tolist(), physicsClientId=cid
+                )
+            self._marker_state = "dirty"
+
+    def _render_now(self, camera_name: str, out: Image | None = None) -> Image:
+        """Render the camera as the world stands, into ``out`` when given (a render worker)."""
+        cam = self._cam(camera_name)
+        with self._lock:
+            moving, depth = self._draw_moving(cam)
+        return _compose(cam, moving, depth, out)
 
     def set_covered(self, camera_name: str, covered: bool) -> None:
         """Fault injection: cover (black image) or uncover a camera's lens."""
@@ -951,11 +1026,12 @@ class SimCell:
         return model.forward_kinematics(np.asarray(q, dtype=float), self.params)
 
     def close(self) -> None:
-        """Disconnect the pybullet client; later calls raise ``DriverUnavailable``."""
+        """Stop the render workers, disconnect pybullet; later calls raise ``DriverUnavailable``."""
         with self._lock:
             if not self._closed:
                 self._closed = True
                 p.disconnect(physicsClientId=self._cid)
+        self._stop_renderers()
 
     def __enter__(self) -> SimCell:
         return self
@@ -967,6 +1043,27 @@ class SimCell:
         # at interpreter shutdown pybullet may already be gone
         with contextlib.suppress(Exception):
             self.close()
+
+
+def _compose(
+    cam: _SimCameraState,
+    moving: Image,
+    depth: npt.NDArray[np.float32],
+    out: Image | None = None,
+) -> Image:
+    """The final image: ``moving`` over the static layer where nearer, then the brightness.
+
+    Writes into ``out`` (H×W×3 uint8) when given, else into a new array; returns it.
+    """
+    if out is None:
+        out = cam.static_bgr.copy()
+    else:
+        np.copyto(out, cam.static_bgr)
+    nearer = (depth < cam.static_depth).view(np.uint8)
+    cv2.copyTo(moving, nearer, out)
+    if cam.config.brightness != 1.0:
+        cv2.convertScaleAbs(out, dst=out, alpha=cam.config.brightness)
+    return out
 
 
 def _colour_name(rgb: tuple[float, float, float]) -> str | tuple[float, float, float]:

@@ -145,7 +145,8 @@ class SimCamera(Camera):
 
     On virtual time ``capture`` returns at once with the image at the cell's clock. In
     realtime pacing it first waits for the camera's next frame time (``rate_hz`` on the
-    wall clock), brings the cell up to the wall clock, then renders.
+    wall clock), brings the cell up to the wall clock, then has the camera's render worker
+    process draw a snapshot of that moment; ``t_capture`` is the snapshot's time.
     """
 
     def __init__(self, cell: SimCell, name: str) -> None:
@@ -172,12 +173,12 @@ class SimCamera(Camera):
             # a late frame does not cause a burst of catch-up frames
             self._next_due = max(self._next_due + 1.0 / self.rate_hz, time.monotonic())
             cell.sync_wall_clock()
-        with cell._lock:
-            image = cell.render(self.name)
-            t = cell.time
+        image, t = cell._capture(self.name)
         frame = Frame(camera=self.name, seq=self._seq, t_capture=t, image=image)
         self._seq += 1
         return frame
 
     def close(self) -> None:
+        """Stop capturing; in realtime pacing this also stops the camera's render worker."""
         self._closed = True
+        self._cell._stop_renderers(self.name)
