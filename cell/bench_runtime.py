@@ -1,7 +1,9 @@
 """``cell bench runtime``: real-time pacing on wall time, and servo precision on virtual time.
 
-Figures are printed, never asserted. Environment knobs for a quicker run:
-``CELL_BENCH_SECONDS`` (default 60) sets the length of each real-time run.
+Figures are printed, never asserted. Environment knobs:
+``CELL_BENCH_SECONDS`` (default 60) sets the length of each real-time run;
+``CELL_BENCH_RESOLUTIONS`` (default ``640x480``, e.g. ``640x480,320x240``) the camera
+resolutions of the real-time runs (each other than the default's is calibrated first).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import numpy as np
 
 from cell.config import parse_config
 from cell.runtime import CellRuntime
+from drivers.sim.scene import load_scene
 
 # Joint offsets (deg) from home that move the tool 150 mm and 15.1°.
 TEACH_DELTA_DEG = (5.0, -3.0, 4.0, 10.0, 8.0, 8.0)
@@ -74,6 +77,30 @@ async def precision_run(db: Path, cameras: list[dict[str, Any]] | None) -> dict[
         dp, da = tool_error(rt.truth()["tool_pose"], taught)
         out.update(residual_px=(job.result or {})["residual_px"], tool_mm=dp, tool_deg=da)
         return out
+    finally:
+        await rt.close()
+
+
+def stereo_cameras(width: int, height: int) -> list[dict[str, Any]]:
+    """The default scene's two cameras, at another resolution (same field of view)."""
+    out = []
+    for cam in load_scene(None).cameras:
+        raw = cam.model_dump(exclude_none=True)
+        raw["resolution"] = [width, height]
+        out.append(raw)
+    return out
+
+
+async def calibrate_run(db: Path, cameras: list[dict[str, Any]] | None) -> dict[str, Any]:
+    """Calibrate at home on virtual time into ``db``; the job's error, if any."""
+    raw: dict[str, Any] = {"store": {"path": str(db)}}
+    if cameras is not None:
+        raw["cameras"] = cameras
+    rt = CellRuntime.from_config(parse_config(raw))
+    await rt.start()
+    try:
+        rec = await rt.wait_job(rt.start_calibration().id)
+        return {} if rec.state == "succeeded" else {"error": rec.error}
     finally:
         await rt.close()
 
@@ -163,16 +190,30 @@ def bench_runtime() -> dict[str, Any]:
             print(line)
         if "error" in stereo:
             return figures
-        for rate in (100.0, 250.0):
-            res = asyncio.run(realtime_run(stereo_db, rate, seconds))
-            figures[f"realtime_{int(rate)}"] = res
-            print(
-                f"real-time pacing, wall time, {rate:g} Hz control, 2 cameras at 30 Hz, "
-                f"{seconds:g} s: period error p99 {_fmt(res['period_error_p99_ms'], ' ms')} "
-                f"(target ≤ 1), period p50 {_fmt(res['period_p50_ms'], ' ms')}, max "
-                f"{_fmt(res['period_max_ms'], ' ms')}, overruns {res['overruns']}, "
-                f"capture-to-command p50 {_fmt(res['latency_p50_ms'], ' ms')} (≤ 5), p99 "
-                f"{_fmt(res['latency_p99_ms'], ' ms')} (≤ 15), frames {res['frames']}, "
-                f"dropped {res['dropped_frames']}, job {res['state']}"
-            )
+        resolutions = os.environ.get("CELL_BENCH_RESOLUTIONS", "640x480").split(",")
+        for size in resolutions:
+            w, h = (int(v) for v in size.strip().lower().split("x"))
+            db, cams = stereo_db, None
+            if (w, h) != (640, 480):
+                db, cams = Path(tmp) / f"stereo{w}x{h}.db", stereo_cameras(w, h)
+                cal = asyncio.run(calibrate_run(db, cams))
+                if "error" in cal:
+                    print(f"  {w}×{h}: calibration failed: {cal['error']}")
+                    continue
+            for rate in (100.0, 250.0):
+                res = asyncio.run(realtime_run(db, rate, seconds, cams))
+                figures[f"realtime_{int(rate)}" + ("" if cams is None else f"_{w}x{h}")] = res
+                _print_realtime(rate, w, h, seconds, res)
     return figures
+
+
+def _print_realtime(rate: float, w: int, h: int, seconds: float, res: dict[str, Any]) -> None:
+    print(
+        f"real-time pacing, wall time, {rate:g} Hz control, 2 cameras {w}×{h} at 30 Hz, "
+        f"{seconds:g} s: period error p99 {_fmt(res['period_error_p99_ms'], ' ms')} "
+        f"(target ≤ 1), period p50 {_fmt(res['period_p50_ms'], ' ms')}, max "
+        f"{_fmt(res['period_max_ms'], ' ms')}, overruns {res['overruns']}, "
+        f"capture-to-command p50 {_fmt(res['latency_p50_ms'], ' ms')} (≤ 5), p99 "
+        f"{_fmt(res['latency_p99_ms'], ' ms')} (≤ 15), frames {res['frames']}, "
+        f"dropped {res['dropped_frames']}, job {res['state']}"
+    )

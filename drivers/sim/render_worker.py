@@ -46,7 +46,7 @@ FRAME_TIMEOUT_S: Final = 10.0  # a frame takes ~20 ms; beyond this the worker is
 STOP_TIMEOUT_S: Final = 2.0
 # The renderer yields the CPU to the controller when cores are short, as a separate device
 # would not compete for them at all.
-WORKER_NICE: Final = 0
+WORKER_NICE: Final = 5
 
 _OK: Final = b"k"
 _ERROR: Final = b"e"
