@@ -20,6 +20,7 @@ BENCHMARKS: dict[str, str] = {
     "lie": "cell.bench:bench_lie",
     "sim": "drivers.sim.tools:bench_sim",
     "control": "cell.bench:bench_control",
+    "tracker": "cell.tracker_eval:bench_tracker",
 }
 
 

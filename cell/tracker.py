@@ -2,27 +2,32 @@
 
 The marker is a blue trapezoid with four red dots near its corners. One frame goes through:
 
-1. **Pyramid smoothing** (§3.7.1). A full-frame search works on the Gaussian pyramid level
-   that is at most ``segment_max_width`` pixels wide. A search in the region of interest
-   (ROI) around the last detection smooths the crop with the same 5×5 kernel at full size.
+1. **Where to look.** With a previous detection, a region of interest (ROI) around it, at
+   full resolution. Otherwise the whole image: if it is wider than ``segment_max_width``,
+   on the first pyramid level that is not (§3.7.1; ``pyramid``: a 2×2 mean pyramid by
+   default, or OpenCV's 5×5 Gaussian one, 6× slower at 640×480 and no better here), whose
+   blue regions of plausible size that reduce to convex 4-gons are the candidates; a
+   smaller image is segmented at full size directly.
 2. **Blue segmentation** (§3.7.2) by chroma, not brightness: a pixel is blue when
    ``B − max(G, R)`` exceeds ``blue_chroma_min · B`` (a ratio, so it does not move when the
    light changes) and ``blue_level_min`` grey levels (so dark noise never counts).
-3. **Contours and 4-gons** (§3.7.3–3.7.4). Outer contours of plausible area; their convex
-   hull is reduced to four vertices, and the contour must fill that 4-gon (solidity).
-4. **Red dots inside the 4-gon** (§3.7.5–3.7.6), on the raw full-resolution image: the
-   redness score ``R − B`` inside the polygon is split by Otsu's threshold, its connected
-   components are the dot candidates, and each centre is a weighted centroid over the
-   component grown by ``dot_mask_grow_px``, with weight = score − the polygon's median score
-   (the blue level). That weight is linear in each pixel's red area coverage, so
-   anti-aliased edge pixels count by exactly their share and the blue does not pull the
-   centre.
+3. **Contours and 4-gons** (§3.7.3–3.7.4), at full resolution: the outer contour of the
+   candidate's blue region; its convex hull reduced to four vertices, which the contour
+   must fill (solidity), gives the trapezoid's 4-gon.
+4. **Red dots on the plate** (§3.7.5–3.7.6), on the raw image: the plate is the blue
+   region with its holes filled; the redness score ``R − B`` over it is split by Otsu's
+   threshold, its connected components are the dot candidates, and each centre is a
+   weighted centroid over the component grown by ``dot_mask_grow_px``, with
+   weight = score − the plate's median score (the blue level). That weight is linear in
+   each pixel's red area coverage, so anti-aliased edge pixels count by exactly their
+   share and the blue does not pull the centre.
 5. **Order.** The dots are put in clockwise order in the image, then the cyclic rotation that
    best fits the marker's dot layout (``marker_dots``) under an affine map is taken. An
    affine map keeps parallel sides parallel and keeps their length ratio, so only the
    rotation that puts the long parallel side on top fits; the order is the marker's, not the
    image's, and does not swap while the tool turns. When the fit does not decide (extreme
    tilt), continuity with the previous detection does; when neither does, no detection.
+   Four dots that fit no rotation well (``shape_tolerance``) are not the marker.
 
 The contract order (shared with the simulator): seen from the front of the marker with the
 long parallel side of the trapezoid on top, index 0 is upper-left, 1 upper-right,
@@ -89,9 +94,6 @@ MARKER_DOTS_MM: tuple[tuple[float, float], ...] = (
 )
 
 _MIN_IMAGE_SIDE = 8
-# The 5×5 binomial kernel of cv2.pyrDown, for smoothing at full size.
-_PYR_SIGMA = 1.1
-_PYR_KSIZE = (5, 5)
 # Epsilons (fractions of the hull perimeter) tried in turn to reduce a hull to 4 vertices.
 _APPROX_EPS = (0.02, 0.04, 0.06, 0.08, 0.11)
 _ERODE_KERNEL = np.ones((3, 3), np.uint8)
@@ -130,8 +132,10 @@ class TrackerConfig:
             (dimensionless, 0..1; a ratio, so brightness changes do not move it).
         blue_level_min: ... and ``B − max(G, R)`` exceeds this many grey levels (0..255),
             which keeps dark, noisy pixels out.
-        segment_max_width: the full-frame search segments the Gaussian pyramid level at
-            most this many pixels wide (640 → level 1).
+        segment_max_width: a full-frame search finds its candidates on the first pyramid
+            level at most this many pixels wide (640 → level 1; 320 → full size).
+        pyramid: ``"mean"`` (2×2 averages, ``cv2.resize`` INTER_AREA) or ``"gaussian"``
+            (``cv2.pyrDown``, the thesis's §3.7.1).
         marker_area_min_px: smallest trapezoid area, in full-resolution px².
         marker_area_max_fraction: largest trapezoid area, as a fraction of the image.
         solidity_min: the blue contour must fill at least this fraction of its 4-gon.
@@ -155,10 +159,11 @@ class TrackerConfig:
     blue_chroma_min: float = 0.25
     blue_level_min: int = 20
     segment_max_width: int = 320
+    pyramid: Literal["mean", "gaussian"] = "mean"
     marker_area_min_px: float = 100.0
     marker_area_max_fraction: float = 0.5
     solidity_min: float = 0.8
-    dot_area_min_px: float = 2.0
+    dot_area_min_px: float = 1.0
     dot_area_fraction: tuple[float, float] = (0.002, 0.08)
     dot_area_spread_max: float = 4.0
     dot_contrast_min: float = 0.3
@@ -167,8 +172,8 @@ class TrackerConfig:
     shape_tolerance: float = 0.05
     order_gap: float = 0.03
     roi_tracking: bool = True
-    roi_margin: float = 0.6
-    roi_margin_px: int = 16
+    roi_margin: float = 0.4
+    roi_margin_px: int = 12
 
     def __post_init__(self) -> None:
         s = "tracker."
@@ -189,6 +194,12 @@ class TrackerConfig:
             s + "segment_max_width",
             self.segment_max_width,
             "must be at least 64 px",
+        )
+        _check(
+            self.pyramid in ("mean", "gaussian"),
+            s + "pyramid",
+            self.pyramid,
+            "must be 'mean' or 'gaussian'",
         )
         _check(
             self.marker_area_min_px > 0,
@@ -391,7 +402,7 @@ class MarkerTracker:
                     self.stats.roi_detections += 1
             if found is None:
                 self.stats.full_searches += 1
-                found, why = self._search(img, (0, 0, img.shape[1], img.shape[0]), full=True)
+                found, why = self._search_full(img)
         except cv2.error as exc:  # never let OpenCV take a camera thread down
             self.stats.errors += 1
             self.reset()
@@ -419,6 +430,7 @@ class MarkerTracker:
     # --- search -----------------------------------------------------------------------
 
     def _search_roi(self, img: Image) -> tuple[_Found | None, str]:
+        """Look for the plate in a box around the previous 4-gon, at full resolution."""
         assert self._prev_quad is not None
         h, w = img.shape[:2]
         lo = self._prev_quad.min(axis=0)
@@ -430,45 +442,76 @@ class MarkerTracker:
         y1 = min(math.ceil(hi[1] + margin) + 1, h)
         if x1 - x0 < _MIN_IMAGE_SIDE or y1 - y0 < _MIN_IMAGE_SIDE:
             return None, "ROI outside the image"
-        return self._search(img, (x0, y0, x1, y1), full=False)
+        area = abs(_signed_area(self._prev_quad))
+        centre = self._prev_quad.mean(axis=0)
+        return self._plate_dots(img, (x0, y0, x1, y1), centre, (0.4 * area, 2.5 * area), roi=True)
 
-    def _search(
-        self, img: Image, box: tuple[int, int, int, int], full: bool
-    ) -> tuple[_Found | None, str]:
-        """Segment the box, find candidate 4-gons, keep the one whose dots fit best."""
-        x0, y0, x1, y1 = box
-        crop = img[y0:y1, x0:x1]
-        # The pyramid level follows the whole image's width, in the ROI as in a full search.
+    def _search_full(self, img: Image) -> tuple[_Found | None, str]:
+        """Candidate 4-gons on a pyramid level of the whole image, then each one's plate."""
         level = 0
         width = img.shape[1]
         while width > self.config.segment_max_width:
             width = (width + 1) // 2
             level += 1
-        small: Image = crop
-        for _ in range(level):
-            small = np.asarray(cv2.pyrDown(small))
         if level == 0:
-            small = np.asarray(cv2.GaussianBlur(crop, _PYR_KSIZE, _PYR_SIGMA))
-        quads = self._quads(small, level, (x0, y0), img.shape, box, full)
+            return self._search_full_size(img)
+        small: Image = img
+        for _ in range(level):
+            if self.config.pyramid == "gaussian":
+                small = np.asarray(cv2.pyrDown(small))
+            else:
+                size = ((small.shape[1] + 1) // 2, (small.shape[0] + 1) // 2)
+                small = np.asarray(cv2.resize(small, size, interpolation=cv2.INTER_AREA))
+        quads = self._quads(small, level, img.shape)
         if not quads:
             return None, "no marker-sized blue 4-gon"
+        h, w = img.shape[:2]
         best: _Found | None = None
         why = ""
         for quad in quads:
-            found, why = self._dots(img, quad)
+            # The coarse 4-gon only says where to look: a little wider, at full size.
+            lo = quad.corners.min(axis=0)
+            hi = quad.corners.max(axis=0)
+            pad = 3.0 + float(1 << level)
+            box = (
+                max(math.floor(lo[0] - pad), 0),
+                max(math.floor(lo[1] - pad), 0),
+                min(math.ceil(hi[0] + pad) + 1, w),
+                min(math.ceil(hi[1] + pad) + 1, h),
+            )
+            area_range = (0.5 * quad.area, 2.0 * quad.area)
+            found, reason = self._plate_dots(
+                img, box, quad.corners.mean(axis=0), area_range, roi=False
+            )
             if found is not None and (best is None or found.rms_px < best.rms_px):
                 best = found
+            why = why or reason
         return best, why
 
-    def _quads(
-        self,
-        small: Image,
-        level: int,
-        offset: tuple[int, int],
-        shape: tuple[int, ...],
-        box: tuple[int, int, int, int],
-        full: bool,
-    ) -> list[_Quad]:
+    def _search_full_size(self, img: Image) -> tuple[_Found | None, str]:
+        """A small image: its blue regions at full size are the candidates themselves (the
+        plate stage works at full size anyway, so a smoothed pass would only cost time)."""
+        cfg = self.config
+        contours, _ = cv2.findContours(
+            self._blue_mask(img), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE
+        )
+        area_range = (
+            cfg.marker_area_min_px,
+            cfg.marker_area_max_fraction * img.shape[0] * img.shape[1],
+        )
+        best: _Found | None = None
+        why = ""
+        for c in contours:
+            if not area_range[0] <= cv2.contourArea(c) <= area_range[1]:
+                continue
+            found, reason = self._measure(img, c, (0, 0), area_range)
+            if found is not None and (best is None or found.rms_px < best.rms_px):
+                best = found
+            why = why or reason
+        return best, why or "no marker-sized blue 4-gon"
+
+    def _quads(self, small: Image, level: int, shape: tuple[int, ...]) -> list[_Quad]:
+        """Convex 4-gons of plausible size in the blue mask of a pyramid level (§3.7.3–4)."""
         cfg = self.config
         contours, _ = cv2.findContours(
             self._blue_mask(small), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE
@@ -476,46 +519,46 @@ class MarkerTracker:
         scale = float(1 << level)
         area_lo = cfg.marker_area_min_px / (scale * scale)
         area_hi = cfg.marker_area_max_fraction * shape[0] * shape[1] / (scale * scale)
-        sh, sw = small.shape[:2]
         out: list[_Quad] = []
+        # Pyramid pixel u covers full-resolution pixels s·u … s·u + s − 1.
+        shift = (scale - 1.0) / 2.0
         for c in contours:
-            area = cv2.contourArea(c)
-            if not area_lo <= area <= area_hi:
-                continue
-            if not full:
-                # In the ROI, a blob cut by the crop's edge is incomplete: search wider.
-                bx, by, bw, bh = cv2.boundingRect(c)
-                cut = (
-                    (bx == 0 and box[0] > 0)
-                    or (by == 0 and box[1] > 0)
-                    or (bx + bw >= sw and box[2] < shape[1])
-                    or (by + bh >= sh and box[3] < shape[0])
+            quad = self._as_quad(c, area_lo, area_hi, coarse=True)
+            if quad is not None:
+                out.append(
+                    _Quad(
+                        corners=quad * scale + shift,
+                        area=abs(_signed_area(quad)) * scale * scale,
+                        contour=c.reshape(-1, 2).astype(np.float64) * scale + shift,
+                    )
                 )
-                if cut:
-                    continue
-            quad = _hull_to_quad(cv2.convexHull(c))
-            if quad is None:
-                continue
-            quad_area = abs(_signed_area(quad))
-            if quad_area <= 0 or area / quad_area < cfg.solidity_min:
-                continue
-            if _signed_area(quad) < 0:
-                quad = quad[::-1].copy()
-            # Pyramid pixel u covers full-resolution pixels s·u … s·u + s − 1.
-            shift = (scale - 1.0) / 2.0 + np.asarray(offset, dtype=np.float64)
-            out.append(
-                _Quad(
-                    corners=quad * scale + shift,
-                    area=quad_area * scale * scale,
-                    contour=c.reshape(-1, 2).astype(np.float64) * scale + shift,
-                )
-            )
         out.sort(key=lambda q: -q.area)
         return out
 
+    def _as_quad(
+        self, contour: NDArray[Any], area_lo: float, area_hi: float, coarse: bool = False
+    ) -> FloatArray | None:
+        """The clockwise 4-gon of a blue contour of area in [area_lo, area_hi], or None.
+
+        On a ``coarse`` pyramid level a small plate's outline is ragged, so the solidity
+        asked there is 15 % lower; the full-resolution outline must meet ``solidity_min``.
+        """
+        solidity = self.config.solidity_min * (0.85 if coarse else 1.0)
+        area = cv2.contourArea(contour)
+        if not area_lo <= area <= area_hi:
+            return None
+        quad = _hull_to_quad(cv2.convexHull(contour))
+        if quad is None:
+            return None
+        quad_area = _signed_area(quad)
+        if quad_area == 0.0 or area / abs(quad_area) < solidity:
+            return None
+        return quad if quad_area > 0 else quad[::-1].copy()
+
     def _blue_mask(self, bgr: Image) -> Image:
         """Chroma test for the plate's blue (255 where blue), brightness-invariant."""
-        b, g, r = cv2.split(bgr)
+        # A crop is a strided view; splitting a contiguous copy is three times faster.
+        b, g, r = cv2.split(np.ascontiguousarray(bgr))
         chroma = cv2.subtract(b, cv2.max(g, r))
         mask = cv2.compare(
             chroma, cv2.convertScaleAbs(b, alpha=self.config.blue_chroma_min), cv2.CMP_GT
@@ -523,35 +566,75 @@ class MarkerTracker:
         mask = cv2.bitwise_and(mask, _above(chroma, self.config.blue_level_min))
         return np.asarray(mask)
 
-    def _dots(self, img: Image, quad: _Quad) -> tuple[_Found | None, str]:
-        """The four red dots inside one candidate 4-gon, ordered, or why not."""
+    def _plate_dots(
+        self,
+        img: Image,
+        box: tuple[int, int, int, int],
+        centre: FloatArray,
+        area_range: tuple[float, float],
+        roi: bool,
+    ) -> tuple[_Found | None, str]:
+        """The plate in ``box`` at full resolution, its 4-gon and its four dots, or why not.
+
+        The plate is the blue region there of area in ``area_range`` (px²) that holds
+        ``centre``, or else the largest such region.
+        """
+        h, w = img.shape[:2]
+        bx0, by0, bx1, by1 = box
+        contours, _ = cv2.findContours(
+            self._blue_mask(img[by0:by1, bx0:bx1]), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE
+        )
+        plausible = [k for k in contours if area_range[0] <= cv2.contourArea(k) <= area_range[1]]
+        if not plausible:
+            return None, "no marker-sized blue plate"
+        hint = (float(centre[0] - bx0), float(centre[1] - by0))
+        holding = [k for k in plausible if cv2.pointPolygonTest(k, hint, False) >= 0]
+        outline = max(holding or plausible, key=cv2.contourArea)
+        rx, ry, rw, rh = cv2.boundingRect(outline)
+        if roi and (
+            (rx == 0 and bx0 > 0)
+            or (ry == 0 and by0 > 0)
+            or (rx + rw >= bx1 - bx0 and bx1 < w)
+            or (ry + rh >= by1 - by0 and by1 < h)
+        ):
+            return None, "the plate runs out of the ROI"
+        return self._measure(img, outline, (bx0, by0), area_range)
+
+    def _measure(
+        self,
+        img: Image,
+        outline: NDArray[Any],
+        origin: tuple[int, int],
+        area_range: tuple[float, float],
+    ) -> tuple[_Found | None, str]:
+        """The 4-gon and the four dots of the plate with the full-resolution ``outline``
+        (a contour, in px relative to ``origin``), or why not."""
         cfg = self.config
         h, w = img.shape[:2]
-        c = quad.corners.mean(axis=0)
-        radius = float(np.mean(np.linalg.norm(quad.corners - c, axis=1)))
-        # The 4-gon comes from a smoothed, coarse mask: look a little wider at full size.
-        poly = c + (quad.corners - c) * (1.0 + 3.0 / max(radius, 1.0))
-        x0 = max(math.floor(poly[:, 0].min()) - 1, 0)
-        y0 = max(math.floor(poly[:, 1].min()) - 1, 0)
-        x1 = min(math.ceil(poly[:, 0].max()) + 2, w)
-        y1 = min(math.ceil(poly[:, 1].max()) + 2, h)
+        bx0, by0 = origin
+        rx, ry, rw, rh = cv2.boundingRect(outline)
+        corners = self._as_quad(outline, area_range[0], area_range[1])
+        if corners is None:
+            return None, "the blue plate is not a convex 4-gon"
+        # From here on, work on the plate's bounding box (plus a pixel) only.
+        x0, y0 = max(bx0 + rx - 1, 0), max(by0 + ry - 1, 0)
+        x1, y1 = min(bx0 + rx + rw + 1, w), min(by0 + ry + rh + 1, h)
         crop = img[y0:y1, x0:x1]
-        # The plate at full resolution: the blue region that holds the 4-gon's centre, with
-        # its holes (the dots, §3.7.5) filled, united with its convex hull shrunk by a pixel
-        # (a dot so close to the edge that noise opens its hole to the outside stays in,
-        # and the hull's ragged rim of mixed pixels stays out). Nothing outside is a dot.
-        contours, _ = cv2.findContours(
-            self._blue_mask(crop), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE
+        local = outline + np.array([bx0 - x0, by0 - y0], dtype=outline.dtype)
+        offset = np.array([bx0, by0], dtype=np.float64)
+        quad = _Quad(
+            corners=corners + offset,
+            area=abs(_signed_area(corners)),
+            contour=outline.reshape(-1, 2).astype(np.float64) + offset,
         )
-        centre = (float(c[0] - x0), float(c[1] - y0))
-        holder = [k for k in contours if cv2.pointPolygonTest(k, centre, False) >= 0]
-        if not holder:
-            return None, "the blue 4-gon has no blue plate at full resolution"
-        outline = max(holder, key=cv2.contourArea)
+        # The plate: the blue region with its holes (the dots, §3.7.5) filled, united with
+        # its convex hull shrunk by a pixel (a dot so close to the edge that noise opens
+        # its hole to the outside stays in; the hull's ragged rim of mixed pixels stays
+        # out). Nothing outside the plate can be a dot.
         plate = np.zeros(crop.shape[:2], np.uint8)
-        cv2.fillConvexPoly(plate, cv2.convexHull(outline), 1)
+        cv2.fillConvexPoly(plate, cv2.convexHull(local), 1)
         plate = np.asarray(cv2.erode(plate, _ERODE_KERNEL))
-        cv2.drawContours(plate, [outline], -1, 1, thickness=cv2.FILLED)
+        cv2.drawContours(plate, [local], -1, 1, thickness=cv2.FILLED)
         sel = plate > 0
         score = crop[..., 2].astype(np.int16) - crop[..., 0].astype(np.int16)
         vals = score[sel]
@@ -560,10 +643,11 @@ class MarkerTracker:
         # Otsu on the redness over the plate: the blue against the red dots.
         as_u8 = ((vals.astype(np.int32) + 255) >> 1).astype(np.uint8).reshape(-1, 1)
         t_u8, _ = cv2.threshold(as_u8, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
-        above = vals[vals > 2.0 * t_u8 - 255.0]
+        above = vals[as_u8.ravel() > t_u8]
         if above.size == 0:
             return None, "no red on the blue plate"
-        bg = float(np.median(vals))
+        mid = vals.size // 2
+        bg = float(np.partition(vals, mid)[mid])  # the median: the plate's blue level
         peak = float(above.mean())
         blue_level = float(crop[..., 0][sel].mean())
         if peak <= 0.0 or peak - bg < cfg.dot_contrast_min * max(blue_level, 1.0):
@@ -574,10 +658,11 @@ class MarkerTracker:
         n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
         area_lo = max(cfg.dot_area_min_px, cfg.dot_area_fraction[0] * quad.area)
         area_hi = cfg.dot_area_fraction[1] * quad.area
-        keep = [k for k in range(1, n) if area_lo <= stats[k, cv2.CC_STAT_AREA] <= area_hi]
+        comp_area = stats[1:, cv2.CC_STAT_AREA]
+        keep = np.flatnonzero((comp_area >= area_lo) & (comp_area <= area_hi)) + 1
         if len(keep) != 4:
             return None, f"{len(keep)} red dots on the blue plate, need 4"
-        areas = np.array([float(stats[k, cv2.CC_STAT_AREA]) for k in keep])
+        areas = stats[keep, cv2.CC_STAT_AREA].astype(np.float64)
         if areas.max() > cfg.dot_area_spread_max * areas.min():
             return None, "the red dots differ too much in size"
         # Weight = redness above the blue level: linear in each pixel's red coverage. Each
@@ -599,7 +684,9 @@ class MarkerTracker:
             return None, "a red dot without weight above the blue"
         cx = np.bincount(grown, weights=weight * xs, minlength=5)[1:] / total
         cy = np.bincount(grown, weights=weight * ys, minlength=5)[1:] / total
-        cents = np.stack([cx + x0, cy + y0], axis=1)
+        cents = np.empty((4, 2))
+        cents[:, 0] = cx + x0
+        cents[:, 1] = cy + y0
         return self._order(cents, areas, quad)
 
     def _order(
@@ -673,24 +760,31 @@ def order_dots(
     a convex 4-gon, or whose best fit exceeds ``shape_tolerance`` sizes, are not the marker.
     """
     pts = np.asarray(dots, dtype=np.float64)
-    mean = pts.mean(axis=0)
-    ang = np.arctan2(pts[:, 1] - mean[1], pts[:, 0] - mean[0])
-    idx = np.argsort(ang)  # ascending angle with y down: clockwise on screen
+    # Four points: plain floats are several times faster here than numpy calls.
+    xy = pts.tolist()
+    mx = 0.25 * (xy[0][0] + xy[1][0] + xy[2][0] + xy[3][0])
+    my = 0.25 * (xy[0][1] + xy[1][1] + xy[2][1] + xy[3][1])
+    # Ascending angle with y down: clockwise on screen.
+    order = sorted(range(4), key=lambda i: math.atan2(xy[i][1] - my, xy[i][0] - mx))
+    idx = np.array(order, dtype=np.intp)
     cyc = pts[idx]
 
     def fail(why: str) -> DotOrder:
         return DotOrder(None, None, float("nan"), False, why)
 
-    d = cyc[_ROLLS[1]] - cyc
-    dn = d[_ROLLS[1]]
-    if np.any(d[:, 0] * dn[:, 1] - d[:, 1] * dn[:, 0] <= 0.0):
-        return fail("the four dots do not form a convex 4-gon")
-    size = math.sqrt(abs(_signed_area(cyc)))
+    c = [xy[i] for i in order]
+    area2 = 0.0
+    for i in range(4):
+        (ax, ay), (bx, by), (qx, qy) = c[i], c[(i + 1) % 4], c[(i + 2) % 4]
+        if (bx - ax) * (qy - by) - (by - ay) * (qx - bx) <= 0.0:
+            return fail("the four dots do not form a convex 4-gon")
+        area2 += ax * by - bx * ay
+    size = math.sqrt(0.5 * abs(area2))
     rolled = cyc[_ROLLS]  # rolled[k] starts at the k-th dot of the cycle
-    res = np.einsum("ij,kjd->kid", _layout_residual(tuple(layout)), rolled)
-    rms = np.sqrt(np.sum(res * res, axis=(1, 2)) / 4.0)
-    ranked = np.argsort(rms)
-    k = int(ranked[0])
+    res = np.matmul(_layout_residual(tuple(layout)), rolled)
+    rms = np.sqrt(np.sum(res * res, axis=(1, 2)) / 4.0).tolist()
+    ranked = sorted(range(4), key=rms.__getitem__)
+    k = ranked[0]
     if rms[k] > shape_tolerance * size:
         return fail("the four dots do not have the marker's shape")
     by_continuity = False
@@ -706,7 +800,7 @@ def order_dots(
         if rms[k] > shape_tolerance * size:
             return fail("the four dots do not have the marker's shape")
         by_continuity = True
-    return DotOrder(rolled[k], idx[_ROLLS[k]], float(rms[k]), by_continuity, "")
+    return DotOrder(rolled[k], idx[_ROLLS[k]], rms[k], by_continuity, "")
 
 
 # --- per-camera filter (§3.7.7) ----------------------------------------------------------
@@ -911,7 +1005,7 @@ class DiceConfig:
     """
 
     hues: tuple[tuple[str, float, float], ...] = DEFAULT_DICE_HUES
-    saturation_min: int = 120
+    saturation_min: int = 160
     value_min: int = 40
     area_px: tuple[float, float] = (40.0, 6000.0)
     solidity_min: float = 0.85
@@ -991,6 +1085,9 @@ def _find_dice(
     hsv = cv2.cvtColor(smooth, cv2.COLOR_BGR2HSV)
     hue, sat, val = cv2.split(hsv)
     colored = cv2.bitwise_and(_above(sat, cfg.saturation_min), _above(val, cfg.value_min))
+    # Shading levels come from the unsmoothed value (max of B, G, R): a top face seen at a
+    # low angle may be only a few pixels tall.
+    raw_val = np.asarray(np.max(img, axis=2))
     marker_pts = [np.asarray(d.points, dtype=np.float64) for d in exclude]
     out: list[DiceDetection] = []
     for name, h0, h1 in cfg.hues:
@@ -1017,7 +1114,7 @@ def _find_dice(
                 for p in pts
             ):
                 continue
-            top = _top_face(c, np.asarray(val))
+            top = _top_face(c, raw_val)
             if top is None:
                 continue
             top = _order_from_upper_left(top)
@@ -1092,8 +1189,7 @@ def _upper_face(contour: NDArray[Any], val: NDArray[np.uint8]) -> NDArray[Any] |
     blob = np.zeros((h, w), np.uint8)
     cv2.drawContours(blob, [contour - [x, y]], -1, 1, thickness=cv2.FILLED)
     v = val[y : y + h, x : x + w].astype(np.float64)
-    inner = cv2.erode(blob, _ERODE_KERNEL) > 0
-    vals = v[inner]
+    vals = v[blob > 0]
     if vals.size < 16:
         return None
     centres = np.percentile(vals, [10.0, 50.0, 90.0])
@@ -1118,7 +1214,7 @@ def _upper_face(contour: NDArray[Any], val: NDArray[np.uint8]) -> NDArray[Any] |
             continue
         big = max(cs, key=cv2.contourArea)
         m = cv2.moments(big)
-        if m["m00"] < 0.1 * vals.size:
+        if m["m00"] < 0.05 * vals.size:
             continue
         pieces.append((m["m01"] / m["m00"], big))
     if len(pieces) < 2:
