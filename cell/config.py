@@ -121,11 +121,32 @@ class ApiConfig(_Section):
 
 
 class RerunConfig(_Section):
-    """``telemetry.rerun``: where live telemetry goes."""
+    """``telemetry.rerun``: where live telemetry goes.
+
+    Accepts DESIGN.md's short forms: ``off``, ``spawn``, ``{save: PATH}``,
+    ``{connect: URL}``, or the explicit ``{mode, save, url, image_every}``.
+    """
 
     mode: Literal["off", "save", "spawn", "connect"] = "off"
     save: str | None = None
     url: str | None = None
+    image_every: int = Field(10, ge=1, le=1000, description="log every n-th camera frame")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _short_forms(cls, v: Any) -> Any:
+        if isinstance(v, str):
+            return {"mode": v}
+        if isinstance(v, dict):
+            v = dict(v)
+            if "connect" in v:
+                v["url"] = v.pop("connect")
+                v.setdefault("mode", "connect")
+            if v.get("save") and "mode" not in v:
+                v["mode"] = "save"
+            if v.get("mode") == "save" and not v.get("save"):
+                v["save"] = "runs/cell.rrd"
+        return v
 
 
 class TelemetryConfig(_Section):

@@ -9,7 +9,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -47,6 +47,7 @@ class EventBus:
 
     backlog: int = 200
     queue_size: int = 500
+    listener: Callable[[CellEvent], None] | None = None
     _ids: itertools.count[int] = field(default_factory=lambda: itertools.count(1))
     _subs: list[_Subscriber] = field(default_factory=list)
     _recent: list[CellEvent] = field(default_factory=list)
@@ -56,6 +57,8 @@ class EventBus:
         ev = CellEvent(next(self._ids), type_, time.time(), data)
         self._recent.append(ev)
         del self._recent[: -self.backlog]
+        if self.listener is not None:
+            self.listener(ev)
         for sub in self._subs:
             if sub.queue.full():
                 sub.queue.get_nowait()

@@ -117,8 +117,10 @@ class TrackerStage:
         detect_and_filter: Detector,
         store: MeasurementStore,
         now: Callable[[], float],
+        observer: Callable[[Frame, Measurement], None] | None = None,
     ) -> None:
         self.camera = camera
+        self._observer = observer
         self._detect = detect_and_filter
         self._store = store
         self._now = now
@@ -146,6 +148,11 @@ class TrackerStage:
             rejected=rejected,
         )
         self._store.put(m)
+        if self._observer is not None:
+            try:
+                self._observer(frame, m)
+            except Exception:  # telemetry must never stop a camera
+                log.exception("frame observer failed on %s", self.camera)
         self.processed += 1
         self.busy_s += time.perf_counter() - t0
         return m

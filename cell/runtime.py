@@ -45,9 +45,9 @@ from cell.errors import (
     NotCalibrated,
     TargetUnknown,
 )
-from cell.events import EventBus
+from cell.events import CellEvent, EventBus
 from cell.loopstats import LoopStats
-from cell.pipeline import CameraWorker, MeasurementStore, TrackerStage
+from cell.pipeline import CameraWorker, Measurement, MeasurementStore, TrackerStage
 from cell.safety import (
     DivergenceWatchdog,
     HaltLatch,
@@ -59,7 +59,8 @@ from cell.safety import (
 )
 from cell.states import Event, State, StateMachine, Transition
 from cell.store import JobRecord, Store, TargetRecord
-from cell.types import FloatArray
+from cell.telemetry import Telemetry, TelemetrySettings
+from cell.types import FloatArray, Frame
 from drivers.base import Camera, RobotDriver
 
 log = logging.getLogger(__name__)
@@ -145,14 +146,21 @@ class CellRuntime:
         self.clock = clock
         self.store = store
         self.sim = sim
-        self.events = EventBus()
+        self.events = EventBus(listener=self._event_to_telemetry)
+        rr_cfg = config.telemetry.rerun
+        self.telemetry = Telemetry(
+            TelemetrySettings(rr_cfg.mode, rr_cfg.save, rr_cfg.url, rr_cfg.image_every)
+        )
+        self._target_px: dict[str, FloatArray] = {}
         self.machine = StateMachine(on_transition=self._on_transition)
         self.halt_latch = HaltLatch()
         self.faults: list[dict[str, Any]] = []
         self.measurements = MeasurementStore(list(cameras))
         self.stats = LoopStats(1.0 / config.control.rate_hz)
         self.stages = {
-            name: TrackerStage(name, detectors[name], self.measurements, clock.now)
+            name: TrackerStage(
+                name, detectors[name], self.measurements, clock.now, observer=self._observe
+            )
             for name in cameras
         }
         self._workers: list[CameraWorker] = []
@@ -201,6 +209,7 @@ class CellRuntime:
         interrupted = self.store.fail_interrupted_jobs()
         for job_id in interrupted:
             self.events.publish("job", job_id=job_id, state="failed", reason="interrupted")
+        self.telemetry.start()
         await self.robot.connect()
         self._q_cmd = (await self.robot.state()).q.copy()
         if isinstance(self.clock, VirtualClock):
@@ -234,7 +243,24 @@ class CellRuntime:
             cam.close()
         if self.sim is not None:
             self.sim.close()
+        self.telemetry.close()
         self.store.close()
+
+    # --- telemetry --------------------------------------------------------------------------
+
+    def _observe(self, frame: Frame, m: Measurement) -> None:
+        self.telemetry.frame(
+            frame.camera,
+            frame.seq,
+            frame.t_capture,
+            frame.image,
+            m.raw,
+            self._target_px.get(frame.camera),
+        )
+
+    def _event_to_telemetry(self, ev: CellEvent) -> None:
+        level = "WARN" if ev.type == "fault" else "INFO"
+        self.telemetry.event(f"{ev.type}: {ev.data}", level)
 
     # --- state ------------------------------------------------------------------------------
 
@@ -490,6 +516,7 @@ class CellRuntime:
             )
         record = {"estimate": estimate.to_dict(), "reference_points": meter.reference.tolist()}
         rec = self.store.save_calibration(names, q0.tolist(), record)
+        self.telemetry.singular_values(diag.singular_values)
         self.events.publish("info", message="calibrated", calibration_id=rec.id)
         return {
             "calibration_id": rec.id,
@@ -697,6 +724,8 @@ class CellRuntime:
         prof: Literal["ramp", "min_jerk"] = "ramp" if profile == "ramp" else "min_jerk"
         traj = trajectory.AffineTrajectory.line(start, goal.affine, duration_s, profile=prof)
         goal_pts = goal.points
+        self._target_px = {name: goal_pts[i] for i, name in enumerate(cameras)}
+        last_tick: float | None = None
         q_cmd = (await self.robot.state()).q.copy()
         v_prev = np.zeros(6)
         state = ctl.initial_state()
@@ -795,6 +824,19 @@ class CellRuntime:
             else:
                 overrun.update(False)
             progress.update(t=t, residual_px=residual, tracking_px=tracking, ticks=ticks)
+            if self.telemetry.enabled:
+                period = None if last_tick is None else (tick_start - last_tick) * 1e3
+                self.telemetry.tick(
+                    self.stats.ticks,
+                    tick_start,
+                    [cameras[i] for i in active],
+                    measured,
+                    ref_now,
+                    q_cmd,
+                    tracking,
+                    period,
+                )
+            last_tick = tick_start
             if t >= traj.duration:
                 if residual < c.converge_px:
                     settled_since = tick_start if settled_since is None else settled_since
