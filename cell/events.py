@@ -51,20 +51,28 @@ class EventBus:
     _ids: itertools.count[int] = field(default_factory=lambda: itertools.count(1))
     _subs: list[_Subscriber] = field(default_factory=list)
     _recent: list[CellEvent] = field(default_factory=list)
+    _loop: asyncio.AbstractEventLoop | None = None
 
     def publish(self, type_: str, **data: Any) -> CellEvent:
-        """Send an event to every subscriber without waiting."""
+        """Send an event to every subscriber without waiting; safe from any thread."""
         ev = CellEvent(next(self._ids), type_, time.time(), data)
         self._recent.append(ev)
         del self._recent[: -self.backlog]
         if self.listener is not None:
             self.listener(ev)
+        loop = self._loop
+        if loop is not None and _running_loop() is not loop:
+            loop.call_soon_threadsafe(self._deliver, ev)
+        else:
+            self._deliver(ev)
+        return ev
+
+    def _deliver(self, ev: CellEvent) -> None:
         for sub in self._subs:
             if sub.queue.full():
                 sub.queue.get_nowait()
                 sub.dropped += 1
             sub.queue.put_nowait(ev)
-        return ev
 
     def recent(self) -> list[CellEvent]:
         """The last events, oldest first."""
@@ -72,6 +80,7 @@ class EventBus:
 
     async def subscribe(self) -> AsyncIterator[CellEvent]:
         """Events from now on, until the consumer stops iterating."""
+        self._loop = asyncio.get_running_loop()
         sub = _Subscriber(asyncio.Queue(self.queue_size))
         self._subs.append(sub)
         try:
@@ -79,3 +88,10 @@ class EventBus:
                 yield await sub.queue.get()
         finally:
             self._subs.remove(sub)
+
+
+def _running_loop() -> asyncio.AbstractEventLoop | None:
+    try:
+        return asyncio.get_running_loop()
+    except RuntimeError:
+        return None

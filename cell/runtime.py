@@ -48,6 +48,7 @@ from cell.errors import (
 from cell.events import CellEvent, EventBus
 from cell.loopstats import LoopStats
 from cell.pipeline import CameraWorker, Measurement, MeasurementStore, TrackerStage
+from cell.rtthread import LoopThread
 from cell.safety import (
     DivergenceWatchdog,
     HaltLatch,
@@ -176,6 +177,8 @@ class CellRuntime:
             max_accel=np.full(6, math.radians(config.safety.max_accel_deg_s2)),
         )
         self._started = False
+        self._loop_thread: LoopThread | None = None
+        self.loop_priority = "main event loop"
 
     # --- construction -----------------------------------------------------------------------
 
@@ -212,6 +215,10 @@ class CellRuntime:
         self.telemetry.start()
         await self.robot.connect()
         self._q_cmd = (await self.robot.state()).q.copy()
+        if self.config.control.realtime_priority and not self.clock.virtual:
+            self._loop_thread = LoopThread()
+            self.loop_priority = self._loop_thread.start()
+            self.events.publish("info", message=f"control loop thread: {self.loop_priority}")
         if isinstance(self.clock, VirtualClock):
             vclock = self.clock
             for name, cam in self.cameras.items():
@@ -237,6 +244,8 @@ class CellRuntime:
             await self.robot.stop()
         for w in self._workers:
             w.stop()
+        if self._loop_thread is not None:
+            self._loop_thread.stop()
         with contextlib.suppress(Exception):
             await self.robot.close()
         for cam in self.cameras.values():
@@ -322,7 +331,7 @@ class CellRuntime:
             "gripper_closed": js.gripper_closed,
             "holding": js.holding,
             "cameras": cams,
-            "loop": self.stats.report(),
+            "loop": {**self.stats.report(), "thread": self.loop_priority},
             "job": job,
             "calibration_id": None if cal is None else cal.id,
             "faults": list(self.faults[-10:]),
@@ -634,7 +643,9 @@ class CellRuntime:
         }
 
         async def body(job: _ActiveJob) -> dict[str, Any]:
-            res = await self._servo(cameras, ref, est, ctl, goal, duration_s, profile, job.progress)
+            res = await self._run_servo(
+                cameras, ref, est, ctl, goal, duration_s, profile, job.progress
+            )
             return res.as_dict()
 
         return self._launch("move", request, Event.MOVE, body)
@@ -693,6 +704,12 @@ class CellRuntime:
             broyden=control.BroydenConfig(enabled=c.broyden),
         )
         return control.Controller(cfg, est)
+
+    async def _run_servo(self, *args: Any) -> ServoResult:
+        """Run the servo loop, in the real-time loop thread when there is one."""
+        if self._loop_thread is not None:
+            return await self._loop_thread.run(self._servo(*args))
+        return await self._servo(*args)
 
     async def _servo(
         self,
@@ -917,7 +934,7 @@ class CellRuntime:
                 cameras, ref, step.get("target"), step.get("affine"), step.get("relative")
             )
             ctl = self._controller(est, len(cameras))
-            res = await self._servo(
+            res = await self._run_servo(
                 cameras,
                 ref,
                 est,

@@ -1,0 +1,61 @@
+"""A dedicated thread with its own event loop for the control loop, at SCHED_FIFO if allowed.
+
+On wall time the servo loop can run here instead of on the main loop, so that API traffic
+and job bookkeeping on the main loop cannot delay a tick. Real-time priority needs
+CAP_SYS_NICE (or root); without it the thread runs at normal priority and ``priority``
+says why.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import threading
+from collections.abc import Coroutine
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+
+
+class LoopThread:
+    """An asyncio loop in its own thread; ``run`` executes a coroutine there."""
+
+    def __init__(self, name: str = "control-loop", fifo_priority: int | None = 50) -> None:
+        self.name = name
+        self.fifo_priority = fifo_priority
+        self.priority = "normal"
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._ready = threading.Event()
+        self._thread = threading.Thread(target=self._main, name=name, daemon=True)
+
+    def start(self) -> str:
+        """Start the thread; returns the priority it got (``SCHED_FIFO n`` or why not)."""
+        self._thread.start()
+        self._ready.wait(5.0)
+        return self.priority
+
+    def _main(self) -> None:
+        if self.fifo_priority is not None:
+            try:
+                # pid 0 is the calling thread on Linux.
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.fifo_priority))
+                self.priority = f"SCHED_FIFO {self.fifo_priority}"
+            except (AttributeError, OSError) as exc:
+                self.priority = f"normal (SCHED_FIFO not allowed: {exc})"
+        loop = asyncio.new_event_loop()
+        self._loop = loop
+        self._ready.set()
+        loop.run_forever()
+        loop.close()
+
+    async def run(self, coro: Coroutine[Any, Any, T]) -> T:
+        """Run ``coro`` on the thread's loop; cancelling the caller cancels it there."""
+        assert self._loop is not None, "start() the loop thread first"
+        fut = asyncio.run_coroutine_threadsafe(coro, self._loop)
+        return await asyncio.wrap_future(fut)
+
+    def stop(self) -> None:
+        """Stop the loop and join the thread."""
+        if self._loop is not None:
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            self._thread.join(timeout=5.0)
