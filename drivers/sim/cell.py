@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 import pybullet as p
+from scipy.spatial.transform import Rotation
 
 from cell.errors import ConfigError, DriverUnavailable, LimitViolation
 from cell.types import FloatArray, Image
@@ -107,42 +108,8 @@ def _pose(pos: Any, orn: Any) -> FloatArray:
 
 
 def _quat(r: FloatArray) -> list[float]:
-    """xyzw quaternion of a rotation matrix."""
-    m = r
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = math.sqrt(tr + 1.0) * 2
-        w, x, y, z = (
-            0.25 * s,
-            (m[2, 1] - m[1, 2]) / s,
-            (m[0, 2] - m[2, 0]) / s,
-            (m[1, 0] - m[0, 1]) / s,
-        )
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
-        w, x, y, z = (
-            (m[2, 1] - m[1, 2]) / s,
-            0.25 * s,
-            (m[0, 1] + m[1, 0]) / s,
-            (m[0, 2] + m[2, 0]) / s,
-        )
-    elif m[1, 1] > m[2, 2]:
-        s = math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
-        w, x, y, z = (
-            (m[0, 2] - m[2, 0]) / s,
-            (m[0, 1] + m[1, 0]) / s,
-            0.25 * s,
-            (m[1, 2] + m[2, 1]) / s,
-        )
-    else:
-        s = math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
-        w, x, y, z = (
-            (m[1, 0] - m[0, 1]) / s,
-            (m[0, 2] + m[2, 0]) / s,
-            (m[1, 2] + m[2, 1]) / s,
-            0.25 * s,
-        )
-    return [float(x), float(y), float(z), float(w)]
+    """xyzw quaternion (pybullet's order) of a rotation matrix."""
+    return [float(v) for v in Rotation.from_matrix(r).as_quat()]
 
 
 @dataclass
@@ -179,6 +146,7 @@ class _SimCameraState:
     static_depth: npt.NDArray[np.float32] = field(
         default_factory=lambda: np.zeros((0, 0), np.float32)
     )
+    covered: bool = False  # fault injection: the lens is covered, the image is black
 
 
 class SimCell:
@@ -224,6 +192,7 @@ class SimCell:
         except BaseException:
             p.disconnect(physicsClientId=cid)
             raise
+        self._wall0 = _time.monotonic()  # realtime pacing starts once the cell stands
 
     @classmethod
     def from_scene(
@@ -806,10 +775,17 @@ class SimCell:
         """Advance the clock by ``dt`` s."""
         self.advance_to(self._time + dt)
 
+    @property
+    def wall_origin(self) -> float:
+        """``time.monotonic()`` at the cell's time 0 (realtime pacing's time base)."""
+        return self._wall0
+
     def sync_wall_clock(self) -> None:
         """In realtime pacing, bring the clock (and physics) up to the wall clock."""
         if self.pacing == "realtime":
-            self.advance_to(max(self._time, _time.monotonic() - self._wall0))
+            # Under the lock: another thread may advance the clock between read and call.
+            with self._lock:
+                self.advance_to(max(self._time, _time.monotonic() - self._wall0))
 
     # --- seeing -------------------------------------------------------------------
 
@@ -878,6 +854,9 @@ class SimCell:
         at a fraction of the TinyRenderer's cost.
         """
         cam = self._cam(camera_name)
+        if cam.covered:
+            w, h = cam.config.resolution
+            return np.zeros((int(h), int(w), 3), np.uint8)
         with self._lock:
             self._check_open()
             self._present()
@@ -889,6 +868,10 @@ class SimCell:
         if cam.config.brightness != 1.0:
             out = cv2.convertScaleAbs(out, alpha=cam.config.brightness).astype(np.uint8, copy=False)
         return out
+
+    def set_covered(self, camera_name: str, covered: bool) -> None:
+        """Fault injection: cover (black image) or uncover a camera's lens."""
+        self._cam(camera_name).covered = bool(covered)
 
     def truth(self) -> dict[str, Any]:
         """Ground truth at the current time, noise-free.
