@@ -45,9 +45,10 @@ from cell.errors import (
     NotCalibrated,
     TargetUnknown,
 )
-from cell.events import EventBus
+from cell.events import CellEvent, EventBus
 from cell.loopstats import LoopStats
-from cell.pipeline import CameraWorker, MeasurementStore, TrackerStage
+from cell.pipeline import CameraWorker, Measurement, MeasurementStore, TrackerStage
+from cell.rtthread import LoopThread
 from cell.safety import (
     DivergenceWatchdog,
     HaltLatch,
@@ -59,7 +60,8 @@ from cell.safety import (
 )
 from cell.states import Event, State, StateMachine, Transition
 from cell.store import JobRecord, Store, TargetRecord
-from cell.types import FloatArray
+from cell.telemetry import Telemetry, TelemetrySettings
+from cell.types import FloatArray, Frame
 from drivers.base import Camera, RobotDriver
 
 log = logging.getLogger(__name__)
@@ -145,14 +147,21 @@ class CellRuntime:
         self.clock = clock
         self.store = store
         self.sim = sim
-        self.events = EventBus()
+        self.events = EventBus(listener=self._event_to_telemetry)
+        rr_cfg = config.telemetry.rerun
+        self.telemetry = Telemetry(
+            TelemetrySettings(rr_cfg.mode, rr_cfg.save, rr_cfg.url, rr_cfg.image_every)
+        )
+        self._target_px: dict[str, FloatArray] = {}
         self.machine = StateMachine(on_transition=self._on_transition)
         self.halt_latch = HaltLatch()
         self.faults: list[dict[str, Any]] = []
         self.measurements = MeasurementStore(list(cameras))
         self.stats = LoopStats(1.0 / config.control.rate_hz)
         self.stages = {
-            name: TrackerStage(name, detectors[name], self.measurements, clock.now)
+            name: TrackerStage(
+                name, detectors[name], self.measurements, clock.now, observer=self._observe
+            )
             for name in cameras
         }
         self._workers: list[CameraWorker] = []
@@ -168,6 +177,8 @@ class CellRuntime:
             max_accel=np.full(6, math.radians(config.safety.max_accel_deg_s2)),
         )
         self._started = False
+        self._loop_thread: LoopThread | None = None
+        self.loop_priority = "main event loop"
 
     # --- construction -----------------------------------------------------------------------
 
@@ -201,8 +212,13 @@ class CellRuntime:
         interrupted = self.store.fail_interrupted_jobs()
         for job_id in interrupted:
             self.events.publish("job", job_id=job_id, state="failed", reason="interrupted")
+        self.telemetry.start()
         await self.robot.connect()
         self._q_cmd = (await self.robot.state()).q.copy()
+        if self.config.control.realtime_priority and not self.clock.virtual:
+            self._loop_thread = LoopThread()
+            self.loop_priority = self._loop_thread.start()
+            self.events.publish("info", message=f"control loop thread: {self.loop_priority}")
         if isinstance(self.clock, VirtualClock):
             vclock = self.clock
             for name, cam in self.cameras.items():
@@ -228,13 +244,32 @@ class CellRuntime:
             await self.robot.stop()
         for w in self._workers:
             w.stop()
+        if self._loop_thread is not None:
+            self._loop_thread.stop()
         with contextlib.suppress(Exception):
             await self.robot.close()
         for cam in self.cameras.values():
             cam.close()
         if self.sim is not None:
             self.sim.close()
+        self.telemetry.close()
         self.store.close()
+
+    # --- telemetry --------------------------------------------------------------------------
+
+    def _observe(self, frame: Frame, m: Measurement) -> None:
+        self.telemetry.frame(
+            frame.camera,
+            frame.seq,
+            frame.t_capture,
+            frame.image,
+            m.raw,
+            self._target_px.get(frame.camera),
+        )
+
+    def _event_to_telemetry(self, ev: CellEvent) -> None:
+        level = "WARN" if ev.type == "fault" else "INFO"
+        self.telemetry.event(f"{ev.type}: {ev.data}", level)
 
     # --- state ------------------------------------------------------------------------------
 
@@ -296,7 +331,7 @@ class CellRuntime:
             "gripper_closed": js.gripper_closed,
             "holding": js.holding,
             "cameras": cams,
-            "loop": self.stats.report(),
+            "loop": {**self.stats.report(), "thread": self.loop_priority},
             "job": job,
             "calibration_id": None if cal is None else cal.id,
             "faults": list(self.faults[-10:]),
@@ -490,6 +525,7 @@ class CellRuntime:
             )
         record = {"estimate": estimate.to_dict(), "reference_points": meter.reference.tolist()}
         rec = self.store.save_calibration(names, q0.tolist(), record)
+        self.telemetry.singular_values(diag.singular_values)
         self.events.publish("info", message="calibrated", calibration_id=rec.id)
         return {
             "calibration_id": rec.id,
@@ -607,7 +643,9 @@ class CellRuntime:
         }
 
         async def body(job: _ActiveJob) -> dict[str, Any]:
-            res = await self._servo(cameras, ref, est, ctl, goal, duration_s, profile, job.progress)
+            res = await self._run_servo(
+                cameras, ref, est, ctl, goal, duration_s, profile, job.progress
+            )
             return res.as_dict()
 
         return self._launch("move", request, Event.MOVE, body)
@@ -667,6 +705,12 @@ class CellRuntime:
         )
         return control.Controller(cfg, est)
 
+    async def _run_servo(self, *args: Any) -> ServoResult:
+        """Run the servo loop, in the real-time loop thread when there is one."""
+        if self._loop_thread is not None:
+            return await self._loop_thread.run(self._servo(*args))
+        return await self._servo(*args)
+
     async def _servo(
         self,
         cameras: list[str],
@@ -697,6 +741,8 @@ class CellRuntime:
         prof: Literal["ramp", "min_jerk"] = "ramp" if profile == "ramp" else "min_jerk"
         traj = trajectory.AffineTrajectory.line(start, goal.affine, duration_s, profile=prof)
         goal_pts = goal.points
+        self._target_px = {name: goal_pts[i] for i, name in enumerate(cameras)}
+        last_tick: float | None = None
         q_cmd = (await self.robot.state()).q.copy()
         v_prev = np.zeros(6)
         state = ctl.initial_state()
@@ -795,6 +841,19 @@ class CellRuntime:
             else:
                 overrun.update(False)
             progress.update(t=t, residual_px=residual, tracking_px=tracking, ticks=ticks)
+            if self.telemetry.enabled:
+                period = None if last_tick is None else (tick_start - last_tick) * 1e3
+                self.telemetry.tick(
+                    self.stats.ticks,
+                    tick_start,
+                    [cameras[i] for i in active],
+                    measured,
+                    ref_now,
+                    q_cmd,
+                    tracking,
+                    period,
+                )
+            last_tick = tick_start
             if t >= traj.duration:
                 if residual < c.converge_px:
                     settled_since = tick_start if settled_since is None else settled_since
@@ -875,7 +934,7 @@ class CellRuntime:
                 cameras, ref, step.get("target"), step.get("affine"), step.get("relative")
             )
             ctl = self._controller(est, len(cameras))
-            res = await self._servo(
+            res = await self._run_servo(
                 cameras,
                 ref,
                 est,
