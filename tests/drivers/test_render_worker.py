@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import math
 import os
 import signal
@@ -188,3 +189,41 @@ def test_a_script_without_a_main_guard_starts_a_realtime_cell(tmp_path: Path) ->
     )
     assert out.returncode == 0, out.stderr
     assert out.stdout.count("RENDERED") == 1 and "(48, 64, 3)" in out.stdout
+
+
+def test_the_wall_time_runtime_sees_a_dead_worker_and_close_stops_them_all(
+    tmp_path: Path,
+) -> None:
+    from cell.config import parse_config
+    from cell.runtime import CellRuntime
+
+    cfg = parse_config(
+        {
+            "store": {"path": str(tmp_path / "cell.db")},
+            "robot": {"time": "wall"},
+            "cameras": [
+                _camera("left", -0.96, [160, 120]),
+                _camera("right", 0.96, [160, 120]),
+            ],
+        }
+    )
+    rt = CellRuntime.from_config(cfg)
+    assert rt.sim is not None
+
+    async def scenario() -> None:
+        await rt.start()
+        procs = {name: w.process for name, w in rt.sim._renderers.items()}
+        os.kill(procs["left"].pid, signal.SIGKILL)
+        left = next(w for w in rt._workers if w.camera == "left")
+        for _ in range(200):  # the capture thread meets the dead worker within a frame or two
+            if left.capture_errors:
+                break
+            await asyncio.sleep(0.05)
+        assert left.capture_errors and "render worker" in (left.last_error or "")
+        right = next(w for w in rt._workers if w.camera == "right")
+        assert right.capture_errors == 0
+        await rt.close()
+        assert not any(p.is_alive() for p in procs.values())
+        assert procs["right"].exitcode == 0
+
+    asyncio.run(scenario())
