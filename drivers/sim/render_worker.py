@@ -18,13 +18,16 @@ through ``multiprocessing.shared_memory``: 0.16 ms per round trip against 1.1 ms
 sending the image through the pipe (measured on the development machine). The main
 process blocks in ``Connection.poll``, which releases the GIL, so the control loop runs
 while a frame renders.
+
+Workers keep the controller's scheduling priority: niced ones starved when the cores were
+busy (a 320×240 frame took 18–24 ms instead of 7 ms at nice +5 with a load of 2.5 on two
+cores). To protect the control loop from them, use ``control.realtime_priority``.
 """
 
 from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
-import os
 import sys
 import threading
 import time
@@ -44,9 +47,6 @@ from drivers.sim.scene import SceneConfig
 READY_TIMEOUT_S: Final = 120.0  # building a cell in a fresh interpreter: ~1–2 s, more when loaded
 FRAME_TIMEOUT_S: Final = 10.0  # a frame takes ~20 ms; beyond this the worker is hung
 STOP_TIMEOUT_S: Final = 2.0
-# The renderer yields the CPU to the controller when cores are short, as a separate device
-# would not compete for them at all.
-WORKER_NICE: Final = 5
 
 _OK: Final = b"k"
 _ERROR: Final = b"e"
@@ -214,8 +214,6 @@ def _start_without_main(process: BaseProcess) -> None:
 
 def _serve(conn: Connection, scene: SceneConfig, seed: int, camera: str, shm_name: str) -> None:
     """The worker process: build the cell, then render one frame per snapshot received."""
-    with contextlib.suppress(OSError):
-        os.nice(WORKER_NICE)
     try:
         from drivers.sim.cell import SimCell
 
