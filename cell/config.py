@@ -59,9 +59,14 @@ class ControlConfig(_Section):
         30.0, gt=0, le=450, description="velocity clamp on every joint while servoing"
     )
     converge_px: float = Field(
-        0.15, gt=0, description="a move has arrived when the marker residual stays below this"
+        0.05,
+        gt=0,
+        description="arrived when the dots' displacement, averaged over settle_s, is below this",
     )
-    settle_s: float = Field(0.5, ge=0, description="how long the residual must stay low")
+    settle_s: float = Field(1.0, ge=0, description="window over which the residual is averaged")
+    settle_gain: float = Field(
+        0.3, gt=0, le=1, description="gain factor after the trajectory ends (noise averaging)"
+    )
     timeout_s: float = Field(30.0, gt=0, description="a move not arrived by then fails")
     broyden: bool = Field(False, description="refine the Jacobian online while moving")
     degrade: bool = Field(False, description="carry on with the remaining cameras when one is lost")
@@ -76,8 +81,17 @@ class CalibrationConfig(_Section):
     step_deg: float | list[float] = Field(3.0, description="test-movement step per joint")
     mode: Literal["central", "forward"] = "central"
     frames: int = Field(5, ge=1, le=100, description="still frames averaged per measurement")
+    teach_frames: int = Field(
+        20, ge=1, le=500, description="still frames averaged when a target is taught"
+    )
     max_condition: float = Field(
         1e4, gt=1, description="a weighted Jacobian worse than this is refused"
+    )
+    accuracy_px: float = Field(
+        0.05,
+        gt=0,
+        le=5,
+        description="tracker accuracy (px): floor of the noise σ that weights the Jacobian",
     )
 
     @field_validator("step_deg")

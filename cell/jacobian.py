@@ -625,6 +625,7 @@ def estimate_from_stops(
     *,
     weighting: Weighting = "noise",
     damping: float = 0.0,
+    sigma_floor: ArrayLike | None = None,
 ) -> JacobianEstimate:
     """J_est from the frames recorded at a plan's stops.
 
@@ -637,6 +638,9 @@ def estimate_from_stops(
         stops: from :meth:`CalibrationPlan.stops`.
         samples: per stop, (frames, 6k) affine poses recorded there.
         q_reached: optional per-stop joint readings in rad.
+        sigma_floor: (6k,) lower bound on the noise σ (default ``SIGMA_FLOOR``); a
+            deterministic image (a noise-free simulated camera) would otherwise get an
+            almost infinite weight and drown out the other cameras.
 
     Raises:
         ConfigError: if the samples do not match the stops.
@@ -675,7 +679,8 @@ def estimate_from_stops(
     return estimate_jacobian(
         np.array(dq_rows),
         np.array(da_rows),
-        groups,
+        None,
+        sigma=noise_sigma(groups, floor=sigma_floor),
         weighting=weighting,
         damping=damping,
         q0=stops[starts[0]].q,

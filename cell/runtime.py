@@ -19,6 +19,7 @@ loop; on wall time it sleeps against absolute deadlines. The same code runs on b
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import logging
 import math
@@ -94,8 +95,8 @@ class ServoResult:
     """How a servo move ended.
 
     Attributes:
-        residual_px: final RMS distance of the marker dots from their target, over all
-            cameras in use (px).
+        residual_px: RMS over all dots of all cameras in use of each dot's displacement
+            from its target, the displacement averaged over the settle window (px).
         ticks: control ticks run.
         duration_s: cell time from start to arrival (s).
         cameras: cameras used at the end (fewer than configured after degradation).
@@ -511,7 +512,9 @@ class CellRuntime:
             samples.append(np.stack([meter(f) for f in frames]))
             reached.append((await self.robot.state()).q.copy())
         assert meter is not None
-        estimate = jacobian.estimate_from_stops(stops, samples, reached)
+        estimate = jacobian.estimate_from_stops(
+            stops, samples, reached, sigma_floor=_sigma_floor(meter.reference, cfg.accuracy_px)
+        )
         diag = estimate.diagnostics
         cond = float(diag.condition_number)
         if not math.isfinite(cond) or cond > cfg.max_condition or diag.rank < 6:
@@ -597,7 +600,7 @@ class CellRuntime:
         cameras, ref, _ = self._active_calibration()
         if self._motion_lock.locked():
             raise Busy("cannot teach while the robot is moving")
-        pts = await self._collect(self.config.calibration.frames, cameras)
+        pts = await self._collect(self.config.calibration.teach_frames, cameras)
         mean = np.stack([np.mean(pts[n], axis=0) for n in cameras])
         affine = control.affine_pose(ref, mean)
         cal = self.store.active_calibration()
@@ -682,7 +685,11 @@ class CellRuntime:
         return _Goal(vec, None, _points_of(ref, vec))
 
     def _controller(
-        self, est: jacobian.JacobianEstimate, k: int, rows: list[int] | None = None
+        self,
+        est: jacobian.JacobianEstimate,
+        k: int,
+        rows: list[int] | None = None,
+        p_scale: float = 1.0,
     ) -> control.Controller:
         """The controller for ``est``; raises ``UnstableGain`` before any motion."""
         c = self.config.control
@@ -695,7 +702,7 @@ class CellRuntime:
         cfg = control.ControlConfig(
             h=1.0 / c.rate_hz,
             max_joint_speed=(math.radians(c.max_joint_speed_deg_s),) * 6,
-            p=c.gains.p,
+            p=c.gains.p * p_scale,
             i=c.gains.i,
             d=c.gains.d,
             gain_matrix=tuple(float(x) for x in gmat),
@@ -746,6 +753,7 @@ class CellRuntime:
         q_cmd = (await self.robot.state()).q.copy()
         v_prev = np.zeros(6)
         state = ctl.initial_state()
+        fine = self._controller(ctl.estimate, len(cameras), None, c.settle_gain)
         dog = DivergenceWatchdog(
             grow_ticks=self.config.safety.divergence_ticks,
             factor=self.config.safety.divergence_factor,
@@ -756,7 +764,8 @@ class CellRuntime:
         last_seq = {name: -1 for name in cameras}
         t0 = self.clock.now()
         deadline = t0
-        settled_since: float | None = None
+        settle_ticks = max(1, round(c.settle_s / h))
+        window: collections.deque[FloatArray] = collections.deque(maxlen=settle_ticks)
         ticks = 0
         residual = math.inf
         self.stats.restart()
@@ -779,6 +788,7 @@ class CellRuntime:
                 if c.degrade and sub is not None and sub.diagnostics.rank == 6:
                     active = keep
                     ctl = self._controller(sub, len(keep), rows)
+                    fine = self._controller(sub, len(keep), rows, c.settle_gain)
                     state = ctl.initial_state()
                     meter = control.AffinePoseMeter(ref[active])
                     self.events.publish(
@@ -805,7 +815,10 @@ class CellRuntime:
             ref_now = _rows(traj.sample(t), active)
             ref_next = _rows(traj.sample(ctl.feed_forward_time(t)), active)
             w1 = time.perf_counter()
-            dq, state, _info = ctl.step(state, measured, ref_now, ref_next)
+            # After the trajectory, a lower gain averages the dots' pixel noise over more
+            # frames while the marker settles on its target.
+            law = ctl if t < traj.duration else fine
+            dq, state, _info = law.step(state, measured, ref_now, ref_next)
             w2 = time.perf_counter()
             try:
                 cmd = limit_command(self.limits, q_cmd, q_cmd + dq, v_prev, h)
@@ -855,18 +868,23 @@ class CellRuntime:
                 )
             last_tick = tick_start
             if t >= traj.duration:
-                if residual < c.converge_px:
-                    settled_since = tick_start if settled_since is None else settled_since
-                    if tick_start - settled_since >= c.settle_s:
+                # Arrival: the residual averaged over the last settle_s is below the bound
+                # (a single frame's residual carries the dots' pixel noise).
+                window.append(pts - sub_goal)
+                if len(window) >= settle_ticks:
+                    # Average the dots' displacement first: pixel noise cancels, an offset
+                    # from the target does not.
+                    settled_px = _rms(np.mean(np.stack(window), axis=0))
+                    if settled_px < c.converge_px:
+                        residual = settled_px
                         break
-                else:
-                    settled_since = None
                 if t > traj.duration + c.timeout_s:
                     await self._hold()
                     raise MoveTimeout(
                         f"the move did not converge within {c.timeout_s:g} s after its "
-                        f"trajectory ended (residual {residual:.2f} px)",
-                        residual_px=residual,
+                        f"trajectory ended (residual {_window_rms(window):.2f} px, "
+                        f"bound {c.converge_px:g} px)",
+                        residual_px=_window_rms(window),
                     )
         await self._hold()
         return ServoResult(residual, ticks, self.clock.now() - t0, [cameras[i] for i in active])
@@ -1030,6 +1048,22 @@ def _virtual_capture(cam: Camera, stage: TrackerStage) -> Callable[[float], None
     return capture
 
 
+def _sigma_floor(reference: FloatArray, accuracy_px: float) -> FloatArray:
+    """Per-mode noise floor (6k) from the tracker's accuracy and each marker image's size.
+
+    Still frames show only the temporal noise; a tracker's systematic sub-pixel errors do
+    not flicker. Flooring σ at the accuracy (px for translations, px over the marker's RMS
+    radius for the dimensionless modes) keeps one noise-free camera from taking all the
+    weight in J⁺_W.
+    """
+    out = []
+    for pts in reference:
+        radius = float(np.sqrt(np.mean(np.sum((pts - pts.mean(axis=0)) ** 2, axis=1))))
+        lin = accuracy_px / max(radius, 1.0)
+        out.extend([accuracy_px, accuracy_px, lin, lin, lin, lin])
+    return np.asarray(out, dtype=np.float64)
+
+
 def _points(m: Any) -> FloatArray:
     pts: FloatArray = m.points
     return pts
@@ -1067,6 +1101,10 @@ def _compose_relative(start: FloatArray, rel: FloatArray) -> FloatArray:
     for i in range(0, start.size, 6):
         out.append(lie.log(lie.compose(lie.exp(rel[i : i + 6]), lie.exp(start[i : i + 6]))))
     return np.concatenate(out)
+
+
+def _window_rms(window: collections.deque[FloatArray]) -> float:
+    return _rms(np.mean(np.stack(window), axis=0)) if window else math.inf
 
 
 def _rms(d: FloatArray) -> float:

@@ -862,12 +862,68 @@ class SimCell:
             self._present()
             self._sync_marker(cam)
             moving, depth = self._raw_render(cam)
+            patch = self._marker_patch(cam) if cam.config.antialias > 1 else None
         nearer = (depth < cam.static_depth).view(np.uint8)
         out = cam.static_bgr.copy()
         cv2.copyTo(moving, nearer, out)
+        if patch is not None:
+            x0, y0, img = patch
+            out[y0 : y0 + img.shape[0], x0 : x0 + img.shape[1]] = img
         if cam.config.brightness != 1.0:
             out = cv2.convertScaleAbs(out, alpha=cam.config.brightness).astype(np.uint8, copy=False)
         return out
+
+    def _marker_patch(self, cam: _SimCameraState) -> tuple[int, int, Image] | None:
+        """The marker's neighbourhood rendered at ``antialias``² samples per pixel.
+
+        A real sensor integrates light over each pixel's area; the TinyRenderer samples
+        pixel centres, so a dot of a few pixels would have a centroid that jumps as it
+        crosses the pixel grid. Only a window around the marker is supersampled (it is
+        where sub-pixel detail matters, and it is small), then area-averaged down.
+        """
+        s = int(cam.config.antialias)
+        pin = cam.pinhole
+        m = self._link_pose("plate") @ self._plate_marker
+        corners = np.column_stack([self._dots_uv * 1.9, np.zeros(4)]) @ m[:3, :3].T + m[:3, 3]
+        if (pin.to_camera(corners)[:, 2] <= pin.near).any():
+            return None
+        uv = pin.project(corners)
+        x0 = max(int(np.floor(uv[:, 0].min())) - 2, 0)
+        y0 = max(int(np.floor(uv[:, 1].min())) - 2, 0)
+        x1 = min(int(np.ceil(uv[:, 0].max())) + 3, pin.width)
+        y1 = min(int(np.ceil(uv[:, 1].max())) + 3, pin.height)
+        if x1 - x0 < 2 or y1 - y0 < 2 or (x1 - x0) * (y1 - y0) > 40000:
+            return None
+        w, h = (x1 - x0) * s, (y1 - y0) * s
+        # Sub-pixel j of the window covers full-image x0 − ½ + (j + ½)/s (pixel centres).
+        sub = PinholeCamera(
+            w,
+            h,
+            pin.focal_px * s,
+            s * (pin.cx - x0 + 0.5) - 0.5,
+            s * (pin.cy - y0 + 0.5) - 0.5,
+            pin.pose,
+            pin.near,
+            pin.far,
+        )
+        _, _, rgba, depth, _ = p.getCameraImage(
+            w,
+            h,
+            cam.view,
+            sub.projection_matrix(),
+            renderer=p.ER_TINY_RENDERER,
+            flags=p.ER_NO_SEGMENTATION_MASK,
+            shadow=0,
+            physicsClientId=self._cid,
+            **_LIGHT,
+        )
+        moving = cv2.cvtColor(np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4), cv2.COLOR_RGBA2BGR)
+        d = np.asarray(depth, dtype=np.float32).reshape(h, w)
+        back = cv2.resize(cam.static_bgr[y0:y1, x0:x1], (w, h), interpolation=cv2.INTER_NEAREST)
+        back_d = cv2.resize(cam.static_depth[y0:y1, x0:x1], (w, h), interpolation=cv2.INTER_NEAREST)
+        cv2.copyTo(moving, (d < back_d).view(np.uint8), back)
+        small = cv2.resize(back, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+        return x0, y0, small.astype(np.uint8, copy=False)
 
     def set_covered(self, camera_name: str, covered: bool) -> None:
         """Fault injection: cover (black image) or uncover a camera's lens."""

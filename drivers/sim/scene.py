@@ -142,6 +142,7 @@ class CameraConfig(_Model):
     rate_hz: float = Field(default=30.0, gt=0.0, le=1000.0)
     noise_px: float = Field(default=0.0, ge=0.0, le=10.0)
     brightness: float = Field(default=1.0, gt=0.0, le=4.0)
+    antialias: int = Field(default=3, ge=1, le=4)
 
     @model_validator(mode="after")
     def _check(self) -> CameraConfig:
