@@ -14,7 +14,8 @@
           ├── GraspFailed               GRASP_FAILED       the gripper closed on nothing
           ├── Halted                    HALTED             the halt latch is set
           ├── Busy                      BUSY               a motion job is running
-          └── TargetUnknown             TARGET_UNKNOWN     no taught target of that name
+          ├── TargetUnknown             TARGET_UNKNOWN     no taught target of that name
+          └── TaskUnknown               TASK_UNKNOWN       no task of that name in the library
 
 Drivers own their exceptions and translate them into these at their boundary.
 """
@@ -83,3 +84,7 @@ class Busy(CellError):
 
 class TargetUnknown(CellError):
     code = "TARGET_UNKNOWN"
+
+
+class TaskUnknown(CellError):
+    code = "TASK_UNKNOWN"

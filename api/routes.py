@@ -1,0 +1,444 @@
+"""The routes of DESIGN.md's contract table. Each handler validates, then asks the runtime.
+
+Handlers never touch a driver: they call ``CellRuntime`` coroutines and read its store.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Coroutine
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Body, Path, Query, Request, Response, Security
+from fastapi.routing import APIRoute
+
+from api import schemas as s
+from api.auth import bearer_scheme, check_request
+from api.errors import ERROR_CODES, ApiError, jsonable
+from api.events import EventStreamResponse, event_stream
+from cell.errors import ConfigError, NotCalibrated, TargetUnknown, TaskUnknown
+from cell.runtime import CellRuntime
+from cell.store import JobRecord, TargetRecord
+
+
+class ProtectedRoute(APIRoute):
+    """A route that checks the bearer token before anything else, body parsing included."""
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        inner = super().get_route_handler()
+
+        async def handler(request: Request) -> Response:
+            check_request(request, request.app.state.token)
+            return await inner(request)
+
+        return handler
+
+
+def _errors(*codes: str) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` for these error codes, grouped by status."""
+    by_status: dict[int, list[str]] = {}
+    for code in codes:
+        by_status.setdefault(ERROR_CODES[code][0], []).append(code)
+    return {
+        status: {"model": s.ErrorBody, "description": "error: " + ", ".join(names)}
+        for status, names in sorted(by_status.items())
+    }
+
+
+_AUTH = ("UNAUTHORIZED",)
+_BODY = ("UNAUTHORIZED", "VALIDATION_ERROR", "PAYLOAD_TOO_LARGE")
+_MOTION = ("BUSY", "HALTED", "DRIVER_UNAVAILABLE")
+_ACCEPTED: dict[int | str, dict[str, Any]] = {
+    202: {
+        "description": "the job was started; poll `href`",
+        "headers": {"Location": {"description": "the job's href", "schema": {"type": "string"}}},
+    }
+}
+
+
+_STEPS_EXAMPLE = {
+    "steps": [
+        {"step": "calibrate"},
+        {"step": "jog", "delta_deg": [8.0, 0.0, 0.0, 0.0, 0.0, 10.0]},
+        {"step": "teach", "name": "pose_a"},
+        {"step": "jog", "delta_deg": [-8.0, 0.0, 0.0, 0.0, 0.0, -10.0]},
+        {"step": "move", "target": "pose_a", "duration_s": 3.0},
+    ]
+}
+
+
+def _runtime(request: Request) -> CellRuntime:
+    rt: CellRuntime = request.app.state.runtime
+    return rt
+
+
+def _job_out(rec: JobRecord) -> s.Job:
+    return s.Job.model_validate(
+        {
+            "id": rec.id,
+            "kind": rec.kind,
+            "state": rec.state,
+            "created_at": rec.created_at,
+            "updated_at": rec.updated_at,
+            "request": jsonable(rec.request),
+            "result": jsonable(rec.result),
+            "error": jsonable(rec.error),
+            "href": f"/jobs/{rec.id}",
+        }
+    )
+
+
+def _accepted(rec: JobRecord, response: Response) -> s.JobAccepted:
+    href = f"/jobs/{rec.id}"
+    response.headers["Location"] = href
+    return s.JobAccepted(job_id=rec.id, href=href)
+
+
+def _target_out(rec: TargetRecord) -> s.Target:
+    return s.Target.model_validate(
+        jsonable(
+            {
+                "name": rec.name,
+                "created_at": rec.created_at,
+                "calibration": rec.calibration,
+                "cameras": rec.cameras,
+                "affine": rec.affine,
+                "points": rec.points,
+                "joints_deg": [math.degrees(x) for x in rec.joints],
+            }
+        )
+    )
+
+
+def _cell_state(rt: CellRuntime) -> s.CellState:
+    return s.CellState(
+        state=rt.state.value, halted=rt.halt_latch.is_set, halt_reason=rt.halt_latch.reason
+    )
+
+
+# The last four of each camera's six modes are rotation and log-scales: beyond this they
+# mean a marker turned inside out or scaled a hundredfold, never a reachable goal.
+_MODE_LIMIT = 3.0
+
+
+def _check_modes(rt: CellRuntime, vec: list[float] | None, field: str) -> None:
+    if vec is None or rt.store.active_calibration() is None:
+        return  # the runtime reports the missing calibration first
+    for i, v in enumerate(vec):
+        if i % 6 >= 2 and abs(v) > _MODE_LIMIT:
+            raise ConfigError(
+                f"{field}[{i}] is {v:g}: rotation, dilation and shears must lie within "
+                f"±{_MODE_LIMIT:g}",
+                index=i,
+                value=v,
+            )
+
+
+def build_router(*, with_sim: bool) -> APIRouter:
+    """Every route; ``/sim/truth`` only when the robot is simulated."""
+    router = APIRouter()
+    p = APIRouter(
+        route_class=ProtectedRoute,
+        dependencies=[Security(bearer_scheme)],
+        responses=_errors(*_AUTH),
+    )
+
+    @router.get("/health", tags=["cell"], summary="The service answers (no auth)")
+    async def health() -> s.Health:
+        return s.Health()
+
+    @p.get("/status", tags=["cell"], summary="State, joints, cameras, loop, job, faults")
+    async def status(request: Request) -> s.Status:
+        st = await _runtime(request).status()
+        return s.Status.model_validate(jsonable(st))
+
+    @p.post(
+        "/calibrate",
+        tags=["calibration"],
+        status_code=202,
+        summary="Start the test movements that estimate the Jacobian",
+        responses={**_ACCEPTED, **_errors(*_MOTION)},
+    )
+    async def calibrate(request: Request, response: Response) -> s.JobAccepted:
+        return _accepted(_runtime(request).start_calibration(), response)
+
+    @p.get(
+        "/calibration",
+        tags=["calibration"],
+        summary="The Jacobian, singular values, condition number, weak modes",
+        responses=_errors("NOT_CALIBRATED"),
+    )
+    async def calibration(request: Request) -> s.Calibration:
+        return s.Calibration.model_validate(jsonable(_runtime(request).calibration_info()))
+
+    @p.post(
+        "/jog",
+        tags=["teaching"],
+        summary="Joint move for teaching: absolute joints_deg or delta_deg",
+        responses=_errors(*_BODY, *_MOTION, "LIMIT_VIOLATION"),
+    )
+    async def jog(
+        request: Request,
+        body: Annotated[
+            s.JogRequest,
+            Body(
+                openapi_examples={
+                    "delta": {
+                        "summary": "by increments",
+                        "value": {"delta_deg": [5.0, 0.0, 0.0, 0.0, 0.0, 10.0]},
+                    },
+                    "absolute": {
+                        "summary": "to absolute joints",
+                        "value": {"joints_deg": [0.0, 10.0, -5.0, 0.0, 85.0, 0.0]},
+                    },
+                }
+            ),
+        ],
+    ) -> s.Joints:
+        rt = _runtime(request)
+        if isinstance(body, s.JogAbsolute):
+            out = await rt.jog(joints_deg=list(body.joints_deg))
+        else:
+            out = await rt.jog(delta_deg=list(body.delta_deg))
+        return s.Joints.model_validate(jsonable(out))
+
+    @p.post(
+        "/teach",
+        tags=["teaching"],
+        summary="Store the current marker image, per camera, as a named target",
+        responses=_errors(*_BODY, "BUSY", "NOT_CALIBRATED", "MARKER_NOT_VISIBLE"),
+    )
+    async def teach(request: Request, body: s.TeachRequest) -> s.Target:
+        return _target_out(await _runtime(request).teach(body.name))
+
+    @p.get("/targets", tags=["teaching"], summary="Taught targets")
+    async def targets(request: Request) -> s.TargetList:
+        recs = _runtime(request).store.list_targets()
+        return s.TargetList(targets=[_target_out(r) for r in recs])
+
+    @p.get("/targets/{name}", tags=["teaching"], responses=_errors("TARGET_UNKNOWN"))
+    async def target(request: Request, name: Annotated[str, Path()]) -> s.Target:
+        rec = _runtime(request).store.get_target(name)
+        if rec is None:
+            raise TargetUnknown(f"there is no taught target named {name!r}", name=name)
+        return _target_out(rec)
+
+    @p.delete("/targets/{name}", tags=["teaching"], responses=_errors("TARGET_UNKNOWN"))
+    async def delete_target(request: Request, name: Annotated[str, Path()]) -> s.Deleted:
+        if not _runtime(request).store.delete_target(name):
+            raise TargetUnknown(f"there is no taught target named {name!r}", name=name)
+        return s.Deleted(deleted=name)
+
+    @p.post(
+        "/grip",
+        tags=["teaching"],
+        summary="Close or open the gripper",
+        responses=_errors(*_BODY, *_MOTION, "GRASP_FAILED"),
+    )
+    async def grip(request: Request, body: s.GripRequest) -> s.GripResult:
+        out = await _runtime(request).grip(body.closed)
+        return s.GripResult.model_validate(jsonable(out))
+
+    @p.post(
+        "/move",
+        tags=["motion"],
+        status_code=202,
+        summary="Servo to a taught target, an affine pose, or by an affine increment",
+        responses={
+            **_ACCEPTED,
+            **_errors(
+                *_BODY,
+                *_MOTION,
+                "NOT_CALIBRATED",
+                "TARGET_UNKNOWN",
+                "UNSTABLE_GAIN",
+            ),
+        },
+    )
+    async def move(
+        request: Request,
+        response: Response,
+        body: Annotated[
+            s.MoveRequest,
+            Body(
+                openapi_examples={
+                    "target": {
+                        "summary": "to a taught target",
+                        "value": {"target": "above_dice1", "duration_s": 3.0},
+                    },
+                    "relative": {
+                        "summary": "20 px right in both cameras",
+                        "value": {
+                            "relative": [20.0, 0, 0, 0, 0, 0, 20.0, 0, 0, 0, 0, 0],
+                            "duration_s": 2.0,
+                            "profile": "ramp",
+                        },
+                    },
+                }
+            ),
+        ],
+    ) -> s.JobAccepted:
+        rt = _runtime(request)
+        target = body.target if isinstance(body, s.MoveToTarget) else None
+        affine = list(body.affine) if isinstance(body, s.MoveToAffine) else None
+        relative = list(body.relative) if isinstance(body, s.MoveRelative) else None
+        _check_modes(rt, affine, "affine")
+        _check_modes(rt, relative, "relative")
+        rec = rt.start_move(
+            target=target,
+            affine=affine,
+            relative=relative,
+            duration_s=body.duration_s,
+            profile=body.profile,
+        )
+        return _accepted(rec, response)
+
+    @p.post(
+        "/jobs",
+        tags=["jobs"],
+        status_code=202,
+        summary="Run a named task, or a sequence of steps, as one job",
+        responses={**_ACCEPTED, **_errors(*_BODY, *_MOTION, "TASK_UNKNOWN", "NOT_CALIBRATED")},
+    )
+    async def start_job(
+        request: Request,
+        response: Response,
+        body: Annotated[
+            s.JobRequest,
+            Body(
+                openapi_examples={
+                    "steps": {
+                        "summary": "calibrate, teach a pose, go back to it",
+                        "value": _STEPS_EXAMPLE,
+                    },
+                    "task": {"summary": "a task from the library", "value": {"task": "dice_tower"}},
+                }
+            ),
+        ],
+    ) -> s.JobAccepted:
+        rt = _runtime(request)
+        if isinstance(body, s.TaskJob):
+            raise TaskUnknown(
+                f"there is no task named {body.task!r}: the task library is empty so far; "
+                "send {'steps': [...]} instead",
+                task=body.task,
+                known=[],
+            )
+        steps = [st.model_dump() for st in body.steps]
+        for i, st in enumerate(steps):
+            for field in ("affine", "relative"):
+                if st.get(field) is not None:
+                    _check_modes(rt, st[field], f"steps[{i}].{field}")
+        if rt.store.active_calibration() is None and any(
+            st["step"] in ("teach", "move") for st in _until_calibrate(steps)
+        ):
+            raise NotCalibrated(
+                "a teach or move step comes before any calibrate step, and the cell is not "
+                "calibrated yet"
+            )
+        return _accepted(rt.start_steps(steps), response)
+
+    @p.get("/jobs", tags=["jobs"], summary="Jobs, newest first")
+    async def jobs(
+        request: Request,
+        limit: Annotated[int, Query(ge=1, le=1000, description="at most this many")] = 50,
+        state: Annotated[s.JobState | None, Query(description="only jobs in this state")] = None,
+    ) -> s.JobList:
+        recs = _runtime(request).store.list_jobs(limit if state is None else 1000)
+        if state is not None:
+            recs = [r for r in recs if r.state == state][:limit]
+        return s.JobList(jobs=[_job_out(r) for r in recs])
+
+    @p.get("/jobs/{job_id}", tags=["jobs"], responses=_errors("NOT_FOUND"))
+    async def job(request: Request, job_id: Annotated[str, Path()]) -> s.Job:
+        rec = _runtime(request).store.get_job(job_id)
+        if rec is None:
+            raise ApiError("NOT_FOUND", f"there is no job {job_id!r}", job_id=job_id)
+        return _job_out(rec)
+
+    @p.post(
+        "/jobs/{job_id}/cancel",
+        tags=["jobs"],
+        summary="Stop the job's motion and cancel it (a finished job is returned as is)",
+        responses=_errors("NOT_FOUND"),
+    )
+    async def cancel(request: Request, job_id: Annotated[str, Path()]) -> s.Job:
+        rt = _runtime(request)
+        if rt.store.get_job(job_id) is None:
+            raise ApiError("NOT_FOUND", f"there is no job {job_id!r}", job_id=job_id)
+        return _job_out(await rt.cancel_job(job_id))
+
+    @p.post(
+        "/stop",
+        tags=["cell"],
+        summary="Halt now; the halt stays latched until /reset",
+        responses=_errors(*_BODY),
+    )
+    async def stop(request: Request, body: s.StopRequest | None = None) -> s.CellState:
+        rt = _runtime(request)
+        await rt.halt(body.reason if body is not None else "stop requested over the API")
+        return _cell_state(rt)
+
+    @p.post(
+        "/reset",
+        tags=["cell"],
+        summary="Clear the halt and the faults",
+        responses=_errors("BUSY", "INVALID_STATE"),
+    )
+    async def reset(request: Request) -> s.CellState:
+        rt = _runtime(request)
+        await rt.reset()
+        return _cell_state(rt)
+
+    @p.get(
+        "/events",
+        tags=["events"],
+        summary="Server-sent events: state changes, job progress, faults",
+        response_class=EventStreamResponse,
+        status_code=200,
+        responses={
+            200: {
+                "description": "an endless `text/event-stream`; each event has an `id`, an "
+                "`event` (state, job, fault or info) and JSON `data`",
+                "content": {"text/event-stream": {"schema": {"type": "string"}}},
+            }
+        },
+    )
+    async def events(
+        request: Request,
+        since: Annotated[
+            int | None,
+            Query(ge=0, description="replay the recent events after this id first"),
+        ] = None,
+        timeout_s: Annotated[
+            float | None,
+            Query(gt=0, le=86400, description="close the stream after this many seconds"),
+        ] = None,
+    ) -> EventStreamResponse:
+        last = request.headers.get("last-event-id")
+        if since is None and last is not None and last.isdigit():
+            since = int(last)
+        return EventStreamResponse(event_stream(_runtime(request).events, since, timeout_s))
+
+    if with_sim:
+
+        @p.get(
+            "/sim/truth",
+            tags=["sim"],
+            summary="Ground truth of the simulated cell: tool, marker and dice poses",
+            responses=_errors("DRIVER_UNAVAILABLE"),
+        )
+        async def truth(request: Request) -> s.SimTruth:
+            return s.SimTruth.model_validate(jsonable(_runtime(request).truth()))
+
+    router.include_router(p)
+    return router
+
+
+def _until_calibrate(steps: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    out = []
+    for st in steps:
+        if st["step"] == "calibrate":
+            break
+        out.append(st)
+    return out

@@ -1,0 +1,534 @@
+"""Request and response models of the REST API (pydantic), with the examples OpenAPI shows.
+
+Units as everywhere in the API: joints in degrees, affine poses in the thesis's algebra
+coordinates (translations in px, rotation in rad, dilation and shears as log-scale numbers),
+times in seconds. Request models are strict (no "1" for 1, no unknown keys), so the OpenAPI
+document says exactly what is accepted.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag
+
+# --- shared value types ---------------------------------------------------------------------
+
+JointDeg = Annotated[float, Field(ge=-720.0, le=720.0, allow_inf_nan=False)]
+JointsDeg = Annotated[
+    list[JointDeg],
+    Field(min_length=6, max_length=6, description="J1..J6 in degrees"),
+]
+DeltaDeg = Annotated[float, Field(ge=-360.0, le=360.0, allow_inf_nan=False)]
+DeltasDeg = Annotated[
+    list[DeltaDeg],
+    Field(min_length=6, max_length=6, description="J1..J6 increments in degrees"),
+]
+AffineCoord = Annotated[float, Field(ge=-5000.0, le=5000.0, allow_inf_nan=False)]
+AffineVector = Annotated[
+    list[AffineCoord],
+    Field(
+        min_length=6,
+        max_length=48,
+        description="6 algebra coordinates per calibrated camera, in the calibration's camera "
+        "order: x, y translation (px), rotation (rad), dilation, shear, shear at 45° "
+        "(log-scale); the last four must lie within ±3",
+    ),
+]
+TargetName = Annotated[
+    str,
+    Field(
+        pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$",
+        description="1 to 64 letters, digits, '_', '.' or '-', starting with a letter or digit",
+        examples=["above_dice1"],
+    ),
+]
+Profile = Literal["min_jerk", "ramp"]
+Duration = Annotated[
+    float,
+    Field(gt=0.0, le=120.0, allow_inf_nan=False, description="trajectory duration (s)"),
+]
+JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+CellStateName = Literal["idle", "calibrating", "moving", "running_task", "halted", "fault"]
+
+
+class _Request(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+class _Response(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+# --- errors ---------------------------------------------------------------------------------
+
+
+class ErrorDetail(_Response):
+    """What went wrong."""
+
+    code: str = Field(description="stable machine-readable code (see the README's table)")
+    message: str = Field(description="one sentence for an operator")
+    details: dict[str, Any] = Field(description="facts: names, values, limits")
+
+
+class ErrorBody(_Response):
+    """The body of every error response."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "error": {
+                        "code": "BUSY",
+                        "message": "another motion job is running; wait for it or cancel it",
+                        "details": {},
+                    }
+                }
+            ]
+        },
+    )
+
+    error: ErrorDetail
+
+
+# --- health and status ----------------------------------------------------------------------
+
+
+class Health(_Response):
+    """The service answers."""
+
+    status: Literal["ok"] = "ok"
+
+
+class CameraStatus(_Response):
+    """One camera, as the tracker stage sees it."""
+
+    marker_visible: bool = Field(description="the latest filtered measurement has the marker")
+    age_ms: float | None = Field(description="age of the last detection (ms), null if none")
+    frames: int = Field(description="frames processed")
+    tracker_errors: int = Field(description="frames the tracker failed on")
+    dropped_frames: int = Field(description="frames dropped by the one-slot mailbox")
+
+
+class LoopStatsOut(BaseModel):
+    """Control-loop statistics over the recent ticks (ms); period figures appear after two
+    ticks, lateness after one."""
+
+    model_config = ConfigDict(extra="allow")
+
+    rate_hz: float
+    ticks: int
+    overruns: int
+    period_p50_ms: float | None = None
+    period_p99_ms: float | None = None
+    period_max_ms: float | None = None
+    period_error_p99_ms: float | None = None
+    lateness_p50_ms: float | None = None
+    lateness_p99_ms: float | None = None
+    stages_p50_ms: dict[str, float | None] = Field(default_factory=dict)
+
+
+class CurrentJob(_Response):
+    """The job running now."""
+
+    id: str
+    kind: str
+    progress: dict[str, Any]
+
+
+class Fault(_Response):
+    """A fault the cell raised."""
+
+    code: str
+    message: str
+    t: float = Field(description="Unix time (s)")
+
+
+class Status(_Response):
+    """Everything an operator panel shows."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "state": "idle",
+                    "halted": False,
+                    "halt_reason": None,
+                    "time_s": 12.5,
+                    "virtual_time": True,
+                    "joints_deg": [0.0, 10.0, -5.0, 0.0, 85.0, 0.0],
+                    "gripper_closed": False,
+                    "holding": False,
+                    "cameras": {
+                        "left": {
+                            "marker_visible": True,
+                            "age_ms": 8.1,
+                            "frames": 375,
+                            "tracker_errors": 0,
+                            "dropped_frames": 0,
+                        }
+                    },
+                    "loop": {"rate_hz": 50.0, "ticks": 0, "overruns": 0, "stages_p50_ms": {}},
+                    "job": None,
+                    "calibration_id": "3f2a9c0d1b7e",
+                    "faults": [],
+                }
+            ]
+        },
+    )
+
+    state: CellStateName
+    halted: bool
+    halt_reason: str | None
+    time_s: float | None = Field(description="the cell's clock (s): wall or virtual")
+    virtual_time: bool
+    joints_deg: list[float | None]
+    gripper_closed: bool
+    holding: bool
+    cameras: dict[str, CameraStatus]
+    loop: LoopStatsOut
+    job: CurrentJob | None
+    calibration_id: str | None
+    faults: list[Fault]
+
+
+class CellState(_Response):
+    """The cell's state after /stop or /reset."""
+
+    state: CellStateName
+    halted: bool
+    halt_reason: str | None
+
+
+class StopRequest(_Request):
+    """Why the operator stops the cell (optional)."""
+
+    reason: str = Field("stop requested over the API", min_length=1, max_length=200)
+
+
+# --- jobs -----------------------------------------------------------------------------------
+
+
+class JobAccepted(_Response):
+    """A job was started; poll ``href`` for its state."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"job_id": "5c1e0a9b2f43", "href": "/jobs/5c1e0a9b2f43"}]},
+    )
+
+    job_id: str
+    href: str
+
+
+class Job(_Response):
+    """A job record."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "id": "5c1e0a9b2f43",
+                    "kind": "move",
+                    "state": "succeeded",
+                    "created_at": 1767225600.0,
+                    "updated_at": 1767225604.2,
+                    "request": {"target": "above_dice1", "duration_s": 3.0, "profile": "min_jerk"},
+                    "result": {
+                        "residual_px": 0.08,
+                        "ticks": 212,
+                        "duration_s": 4.2,
+                        "cameras": ["left", "right"],
+                    },
+                    "error": None,
+                    "href": "/jobs/5c1e0a9b2f43",
+                }
+            ]
+        },
+    )
+
+    id: str
+    kind: str = Field(description="calibrate, move, steps, or a task name")
+    state: JobState
+    created_at: float = Field(description="Unix time (s)")
+    updated_at: float = Field(description="Unix time (s)")
+    request: dict[str, Any]
+    result: dict[str, Any] | None
+    error: ErrorDetail | None
+    href: str
+
+
+class JobList(_Response):
+    """Jobs, newest first."""
+
+    jobs: list[Job]
+
+
+# --- calibration ----------------------------------------------------------------------------
+
+
+class Calibration(_Response):
+    """The active calibration."""
+
+    id: str
+    created_at: float = Field(description="Unix time (s)")
+    cameras: list[str] = Field(description="cameras in the order their rows are stacked in J")
+    joints_deg: list[float] = Field(description="the joint pose of the test movements")
+    jacobian: list[list[float]] = Field(description="J, 6k rows × 6 joints (per rad)")
+    sigma: list[float] = Field(description="noise σ of each of the 6k affine modes")
+    singular_values: list[float] = Field(description="of the weighted Jacobian W·J")
+    condition_number: float
+    rank: int
+    weak_modes: list[Any] = Field(description="affine modes the cameras observe weakly")
+    warnings: list[str]
+
+
+# --- jog, teach, targets, grip --------------------------------------------------------------
+
+
+class JogAbsolute(_Request):
+    """Move to absolute joint angles."""
+
+    joints_deg: JointsDeg
+
+
+class JogDelta(_Request):
+    """Move by joint increments from where the robot is."""
+
+    delta_deg: DeltasDeg
+
+
+JogRequest = JogAbsolute | JogDelta
+
+
+class Joints(_Response):
+    """Where the robot is after a jog."""
+
+    joints_deg: list[float]
+
+
+class TeachRequest(_Request):
+    """Teach-by-showing: the marker image now, per camera, becomes a named target."""
+
+    model_config = ConfigDict(
+        extra="forbid", strict=True, json_schema_extra={"examples": [{"name": "above_dice1"}]}
+    )
+
+    name: TargetName
+
+
+class Target(_Response):
+    """A taught target: the marker's affine pose per camera, relative to the reference."""
+
+    name: str
+    created_at: float = Field(description="Unix time (s)")
+    calibration: str | None = Field(description="the calibration it is relative to")
+    cameras: list[str]
+    affine: list[float] = Field(description="6 algebra coordinates per camera")
+    points: list[list[list[float]]] = Field(description="per camera, 4×2 marker points (px)")
+    joints_deg: list[float] = Field(description="joints when taught (for the record only)")
+
+
+class TargetList(_Response):
+    """Taught targets, by name."""
+
+    targets: list[Target]
+
+
+class Deleted(_Response):
+    """What was deleted."""
+
+    deleted: str
+
+
+class GripRequest(_Request):
+    """Close or open the gripper."""
+
+    closed: bool
+
+
+class GripResult(_Response):
+    """The gripper after the command."""
+
+    closed: bool
+    holding: bool | None
+    reason: str
+
+
+# --- moves ----------------------------------------------------------------------------------
+
+
+class _MoveOptions(_Request):
+    duration_s: Duration = 3.0
+    profile: Profile = Field("min_jerk", description="trajectory profile in affine space")
+
+
+class MoveToTarget(_MoveOptions):
+    """Servo to a taught target."""
+
+    target: TargetName
+
+
+class MoveToAffine(_MoveOptions):
+    """Servo to an absolute affine pose (relative to the calibration's reference image)."""
+
+    affine: AffineVector
+
+
+class MoveRelative(_MoveOptions):
+    """Servo by an affine increment from where the marker is now."""
+
+    relative: AffineVector
+
+
+MoveRequest = MoveToTarget | MoveToAffine | MoveRelative
+
+
+# --- job steps ------------------------------------------------------------------------------
+
+
+class CalibrateStep(_Request):
+    """Run the test movements."""
+
+    step: Literal["calibrate"]
+
+
+class JogAbsoluteStep(_Request):
+    """Jog to absolute joint angles."""
+
+    step: Literal["jog"]
+    joints_deg: JointsDeg
+
+
+class JogDeltaStep(_Request):
+    """Jog by joint increments."""
+
+    step: Literal["jog"]
+    delta_deg: DeltasDeg
+
+
+class TeachStep(_Request):
+    """Teach the current marker image as a named target."""
+
+    step: Literal["teach"]
+    name: TargetName
+
+
+class MoveTargetStep(_MoveOptions):
+    """Servo to a taught target."""
+
+    step: Literal["move"]
+    target: TargetName
+
+
+class MoveAffineStep(_MoveOptions):
+    """Servo to an absolute affine pose."""
+
+    step: Literal["move"]
+    affine: AffineVector
+
+
+class MoveRelativeStep(_MoveOptions):
+    """Servo by an affine increment."""
+
+    step: Literal["move"]
+    relative: AffineVector
+
+
+class WaitStep(_Request):
+    """Wait, robot holding."""
+
+    step: Literal["wait"]
+    seconds: float = Field(ge=0.0, le=3600.0, allow_inf_nan=False)
+
+
+class GripStep(_Request):
+    """Close or open the gripper; a close that grasps nothing fails the job."""
+
+    step: Literal["grip"]
+    closed: bool
+
+
+def _step_tag(v: Any) -> str | None:
+    """Which step model a raw step is, so that an error names only that model's fields."""
+    if isinstance(v, BaseModel):
+        v = v.model_dump()
+    if not isinstance(v, dict):
+        return None
+    kind = v.get("step")
+    if kind == "jog":
+        return "jog_delta" if "delta_deg" in v else "jog_absolute"
+    if kind == "move":
+        if "affine" in v:
+            return "move_affine"
+        return "move_relative" if "relative" in v else "move_target"
+    return kind if kind in ("calibrate", "teach", "wait", "grip") else None
+
+
+Step = Annotated[
+    Annotated[CalibrateStep, Tag("calibrate")]
+    | Annotated[JogAbsoluteStep, Tag("jog_absolute")]
+    | Annotated[JogDeltaStep, Tag("jog_delta")]
+    | Annotated[TeachStep, Tag("teach")]
+    | Annotated[MoveTargetStep, Tag("move_target")]
+    | Annotated[MoveAffineStep, Tag("move_affine")]
+    | Annotated[MoveRelativeStep, Tag("move_relative")]
+    | Annotated[WaitStep, Tag("wait")]
+    | Annotated[GripStep, Tag("grip")],
+    Discriminator(
+        _step_tag,
+        custom_error_type="unknown_step",
+        custom_error_message="each step needs 'step': calibrate, jog, teach, move, wait or grip",
+    ),
+]
+
+
+class StepsJob(_Request):
+    """A sequence of steps, run as one motion job."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        strict=True,
+        json_schema_extra={
+            "examples": [
+                {
+                    "steps": [
+                        {"step": "calibrate"},
+                        {"step": "jog", "delta_deg": [8.0, 0.0, 0.0, 0.0, 0.0, 10.0]},
+                        {"step": "teach", "name": "pose_a"},
+                        {"step": "jog", "delta_deg": [-8.0, 0.0, 0.0, 0.0, 0.0, -10.0]},
+                        {"step": "move", "target": "pose_a", "duration_s": 3.0},
+                        {"step": "wait", "seconds": 0.5},
+                    ]
+                }
+            ]
+        },
+    )
+
+    steps: list[Step] = Field(min_length=1, max_length=32)
+
+
+class TaskJob(_Request):
+    """A named task from the task library."""
+
+    model_config = ConfigDict(
+        extra="forbid", strict=True, json_schema_extra={"examples": [{"task": "dice_tower"}]}
+    )
+
+    task: str = Field(min_length=1, max_length=64)
+
+
+JobRequest = TaskJob | StepsJob
+
+
+# --- simulation -----------------------------------------------------------------------------
+
+
+class SimTruth(BaseModel):
+    """The simulator's ground truth (only with the sim driver): the tool pose (4×4, m), the
+    marker dots in the world and their exact pixel projections per camera, the dice poses."""
+
+    model_config = ConfigDict(extra="allow")
