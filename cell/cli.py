@@ -7,14 +7,23 @@ import sys
 from collections.abc import Sequence
 
 
-def _cmd_demo(_args: argparse.Namespace) -> int:
-    print(
-        "cell demo: not available yet. The demo needs the simulated cell (issue #3), the\n"
-        "tracker (#4), the controller (#5), the runtime (#6) and the API (#7); only the\n"
-        "GA(2) core (cell/lie.py) exists so far. Try `cell bench lie` meanwhile.",
-        file=sys.stderr,
-    )
-    return 1
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from api.demo import run_demo
+
+    return run_demo(args.config)
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from api.server import serve
+    from cell.config import load_config
+    from cell.errors import ConfigError
+
+    try:
+        config = load_config(args.config)
+        return serve(config)
+    except ConfigError as err:
+        print(f"cell serve: {err.message}", file=sys.stderr)
+        return 2
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
@@ -33,7 +42,12 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     demo = sub.add_parser("demo", help="run the main job on the simulated cell")
+    demo.add_argument("--config", metavar="F", help="cell YAML file (default: built-in cell)")
     demo.set_defaults(func=_cmd_demo)
+
+    serve = sub.add_parser("serve", help="run the REST API (uvicorn) for the cell")
+    serve.add_argument("--config", metavar="F", help="cell YAML file (default: built-in cell)")
+    serve.set_defaults(func=_cmd_serve)
 
     bench = sub.add_parser("bench", help="run a benchmark and print its figures")
     bench.add_argument("name", choices=[*BENCHMARKS, "all"], help="which benchmark")

@@ -1,0 +1,186 @@
+"""Bearer-token auth on the real server, and where the token comes from."""
+
+from __future__ import annotations
+
+import os
+import stat
+from collections.abc import Callable
+from pathlib import Path
+
+import httpx
+import pytest
+
+from api.auth import ApiToken, resolve_token
+from cell.errors import ConfigError
+from tests.api.conftest import AUTH, TOKEN, Server, cell_config, error_of
+
+# DESIGN.md's contract table (plus POST /grip): every row must be served.
+CONTRACT = {
+    ("GET", "/health"),
+    ("GET", "/status"),
+    ("POST", "/calibrate"),
+    ("GET", "/calibration"),
+    ("POST", "/jog"),
+    ("POST", "/teach"),
+    ("GET", "/targets"),
+    ("GET", "/targets/{name}"),
+    ("DELETE", "/targets/{name}"),
+    ("POST", "/move"),
+    ("POST", "/jobs"),
+    ("GET", "/jobs"),
+    ("GET", "/jobs/{job_id}"),
+    ("POST", "/jobs/{job_id}/cancel"),
+    ("POST", "/stop"),
+    ("POST", "/reset"),
+    ("GET", "/events"),
+    ("GET", "/sim/truth"),
+    ("POST", "/grip"),
+}
+
+
+@pytest.fixture(scope="module")
+def srv(server_factory: Callable[..., Server]) -> Server:
+    return server_factory()
+
+
+def _operations(srv: Server) -> dict[tuple[str, str], dict[str, object]]:
+    doc = srv.client.get("/openapi.json").json()
+    return {
+        (method.upper(), path): op
+        for path, item in doc["paths"].items()
+        for method, op in item.items()
+    }
+
+
+def test_openapi_serves_every_row_of_the_contract(srv: Server) -> None:
+    assert set(_operations(srv)) == CONTRACT
+
+
+def test_every_route_but_health_is_protected_in_the_openapi_document(srv: Server) -> None:
+    ops = _operations(srv)
+    unprotected = {key for key, op in ops.items() if not op.get("security")}
+    assert unprotected == {("GET", "/health")}
+
+
+@pytest.mark.parametrize(
+    "headers",
+    [
+        {},
+        {"Authorization": "Bearer wrong-token-0123456789abcdef"},
+        {"Authorization": f"Bearer {TOKEN}x"},
+        {"Authorization": f"Basic {TOKEN}"},
+        {"Authorization": "Bearer"},
+        {"Authorization": TOKEN},
+    ],
+    ids=["missing", "wrong", "longer", "basic", "empty", "no-scheme"],
+)
+def test_every_protected_route_refuses_a_missing_or_wrong_token(
+    srv: Server, headers: dict[str, str]
+) -> None:
+    for method, path in sorted(_operations(srv)):
+        if path == "/health":
+            continue
+        url = path.replace("{name}", "some_target").replace("{job_id}", "0123456789ab")
+        # A well-formed body too: auth is checked before the body is even parsed.
+        body = {"delta_deg": [1, 0, 0, 0, 0, 0]} if path == "/jog" else {}
+        resp = srv.client.request(method, url, headers=headers, json=body)
+        assert resp.status_code == 401, (method, path, resp.text)
+        assert error_of(resp)["code"] == "UNAUTHORIZED"
+        assert resp.headers["www-authenticate"].startswith("Bearer")
+    # None of the refused requests did anything.
+    assert srv.get("/jobs").json() == {"jobs": []}
+    status = srv.get("/status").json()
+    assert status["state"] == "idle" and not status["halted"]
+
+
+def test_health_and_docs_need_no_token(srv: Server) -> None:
+    assert srv.client.get("/health").json() == {"status": "ok"}
+    for path in ("/openapi.json", "/docs", "/redoc"):
+        assert srv.client.get(path).status_code == 200, path
+
+
+def test_the_right_token_is_accepted(srv: Server) -> None:
+    assert srv.client.get("/status", headers=AUTH).status_code == 200
+    lower = {"Authorization": f"bearer {TOKEN}"}  # the scheme is case-insensitive (RFC 7235)
+    assert srv.client.get("/targets", headers=lower).status_code == 200
+
+
+def test_no_cors_headers_by_default(srv: Server) -> None:
+    resp = srv.client.get("/status", headers={**AUTH, "Origin": "http://evil.example"})
+    assert "access-control-allow-origin" not in resp.headers
+    pre = srv.client.options(
+        "/status",
+        headers={"Origin": "http://evil.example", "Access-Control-Request-Method": "GET"},
+    )
+    assert "access-control-allow-origin" not in pre.headers
+
+
+def test_cors_only_for_configured_origins(server_factory: Callable[..., Server]) -> None:
+    srv = server_factory(api={"cors_origins": ["http://panel.local"]})
+    ok = srv.client.get("/health", headers={"Origin": "http://panel.local"})
+    assert ok.headers["access-control-allow-origin"] == "http://panel.local"
+    other = srv.client.get("/health", headers={"Origin": "http://evil.example"})
+    assert "access-control-allow-origin" not in other.headers
+
+
+def test_the_default_bind_is_localhost(tmp_path: Path) -> None:
+    assert cell_config(tmp_path).api.host == "127.0.0.1"
+
+
+# --- where the token comes from -----------------------------------------------------------
+
+
+def test_token_from_the_environment_wins(tmp_path: Path) -> None:
+    cfg = cell_config(tmp_path, api={"token": "c" * 20})
+    tok = resolve_token(cfg, env={"CELL_API_TOKEN": "e" * 20})
+    assert (tok.value, tok.source) == ("e" * 20, "env")
+    assert not (tmp_path / "api-token").exists()
+
+
+def test_a_short_environment_token_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="CELL_API_TOKEN"):
+        resolve_token(cell_config(tmp_path), env={"CELL_API_TOKEN": "short"})
+
+
+def test_token_from_the_config(tmp_path: Path) -> None:
+    tok = resolve_token(cell_config(tmp_path, api={"token": "c" * 20}), env={})
+    assert (tok.value, tok.source) == ("c" * 20, "config")
+
+
+def test_a_generated_token_is_stored_0600_printed_once_and_reused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = cell_config(tmp_path / "sub")
+    first = resolve_token(cfg, env={})
+    path = Path(cfg.api.token_file)
+    assert first.source == "generated" and len(first.value) >= 32
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    assert path.read_text().strip() == first.value
+    assert first.value in capsys.readouterr().err
+    again = resolve_token(cfg, env={})
+    assert (again.value, again.source) == (first.value, "file")
+    assert first.value not in capsys.readouterr().err  # printed once only
+
+
+def test_a_token_file_others_can_read_is_replaced(tmp_path: Path) -> None:
+    cfg = cell_config(tmp_path)
+    path = Path(cfg.api.token_file)
+    path.write_text("leaked-token-0123456789abcdef\n")
+    os.chmod(path, 0o644)
+    tok = resolve_token(cfg, env={})
+    assert tok.source == "generated" and tok.value != "leaked-token-0123456789abcdef"
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+
+
+def test_tokens_compare_exactly() -> None:
+    tok = ApiToken("a" * 20, "config")
+    assert tok.matches("a" * 20)
+    assert not tok.matches("a" * 19)
+    assert not tok.matches("a" * 21)
+    assert not tok.matches("")
+
+
+def test_unauthorized_body_is_the_error_body(srv: Server) -> None:
+    resp = httpx.get(srv.url + "/calibration")
+    err = error_of(resp)
+    assert err["code"] == "UNAUTHORIZED" and "Bearer" in err["message"]
