@@ -429,7 +429,9 @@ def build_router(*, with_sim: bool) -> APIRouter:
             responses=_errors("DRIVER_UNAVAILABLE"),
         )
         async def truth(request: Request) -> s.SimTruth:
-            return s.SimTruth.model_validate(jsonable(_runtime(request).truth()))
+            raw = jsonable(_runtime(request).truth())
+            raw["joints_deg"] = [math.degrees(x) for x in raw.pop("joints")]
+            return s.SimTruth.model_validate(raw)
 
     router.include_router(p)
     return router

@@ -270,6 +270,42 @@ class JobList(_Response):
 # --- calibration ----------------------------------------------------------------------------
 
 
+class DiagnosticWarning(_Response):
+    """A named finding about the calibration (e.g. a camera nearly parallel to the marker)."""
+
+    code: str
+    message: str
+    details: dict[str, Any]
+
+
+class StereoAngle(BaseModel):
+    """The angle between two cameras' views of the marker."""
+
+    model_config = ConfigDict(extra="allow")
+
+    cameras: list[int]
+    angle_deg: float | None
+
+
+class Diagnostics(BaseModel):
+    """How well the Jacobian determines the joints (see cell.jacobian)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    singular_values: list[float]
+    condition_number: float | None = Field(description="of W·J; null when rank-deficient")
+    rank: int
+    joint_snr: list[float | None] = Field(description="calibration signal-to-noise per joint")
+    joint_resolution_rad: list[float | None] = Field(
+        description="per joint, σ of that joint as read from one frame (null: unobservable)"
+    )
+    mode_snr_per_rad: list[float | None]
+    tilt_sensitivity: list[float | None]
+    stereo_angle_deg: list[StereoAngle]
+    weak_modes: list[str]
+    warnings: list[DiagnosticWarning]
+
+
 class Calibration(_Response):
     """The active calibration."""
 
@@ -280,10 +316,11 @@ class Calibration(_Response):
     jacobian: list[list[float]] = Field(description="J, 6k rows × 6 joints (per rad)")
     sigma: list[float] = Field(description="noise σ of each of the 6k affine modes")
     singular_values: list[float] = Field(description="of the weighted Jacobian W·J")
-    condition_number: float
+    condition_number: float | None = Field(description="of W·J; null when rank-deficient")
     rank: int
-    weak_modes: list[Any] = Field(description="affine modes the cameras observe weakly")
-    warnings: list[str]
+    weak_modes: list[str] = Field(description="affine modes the cameras observe weakly")
+    warnings: list[DiagnosticWarning]
+    diagnostics: Diagnostics
 
 
 # --- jog, teach, targets, grip --------------------------------------------------------------
@@ -527,8 +564,51 @@ JobRequest = TaskJob | StepsJob
 # --- simulation -----------------------------------------------------------------------------
 
 
-class SimTruth(BaseModel):
-    """The simulator's ground truth (only with the sim driver): the tool pose (4×4, m), the
-    marker dots in the world and their exact pixel projections per camera, the dice poses."""
+class SimObject(BaseModel):
+    """A simulated object."""
 
     model_config = ConfigDict(extra="allow")
+
+    pose: list[list[float]] = Field(description="4×4 pose in the world (m)")
+    size_m: float | list[float]
+    color: str
+
+
+class SimGripper(BaseModel):
+    """The simulated gripper."""
+
+    model_config = ConfigDict(extra="allow")
+
+    closed: bool
+    opening_m: float
+    holding: str | None = Field(description="the held object's name")
+
+
+class SimCamera(BaseModel):
+    """A simulated camera: its intrinsic matrix and its pose in the world."""
+
+    model_config = ConfigDict(extra="allow")
+
+    K: list[list[float]]
+    pose: list[list[float]]
+
+
+class SimTruth(BaseModel):
+    """The simulator's ground truth, noise-free (only with the sim driver). Metres, and
+    the world frame of DESIGN.md (z up, robot base at the origin, facing +x)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    time: float = Field(description="the simulation's clock (s)")
+    joints_deg: list[float]
+    tool_pose: list[list[float]] = Field(description="4×4 pose of the TCP in the world")
+    marker_world: list[list[float]] = Field(description="4×3 dot centres, tracker order")
+    marker_normal: list[float]
+    marker_px: dict[str, list[list[float]]] = Field(
+        description="per camera, the exact 4×2 pinhole projections of the dots (px)"
+    )
+    marker_in_view: dict[str, bool]
+    dice: dict[str, SimObject]
+    clutter: dict[str, SimObject]
+    gripper: SimGripper
+    cameras: dict[str, SimCamera]

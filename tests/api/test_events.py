@@ -1,0 +1,95 @@
+"""Server-sent events at /events: state changes, job progress, replay after a reconnect."""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+
+from tests.api.conftest import AUTH, Server
+
+
+@pytest.fixture(scope="module")
+def srv(server_factory: Callable[..., Server]) -> Server:
+    return server_factory()
+
+
+def parse_sse(text: str) -> list[dict[str, Any]]:
+    """SSE text to a list of {id, event, data}; comments and retry lines are skipped."""
+    events = []
+    for block in text.split("\n\n"):
+        fields: dict[str, str] = {}
+        for line in block.splitlines():
+            if not line or line.startswith(":"):
+                continue
+            key, _, value = line.partition(":")
+            fields[key] = value.removeprefix(" ")
+        if "data" in fields:
+            events.append(
+                {
+                    "id": int(fields["id"]),
+                    "event": fields["event"],
+                    "data": json.loads(fields["data"]),
+                }
+            )
+    return events
+
+
+def _listen(srv: Server, seconds: float, out: list[str], ready: threading.Event) -> None:
+    with srv.client.stream("GET", "/events", params={"timeout_s": seconds}, headers=AUTH) as resp:
+        assert resp.status_code == 200
+        assert resp.headers["content-type"].startswith("text/event-stream")
+        for chunk in resp.iter_text():
+            if chunk.startswith("retry:"):
+                ready.set()
+            out.append(chunk)
+
+
+def test_state_changes_and_job_progress_arrive_as_events(srv: Server) -> None:
+    chunks: list[str] = []
+    ready = threading.Event()
+    t = threading.Thread(target=_listen, args=(srv, 8.0, chunks, ready))
+    t.start()
+    assert ready.wait(10)
+    assert srv.post("/stop", json={"reason": "events test"}).status_code == 200
+    assert srv.post("/reset").status_code == 200
+    job = srv.post("/jobs", json={"steps": [{"step": "wait", "seconds": 0.2}]}).json()
+    assert srv.wait_job(job["job_id"])["state"] == "succeeded"
+    t.join(20)
+    events = parse_sse("".join(chunks))
+    ids = [e["id"] for e in events]
+    assert ids == sorted(ids) and len(set(ids)) == len(ids)
+    states = [(e["data"]["source"], e["data"]["target"]) for e in events if e["event"] == "state"]
+    assert ("idle", "halted") in states and ("halted", "idle") in states
+    assert ("idle", "running_task") in states and ("running_task", "idle") in states
+    halted = next(e for e in events if e["event"] == "state" and e["data"]["target"] == "halted")
+    assert halted["data"]["reason"] == "events test"
+    mine = [
+        e["data"] for e in events if e["event"] == "job" and e["data"]["job_id"] == job["job_id"]
+    ]
+    assert any(d.get("step") == 1 and d.get("of") == 1 for d in mine), mine
+    assert mine[-1]["state"] == "succeeded"
+
+
+def test_a_reconnecting_client_gets_what_it_missed(srv: Server) -> None:
+    first = parse_sse(srv.get("/events", params={"since": 0, "timeout_s": 0.3}).text)
+    assert first, "the backlog holds the earlier events"
+    assert srv.post("/stop", json={"reason": "while away"}).status_code == 200
+    assert srv.post("/reset").status_code == 200
+    missed = srv.client.get(
+        "/events",
+        params={"timeout_s": 0.3},
+        headers={**AUTH, "Last-Event-ID": str(first[-1]["id"])},
+    )
+    got = parse_sse(missed.text)
+    assert got and all(e["id"] > first[-1]["id"] for e in got)
+    assert any(e["event"] == "state" and e["data"]["reason"] == "while away" for e in got)
+
+
+def test_a_stream_with_a_timeout_ends(srv: Server) -> None:
+    resp = srv.get("/events", params={"timeout_s": 0.2})
+    assert resp.status_code == 200
+    assert resp.text.startswith("retry: 3000")
