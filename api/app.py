@@ -72,7 +72,7 @@ def create_app(
     app.state.startup_error = None
     app.state.token = api_token
     install_error_handlers(app)
-    app.include_router(build_router(with_sim=config.robot.driver == "sim"))
+    app.include_router(build_router(with_sim=config.driver == "sim"))
     _use_error_body_in_openapi(app)
     app.add_middleware(BodyLimit, max_bytes=config.api.max_body_bytes)
     if config.api.cors_origins:
