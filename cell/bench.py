@@ -20,6 +20,7 @@ BENCHMARKS: dict[str, str] = {
     "lie": "cell.bench:bench_lie",
     "sim": "drivers.sim.tools:bench_sim",
     "control": "cell.bench:bench_control",
+    "api": "api.bench:bench_api",
 }
 
 

@@ -1,0 +1,175 @@
+"""``cell bench api``: GET /status latency under load while a move runs, and what that load
+does to the control loop's timing.
+
+On the simulated cell on wall time (real-time pacing, 100 Hz loop): calibrate, then run two
+equal servo moves. During the first nothing else talks to the API; during the second a
+separate process (so that it does not share the server's GIL) sends GET /status at a fixed
+100 requests/s. Printed: /status p50/p99 latency under load, and the loop's p99 period error
+for each move. Everything stays on 127.0.0.1 and every loop is bounded.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import secrets
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+RATE_HZ = 100.0
+MOVE_S = 6.0
+CONTROL_HZ = 100.0
+SHIFT_PX = 25.0
+
+
+def _load(url: str, token: str, rate_hz: float, seconds: float) -> dict[str, Any]:
+    """GET /status at ``rate_hz`` on absolute deadlines for ``seconds``; latencies in ms."""
+    lat: list[float] = []
+    errors = 0
+    late = 0
+    with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}) as c:
+        c.get("/health")  # open the connection before timing
+        print("ready", flush=True)
+        t0 = time.perf_counter()
+        n = int(rate_hz * seconds)
+        for i in range(n):
+            due = t0 + i / rate_hz
+            now = time.perf_counter()
+            if now < due:
+                time.sleep(due - now)
+            elif now - due > 1.0 / rate_hz:
+                late += 1
+            s = time.perf_counter()
+            try:
+                ok = c.get("/status", timeout=5.0).status_code == 200
+            except httpx.HTTPError:
+                ok = False
+            lat.append((time.perf_counter() - s) * 1e3)
+            errors += not ok
+        elapsed = time.perf_counter() - t0
+    return {"latency_ms": lat, "errors": errors, "late": late, "rate_hz": n / elapsed}
+
+
+def _wait(c: httpx.Client, href: str, limit_s: float) -> dict[str, Any]:
+    end = time.monotonic() + limit_s
+    while time.monotonic() < end:
+        job: dict[str, Any] = c.get(href).json()
+        if job["state"] in ("succeeded", "failed", "cancelled"):
+            if job["state"] != "succeeded":
+                raise RuntimeError(f"{href} {job['state']}: {job.get('error')}")
+            return job
+        time.sleep(0.25)
+    raise RuntimeError(f"{href} did not finish within {limit_s:g} s")
+
+
+def bench_api() -> dict[str, Any]:
+    """/status p50/p99 under 100 req/s during a move; loop p99 period error with and without."""
+    from api.app import create_app
+    from api.auth import ApiToken
+    from api.server import ServerThread
+    from cell.config import parse_config
+    from cell.loopstats import LoopStats
+
+    token = secrets.token_urlsafe(24)
+    with tempfile.TemporaryDirectory(prefix="cell-bench-api-") as tmp:
+        config = parse_config(
+            {
+                "robot": {"time": "wall"},
+                "control": {"rate_hz": CONTROL_HZ},
+                "store": {"path": str(Path(tmp) / "cell.db")},
+                "api": {"token_file": str(Path(tmp) / "api-token")},
+            }
+        )
+        app = create_app(config, token=ApiToken(token, "generated"))
+        with (
+            ServerThread(app) as srv,
+            httpx.Client(
+                base_url=srv.url, headers={"Authorization": f"Bearer {token}"}, timeout=60
+            ) as c,
+        ):
+            runtime = app.state.runtime
+            t = time.perf_counter()
+            resp = c.post("/calibrate")
+            resp.raise_for_status()
+            _wait(c, resp.json()["href"], 300)
+            k = len(c.get("/calibration").json()["cameras"])
+            print(f"calibrated on wall time in {time.perf_counter() - t:.1f} s ({k} cameras)")
+
+            def move(shift: float, load: bool) -> tuple[dict[str, Any], dict[str, Any] | None]:
+                runtime.stats = LoopStats(1.0 / CONTROL_HZ)  # one move's ticks only
+                proc = None
+                if load:
+                    proc = subprocess.Popen(
+                        [sys.executable, "-m", "api.bench", srv.url, str(RATE_HZ), str(MOVE_S)],
+                        stdout=subprocess.PIPE,
+                        text=True,
+                        env={**os.environ, "CELL_BENCH_TOKEN": token},
+                    )
+                    assert proc.stdout is not None
+                    if proc.stdout.readline().strip() != "ready":
+                        raise RuntimeError("the load generator did not start")
+                body = {"relative": [shift, 0, 0, 0, 0, 0] * k, "duration_s": MOVE_S}
+                r = c.post("/move", json=body)
+                r.raise_for_status()
+                _wait(c, r.json()["href"], MOVE_S + 60)
+                stats: dict[str, Any] = runtime.stats.report()
+                loaded = None
+                if proc is not None:
+                    out, _ = proc.communicate(timeout=MOVE_S + 60)
+                    loaded = json.loads(out.strip().splitlines()[-1])
+                return stats, loaded
+
+            quiet, _ = move(SHIFT_PX, load=False)
+            busy, loaded = move(-SHIFT_PX, load=True)
+    assert loaded is not None
+    lat = np.asarray(loaded["latency_ms"])
+    figures = {
+        "status_p50_ms": float(np.percentile(lat, 50)),
+        "status_p99_ms": float(np.percentile(lat, 99)),
+        "status_max_ms": float(lat.max()),
+        "status_requests": int(lat.size),
+        "status_errors": int(loaded["errors"]),
+        "load_rate_hz": float(loaded["rate_hz"]),
+        "loop_p99_period_error_ms_quiet": float(quiet.get("period_error_p99_ms", math.nan)),
+        "loop_p99_period_error_ms_loaded": float(busy.get("period_error_p99_ms", math.nan)),
+        "loop_ticks_quiet": int(quiet["ticks"]),
+        "loop_ticks_loaded": int(busy["ticks"]),
+        "loop_overruns_quiet": int(quiet["overruns"]),
+        "loop_overruns_loaded": int(busy["overruns"]),
+    }
+    worse = figures["loop_p99_period_error_ms_loaded"] - figures["loop_p99_period_error_ms_quiet"]
+    figures["loop_p99_worsening_ms"] = worse
+    print(
+        f"GET /status under {figures['load_rate_hz']:.0f} req/s during a {MOVE_S:g} s move: "
+        f"p50 {figures['status_p50_ms']:.2f} ms, p99 {figures['status_p99_ms']:.2f} ms, "
+        f"max {figures['status_max_ms']:.1f} ms ({figures['status_requests']} requests, "
+        f"{figures['status_errors']} errors)   (target p99 < 20 ms)"
+    )
+    print(
+        f"control loop at {CONTROL_HZ:g} Hz, p99 period error: "
+        f"{figures['loop_p99_period_error_ms_quiet']:.3f} ms without load "
+        f"({figures['loop_ticks_quiet']} ticks, {figures['loop_overruns_quiet']} overruns), "
+        f"{figures['loop_p99_period_error_ms_loaded']:.3f} ms with it "
+        f"({figures['loop_ticks_loaded']} ticks, {figures['loop_overruns_loaded']} overruns)"
+    )
+    print(f"loop p99 worsening under load: {worse:+.3f} ms   (target < 0.5 ms)")
+    return figures
+
+
+def _main(argv: list[str]) -> int:
+    """The load generator's process: ``python -m api.bench URL RATE_HZ SECONDS``."""
+    url, rate, seconds = argv[0], float(argv[1]), float(argv[2])
+    print(json.dumps(_load(url, os.environ["CELL_BENCH_TOKEN"], rate, seconds)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main(sys.argv[1:]))
