@@ -55,7 +55,8 @@ def pose_error(a: FloatArray, b: FloatArray) -> tuple[float, float]:
 def _axis_angle(axis: FloatArray, angle: float) -> FloatArray:
     k = axis / np.linalg.norm(axis)
     kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + math.sin(angle) * kx + (1.0 - math.cos(angle)) * (kx @ kx)
+    rot: FloatArray = np.eye(3) + math.sin(angle) * kx + (1.0 - math.cos(angle)) * (kx @ kx)
+    return rot
 
 
 def teach_joints(home_deg: list[float]) -> tuple[list[float], float, float]:
