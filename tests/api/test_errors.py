@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import inspect
+import re
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import pytest
 
@@ -184,3 +186,11 @@ def test_query_parameters_are_checked(srv: Server) -> None:
         resp = srv.get(path)
         assert resp.status_code == 422, path
         assert error_of(resp)["code"] == "VALIDATION_ERROR"
+
+
+def test_the_readme_lists_every_code_with_its_status() -> None:
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text(encoding="utf-8")
+    rows = dict(re.findall(r"^\| `([A-Z_]+)` \| (\d{3}) \|", readme, flags=re.M))
+    assert {code: int(status) for code, status in rows.items()} == {
+        code: status for code, (status, _) in ERROR_CODES.items()
+    }

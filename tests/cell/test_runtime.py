@@ -28,8 +28,11 @@ TEACH_DELTA_DEG = [6.0, -4.0, 5.0, 5.0, 8.0, 6.0]
 
 
 def _config(db: Path, **control: Any) -> Any:
-    return parse_config({"store": {"path": str(db)}, "control": control} if control else
-                        {"store": {"path": str(db)}})
+    return parse_config(
+        {"store": {"path": str(db)}, "control": control}
+        if control
+        else {"store": {"path": str(db)}}
+    )
 
 
 def run(coro_fn: Callable[[CellRuntime], Awaitable[Any]], db: Path, **control: Any) -> Any:
@@ -171,7 +174,7 @@ def test_second_motion_job_is_busy(db: Path) -> None:
 def test_halt_stops_within_a_tick_and_latches(db: Path) -> None:
     async def halt(rt: CellRuntime) -> None:
         job = rt.start_move(target="a", duration_s=3.0)
-        while (rt._job is None or rt._job.progress.get("ticks", 0) < 40):
+        while rt._job is None or rt._job.progress.get("ticks", 0) < 40:
             await asyncio.sleep(0)
         await rt.halt("test stop")
         rec = await rt.wait_job(job.id)
@@ -193,7 +196,7 @@ def test_halt_stops_within_a_tick_and_latches(db: Path) -> None:
 def test_lost_marker_holds_and_faults(db: Path) -> None:
     async def lost(rt: CellRuntime) -> None:
         job = rt.start_move(target="a", duration_s=3.0)
-        while (rt._job is None or rt._job.progress.get("ticks", 0) < 20):
+        while rt._job is None or rt._job.progress.get("ticks", 0) < 20:
             await asyncio.sleep(0)
         assert rt.sim is not None
         rt.sim.set_covered("right", True)
@@ -213,7 +216,7 @@ def test_lost_marker_holds_and_faults(db: Path) -> None:
 def test_stale_camera_holds_and_faults(db: Path) -> None:
     async def stale(rt: CellRuntime) -> None:
         job = rt.start_move(target="a", duration_s=3.0)
-        while (rt._job is None or rt._job.progress.get("ticks", 0) < 20):
+        while rt._job is None or rt._job.progress.get("ticks", 0) < 20:
             await asyncio.sleep(0)
         rt.cameras["left"].close()  # the camera is gone: no more frames at all
         rec = await rt.wait_job(job.id)
@@ -228,7 +231,7 @@ def test_stale_camera_holds_and_faults(db: Path) -> None:
 def test_degraded_mode_carries_on_with_one_camera(db: Path, calibrated_db: Path) -> None:
     async def degrade(rt: CellRuntime) -> dict[str, Any]:
         job = rt.start_move(target="a", duration_s=3.0)
-        while (rt._job is None or rt._job.progress.get("ticks", 0) < 20):
+        while rt._job is None or rt._job.progress.get("ticks", 0) < 20:
             await asyncio.sleep(0)
         assert rt.sim is not None
         rt.sim.set_covered("right", True)
