@@ -24,7 +24,7 @@ from cell.states import State
 from cell.store import Store
 
 # A target pose for teaching: about 150 mm and 15° from home.
-TEACH_DELTA_DEG = [6.0, -4.0, 5.0, 5.0, 8.0, 6.0]
+TEACH_DELTA_DEG = [5.0, -3.0, 4.0, 10.0, 8.0, 8.0]  # 150 mm, 15.1° at the tool
 
 
 def _config(db: Path, **control: Any) -> Any:
