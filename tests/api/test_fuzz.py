@@ -33,6 +33,23 @@ def srv(server_factory: Callable[..., Server]) -> Server:
     return server_factory()
 
 
+def _short_stream(query: dict[str, Any] | None) -> dict[str, Any]:
+    """The stream is endless by design: end each case's stream quickly. A valid timeout is
+    shortened, a missing one added; an invalid one is left for the server to refuse."""
+    q = dict(query or {})
+    value = q.get("timeout_s")
+    if value is None:
+        q["timeout_s"] = 0.05
+    else:
+        try:
+            valid = 0.0 < float(value) <= 86400.0
+        except (TypeError, ValueError):
+            valid = False
+        if valid:
+            q["timeout_s"] = min(float(value), 0.05)
+    return q
+
+
 def test_schemathesis_finds_no_failure(srv: Server) -> None:
     assert srv.post("/stop", json={"reason": "fuzzing"}).status_code == 200
     schema = schemathesis.openapi.from_url(srv.url + "/openapi.json")
@@ -53,8 +70,7 @@ def test_schemathesis_finds_no_failure(srv: Server) -> None:
         )
         def run(case: Any) -> None:
             if op.path == "/events":
-                # The stream is endless by design; end each case's stream quickly.
-                case.query = {**(case.query or {}), "timeout_s": 0.05}
+                case.query = _short_stream(case.query)
             counts[op.label] += 1
             try:
                 case.call_and_validate(session=session, headers=AUTH)
