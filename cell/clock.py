@@ -104,6 +104,9 @@ class VirtualClock(Clock):
                 self._world.advance_to(due)
             cb(due)
             heapq.heappush(self._due, (due + period, n, period, cb))
+            # Yield after each frame, so that a long sleep (a wait step) does not freeze
+            # the API: a /status or a /stop is served between frames.
+            await asyncio.sleep(0)
         if t > self._world.time:
             self._world.advance_to(t)
         # Let other tasks (the API, job bookkeeping) run between ticks.

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import inspect
 import re
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -179,6 +180,21 @@ def test_halt_latches_until_reset(srv: Server) -> None:
     assert srv.get("/status").json()["halted"] is True
     reset = srv.post("/reset")
     assert reset.json() == {"state": "idle", "halted": False, "halt_reason": None}
+
+
+def test_stop_halts_a_running_job_at_once(srv: Server) -> None:
+    # Ten minutes of cell time: the API must answer while the job runs, and /stop end it.
+    job_id = srv.post("/jobs", json={"steps": [{"step": "wait", "seconds": 600}]}).json()["job_id"]
+    end = time.monotonic() + 30
+    while srv.get(f"/jobs/{job_id}").json()["state"] != "running":
+        assert time.monotonic() < end
+    assert srv.get("/status").json()["job"]["id"] == job_id
+    assert srv.post("/stop", json={"reason": "emergency stop"}).json()["halted"] is True
+    job = srv.wait_job(job_id, timeout_s=30)
+    assert job["state"] == "cancelled"
+    assert job["error"]["message"] == "emergency stop"
+    assert srv.get("/status").json()["state"] == "halted"
+    assert srv.post("/reset").json()["state"] == "idle"
 
 
 def test_query_parameters_are_checked(srv: Server) -> None:
