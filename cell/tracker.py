@@ -560,7 +560,9 @@ class MarkerTracker:
         # Otsu on the redness over the plate: the blue against the red dots.
         as_u8 = ((vals.astype(np.int32) + 255) >> 1).astype(np.uint8).reshape(-1, 1)
         t_u8, _ = cv2.threshold(as_u8, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
-        above = vals[vals > 2.0 * t_u8 - 255.0]
+        # Compare where Otsu thresholded: mapped back, the halving's rounding would put a
+        # noise-free blue level (Otsu's threshold itself) above the threshold.
+        above = vals[as_u8.ravel() > t_u8]
         if above.size == 0:
             return None, "no red on the blue plate"
         bg = float(np.median(vals))
