@@ -21,6 +21,7 @@ BENCHMARKS: dict[str, str] = {
     "sim": "drivers.sim.tools:bench_sim",
     "control": "cell.bench:bench_control",
     "runtime": "cell.bench_runtime:bench_runtime",
+    "tracker": "cell.tracker_eval:bench_tracker",
     "api": "api.bench:bench_api",
 }
 
