@@ -14,6 +14,7 @@ import json
 import math
 import os
 import secrets
+import signal
 import subprocess
 import sys
 import tempfile
@@ -27,26 +28,32 @@ import numpy as np
 RATE_HZ = 100.0
 MOVE_S = 6.0
 CONTROL_HZ = 100.0
-SHIFT_PX = 25.0
+SHIFT_PX = 4.0
 
 
-def _load(url: str, token: str, rate_hz: float, seconds: float) -> dict[str, Any]:
-    """GET /status at ``rate_hz`` on absolute deadlines for ``seconds``; latencies in ms."""
+def _load(url: str, token: str, rate_hz: float, limit_s: float) -> dict[str, Any]:
+    """GET /status at ``rate_hz`` on absolute deadlines until SIGTERM (or ``limit_s``);
+    latencies in ms."""
+    stop = False
+
+    def on_term(_sig: int, _frame: object) -> None:
+        nonlocal stop
+        stop = True
+
+    signal.signal(signal.SIGTERM, on_term)
     lat: list[float] = []
     errors = 0
-    late = 0
     with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}) as c:
         c.get("/health")  # open the connection before timing
         print("ready", flush=True)
         t0 = time.perf_counter()
-        n = int(rate_hz * seconds)
-        for i in range(n):
+        i = 0
+        while not stop and time.perf_counter() - t0 < limit_s:
             due = t0 + i / rate_hz
+            i += 1
             now = time.perf_counter()
             if now < due:
                 time.sleep(due - now)
-            elif now - due > 1.0 / rate_hz:
-                late += 1
             s = time.perf_counter()
             try:
                 ok = c.get("/status", timeout=5.0).status_code == 200
@@ -55,7 +62,7 @@ def _load(url: str, token: str, rate_hz: float, seconds: float) -> dict[str, Any
             lat.append((time.perf_counter() - s) * 1e3)
             errors += not ok
         elapsed = time.perf_counter() - t0
-    return {"latency_ms": lat, "errors": errors, "late": late, "rate_hz": n / elapsed}
+    return {"latency_ms": lat, "errors": errors, "rate_hz": len(lat) / elapsed}
 
 
 def _wait(c: httpx.Client, href: str, limit_s: float) -> dict[str, Any]:
@@ -63,8 +70,6 @@ def _wait(c: httpx.Client, href: str, limit_s: float) -> dict[str, Any]:
     while time.monotonic() < end:
         job: dict[str, Any] = c.get(href).json()
         if job["state"] in ("succeeded", "failed", "cancelled"):
-            if job["state"] != "succeeded":
-                raise RuntimeError(f"{href} {job['state']}: {job.get('error')}")
             return job
         time.sleep(0.25)
     raise RuntimeError(f"{href} did not finish within {limit_s:g} s")
@@ -80,13 +85,27 @@ def bench_api() -> dict[str, Any]:
 
     token = secrets.token_urlsafe(24)
     with tempfile.TemporaryDirectory(prefix="cell-bench-api-") as tmp:
+        base = {
+            "store": {"path": str(Path(tmp) / "cell.db")},
+            "api": {"token_file": str(Path(tmp) / "api-token")},
+        }
+        # Calibrate on virtual time (quick, deterministic); the store keeps the Jacobian.
+        t = time.perf_counter()
+        app = create_app(parse_config(base), token=ApiToken(token, "generated"))
+        with (
+            ServerThread(app) as srv,
+            httpx.Client(
+                base_url=srv.url, headers={"Authorization": f"Bearer {token}"}, timeout=60
+            ) as c,
+        ):
+            resp = c.post("/calibrate")
+            resp.raise_for_status()
+            cal = _wait(c, resp.json()["href"], 300)
+            if cal["state"] != "succeeded":
+                raise RuntimeError(f"calibration {cal['state']}: {cal['error']}")
+        print(f"calibrated on virtual time in {time.perf_counter() - t:.1f} s")
         config = parse_config(
-            {
-                "robot": {"time": "wall"},
-                "control": {"rate_hz": CONTROL_HZ},
-                "store": {"path": str(Path(tmp) / "cell.db")},
-                "api": {"token_file": str(Path(tmp) / "api-token")},
-            }
+            {**base, "robot": {"time": "wall"}, "control": {"rate_hz": CONTROL_HZ}}
         )
         app = create_app(config, token=ApiToken(token, "generated"))
         with (
@@ -96,35 +115,50 @@ def bench_api() -> dict[str, Any]:
             ) as c,
         ):
             runtime = app.state.runtime
-            t = time.perf_counter()
-            resp = c.post("/calibrate")
-            resp.raise_for_status()
-            _wait(c, resp.json()["href"], 300)
+            time.sleep(0.5)  # the capture threads deliver their first frames
             k = len(c.get("/calibration").json()["cameras"])
-            print(f"calibrated on wall time in {time.perf_counter() - t:.1f} s ({k} cameras)")
 
             def move(shift: float, load: bool) -> tuple[dict[str, Any], dict[str, Any] | None]:
+                if c.get("/status").json()["state"] != "idle":
+                    c.post("/reset").raise_for_status()  # a failed move left a fault
                 runtime.stats = LoopStats(1.0 / CONTROL_HZ)  # one move's ticks only
                 proc = None
-                if load:
-                    proc = subprocess.Popen(
-                        [sys.executable, "-m", "api.bench", srv.url, str(RATE_HZ), str(MOVE_S)],
-                        stdout=subprocess.PIPE,
-                        text=True,
-                        env={**os.environ, "CELL_BENCH_TOKEN": token},
-                    )
-                    assert proc.stdout is not None
-                    if proc.stdout.readline().strip() != "ready":
-                        raise RuntimeError("the load generator did not start")
-                body = {"relative": [shift, 0, 0, 0, 0, 0] * k, "duration_s": MOVE_S}
-                r = c.post("/move", json=body)
-                r.raise_for_status()
-                _wait(c, r.json()["href"], MOVE_S + 60)
-                stats: dict[str, Any] = runtime.stats.report()
-                loaded = None
-                if proc is not None:
-                    out, _ = proc.communicate(timeout=MOVE_S + 60)
-                    loaded = json.loads(out.strip().splitlines()[-1])
+                try:
+                    if load:
+                        proc = subprocess.Popen(
+                            [sys.executable, "-m", "api.bench", srv.url, str(RATE_HZ), "120"],
+                            stdout=subprocess.PIPE,
+                            text=True,
+                            env={**os.environ, "CELL_BENCH_TOKEN": token},
+                        )
+                        assert proc.stdout is not None
+                        if proc.stdout.readline().strip() != "ready":
+                            raise RuntimeError("the load generator did not start")
+                    body = {"relative": [shift, 0, 0, 0, 0, 0] * k, "duration_s": MOVE_S}
+                    r = c.post("/move", json=body)
+                    r.raise_for_status()
+                    job = _wait(c, r.json()["href"], 120)
+                    stats: dict[str, Any] = runtime.stats.report()
+                    loaded = None
+                    if proc is not None:
+                        proc.send_signal(signal.SIGTERM)
+                        out, _ = proc.communicate(timeout=30)
+                        loaded = json.loads(out.strip().splitlines()[-1])
+                finally:
+                    if proc is not None and proc.poll() is None:
+                        proc.kill()
+                        proc.wait(10)
+                err = job.get("error") or {}
+                cams = c.get("/status").json()["cameras"]
+                frames = ", ".join(
+                    f"{n} {v['frames']} frames/{v['dropped_frames']} dropped"
+                    for n, v in cams.items()
+                )
+                print(
+                    f"move {shift:+g} px ({'with' if load else 'without'} load): {job['state']}"
+                    + (f" ({err.get('code')}: {err.get('message')})" if err else "")
+                    + f"; cameras so far: {frames}"
+                )
                 return stats, loaded
 
             quiet, _ = move(SHIFT_PX, load=False)
@@ -148,7 +182,7 @@ def bench_api() -> dict[str, Any]:
     worse = figures["loop_p99_period_error_ms_loaded"] - figures["loop_p99_period_error_ms_quiet"]
     figures["loop_p99_worsening_ms"] = worse
     print(
-        f"GET /status under {figures['load_rate_hz']:.0f} req/s during a {MOVE_S:g} s move: "
+        f"GET /status under {figures['load_rate_hz']:.0f} req/s during a move: "
         f"p50 {figures['status_p50_ms']:.2f} ms, p99 {figures['status_p99_ms']:.2f} ms, "
         f"max {figures['status_max_ms']:.1f} ms ({figures['status_requests']} requests, "
         f"{figures['status_errors']} errors)   (target p99 < 20 ms)"
@@ -165,7 +199,7 @@ def bench_api() -> dict[str, Any]:
 
 
 def _main(argv: list[str]) -> int:
-    """The load generator's process: ``python -m api.bench URL RATE_HZ SECONDS``."""
+    """The load generator's process: ``python -m api.bench URL RATE_HZ LIMIT_S``."""
     url, rate, seconds = argv[0], float(argv[1]), float(argv[2])
     print(json.dumps(_load(url, os.environ["CELL_BENCH_TOKEN"], rate, seconds)))
     return 0

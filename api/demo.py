@@ -87,14 +87,17 @@ class _Client:
             raise CellError(f"{method} {path}: {err.get('code')}: {err.get('message')}")
         return resp.json()
 
-    def job(self, method: str, path: str, json: Any = None) -> dict[str, Any]:
-        """Start a job and wait for it; raises when it does not succeed."""
+    def job(
+        self, method: str, path: str, json: Any = None, *, check: bool = True
+    ) -> dict[str, Any]:
+        """Start a job and wait for it to end; raises when it fails, unless not ``check``."""
         href = self.call(method, path, json)["href"]
         while True:
             job: dict[str, Any] = self.call("GET", href)
-            if job["state"] == "succeeded":
+            ended = job["state"] in ("succeeded", "failed", "cancelled")
+            if ended and (job["state"] == "succeeded" or not check):
                 return job
-            if job["state"] in ("failed", "cancelled"):
+            if ended:
                 err = job.get("error") or {}
                 raise CellError(
                     f"{path} job {job['state']}: {err.get('code')}: {err.get('message')}"
@@ -182,17 +185,24 @@ def _run(api: _Client) -> dict[str, float]:
     api.call("POST", "/jog", {"joints_deg": home})
     start_mm, start_deg = pose_error(api.tool(), taught)
     t = time.perf_counter()
-    move = api.job("POST", "/move", {"target": "demo_pose", "duration_s": 3.0})["result"]
+    job = api.job("POST", "/move", {"target": "demo_pose", "duration_s": 3.0}, check=False)
     arrived = api.tool()
     mm, deg = pose_error(arrived, taught)
-    print(
-        f"3. jogged home ({start_mm:.1f} mm, {start_deg:.1f}° away), then servoed back to "
-        f'"demo_pose": {move["ticks"]} ticks, {move["duration_s"]:.2f} s cell time, '
-        f"{time.perf_counter() - t:.1f} s wall"
-    )
+    print(f"3. jogged home ({start_mm:.1f} mm, {start_deg:.1f}° away), then servoed back to")
+    if job["state"] == "succeeded":
+        move = job["result"]
+        residual = float(move["residual_px"])
+        print(
+            f'   "demo_pose": {move["ticks"]} ticks, {move["duration_s"]:.2f} s cell time, '
+            f"{time.perf_counter() - t:.1f} s wall"
+        )
+    else:
+        err = job.get("error") or {}
+        residual = float((err.get("details") or {}).get("residual_px", math.nan))
+        print(f'   "demo_pose": the move {job["state"]}: {err.get("code")}: {err.get("message")}')
     return {
         "condition_number": float(cal["condition_number"]),
-        "residual_px": float(move["residual_px"]),
+        "residual_px": residual,
         "position_mm": mm,
         "orientation_deg": deg,
     }
