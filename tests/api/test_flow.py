@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +41,14 @@ def srv(server_factory: Callable[..., Server], cell_dir: Path) -> Server:
     return server_factory(cell_dir)
 
 
+@pytest.fixture(autouse=True)
+def _idle_after(srv: Server) -> Iterator[None]:
+    """A test that ends with the cell faulted (a failed move) does not fail the next one."""
+    yield
+    if srv.thread.app.state.runtime.state.value != "idle":
+        srv.post("/reset")
+
+
 @pytest.fixture(scope="module")
 def calibrated(srv: Server) -> dict[str, Any]:
     """Calibrate once for the module; returns the job's record."""
@@ -52,7 +60,7 @@ def calibrated(srv: Server) -> dict[str, Any]:
     again = srv.post("/calibrate")
     assert again.status_code == 409 and error_of(again)["code"] == "BUSY"
     job = srv.wait_job(body["job_id"])
-    assert job["state"] == "succeeded", job
+    assert job["state"] == "succeeded", job["error"]
     return job
 
 
@@ -103,7 +111,7 @@ def test_jog_teach_jog_home_and_servo_back(srv: Server, calibrated: dict[str, An
     running = srv.get("/status").json()
     assert running["state"] == "moving" and running["job"]["id"] == job_id
     job = srv.wait_job(job_id)
-    assert job["state"] == "succeeded", job
+    assert job["state"] == "succeeded", job["error"]
     assert job["result"]["residual_px"] < 0.2
     got = tool_pose(srv.get("/sim/truth").json())
     err_mm, err_deg = pose_error(got, want)
@@ -122,7 +130,7 @@ def test_a_steps_job_runs_its_steps_in_order(srv: Server, calibrated: dict[str, 
     resp = srv.post("/jobs", json={"steps": steps})
     assert resp.status_code == 202, resp.text
     job = srv.wait_job(resp.json()["job_id"])
-    assert job["state"] == "succeeded", job
+    assert job["state"] == "succeeded", job["error"]
     assert job["kind"] == "steps" and len(job["result"]["steps"]) == 5
     assert job["result"]["steps"][1] == {"name": "pose_b"}
     assert job["result"]["steps"][3]["residual_px"] < 0.2
