@@ -105,3 +105,17 @@ def test_serve_generates_a_token_and_a_killed_job_is_failed_on_restart(tmp_path:
             proc.wait(30)
         _, err = proc.communicate()
         assert token not in err, "a token read from its file is not printed again"
+
+
+def test_serve_refuses_a_bad_config_by_its_key(tmp_path: Path) -> None:
+    config = tmp_path / "cell.yaml"
+    config.write_text("api: {port: 99999}\n")
+    out = subprocess.run(
+        [sys.executable, "-m", "cell.cli", "serve", "--config", str(config)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=ENV,
+    )
+    assert out.returncode == 2
+    assert "api.port" in out.stderr
