@@ -22,6 +22,7 @@ BENCHMARKS: dict[str, str] = {
     "control": "cell.bench:bench_control",
     "runtime": "cell.bench_runtime:bench_runtime",
     "tracker": "cell.tracker_eval:bench_tracker",
+    "api": "api.bench:bench_api",
 }
 
 
