@@ -18,6 +18,10 @@ RUN pip install --no-cache-dir -c constraints.txt .
 
 RUN useradd --create-home cell
 USER cell
+WORKDIR /home/cell
+# Inside a container the API must listen beyond loopback; publish the port with care and
+# set CELL_API_TOKEN (otherwise a token is generated and printed once at start).
+ENV CELL_API_HOST=0.0.0.0
 EXPOSE 8000
 ENTRYPOINT ["cell"]
-CMD ["demo"]
+CMD ["serve"]

@@ -597,9 +597,15 @@ class CellRuntime:
 
     async def teach(self, name: str) -> TargetRecord:
         """Store the current marker image, per camera, as the named affine target."""
-        cameras, ref, _ = self._active_calibration()
+        self._active_calibration()
         if self._motion_lock.locked():
             raise Busy("cannot teach while the robot is moving")
+        return await self._teach_now(name)
+
+    async def _teach_now(self, name: str) -> TargetRecord:
+        """Teach ``name`` from the current images; the caller owns the motion lock or knows
+        the robot stands still."""
+        cameras, ref, _ = self._active_calibration()
         pts = await self._collect(self.config.calibration.teach_frames, cameras)
         mean = np.stack([np.mean(pts[n], axis=0) for n in cameras])
         affine = control.affine_pose(ref, mean)
@@ -944,7 +950,7 @@ class CellRuntime:
             await self._settle()
             return {"joints_deg": [math.degrees(x) for x in (await self.robot.state()).q]}
         if kind == "teach":
-            rec = await self.teach(step["name"])
+            rec = await self._teach_now(step["name"])
             return {"name": rec.name}
         if kind == "move":
             cameras, ref, est = self._active_calibration()
