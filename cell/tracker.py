@@ -77,6 +77,7 @@ __all__ = [
     "MarkerFilter",
     "MarkerTracker",
     "TrackerConfig",
+    "TrackerStats",
     "alpha_lower_bound",
     "check_image",
     "find_dice",
@@ -897,10 +898,10 @@ class MarkerFilter:
     rejected_affine: int = 0
     missing: int = 0
     status: FilterStatus = "empty"
-    _state: FloatArray | None = field(default=None, repr=False)
-    _last_raw: FloatArray | None = field(default=None, repr=False)
-    _held: MarkerDetection | None = field(default=None, repr=False)
-    _bad_run: int = field(default=0, repr=False)
+    _state: FloatArray | None = field(default=None, init=False, repr=False)
+    _last_raw: FloatArray | None = field(default=None, init=False, repr=False)
+    _held: MarkerDetection | None = field(default=None, init=False, repr=False)
+    _bad_run: int = field(default=0, init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.reference is not None:

@@ -43,6 +43,7 @@ __all__ = [
     "clutter_objects",
     "false_detections",
     "reachable_poses",
+    "rotation_sweep",
     "scene_with",
     "speed",
 ]
@@ -92,10 +93,11 @@ def scene_with(
     *,
     noise_px: float | None = None,
     resolution: tuple[int, int] | None = None,
+    brightness: float | None = None,
     objects: Sequence[dict[str, Any]] | None = None,
 ) -> SceneConfig:
-    """The default scene with every camera's ``noise_px`` / ``resolution`` replaced, and
-    ``objects`` (scene-file entries) in place of the default dice when given."""
+    """The default scene with every camera's ``noise_px`` / ``resolution`` / ``brightness``
+    replaced, and ``objects`` (scene-file entries) in place of the default dice when given."""
     from drivers.sim import SceneConfig, load_scene
 
     data = load_scene(None).model_dump()
@@ -104,6 +106,8 @@ def scene_with(
             cam["noise_px"] = noise_px
         if resolution is not None:
             cam["resolution"] = resolution
+        if brightness is not None:
+            cam["brightness"] = brightness
     if objects is not None:
         data["objects"] = [dict(o) for o in objects]
     # Validated as a whole, so object placement is checked as for a scene file.
@@ -180,6 +184,38 @@ def accuracy(
                 err = np.linalg.norm(det.points - truth["marker_px"][cam], axis=1)
                 figures.errors_px.extend(float(e) for e in err)
     return figures
+
+
+def rotation_sweep(
+    joint_deg: Sequence[float] = tuple(range(-80, 81, 5)), *, joint: int = 3, seed: int = 0
+) -> tuple[AccuracyFigures, float]:
+    """Turn one joint (J4 by default, which rolls the marker in the image) through
+    ``joint_deg`` from home, one tracker per camera throughout (ROI and continuity in
+    play); returns the accuracy and the largest in-image rotation of the marker (deg)."""
+    from drivers.sim import SimCell
+
+    figures = AccuracyFigures()
+    largest = 0.0
+    with SimCell.from_scene(scene_with(noise_px=0.0), seed=seed) as cell:
+        trackers = {c: MarkerTracker() for c in cell.camera_names}
+        for a in joint_deg:
+            q = cell.home_q.copy()
+            q[joint] += math.radians(a)
+            cell.set_joints(q)
+            truth = cell.truth()
+            for cam in cell.camera_names:
+                px = truth["marker_px"][cam]
+                top = px[1] - px[0]
+                largest = max(largest, abs(math.degrees(math.atan2(top[1], top[0]))))
+                det = trackers[cam].detect(cell.render(cam))
+                figures.frames += 1
+                if det is None:
+                    figures.failures.append(f"{cam} at {a}°: {trackers[cam].last_failure}")
+                    continue
+                figures.detected += 1
+                err = np.linalg.norm(det.points - px, axis=1)
+                figures.errors_px.extend(float(e) for e in err)
+    return figures, largest
 
 
 def clutter_objects(rng: np.random.Generator, n: int = 8) -> list[dict[str, Any]]:
@@ -332,6 +368,7 @@ def bench_tracker() -> dict[str, Any]:
     clean = accuracy(scene_with(noise_px=0.0), 200, seed=1)
     noisy = accuracy(scene_with(noise_px=0.5), 200, seed=2)
     images, false = false_detections(100, seed=3)
+    sweep, turned = rotation_sweep()
     speeds = {res: speed(res) for res in ((640, 480), (320, 240))}
     for name, acc in (("clean", clean), ("noise_0.5", noisy)):
         figures[f"{name}_frames"] = acc.frames
@@ -339,6 +376,9 @@ def bench_tracker() -> dict[str, Any]:
         figures[f"{name}_mean_px"] = acc.mean_px
         figures[f"{name}_max_px"] = acc.max_px
         figures[f"{name}_p99_px"] = acc.percentile_px(99.0)
+    figures["sweep_rate"] = sweep.rate
+    figures["sweep_max_px"] = sweep.max_px
+    figures["sweep_rotation_deg"] = turned
     figures["false_images"] = images
     figures["false_detections"] = false
     for (w, h), s in speeds.items():
@@ -352,6 +392,8 @@ def bench_tracker() -> dict[str, Any]:
     print(f"noise 0.5  : {noisy.frames} frames, detected {100 * noisy.rate:6.2f} %")
     print(f"             mean {noisy.mean_px:.3f} px (target ≤ 0.3; the sim's jitter alone"
           f" gives {ideal:.3f}), max {noisy.max_px:.3f} px")  # fmt: skip
+    print(f"J4 ±80°    : marker turned up to {turned:.0f}° in the image, detected"
+          f" {100 * sweep.rate:.1f} %, max {sweep.max_px:.3f} px, order kept")  # fmt: skip
     print(f"no marker  : {false} detections in {images} images   (target 0)")
     for (w, h), s in speeds.items():
         target = "≤ 1.5" if w == 640 else "≤ 0.5"
