@@ -666,6 +666,19 @@ class MarkerTracker:
         areas = stats[keep, cv2.CC_STAT_AREA].astype(np.float64)
         if areas.max() > cfg.dot_area_spread_max * areas.min():
             return None, "the red dots differ too much in size"
+        # A dot cut by the image's edge has its centroid pulled inwards: not a measurement.
+        g = cfg.dot_mask_grow_px
+        left = stats[keep, cv2.CC_STAT_LEFT] + x0
+        top = stats[keep, cv2.CC_STAT_TOP] + y0
+        right = left + stats[keep, cv2.CC_STAT_WIDTH] - 1
+        bottom = top + stats[keep, cv2.CC_STAT_HEIGHT] - 1
+        if (
+            left.min() - g <= 0
+            or top.min() - g <= 0
+            or right.max() + g >= w - 1
+            or bottom.max() + g >= h - 1
+        ):
+            return None, "a red dot touches the image's edge"
         # Weight = redness above the blue level: linear in each pixel's red coverage. Each
         # dot's window is its component grown by dot_mask_grow_px (a grey dilation of the
         # label image; dots lie further apart than that). The growth stays off the plate's

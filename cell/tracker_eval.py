@@ -393,7 +393,8 @@ def bench_tracker() -> dict[str, Any]:
     print(f"             mean {noisy.mean_px:.3f} px (target ≤ 0.3; the sim's jitter alone"
           f" gives {ideal:.3f}), max {noisy.max_px:.3f} px")  # fmt: skip
     print(f"J4 ±80°    : marker turned up to {turned:.0f}° in the image, detected"
-          f" {100 * sweep.rate:.1f} %, max {sweep.max_px:.3f} px, order kept")  # fmt: skip
+          f" {100 * sweep.rate:.1f} %, max {sweep.max_px:.3f} px"
+          f" ({'order kept' if sweep.max_px < 1.0 else 'order lost'})")  # fmt: skip
     print(f"no marker  : {false} detections in {images} images   (target 0)")
     for (w, h), s in speeds.items():
         target = "≤ 1.5" if w == 640 else "≤ 0.5"

@@ -102,6 +102,33 @@ def test_any_view_in_range_is_found_in_order(
     assert _errors(det.points, truth).max() < 0.25
 
 
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    cx=st.floats(-40.0, 680.0),
+    cy=st.floats(-40.0, 520.0),
+    width=st.floats(20.0, 300.0),
+    rotation=st.floats(-180.0, 180.0),
+    tilt=st.floats(0.0, 60.0),
+    axis=st.floats(0.0, 180.0),
+)
+def test_a_detection_is_never_wrong_even_at_the_image_edge(
+    cx: float, cy: float, width: float, rotation: float, tilt: float, axis: float
+) -> None:
+    # Partly outside the image, huge, tiny or upside down: found or not, never misplaced.
+    img, truth = synth.marker_image(synth.View((cx, cy), width, rotation, tilt, axis))
+    det = MarkerTracker().detect(img)
+    if det is not None:
+        assert _errors(det.points, truth).max() < 1.0
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), h=st.integers(8, 120), w=st.integers(8, 160))
+def test_random_pixels_give_no_detection(seed: int, h: int, w: int) -> None:
+    rng = np.random.default_rng(seed)
+    img = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    assert MarkerTracker().detect(img) is None
+
+
 @pytest.mark.parametrize("brightness", [0.6, 1.0, 1.4])
 def test_brightness_does_not_move_the_points(brightness: float) -> None:
     view = synth.View((301.3, 244.6), 56.0, 25.0, 30.0, 40.0)
