@@ -77,6 +77,7 @@ __all__ = [
     "MarkerFilter",
     "MarkerTracker",
     "TrackerConfig",
+    "TrackerStats",
     "alpha_lower_bound",
     "check_image",
     "find_dice",
@@ -665,6 +666,19 @@ class MarkerTracker:
         areas = stats[keep, cv2.CC_STAT_AREA].astype(np.float64)
         if areas.max() > cfg.dot_area_spread_max * areas.min():
             return None, "the red dots differ too much in size"
+        # A dot cut by the image's edge has its centroid pulled inwards: not a measurement.
+        g = cfg.dot_mask_grow_px
+        left = stats[keep, cv2.CC_STAT_LEFT] + x0
+        top = stats[keep, cv2.CC_STAT_TOP] + y0
+        right = left + stats[keep, cv2.CC_STAT_WIDTH] - 1
+        bottom = top + stats[keep, cv2.CC_STAT_HEIGHT] - 1
+        if (
+            left.min() - g <= 0
+            or top.min() - g <= 0
+            or right.max() + g >= w - 1
+            or bottom.max() + g >= h - 1
+        ):
+            return None, "a red dot touches the image's edge"
         # Weight = redness above the blue level: linear in each pixel's red coverage. Each
         # dot's window is its component grown by dot_mask_grow_px (a grey dilation of the
         # label image; dots lie further apart than that). The growth stays off the plate's
@@ -897,10 +911,10 @@ class MarkerFilter:
     rejected_affine: int = 0
     missing: int = 0
     status: FilterStatus = "empty"
-    _state: FloatArray | None = field(default=None, repr=False)
-    _last_raw: FloatArray | None = field(default=None, repr=False)
-    _held: MarkerDetection | None = field(default=None, repr=False)
-    _bad_run: int = field(default=0, repr=False)
+    _state: FloatArray | None = field(default=None, init=False, repr=False)
+    _last_raw: FloatArray | None = field(default=None, init=False, repr=False)
+    _held: MarkerDetection | None = field(default=None, init=False, repr=False)
+    _bad_run: int = field(default=0, init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.reference is not None:
