@@ -138,6 +138,11 @@ class _Gripper:
     result: GripperResult = field(default_factory=lambda: GripperResult(False, False, ""))
 
 
+# A camera's moving layer: BGR image, depth buffer, and the supersampled marker patch
+# (x0, y0, image) or None.
+_Drawn = tuple[Image, npt.NDArray[np.float32], tuple[int, int, Image] | None]
+
+
 @dataclass
 class _SimCameraState:
     config: CameraConfig
@@ -866,10 +871,13 @@ class SimCell:
         ).astype(np.uint8, copy=False)
         return bgr, np.asarray(depth, dtype=np.float32).reshape(h, w)
 
-    def _draw_moving(self, cam: _SimCameraState) -> tuple[Image, npt.NDArray[np.float32]]:
-        """Decals placed for ``cam``, then the moving bodies drawn as the world stands."""
+    def _draw_moving(self, cam: _SimCameraState) -> _Drawn:
+        """Decals placed for ``cam``, then the moving bodies drawn as the world stands,
+        plus the supersampled marker neighbourhood when ``antialias`` > 1."""
         self._sync_marker(cam)
-        return self._raw_render(cam)
+        moving, depth = self._raw_render(cam)
+        patch = self._marker_patch(cam) if cam.config.antialias > 1 else None
+        return moving, depth, patch
 
     def render(self, camera_name: str) -> Image:
         """The camera's image at the current time: H×W×3 BGR uint8.
@@ -895,11 +903,11 @@ class SimCell:
             if worker is not None:
                 snapshot = self._snapshot()
             else:
-                moving, depth = self._draw_moving(cam)
+                drawn = self._draw_moving(cam)
         if worker is not None:
             # outside the lock: the worker draws while physics and the control loop go on
             return worker.render(snapshot), t
-        return _compose(cam, moving, depth), t
+        return _compose(cam, drawn), t
 
     def _snapshot(self) -> bytes:
         """What a render worker needs of the world as shown now, as float64 bytes.
@@ -941,8 +949,60 @@ class SimCell:
         """Render the camera as the world stands, into ``out`` when given (a render worker)."""
         cam = self._cam(camera_name)
         with self._lock:
-            moving, depth = self._draw_moving(cam)
-        return _compose(cam, moving, depth, out)
+            drawn = self._draw_moving(cam)
+        return _compose(cam, drawn, out)
+
+    def _marker_patch(self, cam: _SimCameraState) -> tuple[int, int, Image] | None:
+        """The marker's neighbourhood rendered at ``antialias``² samples per pixel.
+
+        A real sensor integrates light over each pixel's area; the TinyRenderer samples
+        pixel centres, so a dot of a few pixels would have a centroid that jumps as it
+        crosses the pixel grid. Only a window around the marker is supersampled (it is
+        where sub-pixel detail matters, and it is small), then area-averaged down.
+        """
+        s = int(cam.config.antialias)
+        pin = cam.pinhole
+        m = self._link_pose("plate") @ self._plate_marker
+        corners = np.column_stack([self._dots_uv * 1.9, np.zeros(4)]) @ m[:3, :3].T + m[:3, 3]
+        if (pin.to_camera(corners)[:, 2] <= pin.near).any():
+            return None
+        uv = pin.project(corners)
+        x0 = max(int(np.floor(uv[:, 0].min())) - 2, 0)
+        y0 = max(int(np.floor(uv[:, 1].min())) - 2, 0)
+        x1 = min(int(np.ceil(uv[:, 0].max())) + 3, pin.width)
+        y1 = min(int(np.ceil(uv[:, 1].max())) + 3, pin.height)
+        if x1 - x0 < 2 or y1 - y0 < 2 or (x1 - x0) * (y1 - y0) > 40000:
+            return None
+        w, h = (x1 - x0) * s, (y1 - y0) * s
+        # Sub-pixel j of the window covers full-image x0 − ½ + (j + ½)/s (pixel centres).
+        sub = PinholeCamera(
+            w,
+            h,
+            pin.focal_px * s,
+            s * (pin.cx - x0 + 0.5) - 0.5,
+            s * (pin.cy - y0 + 0.5) - 0.5,
+            pin.pose,
+            pin.near,
+            pin.far,
+        )
+        _, _, rgba, depth, _ = p.getCameraImage(
+            w,
+            h,
+            cam.view,
+            sub.projection_matrix(),
+            renderer=p.ER_TINY_RENDERER,
+            flags=p.ER_NO_SEGMENTATION_MASK,
+            shadow=0,
+            physicsClientId=self._cid,
+            **_LIGHT,
+        )
+        moving = cv2.cvtColor(np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4), cv2.COLOR_RGBA2BGR)
+        d = np.asarray(depth, dtype=np.float32).reshape(h, w)
+        back = cv2.resize(cam.static_bgr[y0:y1, x0:x1], (w, h), interpolation=cv2.INTER_NEAREST)
+        back_d = cv2.resize(cam.static_depth[y0:y1, x0:x1], (w, h), interpolation=cv2.INTER_NEAREST)
+        cv2.copyTo(moving, (d < back_d).view(np.uint8), back)
+        small = cv2.resize(back, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+        return x0, y0, small.astype(np.uint8, copy=False)
 
     def set_covered(self, camera_name: str, covered: bool) -> None:
         """Fault injection: cover (black image) or uncover a camera's lens."""
@@ -1045,22 +1105,22 @@ class SimCell:
             self.close()
 
 
-def _compose(
-    cam: _SimCameraState,
-    moving: Image,
-    depth: npt.NDArray[np.float32],
-    out: Image | None = None,
-) -> Image:
-    """The final image: ``moving`` over the static layer where nearer, then the brightness.
+def _compose(cam: _SimCameraState, drawn: _Drawn, out: Image | None = None) -> Image:
+    """The final image: the moving bodies over the static layer where nearer, the
+    supersampled marker patch, then the brightness.
 
     Writes into ``out`` (H×W×3 uint8) when given, else into a new array; returns it.
     """
+    moving, depth, patch = drawn
     if out is None:
         out = cam.static_bgr.copy()
     else:
         np.copyto(out, cam.static_bgr)
     nearer = (depth < cam.static_depth).view(np.uint8)
     cv2.copyTo(moving, nearer, out)
+    if patch is not None:
+        x0, y0, img = patch
+        out[y0 : y0 + img.shape[0], x0 : x0 + img.shape[1]] = img
     if cam.config.brightness != 1.0:
         cv2.convertScaleAbs(out, dst=out, alpha=cam.config.brightness)
     return out
