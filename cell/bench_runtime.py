@@ -216,4 +216,5 @@ def _print_realtime(rate: float, w: int, h: int, seconds: float, res: dict[str, 
         f"capture-to-command p50 {_fmt(res['latency_p50_ms'], ' ms')} (≤ 5), p99 "
         f"{_fmt(res['latency_p99_ms'], ' ms')} (≤ 15), frames {res['frames']}, "
         f"dropped {res['dropped_frames']}, job {res['state']}"
+        + (f" ({res['error']['code']}: {res['error']['message']})" if res.get("error") else "")
     )
