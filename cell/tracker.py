@@ -649,13 +649,20 @@ class MarkerTracker:
             return None, "no red on the blue plate"
         mid = vals.size // 2
         bg = float(np.partition(vals, mid)[mid])  # the median: the plate's blue level
-        peak = float(above.mean())
+        # The dots' own red: high in Otsu's upper class, which also holds mixed edge pixels.
+        top = (9 * (above.size - 1)) // 10
+        peak = float(np.partition(above, top)[top])
         blue_level = float(crop[..., 0][sel].mean())
         if peak <= 0.0 or peak - bg < cfg.dot_contrast_min * max(blue_level, 1.0):
             return None, "no red dots of enough contrast on the blue plate"
         # Half-way between the blue and the red: a component is a dot's > 50 % coverage.
+        # R − G keeps out what is merely less blue: the plate's rim, where blue mixes with
+        # a dark or grey surround, scores above the half-way mark too, but is not red.
         thr = 0.5 * (bg + peak)
-        binary = (score > thr).astype(np.uint8) & plate
+        rg = crop[..., 2].astype(np.int16) - crop[..., 1].astype(np.int16)
+        rg_red = rg[sel][as_u8.ravel() > t_u8]
+        rg_top = float(np.partition(rg_red, top)[top])
+        binary = ((score > thr) & (rg > 0.3 * rg_top)).astype(np.uint8) & plate
         n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
         area_lo = max(cfg.dot_area_min_px, cfg.dot_area_fraction[0] * quad.area)
         area_hi = cfg.dot_area_fraction[1] * quad.area

@@ -25,12 +25,13 @@ def test_marker_at_home_is_found_in_both_cameras() -> None:
 
 
 def test_random_poses_without_noise() -> None:
-    # The bench: 400 frames, 100 % found, mean 0.12 px, max 0.44 px.
+    # The bench: 400 frames, 100 % found, mean 0.03 px, max 0.15 px; here the issue's
+    # targets (mean ≤ 0.15 px, max ≤ 0.5 px) on fewer poses.
     acc = tracker_eval.accuracy(tracker_eval.scene_with(noise_px=0.0), 40, seed=11)
     assert acc.frames == 80
     assert acc.rate >= 0.99, acc.failures
-    assert acc.mean_px <= 0.2
-    assert acc.max_px <= 0.6
+    assert acc.mean_px <= 0.15
+    assert acc.max_px <= 0.5
 
 
 @pytest.mark.parametrize("brightness", [0.6, 1.4])
@@ -38,8 +39,8 @@ def test_random_poses_in_dim_and_bright_light(brightness: float) -> None:
     scene = tracker_eval.scene_with(noise_px=0.0, brightness=brightness)
     acc = tracker_eval.accuracy(scene, 15, seed=14)
     assert acc.rate == 1.0, acc.failures
-    assert acc.mean_px <= 0.2
-    assert acc.max_px <= 0.6
+    assert acc.mean_px <= 0.15
+    assert acc.max_px <= 0.5
 
 
 def test_random_poses_with_noise_add_nothing_to_the_sims_jitter() -> None:
