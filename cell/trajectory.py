@@ -53,7 +53,8 @@ def profile_value(profile: Profile, tau: float) -> float:
     if profile == "ramp":
         return x
     if profile == "min_jerk":
-        return x * x * x * (10.0 + x * (-15.0 + 6.0 * x))
+        # min() keeps rounding from overshooting 1 near τ = 1.
+        return min(1.0, x * x * x * (10.0 + x * (-15.0 + 6.0 * x)))
     raise ConfigError(f"unknown profile {profile!r}; known: {', '.join(PROFILES)}", key="profile")
 
 
