@@ -123,7 +123,15 @@ async def realtime_run(
     rt = CellRuntime.from_config(parse_config(raw))
     await rt.start()
     try:
-        await asyncio.sleep(0.5)  # the capture threads deliver their first frames
+        # Render workers take a few seconds to start: wait for a fresh detection from
+        # every camera before the move (bounded).
+        limit = time.monotonic() + 30.0
+        while time.monotonic() < limit:
+            seen = [rt.measurements.last_seen(c) for c in rt.cameras]
+            now = rt.clock.now()
+            if all(m is not None and now - m.t_capture < 0.1 for m in seen):
+                break
+            await asyncio.sleep(0.05)
         # A slow move to a small offset keeps the loop servoing for the whole run.
         rel = [3.0, -2.0, 0.0, 0.0, 0.0, 0.0] * 2
         job = rt.start_move(relative=rel, duration_s=seconds)
