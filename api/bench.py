@@ -85,9 +85,14 @@ def bench_api() -> dict[str, Any]:
 
     token = secrets.token_urlsafe(24)
     with tempfile.TemporaryDirectory(prefix="cell-bench-api-") as tmp:
+        from cell.bench_runtime import stereo_cameras
+
         base = {
             "store": {"path": str(Path(tmp) / "cell.db")},
             "api": {"token_file": str(Path(tmp) / "api-token")},
+            # 320×240: on a 2-core machine two 640×480 render workers at 30 Hz saturate the
+            # CPU and the cameras fall behind (see `cell bench runtime`).
+            "cameras": stereo_cameras(320, 240),
         }
         # Calibrate on virtual time (quick, deterministic); the store keeps the Jacobian.
         t = time.perf_counter()
@@ -115,7 +120,13 @@ def bench_api() -> dict[str, Any]:
             ) as c,
         ):
             runtime = app.state.runtime
-            time.sleep(0.5)  # the capture threads deliver their first frames
+            # Render workers take a few seconds to start: wait for fresh frames (bounded).
+            limit = time.monotonic() + 30.0
+            while time.monotonic() < limit:
+                cams = c.get("/status").json()["cameras"]
+                if all(v["marker_visible"] and (v["age_ms"] or 1e9) < 100 for v in cams.values()):
+                    break
+                time.sleep(0.1)
             k = len(c.get("/calibration").json()["cameras"])
 
             def move(shift: float, load: bool) -> tuple[dict[str, Any], dict[str, Any] | None]:
