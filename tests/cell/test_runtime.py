@@ -8,7 +8,6 @@ precision figures from the simulator's ground truth, never on wall-clock time.
 from __future__ import annotations
 
 import asyncio
-import math
 import shutil
 from collections.abc import Awaitable, Callable
 from pathlib import Path
@@ -17,14 +16,12 @@ from typing import Any
 import numpy as np
 import pytest
 
+from cell.bench_runtime import TEACH_DELTA_DEG, tool_error
 from cell.config import parse_config
 from cell.errors import Busy, Halted, LimitViolation, NotCalibrated, TargetUnknown
 from cell.runtime import CellRuntime
 from cell.states import State
 from cell.store import Store
-
-# A target pose for teaching: about 150 mm and 15° from home.
-TEACH_DELTA_DEG = [5.0, -3.0, 4.0, 10.0, 8.0, 8.0]  # 150 mm, 15.1° at the tool
 
 
 def _config(db: Path, **control: Any) -> Any:
@@ -47,12 +44,10 @@ def run(coro_fn: Callable[[CellRuntime], Awaitable[Any]], db: Path, **control: A
     return asyncio.run(main())
 
 
-def tool_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
-    """Position (mm) and orientation (deg) difference of two 4×4 poses."""
-    dp = 1000.0 * float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
-    r = a[:3, :3].T @ b[:3, :3]
-    ang = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(r) - 1.0) / 2.0))))
-    return dp, ang
+async def wait_ticks(rt: CellRuntime, n: int) -> None:
+    """Let the running move take ``n`` control ticks."""
+    while rt._job is None or rt._job.progress.get("ticks", 0) < n:
+        await asyncio.sleep(0)
 
 
 @pytest.fixture(scope="session")
@@ -64,7 +59,7 @@ def calibrated_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
         job = rt.start_calibration()
         rec = await rt.wait_job(job.id)
         assert rec.state == "succeeded", rec.error
-        await rt.jog(delta_deg=TEACH_DELTA_DEG)
+        await rt.jog(delta_deg=list(TEACH_DELTA_DEG))
         truth = rt.truth()
         await rt.teach("a")
         await rt.jog(delta_deg=[-x for x in TEACH_DELTA_DEG])
