@@ -1,8 +1,9 @@
 """Realtime pacing: each simulated camera renders in a process of its own.
 
 A real camera is a separate device; a simulated one must not steal the controller's
-interpreter either. pybullet's TinyRenderer holds the GIL for the whole frame (about 19 ms
-at 640×480), so rendering in the main process stalls the control loop behind every frame.
+interpreter either. pybullet's TinyRenderer holds the GIL for the whole frame (about 30 ms
+at 640×480 with the marker's supersampled patch), so rendering in the main process stalls
+the control loop behind every frame.
 
 :class:`RenderWorker` starts one ``spawn`` process per camera. The process builds its own
 :class:`~drivers.sim.cell.SimCell` from the same scene and seed (virtual pacing: the same
