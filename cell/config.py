@@ -46,6 +46,13 @@ class GainsConfig(_Section):
         None, description="diagonal of G, 6 per camera (or 6, repeated); default all 1"
     )
 
+    @field_validator("g")
+    @classmethod
+    def _g(cls, v: list[float] | None) -> list[float] | None:
+        if v is not None and (not v or len(v) % 6 or any(not x > 0 for x in v)):
+            raise ValueError("give 6 (or 6 per camera) positive gain-matrix entries")
+        return v
+
 
 class ControlConfig(_Section):
     """``control``: the fixed-rate servo loop."""

@@ -855,11 +855,17 @@ class SimCell:
     def _raw_render(self, cam: _SimCameraState) -> tuple[Image, npt.NDArray[np.float32]]:
         """What the TinyRenderer draws of the visible bodies: BGR image and depth buffer."""
         w, h = cam.config.resolution
+        return self._tiny_render(int(w), int(h), cam.view, cam.projection)
+
+    def _tiny_render(
+        self, w: int, h: int, view: list[float], projection: list[float]
+    ) -> tuple[Image, npt.NDArray[np.float32]]:
+        """One TinyRenderer image of w×h px: BGR image and depth buffer."""
         _, _, rgba, depth, _ = p.getCameraImage(
             w,
             h,
-            cam.view,
-            cam.projection,
+            view,
+            projection,
             renderer=p.ER_TINY_RENDERER,
             flags=p.ER_NO_SEGMENTATION_MASK,
             shadow=0,
@@ -985,19 +991,7 @@ class SimCell:
             pin.near,
             pin.far,
         )
-        _, _, rgba, depth, _ = p.getCameraImage(
-            w,
-            h,
-            cam.view,
-            sub.projection_matrix(),
-            renderer=p.ER_TINY_RENDERER,
-            flags=p.ER_NO_SEGMENTATION_MASK,
-            shadow=0,
-            physicsClientId=self._cid,
-            **_LIGHT,
-        )
-        moving = cv2.cvtColor(np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4), cv2.COLOR_RGBA2BGR)
-        d = np.asarray(depth, dtype=np.float32).reshape(h, w)
+        moving, d = self._tiny_render(w, h, cam.view, sub.projection_matrix())
         back = cv2.resize(cam.static_bgr[y0:y1, x0:x1], (w, h), interpolation=cv2.INTER_NEAREST)
         back_d = cv2.resize(cam.static_depth[y0:y1, x0:x1], (w, h), interpolation=cv2.INTER_NEAREST)
         cv2.copyTo(moving, (d < back_d).view(np.uint8), back)
