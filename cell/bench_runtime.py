@@ -24,6 +24,10 @@ from drivers.sim.scene import load_scene
 
 # Joint offsets (deg) from home that move the tool 150 mm and 15.1°.
 TEACH_DELTA_DEG = (5.0, -3.0, 4.0, 10.0, 8.0, 8.0)
+# The real-time runs' slow move: a small offset, so the servo runs for the whole run.
+REALTIME_DELTA_DEG = (1.0, -0.5, 0.5, 1.0, 1.0, 1.0)
+# Where capture-to-command latency goes: camera (exposure to host), tracker, loop.
+_LATENCY_PARTS = ("frame_delivery", "tracking", "measurement_wait")
 
 
 def tool_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
@@ -110,13 +114,14 @@ async def realtime_run(
 ) -> dict[str, Any]:
     """Servo on wall time for ``seconds`` at ``rate_hz`` with two cameras at 30 Hz.
 
-    ``cameras`` replaces the default scene's cameras (it must match the calibration in
-    ``db``).
+    The loop runs in its SCHED_FIFO thread where the OS allows it (``loop_thread`` says
+    what it got), and the cameras are triggered to the ticks. ``cameras`` replaces the
+    default scene's cameras (it must match the calibration in ``db``).
     """
     raw: dict[str, Any] = {
         "store": {"path": str(db)},
         "robot": {"time": "wall"},
-        "control": {"rate_hz": rate_hz, "timeout_s": 5.0},
+        "control": {"rate_hz": rate_hz, "timeout_s": 10.0, "realtime_priority": True},
     }
     if cameras is not None:
         raw["cameras"] = cameras
@@ -132,16 +137,28 @@ async def realtime_run(
             if all(m is not None and now - m.t_capture < 0.1 for m in seen):
                 break
             await asyncio.sleep(0.05)
-        # A slow move to a small offset keeps the loop servoing for the whole run.
-        rel = [3.0, -2.0, 0.0, 0.0, 0.0, 0.0] * 2
-        job = rt.start_move(relative=rel, duration_s=seconds)
+        # A slow move to a pose taught nearby keeps the loop servoing for the whole run.
+        # (A target must be one the marker can reach: the same image shift in both
+        # cameras is not, in general, a rigid motion.)
+        await rt.jog(delta_deg=list(REALTIME_DELTA_DEG))
+        await rt.teach("bench-realtime")
+        await rt.jog(delta_deg=[-x for x in REALTIME_DELTA_DEG])
+        job = rt.start_move(target="bench-realtime", duration_s=seconds)
         rec = await rt.wait_job(job.id)
         st = await rt.status()
         loop = st["loop"]
         dropped = sum(c["dropped_frames"] for c in st["cameras"].values())
         frames = sum(c["frames"] for c in st["cameras"].values())
         lat = rt.stats.samples("capture_to_command")
+
+        def ms(stage: str, q: float) -> float | None:
+            x = rt.stats.samples(stage)
+            return float(np.percentile(x, q)) * 1e3 if x.size else None
+
         return {
+            "loop_thread": st["loop"]["thread"],
+            "residual_px": (rec.result or {}).get("residual_px"),
+            **{f"{k}_p{q}_ms": ms(k, q) for k in _LATENCY_PARTS for q in (50, 99)},
             "state": rec.state,
             "error": rec.error,
             "ticks": loop["ticks"],
@@ -225,4 +242,12 @@ def _print_realtime(rate: float, w: int, h: int, seconds: float, res: dict[str, 
         f"{_fmt(res['latency_p99_ms'], ' ms')} (≤ 15), frames {res['frames']}, "
         f"dropped {res['dropped_frames']}, job {res['state']}"
         + (f" ({res['error']['code']}: {res['error']['message']})" if res.get("error") else "")
+    )
+    parts = ", ".join(
+        f"{k.replace('_', ' ')} {_fmt(res[f'{k}_p50_ms'])}/{_fmt(res[f'{k}_p99_ms'], ' ms')}"
+        for k in _LATENCY_PARTS
+    )
+    print(
+        f"  latency p50/p99 by part: {parts}; loop thread: {res['loop_thread']}; "
+        f"final residual {_fmt(res['residual_px'], ' px')}"
     )

@@ -80,6 +80,11 @@ class ControlConfig(_Section):
     realtime_priority: bool = Field(
         False, description="wall time only: run the loop in a SCHED_FIFO thread if allowed"
     )
+    align_capture: bool = Field(
+        True,
+        description="wall time: trigger cameras that take a trigger so that each frame is "
+        "tracked just before a control tick",
+    )
 
 
 class CalibrationConfig(_Section):

@@ -9,12 +9,18 @@ On wall time each camera has a capture thread and a tracker thread (OpenCV relea
 GIL, so trackers of several cameras run in parallel). On virtual time the clock calls
 ``TrackerStage.process`` directly at each frame's capture time: the same stage, another
 scheduler.
+
+A camera that can be triggered (``Camera.triggerable``) is not left free-running on wall
+time: :class:`TickAlignedTrigger` exposes each frame just early enough that it is tracked
+right before a control tick, so the loop uses it within a fraction of a millisecond
+instead of waiting up to a whole period for the next tick.
 """
 
 from __future__ import annotations
 
 import collections
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -36,6 +42,7 @@ class Measurement:
         seq: the frame's sequence number.
         t_capture: capture time (s, cell clock).
         t_done: when tracking finished (s, cell clock).
+        t_received: when the frame reached the host, before tracking (s, cell clock).
         raw: the tracker's 4×2 points (px), or None when the marker was not found.
         points: the filtered 4×2 points (px) the controller uses, or None.
         detection: the tracker's full detection, or None.
@@ -50,6 +57,7 @@ class Measurement:
     points: FloatArray | None
     detection: MarkerDetection | None
     rejected: bool = False
+    t_received: float | None = None
 
 
 class MeasurementStore:
@@ -128,8 +136,12 @@ class TrackerStage:
         self.processed = 0
         self.busy_s = 0.0
 
-    def process(self, frame: Frame) -> Measurement:
-        """Track one frame and store the result."""
+    def process(self, frame: Frame, t_received: float | None = None) -> Measurement:
+        """Track one frame and store the result.
+
+        ``t_received`` (s, cell clock) is when the frame reached the host; it defaults to
+        the capture time (a virtual camera delivers instantly).
+        """
         t0 = time.perf_counter()
         try:
             detection, points, rejected = self._detect(frame)
@@ -146,6 +158,7 @@ class TrackerStage:
             points=points,
             detection=detection,
             rejected=rejected,
+            t_received=frame.t_capture if t_received is None else t_received,
         )
         self._store.put(m)
         if self._observer is not None:
@@ -158,17 +171,23 @@ class TrackerStage:
         return m
 
 
+@dataclass(frozen=True)
+class _Received:
+    frame: Frame
+    t_received: float
+
+
 class Mailbox:
     """A one-slot 'latest frame' hand-over: a new frame replaces an unread one (a drop)."""
 
     def __init__(self) -> None:
         self._cond = threading.Condition()
-        self._frame: Frame | None = None
+        self._frame: _Received | None = None
         self._closed = False
         self.dropped = 0
         self.delivered = 0
 
-    def put(self, frame: Frame) -> None:
+    def put(self, frame: _Received) -> None:
         """Offer a frame; replaces (and counts as dropped) one not yet taken."""
         with self._cond:
             if self._frame is not None:
@@ -176,7 +195,7 @@ class Mailbox:
             self._frame = frame
             self._cond.notify()
 
-    def take(self, timeout: float | None = None) -> Frame | None:
+    def take(self, timeout: float | None = None) -> _Received | None:
         """The newest frame, waiting up to ``timeout`` s; None on timeout or close."""
         with self._cond:
             if self._frame is None and not self._closed:
@@ -193,11 +212,105 @@ class Mailbox:
             self._cond.notify_all()
 
 
-class CameraWorker:
-    """Wall time: a capture thread and a tracker thread for one camera."""
+class TickAlignedTrigger:
+    """When to expose a triggered camera so that its frame is ready just before a tick.
 
-    def __init__(self, capture: Callable[[], Frame], stage: TrackerStage) -> None:
+    Control ticks fall on the grid ``k * tick_s`` of the cell clock. The camera's frames
+    are nominally ``1 / rate_hz`` apart, from ``phase_s``; frame n is assigned the first
+    tick at least ``lead`` after its nominal time, and is exposed ``lead`` before that
+    tick. ``lead`` is the time from exposure to a tracked measurement (render or readout,
+    plus tracking): a high quantile of the recent ones plus a margin, so that nearly every
+    frame makes its tick. The frame period then alternates between neighbouring multiples
+    of the tick (30 and 40 ms for 30 Hz at 100 Hz) while averaging exactly ``rate_hz``;
+    a camera faster than the loop gets at most one frame per tick.
+
+    Pure arithmetic on the times it is given; the capture thread does the waiting.
+
+    Args:
+        rate_hz: the camera's frame rate (Hz).
+        tick_s: the control loop's period (s).
+        phase_s: the nominal time of frame 0 (s, cell clock); stagger cameras with it.
+        lead_s: the initial exposure-to-measurement time (s), until frames are observed.
+        quantile: which quantile of the observed times sets the lead (0–1).
+        margin_s: added to that quantile (s).
+        window: how many recent frames the quantile is taken over.
+    """
+
+    def __init__(
+        self,
+        rate_hz: float,
+        tick_s: float,
+        phase_s: float = 0.0,
+        lead_s: float = 0.02,
+        quantile: float = 0.99,
+        margin_s: float = 0.0005,
+        window: int = 200,
+    ) -> None:
+        if rate_hz <= 0 or tick_s <= 0:
+            raise ValueError("rate_hz and tick_s must be positive")
+        self.frame_s = 1.0 / rate_hz
+        self.tick_s = tick_s
+        self.phase_s = phase_s
+        self.quantile = quantile
+        self.margin_s = margin_s
+        self._lead = lead_s
+        self._observed: collections.deque[float] = collections.deque(maxlen=window)
+        self._n: int | None = None
+
+    @property
+    def lead_s(self) -> float:
+        """Exposure-to-measurement allowance (s) now used; never beyond one frame period."""
+        if len(self._observed) >= 10:
+            lead = float(np.quantile(self._observed, self.quantile)) + self.margin_s
+        else:
+            lead = self._lead
+        return min(lead, self.frame_s)
+
+    def observe(self, seconds: float) -> None:
+        """Record one frame's time from exposure to tracked measurement (s)."""
+        if math.isfinite(seconds) and seconds >= 0:
+            self._observed.append(seconds)
+
+    def next_exposure(self, now: float) -> float:
+        """The next exposure time (s, cell clock) at or after ``now``.
+
+        Nominal frames missed (a slow frame, a pause) are skipped, never made up in a burst.
+        """
+        lead = self.lead_s
+        n_now = math.ceil((now - self.phase_s) / self.frame_s - 1e-9)
+        n = n_now if self._n is None else max(self._n + 1, n_now - 1)
+        while True:
+            nominal = self.phase_s + n * self.frame_s
+            tick = math.ceil((nominal + lead) / self.tick_s - 1e-9) * self.tick_s
+            t = tick - lead
+            if t >= now:
+                self._n = n
+                return t
+            n += 1
+
+
+class CameraWorker:
+    """Wall time: a capture thread and a tracker thread for one camera.
+
+    With a ``trigger`` the capture thread exposes the camera at the trigger's times
+    (``capture_at``); without one it takes whatever ``capture`` delivers.
+    """
+
+    def __init__(
+        self,
+        capture: Callable[[], Frame],
+        stage: TrackerStage,
+        *,
+        now: Callable[[], float] | None = None,
+        trigger: TickAlignedTrigger | None = None,
+        capture_at: Callable[[float], Frame] | None = None,
+    ) -> None:
+        if trigger is not None and (capture_at is None or now is None):
+            raise ValueError("a triggered camera needs capture_at and now")
         self._capture = capture
+        self._capture_at = capture_at
+        self._now = now or time.monotonic
+        self.trigger = trigger
         self._stage = stage
         self.camera = stage.camera
         self.mailbox = Mailbox()
@@ -226,16 +339,21 @@ class CameraWorker:
     def _capture_loop(self) -> None:
         while not self._stop.is_set():
             try:
-                frame = self._capture()
+                if self.trigger is not None and self._capture_at is not None:
+                    frame = self._capture_at(self.trigger.next_exposure(self._now()))
+                else:
+                    frame = self._capture()
             except Exception as exc:  # the camera is gone; staleness raises the fault
                 self.capture_errors += 1
                 self.last_error = str(exc)
                 self._stop.wait(0.1)
                 continue
-            self.mailbox.put(frame)
+            self.mailbox.put(_Received(frame, self._now()))
 
     def _track_loop(self) -> None:
         while not self._stop.is_set():
-            frame = self.mailbox.take(timeout=0.1)
-            if frame is not None:
-                self._stage.process(frame)
+            got = self.mailbox.take(timeout=0.1)
+            if got is not None:
+                m = self._stage.process(got.frame, got.t_received)
+                if self.trigger is not None:
+                    self.trigger.observe(m.t_done - m.t_capture)

@@ -23,6 +23,7 @@ import collections
 import contextlib
 import logging
 import math
+import sys
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
@@ -48,7 +49,13 @@ from cell.errors import (
 )
 from cell.events import CellEvent, EventBus
 from cell.loopstats import LoopStats
-from cell.pipeline import CameraWorker, Measurement, MeasurementStore, TrackerStage
+from cell.pipeline import (
+    CameraWorker,
+    Measurement,
+    MeasurementStore,
+    TickAlignedTrigger,
+    TrackerStage,
+)
 from cell.rtthread import LoopThread
 from cell.safety import (
     DivergenceWatchdog,
@@ -66,6 +73,9 @@ from cell.types import FloatArray, Frame
 from drivers.base import Camera, RobotDriver
 
 log = logging.getLogger(__name__)
+
+
+_GIL_SWITCH_S = 0.0005  # wall time: the longest a thread waits for the GIL (s)
 
 
 class MoveFault(CellError):
@@ -178,6 +188,7 @@ class CellRuntime:
             max_accel=np.full(6, math.radians(config.safety.max_accel_deg_s2)),
         )
         self._started = False
+        self._switch_interval: float | None = None
         self._loop_thread: LoopThread | None = None
         self.loop_priority = "main event loop"
 
@@ -228,8 +239,26 @@ class CellRuntime:
             # One frame from every camera, so the status shows the marker at once.
             await vclock.sleep(1e-6)
         else:
-            for name, cam in self.cameras.items():
-                worker = CameraWorker(cam.capture, self.stages[name])
+            # A Python thread waiting for the GIL waits out the holder's switch interval
+            # (5 ms by default): far too long for a 4–10 ms control period.
+            self._switch_interval = sys.getswitchinterval()
+            sys.setswitchinterval(min(self._switch_interval, _GIL_SWITCH_S))
+            h = 1.0 / self.config.control.rate_hz
+            for i, (name, cam) in enumerate(self.cameras.items()):
+                trigger = None
+                if self.config.control.align_capture and cam.triggerable:
+                    # Stagger the cameras over a frame period so their renders or
+                    # readouts do not contend for the same moment.
+                    trigger = TickAlignedTrigger(
+                        cam.rate_hz, h, phase_s=i / (len(self.cameras) * cam.rate_hz)
+                    )
+                worker = CameraWorker(
+                    cam.capture,
+                    self.stages[name],
+                    now=self.clock.now,
+                    trigger=trigger,
+                    capture_at=cam.capture_at if trigger is not None else None,
+                )
                 worker.start()
                 self._workers.append(worker)
         self._started = True
@@ -245,6 +274,8 @@ class CellRuntime:
             await self.robot.stop()
         for w in self._workers:
             w.stop()
+        if self._switch_interval is not None:
+            sys.setswitchinterval(self._switch_interval)
         if self._loop_thread is not None:
             self._loop_thread.stop()
         with contextlib.suppress(Exception):
@@ -769,6 +800,9 @@ class CellRuntime:
         stale_s = c.stale_ms / 1e3
         last_seq = {name: -1 for name in cameras}
         t0 = self.clock.now()
+        if not self.clock.virtual:
+            # Ticks on the grid k·h of the cell clock, the grid triggered cameras aim at.
+            t0 = math.ceil(t0 / h) * h
         deadline = t0
         settle_ticks = max(1, round(c.settle_s / h))
         window: collections.deque[FloatArray] = collections.deque(maxlen=settle_ticks)
@@ -840,6 +874,11 @@ class CellRuntime:
                 if m is not None and m.seq != last_seq[name]:
                     last_seq[name] = m.seq
                     self.stats.stage("capture_to_command", t_cmd - m.t_capture)
+                    # where that latency goes: camera (exposure to host), tracker, loop
+                    t_rx = m.t_capture if m.t_received is None else m.t_received
+                    self.stats.stage("frame_delivery", t_rx - m.t_capture)
+                    self.stats.stage("tracking", m.t_done - t_rx)
+                    self.stats.stage("measurement_wait", t_cmd - m.t_done)
             ticks += 1
             sub_goal = goal_pts[active]
             residual = _rms(pts - sub_goal)

@@ -100,16 +100,26 @@ class Camera(abc.ABC):
     """A camera that delivers BGR uint8 frames.
 
     ``capture`` blocks until the next frame is there; the runtime calls it from a capture
-    thread of its own and hands frames on through a one-slot mailbox.
+    thread of its own and hands frames on through a one-slot mailbox. A camera that takes
+    a software trigger sets ``triggerable`` and implements ``capture_at``: the runtime
+    then times each exposure to the control loop's ticks.
     """
 
     name: str
     rate_hz: float
     resolution: tuple[int, int]  # (width, height) in pixels
+    triggerable: bool = False
 
     @abc.abstractmethod
     def capture(self) -> Frame:
         """The next frame; raises ``DriverUnavailable`` when the camera is gone."""
+
+    def capture_at(self, t: float) -> Frame:
+        """Expose at ``t`` (s, cell clock; at once if past) and return that frame.
+
+        Only for a ``triggerable`` camera; the others raise ``NotImplementedError``.
+        """
+        raise NotImplementedError(f"camera {self.name!r} cannot be triggered")
 
     def close(self) -> None:  # noqa: B027 - optional hook, most cameras need nothing
         """Release the device."""

@@ -146,7 +146,8 @@ class SimCamera(Camera):
     On virtual time ``capture`` returns at once with the image at the cell's clock. In
     realtime pacing it first waits for the camera's next frame time (``rate_hz`` on the
     wall clock), brings the cell up to the wall clock, then has the camera's render worker
-    process draw a snapshot of that moment; ``t_capture`` is the snapshot's time.
+    process draw a snapshot of that moment; ``t_capture`` is the snapshot's time. In
+    realtime pacing the camera also takes a software trigger: ``capture_at(t)``.
     """
 
     def __init__(self, cell: SimCell, name: str) -> None:
@@ -159,11 +160,36 @@ class SimCamera(Camera):
         self._next_due: float | None = None
         self._closed = False
 
-    def capture(self) -> Frame:
+    @property
+    def triggerable(self) -> bool:  # type: ignore[override]
+        """Realtime pacing only: on virtual time the clock schedules every frame."""
+        return self._cell.pacing == "realtime"
+
+    def capture_at(self, t: float) -> Frame:
+        """Realtime pacing: wait until ``t`` (s, cell clock), then take that moment's frame."""
+        if not self.triggerable:
+            raise NotImplementedError("a simulated camera on virtual time is not triggered")
+        self._check()
+        delay = t - (time.monotonic() - self._cell.wall_origin)
+        if delay > 0:
+            time.sleep(delay)
+        self._cell.sync_wall_clock()
+        return self._take()
+
+    def _check(self) -> None:
         if self._closed:
             raise DriverUnavailable(f"camera {self.name!r} has been closed")
+        self._cell._check_open()
+
+    def _take(self) -> Frame:
+        image, t = self._cell._capture(self.name)
+        frame = Frame(camera=self.name, seq=self._seq, t_capture=t, image=image)
+        self._seq += 1
+        return frame
+
+    def capture(self) -> Frame:
+        self._check()
         cell = self._cell
-        cell._check_open()
         if cell.pacing == "realtime":
             now = time.monotonic()
             if self._next_due is None:
@@ -173,10 +199,7 @@ class SimCamera(Camera):
             # a late frame does not cause a burst of catch-up frames
             self._next_due = max(self._next_due + 1.0 / self.rate_hz, time.monotonic())
             cell.sync_wall_clock()
-        image, t = cell._capture(self.name)
-        frame = Frame(camera=self.name, seq=self._seq, t_capture=t, image=image)
-        self._seq += 1
-        return frame
+        return self._take()
 
     def close(self) -> None:
         """Stop capturing; in realtime pacing this also stops the camera's render worker."""

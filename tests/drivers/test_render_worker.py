@@ -114,6 +114,23 @@ def test_worker_frames_carry_the_snapshot_time() -> None:
         assert frames[-1].t_capture <= c.time
 
 
+def test_a_triggered_frame_is_exposed_at_the_time_asked() -> None:
+    scene = parse_scene({"cameras": [_camera("left", -0.96, [160, 120])]})
+    with SimCell(scene, pacing="virtual") as v:
+        assert not v.cameras["left"].triggerable
+        with pytest.raises(NotImplementedError):
+            v.cameras["left"].capture_at(0.0)
+    with SimCell(scene, pacing="realtime") as c:
+        cam = c.cameras["left"]
+        assert cam.triggerable
+        first = cam.capture_at(0.0)
+        due = first.t_capture + 0.05
+        frame = cam.capture_at(due)
+        assert frame.seq == first.seq + 1
+        assert frame.t_capture >= due  # never before the trigger
+        assert frame.image.shape == (120, 160, 3)
+
+
 def test_a_killed_worker_makes_capture_raise_driver_unavailable() -> None:
     scene = parse_scene(
         {
@@ -212,6 +229,8 @@ def test_the_wall_time_runtime_sees_a_dead_worker_and_close_stops_them_all(
 
     async def scenario() -> None:
         await rt.start()
+        # simulated cameras take a trigger: their exposures are timed to the loop's ticks
+        assert all(w.trigger is not None for w in rt._workers)
         procs = {name: w.process for name, w in rt.sim._renderers.items()}
         os.kill(procs["left"].pid, signal.SIGKILL)
         left = next(w for w in rt._workers if w.camera == "left")
