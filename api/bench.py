@@ -10,6 +10,8 @@ for each move. Everything stays on 127.0.0.1 and every loop is bounded.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import json
 import math
 import os
@@ -28,40 +30,65 @@ import numpy as np
 RATE_HZ = 100.0
 MOVE_S = 6.0
 CONTROL_HZ = 100.0
-SHIFT_PX = 4.0
+# The two taught poses the moves go between: home and this offset (deg per joint).
+OFFSET_DEG = [2.0, -1.0, 1.0, 2.0, 2.0, 2.0]
 
 
 def _load(url: str, token: str, rate_hz: float, limit_s: float) -> dict[str, Any]:
     """GET /status at ``rate_hz`` on absolute deadlines until SIGTERM (or ``limit_s``);
-    latencies in ms."""
-    stop = False
+    latencies in ms.
 
-    def on_term(_sig: int, _frame: object) -> None:
-        nonlocal stop
-        stop = True
+    Open loop: each request starts on its deadline whether or not the previous ones have
+    answered (up to 32 in flight), so a slow answer shows up as latency, not as a lower
+    request rate.
+    """
+    return asyncio.run(_load_async(url, token, rate_hz, limit_s))
 
-    signal.signal(signal.SIGTERM, on_term)
+
+async def _load_async(url: str, token: str, rate_hz: float, limit_s: float) -> dict[str, Any]:
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    loop.add_signal_handler(signal.SIGTERM, stop.set)
     lat: list[float] = []
     errors = 0
-    with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}) as c:
-        c.get("/health")  # open the connection before timing
+    limits = httpx.Limits(max_connections=32, max_keepalive_connections=32)
+    async with httpx.AsyncClient(
+        base_url=url, headers={"Authorization": f"Bearer {token}"}, limits=limits
+    ) as c:
+        await asyncio.gather(*(c.get("/health") for _ in range(4)))  # open connections first
         print("ready", flush=True)
-        t0 = time.perf_counter()
-        i = 0
-        while not stop and time.perf_counter() - t0 < limit_s:
-            due = t0 + i / rate_hz
-            i += 1
-            now = time.perf_counter()
-            if now < due:
-                time.sleep(due - now)
+
+        async def one() -> None:
+            nonlocal errors
             s = time.perf_counter()
             try:
-                ok = c.get("/status", timeout=5.0).status_code == 200
+                ok = (await c.get("/status", timeout=5.0)).status_code == 200
             except httpx.HTTPError:
                 ok = False
             lat.append((time.perf_counter() - s) * 1e3)
             errors += not ok
+
+        pending: set[asyncio.Task[None]] = set()
+        t0 = time.perf_counter()
+        i = 0
+        while not stop.is_set() and time.perf_counter() - t0 < limit_s:
+            due = t0 + i / rate_hz
+            i += 1
+            delay = due - time.perf_counter()
+            if delay > 0:
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(stop.wait(), delay)
+                if stop.is_set():
+                    break
+            if len(pending) < 32:
+                task = asyncio.create_task(one())
+                pending.add(task)
+                task.add_done_callback(pending.discard)
+            else:
+                errors += 1  # 32 requests unanswered: count the one not sent as failed
         elapsed = time.perf_counter() - t0
+        if pending:
+            await asyncio.wait(pending, timeout=10.0)
     return {"latency_ms": lat, "errors": errors, "rate_hz": len(lat) / elapsed}
 
 
@@ -110,7 +137,11 @@ def bench_api() -> dict[str, Any]:
                 raise RuntimeError(f"calibration {cal['state']}: {cal['error']}")
         print(f"calibrated on virtual time in {time.perf_counter() - t:.1f} s")
         config = parse_config(
-            {**base, "robot": {"time": "wall"}, "control": {"rate_hz": CONTROL_HZ}}
+            {
+                **base,
+                "robot": {"time": "wall"},
+                "control": {"rate_hz": CONTROL_HZ, "realtime_priority": True},
+            }
         )
         app = create_app(config, token=ApiToken(token, "generated"))
         with (
@@ -127,9 +158,13 @@ def bench_api() -> dict[str, Any]:
                 if all(v["marker_visible"] and (v["age_ms"] or 1e9) < 100 for v in cams.values()):
                     break
                 time.sleep(0.1)
-            k = len(c.get("/calibration").json()["cameras"])
+            # Two reachable targets (an equal image shift in both cameras is, in general,
+            # not a rigid motion): home, and a pose a few degrees away.
+            c.post("/teach", json={"name": "bench-home"}).raise_for_status()
+            c.post("/jog", json={"delta_deg": OFFSET_DEG}).raise_for_status()
+            c.post("/teach", json={"name": "bench-away"}).raise_for_status()
 
-            def move(shift: float, load: bool) -> tuple[dict[str, Any], dict[str, Any] | None]:
+            def move(target: str, load: bool) -> tuple[dict[str, Any], dict[str, Any] | None]:
                 if c.get("/status").json()["state"] != "idle":
                     c.post("/reset").raise_for_status()  # a failed move left a fault
                 runtime.stats = LoopStats(1.0 / CONTROL_HZ)  # one move's ticks only
@@ -145,7 +180,7 @@ def bench_api() -> dict[str, Any]:
                         assert proc.stdout is not None
                         if proc.stdout.readline().strip() != "ready":
                             raise RuntimeError("the load generator did not start")
-                    body = {"relative": [shift, 0, 0, 0, 0, 0] * k, "duration_s": MOVE_S}
+                    body = {"target": target, "duration_s": MOVE_S}
                     r = c.post("/move", json=body)
                     r.raise_for_status()
                     job = _wait(c, r.json()["href"], 120)
@@ -166,14 +201,14 @@ def bench_api() -> dict[str, Any]:
                     for n, v in cams.items()
                 )
                 print(
-                    f"move {shift:+g} px ({'with' if load else 'without'} load): {job['state']}"
+                    f"move to {target} ({'with' if load else 'without'} load): {job['state']}"
                     + (f" ({err.get('code')}: {err.get('message')})" if err else "")
                     + f"; cameras so far: {frames}"
                 )
                 return stats, loaded
 
-            quiet, _ = move(SHIFT_PX, load=False)
-            busy, loaded = move(-SHIFT_PX, load=True)
+            quiet, _ = move("bench-home", load=False)
+            busy, loaded = move("bench-away", load=True)
     assert loaded is not None
     lat = np.asarray(loaded["latency_ms"])
     figures = {

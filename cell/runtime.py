@@ -21,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import gc
 import logging
 import math
 import sys
@@ -75,7 +76,7 @@ from drivers.base import Camera, RobotDriver
 log = logging.getLogger(__name__)
 
 
-_GIL_SWITCH_S = 0.0005  # wall time: the longest a thread waits for the GIL (s)
+_GIL_SWITCH_S = 0.0001  # wall time: the longest a thread waits for the GIL (s)
 
 
 class MoveFault(CellError):
@@ -261,6 +262,12 @@ class CellRuntime:
                 )
                 worker.start()
                 self._workers.append(worker)
+        if not self.clock.virtual:
+            # A full collection walks every object: 15–20 ms with the GIL held, a stall of
+            # two ticks. Objects alive now (modules, the simulator, the app) live as long
+            # as the process, so they are moved out of the collector's sight.
+            gc.collect()
+            gc.freeze()
         self._started = True
         self.events.publish("info", message="cell controller started")
 
@@ -276,6 +283,7 @@ class CellRuntime:
             w.stop()
         if self._switch_interval is not None:
             sys.setswitchinterval(self._switch_interval)
+            gc.unfreeze()
         if self._loop_thread is not None:
             self._loop_thread.stop()
         with contextlib.suppress(Exception):

@@ -119,3 +119,34 @@ def test_serve_refuses_a_bad_config_by_its_key(tmp_path: Path) -> None:
     )
     assert out.returncode == 2
     assert "api.port" in out.stderr
+
+
+def test_accepted_connections_have_nagle_off() -> None:
+    """The listening socket says TCP, so asyncio sets TCP_NODELAY on each connection.
+
+    Otherwise a kept-alive client waits ~40 ms per answer (Nagle against delayed ACK).
+    """
+    import asyncio
+    import socket
+
+    from api.server import bind
+
+    async def scenario() -> int:
+        sock = bind("127.0.0.1", 0)
+        seen: asyncio.Future[int] = asyncio.get_running_loop().create_future()
+
+        def connected(_r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
+            s = w.get_extra_info("socket")
+            seen.set_result(s.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY))
+            w.close()
+
+        server = await asyncio.start_server(connected, sock=sock)
+        _r, w = await asyncio.open_connection(*sock.getsockname()[:2])
+        try:
+            return await asyncio.wait_for(seen, 10.0)
+        finally:
+            w.close()
+            server.close()
+            await server.wait_closed()
+
+    assert asyncio.run(scenario()) != 0
