@@ -37,14 +37,19 @@ def tool_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     return dp, math.degrees(math.acos(max(-1.0, min(1.0, (float(np.trace(r)) - 1.0) / 2.0))))
 
 
-def _single_camera(azimuth_deg: float) -> list[dict[str, Any]]:
+def _single_camera(angle_deg: float) -> list[dict[str, Any]]:
+    """One camera ``angle_deg`` off the marker's normal at home (thesis §4.2.2), 2.54 m away.
+
+    At home the marker faces +x from (0.9, 0, 0.79); the camera sits level with it, turned
+    about the vertical by the angle, and looks at its centre.
+    """
     return [
         {
             "name": "cam",
             "distance": 2.54,
-            "azimuth": azimuth_deg,
-            "elevation": 11.3,
-            "look_at": [0.9, 0.0, 0.8],
+            "azimuth": angle_deg,
+            "elevation": 0.0,
+            "look_at": [0.9, 0.0, 0.79],
             "fov_deg": 30,
             "noise_px": 0.1,
         }
@@ -201,7 +206,10 @@ def bench_runtime() -> dict[str, Any]:
         for az in (22.5, 11.0):
             res = asyncio.run(precision_run(Path(tmp) / f"mono{az}.db", _single_camera(az)))
             figures[f"mono_{az}"] = res
-            line = f"  single camera at {az}°: condition {_fmt(res.get('condition_number'))}"
+            line = (
+                f"  single camera {az}° off the marker normal: condition "
+                f"{_fmt(res.get('condition_number'))}"
+            )
             if "error" in res:
                 err = res["error"] or {}
                 line += f", refused/aborted: {err.get('code')}: {err.get('message')}"

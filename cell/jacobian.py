@@ -87,7 +87,9 @@ SIGMA_FLOOR: tuple[float, ...] = (1e-4, 1e-4, 2e-6, 2e-6, 2e-6, 2e-6)
 
 # Warning thresholds (see the module docstring for what each figure means).
 # Thesis §4.2.2: a single camera 11° off the marker normal went unstable, 22.5° was fine.
-TILT_SENSITIVITY_MIN = 0.25
+# The limit sits at about 16° (1.2·tan 16°); the simulated cell reads 0.30 at 11° (whose
+# servo then misses the 0.2° orientation target) and 0.56 at 22.5°.
+TILT_SENSITIVITY_MIN = 0.35
 # Thesis §4.2.3: stereo was stable for cameras 15°–90° apart; 15° apart reads about 9° here.
 STEREO_ANGLE_MIN_DEG = 6.0
 CONDITION_MAX = 1e3

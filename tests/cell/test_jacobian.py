@@ -300,7 +300,13 @@ def test_tilt_sensitivity_grows_with_the_viewing_angle() -> None:
         for a in (0.0, 5.0, 11.0, 22.5, 45.0)
     ]
     assert values == sorted(values)
-    assert values[0] < 0.05 < jac.TILT_SENSITIVITY_MIN < values[3]
+    assert values[0] < 0.05 < values[2] < jac.TILT_SENSITIVITY_MIN < values[3]
+
+
+def test_a_camera_11_degrees_off_the_marker_normal_is_reported() -> None:
+    # Thesis §4.2.2: 11° went unstable where 22.5° servoed well.
+    assert "CAMERA_FACING_MARKER" in calibrated([rig.camera_at(11.0)])[2].diagnostics.warning_codes
+    assert "CAMERA_FACING_MARKER" not in calibrated([rig.camera_at(22.5)])[2].diagnostics.warning_codes
 
 
 # --- persistence ------------------------------------------------------------------------------
