@@ -306,7 +306,9 @@ def test_tilt_sensitivity_grows_with_the_viewing_angle() -> None:
 def test_a_camera_11_degrees_off_the_marker_normal_is_reported() -> None:
     # Thesis §4.2.2: 11° went unstable where 22.5° servoed well.
     assert "CAMERA_FACING_MARKER" in calibrated([rig.camera_at(11.0)])[2].diagnostics.warning_codes
-    assert "CAMERA_FACING_MARKER" not in calibrated([rig.camera_at(22.5)])[2].diagnostics.warning_codes
+    assert (
+        "CAMERA_FACING_MARKER" not in calibrated([rig.camera_at(22.5)])[2].diagnostics.warning_codes
+    )
 
 
 # --- persistence ------------------------------------------------------------------------------
