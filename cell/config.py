@@ -78,7 +78,8 @@ class ControlConfig(_Section):
     broyden: bool = Field(False, description="refine the Jacobian online while moving")
     degrade: bool = Field(False, description="carry on with the remaining cameras when one is lost")
     realtime_priority: bool = Field(
-        False, description="wall time only: run the loop in a SCHED_FIFO thread if allowed"
+        True,
+        description="wall time only: run the loop in its own thread, at SCHED_FIFO if allowed",
     )
     align_capture: bool = Field(
         True,
