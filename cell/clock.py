@@ -59,6 +59,24 @@ class WallClock(Clock):
             await asyncio.sleep(0)
 
 
+class DedicatedWallClock(WallClock):
+    """The wall clock for a loop that owns its thread (the control loop's ``LoopThread``).
+
+    The last 1.5 ms before a deadline are slept in one blocking ``time.sleep`` (a
+    high-resolution timer) instead of spinning the event loop: nothing else runs on that
+    loop, and spinning would burn 15 % of a core at 100 Hz, 37 % at 250 Hz.
+    """
+
+    async def sleep_until(self, t: float) -> None:
+        target = t + self.origin
+        delay = target - time.monotonic()
+        if delay > 0.002:
+            await asyncio.sleep(delay - 0.0015)
+        delay = target - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+
+
 class SimulatedWorld(Protocol):
     """What virtual time needs of the simulated cell."""
 

@@ -33,7 +33,7 @@ from typing import Any, Literal
 import numpy as np
 
 from cell import control, jacobian, lie, trajectory
-from cell.clock import Clock, VirtualClock, WallClock
+from cell.clock import Clock, DedicatedWallClock, VirtualClock, WallClock
 from cell.config import CellConfig
 from cell.errors import (
     Busy,
@@ -191,6 +191,7 @@ class CellRuntime:
         self._started = False
         self._switch_interval: float | None = None
         self._loop_thread: LoopThread | None = None
+        self._loop_clock: Clock = clock
         self.loop_priority = "main event loop"
 
     # --- construction -----------------------------------------------------------------------
@@ -228,7 +229,8 @@ class CellRuntime:
         self.telemetry.start()
         await self.robot.connect()
         self._q_cmd = (await self.robot.state()).q.copy()
-        if self.config.control.realtime_priority and not self.clock.virtual:
+        if self.config.control.realtime_priority and isinstance(self.clock, WallClock):
+            self._loop_clock = DedicatedWallClock(self.clock.origin)
             self._loop_thread = LoopThread()
             self.loop_priority = self._loop_thread.start()
             self.events.publish("info", message=f"control loop thread: {self.loop_priority}")
@@ -807,8 +809,10 @@ class CellRuntime:
         overrun = OverrunWatchdog(self.config.safety.overrun_ticks)
         stale_s = c.stale_ms / 1e3
         last_seq = {name: -1 for name in cameras}
-        t0 = self.clock.now()
-        if not self.clock.virtual:
+        # On its own thread the loop may block while it waits for a tick.
+        clock = self._loop_clock if self._loop_thread is not None else self.clock
+        t0 = clock.now()
+        if not clock.virtual:
             # Ticks on the grid k·h of the cell clock, the grid triggered cameras aim at.
             t0 = math.ceil(t0 / h) * h
         deadline = t0
@@ -819,8 +823,8 @@ class CellRuntime:
         self.stats.restart()
         while True:
             deadline += h
-            await self.clock.sleep_until(deadline)
-            tick_start = self.clock.now()
+            await clock.sleep_until(deadline)
+            tick_start = clock.now()
             self.stats.tick(tick_start, deadline)
             if self.halt_latch.is_set:
                 raise Halted(f"halted: {self.halt_latch.reason}")
@@ -874,7 +878,7 @@ class CellRuntime:
                 await self._hold()
                 raise
             await self.robot.stream(cmd.q)
-            t_cmd = self.clock.now()
+            t_cmd = clock.now()
             q_cmd, v_prev = cmd.q, cmd.velocity
             self._q_cmd = q_cmd
             w3 = time.perf_counter()
