@@ -70,6 +70,8 @@ _RED: Final = (1.0, 0.05, 0.05, 1.0)
 # Decals sit this far (m) in front of the plate so the depth buffer keeps them apart.
 _TRAPEZOID_LIFT: Final = 0.0006
 _DOT_LIFT: Final = 0.0012
+# The 8 corners of a box as (lo, hi) choices per axis: True takes the upper bound.
+_BOX_CORNERS: Final = np.array(list(np.ndindex(2, 2, 2)), dtype=bool)
 
 
 def _cube_rotations() -> FloatArray:
@@ -138,9 +140,21 @@ class _Gripper:
     result: GripperResult = field(default_factory=lambda: GripperResult(False, False, ""))
 
 
-# A camera's moving layer: BGR image, depth buffer, and the supersampled marker patch
-# (x0, y0, image) or None.
-_Drawn = tuple[Image, npt.NDArray[np.float32], tuple[int, int, Image] | None]
+@dataclass
+class _Drawn:
+    """A camera's moving layer: what the TinyRenderer drew of the moving bodies.
+
+    ``bgr`` and ``depth`` cover the window whose top-left pixel is (``x0``, ``y0``) in
+    the full image (possibly the whole image, possibly empty); outside it nothing moving
+    is in view, so the static layer shows. ``patch`` is the supersampled marker
+    neighbourhood (x0, y0, image) or None.
+    """
+
+    x0: int
+    y0: int
+    bgr: Image
+    depth: npt.NDArray[np.float32]
+    patch: tuple[int, int, Image] | None
 
 
 @dataclass
@@ -324,6 +338,10 @@ class SimCell:
             joints[info[1].decode()] = i
             links[info[12].decode()] = i
         self._links = links
+        # the links that have something to draw (the moving layer's window bounds them)
+        self._visual_links = sorted(
+            {int(v[1]) for v in p.getVisualShapeData(self._robot, physicsClientId=cid)}
+        )
         self._arm_idx = [joints[j] for j in model.ARM_JOINTS]
         self._finger_idx = [joints[j] for j in model.FINGER_JOINTS]
         self._driven = self._arm_idx + self._finger_idx
@@ -358,6 +376,8 @@ class SimCell:
             physicsClientId=cid,
         )
         self._trapezoid = int(p.createMultiBody(0.0, -1, vis, physicsClientId=cid))
+        self._trapezoid_verts = np.array(verts)
+        self._dot_radius = float(lay.dot_radius)
         n = 32
         ang = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
         disc = [[0.0, 0.0, _DOT_LIFT]] + [
@@ -877,13 +897,80 @@ class SimCell:
         ).astype(np.uint8, copy=False)
         return bgr, np.asarray(depth, dtype=np.float32).reshape(h, w)
 
-    def _draw_moving(self, cam: _SimCameraState) -> _Drawn:
+    def _draw_moving(self, cam: _SimCameraState, *, full_frame: bool = False) -> _Drawn:
         """Decals placed for ``cam``, then the moving bodies drawn as the world stands,
-        plus the supersampled marker neighbourhood when ``antialias`` > 1."""
+        plus the supersampled marker neighbourhood when ``antialias`` > 1.
+
+        The moving bodies are drawn only inside the image window their bounding boxes
+        project to (:meth:`_moving_window`): the TinyRenderer's cost has a large part per
+        pixel of the image, drawn or not. ``full_frame`` draws the whole image instead,
+        the reference the window is checked against (tests/drivers).
+        """
         self._sync_marker(cam)
-        moving, depth = self._raw_render(cam)
+        w, h = (int(v) for v in cam.config.resolution)
+        win = (0, 0, w, h) if full_frame else self._moving_window(cam)
+        if win is None:
+            bgr: Image = np.zeros((0, 0, 3), np.uint8)
+            depth = np.zeros((0, 0), np.float32)
+            x0 = y0 = 0
+        else:
+            x0, y0, x1, y1 = win
+            bgr, depth = self._window_render(cam, x0, y0, x1, y1)
         patch = self._marker_patch(cam) if cam.config.antialias > 1 else None
-        return moving, depth, patch
+        return _Drawn(x0, y0, bgr, depth, patch)
+
+    def _window_render(
+        self, cam: _SimCameraState, x0: int, y0: int, x1: int, y1: int
+    ) -> tuple[Image, npt.NDArray[np.float32]]:
+        """The TinyRenderer's image of pixels [x0, x1) × [y0, y1) of the camera: an
+        off-axis camera whose pixel (0, 0) is the full image's (x0, y0)."""
+        pin = cam.pinhole
+        if (x0, y0, x1, y1) == (0, 0, pin.width, pin.height):
+            return self._raw_render(cam)
+        sub = PinholeCamera(
+            x1 - x0, y1 - y0, pin.focal_px, pin.cx - x0, pin.cy - y0, pin.pose, pin.near, pin.far
+        )
+        return self._tiny_render(x1 - x0, y1 - y0, cam.view, sub.projection_matrix())
+
+    def _moving_points(self) -> FloatArray:
+        """N×3 world points (m) whose convex hull holds every visible moving body.
+
+        The corners of each robot link's and object's bounding box (pybullet's, from its
+        collision shape, which is the visual box here) and of the marker decals: the
+        trapezoid's corners and a cube around each dot, however jittered.
+        """
+        cid = self._cid
+        boxes = [p.getAABB(self._robot, link, physicsClientId=cid) for link in self._visual_links]
+        boxes += [p.getAABB(o.body, -1, physicsClientId=cid) for o in self._objects.values()]
+        lo = np.array([b[0] for b in boxes])
+        hi = np.array([b[1] for b in boxes])
+        corners = np.where(_BOX_CORNERS[None, :, :], hi[:, None, :], lo[:, None, :]).reshape(-1, 3)
+        pos, orn = p.getBasePositionAndOrientation(self._trapezoid, physicsClientId=cid)
+        trap = _pose(pos, orn)
+        decals = [self._trapezoid_verts @ trap[:3, :3].T + trap[:3, 3]]
+        r = self._dot_radius + _DOT_LIFT
+        for body in self._dots:
+            c = np.asarray(p.getBasePositionAndOrientation(body, physicsClientId=cid)[0])
+            decals.append(c + r * (2.0 * _BOX_CORNERS - 1.0))
+        return np.vstack([corners, *decals])
+
+    def _moving_window(self, cam: _SimCameraState) -> tuple[int, int, int, int] | None:
+        """The image window (x0, y0, x1, y1), px, end-exclusive, outside which no moving
+        body can appear; None when none is in view, the whole image when one reaches
+        behind the camera's near plane (its projection is then no bound)."""
+        pin = cam.pinhole
+        pts = self._moving_points()
+        if (pin.to_camera(pts)[:, 2] <= pin.near).any():
+            return 0, 0, pin.width, pin.height
+        uv = pin.project(pts)
+        # 2 px margin: the renderer's pixel grid sits up to a pixel from OpenCV's
+        x0 = max(int(np.floor(uv[:, 0].min())) - 2, 0)
+        y0 = max(int(np.floor(uv[:, 1].min())) - 2, 0)
+        x1 = min(int(np.ceil(uv[:, 0].max())) + 3, pin.width)
+        y1 = min(int(np.ceil(uv[:, 1].max())) + 3, pin.height)
+        if x1 <= x0 or y1 <= y0:
+            return None
+        return x0, y0, x1, y1
 
     def render(self, camera_name: str) -> Image:
         """The camera's image at the current time: H×W×3 BGR uint8.
@@ -1105,16 +1192,18 @@ def _compose(cam: _SimCameraState, drawn: _Drawn, out: Image | None = None) -> I
 
     Writes into ``out`` (H×W×3 uint8) when given, else into a new array; returns it.
     """
-    moving, depth, patch = drawn
     if out is None:
         out = cam.static_bgr.copy()
     else:
         np.copyto(out, cam.static_bgr)
-    nearer = (depth < cam.static_depth).view(np.uint8)
-    cv2.copyTo(moving, nearer, out)
-    if patch is not None:
-        x0, y0, img = patch
-        out[y0 : y0 + img.shape[0], x0 : x0 + img.shape[1]] = img
+    h, w = drawn.depth.shape
+    if h and w:
+        y0, x0 = drawn.y0, drawn.x0
+        nearer = drawn.depth < cam.static_depth[y0 : y0 + h, x0 : x0 + w]
+        np.copyto(out[y0 : y0 + h, x0 : x0 + w], drawn.bgr, where=nearer[:, :, None])
+    if drawn.patch is not None:
+        px, py, img = drawn.patch
+        out[py : py + img.shape[0], px : px + img.shape[1]] = img
     if cam.config.brightness != 1.0:
         cv2.convertScaleAbs(out, dst=out, alpha=cam.config.brightness)
     return out
