@@ -259,8 +259,11 @@ class SimCell:
         for body in self._static_visuals:
             rgba = p.getVisualShapeData(body, physicsClientId=cid)[0][7]
             p.changeVisualShape(body, -1, rgbaColor=[*rgba[:3], 0.0], physicsClientId=cid)
-        self._build_robot()
+        # The TinyRenderer draws bodies in the order they were made and shades every
+        # fragment that passes the depth test: decals before the plate, and dots before
+        # the trapezoid, let the depth test skip what they cover (the same picture).
         self._build_marker()
+        self._build_robot()
         self._objects: dict[str, _SimObject] = {}
         for obj in self.scene.objects:
             self._objects[obj.name] = self._build_object(obj)
@@ -366,18 +369,6 @@ class SimCell:
         lay = model.marker_layout(self.params)
         c = lay.corners_uv
         verts = [[float(c[i, 0]), float(c[i, 1]), _TRAPEZOID_LIFT] for i in (0, 1, 2, 3)]
-        # counter-clockwise seen from the front (+z of the marker frame)
-        vis = p.createVisualShape(
-            p.GEOM_MESH,
-            vertices=verts,
-            indices=[0, 3, 2, 0, 2, 1],
-            rgbaColor=_BLUE,
-            normals=[[0.0, 0.0, 1.0]] * 4,
-            physicsClientId=cid,
-        )
-        self._trapezoid = int(p.createMultiBody(0.0, -1, vis, physicsClientId=cid))
-        self._trapezoid_verts = np.array(verts)
-        self._dot_radius = float(lay.dot_radius)
         n = 32
         ang = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
         disc = [[0.0, 0.0, _DOT_LIFT]] + [
@@ -397,6 +388,18 @@ class SimCell:
                 physicsClientId=cid,
             )
             self._dots.append(int(p.createMultiBody(0.0, -1, dvis, physicsClientId=cid)))
+        # counter-clockwise seen from the front (+z of the marker frame)
+        vis = p.createVisualShape(
+            p.GEOM_MESH,
+            vertices=verts,
+            indices=[0, 3, 2, 0, 2, 1],
+            rgbaColor=_BLUE,
+            normals=[[0.0, 0.0, 1.0]] * 4,
+            physicsClientId=cid,
+        )
+        self._trapezoid = int(p.createMultiBody(0.0, -1, vis, physicsClientId=cid))
+        self._trapezoid_verts = np.array(verts)
+        self._dot_radius = float(lay.dot_radius)
         self._dots_uv = lay.dots_uv
         # the marker frame in the plate link's frame
         gripper_plate = model.transform(
@@ -902,21 +905,41 @@ class SimCell:
         plus the supersampled marker neighbourhood when ``antialias`` > 1.
 
         The moving bodies are drawn only inside the image window their bounding boxes
-        project to (:meth:`_moving_window`): the TinyRenderer's cost has a large part per
-        pixel of the image, drawn or not. ``full_frame`` draws the whole image instead,
-        the reference the window is checked against (tests/drivers).
+        project to (:meth:`_moving_window`), less the marker patch's pixels, which the
+        patch replaces: the TinyRenderer pays per pixel of its image, drawn or not, and
+        per shaded fragment. ``full_frame`` draws the whole image instead, the reference
+        the windows are checked against (tests/drivers).
         """
         self._sync_marker(cam)
         w, h = (int(v) for v in cam.config.resolution)
+        patch = self._marker_patch(cam) if cam.config.antialias > 1 else None
         win = (0, 0, w, h) if full_frame else self._moving_window(cam)
         if win is None:
-            bgr: Image = np.zeros((0, 0, 3), np.uint8)
-            depth = np.zeros((0, 0), np.float32)
-            x0 = y0 = 0
-        else:
-            x0, y0, x1, y1 = win
+            return _Drawn(0, 0, np.zeros((0, 0, 3), np.uint8), np.zeros((0, 0), np.float32), patch)
+        x0, y0, x1, y1 = win
+        if full_frame or patch is None:
             bgr, depth = self._window_render(cam, x0, y0, x1, y1)
-        patch = self._marker_patch(cam) if cam.config.antialias > 1 else None
+            return _Drawn(x0, y0, bgr, depth, patch)
+        # The patch replaces its pixels: draw only the bands of the window around it.
+        bgr = np.zeros((y1 - y0, x1 - x0, 3), np.uint8)
+        depth = np.full((y1 - y0, x1 - x0), np.inf, np.float32)  # inf: the static layer shows
+        px0, py0 = patch[0], patch[1]
+        px1, py1 = px0 + patch[2].shape[1], py0 + patch[2].shape[0]
+        ix0, iy0, ix1, iy1 = max(x0, px0), max(y0, py0), min(x1, px1), min(y1, py1)
+        if ix0 >= ix1 or iy0 >= iy1:
+            bands = [(x0, y0, x1, y1)]
+        else:
+            bands = [
+                (x0, y0, x1, iy0),  # above the patch
+                (x0, iy1, x1, y1),  # below
+                (x0, iy0, ix0, iy1),  # left of it
+                (ix1, iy0, x1, iy1),  # right of it
+            ]
+        for bx0, by0, bx1, by1 in bands:
+            if bx1 > bx0 and by1 > by0:
+                b, d = self._window_render(cam, bx0, by0, bx1, by1)
+                bgr[by0 - y0 : by1 - y0, bx0 - x0 : bx1 - x0] = b
+                depth[by0 - y0 : by1 - y0, bx0 - x0 : bx1 - x0] = d
         return _Drawn(x0, y0, bgr, depth, patch)
 
     def _window_render(
@@ -1199,8 +1222,8 @@ def _compose(cam: _SimCameraState, drawn: _Drawn, out: Image | None = None) -> I
     h, w = drawn.depth.shape
     if h and w:
         y0, x0 = drawn.y0, drawn.x0
-        nearer = drawn.depth < cam.static_depth[y0 : y0 + h, x0 : x0 + w]
-        np.copyto(out[y0 : y0 + h, x0 : x0 + w], drawn.bgr, where=nearer[:, :, None])
+        nearer = (drawn.depth < cam.static_depth[y0 : y0 + h, x0 : x0 + w]).view(np.uint8)
+        cv2.copyTo(drawn.bgr, nearer, out[y0 : y0 + h, x0 : x0 + w])  # in place: a view
     if drawn.patch is not None:
         px, py, img = drawn.patch
         out[py : py + img.shape[0], px : px + img.shape[1]] = img
