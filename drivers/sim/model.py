@@ -504,15 +504,19 @@ def urdf(params: ArmParameters = IRB2000) -> str:
             axis=(1, 0, 0),
             limit=(lo[5], hi[5], vmax[5]),
         ),
-        _joint(
-            "flange", "fixed", "link6", "gripper", (0, 0, 0), rpy=rpy_from_matrix(R_FLANGE_TOOL)
-        ),
+        # The plate hangs from the flange, ahead of the gripper body, so that its link
+        # comes first and the TinyRenderer draws it (and its decals) before the body
+        # behind it: the depth test then skips the hidden body instead of shading it.
         _joint(
             "plate",
             "fixed",
-            "gripper",
+            "link6",
             "plate",
-            plate_front_offset(p) - np.array([px / 2, 0.0, 0.0]),
+            R_FLANGE_TOOL @ (plate_front_offset(p) - np.array([px / 2, 0.0, 0.0])),
+            rpy=rpy_from_matrix(R_FLANGE_TOOL),
+        ),
+        _joint(
+            "flange", "fixed", "link6", "gripper", (0, 0, 0), rpy=rpy_from_matrix(R_FLANGE_TOOL)
         ),
         _joint(
             "finger_left",
