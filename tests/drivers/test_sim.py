@@ -190,6 +190,63 @@ def test_truth_projections_agree_with_rendered_dot_centroids(cell: SimCell) -> N
     assert worst < 0.5
 
 
+def _full_frame_and_windowed(c: SimCell, name: str) -> tuple[np.ndarray, np.ndarray, Any]:
+    """The camera's image drawn the reference way (the moving layer over the whole frame)
+    and the fast way (windows around the moving bodies), and the reference layer."""
+    from drivers.sim.cell import _compose
+
+    cam = c._cam(name)
+    state = cam.rng.bit_generator.state  # the same dot jitter for both draws
+    ref_layer = c._draw_moving(cam, full_frame=True)
+    ref = _compose(cam, ref_layer)
+    cam.rng.bit_generator.state = state
+    fast = c._render_now(name)
+    return ref, fast, ref_layer
+
+
+def _check_windowed_render_equals_full_frame(c: SimCell, q: np.ndarray) -> None:
+    c.set_joints(np.clip(q, *c.joint_limits))
+    for name in c.camera_names:
+        ref, fast, layer = _full_frame_and_windowed(c, name)
+        # The windows' off-axis projections round differently in the TinyRenderer's
+        # float32: a pixel centre that lies on a triangle's edge (about 1 in 10⁷) may
+        # fall to the other side. Elsewhere the images are the same, bit for bit.
+        differ = (ref != fast).any(axis=2)
+        assert differ.sum() <= 1e-4 * differ.size, f"{name}: {int(differ.sum())} pixels differ"
+        for y, x in zip(*np.nonzero(differ), strict=True):
+            around = ref[max(y - 1, 0) : y + 2, max(x - 1, 0) : x + 2].reshape(-1, 3)
+            assert len(np.unique(around, axis=0)) > 1, f"{name}: ({x}, {y}) is on no edge"
+        # and the window is a true bound: nothing moving is drawn outside it
+        cam = c._cam(name)
+        moving = layer.depth < cam.static_depth
+        win = c._moving_window(cam)
+        if win is None:
+            assert not moving.any()
+        else:
+            x0, y0, x1, y1 = win
+            moving[y0:y1, x0:x1] = False
+            assert not moving.any()
+
+
+@settings(max_examples=12, deadline=None)
+@given(st.lists(st.floats(-0.6, 0.6), min_size=6, max_size=6))
+def test_windowed_render_equals_the_full_frame_render(cell: SimCell, d: list[float]) -> None:
+    _check_windowed_render_equals_full_frame(cell, cell.home_q + np.array(d))
+
+
+def test_windowed_render_equals_full_frame_at_640x480_with_noise_and_near_cameras() -> None:
+    """Both default cameras (noisy left) at 640×480, plus a camera so close to the wrist
+    that parts of the arm lie behind it and others leave the image."""
+    near = {"name": "near", "position": [1.5, -0.3, 1.0], "look_at": [0.9, 0.0, 0.8], "fov_deg": 40}
+    scene = load_scene(None)
+    cams = [cam.model_dump(exclude_none=True) for cam in scene.cameras] + [near]
+    with SimCell(parse_scene({"cameras": cams})) as c:
+        rng = np.random.default_rng(3)
+        for k in range(4):
+            q = c.home_q + (rng.normal(0.0, 0.3, 6) if k else 0.0)
+            _check_windowed_render_equals_full_frame(c, q)
+
+
 def test_camera_pose_by_orbit_matches_position_and_focal_matches_fov() -> None:
     by_pos = parse_scene({"cameras": [LEFT]}).cameras[0]
     eye = np.array(LEFT["position"]) - np.array(LEFT["look_at"])
