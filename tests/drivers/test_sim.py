@@ -769,9 +769,16 @@ def test_bench_sim_is_registered_and_prints_figures(capsys: pytest.CaptureFixtur
     from drivers.sim import tools
 
     figures = tools.bench_sim()
-    assert set(figures) == {"renders_per_s_320x240", "renders_per_s_640x480", "physics_steps_per_s"}
+    split = {
+        f"{k}_ms_{res}"
+        for k in ("moving", "patch", "total", "full_frame")
+        for res in ("320x240", "640x480")
+    }
+    rates = {"renders_per_s_320x240", "renders_per_s_640x480", "physics_steps_per_s"}
+    assert set(figures) == rates | split
     assert all(v > 0 for v in figures.values())
-    assert "renders/s at 640×480" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "renders/s at 640×480" in out and "marker patch" in out
 
 
 def test_a_scene_round_trips_through_a_plain_dict() -> None:
