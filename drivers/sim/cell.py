@@ -844,35 +844,37 @@ class SimCell:
             return
         cid = self._cid
         m = self._link_pose("plate") @ self._plate_marker
-        p.resetBasePositionAndOrientation(
-            self._trapezoid, m[:3, 3].tolist(), _quat(m[:3, :3]), physicsClientId=cid
-        )
         orn = _quat(m[:3, :3])
+        p.resetBasePositionAndOrientation(
+            self._trapezoid, m[:3, 3].tolist(), orn, physicsClientId=cid
+        )
         duv = np.zeros((4, 2))
         if noisy:
             assert cam is not None
             duv = self._dot_jitter(cam, m)
+        uv = self._dots_uv + duv
+        centres = uv @ m[:3, :2].T + m[:3, 3]
         for i, body in enumerate(self._dots):
-            u, v = self._dots_uv[i] + duv[i]
-            pos = m[:3, :3] @ np.array([u, v, 0.0]) + m[:3, 3]
-            p.resetBasePositionAndOrientation(body, pos.tolist(), orn, physicsClientId=cid)
+            p.resetBasePositionAndOrientation(body, centres[i].tolist(), orn, physicsClientId=cid)
         self._marker_state = "noisy" if noisy else "clean"
 
     def _dot_jitter(self, cam: _SimCameraState, m: FloatArray) -> FloatArray:
         """Marker-plane offsets (m) that move each dot's image by N(0, noise_px²) px."""
         pin = cam.pinhole
-        w2c = pin.world_to_camera[:3, :3]
-        out = np.zeros((4, 2))
         d_px = cam.rng.normal(0.0, cam.config.noise_px, size=(4, 2))
-        for i in range(4):
-            pw = m[:3, :3] @ np.array([*self._dots_uv[i], 0.0]) + m[:3, 3]
-            x, y, z = pin.to_camera(pw[None, :])[0]
-            if z <= 1e-6:
-                continue
-            d_proj = pin.focal_px / z * np.array([[1.0, 0.0, -x / z], [0.0, 1.0, -y / z]])
-            jac = d_proj @ w2c @ m[:3, :2]  # px per m of (u, v)
-            if abs(np.linalg.det(jac)) > 1e-6:
-                out[i] = np.linalg.solve(jac, d_px[i])
+        pc = pin.to_camera(self._dots_uv @ m[:3, :2].T + m[:3, 3])
+        x, y, z = pc[:, 0], pc[:, 1], np.maximum(pc[:, 2], 1e-6)
+        # d(pixel)/d(camera point) per dot, then per m of (u, v) on the marker plane
+        d_proj = np.zeros((4, 2, 3))
+        k = pin.focal_px / z
+        d_proj[:, 0, 0] = d_proj[:, 1, 1] = k
+        d_proj[:, 0, 2] = k * (-x / z)
+        d_proj[:, 1, 2] = k * (-y / z)
+        jac = d_proj @ (pin.world_to_camera[:3, :3] @ m[:3, :2])
+        ok = (pc[:, 2] > 1e-6) & (np.abs(np.linalg.det(jac)) > 1e-6)
+        out = np.zeros((4, 2))
+        if ok.any():
+            out[ok] = np.linalg.solve(jac[ok], d_px[ok][:, :, None])[:, :, 0]
         return out
 
     def _raw_render(self, cam: _SimCameraState) -> tuple[Image, npt.NDArray[np.float32]]:
