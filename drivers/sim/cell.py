@@ -907,10 +907,11 @@ class SimCell:
         plus the supersampled marker neighbourhood when ``antialias`` > 1.
 
         The moving bodies are drawn only inside the image window their bounding boxes
-        project to (:meth:`_moving_window`), less the marker patch's pixels, which the
-        patch replaces: the TinyRenderer pays per pixel of its image, drawn or not, and
-        per shaded fragment. ``full_frame`` draws the whole image instead, the reference
-        the windows are checked against (tests/drivers).
+        project to (:meth:`_moving_window`): the TinyRenderer pays for every pixel of its
+        image, drawn or not (about 19 ns), besides every shaded fragment (about 170 ns).
+        ``full_frame`` draws the whole image instead, the reference the window is checked
+        against (tests/drivers). (Leaving out the marker patch's pixels, which the patch
+        replaces, saved no time: each extra TinyRenderer call costs about 0.08 ms.)
         """
         self._sync_marker(cam)
         w, h = (int(v) for v in cam.config.resolution)
@@ -919,29 +920,7 @@ class SimCell:
         if win is None:
             return _Drawn(0, 0, np.zeros((0, 0, 3), np.uint8), np.zeros((0, 0), np.float32), patch)
         x0, y0, x1, y1 = win
-        if full_frame or patch is None:
-            bgr, depth = self._window_render(cam, x0, y0, x1, y1)
-            return _Drawn(x0, y0, bgr, depth, patch)
-        # The patch replaces its pixels: draw only the bands of the window around it.
-        bgr = np.zeros((y1 - y0, x1 - x0, 3), np.uint8)
-        depth = np.full((y1 - y0, x1 - x0), np.inf, np.float32)  # inf: the static layer shows
-        px0, py0 = patch[0], patch[1]
-        px1, py1 = px0 + patch[2].shape[1], py0 + patch[2].shape[0]
-        ix0, iy0, ix1, iy1 = max(x0, px0), max(y0, py0), min(x1, px1), min(y1, py1)
-        if ix0 >= ix1 or iy0 >= iy1:
-            bands = [(x0, y0, x1, y1)]
-        else:
-            bands = [
-                (x0, y0, x1, iy0),  # above the patch
-                (x0, iy1, x1, y1),  # below
-                (x0, iy0, ix0, iy1),  # left of it
-                (ix1, iy0, x1, iy1),  # right of it
-            ]
-        for bx0, by0, bx1, by1 in bands:
-            if bx1 > bx0 and by1 > by0:
-                b, d = self._window_render(cam, bx0, by0, bx1, by1)
-                bgr[by0 - y0 : by1 - y0, bx0 - x0 : bx1 - x0] = b
-                depth[by0 - y0 : by1 - y0, bx0 - x0 : bx1 - x0] = d
+        bgr, depth = self._window_render(cam, x0, y0, x1, y1)
         return _Drawn(x0, y0, bgr, depth, patch)
 
     def _window_render(
@@ -984,10 +963,10 @@ class SimCell:
         body can appear; None when none is in view, the whole image when one reaches
         behind the camera's near plane (its projection is then no bound)."""
         pin = cam.pinhole
-        pts = self._moving_points()
-        if (pin.to_camera(pts)[:, 2] <= pin.near).any():
+        pc = pin.to_camera(self._moving_points())
+        if (pc[:, 2] <= pin.near).any():
             return 0, 0, pin.width, pin.height
-        uv = pin.project(pts)
+        uv = pin.focal_px * pc[:, :2] / pc[:, 2:] + np.array([pin.cx, pin.cy])
         # 2 px margin: the renderer's pixel grid sits up to a pixel from OpenCV's
         x0 = max(int(np.floor(uv[:, 0].min())) - 2, 0)
         y0 = max(int(np.floor(uv[:, 1].min())) - 2, 0)
