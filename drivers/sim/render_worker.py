@@ -1,7 +1,7 @@
 """Realtime pacing: each simulated camera renders in a process of its own.
 
 A real camera is a separate device; a simulated one must not steal the controller's
-interpreter either. pybullet's TinyRenderer holds the GIL for the whole frame (about 30 ms
+interpreter either. pybullet's TinyRenderer holds the GIL for the whole frame (about 21 ms
 at 640×480 with the marker's supersampled patch), so rendering in the main process stalls
 the control loop behind every frame.
 
