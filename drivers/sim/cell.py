@@ -70,6 +70,8 @@ _RED: Final = (1.0, 0.05, 0.05, 1.0)
 # Decals sit this far (m) in front of the plate so the depth buffer keeps them apart.
 _TRAPEZOID_LIFT: Final = 0.0006
 _DOT_LIFT: Final = 0.0012
+# The 8 corners of a box as (lo, hi) choices per axis: True takes the upper bound.
+_BOX_CORNERS: Final = np.array(list(np.ndindex(2, 2, 2)), dtype=bool)
 
 
 def _cube_rotations() -> FloatArray:
@@ -138,9 +140,21 @@ class _Gripper:
     result: GripperResult = field(default_factory=lambda: GripperResult(False, False, ""))
 
 
-# A camera's moving layer: BGR image, depth buffer, and the supersampled marker patch
-# (x0, y0, image) or None.
-_Drawn = tuple[Image, npt.NDArray[np.float32], tuple[int, int, Image] | None]
+@dataclass
+class _Drawn:
+    """A camera's moving layer: what the TinyRenderer drew of the moving bodies.
+
+    ``bgr`` and ``depth`` cover the window whose top-left pixel is (``x0``, ``y0``) in
+    the full image (possibly the whole image, possibly empty); outside it nothing moving
+    is in view, so the static layer shows. ``patch`` is the supersampled marker
+    neighbourhood (x0, y0, image) or None.
+    """
+
+    x0: int
+    y0: int
+    bgr: Image
+    depth: npt.NDArray[np.float32]
+    patch: tuple[int, int, Image] | None
 
 
 @dataclass
@@ -245,8 +259,11 @@ class SimCell:
         for body in self._static_visuals:
             rgba = p.getVisualShapeData(body, physicsClientId=cid)[0][7]
             p.changeVisualShape(body, -1, rgbaColor=[*rgba[:3], 0.0], physicsClientId=cid)
-        self._build_robot()
+        # The TinyRenderer draws bodies in the order they were made and shades every
+        # fragment that passes the depth test: decals before the plate, and dots before
+        # the trapezoid, let the depth test skip what they cover (the same picture).
         self._build_marker()
+        self._build_robot()
         self._objects: dict[str, _SimObject] = {}
         for obj in self.scene.objects:
             self._objects[obj.name] = self._build_object(obj)
@@ -324,6 +341,10 @@ class SimCell:
             joints[info[1].decode()] = i
             links[info[12].decode()] = i
         self._links = links
+        # the links that have something to draw (the moving layer's window bounds them)
+        self._visual_links = sorted(
+            {int(v[1]) for v in p.getVisualShapeData(self._robot, physicsClientId=cid)}
+        )
         self._arm_idx = [joints[j] for j in model.ARM_JOINTS]
         self._finger_idx = [joints[j] for j in model.FINGER_JOINTS]
         self._driven = self._arm_idx + self._finger_idx
@@ -348,16 +369,6 @@ class SimCell:
         lay = model.marker_layout(self.params)
         c = lay.corners_uv
         verts = [[float(c[i, 0]), float(c[i, 1]), _TRAPEZOID_LIFT] for i in (0, 1, 2, 3)]
-        # counter-clockwise seen from the front (+z of the marker frame)
-        vis = p.createVisualShape(
-            p.GEOM_MESH,
-            vertices=verts,
-            indices=[0, 3, 2, 0, 2, 1],
-            rgbaColor=_BLUE,
-            normals=[[0.0, 0.0, 1.0]] * 4,
-            physicsClientId=cid,
-        )
-        self._trapezoid = int(p.createMultiBody(0.0, -1, vis, physicsClientId=cid))
         n = 32
         ang = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
         disc = [[0.0, 0.0, _DOT_LIFT]] + [
@@ -377,6 +388,18 @@ class SimCell:
                 physicsClientId=cid,
             )
             self._dots.append(int(p.createMultiBody(0.0, -1, dvis, physicsClientId=cid)))
+        # counter-clockwise seen from the front (+z of the marker frame)
+        vis = p.createVisualShape(
+            p.GEOM_MESH,
+            vertices=verts,
+            indices=[0, 3, 2, 0, 2, 1],
+            rgbaColor=_BLUE,
+            normals=[[0.0, 0.0, 1.0]] * 4,
+            physicsClientId=cid,
+        )
+        self._trapezoid = int(p.createMultiBody(0.0, -1, vis, physicsClientId=cid))
+        self._trapezoid_verts = np.array(verts)
+        self._dot_radius = float(lay.dot_radius)
         self._dots_uv = lay.dots_uv
         # the marker frame in the plate link's frame
         gripper_plate = model.transform(
@@ -821,35 +844,37 @@ class SimCell:
             return
         cid = self._cid
         m = self._link_pose("plate") @ self._plate_marker
-        p.resetBasePositionAndOrientation(
-            self._trapezoid, m[:3, 3].tolist(), _quat(m[:3, :3]), physicsClientId=cid
-        )
         orn = _quat(m[:3, :3])
+        p.resetBasePositionAndOrientation(
+            self._trapezoid, m[:3, 3].tolist(), orn, physicsClientId=cid
+        )
         duv = np.zeros((4, 2))
         if noisy:
             assert cam is not None
             duv = self._dot_jitter(cam, m)
+        uv = self._dots_uv + duv
+        centres = uv @ m[:3, :2].T + m[:3, 3]
         for i, body in enumerate(self._dots):
-            u, v = self._dots_uv[i] + duv[i]
-            pos = m[:3, :3] @ np.array([u, v, 0.0]) + m[:3, 3]
-            p.resetBasePositionAndOrientation(body, pos.tolist(), orn, physicsClientId=cid)
+            p.resetBasePositionAndOrientation(body, centres[i].tolist(), orn, physicsClientId=cid)
         self._marker_state = "noisy" if noisy else "clean"
 
     def _dot_jitter(self, cam: _SimCameraState, m: FloatArray) -> FloatArray:
         """Marker-plane offsets (m) that move each dot's image by N(0, noise_px²) px."""
         pin = cam.pinhole
-        w2c = pin.world_to_camera[:3, :3]
-        out = np.zeros((4, 2))
         d_px = cam.rng.normal(0.0, cam.config.noise_px, size=(4, 2))
-        for i in range(4):
-            pw = m[:3, :3] @ np.array([*self._dots_uv[i], 0.0]) + m[:3, 3]
-            x, y, z = pin.to_camera(pw[None, :])[0]
-            if z <= 1e-6:
-                continue
-            d_proj = pin.focal_px / z * np.array([[1.0, 0.0, -x / z], [0.0, 1.0, -y / z]])
-            jac = d_proj @ w2c @ m[:3, :2]  # px per m of (u, v)
-            if abs(np.linalg.det(jac)) > 1e-6:
-                out[i] = np.linalg.solve(jac, d_px[i])
+        pc = pin.to_camera(self._dots_uv @ m[:3, :2].T + m[:3, 3])
+        x, y, z = pc[:, 0], pc[:, 1], np.maximum(pc[:, 2], 1e-6)
+        # d(pixel)/d(camera point) per dot, then per m of (u, v) on the marker plane
+        d_proj = np.zeros((4, 2, 3))
+        k = pin.focal_px / z
+        d_proj[:, 0, 0] = d_proj[:, 1, 1] = k
+        d_proj[:, 0, 2] = k * (-x / z)
+        d_proj[:, 1, 2] = k * (-y / z)
+        jac = d_proj @ (pin.world_to_camera[:3, :3] @ m[:3, :2])
+        ok = (pc[:, 2] > 1e-6) & (np.abs(np.linalg.det(jac)) > 1e-6)
+        out = np.zeros((4, 2))
+        if ok.any():
+            out[ok] = np.linalg.solve(jac[ok], d_px[ok][:, :, None])[:, :, 0]
         return out
 
     def _raw_render(self, cam: _SimCameraState) -> tuple[Image, npt.NDArray[np.float32]]:
@@ -877,13 +902,79 @@ class SimCell:
         ).astype(np.uint8, copy=False)
         return bgr, np.asarray(depth, dtype=np.float32).reshape(h, w)
 
-    def _draw_moving(self, cam: _SimCameraState) -> _Drawn:
+    def _draw_moving(self, cam: _SimCameraState, *, full_frame: bool = False) -> _Drawn:
         """Decals placed for ``cam``, then the moving bodies drawn as the world stands,
-        plus the supersampled marker neighbourhood when ``antialias`` > 1."""
+        plus the supersampled marker neighbourhood when ``antialias`` > 1.
+
+        The moving bodies are drawn only inside the image window their bounding boxes
+        project to (:meth:`_moving_window`): the TinyRenderer pays for every pixel of its
+        image, drawn or not (about 19 ns), besides every shaded fragment (about 170 ns).
+        ``full_frame`` draws the whole image instead, the reference the window is checked
+        against (tests/drivers). (Leaving out the marker patch's pixels, which the patch
+        replaces, saved no time: each extra TinyRenderer call costs about 0.08 ms.)
+        """
         self._sync_marker(cam)
-        moving, depth = self._raw_render(cam)
+        w, h = (int(v) for v in cam.config.resolution)
         patch = self._marker_patch(cam) if cam.config.antialias > 1 else None
-        return moving, depth, patch
+        win = (0, 0, w, h) if full_frame else self._moving_window(cam)
+        if win is None:
+            return _Drawn(0, 0, np.zeros((0, 0, 3), np.uint8), np.zeros((0, 0), np.float32), patch)
+        x0, y0, x1, y1 = win
+        bgr, depth = self._window_render(cam, x0, y0, x1, y1)
+        return _Drawn(x0, y0, bgr, depth, patch)
+
+    def _window_render(
+        self, cam: _SimCameraState, x0: int, y0: int, x1: int, y1: int
+    ) -> tuple[Image, npt.NDArray[np.float32]]:
+        """The TinyRenderer's image of pixels [x0, x1) × [y0, y1) of the camera: an
+        off-axis camera whose pixel (0, 0) is the full image's (x0, y0)."""
+        pin = cam.pinhole
+        if (x0, y0, x1, y1) == (0, 0, pin.width, pin.height):
+            return self._raw_render(cam)
+        sub = PinholeCamera(
+            x1 - x0, y1 - y0, pin.focal_px, pin.cx - x0, pin.cy - y0, pin.pose, pin.near, pin.far
+        )
+        return self._tiny_render(x1 - x0, y1 - y0, cam.view, sub.projection_matrix())
+
+    def _moving_points(self) -> FloatArray:
+        """N×3 world points (m) whose convex hull holds every visible moving body.
+
+        The corners of each robot link's and object's bounding box (pybullet's, from its
+        collision shape, which is the visual box here) and of the marker decals: the
+        trapezoid's corners and a cube around each dot, however jittered.
+        """
+        cid = self._cid
+        boxes = [p.getAABB(self._robot, link, physicsClientId=cid) for link in self._visual_links]
+        boxes += [p.getAABB(o.body, -1, physicsClientId=cid) for o in self._objects.values()]
+        lo = np.array([b[0] for b in boxes])
+        hi = np.array([b[1] for b in boxes])
+        corners = np.where(_BOX_CORNERS[None, :, :], hi[:, None, :], lo[:, None, :]).reshape(-1, 3)
+        pos, orn = p.getBasePositionAndOrientation(self._trapezoid, physicsClientId=cid)
+        trap = _pose(pos, orn)
+        decals = [self._trapezoid_verts @ trap[:3, :3].T + trap[:3, 3]]
+        r = self._dot_radius + _DOT_LIFT
+        for body in self._dots:
+            c = np.asarray(p.getBasePositionAndOrientation(body, physicsClientId=cid)[0])
+            decals.append(c + r * (2.0 * _BOX_CORNERS - 1.0))
+        return np.vstack([corners, *decals])
+
+    def _moving_window(self, cam: _SimCameraState) -> tuple[int, int, int, int] | None:
+        """The image window (x0, y0, x1, y1), px, end-exclusive, outside which no moving
+        body can appear; None when none is in view, the whole image when one reaches
+        behind the camera's near plane (its projection is then no bound)."""
+        pin = cam.pinhole
+        pc = pin.to_camera(self._moving_points())
+        if (pc[:, 2] <= pin.near).any():
+            return 0, 0, pin.width, pin.height
+        uv = pin.focal_px * pc[:, :2] / pc[:, 2:] + np.array([pin.cx, pin.cy])
+        # 2 px margin: the renderer's pixel grid sits up to a pixel from OpenCV's
+        x0 = max(int(np.floor(uv[:, 0].min())) - 2, 0)
+        y0 = max(int(np.floor(uv[:, 1].min())) - 2, 0)
+        x1 = min(int(np.ceil(uv[:, 0].max())) + 3, pin.width)
+        y1 = min(int(np.ceil(uv[:, 1].max())) + 3, pin.height)
+        if x1 <= x0 or y1 <= y0:
+            return None
+        return x0, y0, x1, y1
 
     def render(self, camera_name: str) -> Image:
         """The camera's image at the current time: H×W×3 BGR uint8.
@@ -1105,16 +1196,18 @@ def _compose(cam: _SimCameraState, drawn: _Drawn, out: Image | None = None) -> I
 
     Writes into ``out`` (H×W×3 uint8) when given, else into a new array; returns it.
     """
-    moving, depth, patch = drawn
     if out is None:
         out = cam.static_bgr.copy()
     else:
         np.copyto(out, cam.static_bgr)
-    nearer = (depth < cam.static_depth).view(np.uint8)
-    cv2.copyTo(moving, nearer, out)
-    if patch is not None:
-        x0, y0, img = patch
-        out[y0 : y0 + img.shape[0], x0 : x0 + img.shape[1]] = img
+    h, w = drawn.depth.shape
+    if h and w:
+        y0, x0 = drawn.y0, drawn.x0
+        nearer = (drawn.depth < cam.static_depth[y0 : y0 + h, x0 : x0 + w]).view(np.uint8)
+        cv2.copyTo(drawn.bgr, nearer, out[y0 : y0 + h, x0 : x0 + w])  # in place: a view
+    if drawn.patch is not None:
+        px, py, img = drawn.patch
+        out[py : py + img.shape[0], px : px + img.shape[1]] = img
     if cam.config.brightness != 1.0:
         cv2.convertScaleAbs(out, dst=out, alpha=cam.config.brightness)
     return out
