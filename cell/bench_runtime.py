@@ -27,7 +27,7 @@ TEACH_DELTA_DEG = (5.0, -3.0, 4.0, 10.0, 8.0, 8.0)
 # The real-time runs' slow move: a small offset, so the servo runs for the whole run.
 REALTIME_DELTA_DEG = (1.0, -0.5, 0.5, 1.0, 1.0, 1.0)
 # Where capture-to-command latency goes: camera (exposure to host), tracker, loop.
-_LATENCY_PARTS = ("frame_delivery", "tracking", "measurement_wait")
+_LATENCY_PARTS = ("frame_delivery", "tracking", "measurement_wait", "arrival_to_command")
 
 
 def tool_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:

@@ -891,6 +891,9 @@ class CellRuntime:
                     self.stats.stage("frame_delivery", t_rx - m.t_capture)
                     self.stats.stage("tracking", m.t_done - t_rx)
                     self.stats.stage("measurement_wait", t_cmd - m.t_done)
+                    # the same latency counted from the frame's arrival, as a camera that
+                    # stamps frames on arrival (OpenCV capture) would report it
+                    self.stats.stage("arrival_to_command", t_cmd - t_rx)
             ticks += 1
             sub_goal = goal_pts[active]
             residual = _rms(pts - sub_goal)
