@@ -2,18 +2,47 @@
 
 from __future__ import annotations
 
-import collections
+import threading
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 
+class _Ring:
+    """The last ``size`` floats, in a preallocated array.
+
+    ``GET /status`` reads the statistics up to 100 times a second from another thread; a
+    deque would have to be copied into an array element by element each time, holding the
+    GIL for a millisecond that the control loop then waits for.
+    """
+
+    def __init__(self, size: int) -> None:
+        self._buf = np.empty(size, dtype=np.float64)
+        self._n = 0  # values ever written
+
+    def append(self, x: float) -> None:
+        self._buf[self._n % self._buf.size] = x
+        self._n += 1
+
+    def __len__(self) -> int:
+        return min(self._n, self._buf.size)
+
+    def values(self) -> np.ndarray:
+        """The stored values, oldest first (a copy)."""
+        n, size = self._n, self._buf.size
+        if n <= size:
+            return self._buf[:n].copy()
+        i = n % size
+        return np.concatenate((self._buf[i:], self._buf[:i]))
+
+
 @dataclass
 class LoopStats:
     """Rolling statistics over the last ``window`` ticks of a loop of period ``period_s``.
 
-    All times are seconds on the loop's clock; the report gives milliseconds.
+    All times are seconds on the loop's clock; the report gives milliseconds. The loop
+    thread writes, any thread may read.
     """
 
     period_s: float
@@ -21,64 +50,71 @@ class LoopStats:
     ticks: int = 0
     overruns: int = 0
     _last_start: float | None = field(default=None, init=False)
-    _periods: collections.deque[float] = field(init=False)
-    _lateness: collections.deque[float] = field(init=False)
-    _stages: dict[str, collections.deque[float]] = field(default_factory=dict, init=False)
+    _periods: _Ring = field(init=False)
+    _lateness: _Ring = field(init=False)
+    _stages: dict[str, _Ring] = field(default_factory=dict, init=False)
+    _lock: threading.Lock = field(default_factory=threading.Lock, init=False)
 
     def __post_init__(self) -> None:
-        self._periods = collections.deque(maxlen=self.window)
-        self._lateness = collections.deque(maxlen=self.window)
+        self._periods = _Ring(self.window)
+        self._lateness = _Ring(self.window)
 
     def tick(self, start: float, deadline: float) -> None:
         """Record a tick that began at ``start`` for the deadline ``deadline``."""
-        self.ticks += 1
-        if self._last_start is not None:
-            self._periods.append(start - self._last_start)
-        self._last_start = start
-        self._lateness.append(max(0.0, start - deadline))
+        with self._lock:
+            self.ticks += 1
+            if self._last_start is not None:
+                self._periods.append(start - self._last_start)
+            self._last_start = start
+            self._lateness.append(max(0.0, start - deadline))
 
     def stage(self, name: str, seconds: float) -> None:
         """Record time spent in one stage of the current tick."""
-        d = self._stages.get(name)
-        if d is None:
-            d = self._stages[name] = collections.deque(maxlen=self.window)
-        d.append(seconds)
+        with self._lock:
+            d = self._stages.get(name)
+            if d is None:
+                d = self._stages[name] = _Ring(self.window)
+            d.append(seconds)
 
     def samples(self, stage: str) -> np.ndarray:
         """The recorded times of one stage (s), oldest first."""
-        return np.asarray(self._stages.get(stage, ()), dtype=np.float64)
+        with self._lock:
+            d = self._stages.get(stage)
+            return np.empty(0) if d is None else d.values()
 
     def overrun(self) -> None:
         """Count a tick whose work did not finish within its period."""
-        self.overruns += 1
+        with self._lock:
+            self.overruns += 1
 
     def restart(self) -> None:
         """Forget the previous tick's start, e.g. between two moves."""
-        self._last_start = None
+        with self._lock:
+            self._last_start = None
 
     def report(self) -> dict[str, Any]:
         """Period p50/p99/max, period error p99, lateness and stage medians, in ms."""
-        out: dict[str, Any] = {
-            "rate_hz": 1.0 / self.period_s,
-            "ticks": self.ticks,
-            "overruns": self.overruns,
-        }
-        if self._periods:
-            p = np.asarray(self._periods) * 1e3
+        with self._lock:
+            periods = self._periods.values()
+            late = self._lateness.values()
+            stages = {k: v.values() for k, v in self._stages.items() if len(v)}
+            out: dict[str, Any] = {
+                "rate_hz": 1.0 / self.period_s,
+                "ticks": self.ticks,
+                "overruns": self.overruns,
+            }
+        if periods.size:
+            p = periods * 1e3
             err = np.abs(p - self.period_s * 1e3)
+            p50, p99 = np.percentile(p, [50, 99])
             out.update(
-                period_p50_ms=float(np.percentile(p, 50)),
-                period_p99_ms=float(np.percentile(p, 99)),
+                period_p50_ms=float(p50),
+                period_p99_ms=float(p99),
                 period_max_ms=float(p.max()),
                 period_error_p99_ms=float(np.percentile(err, 99)),
             )
-        if self._lateness:
-            late = np.asarray(self._lateness) * 1e3
-            out.update(
-                lateness_p50_ms=float(np.percentile(late, 50)),
-                lateness_p99_ms=float(np.percentile(late, 99)),
-            )
-        out["stages_p50_ms"] = {
-            k: float(np.percentile(np.asarray(v) * 1e3, 50)) for k, v in self._stages.items() if v
-        }
+        if late.size:
+            l50, l99 = np.percentile(late * 1e3, [50, 99])
+            out.update(lateness_p50_ms=float(l50), lateness_p99_ms=float(l99))
+        out["stages_p50_ms"] = {k: float(np.median(v) * 1e3) for k, v in stages.items()}
         return out
