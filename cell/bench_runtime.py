@@ -2,7 +2,7 @@
 
 Figures are printed, never asserted. Environment knobs:
 ``CELL_BENCH_SECONDS`` (default 60) sets the length of each real-time run;
-``CELL_BENCH_RESOLUTIONS`` (default ``640x480``, e.g. ``640x480,320x240``) the camera
+``CELL_BENCH_RESOLUTIONS`` (default ``640x480,320x240``) the camera
 resolutions of the real-time runs (each other than the default's is calibrated first).
 """
 
@@ -223,7 +223,7 @@ def bench_runtime() -> dict[str, Any]:
             print(line)
         if "error" in stereo:
             return figures
-        resolutions = os.environ.get("CELL_BENCH_RESOLUTIONS", "640x480").split(",")
+        resolutions = os.environ.get("CELL_BENCH_RESOLUTIONS", "640x480,320x240").split(",")
         for size in resolutions:
             w, h = (int(v) for v in size.strip().lower().split("x"))
             db, cams = stereo_db, None
