@@ -9,7 +9,9 @@ says why.
 from __future__ import annotations
 
 import asyncio
+import gc
 import os
+import sys
 import threading
 from collections.abc import Coroutine
 from typing import Any, TypeVar
@@ -59,3 +61,41 @@ class LoopThread:
         if self._loop is not None:
             self._loop.call_soon_threadsafe(self._loop.stop)
             self._thread.join(timeout=5.0)
+
+
+_tuning_lock = threading.Lock()
+_tuning_users = 0
+_saved_switch_s = 0.005
+
+
+def tune_interpreter(switch_s: float) -> None:
+    """Process-wide settings for a wall-time control loop; undo with ``untune_interpreter``.
+
+    - The GIL switch interval drops to ``switch_s`` (s): a thread waiting for the GIL
+      otherwise waits out the holder's interval, 5 ms by default, half a 100 Hz period.
+    - The objects alive now (modules, the simulator, the app, which live as long as the
+      process) are frozen out of the garbage collector: a full collection of them took
+      15–30 ms with the GIL held, a stall of several ticks.
+
+    Calls nest (several runtimes in one process): the last ``untune_interpreter`` restores.
+    """
+    global _tuning_users, _saved_switch_s
+    with _tuning_lock:
+        if _tuning_users == 0:
+            _saved_switch_s = sys.getswitchinterval()
+        _tuning_users += 1
+        sys.setswitchinterval(min(_saved_switch_s, switch_s))
+        gc.collect()
+        gc.freeze()
+
+
+def untune_interpreter() -> None:
+    """Undo one ``tune_interpreter``; the last one restores the interval and the collector."""
+    global _tuning_users
+    with _tuning_lock:
+        if _tuning_users == 0:
+            return
+        _tuning_users -= 1
+        if _tuning_users == 0:
+            sys.setswitchinterval(_saved_switch_s)
+            gc.unfreeze()

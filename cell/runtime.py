@@ -21,10 +21,8 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
-import gc
 import logging
 import math
-import sys
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
@@ -57,7 +55,7 @@ from cell.pipeline import (
     TickAlignedTrigger,
     TrackerStage,
 )
-from cell.rtthread import LoopThread
+from cell.rtthread import LoopThread, tune_interpreter, untune_interpreter
 from cell.safety import (
     DivergenceWatchdog,
     HaltLatch,
@@ -189,7 +187,7 @@ class CellRuntime:
             max_accel=np.full(6, math.radians(config.safety.max_accel_deg_s2)),
         )
         self._started = False
-        self._switch_interval: float | None = None
+        self._tuned = False  # tune_interpreter() was called (wall time)
         self._loop_thread: LoopThread | None = None
         self._loop_clock: Clock = clock
         self.loop_priority = "main event loop"
@@ -242,10 +240,6 @@ class CellRuntime:
             # One frame from every camera, so the status shows the marker at once.
             await vclock.sleep(1e-6)
         else:
-            # A Python thread waiting for the GIL waits out the holder's switch interval
-            # (5 ms by default): far too long for a 4–10 ms control period.
-            self._switch_interval = sys.getswitchinterval()
-            sys.setswitchinterval(min(self._switch_interval, _GIL_SWITCH_S))
             h = 1.0 / self.config.control.rate_hz
             for i, (name, cam) in enumerate(self.cameras.items()):
                 trigger = None
@@ -265,11 +259,8 @@ class CellRuntime:
                 worker.start()
                 self._workers.append(worker)
         if not self.clock.virtual:
-            # A full collection walks every object: 15–20 ms with the GIL held, a stall of
-            # two ticks. Objects alive now (modules, the simulator, the app) live as long
-            # as the process, so they are moved out of the collector's sight.
-            gc.collect()
-            gc.freeze()
+            tune_interpreter(_GIL_SWITCH_S)
+            self._tuned = True
         self._started = True
         self.events.publish("info", message="cell controller started")
 
@@ -283,9 +274,9 @@ class CellRuntime:
             await self.robot.stop()
         for w in self._workers:
             w.stop()
-        if self._switch_interval is not None:
-            sys.setswitchinterval(self._switch_interval)
-            gc.unfreeze()
+        if self._tuned:
+            untune_interpreter()
+            self._tuned = False
         if self._loop_thread is not None:
             self._loop_thread.stop()
         with contextlib.suppress(Exception):

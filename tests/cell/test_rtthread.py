@@ -59,3 +59,23 @@ def test_an_error_or_a_cancel_crosses_back_to_the_caller() -> None:
         assert cancelled.wait(5.0)
     finally:
         lt.stop()
+
+
+def test_interpreter_tuning_nests_and_the_last_release_restores() -> None:
+    import gc
+    import sys
+
+    from cell.rtthread import tune_interpreter, untune_interpreter
+
+    before = sys.getswitchinterval()
+    tune_interpreter(0.0001)
+    tune_interpreter(0.0001)  # a second wall-time runtime in the same process
+    assert sys.getswitchinterval() == 0.0001
+    assert gc.get_freeze_count() > 0
+    untune_interpreter()
+    assert sys.getswitchinterval() == 0.0001  # the other one still runs
+    untune_interpreter()
+    assert sys.getswitchinterval() == before
+    assert gc.get_freeze_count() == 0
+    untune_interpreter()  # one too many does nothing
+    assert sys.getswitchinterval() == before
