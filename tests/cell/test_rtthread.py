@@ -70,10 +70,10 @@ def test_interpreter_tuning_nests_and_the_last_release_restores() -> None:
     before = sys.getswitchinterval()
     tune_interpreter(0.0001)
     tune_interpreter(0.0001)  # a second wall-time runtime in the same process
-    assert sys.getswitchinterval() == 0.0001
+    assert sys.getswitchinterval() == pytest.approx(0.0001)
     assert gc.get_freeze_count() > 0
     untune_interpreter()
-    assert sys.getswitchinterval() == 0.0001  # the other one still runs
+    assert sys.getswitchinterval() == pytest.approx(0.0001)  # the other one still runs
     untune_interpreter()
     assert sys.getswitchinterval() == before
     assert gc.get_freeze_count() == 0
