@@ -43,6 +43,7 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
     "GRASP_FAILED": (409, "the gripper closed on nothing"),
     "UNSTABLE_GAIN": (422, "the configured gains are outside the stability bound"),
     "LIMIT_VIOLATION": (422, "the requested joints are beyond the limits less the margin"),
+    "TARGET_UNREACHABLE": (422, "the affine goal is not a motion the marker can make"),
     "DRIVER_UNAVAILABLE": (503, "the robot or a camera cannot be reached"),
     "INTERNAL": (500, "a bug: the message says what failed"),
 }

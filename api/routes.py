@@ -251,6 +251,7 @@ def build_router(*, with_sim: bool) -> APIRouter:
                 *_MOTION,
                 "NOT_CALIBRATED",
                 "TARGET_UNKNOWN",
+                "TARGET_UNREACHABLE",
                 "UNSTABLE_GAIN",
             ),
         },

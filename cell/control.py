@@ -97,6 +97,7 @@ __all__ = [
     "broyden_update",
     "check_stability",
     "pose_points",
+    "unreachable_part",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -199,6 +200,40 @@ def pose_points(reference_points: ArrayLike, pose: ArrayLike) -> FloatArray:
         m = lie.exp(a[6 * c : 6 * c + 6])
         out[c] = (ref[c] - centre) @ m[:2, :2].T + m[:2, 2] + centre
     return out
+
+
+def unreachable_part(
+    reference_points: ArrayLike,
+    start: ArrayLike,
+    goal: ArrayLike,
+    jacobian: ArrayLike,
+    pinv: ArrayLike,
+) -> tuple[float, float]:
+    """How much of an affine goal no joint motion can produce, to first order.
+
+    The joints move the stacked pose only along the columns of J; the nearest pose they can
+    reach from ``start`` is ``start + J·J⁺·(goal − start)``. Returns (RMS pixel distance
+    of the goal's dots from that pose's dots, RMS pixel length of the whole move). With
+    several cameras an arbitrary goal is rarely a rigid motion of the marker: the same
+    image shift in two cameras, say, is not.
+
+    Args:
+        reference_points: (k, N, 2) reference dots (px).
+        start, goal: stacked affine poses (6k).
+        jacobian: J (6k, 6), affine modes per rad.
+        pinv: the pseudo-inverse the controller uses (6, 6k).
+    """
+    ref = np.asarray(reference_points, dtype=np.float64)
+    a0 = np.asarray(start, dtype=np.float64)
+    a1 = np.asarray(goal, dtype=np.float64)
+    j = np.asarray(jacobian, dtype=np.float64)
+    reach = a0 + j @ (np.asarray(pinv, dtype=np.float64) @ (a1 - a0))
+    goal_px = pose_points(ref, a1)
+
+    def rms(d: FloatArray) -> float:
+        return float(np.sqrt(np.mean(np.sum(np.square(d), axis=-1))))
+
+    return rms(goal_px - pose_points(ref, reach)), rms(goal_px - pose_points(ref, a0))
 
 
 # --- configuration -------------------------------------------------------------------------

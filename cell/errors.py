@@ -86,5 +86,9 @@ class TargetUnknown(CellError):
     code = "TARGET_UNKNOWN"
 
 
+class TargetUnreachable(CellError):
+    code = "TARGET_UNREACHABLE"
+
+
 class TaskUnknown(CellError):
     code = "TASK_UNKNOWN"

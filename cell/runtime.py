@@ -45,6 +45,7 @@ from cell.errors import (
     MarkerNotVisible,
     NotCalibrated,
     TargetUnknown,
+    TargetUnreachable,
 )
 from cell.events import CellEvent, EventBus
 from cell.loopstats import LoopStats
@@ -75,6 +76,7 @@ log = logging.getLogger(__name__)
 
 
 _GIL_SWITCH_S = 0.0001  # wall time: the longest a thread waits for the GIL (s)
+_REACH_FRACTION = 0.05  # of a move's length, allowed outside J's range (curvature)
 
 
 class MoveFault(CellError):
@@ -675,6 +677,19 @@ class CellRuntime:
         cameras, ref, est = self._active_calibration()
         goal = self._goal(cameras, ref, target, affine, relative)
         ctl = self._controller(est, len(cameras))
+        if goal.check_reach:
+            # Refuse at once when the marker's pose is known; the servo checks again.
+            seen = [self.measurements.latest(c) for c in cameras]
+            pts = [m.points for m in seen if m is not None and m.points is not None]
+            if len(pts) == len(cameras):
+                start = control.affine_pose(ref, np.stack(pts))
+                aim = (
+                    _compose_relative(start, goal.relative)
+                    if goal.relative is not None
+                    else goal.affine
+                )
+                assert aim is not None
+                self._check_reachable(ref, est, start, aim)
         request = {
             "target": target,
             "affine": affine,
@@ -690,6 +705,28 @@ class CellRuntime:
             return res.as_dict()
 
         return self._launch("move", request, Event.MOVE, body)
+
+    def _check_reachable(
+        self, ref: FloatArray, est: jacobian.JacobianEstimate, start: FloatArray, goal: FloatArray
+    ) -> None:
+        """Refuse an affine goal that no joint motion reaches, before the robot moves.
+
+        The first-order part of the goal outside J's range is what the servo would be left
+        with; beyond ``converge_px`` it could never settle. The 5 % allowance is for J's
+        curvature: goals taught by showing read up to 3.4 % on a 69 px move.
+        """
+        off_px, move_px = control.unreachable_part(ref, start, goal, est.jacobian, est.pinv)
+        limit = max(self.config.control.converge_px, _REACH_FRACTION * move_px)
+        if off_px > limit:
+            raise TargetUnreachable(
+                f"the goal is not a motion the marker can make: {off_px:.2f} px of the "
+                f"{move_px:.2f} px move is outside what any joint motion produces (limit "
+                f"{limit:.2f} px). Several cameras' goals must agree (the same image shift "
+                "in two cameras is rarely a rigid motion); teach the pose by showing instead",
+                unreachable_px=off_px,
+                move_px=move_px,
+                limit_px=limit,
+            )
 
     def _goal(
         self,
@@ -719,8 +756,8 @@ class CellRuntime:
                 f"an affine goal needs {6 * k} finite numbers (6 per camera, {k} cameras)"
             )
         if relative is not None:
-            return _Goal(None, vec, None)
-        return _Goal(vec, None, _points_of(ref, vec))
+            return _Goal(None, vec, None, check_reach=True)
+        return _Goal(vec, None, _points_of(ref, vec), check_reach=True)
 
     def _controller(
         self,
@@ -781,8 +818,10 @@ class CellRuntime:
         start = meter(now_pts)
         if goal.relative is not None:
             goal_vec = _compose_relative(start, goal.relative)
-            goal = _Goal(goal_vec, None, _points_of(ref, goal_vec))
+            goal = _Goal(goal_vec, None, _points_of(ref, goal_vec), goal.check_reach)
         assert goal.affine is not None and goal.points is not None
+        if goal.check_reach:
+            self._check_reachable(ref, est, start, goal.affine)
         prof: Literal["ramp", "min_jerk"] = "ramp" if profile == "ramp" else "min_jerk"
         traj = trajectory.AffineTrajectory.line(start, goal.affine, duration_s, profile=prof)
         goal_pts = goal.points
@@ -1082,6 +1121,7 @@ class _Goal:
     affine: FloatArray | None
     relative: FloatArray | None
     points: FloatArray | None
+    check_reach: bool = False  # a given affine goal, not one taught by showing
 
 
 _STEP_KINDS = ("calibrate", "jog", "teach", "move", "wait", "grip")

@@ -137,8 +137,26 @@ def test_a_steps_job_runs_its_steps_in_order(srv: Server, calibrated: dict[str, 
     assert job["request"]["steps"][0]["delta_deg"] == steps[0]["delta_deg"]
 
 
+def test_a_goal_no_joint_motion_reaches_is_refused_before_motion(
+    srv: Server, calibrated: dict[str, Any]
+) -> None:
+    before = srv.get("/status").json()["joints_deg"]
+    # The same 40 px shift in both cameras is not a rigid motion of the marker.
+    resp = srv.post("/move", json={"relative": [40.0, 0, 0, 0, 0, 0] * 2, "duration_s": 2.0})
+    assert resp.status_code == 422, resp.text
+    err = error_of(resp)
+    assert err["code"] == "TARGET_UNREACHABLE"
+    assert err["details"]["unreachable_px"] > err["details"]["limit_px"]
+    assert "teach" in err["message"]
+    assert srv.get("/status").json()["joints_deg"] == before
+    assert srv.get("/status").json()["state"] == "idle"
+
+
 def test_cancel_stops_the_motion(srv: Server, calibrated: dict[str, Any]) -> None:
-    resp = srv.post("/move", json={"relative": [40.0, 0, 0, 0, 0, 0] * 2, "duration_s": 20.0})
+    assert srv.post("/jog", json={"delta_deg": TEACH_DELTA}).status_code == 200
+    assert srv.post("/teach", json={"name": "far"}).status_code == 200
+    assert srv.post("/jog", json={"delta_deg": [-x for x in TEACH_DELTA]}).status_code == 200
+    resp = srv.post("/move", json={"target": "far", "duration_s": 20.0})
     assert resp.status_code == 202, resp.text
     job_id = resp.json()["job_id"]
     time.sleep(0.3)

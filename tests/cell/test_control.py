@@ -464,3 +464,28 @@ def test_public_names() -> None:
     for name in control.__all__:
         assert hasattr(control, name), name
     assert lie.MODE_NAMES[2] == "rotation"
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(0, 10_000))
+def test_unreachable_part_is_zero_along_the_jacobian_and_grows_off_it(seed: int) -> None:
+    from cell.control import unreachable_part
+    from cell.jacobian import weighted_pinv
+
+    rng = np.random.default_rng(seed)
+    k = 2
+    j = rng.normal(size=(6 * k, 6)) * np.tile([5.0, 5.0, 0.05, 0.05, 0.05, 0.05], k)[:, None]
+    w = rng.uniform(0.5, 2.0, 6 * k) / np.tile([1.0, 1.0, 0.01, 0.01, 0.01, 0.01], k)
+    pinv = weighted_pinv(j, w)
+    ref = np.stack(
+        [np.array([[0, 0], [40, 0], [40, 30], [0, 30]], float) + 100 * c for c in range(k)]
+    )
+    start = rng.normal(scale=0.02, size=6 * k)
+    along = start + j @ rng.normal(scale=0.2, size=6)  # a joint motion, to first order
+    off, move = unreachable_part(ref, start, along, j, pinv)
+    assert off < 1e-9 * max(1.0, move)
+    # a pure shift of one camera's image: no joint motion of a 6-DOF arm makes only that
+    shifted = along.copy()
+    shifted[0] += 3.0
+    off2, _ = unreachable_part(ref, start, shifted, j, pinv)
+    assert off2 > 0.1

@@ -257,3 +257,21 @@ def test_wrong_jacobian_diverges_and_is_aborted(db: Path) -> None:
         assert rt.state is State.FAULT
 
     run(diverge, db)
+
+
+def test_a_goal_off_the_jacobians_range_is_refused_before_any_motion(db: Path) -> None:
+    from cell.errors import TargetUnreachable
+
+    async def scenario(rt: CellRuntime) -> None:
+        q0 = rt.truth()["joints"].copy()
+        shift = [3.0, -2.0, 0.0, 0.0, 0.0, 0.0] * 2  # the same shift in both cameras
+        with pytest.raises(TargetUnreachable) as exc:
+            rt.start_move(relative=shift, duration_s=1.0)
+        assert 0.2 < exc.value.details["unreachable_px"] < 0.3  # what the servo was left with
+        # in a steps job the servo's own check fails the step, still before any motion
+        job = rt.start_steps([{"step": "move", "relative": shift, "duration_s": 1.0}])
+        rec = await rt.wait_job(job.id)
+        assert rec.state == "failed" and (rec.error or {}).get("code") == "TARGET_UNREACHABLE"
+        assert np.allclose(rt.truth()["joints"], q0, atol=1e-9)
+
+    run(scenario, db)
