@@ -255,21 +255,22 @@ class TickAlignedTrigger:
         self.margin_s = margin_s
         self._lead = lead_s
         self._observed: collections.deque[float] = collections.deque(maxlen=window)
+        self._lock = threading.Lock()  # the tracker thread observes, the capture thread reads
         self._n: int | None = None
 
     @property
     def lead_s(self) -> float:
         """Exposure-to-measurement allowance (s) now used; never beyond one frame period."""
-        if len(self._observed) >= 10:
-            lead = float(np.quantile(self._observed, self.quantile)) + self.margin_s
-        else:
-            lead = self._lead
-        return min(lead, self.frame_s)
+        with self._lock:
+            seen = np.array(self._observed) if len(self._observed) >= 10 else None
+        lead = self._lead if seen is None else float(np.quantile(seen, self.quantile))
+        return min(lead + (0.0 if seen is None else self.margin_s), self.frame_s)
 
     def observe(self, seconds: float) -> None:
         """Record one frame's time from exposure to tracked measurement (s)."""
         if math.isfinite(seconds) and seconds >= 0:
-            self._observed.append(seconds)
+            with self._lock:
+                self._observed.append(seconds)
 
     def next_exposure(self, now: float) -> float:
         """The next exposure time (s, cell clock) at or after ``now``.
