@@ -28,7 +28,7 @@ import httpx
 import numpy as np
 
 RATE_HZ = 100.0
-MOVE_S = 6.0
+MOVE_S = 15.0
 CONTROL_HZ = 100.0
 # The two taught poses the moves go between: home and this offset (deg per joint).
 OFFSET_DEG = [2.0, -1.0, 1.0, 2.0, 2.0, 2.0]

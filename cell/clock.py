@@ -62,19 +62,17 @@ class WallClock(Clock):
 class DedicatedWallClock(WallClock):
     """The wall clock for a loop that owns its thread (the control loop's ``LoopThread``).
 
-    The last 1.5 ms before a deadline are slept in one blocking ``time.sleep`` (a
-    high-resolution timer) instead of spinning the event loop: nothing else runs on that
-    loop, and spinning would burn 15 % of a core at 100 Hz, 37 % at 250 Hz.
+    The wait is one blocking ``time.sleep`` (a high-resolution timer, precise at SCHED_FIFO)
+    instead of asyncio's timer, which wakes on whole milliseconds, plus a spin: nothing
+    else runs on that loop, and spinning would burn 15 % of a core at 100 Hz, 37 % at
+    250 Hz. The loop still runs its callbacks (a cancellation from the caller) once per wait.
     """
 
     async def sleep_until(self, t: float) -> None:
-        target = t + self.origin
-        delay = target - time.monotonic()
-        if delay > 0.002:
-            await asyncio.sleep(delay - 0.0015)
-        delay = target - time.monotonic()
+        delay = t + self.origin - time.monotonic()
         if delay > 0:
             time.sleep(delay)
+        await asyncio.sleep(0)
 
 
 class SimulatedWorld(Protocol):
