@@ -294,10 +294,7 @@ class CameraWorker:
     """Wall time: a capture thread and a tracker thread for one camera.
 
     With a ``trigger`` the capture thread exposes the camera at the trigger's times
-    (``capture_at``); without one it takes whatever ``capture`` delivers. With
-    ``fifo_priority`` both threads run at that SCHED_FIFO priority where the OS allows it
-    (below the control loop's): the measurement path then does not queue behind other
-    work for a core.
+    (``capture_at``); without one it takes whatever ``capture`` delivers.
     """
 
     def __init__(
@@ -308,7 +305,6 @@ class CameraWorker:
         now: Callable[[], float] | None = None,
         trigger: TickAlignedTrigger | None = None,
         capture_at: Callable[[float], Frame] | None = None,
-        fifo_priority: int | None = None,
     ) -> None:
         if trigger is not None and (capture_at is None or now is None):
             raise ValueError("a triggered camera needs capture_at and now")
@@ -322,8 +318,6 @@ class CameraWorker:
         self._stop = threading.Event()
         self.capture_errors = 0
         self.last_error: str | None = None
-        self.fifo_priority = fifo_priority
-        self.priority = "normal"
         self._threads = [
             threading.Thread(
                 target=self._capture_loop, name=f"capture-{stage.camera}", daemon=True
@@ -343,14 +337,7 @@ class CameraWorker:
         for t in self._threads:
             t.join(timeout=2.0)
 
-    def _prioritise(self) -> None:
-        if self.fifo_priority is not None:
-            from cell.rtthread import set_thread_fifo
-
-            self.priority = set_thread_fifo(self.fifo_priority)
-
     def _capture_loop(self) -> None:
-        self._prioritise()
         while not self._stop.is_set():
             try:
                 if self.trigger is not None and self._capture_at is not None:
@@ -365,7 +352,6 @@ class CameraWorker:
             self.mailbox.put(_Received(frame, self._now()))
 
     def _track_loop(self) -> None:
-        self._prioritise()
         while not self._stop.is_set():
             got = self.mailbox.take(timeout=0.1)
             if got is not None:

@@ -19,16 +19,6 @@ from typing import Any, TypeVar
 T = TypeVar("T")
 
 
-def set_thread_fifo(priority: int) -> str:
-    """Put the calling thread at SCHED_FIFO ``priority``; returns what it got, or why not."""
-    try:
-        # pid 0 is the calling thread on Linux.
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (AttributeError, OSError) as exc:
-        return f"normal (SCHED_FIFO not allowed: {exc})"
-    return f"SCHED_FIFO {priority}"
-
-
 class LoopThread:
     """An asyncio loop in its own thread; ``run`` executes a coroutine there."""
 
@@ -48,7 +38,12 @@ class LoopThread:
 
     def _main(self) -> None:
         if self.fifo_priority is not None:
-            self.priority = set_thread_fifo(self.fifo_priority)
+            try:
+                # pid 0 is the calling thread on Linux.
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.fifo_priority))
+                self.priority = f"SCHED_FIFO {self.fifo_priority}"
+            except (AttributeError, OSError) as exc:
+                self.priority = f"normal (SCHED_FIFO not allowed: {exc})"
         loop = asyncio.new_event_loop()
         self._loop = loop
         self._ready.set()

@@ -76,7 +76,6 @@ log = logging.getLogger(__name__)
 
 
 _GIL_SWITCH_S = 0.0001  # wall time: the longest a thread waits for the GIL (s)
-_CAMERA_FIFO_PRIORITY = 40  # capture and tracker threads, below the loop thread's 50
 _REACH_FRACTION = 0.05  # of a move's length, allowed outside J's range (curvature)
 
 
@@ -258,9 +257,6 @@ class CellRuntime:
                     now=self.clock.now,
                     trigger=trigger,
                     capture_at=cam.capture_at if trigger is not None else None,
-                    fifo_priority=(
-                        _CAMERA_FIFO_PRIORITY if self.config.control.realtime_priority else None
-                    ),
                 )
                 worker.start()
                 self._workers.append(worker)

@@ -231,12 +231,6 @@ def test_the_wall_time_runtime_sees_a_dead_worker_and_close_stops_them_all(
         await rt.start()
         # simulated cameras take a trigger: their exposures are timed to the loop's ticks
         assert all(w.trigger is not None for w in rt._workers)
-        # with control.realtime_priority (the default) the measurement path runs at
-        # SCHED_FIFO 40, below the loop's 50, or says why it could not
-        assert all(
-            w.priority in ("SCHED_FIFO 40", "normal") or w.priority.startswith("normal (")
-            for w in rt._workers
-        )
         procs = {name: w.process for name, w in rt.sim._renderers.items()}
         os.kill(procs["left"].pid, signal.SIGKILL)
         left = next(w for w in rt._workers if w.camera == "left")
