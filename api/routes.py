@@ -56,17 +56,6 @@ _ACCEPTED: dict[int | str, dict[str, Any]] = {
 }
 
 
-_STEPS_EXAMPLE = {
-    "steps": [
-        {"step": "calibrate"},
-        {"step": "jog", "delta_deg": [8.0, 0.0, 0.0, 0.0, 0.0, 10.0]},
-        {"step": "teach", "name": "pose_a"},
-        {"step": "jog", "delta_deg": [-8.0, 0.0, 0.0, 0.0, 0.0, -10.0]},
-        {"step": "move", "target": "pose_a", "duration_s": 3.0},
-    ]
-}
-
-
 def _runtime(request: Request) -> CellRuntime:
     rt: CellRuntime = request.app.state.runtime
     return rt
@@ -310,7 +299,7 @@ def build_router(*, with_sim: bool) -> APIRouter:
                 openapi_examples={
                     "steps": {
                         "summary": "calibrate, teach a pose, go back to it",
-                        "value": _STEPS_EXAMPLE,
+                        "value": s.STEPS_EXAMPLE,
                     },
                     "task": {"summary": "a task from the library", "value": {"task": "dice_tower"}},
                 }

@@ -523,26 +523,26 @@ Step = Annotated[
 ]
 
 
+# The example of a steps job, in the schema and in the /jobs operation's examples.
+STEPS_EXAMPLE: dict[str, Any] = {
+    "steps": [
+        {"step": "calibrate"},
+        {"step": "jog", "delta_deg": [8.0, 0.0, 0.0, 0.0, 0.0, 10.0]},
+        {"step": "teach", "name": "pose_a"},
+        {"step": "jog", "delta_deg": [-8.0, 0.0, 0.0, 0.0, 0.0, -10.0]},
+        {"step": "move", "target": "pose_a", "duration_s": 3.0},
+        {"step": "wait", "seconds": 0.5},
+    ]
+}
+
+
 class StepsJob(_Request):
     """A sequence of steps, run as one motion job."""
 
     model_config = ConfigDict(
         extra="forbid",
         strict=True,
-        json_schema_extra={
-            "examples": [
-                {
-                    "steps": [
-                        {"step": "calibrate"},
-                        {"step": "jog", "delta_deg": [8.0, 0.0, 0.0, 0.0, 0.0, 10.0]},
-                        {"step": "teach", "name": "pose_a"},
-                        {"step": "jog", "delta_deg": [-8.0, 0.0, 0.0, 0.0, 0.0, -10.0]},
-                        {"step": "move", "target": "pose_a", "duration_s": 3.0},
-                        {"step": "wait", "seconds": 0.5},
-                    ]
-                }
-            ]
-        },
+        json_schema_extra={"examples": [STEPS_EXAMPLE]},
     )
 
     steps: list[Step] = Field(min_length=1, max_length=32)

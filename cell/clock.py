@@ -63,9 +63,10 @@ class DedicatedWallClock(WallClock):
     """The wall clock for a loop that owns its thread (the control loop's ``LoopThread``).
 
     The wait is one blocking ``time.sleep`` (a high-resolution timer, precise at SCHED_FIFO)
-    instead of asyncio's timer, which wakes on whole milliseconds, plus a spin: nothing
-    else runs on that loop, and spinning would burn 15 % of a core at 100 Hz, 37 % at
-    250 Hz. The loop still runs its callbacks (a cancellation from the caller) once per wait.
+    rather than ``WallClock``'s asyncio sleep, which wakes on whole milliseconds, followed
+    by a spin that would burn 15 % of a core at 100 Hz and 37 % at 250 Hz. Nothing else
+    runs on that loop; it still runs its callbacks (a cancellation from the caller) once
+    per wait.
     """
 
     async def sleep_until(self, t: float) -> None:

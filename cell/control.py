@@ -97,6 +97,7 @@ __all__ = [
     "broyden_update",
     "check_stability",
     "pose_points",
+    "rms_px",
     "unreachable_part",
 ]
 
@@ -229,11 +230,13 @@ def unreachable_part(
     j = np.asarray(jacobian, dtype=np.float64)
     reach = a0 + j @ (np.asarray(pinv, dtype=np.float64) @ (a1 - a0))
     goal_px = pose_points(ref, a1)
+    return rms_px(goal_px - pose_points(ref, reach)), rms_px(goal_px - pose_points(ref, a0))
 
-    def rms(d: FloatArray) -> float:
-        return float(np.sqrt(np.mean(np.sum(np.square(d), axis=-1))))
 
-    return rms(goal_px - pose_points(ref, reach)), rms(goal_px - pose_points(ref, a0))
+def rms_px(displacement: ArrayLike) -> float:
+    """RMS length (px) of point displacements, (..., 2) pixels."""
+    d = np.asarray(displacement, dtype=np.float64)
+    return float(np.sqrt(np.mean(np.sum(np.square(d), axis=-1))))
 
 
 # --- configuration -------------------------------------------------------------------------

@@ -926,8 +926,8 @@ class CellRuntime:
                     self.stats.stage("arrival_to_command", t_cmd - t_rx)
             ticks += 1
             sub_goal = goal_pts[active]
-            residual = _rms(pts - sub_goal)
-            tracking = _rms(pts - _points_of(ref[active], ref_now))
+            residual = control.rms_px(pts - sub_goal)
+            tracking = control.rms_px(pts - _points_of(ref[active], ref_now))
             reason = dog.update(tracking)
             if reason is not None:
                 await self._hold()
@@ -964,7 +964,7 @@ class CellRuntime:
                 if len(window) >= settle_ticks:
                     # Average the dots' displacement first: pixel noise cancels, an offset
                     # from the target does not.
-                    settled_px = _rms(np.mean(np.stack(window), axis=0))
+                    settled_px = control.rms_px(np.mean(np.stack(window), axis=0))
                     if settled_px < c.converge_px:
                         residual = settled_px
                         break
@@ -1195,11 +1195,7 @@ def _compose_relative(start: FloatArray, rel: FloatArray) -> FloatArray:
 
 
 def _window_rms(window: collections.deque[FloatArray]) -> float:
-    return _rms(np.mean(np.stack(window), axis=0)) if window else math.inf
-
-
-def _rms(d: FloatArray) -> float:
-    return float(np.sqrt(np.mean(np.sum(np.square(d), axis=-1))))
+    return control.rms_px(np.mean(np.stack(window), axis=0)) if window else math.inf
 
 
 def _jsonable(x: Any) -> Any:

@@ -169,8 +169,7 @@ def test_second_motion_job_is_busy(db: Path) -> None:
 def test_halt_stops_within_a_tick_and_latches(db: Path) -> None:
     async def halt(rt: CellRuntime) -> None:
         job = rt.start_move(target="a", duration_s=3.0)
-        while rt._job is None or rt._job.progress.get("ticks", 0) < 40:
-            await asyncio.sleep(0)
+        await wait_ticks(rt, 40)
         await rt.halt("test stop")
         rec = await rt.wait_job(job.id)
         assert rec.state == "cancelled"
@@ -191,8 +190,7 @@ def test_halt_stops_within_a_tick_and_latches(db: Path) -> None:
 def test_lost_marker_holds_and_faults(db: Path) -> None:
     async def lost(rt: CellRuntime) -> None:
         job = rt.start_move(target="a", duration_s=3.0)
-        while rt._job is None or rt._job.progress.get("ticks", 0) < 20:
-            await asyncio.sleep(0)
+        await wait_ticks(rt, 20)
         assert rt.sim is not None
         rt.sim.set_covered("right", True)
         rec = await rt.wait_job(job.id)
@@ -211,8 +209,7 @@ def test_lost_marker_holds_and_faults(db: Path) -> None:
 def test_stale_camera_holds_and_faults(db: Path) -> None:
     async def stale(rt: CellRuntime) -> None:
         job = rt.start_move(target="a", duration_s=3.0)
-        while rt._job is None or rt._job.progress.get("ticks", 0) < 20:
-            await asyncio.sleep(0)
+        await wait_ticks(rt, 20)
         rt.cameras["left"].close()  # the camera is gone: no more frames at all
         rec = await rt.wait_job(job.id)
         assert rec.state == "failed"
@@ -226,8 +223,7 @@ def test_stale_camera_holds_and_faults(db: Path) -> None:
 def test_degraded_mode_carries_on_with_one_camera(db: Path, calibrated_db: Path) -> None:
     async def degrade(rt: CellRuntime) -> dict[str, Any]:
         job = rt.start_move(target="a", duration_s=3.0)
-        while rt._job is None or rt._job.progress.get("ticks", 0) < 20:
-            await asyncio.sleep(0)
+        await wait_ticks(rt, 20)
         assert rt.sim is not None
         rt.sim.set_covered("right", True)
         rec = await rt.wait_job(job.id)
