@@ -20,7 +20,7 @@ from api.auth import ApiToken, resolve_token
 from api.errors import ERROR_CODES, error_response, install_error_handlers
 from api.routes import build_router
 from cell.config import CellConfig
-from cell.runtime import CellRuntime
+from cell.runtime.coordinator import CellRuntime
 
 log = logging.getLogger(__name__)
 

@@ -22,7 +22,7 @@ from fastapi.security import HTTPBearer
 
 from api.errors import ApiError
 from cell.config import CellConfig
-from cell.errors import ConfigError
+from cell.core.errors import ConfigError
 
 MIN_TOKEN_LENGTH = 16
 

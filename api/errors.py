@@ -4,7 +4,7 @@
 
     {"error": {"code": "STABLE_CODE", "message": "sentence for an operator", "details": {...}}}
 
-The cell's typed errors (``cell.errors``) keep their codes; this module only says which HTTP
+The cell's typed errors (``cell.core.errors``) keep their codes; this module only says which HTTP
 status each code gets, and turns FastAPI's and Starlette's own errors (validation, unknown
 path, wrong method) into the same body. A 5xx means a bug or a lost device, never bad input.
 """
@@ -20,8 +20,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from cell.errors import CellError
-from cell.states import TransitionError
+from cell.core.errors import CellError
+from cell.core.states import TransitionError
 
 log = logging.getLogger(__name__)
 

@@ -15,7 +15,7 @@ from collections.abc import AsyncIterator
 from starlette.responses import StreamingResponse
 
 from api.errors import jsonable
-from cell.events import CellEvent, EventBus
+from cell.runtime.events import CellEvent, EventBus
 
 KEEPALIVE_S = 15.0
 

@@ -16,9 +16,9 @@ from api import schemas as s
 from api.auth import bearer_scheme, check_request
 from api.errors import ERROR_CODES, ApiError, jsonable
 from api.events import EventStreamResponse, event_stream
-from cell.errors import ConfigError, NotCalibrated, TargetUnknown, TaskUnknown
-from cell.runtime import CellRuntime
-from cell.store import JobRecord, TargetRecord
+from cell.core.errors import ConfigError, NotCalibrated, TargetUnknown, TaskUnknown
+from cell.runtime.coordinator import CellRuntime
+from cell.runtime.store import JobRecord, TargetRecord
 
 
 class ProtectedRoute(APIRoute):

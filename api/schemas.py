@@ -288,7 +288,7 @@ class StereoAngle(BaseModel):
 
 
 class Diagnostics(BaseModel):
-    """How well the Jacobian determines the joints (see cell.jacobian)."""
+    """How well the Jacobian determines the joints (see cell.core.jacobian)."""
 
     model_config = ConfigDict(extra="allow")
 

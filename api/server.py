@@ -15,7 +15,7 @@ from fastapi import FastAPI
 
 from api.app import create_app
 from cell.config import CellConfig
-from cell.errors import ConfigError
+from cell.core.errors import ConfigError
 
 # A stream (/events) that stays open must not hold shutdown up for long.
 GRACEFUL_SHUTDOWN_S = 3

@@ -28,7 +28,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from cell.errors import ConfigError
+from cell.core.errors import ConfigError
 from drivers.sim.scene import SceneConfig, parse_scene
 
 

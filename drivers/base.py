@@ -10,7 +10,7 @@ from __future__ import annotations
 import abc
 from dataclasses import dataclass
 
-from cell.types import FloatArray, Frame, JointState
+from cell.core.types import FloatArray, Frame, JointState
 
 
 @dataclass(frozen=True)

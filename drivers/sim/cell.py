@@ -35,8 +35,8 @@ import numpy.typing as npt
 import pybullet as p
 from scipy.spatial.transform import Rotation
 
-from cell.errors import ConfigError, DriverUnavailable, LimitViolation
-from cell.types import FloatArray, Image
+from cell.core.errors import ConfigError, DriverUnavailable, LimitViolation
+from cell.core.types import FloatArray, Image
 from drivers.base import GripperResult
 from drivers.sim import model
 from drivers.sim.motion import JointServo, PointToPoint

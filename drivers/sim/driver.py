@@ -14,8 +14,8 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-from cell.errors import DriverUnavailable
-from cell.types import FloatArray, Frame, JointState
+from cell.core.errors import DriverUnavailable
+from cell.core.types import FloatArray, Frame, JointState
 from drivers.base import Camera, DriverCapabilities, GripperResult, RobotDriver
 
 if TYPE_CHECKING:

@@ -25,7 +25,7 @@ from typing import Final
 
 import numpy as np
 
-from cell.types import FloatArray
+from cell.core.types import FloatArray
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ from typing import Literal
 
 import numpy as np
 
-from cell.types import FloatArray
+from cell.core.types import FloatArray
 
 # Peak speed and peak acceleration of the quintic blend s(τ) = 10τ³ − 15τ⁴ + 6τ⁵,
 # per unit distance and unit duration.

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cell.types import FloatArray
+from cell.core.types import FloatArray
 
 # How far (px) the TinyRenderer's pixel grid sits from OpenCV's, per axis: with the
 # textbook OpenGL matrix its images come out 0.5 px right and 0.5 px up. Measured by

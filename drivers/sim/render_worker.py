@@ -41,8 +41,8 @@ from typing import Final
 
 import numpy as np
 
-from cell.errors import DriverUnavailable
-from cell.types import Image
+from cell.core.errors import DriverUnavailable
+from cell.core.types import Image
 from drivers.sim.scene import SceneConfig
 
 READY_TIMEOUT_S: Final = 120.0  # building a cell in a fresh interpreter: ~1–2 s, more when loaded

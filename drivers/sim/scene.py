@@ -9,7 +9,7 @@ are skipped by :func:`load_scene`, so one file serves both.
 Units: metres, degrees, pixels, hertz. Positions in the world frame (z up, robot base at
 the origin, robot facing +x).
 
-Every problem becomes a ``cell.errors.ConfigError`` whose message starts with the
+Every problem becomes a ``cell.core.errors.ConfigError`` whose message starts with the
 offending key, e.g. ``cameras[1].fov_deg: ...``.
 """
 
@@ -33,7 +33,7 @@ from pydantic import (
     model_validator,
 )
 
-from cell.errors import ConfigError
+from cell.core.errors import ConfigError
 from drivers.sim import model
 from drivers.sim.optics import PinholeCamera, look_at_pose, orbit_position
 

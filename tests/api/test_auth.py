@@ -11,7 +11,7 @@ import httpx
 import pytest
 
 from api.auth import ApiToken, resolve_token
-from cell.errors import ConfigError
+from cell.core.errors import ConfigError
 from tests.api.conftest import AUTH, TOKEN, Server, cell_config, error_of
 
 # DESIGN.md's contract table (plus POST /grip): every row must be served.

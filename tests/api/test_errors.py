@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-import cell.errors
+import cell.core.errors
 from api.errors import ERROR_CODES
 from tests.api.conftest import AUTH, Server, error_of
 
@@ -24,8 +24,8 @@ def srv(server_factory: Callable[..., Server]) -> Server:
 def test_every_cell_error_code_has_a_status() -> None:
     codes = {
         cls.code
-        for _, cls in inspect.getmembers(cell.errors, inspect.isclass)
-        if issubclass(cls, cell.errors.CellError)
+        for _, cls in inspect.getmembers(cell.core.errors, inspect.isclass)
+        if issubclass(cls, cell.core.errors.CellError)
     }
     assert codes <= set(ERROR_CODES)
 

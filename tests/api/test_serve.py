@@ -20,7 +20,7 @@ ENV = {k: v for k, v in os.environ.items() if k != "CELL_API_TOKEN"}
 
 def _start(config: Path) -> tuple[subprocess.Popen[str], str]:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "cell.cli", "serve", "--config", str(config)],
+        [sys.executable, "-m", "tools.cli", "serve", "--config", str(config)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -111,7 +111,7 @@ def test_serve_refuses_a_bad_config_by_its_key(tmp_path: Path) -> None:
     config = tmp_path / "cell.yaml"
     config.write_text("api: {port: 99999}\n")
     out = subprocess.run(
-        [sys.executable, "-m", "cell.cli", "serve", "--config", str(config)],
+        [sys.executable, "-m", "tools.cli", "serve", "--config", str(config)],
         capture_output=True,
         text=True,
         timeout=120,

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from cell.config import load_config, parse_config
-from cell.errors import ConfigError
+from cell.core.errors import ConfigError
 
 
 def test_defaults_are_the_built_in_cell() -> None:

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from cell.errors import DriverUnavailable
+from cell.core.errors import DriverUnavailable
 from drivers.sim import SimCell, inverse_kinematics, parse_scene
 from drivers.sim.cell import DT
 
@@ -212,7 +212,7 @@ def test_the_wall_time_runtime_sees_a_dead_worker_and_close_stops_them_all(
     tmp_path: Path,
 ) -> None:
     from cell.config import parse_config
-    from cell.runtime import CellRuntime
+    from cell.runtime.coordinator import CellRuntime
 
     cfg = parse_config(
         {

@@ -18,8 +18,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cell.errors import ConfigError, DriverUnavailable, LimitViolation
-from cell.types import Frame
+from cell.core.errors import ConfigError, DriverUnavailable, LimitViolation
+from cell.core.types import Frame
 from drivers.base import Camera, RobotDriver
 from drivers.sim import (
     IRB2000,
@@ -730,7 +730,7 @@ def test_default_scene_is_the_thesis_set_up() -> None:
 
 def test_cli_snapshot_writes_one_png_per_camera(tmp_path: Path) -> None:
     out = subprocess.run(
-        [sys.executable, "-m", "cell.cli", "sim", "snapshot", "--out", str(tmp_path / "snap")],
+        [sys.executable, "-m", "tools.cli", "sim", "snapshot", "--out", str(tmp_path / "snap")],
         capture_output=True,
         text=True,
         timeout=120,
@@ -747,7 +747,7 @@ def test_cli_snapshot_writes_one_png_per_camera(tmp_path: Path) -> None:
         [
             sys.executable,
             "-m",
-            "cell.cli",
+            "tools.cli",
             "sim",
             "snapshot",
             "--scene",
@@ -763,10 +763,10 @@ def test_cli_snapshot_writes_one_png_per_camera(tmp_path: Path) -> None:
 
 
 def test_bench_sim_is_registered_and_prints_figures(capsys: pytest.CaptureFixture[str]) -> None:
-    from cell.bench import BENCHMARKS
+    from tools.bench import BENCHMARKS
 
-    assert BENCHMARKS["sim"] == "drivers.sim.tools:bench_sim"
-    from drivers.sim import tools
+    assert BENCHMARKS["sim"] == "tools.sim:bench_sim"
+    from tools import sim as tools
 
     figures = tools.bench_sim()
     split = {

@@ -1,0 +1,360 @@
+"""From camera frames to the latest marker measurement of each camera.
+
+::
+
+    capture thread ─Frame─▶ one-slot mailbox ─▶ tracker thread ─▶ MeasurementStore
+      (per camera)           (drops counted)     (detect + filter)   (latest + history)
+
+On wall time each camera has a capture thread and a tracker thread (OpenCV releases the
+GIL, so trackers of several cameras run in parallel). On virtual time the clock calls
+``TrackerStage.process`` directly at each frame's capture time: the same stage, another
+scheduler.
+
+A camera that can be triggered (``Camera.triggerable``) is not left free-running on wall
+time: :class:`TickAlignedTrigger` exposes each frame just early enough that it is tracked
+right before a control tick, so the loop uses it within a fraction of a millisecond
+instead of waiting up to a whole period for the next tick.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from cell.core.types import FloatArray, Frame, MarkerDetection
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One processed frame of one camera.
+
+    Attributes:
+        camera: camera name.
+        seq: the frame's sequence number.
+        t_capture: capture time (s, cell clock).
+        t_done: when tracking finished (s, cell clock).
+        t_received: when the frame reached the host, before tracking (s, cell clock).
+        raw: the tracker's 4×2 points (px), or None when the marker was not found.
+        points: the filtered 4×2 points (px) the controller uses, or None.
+        detection: the tracker's full detection, or None.
+        rejected: the filter rejected this frame (outlier or inconsistent).
+    """
+
+    camera: str
+    seq: int
+    t_capture: float
+    t_done: float
+    raw: FloatArray | None
+    points: FloatArray | None
+    detection: MarkerDetection | None
+    rejected: bool = False
+    t_received: float | None = None
+
+
+class MeasurementStore:
+    """The latest measurement per camera, plus a short history, safe across threads."""
+
+    def __init__(self, cameras: list[str], history: int = 256) -> None:
+        self._lock = threading.Lock()
+        self._latest: dict[str, Measurement | None] = {c: None for c in cameras}
+        self._last_seen: dict[str, Measurement | None] = {c: None for c in cameras}
+        self._history: dict[str, collections.deque[Measurement]] = {
+            c: collections.deque(maxlen=history) for c in cameras
+        }
+        self._changed = threading.Condition(self._lock)
+
+    @property
+    def cameras(self) -> list[str]:
+        """Camera names, in configuration order."""
+        return list(self._latest)
+
+    def put(self, m: Measurement) -> None:
+        """Record a processed frame."""
+        with self._lock:
+            self._latest[m.camera] = m
+            if m.points is not None:
+                self._last_seen[m.camera] = m
+            self._history[m.camera].append(m)
+            self._changed.notify_all()
+
+    def latest(self, camera: str) -> Measurement | None:
+        """The newest processed frame of ``camera``, found or not."""
+        with self._lock:
+            return self._latest[camera]
+
+    def last_seen(self, camera: str) -> Measurement | None:
+        """The newest frame of ``camera`` in which the marker was found."""
+        with self._lock:
+            return self._last_seen[camera]
+
+    def since(self, camera: str, seq: int) -> list[Measurement]:
+        """Frames of ``camera`` with a sequence number above ``seq``, oldest first."""
+        with self._lock:
+            return [m for m in self._history[camera] if m.seq > seq]
+
+    def newest_seq(self, camera: str) -> int:
+        """Sequence number of the newest frame of ``camera`` (−1 before the first)."""
+        with self._lock:
+            m = self._latest[camera]
+            return -1 if m is None else m.seq
+
+
+Detector = Callable[[Frame], tuple[MarkerDetection | None, FloatArray | None, bool]]
+
+
+class TrackerStage:
+    """Runs one camera's tracker and filter on a frame and records the measurement.
+
+    ``detect_and_filter(frame)`` returns (detection, filtered points, rejected). It must
+    not raise; any exception is logged, counted and treated as "not found" so a bad frame
+    never kills a camera thread.
+    """
+
+    def __init__(
+        self,
+        camera: str,
+        detect_and_filter: Detector,
+        store: MeasurementStore,
+        now: Callable[[], float],
+        observer: Callable[[Frame, Measurement], None] | None = None,
+    ) -> None:
+        self.camera = camera
+        self._observer = observer
+        self._detect = detect_and_filter
+        self._store = store
+        self._now = now
+        self.errors = 0
+        self.processed = 0
+        self.busy_s = 0.0
+
+    def process(self, frame: Frame, t_received: float | None = None) -> Measurement:
+        """Track one frame and store the result.
+
+        ``t_received`` (s, cell clock) is when the frame reached the host; it defaults to
+        the capture time (a virtual camera delivers instantly).
+        """
+        t0 = time.perf_counter()
+        try:
+            detection, points, rejected = self._detect(frame)
+        except Exception:  # a tracker bug must not stop the camera
+            self.errors += 1
+            log.exception("tracker failed on %s frame %d", self.camera, frame.seq)
+            detection, points, rejected = None, None, False
+        m = Measurement(
+            camera=self.camera,
+            seq=frame.seq,
+            t_capture=frame.t_capture,
+            t_done=self._now(),
+            raw=None if detection is None else np.asarray(detection.points, dtype=float),
+            points=points,
+            detection=detection,
+            rejected=rejected,
+            t_received=frame.t_capture if t_received is None else t_received,
+        )
+        self._store.put(m)
+        if self._observer is not None:
+            try:
+                self._observer(frame, m)
+            except Exception:  # telemetry must never stop a camera
+                log.exception("frame observer failed on %s", self.camera)
+        self.processed += 1
+        self.busy_s += time.perf_counter() - t0
+        return m
+
+
+@dataclass(frozen=True)
+class _Received:
+    frame: Frame
+    t_received: float
+
+
+class Mailbox:
+    """A one-slot 'latest frame' hand-over: a new frame replaces an unread one (a drop)."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._frame: _Received | None = None
+        self._closed = False
+        self.dropped = 0
+        self.delivered = 0
+
+    def put(self, frame: _Received) -> None:
+        """Offer a frame; replaces (and counts as dropped) one not yet taken."""
+        with self._cond:
+            if self._frame is not None:
+                self.dropped += 1
+            self._frame = frame
+            self._cond.notify()
+
+    def take(self, timeout: float | None = None) -> _Received | None:
+        """The newest frame, waiting up to ``timeout`` s; None on timeout or close."""
+        with self._cond:
+            if self._frame is None and not self._closed:
+                self._cond.wait(timeout)
+            frame, self._frame = self._frame, None
+            if frame is not None:
+                self.delivered += 1
+            return frame
+
+    def close(self) -> None:
+        """Wake the reader for shutdown."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+
+class TickAlignedTrigger:
+    """When to expose a triggered camera so that its frame is ready just before a tick.
+
+    Control ticks fall on the grid ``k * tick_s`` of the cell clock. The camera's frames
+    are nominally ``1 / rate_hz`` apart, from ``phase_s``; frame n is assigned the first
+    tick at least ``lead`` after its nominal time, and is exposed ``lead`` before that
+    tick. ``lead`` is the time from exposure to a tracked measurement (render or readout,
+    plus tracking): a high quantile of the recent ones plus a margin, so that nearly every
+    frame makes its tick. The frame period then alternates between neighbouring multiples
+    of the tick (30 and 40 ms for 30 Hz at 100 Hz) while averaging exactly ``rate_hz``;
+    a camera faster than the loop gets at most one frame per tick.
+
+    Pure arithmetic on the times it is given; the capture thread does the waiting.
+
+    Args:
+        rate_hz: the camera's frame rate (Hz).
+        tick_s: the control loop's period (s).
+        phase_s: the nominal time of frame 0 (s, cell clock); stagger cameras with it.
+        lead_s: the initial exposure-to-measurement time (s), until frames are observed.
+        quantile: which quantile of the observed times sets the lead (0–1).
+        margin_s: added to that quantile (s).
+        window: how many recent frames the quantile is taken over.
+    """
+
+    def __init__(
+        self,
+        rate_hz: float,
+        tick_s: float,
+        phase_s: float = 0.0,
+        lead_s: float = 0.02,
+        quantile: float = 0.99,
+        margin_s: float = 0.0005,
+        window: int = 200,
+    ) -> None:
+        if rate_hz <= 0 or tick_s <= 0:
+            raise ValueError("rate_hz and tick_s must be positive")
+        self.frame_s = 1.0 / rate_hz
+        self.tick_s = tick_s
+        self.phase_s = phase_s
+        self.quantile = quantile
+        self.margin_s = margin_s
+        self._lead = lead_s
+        self._observed: collections.deque[float] = collections.deque(maxlen=window)
+        self._lock = threading.Lock()  # the tracker thread observes, the capture thread reads
+        self._n: int | None = None
+
+    @property
+    def lead_s(self) -> float:
+        """Exposure-to-measurement allowance (s) now used; never beyond one frame period."""
+        with self._lock:
+            seen = np.array(self._observed) if len(self._observed) >= 10 else None
+        lead = self._lead if seen is None else float(np.quantile(seen, self.quantile))
+        return min(lead + (0.0 if seen is None else self.margin_s), self.frame_s)
+
+    def observe(self, seconds: float) -> None:
+        """Record one frame's time from exposure to tracked measurement (s)."""
+        if math.isfinite(seconds) and seconds >= 0:
+            with self._lock:
+                self._observed.append(seconds)
+
+    def next_exposure(self, now: float) -> float:
+        """The next exposure time (s, cell clock) at or after ``now``.
+
+        Nominal frames missed (a slow frame, a pause) are skipped, never made up in a burst.
+        """
+        lead = self.lead_s
+        n_now = math.ceil((now - self.phase_s) / self.frame_s - 1e-9)
+        n = n_now if self._n is None else max(self._n + 1, n_now - 1)
+        while True:
+            nominal = self.phase_s + n * self.frame_s
+            tick = math.ceil((nominal + lead) / self.tick_s - 1e-9) * self.tick_s
+            t = tick - lead
+            if t >= now:
+                self._n = n
+                return t
+            n += 1
+
+
+class CameraWorker:
+    """Wall time: a capture thread and a tracker thread for one camera.
+
+    With a ``trigger`` the capture thread exposes the camera at the trigger's times
+    (``capture_at``); without one it takes whatever ``capture`` delivers.
+    """
+
+    def __init__(
+        self,
+        capture: Callable[[], Frame],
+        stage: TrackerStage,
+        *,
+        now: Callable[[], float] | None = None,
+        trigger: TickAlignedTrigger | None = None,
+        capture_at: Callable[[float], Frame] | None = None,
+    ) -> None:
+        if trigger is not None and (capture_at is None or now is None):
+            raise ValueError("a triggered camera needs capture_at and now")
+        self._capture = capture
+        self._capture_at = capture_at
+        self._now = now or time.monotonic
+        self.trigger = trigger
+        self._stage = stage
+        self.camera = stage.camera
+        self.mailbox = Mailbox()
+        self._stop = threading.Event()
+        self.capture_errors = 0
+        self.last_error: str | None = None
+        self._threads = [
+            threading.Thread(
+                target=self._capture_loop, name=f"capture-{stage.camera}", daemon=True
+            ),
+            threading.Thread(target=self._track_loop, name=f"track-{stage.camera}", daemon=True),
+        ]
+
+    def start(self) -> None:
+        """Start both threads."""
+        for t in self._threads:
+            t.start()
+
+    def stop(self) -> None:
+        """Stop both threads and wait for them."""
+        self._stop.set()
+        self.mailbox.close()
+        for t in self._threads:
+            t.join(timeout=2.0)
+
+    def _capture_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                if self.trigger is not None and self._capture_at is not None:
+                    frame = self._capture_at(self.trigger.next_exposure(self._now()))
+                else:
+                    frame = self._capture()
+            except Exception as exc:  # the camera is gone; staleness raises the fault
+                self.capture_errors += 1
+                self.last_error = str(exc)
+                self._stop.wait(0.1)
+                continue
+            self.mailbox.put(_Received(frame, self._now()))
+
+    def _track_loop(self) -> None:
+        while not self._stop.is_set():
+            got = self.mailbox.take(timeout=0.1)
+            if got is not None:
+                m = self._stage.process(got.frame, got.t_received)
+                if self.trigger is not None:
+                    self.trigger.observe(m.t_done - m.t_capture)

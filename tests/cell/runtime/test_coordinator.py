@@ -1,0 +1,273 @@
+"""The runtime on virtual time against the simulated cell: real renders, real tracker.
+
+One calibration is made per test session and its database is copied for each test, since
+the test movements take ~20 s of simulated time. Assertions are on behaviour and on the
+precision figures from the simulator's ground truth, never on wall-clock time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import shutil
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from cell.config import parse_config
+from cell.core.errors import Busy, Halted, LimitViolation, NotCalibrated, TargetUnknown
+from cell.core.states import State
+from cell.runtime.coordinator import CellRuntime
+from cell.runtime.store import Store
+from tools.bench.runtime import TEACH_DELTA_DEG, tool_error
+
+
+def _config(db: Path, **control: Any) -> Any:
+    return parse_config(
+        {"store": {"path": str(db)}, "control": control}
+        if control
+        else {"store": {"path": str(db)}}
+    )
+
+
+def run(coro_fn: Callable[[CellRuntime], Awaitable[Any]], db: Path, **control: Any) -> Any:
+    async def main() -> Any:
+        rt = CellRuntime.from_config(_config(db, **control))
+        await rt.start()
+        try:
+            return await coro_fn(rt)
+        finally:
+            await rt.close()
+
+    return asyncio.run(main())
+
+
+async def wait_ticks(rt: CellRuntime, n: int) -> None:
+    """Let the running move take ``n`` control ticks."""
+    while rt._job is None or rt._job.progress.get("ticks", 0) < n:
+        await asyncio.sleep(0)
+
+
+@pytest.fixture(scope="session")
+def calibrated_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A store holding one calibration at home and a taught target 'a'."""
+    db = tmp_path_factory.mktemp("cal") / "cell.db"
+
+    async def calibrate(rt: CellRuntime) -> dict[str, Any]:
+        job = rt.start_calibration()
+        rec = await rt.wait_job(job.id)
+        assert rec.state == "succeeded", rec.error
+        await rt.jog(delta_deg=list(TEACH_DELTA_DEG))
+        truth = rt.truth()
+        await rt.teach("a")
+        await rt.jog(delta_deg=[-x for x in TEACH_DELTA_DEG])
+        return {"pose": truth["tool_pose"].tolist(), "result": rec.result}
+
+    out = run(calibrate, db)
+    (db.parent / "target_pose.npy").write_bytes(np.asarray(out["pose"]).tobytes())
+    return db
+
+
+@pytest.fixture
+def db(calibrated_db: Path, tmp_path: Path) -> Path:
+    copy = tmp_path / "cell.db"
+    shutil.copy(calibrated_db, copy)
+    return copy
+
+
+def _target_pose(calibrated_db: Path) -> np.ndarray:
+    raw = (calibrated_db.parent / "target_pose.npy").read_bytes()
+    return np.frombuffer(raw, dtype=np.float64).reshape(4, 4)
+
+
+def test_calibration_is_persisted_with_diagnostics(db: Path) -> None:
+    store = Store(db)
+    cal = store.active_calibration()
+    assert cal is not None
+    assert cal.cameras == ["left", "right"]
+    est = cal.estimate["estimate"]
+    assert np.asarray(est["jacobian"]).shape == (12, 6)
+    assert len(cal.estimate["reference_points"]) == 2
+    assert est["diagnostics"]["rank"] == 6
+    assert est["diagnostics"]["condition_number"] < 1000
+    store.close()
+
+
+def test_move_converges_to_taught_target(db: Path, calibrated_db: Path) -> None:
+    async def move(rt: CellRuntime) -> tuple[dict[str, Any], np.ndarray]:
+        job = rt.start_move(target="a", duration_s=3.0)
+        rec = await rt.wait_job(job.id)
+        assert rec.state == "succeeded", rec.error
+        assert rt.state is State.IDLE
+        return rec.result or {}, rt.truth()["tool_pose"]
+
+    result, pose = run(move, db)
+    dp, ang = tool_error(pose, _target_pose(calibrated_db))
+    assert result["residual_px"] < 0.2
+    assert dp < 1.0, f"tool position error {dp:.3f} mm"
+    assert ang < 0.2, f"tool orientation error {ang:.3f} deg"
+
+
+def test_restart_keeps_calibration_targets_and_jobs(db: Path) -> None:
+    async def first(rt: CellRuntime) -> str:
+        job = rt.start_move(target="a", duration_s=2.0)
+        await rt.wait_job(job.id)
+        return job.id
+
+    job_id = run(first, db)
+
+    async def second(rt: CellRuntime) -> None:
+        assert rt.store.get_target("a") is not None
+        job = rt.store.get_job(job_id)
+        assert job is not None and job.state == "succeeded"
+        info = rt.calibration_info()
+        assert info["rank"] == 6
+
+    run(second, db)
+
+
+def test_jog_beyond_limits_is_refused_before_motion(db: Path) -> None:
+    async def jog(rt: CellRuntime) -> None:
+        before = rt.truth()["joints"].copy()
+        with pytest.raises(LimitViolation, match="J3"):
+            await rt.jog(delta_deg=[0, 0, 70, 0, 0, 0])
+        assert np.allclose(rt.truth()["joints"], before)
+
+    run(jog, db)
+
+
+def test_unknown_target_and_uncalibrated(db: Path, tmp_path: Path) -> None:
+    async def unknown(rt: CellRuntime) -> None:
+        with pytest.raises(TargetUnknown, match="no taught target named 'nope'"):
+            rt.start_move(target="nope")
+
+    run(unknown, db)
+
+    async def uncalibrated(rt: CellRuntime) -> None:
+        with pytest.raises(NotCalibrated):
+            rt.start_move(target="a")
+        with pytest.raises(NotCalibrated):
+            await rt.teach("b")
+
+    run(uncalibrated, tmp_path / "empty.db")
+
+
+def test_second_motion_job_is_busy(db: Path) -> None:
+    async def busy(rt: CellRuntime) -> None:
+        job = rt.start_move(target="a", duration_s=2.0)
+        with pytest.raises(Busy):
+            rt.start_calibration()
+        with pytest.raises(Busy):
+            rt.start_move(target="a")
+        await rt.wait_job(job.id)
+
+    run(busy, db)
+
+
+def test_halt_stops_within_a_tick_and_latches(db: Path) -> None:
+    async def halt(rt: CellRuntime) -> None:
+        job = rt.start_move(target="a", duration_s=3.0)
+        await wait_ticks(rt, 40)
+        await rt.halt("test stop")
+        rec = await rt.wait_job(job.id)
+        assert rec.state == "cancelled"
+        assert rt.state is State.HALTED
+        # Once halted, the arm comes to rest and stays there.
+        await rt.clock.sleep(1.0)
+        q1 = rt.truth()["joints"].copy()
+        await rt.clock.sleep(0.5)
+        assert np.allclose(rt.truth()["joints"], q1, atol=1e-6)
+        with pytest.raises(Halted, match="reset it first"):
+            rt.start_move(target="a")
+        await rt.reset()
+        assert rt.state is State.IDLE
+
+    run(halt, db)
+
+
+def test_lost_marker_holds_and_faults(db: Path) -> None:
+    async def lost(rt: CellRuntime) -> None:
+        job = rt.start_move(target="a", duration_s=3.0)
+        await wait_ticks(rt, 20)
+        assert rt.sim is not None
+        rt.sim.set_covered("right", True)
+        rec = await rt.wait_job(job.id)
+        assert rec.state == "failed"
+        assert rec.error is not None and rec.error["code"] == "MARKER_NOT_VISIBLE"
+        assert "right" in rec.error["message"]
+        assert rt.state is State.FAULT
+        await rt.clock.sleep(1.0)
+        q1 = rt.truth()["joints"].copy()
+        await rt.clock.sleep(0.5)
+        assert np.allclose(rt.truth()["joints"], q1, atol=1e-6)
+
+    run(lost, db)
+
+
+def test_stale_camera_holds_and_faults(db: Path) -> None:
+    async def stale(rt: CellRuntime) -> None:
+        job = rt.start_move(target="a", duration_s=3.0)
+        await wait_ticks(rt, 20)
+        rt.cameras["left"].close()  # the camera is gone: no more frames at all
+        rec = await rt.wait_job(job.id)
+        assert rec.state == "failed"
+        assert rec.error is not None and "left" in rec.error["message"]
+        assert "within 150 ms" in rec.error["message"]
+        assert rt.state is State.FAULT
+
+    run(stale, db)
+
+
+def test_degraded_mode_carries_on_with_one_camera(db: Path, calibrated_db: Path) -> None:
+    async def degrade(rt: CellRuntime) -> dict[str, Any]:
+        job = rt.start_move(target="a", duration_s=3.0)
+        await wait_ticks(rt, 20)
+        assert rt.sim is not None
+        rt.sim.set_covered("right", True)
+        rec = await rt.wait_job(job.id)
+        assert rec.state == "succeeded", rec.error
+        return rec.result or {}
+
+    result = run(degrade, db, degrade=True)
+    assert result["cameras"] == ["left"]
+    assert result["residual_px"] < 0.2
+
+
+def test_wrong_jacobian_diverges_and_is_aborted(db: Path) -> None:
+    # Corrupt the stored Jacobian: flip its sign, so every correction pushes the wrong way.
+    store = Store(db)
+    cal = store.active_calibration()
+    assert cal is not None
+    data = cal.estimate
+    data["estimate"]["jacobian"] = (-np.asarray(data["estimate"]["jacobian"])).tolist()
+    store.save_calibration(cal.cameras, cal.joints, data)
+    store.close()
+
+    async def diverge(rt: CellRuntime) -> None:
+        job = rt.start_move(target="a", duration_s=3.0)
+        rec = await rt.wait_job(job.id)
+        assert rec.state == "failed"
+        assert rec.error is not None and rec.error["code"] in ("DIVERGED", "LIMIT_VIOLATION")
+        assert rt.state is State.FAULT
+
+    run(diverge, db)
+
+
+def test_a_goal_off_the_jacobians_range_is_refused_before_any_motion(db: Path) -> None:
+    from cell.core.errors import TargetUnreachable
+
+    async def scenario(rt: CellRuntime) -> None:
+        q0 = rt.truth()["joints"].copy()
+        shift = [3.0, -2.0, 0.0, 0.0, 0.0, 0.0] * 2  # the same shift in both cameras
+        with pytest.raises(TargetUnreachable) as exc:
+            rt.start_move(relative=shift, duration_s=1.0)
+        assert 0.2 < exc.value.details["unreachable_px"] < 0.3  # what the servo was left with
+        # in a steps job the servo's own check fails the step, still before any motion
+        job = rt.start_steps([{"step": "move", "relative": shift, "duration_s": 1.0}])
+        rec = await rt.wait_job(job.id)
+        assert rec.state == "failed" and (rec.error or {}).get("code") == "TARGET_UNREACHABLE"
+        assert np.allclose(rt.truth()["joints"], q0, atol=1e-9)
+
+    run(scenario, db)

@@ -1,0 +1,261 @@
+"""``cell bench runtime``: real-time pacing on wall time, and servo precision on virtual time.
+
+Figures are printed, never asserted. Environment knobs:
+``CELL_BENCH_SECONDS`` (default 60) sets the length of each real-time run;
+``CELL_BENCH_RESOLUTIONS`` (default ``640x480,320x240``) the camera
+resolutions of the real-time runs (each other than the default's is calibrated first).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cell.config import parse_config
+from cell.runtime.coordinator import CellRuntime
+from drivers.sim.scene import load_scene
+
+# Joint offsets (deg) from home that move the tool 150 mm and 15.1°.
+TEACH_DELTA_DEG = (5.0, -3.0, 4.0, 10.0, 8.0, 8.0)
+# The real-time runs' slow move: a small offset, so the servo runs for the whole run.
+REALTIME_DELTA_DEG = (1.0, -0.5, 0.5, 1.0, 1.0, 1.0)
+# Where capture-to-command latency goes: camera (exposure to host), tracker, loop.
+_LATENCY_PARTS = ("frame_delivery", "tracking", "measurement_wait", "arrival_to_command")
+
+
+def tool_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """Position (mm) and orientation (deg) difference of two 4×4 tool poses."""
+    dp = 1000.0 * float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
+    r = a[:3, :3].T @ b[:3, :3]
+    return dp, math.degrees(math.acos(max(-1.0, min(1.0, (float(np.trace(r)) - 1.0) / 2.0))))
+
+
+def _single_camera(angle_deg: float) -> list[dict[str, Any]]:
+    """One camera ``angle_deg`` off the marker's normal at home (thesis §4.2.2), 2.54 m away.
+
+    At home the marker faces +x from (0.9, 0, 0.79); the camera sits level with it, turned
+    about the vertical by the angle, and looks at its centre.
+    """
+    return [
+        {
+            "name": "cam",
+            "distance": 2.54,
+            "azimuth": angle_deg,
+            "elevation": 0.0,
+            "look_at": [0.9, 0.0, 0.79],
+            "fov_deg": 30,
+            "noise_px": 0.1,
+        }
+    ]
+
+
+async def precision_run(db: Path, cameras: list[dict[str, Any]] | None) -> dict[str, Any]:
+    """Calibrate at home, teach a pose 150 mm / 15° away, go home, servo back.
+
+    Returns the condition number, the final marker residual (px), the tool error against
+    the taught pose from the simulator's truth (mm, deg), or the error that stopped it.
+    """
+    raw: dict[str, Any] = {"store": {"path": str(db)}}
+    if cameras is not None:
+        raw["cameras"] = cameras
+    rt = CellRuntime.from_config(parse_config(raw))
+    await rt.start()
+    out: dict[str, Any] = {}
+    try:
+        cal = await rt.wait_job(rt.start_calibration().id)
+        if cal.state != "succeeded":
+            out["error"] = cal.error
+            return out
+        out["condition_number"] = (cal.result or {}).get("condition_number")
+        out["warnings"] = [w["code"] for w in (cal.result or {}).get("warnings", [])]
+        await rt.jog(delta_deg=list(TEACH_DELTA_DEG))
+        taught = rt.truth()["tool_pose"]
+        await rt.teach("bench")
+        await rt.jog(delta_deg=[-x for x in TEACH_DELTA_DEG])
+        job = await rt.wait_job(rt.start_move(target="bench", duration_s=3.0).id)
+        if job.state != "succeeded":
+            out["error"] = job.error
+            return out
+        dp, da = tool_error(rt.truth()["tool_pose"], taught)
+        out.update(residual_px=(job.result or {})["residual_px"], tool_mm=dp, tool_deg=da)
+        return out
+    finally:
+        await rt.close()
+
+
+def stereo_cameras(width: int, height: int) -> list[dict[str, Any]]:
+    """The default scene's two cameras, at another resolution (same field of view)."""
+    out = []
+    for cam in load_scene(None).cameras:
+        raw = cam.model_dump(exclude_none=True)
+        raw["resolution"] = [width, height]
+        out.append(raw)
+    return out
+
+
+async def calibrate_run(db: Path, cameras: list[dict[str, Any]] | None) -> dict[str, Any]:
+    """Calibrate at home on virtual time into ``db``; the job's error, if any."""
+    raw: dict[str, Any] = {"store": {"path": str(db)}}
+    if cameras is not None:
+        raw["cameras"] = cameras
+    rt = CellRuntime.from_config(parse_config(raw))
+    await rt.start()
+    try:
+        rec = await rt.wait_job(rt.start_calibration().id)
+        return {} if rec.state == "succeeded" else {"error": rec.error}
+    finally:
+        await rt.close()
+
+
+async def realtime_run(
+    db: Path, rate_hz: float, seconds: float, cameras: list[dict[str, Any]] | None = None
+) -> dict[str, Any]:
+    """Servo on wall time for ``seconds`` at ``rate_hz`` with two cameras at 30 Hz.
+
+    The loop runs in its SCHED_FIFO thread where the OS allows it (``loop_thread`` says
+    what it got), and the cameras are triggered to the ticks. ``cameras`` replaces the
+    default scene's cameras (it must match the calibration in ``db``).
+    """
+    raw: dict[str, Any] = {
+        "store": {"path": str(db)},
+        "robot": {"time": "wall"},
+        "control": {"rate_hz": rate_hz, "timeout_s": 10.0, "realtime_priority": True},
+    }
+    if cameras is not None:
+        raw["cameras"] = cameras
+    rt = CellRuntime.from_config(parse_config(raw))
+    await rt.start()
+    try:
+        # Render workers take a few seconds to start: wait for a fresh detection from
+        # every camera before the move (bounded).
+        limit = time.monotonic() + 30.0
+        while time.monotonic() < limit:
+            seen = [rt.measurements.last_seen(c) for c in rt.cameras]
+            now = rt.clock.now()
+            if all(m is not None and now - m.t_capture < 0.1 for m in seen):
+                break
+            await asyncio.sleep(0.05)
+        # A slow move to a pose taught nearby keeps the loop servoing for the whole run.
+        # (A target must be one the marker can reach: the same image shift in both
+        # cameras is not, in general, a rigid motion.)
+        await rt.jog(delta_deg=list(REALTIME_DELTA_DEG))
+        await rt.teach("bench-realtime")
+        await rt.jog(delta_deg=[-x for x in REALTIME_DELTA_DEG])
+        job = rt.start_move(target="bench-realtime", duration_s=seconds)
+        rec = await rt.wait_job(job.id)
+        st = await rt.status()
+        loop = st["loop"]
+        dropped = sum(c["dropped_frames"] for c in st["cameras"].values())
+        frames = sum(c["frames"] for c in st["cameras"].values())
+        lat = rt.stats.samples("capture_to_command")
+
+        def ms(stage: str, q: float) -> float | None:
+            x = rt.stats.samples(stage)
+            return float(np.percentile(x, q)) * 1e3 if x.size else None
+
+        return {
+            "loop_thread": st["loop"]["thread"],
+            "residual_px": (rec.result or {}).get("residual_px"),
+            **{f"{k}_p{q}_ms": ms(k, q) for k in _LATENCY_PARTS for q in (50, 99)},
+            "state": rec.state,
+            "error": rec.error,
+            "ticks": loop["ticks"],
+            "period_error_p99_ms": loop.get("period_error_p99_ms"),
+            "period_p50_ms": loop.get("period_p50_ms"),
+            "period_max_ms": loop.get("period_max_ms"),
+            "overruns": loop["overruns"],
+            "latency_p50_ms": float(np.percentile(lat, 50)) * 1e3 if lat.size else None,
+            "latency_p99_ms": float(np.percentile(lat, 99)) * 1e3 if lat.size else None,
+            "frames": frames,
+            "dropped_frames": dropped,
+        }
+    finally:
+        await rt.close()
+
+
+def _fmt(x: Any, unit: str = "", digits: int = 3) -> str:
+    return "n/a" if x is None else f"{x:.{digits}g}{unit}"
+
+
+def bench_runtime() -> dict[str, Any]:
+    """Print the issue #6 figures: real-time pacing at 100 and 250 Hz, servo precision."""
+    seconds = float(os.environ.get("CELL_BENCH_SECONDS", "60"))
+    figures: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        stereo_db = Path(tmp) / "stereo.db"
+        t0 = time.perf_counter()
+        stereo = asyncio.run(precision_run(stereo_db, None))
+        figures["stereo"] = stereo
+        print("servo precision, virtual time, stereo 45° apart at ~2.5 m, target 150 mm / 15°")
+        print(
+            f"  condition number {_fmt(stereo.get('condition_number'))}, residual "
+            f"{_fmt(stereo.get('residual_px'), ' px')} (target < 0.2), tool error "
+            f"{_fmt(stereo.get('tool_mm'), ' mm')} (< 1), "
+            f"{_fmt(stereo.get('tool_deg'), '°')} (< 0.2); "
+            f"{time.perf_counter() - t0:.1f} s wall"
+        )
+        if "error" in stereo:
+            print(f"  stopped: {stereo['error']}")
+        for az in (22.5, 11.0):
+            res = asyncio.run(precision_run(Path(tmp) / f"mono{az}.db", _single_camera(az)))
+            figures[f"mono_{az}"] = res
+            line = (
+                f"  single camera {az}° off the marker normal: condition "
+                f"{_fmt(res.get('condition_number'))}"
+            )
+            if "error" in res:
+                err = res["error"] or {}
+                line += f", refused/aborted: {err.get('code')}: {err.get('message')}"
+            else:
+                line += (
+                    f", residual {_fmt(res['residual_px'], ' px')}, tool "
+                    f"{_fmt(res['tool_mm'], ' mm')}, {_fmt(res['tool_deg'], '°')}"
+                )
+            if res.get("warnings"):
+                line += f", warnings {res['warnings']}"
+            print(line)
+        if "error" in stereo:
+            return figures
+        resolutions = os.environ.get("CELL_BENCH_RESOLUTIONS", "640x480,320x240").split(",")
+        for size in resolutions:
+            w, h = (int(v) for v in size.strip().lower().split("x"))
+            db, cams = stereo_db, None
+            if (w, h) != (640, 480):
+                db, cams = Path(tmp) / f"stereo{w}x{h}.db", stereo_cameras(w, h)
+                cal = asyncio.run(calibrate_run(db, cams))
+                if "error" in cal:
+                    print(f"  {w}×{h}: calibration failed: {cal['error']}")
+                    continue
+            for rate in (100.0, 250.0):
+                res = asyncio.run(realtime_run(db, rate, seconds, cams))
+                figures[f"realtime_{int(rate)}" + ("" if cams is None else f"_{w}x{h}")] = res
+                _print_realtime(rate, w, h, seconds, res)
+    return figures
+
+
+def _print_realtime(rate: float, w: int, h: int, seconds: float, res: dict[str, Any]) -> None:
+    print(
+        f"real-time pacing, wall time, {rate:g} Hz control, 2 cameras {w}×{h} at 30 Hz, "
+        f"{seconds:g} s: period error p99 {_fmt(res['period_error_p99_ms'], ' ms')} "
+        f"(target ≤ 1), period p50 {_fmt(res['period_p50_ms'], ' ms')}, max "
+        f"{_fmt(res['period_max_ms'], ' ms')}, overruns {res['overruns']}, "
+        f"capture-to-command p50 {_fmt(res['latency_p50_ms'], ' ms')} (≤ 5), p99 "
+        f"{_fmt(res['latency_p99_ms'], ' ms')} (≤ 15), frames {res['frames']}, "
+        f"dropped {res['dropped_frames']}, job {res['state']}"
+        + (f" ({res['error']['code']}: {res['error']['message']})" if res.get("error") else "")
+    )
+    parts = ", ".join(
+        f"{k.replace('_', ' ')} {_fmt(res[f'{k}_p50_ms'])}/{_fmt(res[f'{k}_p99_ms'], ' ms')}"
+        for k in _LATENCY_PARTS
+    )
+    print(
+        f"  latency p50/p99 by part: {parts}; loop thread: {res['loop_thread']}; "
+        f"final residual {_fmt(res['residual_px'], ' px')}"
+    )

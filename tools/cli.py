@@ -1,0 +1,92 @@
+"""The ``cell`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from tools.demo import run_demo
+
+    return run_demo(args.config)
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from api.server import serve
+    from cell.config import load_config
+    from cell.core.errors import ConfigError
+
+    try:
+        config = load_config(args.config)
+        return serve(config)
+    except ConfigError as err:
+        print(f"cell serve: {err.message}", file=sys.stderr)
+        return 2
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from tools import bench
+
+    return bench.run(args.name)
+
+
+def _cmd_sim_snapshot(args: argparse.Namespace) -> int:
+    from cell.core.errors import ConfigError
+    from tools.sim import snapshot
+
+    try:
+        paths = snapshot(args.scene, args.out, seed=args.seed)
+    except ConfigError as exc:
+        print(f"cell sim snapshot: {exc.message}", file=sys.stderr)
+        return 2
+    for path in paths:
+        print(path)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser for every ``cell`` sub-command."""
+    from tools.bench import BENCHMARKS
+
+    parser = argparse.ArgumentParser(
+        prog="cell", description="Cell controller for uncalibrated 6-DOF visual servoing."
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    demo = sub.add_parser("demo", help="run the main job on the simulated cell")
+    demo.add_argument("--config", metavar="F", help="cell YAML file (default: built-in cell)")
+    demo.set_defaults(func=_cmd_demo)
+
+    serve = sub.add_parser("serve", help="run the REST API (uvicorn) for the cell")
+    serve.add_argument("--config", metavar="F", help="cell YAML file (default: built-in cell)")
+    serve.set_defaults(func=_cmd_serve)
+
+    from tools import local
+
+    local.add_commands(sub)
+
+    bench = sub.add_parser("bench", help="run a benchmark and print its figures")
+    bench.add_argument("name", choices=[*BENCHMARKS, "all"], help="which benchmark")
+    bench.set_defaults(func=_cmd_bench)
+
+    sim = sub.add_parser("sim", help="the simulated cell")
+    sim_sub = sim.add_subparsers(dest="sim_command", required=True, metavar="SIM_COMMAND")
+    snap = sim_sub.add_parser("snapshot", help="write one PNG per camera at the home pose")
+    snap.add_argument("--scene", default=None, help="YAML scene file (default: built-in scene)")
+    snap.add_argument("--out", required=True, help="directory for <camera>.png")
+    snap.add_argument("--seed", type=int, default=0, help="random seed (camera noise)")
+    snap.set_defaults(func=_cmd_sim_snapshot)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``cell`` console script; returns the process exit code."""
+    args = build_parser().parse_args(argv)
+    code: int = args.func(args)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
