@@ -1,9 +1,9 @@
 """The tracker stage of one camera: ``MarkerTracker`` then ``MarkerFilter``.
 
-Glue between the pure tracker (:mod:`cell.vision.tracker`) and the runtime's pipeline: it turns a
-frame into (raw detection, filtered points or None, rejected?). Filtered points are given
-only for frames the filter accepted; a held value after an outlier is not a new
-measurement, so the runtime's staleness check sees it age.
+Glue between the pure vision layer (:mod:`cell.vision.marker`, :mod:`cell.vision.filter`)
+and the runtime's pipeline: it turns a frame into (raw detection, filtered points or None,
+rejected?). Filtered points are given only for frames the filter accepted; a held value
+after an outlier is not a new measurement, so the runtime's staleness check sees it age.
 """
 
 from __future__ import annotations
@@ -14,7 +14,8 @@ import numpy as np
 
 from cell.config import CellConfig
 from cell.core.types import FloatArray, Frame, MarkerDetection
-from cell.vision.tracker import FilterConfig, MarkerFilter, MarkerTracker, TrackerConfig
+from cell.vision.filter import FilterConfig, MarkerFilter
+from cell.vision.marker import MarkerTracker, TrackerConfig
 
 StageResult = tuple[MarkerDetection | None, FloatArray | None, bool]
 
@@ -24,7 +25,7 @@ def build_detector(config: CellConfig, camera: str) -> Callable[[Frame], StageRe
     t = config.tracker
     tracker = MarkerTracker(TrackerConfig())
     filt = MarkerFilter(
-        FilterConfig(alpha=t.alpha, max_jump_px=t.max_jump_px, affine_tol_px=t.max_affine_px)
+        FilterConfig(alpha=t.alpha, max_jump_px=t.max_jump_px, max_affine_px=t.max_affine_px)
     )
 
     def process(frame: Frame) -> StageResult:

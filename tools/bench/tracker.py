@@ -1,7 +1,7 @@
 """The tracker measured against the simulated cell's ground truth (``cell bench tracker``).
 
 Not part of the control path: this module drives the simulator (imported lazily), renders
-real images of the cell and compares :class:`cell.vision.tracker.MarkerTracker`'s points with the
+real images of the cell and compares :class:`cell.vision.marker.MarkerTracker`'s points with the
 exact pinhole projections of the dot centres (``SimCell.truth()["marker_px"]``).
 
 - :func:`accuracy`: random reachable tool poses, joints perturbed around the home pose,
@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 
 from cell.core.types import FloatArray, Image
-from cell.vision.tracker import MarkerTracker, TrackerConfig
+from cell.vision.marker import MarkerTracker, TrackerConfig
 
 if TYPE_CHECKING:
     from drivers.sim import SceneConfig, SimCell

@@ -127,13 +127,16 @@ def _background(shape: tuple[int, int], seed: int, texture: float) -> FloatArray
     return img
 
 
-def draw_marker(image: FloatArray, view: View, dots: int = 4) -> FloatArray:
-    """Draw the marker (trapezoid plus ``dots`` of its four dots); returns true dot px (4×2)."""
+def draw_marker(
+    image: FloatArray, view: View, dots: int = 4, layout_mm: FloatArray = DOTS_MM
+) -> FloatArray:
+    """Draw the marker (trapezoid plus ``dots`` of its four dots, centred at ``layout_mm``
+    on the plate); returns the true dot centres in px (4×2)."""
     shapes = [(_project(view, TRAPEZOID_MM), BLUE)]
     for i in range(dots):
-        shapes.append((_project(view, _circle_mm(DOTS_MM[i], DOT_RADIUS_MM)), RED))
+        shapes.append((_project(view, _circle_mm(layout_mm[i], DOT_RADIUS_MM)), RED))
     _composite(image, shapes)
-    return _project(view, DOTS_MM)
+    return _project(view, layout_mm)
 
 
 def draw_quad(image: FloatArray, corners: FloatArray, color: tuple[float, ...]) -> None:
@@ -163,10 +166,12 @@ def marker_image(
     brightness: float = 1.0,
     noise: float = 0.0,
     seed: int = 0,
+    layout_mm: FloatArray = DOTS_MM,
 ) -> tuple[Image, FloatArray]:
-    """One image with the marker; returns (BGR uint8 image, 4×2 true dot centres in px)."""
+    """One image with the marker (its dots at ``layout_mm`` on the plate); returns (BGR uint8
+    image, 4×2 true dot centres in px)."""
     img = background(shape, seed)
-    truth = draw_marker(img, view or View())
+    truth = draw_marker(img, view or View(), layout_mm=layout_mm)
     return finish(img, brightness, noise, seed), truth
 
 

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from cell.core import lie
 from cell.core.errors import ConfigError
 from cell.core.types import MarkerDetection
-from cell.vision.tracker import FilterConfig, MarkerFilter, alpha_lower_bound
+from cell.vision.filter import FilterConfig, MarkerFilter, alpha_lower_bound
 
 REF = np.array([[280.0, 220.0], [360.0, 220.0], [345.0, 262.0], [295.0, 262.0]])
 
@@ -92,7 +92,7 @@ def test_missing_frames_hold_the_last_value_and_are_counted() -> None:
 
 
 def test_affine_consistency_accepts_affine_motion_and_rejects_a_bent_marker() -> None:
-    f = MarkerFilter(FilterConfig(affine_tol_px=1.0, max_jump_px=50.0), reference=REF)
+    f = MarkerFilter(FilterConfig(max_affine_px=1.0, max_jump_px=50.0), reference=REF)
     moved = _moved([6.0, -4.0, math.radians(12.0), 0.05, 0.03, -0.02])
     out = f.update(_det(moved))
     assert f.status == "accepted" and out is not None
@@ -122,7 +122,7 @@ def test_alpha_lower_bound_is_the_rate_ratio_clipped_to_one() -> None:
     FilterConfig(alpha=0.5).check_rates(10.0, 30.0)
     with pytest.raises(ConfigError, match=r"eq\. 3\.39") as info:
         FilterConfig(alpha=0.2).check_rates(10.0, 30.0)
-    assert info.value.details["key"] == "filter.alpha"
+    assert info.value.details["key"] == "tracker.filter.alpha"
     with pytest.raises(ConfigError):
         alpha_lower_bound(0.0, 30.0)
 
@@ -133,14 +133,14 @@ def test_alpha_lower_bound_is_the_rate_ratio_clipped_to_one() -> None:
         ("alpha", 0.0),
         ("alpha", 1.5),
         ("max_jump_px", -1.0),
-        ("affine_tol_px", 0.0),
+        ("max_affine_px", 0.0),
         ("reacquire_after", 0),
     ],
 )
 def test_bad_filter_config_names_the_key(key: str, value: float) -> None:
     with pytest.raises(ConfigError) as info:
         FilterConfig(**{key: value})  # type: ignore[arg-type]
-    assert info.value.details["key"] == f"filter.{key}"
+    assert info.value.details["key"] == f"tracker.filter.{key}"
 
 
 def test_bad_reference_is_a_config_error() -> None:

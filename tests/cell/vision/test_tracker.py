@@ -10,15 +10,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from cell.core.errors import ConfigError
-from cell.vision import tracker as trk
-from cell.vision.tracker import (
-    MARKER_DOTS_MM,
-    ImageError,
-    MarkerTracker,
-    TrackerConfig,
-    check_image,
-    order_dots,
-)
+from cell.vision.image import ImageError, check_image
+from cell.vision.marker import MARKER_DOTS_MM, MarkerTracker, TrackerConfig, order_dots
 from tests.cell.vision import synth
 
 
@@ -382,31 +375,20 @@ def test_check_image_accepts_a_non_contiguous_view() -> None:
         ("shape_tolerance", 0.0),
         ("order_gap", 0.7),
         ("roi_margin", -1.0),
-        ("marker_dots", ((0.0, 0.0), (1.0, 0.0), (1.0, 1.0))),
-        ("marker_dots", ((-30.0, 25.0), (30.0, 25.0), (44.0, -25.0), (-44.0, -25.0))),
+        ("dots", ((0.0, 0.0), (1.0, 0.0), (1.0, 1.0))),
+        ("dots", ((-30.0, 25.0), (30.0, 25.0), (44.0, -25.0), (-44.0, -25.0))),
+        ("dots", ((-44.0, -25.0), (-30.0, 25.0), (30.0, 25.0), (44.0, -25.0))),
+        ("dots", ((-44.0, -25.0), (44.0, -25.0), (30.0, 25.0), (float("nan"), 25.0))),
     ],
 )
 def test_bad_config_names_the_key(key: str, value: object) -> None:
     with pytest.raises(ConfigError) as info:
         TrackerConfig(**{key: value})  # type: ignore[arg-type]
-    assert info.value.details["key"] == f"tracker.{key}"
+    assert info.value.details["key"] == f"tracker.marker.{key}"
     assert key in info.value.message
 
 
 def test_config_from_mapping_rejects_unknown_keys() -> None:
     assert TrackerConfig.from_mapping({"roi_margin_px": 20}).roi_margin_px == 20
-    with pytest.raises(ConfigError, match=r"tracker\.roi_marign"):
+    with pytest.raises(ConfigError, match=r"tracker\.marker\.roi_marign: unknown"):
         TrackerConfig.from_mapping({"roi_marign": 20})
-
-
-def test_public_names() -> None:
-    assert set(trk.__all__) >= {
-        "TrackerConfig",
-        "MarkerTracker",
-        "MarkerFilter",
-        "FilterConfig",
-        "find_dice",
-        "alpha_lower_bound",
-        "check_image",
-        "order_dots",
-    }

@@ -10,7 +10,8 @@ import math
 import numpy as np
 import pytest
 
-from cell.vision.tracker import MarkerTracker, find_dice
+from cell.vision.dice import find_dice
+from cell.vision.marker import MarkerTracker
 from drivers.sim import SimCell
 from tools.bench import tracker as tracker_eval
 

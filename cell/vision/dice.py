@@ -1,0 +1,325 @@
+"""Coloured dice and the corners of their top faces, for teach-by-showing.
+
+:func:`find_dice` finds each die as a silhouette of one colour and reads its top face from
+the silhouette's shape (a hexagon for a cube seen from above, or a 4-gon split by
+shading). Bad input never raises: it gives ``[]``.
+
+:class:`DiceConfig` holds its settings (key ``dice``); a setting out of range raises
+:class:`~cell.core.errors.ConfigError` naming the key.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Annotated, Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import Field, field_validator
+
+from cell.core.types import DiceDetection, FloatArray, Image, MarkerDetection
+from cell.vision.image import ImageError, above, check_image, hull_to_quad, signed_area
+from cell.vision.settings import Settings
+
+__all__ = ["DEFAULT_DICE_HUES", "DiceConfig", "find_dice"]
+
+# How far a blob's boundary pixel centres sit inside its true edge, px (see _refine_polygon).
+_EDGE_OFFSET = 0.5
+
+
+# Hue ranges on OpenCV's 0..180 scale.
+DEFAULT_DICE_HUES: tuple[tuple[str, float, float], ...] = (
+    ("red", 170.0, 8.0),
+    ("orange", 8.0, 20.0),
+    ("yellow", 20.0, 35.0),
+    ("green", 35.0, 85.0),
+    ("cyan", 85.0, 100.0),
+    ("blue", 100.0, 130.0),
+    ("magenta", 130.0, 170.0),
+)
+
+
+Hue = Annotated[float, Field(ge=0.0, le=180.0)]
+
+
+class DiceConfig(Settings):
+    """Settings of :func:`find_dice` (key ``dice``).
+
+    Attributes:
+        hues: (colour name, hue from, hue to) on OpenCV's 0..180 hue scale; a range may wrap
+            through 0 (from > to), as red does.
+        saturation_min: HSV saturation (0..255) a die's pixels must exceed.
+        value_min: HSV value (0..255) a die's pixels must exceed.
+        area_px: (min, max) silhouette area of one die, px².
+        solidity_min: the silhouette must fill this fraction of its convex hull.
+    """
+
+    section = "dice"
+
+    hues: tuple[tuple[str, Hue, Hue], ...] = Field(
+        DEFAULT_DICE_HUES, description="(colour, hue from, hue to), OpenCV's 0..180 scale"
+    )
+    saturation_min: int = Field(160, ge=0, lt=255, description="HSV saturation a die exceeds")
+    value_min: int = Field(40, ge=0, lt=255, description="HSV value a die exceeds")
+    area_px: tuple[float, float] = Field(
+        (40.0, 6000.0), description="(min, max) silhouette area, px²"
+    )
+    solidity_min: float = Field(
+        0.85, gt=0.0, le=1.0, description="the silhouette fills this much of its hull"
+    )
+
+    @field_validator("area_px")
+    @classmethod
+    def _area(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not 0.0 < v[0] < v[1]:
+            raise ValueError("must be (min, max) with 0 < min < max")
+        return v
+
+
+def find_dice(
+    image: object,
+    config: DiceConfig | None = None,
+    *,
+    exclude: Sequence[MarkerDetection] = (),
+) -> list[DiceDetection]:
+    """Coloured dice in a BGR image, with the corners of each visible top face.
+
+    Each die is a silhouette of one colour (hue range, enough saturation and value). Its top
+    face is found from the silhouette's shape: a cube seen from above shows a hexagon, whose
+    three upper vertices are corners of the top face and whose fourth, hidden corner closes
+    the parallelogram. When the silhouette is a 4-gon (one side face squarely in view, or
+    the top face alone), the top face is the upper part that differs in shading, or the whole
+    4-gon when it does not. Blobs containing a point of an ``exclude``-d marker detection
+    are skipped (the marker's blue plate is not a die).
+
+    Returns:
+        Dice sorted by centre x, each with ``color``, ``center`` (the top face's centre, px),
+        ``corners`` (4×2 px, clockwise on screen from the corner nearest the image's
+        upper-left) and ``area_px`` (silhouette area). Bad input gives ``[]``.
+    """
+    cfg = config or DiceConfig()
+    try:
+        img = check_image(image)
+    except ImageError:
+        return []
+    try:
+        return _find_dice(img, cfg, exclude)
+    except cv2.error:
+        return []
+
+
+def _find_dice(
+    img: Image, cfg: DiceConfig, exclude: Sequence[MarkerDetection]
+) -> list[DiceDetection]:
+    smooth = cv2.GaussianBlur(img, (3, 3), 0)
+    hsv = cv2.cvtColor(smooth, cv2.COLOR_BGR2HSV)
+    hue, sat, val = cv2.split(hsv)
+    colored = cv2.bitwise_and(above(sat, cfg.saturation_min), above(val, cfg.value_min))
+    # Shading levels come from the unsmoothed value (max of B, G, R): a top face seen at a
+    # low angle may be only a few pixels tall.
+    raw_val = np.asarray(np.max(img, axis=2))
+    marker_pts = [np.asarray(d.points, dtype=np.float64) for d in exclude]
+    out: list[DiceDetection] = []
+    for name, h0, h1 in cfg.hues:
+        if h0 <= h1:
+            in_hue = cv2.inRange(hue, np.array([h0]), np.array([h1]))
+        else:
+            in_hue = cv2.bitwise_or(
+                cv2.inRange(hue, np.array([h0]), np.array([180.0])),
+                cv2.inRange(hue, np.array([0.0]), np.array([h1])),
+            )
+        mask = cv2.bitwise_and(in_hue, colored)
+        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        for c in contours:
+            area = cv2.contourArea(c)
+            if not cfg.area_px[0] <= area <= cfg.area_px[1]:
+                continue
+            hull = cv2.convexHull(c)
+            hull_area = cv2.contourArea(hull)
+            if hull_area <= 0 or area / hull_area < cfg.solidity_min:
+                continue
+            if any(
+                cv2.pointPolygonTest(c, (float(p[0]), float(p[1])), False) >= 0
+                for pts in marker_pts
+                for p in pts
+            ):
+                continue
+            top = _top_face(c, raw_val)
+            if top is None:
+                continue
+            top = _order_from_upper_left(top)
+            centre = _diagonal_intersection(top)
+            out.append(DiceDetection(color=name, center=centre, corners=top, area_px=float(area)))
+    out.sort(key=lambda d: float(d.center[0]))
+    return out
+
+
+def _top_face(contour: NDArray[Any], val: NDArray[np.uint8]) -> FloatArray | None:
+    """The top face's 4 corners (px) from a die's silhouette, or ``None``."""
+    pts = contour.reshape(-1, 2).astype(np.float64)
+    hull = cv2.convexHull(contour)
+    peri = cv2.arcLength(hull, True)
+    for eps in (0.02, 0.03, 0.045, 0.06, 0.08):
+        approx = cv2.approxPolyDP(hull, eps * peri, True).reshape(-1, 2).astype(np.float64)
+        if len(approx) <= 6:
+            if len(approx) == 6:
+                hexagon = _refine_polygon(pts, approx)
+                if _is_cube_hexagon(hexagon):
+                    return _top_from_hexagon(hexagon)
+            break
+    quad = hull_to_quad(hull)
+    if quad is None:
+        return None
+    top = _upper_face(contour, val)
+    if top is None:
+        return _refine_polygon(pts, quad)  # one uniformly lit face: the top face alone
+    top_hull = cv2.convexHull(top)
+    top_quad = hull_to_quad(top_hull)
+    if top_quad is None:
+        return None
+    return _refine_polygon(top.reshape(-1, 2).astype(np.float64), top_quad)
+
+
+def _is_cube_hexagon(hexagon: FloatArray) -> bool:
+    """A parallel-projected cube's hexagon has three pairs of parallel, equal opposite sides."""
+    edges = np.roll(hexagon, -1, axis=0) - hexagon
+    lengths = np.linalg.norm(edges, axis=1)
+    if lengths.min() <= 0:
+        return False
+    for i in range(3):
+        a, b = edges[i], edges[i + 3]
+        if float(a @ b) > -0.9 * lengths[i] * lengths[i + 3]:  # opposite edges antiparallel
+            return False
+        if not 0.6 < lengths[i] / lengths[i + 3] < 1.0 / 0.6:
+            return False
+    return True
+
+
+def _top_from_hexagon(hexagon: FloatArray) -> FloatArray:
+    # The top face shows three silhouette corners, consecutive and the highest in the image
+    # (smallest y); the near top corner, hidden inside the silhouette, closes the
+    # parallelogram they start.
+    y = hexagon[:, 1]
+    i = int(np.argmin(np.roll(y, 1) + y + np.roll(y, -1)))
+    far = hexagon[i]
+    left = hexagon[(i - 1) % 6]
+    right = hexagon[(i + 1) % 6]
+    near = left + right - far
+    return np.array([far, right, near, left])
+
+
+def _upper_face(contour: NDArray[Any], val: NDArray[np.uint8]) -> NDArray[Any] | None:
+    """The contour of the topmost of several differently lit faces in a silhouette, or None.
+
+    The silhouette's HSV values are clustered into up to three shading levels (1-D k-means;
+    levels closer than 15 grey levels merge). Each level's largest piece is a face, and the
+    face whose centre lies highest in the image is the top face. One level means one face.
+    """
+    x, y, w, h = cv2.boundingRect(contour)
+    blob = np.zeros((h, w), np.uint8)
+    cv2.drawContours(blob, [contour - [x, y]], -1, 1, thickness=cv2.FILLED)
+    v = val[y : y + h, x : x + w].astype(np.float64)
+    vals = v[blob > 0]
+    if vals.size < 16:
+        return None
+    centres = np.percentile(vals, [10.0, 50.0, 90.0])
+    for _ in range(12):
+        label = np.argmin(np.abs(vals[:, None] - centres[None, :]), axis=1)
+        centres = np.array(
+            [vals[label == k].mean() if np.any(label == k) else centres[k] for k in range(3)]
+        )
+    levels: list[float] = []
+    for c in np.sort(centres):
+        if not levels or c - levels[-1] >= 15.0:
+            levels.append(float(c))
+    if len(levels) < 2:
+        return None
+    lv = np.asarray(levels)
+    face = np.argmin(np.abs(v[..., None] - lv[None, None, :]), axis=2)
+    pieces = []
+    for k in range(len(levels)):
+        cls = ((face == k) & (blob > 0)).astype(np.uint8)
+        cs, _ = cv2.findContours(cls, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        if not cs:
+            continue
+        big = max(cs, key=cv2.contourArea)
+        m = cv2.moments(big)
+        if m["m00"] < 0.05 * vals.size:
+            continue
+        pieces.append((m["m01"] / m["m00"], big))
+    if len(pieces) < 2:
+        return None
+    upper: NDArray[Any] = min(pieces, key=lambda p: p[0])[1] + [x, y]
+    return upper
+
+
+def _refine_polygon(pts: FloatArray, poly: FloatArray) -> FloatArray:
+    """Sub-pixel corners: a line fitted to each side's contour points, lines intersected.
+
+    ``pts`` are the blob's boundary pixel centres, on average half a pixel inside its true
+    edge, so each fitted line is moved out by 0.5 px. A side with too few points keeps its
+    polygon edge.
+    """
+    n = len(poly)
+    centre = poly.mean(axis=0)
+    lines = []
+    for i in range(n):
+        a, b = poly[i], poly[(i + 1) % n]
+        edge = b - a
+        length = float(np.hypot(edge[0], edge[1]))
+        if length <= 0.0:
+            return poly
+        t = edge / length
+        normal = np.array([t[1], -t[0]])
+        if normal @ (a - centre) < 0:
+            normal = -normal  # outward
+        rel = pts - a
+        along = rel @ t
+        across = rel @ normal
+        sel = (
+            (along > 0.2 * length)
+            & (along < 0.8 * length)
+            & (np.abs(across) < max(1.5, 0.1 * length))
+        )
+        if int(sel.sum()) >= 3:
+            q = pts[sel]
+            mean = q.mean(axis=0)
+            _, _, vt = np.linalg.svd(q - mean)
+            direction = vt[0]
+            nrm = np.array([direction[1], -direction[0]])
+            if nrm @ normal < 0:
+                nrm = -nrm
+            lines.append((nrm, float(nrm @ mean) + _EDGE_OFFSET))
+        else:
+            lines.append((normal, float(normal @ a)))
+    out = poly.copy()
+    for i in range(n):
+        (n1, c1), (n2, c2) = lines[i - 1], lines[i]
+        m = np.array([n1, n2])
+        if abs(np.linalg.det(m)) > 0.2:  # sides meeting at more than ~12°
+            corner = np.linalg.solve(m, np.array([c1, c2]))
+            if np.linalg.norm(corner - poly[i]) < 3.0:
+                out[i] = corner
+    return out
+
+
+def _order_from_upper_left(pts: FloatArray) -> FloatArray:
+    pts = np.asarray(pts, dtype=np.float64)
+    if signed_area(pts) < 0:
+        pts = pts[::-1]
+    k = int(np.argmin(pts[:, 0] + pts[:, 1]))
+    out: FloatArray = np.roll(pts, -k, axis=0)
+    return out
+
+
+def _diagonal_intersection(q: FloatArray) -> FloatArray:
+    d1 = q[2] - q[0]
+    d2 = q[3] - q[1]
+    m = np.array([d1, -d2]).T
+    if abs(np.linalg.det(m)) < 1e-9:
+        out: FloatArray = q.mean(axis=0)
+        return out
+    t = np.linalg.solve(m, q[1] - q[0])
+    res: FloatArray = q[0] + t[0] * d1
+    return res
