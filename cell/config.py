@@ -29,6 +29,8 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from cell.core.errors import ConfigError
+from cell.vision.filter import FilterConfig
+from cell.vision.marker import TrackerConfig
 from drivers.sim.scene import SceneConfig, parse_scene
 
 
@@ -129,11 +131,46 @@ class SafetyConfig(_Section):
 
 
 class TrackerSection(_Section):
-    """``tracker``: options handed to the marker tracker and its per-camera filter."""
+    """``tracker``: the marker tracker (``marker``, the dot layout included) and its
+    per-camera filter (``filter``).
 
-    alpha: float = Field(1.0, gt=0, le=1, description="exponential averaging factor")
-    max_jump_px: float = Field(25.0, gt=0, description="outlier threshold between frames")
-    max_affine_px: float = Field(3.0, gt=0, description="affine-consistency bound")
+    The flat keys of earlier files, ``tracker: {alpha, max_jump_px, max_affine_px}``, still
+    load: they are the ``filter``'s.
+    """
+
+    marker: TrackerConfig = Field(
+        default_factory=TrackerConfig, description="the marker and its tracker (thesis §3.7)"
+    )
+    filter: FilterConfig = Field(
+        default_factory=FilterConfig, description="per-camera filter (thesis §3.7.7)"
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _flat_filter_keys(cls, v: Any) -> Any:
+        if not isinstance(v, Mapping):
+            return v
+        flat = {k: v[k] for k in _FLAT_FILTER_KEYS if k in v}
+        if not flat:
+            return v
+        out = {k: val for k, val in v.items() if k not in flat}
+        nested = out.get("filter", {})
+        if isinstance(nested, FilterConfig):
+            nested = nested.model_dump(exclude_unset=True)
+        if not isinstance(nested, Mapping):
+            return v  # not a section: the filter's own validation names the problem
+        both = sorted(set(flat) & set(nested))
+        if both:
+            raise ConfigError(
+                f"tracker.{both[0]} and tracker.filter.{both[0]}: give one of them",
+                key=f"tracker.{both[0]}",
+            )
+        out["filter"] = {**nested, **flat}
+        return out
+
+
+# The keys of ``tracker`` before it had sections; they belong to ``tracker.filter``.
+_FLAT_FILTER_KEYS = ("alpha", "max_jump_px", "max_affine_px")
 
 
 class ApiConfig(_Section):

@@ -210,7 +210,10 @@ class CellRuntime:
         sim = SimCell(config.scene(), seed=config.seed, pacing=pacing)
         clock: Clock = VirtualClock(sim) if pacing == "virtual" else WallClock(sim.wall_origin)
         cams: dict[str, Camera] = {name: sim.cameras[name] for name in sim.camera_names}
-        detectors = {name: build_detector(config, name) for name in cams}
+        detectors = {
+            name: build_detector(config, name, camera_rate_hz=cam.rate_hz)
+            for name, cam in cams.items()
+        }
         return cls(
             config,
             robot=sim.robot,
