@@ -13,6 +13,7 @@ from cell.core import lie
 from cell.core.errors import ConfigError
 from cell.core.types import MarkerDetection
 from cell.vision.filter import FilterConfig, MarkerFilter, alpha_lower_bound
+from cell.vision.marker import MARKER_DOTS_MM
 
 REF = np.array([[280.0, 220.0], [360.0, 220.0], [345.0, 262.0], [295.0, 262.0]])
 
@@ -104,6 +105,32 @@ def test_affine_consistency_accepts_affine_motion_and_rejects_a_bent_marker() ->
     held = f.update(_det(bent))
     assert f.status == "inconsistent" and f.rejected_affine == 1
     assert held is out
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    scale=st.floats(0.5, 5.0),
+    angle=st.floats(-math.pi, math.pi),
+    shear=st.floats(-0.3, 0.3),
+    noise=st.lists(st.floats(-2.0, 2.0), min_size=8, max_size=8),
+)
+def test_the_layout_in_mm_is_as_good_a_reference_as_a_reference_image_in_px(
+    scale: float, angle: float, shear: float, noise: list[float]
+) -> None:
+    # The runtime gives the filter the marker's layout (mm) as its reference. The affine
+    # fit's residual is in the detection's pixels whatever the reference's unit: it equals
+    # the residual against any affine image of the layout (here REF-like px points).
+    c, s = math.cos(angle), math.sin(angle)
+    lin = scale * np.array([[c, -s], [s, c]]) @ np.array([[1.0, shear], [0.0, 1.0]])
+    layout = np.asarray(MARKER_DOTS_MM)
+    seen = layout @ lin.T + [320.0, 240.0] + np.reshape(noise, (4, 2))
+    by_layout = MarkerFilter(FilterConfig(max_jump_px=1e3, max_affine_px=100.0), reference=layout)
+    image_ref = layout @ np.array([[0.9, 0.1], [-0.2, 1.1]]).T + [300.0, 200.0]
+    by_image = MarkerFilter(FilterConfig(max_jump_px=1e3, max_affine_px=100.0), reference=image_ref)
+    a, b = by_layout.update(_det(seen)), by_image.update(_det(seen))
+    assert a is not None and b is not None
+    assert a.affine_rms_px == pytest.approx(b.affine_rms_px, abs=1e-9)
+    assert a.affine_rms_px == pytest.approx(lie.fit(layout, seen).rms_px, abs=1e-12)
 
 
 def test_reset_forgets_the_state_but_keeps_the_counts() -> None:
