@@ -13,8 +13,10 @@ import cv2
 import numpy as np
 
 from cell.core.types import Image
-from drivers.sim.cell import DT, SimCell, _compose
+from drivers.sim.rendering import compose
 from drivers.sim.scene import SceneConfig, load_scene
+from drivers.sim.timing import DT
+from drivers.sim.world import SimCell
 
 
 def snapshot(scene: str | Path | None, out: str | Path, *, seed: int = 0) -> list[Path]:
@@ -67,8 +69,8 @@ def _ms(fn: Callable[[], object], repeats: int) -> float:
 
 def _full_frame_render(cell: SimCell, name: str) -> Image:
     """The camera's image with the moving layer drawn over the whole frame (reference)."""
-    cam = cell._cam(name)
-    return _compose(cam, cell._draw_moving(cam, full_frame=True))
+    cam = cell.renderer.camera(name)
+    return compose(cam, cell.renderer.draw_moving(cam, full_frame=True))
 
 
 def _frame_split_ms(cell: SimCell, poses: int = 10, repeats: int = 5) -> dict[str, float]:
@@ -82,10 +84,10 @@ def _frame_split_ms(cell: SimCell, poses: int = 10, repeats: int = 5) -> dict[st
     for _ in range(poses):
         cell.set_joints(np.clip(cell.home_q + rng.normal(0.0, 0.05, 6), lo, hi))
         for name in cell.camera_names:
-            cam = cell._cam(name)
+            cam = cell.renderer.camera(name)
             full = partial(_full_frame_render, cell, name)
-            times["patch"].append(_ms(partial(cell._marker_patch, cam), repeats))
-            times["total"].append(_ms(partial(cell._render_now, name), repeats))
+            times["patch"].append(_ms(partial(cell.renderer.marker_patch, cam), repeats))
+            times["total"].append(_ms(partial(cell.renderer.render, name), repeats))
             times["full_frame"].append(_ms(full, repeats))
     out = {k: statistics.median(v) for k, v in times.items()}
     out["moving"] = out["total"] - out["patch"]

@@ -5,7 +5,6 @@ number of cameras, on a virtual clock. ``SimCell.from_scene(None)`` builds the d
 cell; ``cell.robot`` and ``cell.cameras[name]`` are its ``RobotDriver`` and ``Camera``.
 """
 
-from drivers.sim.cell import PHYSICS_HZ, SimCell
 from drivers.sim.driver import SimCamera, SimRobot
 from drivers.sim.model import IRB2000, ArmParameters, forward_kinematics, inverse_kinematics
 from drivers.sim.scene import (
@@ -17,6 +16,8 @@ from drivers.sim.scene import (
     load_scene,
     parse_scene,
 )
+from drivers.sim.timing import PHYSICS_HZ
+from drivers.sim.world import SimCell
 
 __all__ = [
     "IRB2000",

@@ -17,9 +17,10 @@ from typing import TYPE_CHECKING
 from cell.core.errors import DriverUnavailable
 from cell.core.types import FloatArray, Frame, JointState
 from drivers.base import Camera, DriverCapabilities, GripperResult, RobotDriver
+from drivers.sim.timing import DT, PHYSICS_HZ
 
 if TYPE_CHECKING:
-    from drivers.sim.cell import SimCell
+    from drivers.sim.world import SimCell
 
 _YIELD_EVERY_STEPS = 24  # 0.1 s of virtual time between yields to the event loop
 _MOVE_TIMEOUT_S = 30.0  # beyond the planned duration; the servo always settles long before
@@ -35,8 +36,6 @@ class SimRobot(RobotDriver):
 
     @property
     def capabilities(self) -> DriverCapabilities:
-        from drivers.sim.cell import PHYSICS_HZ
-
         return DriverCapabilities(
             streaming=True,
             max_rate_hz=float(PHYSICS_HZ),
@@ -55,10 +54,10 @@ class SimRobot(RobotDriver):
     def _check(self) -> None:
         if not self._connected:
             raise DriverUnavailable("the simulated robot is not connected; call connect()")
-        self._cell._check_open()
+        self._cell.check_open()
 
     async def connect(self) -> None:
-        self._cell._check_open()
+        self._cell.check_open()
         self._connected = True
 
     async def close(self) -> None:
@@ -80,8 +79,6 @@ class SimRobot(RobotDriver):
 
     async def _wait(self, done: Callable[[], bool], command_id: int, t_end: float) -> None:
         """Advance (virtual) or wait for (realtime) the clock until ``done()`` or superseded."""
-        from drivers.sim.cell import DT
-
         cell = self._cell
         n = 0
         while command_id == self._command_id and cell.time < t_end:
@@ -151,7 +148,7 @@ class SimCamera(Camera):
     """
 
     def __init__(self, cell: SimCell, name: str) -> None:
-        cfg = cell._cam(name).config
+        cfg = cell.camera_config(name)
         self._cell = cell
         self.name = name
         self.rate_hz = float(cfg.rate_hz)
@@ -179,10 +176,10 @@ class SimCamera(Camera):
     def _check(self) -> None:
         if self._closed:
             raise DriverUnavailable(f"camera {self.name!r} has been closed")
-        self._cell._check_open()
+        self._cell.check_open()
 
     def _take(self) -> Frame:
-        image, t = self._cell._capture(self.name)
+        image, t = self._cell.capture(self.name)
         frame = Frame(camera=self.name, seq=self._seq, t_capture=t, image=image)
         self._seq += 1
         return frame
@@ -204,4 +201,4 @@ class SimCamera(Camera):
     def close(self) -> None:
         """Stop capturing; in realtime pacing this also stops the camera's render worker."""
         self._closed = True
-        self._cell._stop_renderers(self.name)
+        self._cell.close_camera(self.name)

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import os
 import signal
 import subprocess
 import sys
-import textwrap
-from multiprocessing.shared_memory import SharedMemory
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +17,7 @@ import pytest
 
 from cell.core.errors import DriverUnavailable
 from drivers.sim import SimCell, inverse_kinematics, parse_scene
-from drivers.sim.cell import DT
+from drivers.sim.timing import DT
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -73,7 +72,7 @@ def test_worker_images_are_identical_to_in_process_renders() -> None:
         }
     )
     with SimCell(scene) as local, SimCell(scene, pacing="realtime") as remote:
-        assert set(remote._renderers) == {"left", "right"} and not local._renderers
+        assert set(remote.render_workers) == {"left", "right"} and not local.render_workers
 
         def same(what: str) -> None:
             for name in ("left", "right"):
@@ -143,14 +142,25 @@ def test_a_killed_worker_makes_capture_raise_driver_unavailable() -> None:
     with SimCell(scene, pacing="realtime") as c:
         left, right = c.cameras["left"], c.cameras["right"]
         left.capture()
-        proc = c._renderers["left"].process
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.join(timeout=10)
+        worker = c.render_workers["left"]
+        os.kill(worker.pid, signal.SIGKILL)
+        worker.process.wait(timeout=10)
         with pytest.raises(DriverUnavailable, match=r"'left'.*render worker .* killed by signal 9"):
             left.capture()
         with pytest.raises(DriverUnavailable, match="killed"):  # and stays so
             c.render("left")
         assert right.capture().image.shape == (120, 160, 3)  # the other camera carries on
+
+
+def _memfds() -> set[str]:
+    """The memfd names this process holds open (Linux)."""
+    out = set()
+    for fd in os.listdir("/proc/self/fd"):
+        with contextlib.suppress(OSError):
+            target = os.readlink(f"/proc/self/fd/{fd}")
+            if target.startswith("/memfd:sim-render-"):
+                out.add(target)
+    return out
 
 
 def test_close_stops_the_workers_and_frees_their_memory() -> None:
@@ -162,50 +172,72 @@ def test_close_stops_the_workers_and_frees_their_memory() -> None:
             ]
         }
     )
+    before = _memfds()
     c = SimCell(scene, pacing="realtime")
-    workers = dict(c._renderers)
-    names = {cam: w._shm.name for cam, w in workers.items() if w._shm is not None}
-    assert len(names) == 2 and all(w.process.is_alive() for w in workers.values())
+    workers = c.render_workers
+    assert all(w.alive for w in workers.values())
+    held = _memfds() - before
+    assert len(held) == 2  # one shared image buffer per camera
     c.cameras["left"].close()  # a camera's close stops its own worker only
-    assert workers["left"].process.exitcode == 0
-    assert workers["right"].process.is_alive()
+    assert workers["left"].exitcode == 0 and not workers["left"].alive
+    assert workers["right"].alive
     with pytest.raises(DriverUnavailable, match="closed"):
         c.render("left")
     c.close()
     for w in workers.values():
-        assert not w.process.is_alive() and w.process.exitcode == 0  # stopped, not killed
-    for name in names.values():
-        with pytest.raises(FileNotFoundError):
-            SharedMemory(name=name)
+        assert w.exitcode == 0 and not w.alive  # stopped, not killed
+    assert _memfds() - before == set()  # the buffers are let go of
     with pytest.raises(DriverUnavailable):
         c.render("right")
     c.close()  # twice is fine
 
 
-def test_a_script_without_a_main_guard_starts_a_realtime_cell(tmp_path: Path) -> None:
-    # spawn would re-run an unguarded script in each worker; the workers must not need it
-    script = tmp_path / "unguarded.py"
-    script.write_text(
-        textwrap.dedent(
-            """
-            from drivers.sim import SimCell, parse_scene
-            cams = [{"name": "c", "position": [3.2, 0.0, 1.3], "resolution": [64, 48]}]
-            with SimCell(parse_scene({"cameras": cams}), pacing="realtime") as cell:
-                print("RENDERED", cell.render("c").shape)
-            """
-        ),
-        encoding="utf-8",
-    )
+_SCRIPT = """
+import sys
+sys.path.insert(0, {root!r})  # as pytest or an IDE would: the package is not installed
+print("IMPORTED")
+from drivers.sim import SimCell, parse_scene
+
+def run():
+    cams = [{{"name": "c", "position": [3.2, 0.0, 1.3], "resolution": [64, 48]}}]
+    with SimCell(parse_scene({{"cameras": cams}}), pacing="realtime") as cell:
+        print("RENDERED", cell.render("c").shape, sorted(cell.render_workers))
+"""
+
+
+@pytest.mark.parametrize("guarded", [False, True])
+def test_a_script_starts_a_realtime_cell_without_being_rerun(tmp_path: Path, guarded: bool) -> None:
+    # multiprocessing's spawn re-runs the parent's script in each worker: an unguarded one
+    # fails, a guarded one prints IMPORTED once per worker. The workers run a main module
+    # of their own, and find the package from another directory without PYTHONPATH.
+    script = tmp_path / "script.py"
+    body = _SCRIPT.format(root=str(ROOT))
+    body += 'if __name__ == "__main__":\n    run()\n' if guarded else "run()\n"
+    script.write_text(body, encoding="utf-8")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     out = subprocess.run(
         [sys.executable, str(script)],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.count("IMPORTED") == 1, out.stdout
+    assert out.stdout.count("RENDERED") == 1 and "(48, 64, 3) ['c']" in out.stdout
+
+
+def test_the_worker_main_module_refuses_a_bad_command_line() -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "drivers.sim.render_main"],
         cwd=ROOT,
         env={**os.environ, "PYTHONPATH": str(ROOT)},
         capture_output=True,
         text=True,
         timeout=120,
     )
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.count("RENDERED") == 1 and "(48, 64, 3)" in out.stdout
+    assert out.returncode == 2 and "usage: python -m drivers.sim.render_main" in out.stderr
 
 
 def test_the_wall_time_runtime_sees_a_dead_worker_and_close_stops_them_all(
@@ -231,7 +263,7 @@ def test_the_wall_time_runtime_sees_a_dead_worker_and_close_stops_them_all(
         await rt.start()
         # simulated cameras take a trigger: their exposures are timed to the loop's ticks
         assert all(w.trigger is not None for w in rt._workers)
-        procs = {name: w.process for name, w in rt.sim._renderers.items()}
+        procs = dict(rt.sim.render_workers)
         os.kill(procs["left"].pid, signal.SIGKILL)
         left = next(w for w in rt._workers if w.camera == "left")
         for _ in range(200):  # the capture thread meets the dead worker within a frame or two
@@ -242,7 +274,7 @@ def test_the_wall_time_runtime_sees_a_dead_worker_and_close_stops_them_all(
         right = next(w for w in rt._workers if w.camera == "right")
         assert right.capture_errors == 0
         await rt.close()
-        assert not any(p.is_alive() for p in procs.values())
+        assert not any(w.alive for w in procs.values())
         assert procs["right"].exitcode == 0
 
     asyncio.run(scenario())

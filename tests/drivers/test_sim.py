@@ -30,7 +30,9 @@ from drivers.sim import (
     model,
     parse_scene,
 )
-from drivers.sim.cell import DT, squareness_deg
+from drivers.sim.gripper import CUBE_ROTATIONS, squareness_deg
+from drivers.sim.rendering import compose
+from drivers.sim.timing import DT
 
 LEFT = {"name": "left", "position": [3.2, -0.96, 1.3], "look_at": [0.9, 0.0, 0.8], "fov_deg": 30}
 RIGHT = {"name": "right", "position": [3.2, 0.96, 1.3], "look_at": [0.9, 0.0, 0.8], "fov_deg": 30}
@@ -85,9 +87,9 @@ def test_kinematics_carry_the_published_figures() -> None:
 
 
 def test_urdf_joints_match_the_table(cell: SimCell) -> None:
-    rid, cid = cell._robot, cell.physics_client
+    rid, cid = cell.bodies.robot.body, cell.physics_client
     lo, hi = IRB2000.limits
-    for k, j in enumerate(cell._arm_idx):
+    for k, j in enumerate(cell.bodies.robot.arm):
         info = p.getJointInfo(rid, j, physicsClientId=cid)
         assert info[1].decode() == model.ARM_JOINTS[k]
         assert info[8] == pytest.approx(lo[k]) and info[9] == pytest.approx(hi[k])
@@ -107,7 +109,7 @@ def test_pybullet_model_matches_forward_kinematics(cell: SimCell, u: list[float]
         ("link5", frames[4]),
         ("tcp", frames[7]),
     ):
-        pose = cell._link_pose(link)
+        pose = cell.bodies.link_pose(link)
         assert np.allclose(pose[:3, 3], frame[:3, 3], atol=1e-6)
         assert np.allclose(pose[:3, :3], frame[:3, :3], atol=1e-6)
     assert np.allclose(cell.truth()["tool_pose"], cell.forward_kinematics(q), atol=1e-6)
@@ -193,14 +195,12 @@ def test_truth_projections_agree_with_rendered_dot_centroids(cell: SimCell) -> N
 def _full_frame_and_windowed(c: SimCell, name: str) -> tuple[np.ndarray, np.ndarray, Any]:
     """The camera's image drawn the reference way (the moving layer over the whole frame)
     and the fast way (windows around the moving bodies), and the reference layer."""
-    from drivers.sim.cell import _compose
-
-    cam = c._cam(name)
+    cam = c.renderer.camera(name)
     state = cam.rng.bit_generator.state  # the same dot jitter for both draws
-    ref_layer = c._draw_moving(cam, full_frame=True)
-    ref = _compose(cam, ref_layer)
+    ref_layer = c.renderer.draw_moving(cam, full_frame=True)
+    ref = compose(cam, ref_layer)
     cam.rng.bit_generator.state = state
-    fast = c._render_now(name)
+    fast = c.renderer.render(name)
     return ref, fast, ref_layer
 
 
@@ -217,9 +217,9 @@ def _check_windowed_render_equals_full_frame(c: SimCell, q: np.ndarray) -> None:
             around = ref[max(y - 1, 0) : y + 2, max(x - 1, 0) : x + 2].reshape(-1, 3)
             assert len(np.unique(around, axis=0)) > 1, f"{name}: ({x}, {y}) is on no edge"
         # and the window is a true bound: nothing moving is drawn outside it
-        cam = c._cam(name)
+        cam = c.renderer.camera(name)
         moving = layer.depth < cam.static_depth
-        win = c._moving_window(cam)
+        win = c.renderer.moving_window(cam)
         if win is None:
             assert not moving.any()
         else:
@@ -811,10 +811,8 @@ def test_squareness_is_the_angle_to_the_nearest_cube_symmetry(
 ) -> None:
     from scipy.spatial.transform import Rotation
 
-    from drivers.sim.cell import _CUBE_ROTATIONS
-
     tilt = Rotation.from_rotvec(np.asarray(axis) / np.linalg.norm(axis) * math.radians(angle_deg))
-    r = tilt.as_matrix() @ _CUBE_ROTATIONS[k]
+    r = tilt.as_matrix() @ CUBE_ROTATIONS[k]
     ang, sym = squareness_deg(r)
     assert ang == pytest.approx(angle_deg, abs=1e-6)
-    assert np.allclose(sym, _CUBE_ROTATIONS[k])
+    assert np.allclose(sym, CUBE_ROTATIONS[k])
