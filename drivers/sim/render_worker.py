@@ -93,6 +93,12 @@ class RenderWorker:
         self.shape = (h, w, 3)
         self._lock = threading.Lock()
         self._dead: str | None = None  # why the worker cannot render any more
+        if not hasattr(os, "memfd_create"):
+            raise DriverUnavailable(
+                f"simulated camera {camera!r}: realtime pacing renders in worker processes "
+                "that share an anonymous memory file (os.memfd_create), which only Linux has",
+                camera=camera,
+            )
         self.memory_fd = os.memfd_create(f"sim-render-{camera}", os.MFD_CLOEXEC)
         self._mem: mmap.mmap | None = None
         self._conn: Connection | None = None

@@ -9,6 +9,8 @@ import os
 import signal
 import subprocess
 import sys
+import textwrap
+import time
 from pathlib import Path
 from typing import Any
 
@@ -226,6 +228,52 @@ def test_a_script_starts_a_realtime_cell_without_being_rerun(tmp_path: Path, gua
     assert out.returncode == 0, out.stderr
     assert out.stdout.count("IMPORTED") == 1, out.stdout
     assert out.stdout.count("RENDERED") == 1 and "(48, 64, 3) ['c']" in out.stdout
+
+
+def _gone(pid: int) -> bool:
+    """Whether process ``pid`` has ended (no such process, or a zombie nobody reaped)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text(encoding="utf-8")
+    except (FileNotFoundError, ProcessLookupError):
+        return True
+    return "\nState:\tZ" in status
+
+
+def test_workers_end_when_their_controller_is_killed(tmp_path: Path) -> None:
+    # SIGKILL runs no clean-up at all: the workers see their pipe close and stop
+    script = tmp_path / "controller.py"
+    script.write_text(
+        textwrap.dedent(
+            """
+            import sys, time
+            from drivers.sim import SimCell, parse_scene
+            cams = [{"name": n, "position": [3.2, y, 1.3], "resolution": [64, 48]}
+                    for n, y in (("a", -0.5), ("b", 0.5))]
+            cell = SimCell(parse_scene({"cameras": cams}), pacing="realtime")
+            print(*(w.pid for w in cell.render_workers.values()), flush=True)
+            time.sleep(60)
+            """
+        ),
+        encoding="utf-8",
+    )
+    with subprocess.Popen(
+        [sys.executable, str(script)],
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        stdout=subprocess.PIPE,
+        text=True,
+    ) as proc:
+        try:
+            assert proc.stdout is not None
+            pids = [int(x) for x in proc.stdout.readline().split()]
+            assert len(pids) == 2 and not any(_gone(pid) for pid in pids)
+        finally:
+            proc.kill()
+            proc.wait(timeout=10)
+    deadline = time.monotonic() + 10.0
+    while not all(_gone(pid) for pid in pids) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert all(_gone(pid) for pid in pids)
 
 
 def test_the_worker_main_module_refuses_a_bad_command_line() -> None:
