@@ -12,24 +12,65 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal, Protocol
 
 from cell.core.errors import DriverUnavailable
-from cell.core.types import FloatArray, Frame, JointState
+from cell.core.types import FloatArray, Frame, Image, JointState
 from drivers.base import Camera, DriverCapabilities, GripperResult, RobotDriver
 from drivers.sim.timing import DT, PHYSICS_HZ
 
 if TYPE_CHECKING:
-    from drivers.sim.world import SimCell
+    from drivers.sim.scene import CameraConfig
 
 _YIELD_EVERY_STEPS = 24  # 0.1 s of virtual time between yields to the event loop
 _MOVE_TIMEOUT_S = 30.0  # beyond the planned duration; the servo always settles long before
 
 
+class SimWorld(Protocol):
+    """What the simulated drivers use of their world (:class:`drivers.sim.world.SimCell`).
+
+    Times are on the world's clock (s), joint angles in rad. Every method that touches
+    the world raises ``DriverUnavailable`` once it is closed (``check_open``).
+    """
+
+    @property
+    def pacing(self) -> Literal["virtual", "realtime"]: ...
+    @property
+    def time(self) -> float: ...
+    @property
+    def wall_origin(self) -> float: ...
+    @property
+    def instant_motion(self) -> bool: ...
+    @property
+    def joint_limits(self) -> tuple[FloatArray, FloatArray]: ...
+    @property
+    def max_joint_speed(self) -> FloatArray: ...
+    @property
+    def moving(self) -> bool: ...
+    @property
+    def gripper_closed(self) -> bool: ...
+    @property
+    def holding(self) -> str | None: ...
+    def check_open(self) -> None: ...
+    def sync_wall_clock(self) -> None: ...
+    def step(self, dt: float = DT) -> None: ...
+    def joint_state(self) -> tuple[FloatArray, FloatArray]: ...
+    def start_move(self, q: FloatArray, duration: float) -> float: ...
+    def move_done(self) -> bool: ...
+    def command(self, q: FloatArray) -> None: ...
+    def halt(self) -> None: ...
+    def command_gripper(self, closed: bool) -> None: ...
+    def gripper_done(self) -> bool: ...
+    def gripper_result(self) -> GripperResult: ...
+    def camera_config(self, name: str) -> CameraConfig: ...
+    def capture(self, camera_name: str) -> tuple[Image, float]: ...
+    def close_camera(self, camera_name: str) -> None: ...
+
+
 class SimRobot(RobotDriver):
     """The simulated arm as a ``RobotDriver``; joint angles in rad, times on the cell clock."""
 
-    def __init__(self, cell: SimCell) -> None:
+    def __init__(self, cell: SimWorld) -> None:
         self._cell = cell
         self._connected = True
         self._command_id = 0
@@ -107,7 +148,7 @@ class SimRobot(RobotDriver):
         self._command_id += 1
         cid = self._command_id
         t0 = cell.time
-        if cell.scene.robot.motion == "instant":
+        if cell.instant_motion:
             # the joints jump; the move still takes the time it was given
             await self._wait(lambda: False, cid, t0 + max(duration, 0.0) + 1e-9)
             return
@@ -147,7 +188,7 @@ class SimCamera(Camera):
     realtime pacing the camera also takes a software trigger: ``capture_at(t)``.
     """
 
-    def __init__(self, cell: SimCell, name: str) -> None:
+    def __init__(self, cell: SimWorld, name: str) -> None:
         cfg = cell.camera_config(name)
         self._cell = cell
         self.name = name

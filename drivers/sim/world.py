@@ -235,6 +235,11 @@ class SimCell:
             self.physics.halt()
 
     @property
+    def instant_motion(self) -> bool:
+        """Whether the joints jump to their set-points (the scene's ``robot.motion``)."""
+        return self.physics.instant
+
+    @property
     def moving(self) -> bool:
         """Whether the arm is in motion or has a set-point it has not reached."""
         with self._lock:
