@@ -12,31 +12,71 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal, Protocol
 
 from cell.core.errors import DriverUnavailable
-from cell.core.types import FloatArray, Frame, JointState
+from cell.core.types import FloatArray, Frame, Image, JointState
 from drivers.base import Camera, DriverCapabilities, GripperResult, RobotDriver
+from drivers.sim.timing import DT, PHYSICS_HZ
 
 if TYPE_CHECKING:
-    from drivers.sim.cell import SimCell
+    from drivers.sim.scene import CameraConfig
 
 _YIELD_EVERY_STEPS = 24  # 0.1 s of virtual time between yields to the event loop
 _MOVE_TIMEOUT_S = 30.0  # beyond the planned duration; the servo always settles long before
 
 
+class SimWorld(Protocol):
+    """What the simulated drivers use of their world (:class:`drivers.sim.world.SimCell`).
+
+    Times are on the world's clock (s), joint angles in rad. Every method that touches
+    the world raises ``DriverUnavailable`` once it is closed (``check_open``).
+    """
+
+    @property
+    def pacing(self) -> Literal["virtual", "realtime"]: ...
+    @property
+    def time(self) -> float: ...
+    @property
+    def wall_origin(self) -> float: ...
+    @property
+    def instant_motion(self) -> bool: ...
+    @property
+    def joint_limits(self) -> tuple[FloatArray, FloatArray]: ...
+    @property
+    def max_joint_speed(self) -> FloatArray: ...
+    @property
+    def moving(self) -> bool: ...
+    @property
+    def gripper_closed(self) -> bool: ...
+    @property
+    def holding(self) -> str | None: ...
+    def check_open(self) -> None: ...
+    def sync_wall_clock(self) -> None: ...
+    def step(self, dt: float = DT) -> None: ...
+    def joint_state(self) -> tuple[FloatArray, FloatArray]: ...
+    def start_move(self, q: FloatArray, duration: float) -> float: ...
+    def move_done(self) -> bool: ...
+    def command(self, q: FloatArray) -> None: ...
+    def halt(self) -> None: ...
+    def command_gripper(self, closed: bool) -> None: ...
+    def gripper_done(self) -> bool: ...
+    def gripper_result(self) -> GripperResult: ...
+    def camera_config(self, name: str) -> CameraConfig: ...
+    def capture(self, camera_name: str) -> tuple[Image, float]: ...
+    def close_camera(self, camera_name: str) -> None: ...
+
+
 class SimRobot(RobotDriver):
     """The simulated arm as a ``RobotDriver``; joint angles in rad, times on the cell clock."""
 
-    def __init__(self, cell: SimCell) -> None:
+    def __init__(self, cell: SimWorld) -> None:
         self._cell = cell
         self._connected = True
         self._command_id = 0
 
     @property
     def capabilities(self) -> DriverCapabilities:
-        from drivers.sim.cell import PHYSICS_HZ
-
         return DriverCapabilities(
             streaming=True,
             max_rate_hz=float(PHYSICS_HZ),
@@ -55,10 +95,10 @@ class SimRobot(RobotDriver):
     def _check(self) -> None:
         if not self._connected:
             raise DriverUnavailable("the simulated robot is not connected; call connect()")
-        self._cell._check_open()
+        self._cell.check_open()
 
     async def connect(self) -> None:
-        self._cell._check_open()
+        self._cell.check_open()
         self._connected = True
 
     async def close(self) -> None:
@@ -80,8 +120,6 @@ class SimRobot(RobotDriver):
 
     async def _wait(self, done: Callable[[], bool], command_id: int, t_end: float) -> None:
         """Advance (virtual) or wait for (realtime) the clock until ``done()`` or superseded."""
-        from drivers.sim.cell import DT
-
         cell = self._cell
         n = 0
         while command_id == self._command_id and cell.time < t_end:
@@ -110,7 +148,7 @@ class SimRobot(RobotDriver):
         self._command_id += 1
         cid = self._command_id
         t0 = cell.time
-        if cell.scene.robot.motion == "instant":
+        if cell.instant_motion:
             # the joints jump; the move still takes the time it was given
             await self._wait(lambda: False, cid, t0 + max(duration, 0.0) + 1e-9)
             return
@@ -150,8 +188,8 @@ class SimCamera(Camera):
     realtime pacing the camera also takes a software trigger: ``capture_at(t)``.
     """
 
-    def __init__(self, cell: SimCell, name: str) -> None:
-        cfg = cell._cam(name).config
+    def __init__(self, cell: SimWorld, name: str) -> None:
+        cfg = cell.camera_config(name)
         self._cell = cell
         self.name = name
         self.rate_hz = float(cfg.rate_hz)
@@ -179,10 +217,10 @@ class SimCamera(Camera):
     def _check(self) -> None:
         if self._closed:
             raise DriverUnavailable(f"camera {self.name!r} has been closed")
-        self._cell._check_open()
+        self._cell.check_open()
 
     def _take(self) -> Frame:
-        image, t = self._cell._capture(self.name)
+        image, t = self._cell.capture(self.name)
         frame = Frame(camera=self.name, seq=self._seq, t_capture=t, image=image)
         self._seq += 1
         return frame
@@ -204,4 +242,4 @@ class SimCamera(Camera):
     def close(self) -> None:
         """Stop capturing; in realtime pacing this also stops the camera's render worker."""
         self._closed = True
-        self._cell._stop_renderers(self.name)
+        self._cell.close_camera(self.name)
