@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import threading
 from collections.abc import Callable
@@ -9,6 +10,8 @@ from typing import Any
 
 import pytest
 
+from api.events import STREAM_QUEUE, event_stream, format_dropped
+from cell.runtime.events import EventBus
 from tests.api.conftest import AUTH, Server
 
 
@@ -93,3 +96,28 @@ def test_a_stream_with_a_timeout_ends(srv: Server) -> None:
     resp = srv.get("/events", params={"timeout_s": 0.2})
     assert resp.status_code == 200
     assert resp.text.startswith("retry: 3000")
+
+
+def test_a_slow_client_loses_its_oldest_events_and_is_told() -> None:
+    """A client that reads nothing while the cell publishes holds at most STREAM_QUEUE
+    events; the oldest go, and a comment line says how many before the next event."""
+    published = STREAM_QUEUE * 4
+
+    async def scenario() -> list[str]:
+        bus = EventBus()
+        stream = event_stream(bus, None, timeout_s=30.0)
+        assert (await anext(stream)).startswith("retry:")  # subscribed from here on
+        for i in range(published):
+            bus.publish("info", n=i)
+            await asyncio.sleep(0)  # the cell's loop runs on; the client reads nothing
+        chunks = []
+        while not chunks or f'"n":{published - 1}' not in chunks[-1]:
+            chunks.append(await asyncio.wait_for(anext(stream), 5.0))
+        await stream.aclose()
+        return chunks
+
+    chunks = asyncio.run(scenario())
+    dropped = published - STREAM_QUEUE
+    assert chunks[0] == format_dropped(dropped)
+    got = parse_sse("".join(chunks))
+    assert [e["data"]["n"] for e in got] == list(range(dropped, published))
