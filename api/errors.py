@@ -6,13 +6,16 @@
 
 The cell's typed errors (``cell.core.errors``) keep their codes; this module only says which HTTP
 status each code gets, and turns FastAPI's and Starlette's own errors (validation, unknown
-path, wrong method) into the same body. A 5xx means a bug or a lost device, never bad input.
+path, wrong method) into the same body. A 5xx means a bug, a lost device or a misconfigured
+server, never bad input.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Mapping
+from http import HTTPStatus
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -20,18 +23,22 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from cell.core.errors import CellError
+from cell.core.errors import CellError, ConfigError
 from cell.core.states import TransitionError
 
 log = logging.getLogger(__name__)
 
 # code -> (HTTP status, when it happens). The README's error table is generated from this.
+# The HTTP layer's own refusals (unknown path, wrong method, body) each have their code here
+# too; ``HTTP_STATUS_CODES`` says which code a framework status becomes.
 ERROR_CODES: dict[str, tuple[int, str]] = {
     "VALIDATION_ERROR": (422, "the request is malformed or a value is out of range"),
+    "BAD_REQUEST": (400, "the HTTP layer refused the request; the message says why"),
     "UNAUTHORIZED": (401, "the bearer token is missing or wrong"),
     "NOT_FOUND": (404, "no such path, or no job with that id"),
     "METHOD_NOT_ALLOWED": (405, "the path exists but not with that method"),
     "PAYLOAD_TOO_LARGE": (413, "the request body is over api.max_body_bytes"),
+    "UNSUPPORTED_MEDIA_TYPE": (415, "the request body is not sent as application/json"),
     "TARGET_UNKNOWN": (404, "no taught target of that name"),
     "TASK_UNKNOWN": (404, "no task of that name in the task library"),
     "BUSY": (409, "another motion job is running"),
@@ -41,15 +48,35 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
     "MARKER_NOT_VISIBLE": (409, "the tracker does not see the marker in a camera"),
     "JACOBIAN_ILL_CONDITIONED": (409, "the calibration's Jacobian is (near) singular"),
     "GRASP_FAILED": (409, "the gripper closed on nothing"),
-    "UNSTABLE_GAIN": (422, "the configured gains are outside the stability bound"),
     "LIMIT_VIOLATION": (422, "the requested joints are beyond the limits less the margin"),
     "TARGET_UNREACHABLE": (422, "the affine goal is not a motion the marker can make"),
+    # A job's error only (GET /jobs/{id}); should one come back from a request, it is a
+    # state of the cell, hence 409.
+    "DIVERGED": (409, "job: the control error kept growing; the robot holds"),
+    "OVERRUN": (409, "job: the servo loop missed its period too often; the robot holds"),
+    "MOVE_TIMEOUT": (409, "job: the move did not arrive within control.timeout_s"),
+    "FAULT": (409, "job: the servo loop stopped on a fault; the message says which"),
+    "CANCELLED": (409, "job: cancelled, or ended by /stop"),
+    "INTERRUPTED": (409, "job: the server stopped while the job ran"),
+    # The server's fault, never the client's: fix the config file and restart.
+    "CONFIG_ERROR": (503, "the server's config cannot serve this: the message names the key"),
+    "UNSTABLE_GAIN": (503, "the configured gains are outside the stability bound"),
     "DRIVER_UNAVAILABLE": (503, "the robot or a camera cannot be reached"),
     "INTERNAL": (500, "a bug: the message says what failed"),
 }
 
-# Faults that the servo loop raises (a job's error, never a request's); if one ever comes
-# back from a request, it is a state of the cell, not of the request.
+# The statuses that Starlette and FastAPI raise themselves (HTTPException), by code. Any
+# other 4xx becomes BAD_REQUEST. FastAPI's 400 (a body it cannot decode) is answered as
+# VALIDATION_ERROR, like every other malformed body.
+HTTP_STATUS_CODES: dict[int, str] = {
+    400: "VALIDATION_ERROR",
+    401: "UNAUTHORIZED",
+    404: "NOT_FOUND",
+    405: "METHOD_NOT_ALLOWED",
+    413: "PAYLOAD_TOO_LARGE",
+    415: "UNSUPPORTED_MEDIA_TYPE",
+}
+
 _DEFAULT_CELL_STATUS = 409
 
 
@@ -132,6 +159,34 @@ def _validation_message(details: dict[str, Any]) -> str:
     return f"{where}: {first['reason']}{more}"
 
 
+def http_error(
+    status: int, detail: str, method: str, path: str, headers: Mapping[str, str] | None = None
+) -> tuple[str, str, dict[str, Any]]:
+    """(code, operator sentence, details) for a 4xx that the HTTP framework raised."""
+    code = HTTP_STATUS_CODES.get(status, "BAD_REQUEST")
+    if code == "NOT_FOUND":
+        return code, f"there is no {path}", {"path": path}
+    if code == "METHOD_NOT_ALLOWED":
+        allow = (headers or {}).get("allow", (headers or {}).get("Allow", ""))
+        details = {"method": method, "allow": allow}
+        return code, f"{method} is not allowed on {path} (allowed: {allow})", details
+    if code == "VALIDATION_ERROR":
+        return code, f"the request body is not valid: {detail}", {}
+    if code == "UNSUPPORTED_MEDIA_TYPE":
+        return code, "send the request body as JSON, with Content-Type: application/json", {}
+    if code == "BAD_REQUEST":
+        phrase = _phrase(status)
+        return code, f"the request was refused ({status} {phrase}): {detail}", {"status": status}
+    return code, detail, {}
+
+
+def _phrase(status: int) -> str:
+    try:
+        return HTTPStatus(status).phrase
+    except ValueError:
+        return "unknown status"
+
+
 def install_error_handlers(app: FastAPI) -> None:
     """Route every exception that leaves a handler into the error body."""
 
@@ -143,6 +198,16 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _cell_error(_request: Request, exc: CellError) -> JSONResponse:
         if exc.code == "INTERNAL":
             log.error("internal cell error: %s", exc.message)
+        if isinstance(exc, ConfigError):
+            # The routes check every request value before they call the runtime (and raise
+            # VALIDATION_ERROR themselves), so a ConfigError from the runtime is the
+            # server's config, not the client's request.
+            log.error("config error while serving a request: %s", exc.message)
+            return error_response(
+                "CONFIG_ERROR",
+                f"the server is misconfigured: {exc.message}; fix its config and restart",
+                exc.details,
+            )
         return error_response(exc.code, exc.message, exc.details)
 
     @app.exception_handler(TransitionError)
@@ -158,31 +223,12 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        headers = dict(exc.headers or {})
-        if exc.status_code == 404:
-            return error_response(
-                "NOT_FOUND", f"there is no {request.url.path}", {"path": request.url.path}
-            )
-        if exc.status_code == 405:
-            return error_response(
-                "METHOD_NOT_ALLOWED",
-                f"{request.method} is not allowed on {request.url.path}",
-                {"method": request.method, "allow": headers.get("allow", headers.get("Allow", ""))},
-                headers=headers,
-            )
-        if exc.status_code == 413:
-            return error_response("PAYLOAD_TOO_LARGE", str(exc.detail), headers=headers)
-        if exc.status_code == 401:
-            return error_response("UNAUTHORIZED", str(exc.detail), headers=headers)
-        if exc.status_code == 400:  # FastAPI: a body it cannot decode; one status for all
-            return error_response(
-                "VALIDATION_ERROR", f"the request body is not valid: {exc.detail}"
-            )
-        if exc.status_code < 500:
-            return error_response(
-                "VALIDATION_ERROR", str(exc.detail), status=exc.status_code, headers=headers
-            )
-        return error_response("INTERNAL", str(exc.detail), status=exc.status_code)
+        if exc.status_code >= 500:
+            return error_response("INTERNAL", str(exc.detail), status=exc.status_code)
+        code, message, details = http_error(
+            exc.status_code, str(exc.detail), request.method, request.url.path, exc.headers
+        )
+        return error_response(code, message, details, headers=dict(exc.headers or {}))
 
     @app.exception_handler(Exception)
     async def _bug(_request: Request, exc: Exception) -> JSONResponse:

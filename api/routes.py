@@ -16,22 +16,46 @@ from api import schemas as s
 from api.auth import bearer_scheme, check_request
 from api.errors import ERROR_CODES, ApiError, jsonable
 from api.events import EventStreamResponse, event_stream
-from cell.core.errors import ConfigError, NotCalibrated, TargetUnknown, TaskUnknown
+from cell.core.errors import NotCalibrated, TargetUnknown, TaskUnknown
+from cell.core.states import State
 from cell.runtime.coordinator import CellRuntime
 from cell.runtime.store import JobRecord, TargetRecord
 
 
 class ProtectedRoute(APIRoute):
-    """A route that checks the bearer token before anything else, body parsing included."""
+    """A route that checks the bearer token before anything else, body parsing included,
+    and then that a body it takes is sent as JSON."""
 
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         inner = super().get_route_handler()
+        takes_body = self.body_field is not None
 
         async def handler(request: Request) -> Response:
             check_request(request, request.app.state.token)
+            if takes_body:
+                _check_json_body(request)
             return await inner(request)
 
         return handler
+
+
+def _check_json_body(request: Request) -> None:
+    """Refuse a body that is not sent as JSON: 415, not a 422 about its fields."""
+    headers = request.headers
+    has_body = headers.get("content-length", "0") != "0" or "transfer-encoding" in headers
+    if not has_body:
+        return
+    media = headers.get("content-type", "").split(";")[0].strip().lower()
+    if media == "application/json" or (
+        media.startswith("application/") and media.endswith("+json")
+    ):
+        return
+    raise ApiError(
+        "UNSUPPORTED_MEDIA_TYPE",
+        f"the request body is sent as {media or 'no content type'}; send it as JSON, "
+        "with Content-Type: application/json",
+        content_type=media or None,
+    )
 
 
 def _errors(*codes: str) -> dict[int | str, dict[str, Any]]:
@@ -46,8 +70,8 @@ def _errors(*codes: str) -> dict[int | str, dict[str, Any]]:
 
 
 _AUTH = ("UNAUTHORIZED",)
-_BODY = ("UNAUTHORIZED", "VALIDATION_ERROR", "PAYLOAD_TOO_LARGE")
-_MOTION = ("BUSY", "HALTED", "DRIVER_UNAVAILABLE")
+_BODY = ("UNAUTHORIZED", "VALIDATION_ERROR", "PAYLOAD_TOO_LARGE", "UNSUPPORTED_MEDIA_TYPE")
+_MOTION = ("BUSY", "HALTED", "DRIVER_UNAVAILABLE", "CONFIG_ERROR")
 _ACCEPTED: dict[int | str, dict[str, Any]] = {
     202: {
         "description": "the job was started; poll `href`",
@@ -105,22 +129,42 @@ def _cell_state(rt: CellRuntime) -> s.CellState:
     )
 
 
+# The cell answers in these but cannot move until an operator resets it.
+_NOT_READY = (State.HALTED, State.FAULT)
+
 # The last four of each camera's six modes are rotation and log-scales: beyond this they
 # mean a marker turned inside out or scaled a hundredfold, never a reachable goal.
 _MODE_LIMIT = 3.0
 
 
-def _check_modes(rt: CellRuntime, vec: list[float] | None, field: str) -> None:
-    if vec is None or rt.store.active_calibration() is None:
+def _check_goal(rt: CellRuntime, vec: list[float] | None, field: str) -> None:
+    """Refuse an affine goal that the active calibration cannot take: 6 numbers per camera,
+    rotation and log-scales within ±_MODE_LIMIT. Checked here, as VALIDATION_ERROR, so that
+    every ConfigError from the runtime means the server's config (CONFIG_ERROR)."""
+    rec = rt.store.active_calibration()
+    if vec is None or rec is None:
         return  # the runtime reports the missing calibration first
+    k = len(rec.cameras)
+    if len(vec) != 6 * k:
+        _invalid(
+            field,
+            f"needs {6 * k} numbers (6 per camera, {k} cameras in the active calibration), "
+            f"got {len(vec)}",
+        )
     for i, v in enumerate(vec):
         if i % 6 >= 2 and abs(v) > _MODE_LIMIT:
-            raise ConfigError(
-                f"{field}[{i}] is {v:g}: rotation, dilation and shears must lie within "
-                f"±{_MODE_LIMIT:g}",
-                index=i,
-                value=v,
+            _invalid(
+                f"{field}[{i}]",
+                f"is {v:g}: rotation, dilation and shears must lie within ±{_MODE_LIMIT:g}",
             )
+
+
+def _invalid(location: str, reason: str) -> None:
+    raise ApiError(
+        "VALIDATION_ERROR",
+        f"{location}: {reason}",
+        problems=[{"location": location, "reason": reason, "type": "value_error"}],
+    )
 
 
 def build_router(*, with_sim: bool) -> APIRouter:
@@ -132,9 +176,14 @@ def build_router(*, with_sim: bool) -> APIRouter:
         responses=_errors(*_AUTH),
     )
 
-    @router.get("/health", tags=["cell"], summary="The service answers (no auth)")
-    async def health() -> s.Health:
-        return s.Health()
+    @router.get(
+        "/health",
+        tags=["cell"],
+        summary="Liveness (always ok while the service answers) and readiness (no auth)",
+    )
+    async def health(request: Request) -> s.Health:
+        state = _runtime(request).state
+        return s.Health(ready=state not in _NOT_READY, state=state.value)
 
     @p.get("/status", tags=["cell"], summary="State, joints, cameras, loop, job, faults")
     async def status(request: Request) -> s.Status:
@@ -272,8 +321,8 @@ def build_router(*, with_sim: bool) -> APIRouter:
         target = body.target if isinstance(body, s.MoveToTarget) else None
         affine = list(body.affine) if isinstance(body, s.MoveToAffine) else None
         relative = list(body.relative) if isinstance(body, s.MoveRelative) else None
-        _check_modes(rt, affine, "affine")
-        _check_modes(rt, relative, "relative")
+        _check_goal(rt, affine, "body.affine")
+        _check_goal(rt, relative, "body.relative")
         rec = rt.start_move(
             target=target,
             affine=affine,
@@ -318,7 +367,7 @@ def build_router(*, with_sim: bool) -> APIRouter:
         for i, st in enumerate(steps):
             for field in ("affine", "relative"):
                 if st.get(field) is not None:
-                    _check_modes(rt, st[field], f"steps[{i}].{field}")
+                    _check_goal(rt, st[field], f"body.steps.{i}.{field}")
         if rt.store.active_calibration() is None and any(
             st["step"] in ("teach", "move") for st in _until_calibrate(steps)
         ):

@@ -96,9 +96,18 @@ class ErrorBody(_Response):
 
 
 class Health(_Response):
-    """The service answers."""
+    """Liveness and readiness: ``status`` is ``ok`` whenever the service answers (a
+    liveness probe restarts nothing for a faulted cell); ``ready`` is false while the cell
+    is halted or faulted, until ``POST /reset``."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"status": "ok", "ready": False, "state": "fault"}]},
+    )
 
     status: Literal["ok"] = "ok"
+    ready: bool = Field(description="the cell can take motion commands (not halted or faulted)")
+    state: CellStateName = Field(description="the cell's state")
 
 
 class CameraStatus(_Response):

@@ -94,7 +94,7 @@ def test_every_protected_route_refuses_a_missing_or_wrong_token(
 
 
 def test_health_and_docs_need_no_token(srv: Server) -> None:
-    assert srv.client.get("/health").json() == {"status": "ok"}
+    assert srv.client.get("/health").json() == {"status": "ok", "ready": True, "state": "idle"}
     for path in ("/openapi.json", "/docs", "/redoc"):
         assert srv.client.get(path).status_code == 200, path
 

@@ -2,16 +2,26 @@
 
 from __future__ import annotations
 
-import inspect
+import asyncio
+import importlib
 import re
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import httpx
 import pytest
+from fastapi import FastAPI
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 import cell.core.errors
-from api.errors import ERROR_CODES
+from api.errors import (
+    ERROR_CODES,
+    HTTP_STATUS_CODES,
+    ApiError,
+    install_error_handlers,
+    status_for,
+)
 from tests.api.conftest import AUTH, Server, error_of
 
 
@@ -21,18 +31,114 @@ def srv(server_factory: Callable[..., Server]) -> Server:
     return server_factory(api={"max_body_bytes": 2048})
 
 
+def _subclasses(cls: type) -> set[type]:
+    out = set(cls.__subclasses__())
+    for sub in list(out):
+        out |= _subclasses(sub)
+    return out
+
+
 def test_every_cell_error_code_has_a_status() -> None:
-    codes = {
-        cls.code
-        for _, cls in inspect.getmembers(cell.core.errors, inspect.isclass)
-        if issubclass(cls, cell.core.errors.CellError)
-    }
-    assert codes <= set(ERROR_CODES)
+    # Every CellError the cell can raise, wherever it is defined: the servo loop's faults
+    # (DIVERGED, OVERRUN, MOVE_TIMEOUT, FAULT) included.
+    importlib.import_module("cell.runtime.coordinator")
+    importlib.import_module("drivers.sim")
+    classes = _subclasses(cell.core.errors.CellError) - {ApiError}
+    codes = {cls.code for cls in classes}
+    assert {"DIVERGED", "OVERRUN", "MOVE_TIMEOUT", "FAULT", "MARKER_NOT_VISIBLE"} <= codes
+    assert codes <= set(ERROR_CODES), codes - set(ERROR_CODES)
+    assert set(HTTP_STATUS_CODES.values()) <= set(ERROR_CODES)
 
 
-def test_only_lost_devices_and_bugs_are_5xx() -> None:
+def test_only_the_servers_side_is_5xx() -> None:
     five = {code for code, (status, _) in ERROR_CODES.items() if status >= 500}
-    assert five == {"DRIVER_UNAVAILABLE", "INTERNAL"}
+    assert five == {"DRIVER_UNAVAILABLE", "CONFIG_ERROR", "UNSTABLE_GAIN", "INTERNAL"}
+    assert status_for("CONFIG_ERROR") == 503
+
+
+def _bare_app() -> FastAPI:
+    """An app with only the error handlers and routes that raise what the framework or the
+    runtime would, for the statuses the cell's own routes cannot be made to produce."""
+    app = FastAPI()
+    install_error_handlers(app)
+
+    @app.get("/teapot")
+    async def teapot() -> None:
+        raise StarletteHTTPException(status_code=418, detail="short and stout")
+
+    @app.get("/gone")
+    async def gone() -> None:
+        raise StarletteHTTPException(status_code=410)
+
+    @app.get("/misconfigured")
+    async def misconfigured() -> None:
+        raise cell.core.errors.ConfigError(
+            "control.gains.g needs 6 or 12 values, got 18", key="control.gains.g"
+        )
+
+    return app
+
+
+def test_any_other_4xx_is_bad_request_not_validation_error() -> None:
+    async def scenario() -> list[httpx.Response]:
+        transport = httpx.ASGITransport(app=_bare_app())
+        async with httpx.AsyncClient(transport=transport, base_url="http://cell") as client:
+            return [await client.get("/teapot"), await client.get("/gone")]
+
+    teapot, gone = asyncio.run(scenario())
+    for resp, status in ((teapot, 418), (gone, 410)):
+        assert resp.status_code == 400
+        err = error_of(resp)
+        assert err["code"] == "BAD_REQUEST" and err["details"] == {"status": status}
+    assert error_of(teapot)["message"] == (
+        "the request was refused (418 I'm a Teapot): short and stout"
+    )
+
+
+def test_a_config_error_from_the_runtime_is_the_servers_fault() -> None:
+    async def scenario() -> httpx.Response:
+        transport = httpx.ASGITransport(app=_bare_app())
+        async with httpx.AsyncClient(transport=transport, base_url="http://cell") as client:
+            return await client.get("/misconfigured")
+
+    resp = asyncio.run(scenario())
+    assert resp.status_code == 503
+    err = error_of(resp)
+    assert err["code"] == "CONFIG_ERROR"
+    assert "control.gains.g needs 6 or 12 values" in err["message"]
+    assert err["details"] == {"key": "control.gains.g"}
+
+
+@pytest.mark.parametrize("content_type", ["text/plain", "application/x-www-form-urlencoded", None])
+def test_a_body_not_sent_as_json_is_unsupported_media_type(
+    srv: Server, content_type: str | None
+) -> None:
+    headers = {**AUTH} if content_type is None else {**AUTH, "Content-Type": content_type}
+    resp = srv.client.post("/jog", content=b'{"delta_deg": [1, 0, 0, 0, 0, 0]}', headers=headers)
+    assert resp.status_code == 415, resp.text
+    err = error_of(resp)
+    assert err["code"] == "UNSUPPORTED_MEDIA_TYPE"
+    assert "Content-Type: application/json" in err["message"]
+
+
+def test_json_with_a_charset_or_a_json_suffix_is_accepted(srv: Server) -> None:
+    for content_type in ("application/json; charset=utf-8", "application/merge-patch+json"):
+        resp = srv.client.post(
+            "/teach", content=b'{"name": ""}', headers={**AUTH, "Content-Type": content_type}
+        )
+        assert resp.status_code == 422, (content_type, resp.text)  # read as JSON, then checked
+
+
+def test_health_is_live_but_not_ready_while_halted(srv: Server) -> None:
+    assert srv.client.get("/health").json() == {"status": "ok", "ready": True, "state": "idle"}
+    assert srv.post("/stop", json={"reason": "health test"}).status_code == 200
+    try:
+        resp = srv.client.get("/health")  # no token: probes carry none
+        assert resp.status_code == 200
+        assert resp.json() == {"status": "ok", "ready": False, "state": "halted"}
+    finally:
+        assert srv.post("/reset").status_code == 200
+    assert srv.client.get("/health").json()["ready"] is True
 
 
 def test_unknown_path_is_not_found(srv: Server) -> None:
@@ -210,3 +316,24 @@ def test_the_readme_lists_every_code_with_its_status() -> None:
     assert {code: int(status) for code, status in rows.items()} == {
         code: status for code, (status, _) in ERROR_CODES.items()
     }
+
+
+def test_a_misconfigured_server_answers_5xx_and_a_bad_request_still_4xx(
+    server_factory: Callable[..., Server],
+) -> None:
+    """control.gains.g with 18 entries passes the file's check (6 per camera) but not this
+    two-camera cell: the server's fault, 503. A goal of the wrong length stays the client's."""
+    bad = server_factory(control={"gains": {"g": [1.0] * 18}})
+    job = bad.post("/calibrate").json()
+    assert bad.wait_job(job["job_id"])["state"] == "succeeded"
+    resp = bad.post("/move", json={"relative": [1.0, 0, 0, 0, 0, 0] * 2})
+    assert resp.status_code == 503, resp.text
+    err = error_of(resp)
+    assert err["code"] == "CONFIG_ERROR" and "control.gains.g" in err["message"]
+    short = bad.post("/move", json={"relative": [1.0, 0, 0, 0, 0, 0]})
+    assert short.status_code == 422, short.text
+    err = error_of(short)
+    assert err["code"] == "VALIDATION_ERROR"
+    assert err["details"]["problems"][0]["location"] == "body.relative"
+    assert "12 numbers" in err["message"]
+    assert bad.get("/jobs", params={"state": "queued"}).json() == {"jobs": []}
