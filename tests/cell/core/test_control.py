@@ -26,6 +26,7 @@ from cell.core.jacobian import CalibrationPlan, JacobianEstimate
 from cell.core.lie import AffineError
 from cell.core.trajectory import AffineTrajectory
 from tests.cell.core import plant as rig
+from tests.public_names import assert_public_names
 
 H = 0.02
 VMAX = (2.0,) * 6
@@ -461,8 +462,25 @@ def test_broyden_keeps_converging_far_from_the_calibration_pose() -> None:
 
 
 def test_public_names() -> None:
-    for name in control.__all__:
-        assert hasattr(control, name), name
+    assert_public_names(
+        control,
+        {
+            "AffinePoseMeter",
+            "BroydenConfig",
+            "BroydenState",
+            "ControlConfig",
+            "ControlState",
+            "Controller",
+            "StabilityReport",
+            "StepInfo",
+            "affine_pose",
+            "broyden_update",
+            "check_stability",
+            "pose_points",
+            "rms_px",
+            "unreachable_part",
+        },
+    )
     assert lie.MODE_NAMES[2] == "rotation"
 
 

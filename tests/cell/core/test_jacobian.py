@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -189,8 +189,9 @@ def test_weighted_pinv_identities(system: tuple[np.ndarray, np.ndarray]) -> None
     j, w = system
     b = j * w[:, None]
     sv = np.linalg.svd(b, compute_uv=False)
-    if sv[-1] < 1e-6 * sv[0] or sv[0] == 0.0:
-        return  # rank-deficient draws: the identities below are for full column rank
+    # The identities below are for full column rank: (near) rank-deficient draws are
+    # discarded, and hypothesis fails the test if too many are.
+    assume(sv[0] > 0.0 and sv[-1] >= 1e-6 * sv[0])
     jp = weighted_pinv(j, w)
     tol = 1e-7 * np.linalg.cond(b)
     assert np.allclose(jp @ j, np.eye(6), atol=tol)  # a left inverse
@@ -208,8 +209,7 @@ def test_weighted_pinv_minimises_the_weighted_residual(
     system: tuple[np.ndarray, np.ndarray], seed: int
 ) -> None:
     j, w = system
-    if np.linalg.matrix_rank(j * w[:, None]) < 6:
-        return
+    assume(np.linalg.matrix_rank(j * w[:, None]) == 6)
     rng = np.random.default_rng(seed)
     target = rng.normal(size=j.shape[0]) * 10.0
     x = weighted_pinv(j, w) @ target

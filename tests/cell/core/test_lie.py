@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from cell.core import lie
 from cell.core.lie import AffineError
+from tests.public_names import assert_public_names
 
 finite = st.floats(min_value=-1.5, max_value=1.5, allow_nan=False, allow_infinity=False)
 pixels = st.floats(min_value=-300.0, max_value=300.0, allow_nan=False, allow_infinity=False)
@@ -265,8 +266,9 @@ def test_stack_fit() -> None:
 
 
 def test_public_names_are_locked() -> None:
-    assert sorted(lie.__all__) == sorted(
-        [
+    assert_public_names(
+        lie,
+        {
             "GENERATORS",
             "MODE_NAMES",
             "AffineError",
@@ -287,5 +289,5 @@ def test_public_names_are_locked() -> None:
             "stack_inverse",
             "stack_log",
             "vee",
-        ]
+        },
     )

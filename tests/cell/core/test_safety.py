@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import event, given
 from hypothesis import strategies as st
 
 from cell.core import safety
@@ -35,17 +35,63 @@ def test_target_beyond_margin_is_refused_with_joint_named() -> None:
         safety.check_joint_target(LIMITS, np.array([np.nan] * 6))
 
 
-@given(st.lists(st.floats(-5, 5), min_size=6, max_size=6), st.floats(0.004, 0.1))
-def test_limited_command_respects_speed_and_accel(step: list[float], h: float) -> None:
-    q_now = np.zeros(6)
-    v_prev = np.zeros(6)
-    try:
-        out = safety.limit_command(LIMITS, q_now, q_now + np.array(step) * h, v_prev, h)
-    except LimitViolation:
-        return
+def _unit(draw: st.DrawFn) -> np.ndarray:
+    return np.array(draw(st.lists(st.floats(-1, 1), min_size=6, max_size=6)))
+
+
+@st.composite
+def commands(draw: st.DrawFn, *, inner: bool) -> tuple[np.ndarray, ...]:
+    """(q_now, q_cmd, v_prev, h): the previous velocity within the speed limits, any next
+    set-point (up to 5 rad/s away). ``inner``: q_now at least one tick's travel at full
+    speed inside the safe range, so that no limited set-point can leave it."""
+    h = draw(st.floats(0.004, 0.1))
+    reach = LIMITS.max_speed * h
+    lo, hi = LIMITS.safe_lower, LIMITS.safe_upper
+    if inner:  # (and 1 µrad more, against rounding at the edge)
+        lo, hi = lo + reach + 1e-6, hi - reach - 1e-6
+    q_now = lo + (hi - lo) * (_unit(draw) + 1.0) / 2.0
+    v_prev = LIMITS.max_speed * _unit(draw)
+    q_cmd = q_now + 5.0 * h * _unit(draw)
+    return q_now, q_cmd, v_prev, np.float64(h)
+
+
+def _assert_limited(
+    out: safety.CommandCheck, q_now: np.ndarray, v_prev: np.ndarray, h: float
+) -> None:
     assert np.all(np.abs(out.velocity) <= LIMITS.max_speed + 1e-12)
     assert np.all(np.abs(out.velocity - v_prev) <= LIMITS.max_accel * h + 1e-12)
     assert np.allclose(out.q, q_now + out.velocity * h)
+    assert np.all(LIMITS.safe_lower <= out.q) and np.all(out.q <= LIMITS.safe_upper)
+
+
+@given(commands(inner=True))
+def test_limited_command_respects_speed_and_accel(cmd: tuple[np.ndarray, ...]) -> None:
+    q_now, q_cmd, v_prev, h = cmd
+    # One tick's travel from here stays inside the limits: limit_command must not refuse.
+    out = safety.limit_command(LIMITS, q_now, q_cmd, v_prev, float(h))
+    _assert_limited(out, q_now, v_prev, float(h))
+    requested = (q_cmd - q_now) / h
+    assert out.limited == bool(np.any(np.abs(out.velocity - requested) > 1e-12))
+
+
+@given(commands(inner=False))
+def test_a_refused_command_names_a_joint_it_would_really_push_out(
+    cmd: tuple[np.ndarray, ...],
+) -> None:
+    q_now, q_cmd, v_prev, h = cmd
+    try:
+        out = safety.limit_command(LIMITS, q_now, q_cmd, v_prev, float(h))
+    except LimitViolation as err:
+        event("refused")
+        # Refused only for a joint whose limited set-point lies outside its safe range,
+        # within one tick's travel at full speed of where it is now.
+        i = safety.JOINT_NAMES.index(err.details["joint"])
+        value = math.radians(err.details["value_deg"])
+        assert not LIMITS.safe_lower[i] <= value <= LIMITS.safe_upper[i]
+        assert abs(value - q_now[i]) <= LIMITS.max_speed[i] * h + 1e-9
+    else:
+        event("passed")
+        _assert_limited(out, q_now, v_prev, float(h))
 
 
 def test_streamed_command_into_limit_is_refused() -> None:

@@ -168,12 +168,31 @@ def test_second_motion_job_is_busy(db: Path) -> None:
 
 def test_halt_stops_within_a_tick_and_latches(db: Path) -> None:
     async def halt(rt: CellRuntime) -> None:
+        h = 1.0 / rt.config.control.rate_hz
         job = rt.start_move(target="a", duration_s=3.0)
-        await wait_ticks(rt, 40)
+        await wait_ticks(rt, 39)
+        q_before = rt.truth()["joints"].copy()
+        await wait_ticks(rt, 40)  # 0.8 s into the move: the arm is speeding up
+        active = rt._job
+        assert active is not None
+        ticks_at_halt = active.progress["ticks"]
+        qs = [q_before, rt.truth()["joints"].copy()]
         await rt.halt("test stop")
+        for _ in range(25):  # the joints, tick by tick, from the halt on
+            await rt.clock.sleep(h)
+            qs.append(rt.truth()["joints"].copy())
         rec = await rt.wait_job(job.id)
         assert rec.state == "cancelled"
         assert rt.state is State.HALTED
+        # Within a tick: the servo loop ran at most the tick under way, no later one.
+        assert active.progress["ticks"] - ticks_at_halt <= 1
+        # ... and the arm brakes from the first tick on: its joint speed (rad/s) over each
+        # tick falls from the halt on, where it was rising, and it is at rest in 0.5 s.
+        speed = np.linalg.norm(np.diff(np.asarray(qs), axis=0), axis=1) / h
+        assert speed[0] > np.radians(1.0), "the arm was moving when halted"
+        assert speed[1] < 0.9 * speed[0]
+        assert np.all(np.diff(speed[1:]) <= 1e-9)
+        assert speed[-1] < np.radians(1e-3)
         # Once halted, the arm comes to rest and stays there.
         await rt.clock.sleep(1.0)
         q1 = rt.truth()["joints"].copy()

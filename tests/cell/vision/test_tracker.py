@@ -20,6 +20,7 @@ from cell.vision.tracker import (
     order_dots,
 )
 from tests.cell.vision import synth
+from tests.public_names import assert_public_names
 
 
 def _errors(points: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -400,13 +401,22 @@ def test_config_from_mapping_rejects_unknown_keys() -> None:
 
 
 def test_public_names() -> None:
-    assert set(trk.__all__) >= {
-        "TrackerConfig",
-        "MarkerTracker",
-        "MarkerFilter",
-        "FilterConfig",
-        "find_dice",
-        "alpha_lower_bound",
-        "check_image",
-        "order_dots",
-    }
+    assert_public_names(
+        trk,
+        {
+            "MARKER_DOTS_MM",
+            "DiceConfig",
+            "DotOrder",
+            "FilterConfig",
+            "FilterStatus",
+            "ImageError",
+            "MarkerFilter",
+            "MarkerTracker",
+            "TrackerConfig",
+            "TrackerStats",
+            "alpha_lower_bound",
+            "check_image",
+            "find_dice",
+            "order_dots",
+        },
+    )
