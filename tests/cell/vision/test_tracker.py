@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from types import ModuleType
 
 import numpy as np
 import pytest
@@ -10,9 +11,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from cell.core.errors import ConfigError
+from cell.vision import dice, marker
+from cell.vision import filter as vfilter
 from cell.vision.image import ImageError, check_image
 from cell.vision.marker import MARKER_DOTS_MM, MarkerTracker, TrackerConfig, order_dots
 from tests.cell.vision import synth
+from tests.public_names import assert_public_names
 
 
 def _errors(points: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -392,3 +396,28 @@ def test_config_from_mapping_rejects_unknown_keys() -> None:
     assert TrackerConfig.from_mapping({"roi_margin_px": 20}).roi_margin_px == 20
     with pytest.raises(ConfigError, match=r"tracker\.marker\.roi_marign: unknown"):
         TrackerConfig.from_mapping({"roi_marign": 20})
+
+
+@pytest.mark.parametrize(
+    ("module", "names"),
+    [
+        (
+            marker,
+            {
+                "MARKER_DOTS_MM",
+                "DotLayout",
+                "DotOrder",
+                "MarkerTracker",
+                "TrackerConfig",
+                "TrackerStats",
+                "check_layout",
+                "order_dots",
+            },
+        ),
+        (vfilter, {"FilterConfig", "FilterStatus", "MarkerFilter", "alpha_lower_bound"}),
+        (dice, {"DEFAULT_DICE_HUES", "DiceConfig", "find_dice"}),
+    ],
+    ids=["marker", "filter", "dice"],
+)
+def test_public_names(module: ModuleType, names: set[str]) -> None:
+    assert_public_names(module, names)
