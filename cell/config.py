@@ -4,7 +4,15 @@ Every key has a default, and the defaults are the built-in simulated cell, so ``
 with no file just works. Angles in the file are in degrees, times in ms or s as the key
 says, positions in metres. Unknown keys are refused with their name.
 
-Environment overrides (applied after the file):
+The cell's parts are discriminated unions, and each driver owns the model of its own keys:
+``robot.driver`` picks the robot's model (``sim``: :class:`drivers.sim.config.RobotConfig`),
+each ``cameras[].source`` a camera's (``sim``: :class:`drivers.sim.config.CameraConfig`),
+and ``world`` (:class:`drivers.sim.config.WorldConfig`) is the simulated world, read
+wherever the cell simulates something. Kinds that later issues add (``abb``, ``abb-egm``;
+``opencv``, ``replay``) are refused with one sentence naming the key. Loading a config
+imports only these config models: no pybullet, no driver.
+
+Environment overrides (applied after the file), read with pydantic-settings:
 
 =====================  ==============================
 variable               key
@@ -20,23 +28,69 @@ CELL_TELEMETRY         telemetry.rerun.mode (off, save, spawn, connect)
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Final, Literal, Union
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, Field, ValidationError, field_validator, model_validator
+from pydantic_settings import BaseSettings, EnvSettingsSource, SettingsConfigDict
+from pydantic_settings.sources.utils import parse_env_vars
 
 from cell.core.errors import ConfigError
-from drivers.sim.scene import SceneConfig, parse_scene
+from cell.core.schema import Section, config_error
+from drivers.sim.config import CameraConfig as SimCameraConfig
+from drivers.sim.config import RobotConfig as SimRobotConfig
+from drivers.sim.config import SceneConfig, WorldConfig, lift_world
+
+# --- the kinds of robot and camera this build has -----------------------------------------
+
+#: ``robot.driver`` -> the model of that driver's keys (its own ``drivers/<kind>/config.py``).
+ROBOT_DRIVERS: Final[dict[str, type[BaseModel]]] = {"sim": SimRobotConfig}
+#: ``cameras[].source`` -> the model of that source's keys.
+CAMERA_SOURCES: Final[dict[str, type[BaseModel]]] = {"sim": SimCameraConfig}
+#: Kinds that later issues add; a file naming one is refused with one sentence.
+PLANNED_DRIVERS: Final = {"abb": "issue #13", "abb-egm": "issue #13"}
+PLANNED_SOURCES: Final = {"opencv": "issue #15", "replay": "issue #15"}
 
 
-class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+def _tagged(models: Mapping[str, type[BaseModel]], tag: str) -> Any:
+    """The discriminated union of ``models`` on ``tag`` (the model itself while only one
+    kind is built: pydantic needs two members for a union)."""
+    members = tuple(models.values())
+    if len(members) == 1:
+        return members[0]
+    return Annotated[Union[members], Field(discriminator=tag)]  # noqa: UP007
 
 
-class GainsConfig(_Section):
+if TYPE_CHECKING:
+    RobotSection = SimRobotConfig
+    CameraSection = SimCameraConfig
+else:
+    RobotSection = _tagged(ROBOT_DRIVERS, "driver")
+    CameraSection = _tagged(CAMERA_SOURCES, "source")
+
+
+def _kind(
+    section: str, tag: str, value: Any, built: Mapping[str, Any], planned: Mapping[str, str]
+) -> None:
+    """Refuse a ``driver`` / ``source`` this build lacks, in one sentence naming the key."""
+    if value in built:
+        return
+    noun = "driver" if tag == "driver" else "camera source"
+    if value in planned:
+        raise ValueError(
+            f"{section}.{tag}: the {value!r} {noun} is not part of this build yet "
+            f"({planned[value]} adds it)"
+        )
+    known = ", ".join(built)
+    later = ", ".join(planned)
+    raise ValueError(
+        f"{section}.{tag}: unknown {noun} {value!r}; this build has {known} (later: {later})"
+    )
+
+
+class GainsConfig(Section):
     """``control.gains``: PID gains on the affine error, and the diagonal gain matrix G."""
 
     p: float = Field(4.0, gt=0, description="proportional gain P (1/s)")
@@ -54,7 +108,7 @@ class GainsConfig(_Section):
         return v
 
 
-class ControlConfig(_Section):
+class ControlConfig(Section):
     """``control``: the fixed-rate servo loop."""
 
     rate_hz: float = Field(50.0, ge=10, le=250)
@@ -88,7 +142,7 @@ class ControlConfig(_Section):
     )
 
 
-class CalibrationConfig(_Section):
+class CalibrationConfig(Section):
     """``calibration``: the test movements that estimate the Jacobian."""
 
     step_deg: float | list[float] = Field(3.0, description="test-movement step per joint")
@@ -118,7 +172,7 @@ class CalibrationConfig(_Section):
         return v
 
 
-class SafetyConfig(_Section):
+class SafetyConfig(Section):
     """``safety``: limits and watchdogs."""
 
     joint_margin_deg: float = Field(2.0, ge=0, le=20)
@@ -128,7 +182,7 @@ class SafetyConfig(_Section):
     overrun_ticks: int = Field(10, ge=1)
 
 
-class TrackerSection(_Section):
+class TrackerSection(Section):
     """``tracker``: options handed to the marker tracker and its per-camera filter."""
 
     alpha: float = Field(1.0, gt=0, le=1, description="exponential averaging factor")
@@ -136,7 +190,7 @@ class TrackerSection(_Section):
     max_affine_px: float = Field(3.0, gt=0, description="affine-consistency bound")
 
 
-class ApiConfig(_Section):
+class ApiConfig(Section):
     """``api``: where the REST API listens."""
 
     host: str = "127.0.0.1"
@@ -147,7 +201,7 @@ class ApiConfig(_Section):
     cors_origins: list[str] = Field(default_factory=list)
 
 
-class RerunConfig(_Section):
+class RerunConfig(Section):
     """``telemetry.rerun``: where live telemetry goes.
 
     Accepts DESIGN.md's short forms: ``off``, ``spawn``, ``{save: PATH}``,
@@ -176,34 +230,37 @@ class RerunConfig(_Section):
         return v
 
 
-class TelemetryConfig(_Section):
+class TelemetryConfig(Section):
     """``telemetry``."""
 
     rerun: RerunConfig = RerunConfig()
 
 
-class StoreConfig(_Section):
+class StoreConfig(Section):
     """``store``: the SQLite database."""
 
     path: str = "var/cell.db"
 
 
-class CellConfig(_Section):
+class CellConfig(Section):
     """The whole file.
 
-    ``robot``, ``cameras``, ``objects`` and ``table`` describe the cell; for the simulated
-    cell they are the scene of :mod:`drivers.sim.scene` (omitted: the built-in cell), and
-    ``robot`` also takes ``time`` (``virtual``, the default, or ``wall``) and ``seed``.
+    ``robot`` and ``cameras`` describe the cell's devices, one model per kind (see the
+    module docstring); ``world`` is the simulated world, which a cell that simulates
+    nothing refuses. Omitted, ``robot`` is the simulated arm, ``cameras`` the built-in
+    cell's two simulated cameras and ``world`` its table with three dice. Today's
+    top-level ``objects:`` and ``table:`` load as ``world``.
     """
 
-    robot: dict[str, Any] = Field(default_factory=dict)
-    cameras: list[dict[str, Any]] | None = Field(
-        None, description="camera list; omitted means the built-in cell's two cameras"
+    robot: RobotSection = Field(default_factory=SimRobotConfig)
+    cameras: list[CameraSection] = Field(
+        min_length=1,
+        max_length=16,
+        description="the cameras; omitted means the built-in cell's two simulated cameras",
     )
-    objects: list[dict[str, Any]] | None = Field(
-        None, description="sim only: dice and clutter; omitted means the built-in three dice"
+    world: WorldConfig | None = Field(
+        None, description="the simulated world (objects, table); none when nothing is simulated"
     )
-    table: dict[str, Any] | None = None
     control: ControlConfig = ControlConfig()
     calibration: CalibrationConfig = CalibrationConfig()
     safety: SafetyConfig = SafetyConfig()
@@ -212,56 +269,153 @@ class CellConfig(_Section):
     telemetry: TelemetryConfig = TelemetryConfig()
     store: StoreConfig = StoreConfig()
 
-    @model_validator(mode="after")
-    def _check_cell(self) -> CellConfig:
-        time_mode = self.robot.get("time", "virtual")
-        if time_mode not in ("virtual", "wall"):
-            raise ValueError("robot.time must be 'virtual' or 'wall'")
-        seed = self.robot.get("seed", 0)
-        if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-            raise ValueError("robot.seed must be a whole number ≥ 0")
-        # Validate the scene now, so a bad file fails at load with the key named.
-        self.scene()
-        return self
+    @model_validator(mode="before")
+    @classmethod
+    def _kinds(cls, data: Any) -> Any:
+        """Kinds first (they pick the models), then the world where something is simulated."""
+        if not isinstance(data, dict):
+            return data
+        data = lift_world(data)
+        robot = data.get("robot", {})
+        if robot is None:
+            robot = {}
+        driver = robot.get("driver", "sim") if isinstance(robot, dict) else "sim"
+        cameras = data.get("cameras")
+        sources: list[Any] = []
+        if isinstance(cameras, list):
+            cameras = [
+                {"source": "sim", **c} if isinstance(c, dict) and "source" not in c else c
+                for c in cameras
+            ]
+            sources = [c.get("source") if isinstance(c, dict) else None for c in cameras]
+        simulated = driver == "sim" or "sim" in sources
+        if "world" in data and data["world"] is not None and not simulated:
+            raise ValueError(
+                f"world: only the simulator reads this section, and this cell simulates "
+                f"nothing (robot.driver is {driver!r} and no camera has source: sim)"
+            )
+        _kind("robot", "driver", driver, ROBOT_DRIVERS, PLANNED_DRIVERS)
+        for i, source in enumerate(sources):
+            if source is not None:
+                _kind(f"cameras[{i}]", "source", source, CAMERA_SOURCES, PLANNED_SOURCES)
+        out = dict(data)
+        if isinstance(robot, dict):
+            out["robot"] = {"driver": "sim", **robot}
+        if cameras is None:
+            if driver != "sim":
+                raise ValueError(
+                    f"cameras: a cell whose robot.driver is {driver!r} lists its cameras"
+                )
+            out["cameras"] = [c.model_dump() for c in SceneConfig().cameras]
+        else:
+            out["cameras"] = cameras
+        if simulated and out.get("world") is None:
+            out["world"] = {}
+        return out
+
+    @field_validator("cameras")
+    @classmethod
+    def _unique_cameras(cls, v: list[CameraSection]) -> list[CameraSection]:
+        names = [c.name for c in v]
+        dup = {n for n in names if names.count(n) > 1}
+        if dup:
+            raise ValueError(f"camera names must be unique; repeated: {', '.join(sorted(dup))}")
+        return v
+
+    @property
+    def simulates(self) -> bool:
+        """Whether any part of the cell is simulated (so the world is read)."""
+        return self.driver == "sim" or any(c.source == "sim" for c in self.cameras)
 
     @property
     def time_mode(self) -> Literal["virtual", "wall"]:
-        """``virtual`` (the simulated cell steps in lockstep) or ``wall``."""
-        return "wall" if self.robot.get("time") == "wall" else "virtual"
+        """``virtual`` (the simulated cell steps in lockstep) or ``wall``; a real robot
+        always runs on the wall clock."""
+        return self.robot.time if isinstance(self.robot, SimRobotConfig) else "wall"
 
     @property
     def seed(self) -> int:
         """Seed of the simulation's random draws (camera noise)."""
-        return int(self.robot.get("seed", 0))
+        return self.robot.seed if isinstance(self.robot, SimRobotConfig) else 0
 
     @property
     def driver(self) -> str:
-        """Which robot driver owns the robot (``sim`` only, so far)."""
-        return str(self.robot.get("driver", "sim"))
+        """Which robot driver owns the robot (``robot.driver``)."""
+        return str(self.robot.driver)
 
     def scene(self) -> SceneConfig:
-        """The simulated cell's validated scene.
+        """The simulator's input: the simulated robot (or, watching a real robot, the arm
+        model the simulated cameras render), the simulated cameras and the world.
 
         Raises:
-            ConfigError: naming the key and the reason.
+            ConfigError: the cell simulates nothing.
         """
-        robot = {k: v for k, v in self.robot.items() if k not in ("time", "seed")}
-        data: dict[str, Any] = {"robot": robot}
-        for key in ("cameras", "objects", "table"):
-            val = getattr(self, key)
-            if val is not None:
-                data[key] = val
-        return parse_scene(data, source="config")
+        if not self.simulates or self.world is None:
+            raise ConfigError("this cell simulates nothing: it has no scene", key="world")
+        robot = self.robot if isinstance(self.robot, SimRobotConfig) else SimRobotConfig()
+        cameras = [c for c in self.cameras if isinstance(c, SimCameraConfig)]
+        return SceneConfig(robot=robot, cameras=cameras, world=self.world)
 
 
-_ENV: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("CELL_API_TOKEN", ("api", "token")),
-    ("CELL_API_HOST", ("api", "host")),
-    ("CELL_API_PORT", ("api", "port")),
-    ("CELL_STORE_PATH", ("store", "path")),
-    ("CELL_CONTROL_RATE_HZ", ("control", "rate_hz")),
-    ("CELL_TELEMETRY", ("telemetry", "rerun", "mode")),
-)
+class EnvOverrides(BaseSettings):
+    """The environment variables that override the file, each named ``CELL_`` + field."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="CELL_", env_ignore_empty=True, extra="ignore", frozen=True
+    )
+
+    api_token: str | None = Field(None, json_schema_extra={"key": "api.token"})
+    api_host: str | None = Field(None, json_schema_extra={"key": "api.host"})
+    api_port: int | None = Field(None, json_schema_extra={"key": "api.port"})
+    store_path: str | None = Field(None, json_schema_extra={"key": "store.path"})
+    control_rate_hz: float | None = Field(None, json_schema_extra={"key": "control.rate_hz"})
+    telemetry: Literal["off", "save", "spawn", "connect"] | None = Field(
+        None, json_schema_extra={"key": "telemetry.rerun.mode"}
+    )
+
+    @staticmethod
+    def variable(field: str) -> str:
+        """The environment variable of a field."""
+        return f"CELL_{field.upper()}"
+
+    def keys(self) -> dict[str, tuple[str, Any]]:
+        """config key -> (variable, value) for each variable that is set."""
+        out: dict[str, tuple[str, Any]] = {}
+        for name, info in type(self).model_fields.items():
+            value = getattr(self, name)
+            extra = info.json_schema_extra
+            if value is not None and isinstance(extra, dict):
+                out[str(extra["key"])] = (self.variable(name), value)
+        return out
+
+
+class _GivenEnv(EnvSettingsSource):
+    """The environment source, reading a given mapping instead of ``os.environ``."""
+
+    def __init__(self, settings_cls: type[BaseSettings], env: Mapping[str, str]) -> None:
+        self._given = dict(env)
+        super().__init__(settings_cls)
+
+    def _load_env_vars(self) -> Mapping[str, str | None]:
+        return parse_env_vars(
+            self._given, self.case_sensitive, self.env_ignore_empty, self.env_parse_none_str
+        )
+
+
+def read_env(env: Mapping[str, str] | None = None) -> EnvOverrides:
+    """The environment overrides, from ``os.environ`` (or ``env``).
+
+    Raises:
+        ConfigError: a variable's value is invalid; the message names the variable.
+    """
+    try:
+        if env is None:
+            return EnvOverrides()
+        return EnvOverrides.model_validate(_GivenEnv(EnvOverrides, env)())
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        var = EnvOverrides.variable(str(first["loc"][0]))
+        raise ConfigError(f"{var}: {first['msg']}", key=var, reason=first["msg"]) from None
 
 
 def load_config(path: str | Path | None = None, env: Mapping[str, str] | None = None) -> CellConfig:
@@ -281,24 +435,35 @@ def load_config(path: str | Path | None = None, env: Mapping[str, str] | None = 
         try:
             loaded = yaml.safe_load(text)
         except yaml.YAMLError as exc:
-            raise ConfigError(f"config file {where} is not valid YAML: {exc}") from exc
+            mark = getattr(exc, "problem_mark", None)
+            at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+            raise ConfigError(f"config file {where} is not valid YAML{at}") from None
         if loaded is None:
             loaded = {}
         if not isinstance(loaded, dict):
             raise ConfigError(f"config file {where} must hold a mapping of sections")
         raw = loaded
-    env = os.environ if env is None else env
-    for var, keys in _ENV:
-        if env.get(var):
-            node = raw
-            for k in keys[:-1]:
-                child = node.get(k)
-                if not isinstance(child, dict):
-                    child = {}
-                    node[k] = child
-                node = child
-            node[keys[-1]] = env[var]
-    return parse_config(raw, where)
+    overrides = read_env(env).keys()
+    for key, (_var, value) in overrides.items():
+        *parents, leaf = key.split(".")
+        node = raw
+        for k in parents:
+            child = node.get(k)
+            if not isinstance(child, dict):
+                # a short form (telemetry.rerun: off) becomes its explicit mapping
+                child = {"mode": child} if isinstance(child, str) else {}
+                node[k] = child
+            node = child
+        node[leaf] = value
+    try:
+        return parse_config(raw, where)
+    except ConfigError as exc:
+        key = str(exc.details.get("key", ""))
+        if key in overrides:
+            raise ConfigError(
+                f"{exc.message} (set by {overrides[key][0]})", **exc.details
+            ) from None
+        raise
 
 
 def parse_config(raw: Mapping[str, Any], where: str = "the configuration") -> CellConfig:
@@ -307,21 +472,16 @@ def parse_config(raw: Mapping[str, Any], where: str = "the configuration") -> Ce
     Raises:
         ConfigError: naming the key and the reason for the first problem.
     """
+    data = dict(raw)
+    top_level = "world" not in data and any(k in data for k in ("objects", "table"))
     try:
-        return CellConfig.model_validate(dict(raw))
-    except ConfigError as exc:
-        raise ConfigError(f"{where}: {exc.message}", **exc.details) from None
+        return CellConfig.model_validate(data)
     except ValidationError as exc:
-        first = exc.errors()[0]
-        key = ".".join(str(p) for p in first["loc"]) or "(top level)"
-        msg = first["msg"]
-        if first["type"] == "extra_forbidden":
-            msg = "unknown key"
-        raise ConfigError(
-            f"{where}: {key}: {msg}",
-            key=key,
-            problems=[
-                {"key": ".".join(str(p) for p in e["loc"]), "reason": e["msg"]}
-                for e in exc.errors()
-            ],
-        ) from exc
+        raise config_error(
+            exc, CellConfig, where=f"{where}: ", rename={"world.": ""} if top_level else None
+        ) from None
+
+
+def config_schema() -> dict[str, Any]:
+    """The JSON schema of the config file (every section, every kind this build has)."""
+    return CellConfig.model_json_schema()

@@ -15,15 +15,18 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("cell", "drivers", "api", "tasks", "tools")
 
-# Which project modules each layer may import (prefix match on dotted names).
+# Which project modules each layer may import (prefix match on dotted names; a ``*``
+# stands for any one name).
 ALLOWED: dict[str, tuple[str, ...]] = {
     "cell": (),
     "cell.core": ("cell.core",),
     "cell.vision": ("cell.core", "cell.vision"),
     # The config validates each driver's own keys with that driver's config model, which
     # is plain pydantic: drivers.<kind>.config imports neither pybullet nor a socket.
-    "cell.config": ("cell.core", "cell.vision", "cell.config", "drivers.config"),
-    "cell.runtime": ("cell", "drivers.base", "drivers.config"),
+    # (Importing drivers.sim.config runs drivers/sim/__init__.py, which loads pybullet
+    # only on first use of SimCell; tests/cell/test_config.py checks that.)
+    "cell.config": ("cell.core", "cell.vision", "cell.config", "drivers.*.config"),
+    "cell.runtime": ("cell", "drivers.base", "drivers.*.config"),
     "cell.runtime.build": ("cell", "drivers"),
     "drivers": ("cell.core", "drivers"),
     "tasks": ("cell", "drivers.base", "tasks"),
@@ -45,14 +48,6 @@ IMPURE = (
     "rerun",
     "httpx",
 )
-
-
-# Crossings still being removed (issue #11 item 2: config sections per driver, build.py).
-# Each entry must go; the test fails if one is no longer needed, so the list only shrinks.
-PENDING: set[tuple[str, str]] = {
-    ("cell.config", "drivers.sim.scene"),
-    ("cell.runtime.coordinator", "drivers.sim"),
-}
 
 
 def _module_name(path: Path) -> str:
@@ -95,6 +90,12 @@ def _sources() -> list[Path]:
     return sorted(p for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py"))
 
 
+def _allows(allowed: str, name: str) -> bool:
+    """Whether ``name`` is ``allowed`` or inside it; ``*`` in ``allowed`` is any one name."""
+    want, parts = allowed.split("."), name.split(".")
+    return len(parts) >= len(want) and all(w in ("*", p) for w, p in zip(want, parts, strict=False))
+
+
 def _is_project(name: str) -> bool:
     return name.split(".")[0] in PACKAGES
 
@@ -111,17 +112,11 @@ def test_imports_follow_the_layers(path: Path) -> None:
     assert layer, f"{module} belongs to no layer; add it to ALLOWED"
     allowed = ALLOWED[layer]
     bad = []
-    pending_seen: set[tuple[str, str]] = set()
     for line, name in _imports(path, module):
         if not _is_project(name) or not _exists(name):
             continue  # third-party, or ``from pkg import name`` naming a class
-        if not any(name == a or name.startswith(a + ".") for a in allowed):
-            if (module, name) in PENDING:
-                pending_seen.add((module, name))
-                continue
+        if not any(_allows(a, name) for a in allowed):
             bad.append(f"line {line}: {name}")
-    stale = {p for p in PENDING if p[0] == module} - pending_seen
-    assert not stale, f"remove {stale} from PENDING: the crossing is gone"
     assert not bad, f"{module} ({layer}) imports outside its layer: {bad}"
 
 
@@ -148,4 +143,9 @@ def test_the_rule_catches_a_violation(tmp_path: Path) -> None:
     assert "cell.runtime.coordinator" in names
     assert "asyncio" in names
     assert _layer("cell.core.x") == "cell.core"
-    assert not any("cell.runtime.coordinator".startswith(a) for a in ALLOWED["cell.core"])
+    assert not any(_allows(a, "cell.runtime.coordinator") for a in ALLOWED["cell.core"])
+    # a wildcard stands for one name, and a driver's config module is not its driver
+    assert _allows("drivers.*.config", "drivers.sim.config")
+    assert not _allows("drivers.*.config", "drivers.sim.world")
+    assert not _allows("drivers.*.config", "drivers.sim")
+    assert not any(_allows(a, "drivers.sim") for a in ALLOWED["cell.config"])

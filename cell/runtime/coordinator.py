@@ -198,27 +198,18 @@ class CellRuntime:
 
     @classmethod
     def from_config(cls, config: CellConfig, *, store: Store | None = None) -> CellRuntime:
-        """Build the runtime for ``config``; only the simulated robot exists so far."""
-        from cell.runtime.tracking import build_detector
-        from drivers.sim import SimCell
+        """Build the runtime for ``config``: its devices come from :func:`build_cell`."""
+        from cell.runtime.build import build_cell
 
-        if config.driver != "sim":
-            raise ConfigError(f"robot.driver {config.driver!r} is not available")
-        pacing: Literal["virtual", "realtime"] = (
-            "virtual" if config.time_mode == "virtual" else "realtime"
-        )
-        sim = SimCell(config.scene(), seed=config.seed, pacing=pacing)
-        clock: Clock = VirtualClock(sim) if pacing == "virtual" else WallClock(sim.wall_origin)
-        cams: dict[str, Camera] = {name: sim.cameras[name] for name in sim.camera_names}
-        detectors = {name: build_detector(config, name) for name in cams}
+        parts = build_cell(config)
         return cls(
             config,
-            robot=sim.robot,
-            cameras=cams,
-            clock=clock,
+            robot=parts.robot,
+            cameras=parts.cameras,
+            clock=parts.clock,
             store=store or Store(config.store.path),
-            detectors=detectors,
-            sim=sim,
+            detectors=parts.detectors,
+            sim=parts.sim,
         )
 
     async def start(self) -> None:

@@ -784,7 +784,7 @@ def test_bench_sim_is_registered_and_prints_figures(capsys: pytest.CaptureFixtur
 def test_a_scene_round_trips_through_a_plain_dict() -> None:
     scene = SceneConfig()
     data = scene.model_dump()
-    data["objects"].append(
+    data["world"]["objects"].append(
         {
             "name": "box",
             "kind": "clutter",

@@ -109,7 +109,7 @@ def scene_with(
         if brightness is not None:
             cam["brightness"] = brightness
     if objects is not None:
-        data["objects"] = [dict(o) for o in objects]
+        data["world"]["objects"] = [dict(o) for o in objects]
     # Validated as a whole, so object placement is checked as for a scene file.
     return SceneConfig.model_validate(data)
 
