@@ -275,6 +275,7 @@ class CellConfig(Section):
         """Kinds first (they pick the models), then the world where something is simulated."""
         if not isinstance(data, dict):
             return data
+        sim_keys = [k for k in ("world", "objects", "table") if data.get(k) is not None]
         data = lift_world(data)
         robot = data.get("robot", {})
         if robot is None:
@@ -289,9 +290,9 @@ class CellConfig(Section):
             ]
             sources = [c.get("source") if isinstance(c, dict) else None for c in cameras]
         simulated = driver == "sim" or "sim" in sources
-        if "world" in data and data["world"] is not None and not simulated:
+        if sim_keys and not simulated:
             raise ValueError(
-                f"world: only the simulator reads this section, and this cell simulates "
+                f"{sim_keys[0]}: only the simulator reads this, and this cell simulates "
                 f"nothing (robot.driver is {driver!r} and no camera has source: sim)"
             )
         _kind("robot", "driver", driver, ROBOT_DRIVERS, PLANNED_DRIVERS)

@@ -26,6 +26,43 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         return 2
 
 
+def _cmd_config_check(args: argparse.Namespace) -> int:
+    import json
+
+    import yaml
+
+    from cell.config import load_config
+    from cell.core.errors import ConfigError
+
+    try:
+        config = load_config(args.file)
+    except ConfigError as err:
+        print(f"cell config check: {err.message}", file=sys.stderr)
+        return 2
+    data = config.model_dump(mode="json")
+    if data["api"]["token"] is not None:
+        # a secret: say that it is set, never print it
+        data["api"]["token"] = None
+        print("cell config check: api.token is set (not shown)", file=sys.stderr)
+    if args.format == "json":
+        print(json.dumps(data, indent=2))
+    else:
+        print(
+            yaml.safe_dump(data, sort_keys=False, allow_unicode=True, default_flow_style=None),
+            end="",
+        )
+    return 0
+
+
+def _cmd_config_schema(args: argparse.Namespace) -> int:
+    import json
+
+    from cell.config import config_schema
+
+    print(json.dumps(config_schema(), indent=2))
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from tools import bench
 
@@ -62,6 +99,19 @@ def build_parser() -> argparse.ArgumentParser:
     serve = sub.add_parser("serve", help="run the REST API (uvicorn) for the cell")
     serve.add_argument("--config", metavar="F", help="cell YAML file (default: built-in cell)")
     serve.set_defaults(func=_cmd_serve)
+
+    config = sub.add_parser("config", help="validate a cell YAML file, or print its schema")
+    config_sub = config.add_subparsers(dest="config_command", required=True, metavar="ACTION")
+    check = config_sub.add_parser(
+        "check",
+        help="validate a file (with the CELL_* environment overrides) and print the "
+        "resolved config, every default filled in; exit 2 on a problem",
+    )
+    check.add_argument("file", nargs="?", metavar="F", help="cell YAML file (default: built-in)")
+    check.add_argument("--format", choices=["yaml", "json"], default="yaml")
+    check.set_defaults(func=_cmd_config_check)
+    schema = config_sub.add_parser("schema", help="print the config file's JSON schema")
+    schema.set_defaults(func=_cmd_config_schema)
 
     from tools import local
 

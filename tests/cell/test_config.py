@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
+import yaml
 
 from cell.config import load_config, parse_config
 from cell.core.errors import ConfigError
@@ -49,3 +54,320 @@ def test_unreadable_and_malformed_files(tmp_path: Path) -> None:
     bad.write_text("control: [1, 2\n", encoding="utf-8")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load_config(bad)
+
+
+# --- the cell's kinds, the world, and files written for earlier formats -------------------
+
+# ../shared/DESIGN.md's example, verbatim: it must load unchanged.
+DESIGN_EXAMPLE = """\
+robot:   {driver: sim}                          # sim | abb | abb-egm
+cameras:                                        # any number
+  - {name: left,  source: sim, position: [3.2, -0.96, 1.3], look_at: [0.9, 0, 0.8],
+     fov_deg: 30, resolution: [640, 480], rate_hz: 30, noise_px: 0.1}
+  - {name: right, source: sim, position: [3.2,  0.96, 1.3], look_at: [0.9, 0, 0.8],
+     fov_deg: 30, resolution: [640, 480], rate_hz: 30}   # 2.5 m away, 45° apart
+world:                                          # the simulated world: sim robot or sim cameras
+  objects:                                      # (top-level objects:/table: still load)
+    - {name: dice1, kind: dice, size_m: 0.04, color: green, position: [0.9, -0.3, 0.42]}
+    - {name: pad, kind: place, position: [1.0, 0.25, 0.40]}
+control: {rate_hz: 50, gains: {p: 4.0}, stale_ms: 150}
+api:     {host: 127.0.0.1, port: 8000}          # token from CELL_API_TOKEN
+telemetry: {rerun: {save: runs/cell.rrd}}       # or spawn / connect: URL / off
+store:   {path: var/cell.db}
+"""
+
+# ../shared/tools/random-scene --seed 7 --cameras 3 --noise 0.3, verbatim.
+RANDOM_SCENE = """\
+# random-scene --seed 7: 3 cameras spread over 49 degrees
+robot: {driver: sim}
+cameras:
+  - {name: cam1, source: sim, position: [3.73, -1.99, 0.44], look_at: [0.9, 0.0, 0.8], fov_deg: 26.4, resolution: [640, 480], rate_hz: 30, noise_px: 0.3}
+  - {name: cam2, source: sim, position: [3.43, -0.47, 1.08], look_at: [0.9, 0.0, 0.8], fov_deg: 24.2, resolution: [640, 480], rate_hz: 25, noise_px: 0.3}
+  - {name: cam3, source: sim, position: [3.41, 0.64, 0.55], look_at: [0.9, 0.0, 0.8], fov_deg: 29.1, resolution: [800, 600], rate_hz: 20, noise_px: 0.3}
+control: {rate_hz: 40}
+"""  # noqa: E501
+
+# A scene file of the earlier format: top-level objects and table, cameras without source.
+OLD_SCENE = """\
+cameras:
+  - {name: a, distance: 2.5, azimuth: -20, elevation: 10}
+  - {name: b, distance: 2.5, azimuth: 25, elevation: 10, noise_px: 0.2}
+objects:
+  - {name: d1, kind: dice, color: red, position: [0.9, -0.2, 0.47]}
+table: {height_m: 0.45}
+"""
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _write(tmp_path: Path, text: str, name: str = "cell.yaml") -> Path:
+    path = tmp_path / name
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def test_design_example_loads_unchanged(tmp_path: Path) -> None:
+    cfg = load_config(_write(tmp_path, DESIGN_EXAMPLE), env={})
+    scene = cfg.scene()
+    assert [o.name for o in scene.objects] == ["dice1"]  # the simulated bodies
+    assert [(p.name, p.position) for p in scene.places] == [("pad", (1.0, 0.25, 0.40))]
+    assert [c.name for c in cfg.cameras] == ["left", "right"]
+    assert cfg.cameras[0].noise_px == 0.1 and cfg.telemetry.rerun.save == "runs/cell.rrd"
+
+
+def test_random_scene_output_loads_unchanged(tmp_path: Path) -> None:
+    cfg = load_config(_write(tmp_path, RANDOM_SCENE), env={})
+    assert [c.noise_px for c in cfg.scene().cameras] == [0.3, 0.3, 0.3]
+    assert cfg.control.rate_hz == 40
+    assert len(cfg.scene().objects) == 3  # the file names no world: the built-in dice
+
+
+def test_top_level_objects_and_table_are_the_world(tmp_path: Path) -> None:
+    cfg = load_config(_write(tmp_path, OLD_SCENE), env={})
+    assert cfg.world is not None and cfg.world.table.height_m == 0.45
+    assert [o.name for o in cfg.world.objects] == ["d1"]
+    assert [c.source for c in cfg.cameras] == ["sim", "sim"]
+    # the same file as a scene for the simulator alone gives the same world
+    from drivers.sim.config import load_scene
+
+    assert load_scene(_write(tmp_path, OLD_SCENE, "scene.yaml")).world == cfg.world
+
+
+def test_world_in_both_forms_is_refused() -> None:
+    with pytest.raises(ConfigError, match=r"^the configuration: objects: give the simulated"):
+        parse_config({"objects": [], "world": {"objects": []}})
+
+
+def test_a_bad_top_level_object_is_named_as_the_file_wrote_it() -> None:
+    bad = {"objects": [{"name": "d", "kind": "dice", "position": [0.9, 0.3, 0.1]}]}
+    with pytest.raises(ConfigError) as info:
+        parse_config(bad)
+    assert info.value.details["key"] == "objects[0].position"
+    with pytest.raises(ConfigError) as info:
+        parse_config({"world": bad})
+    assert info.value.details["key"] == "world.objects[0].position"
+
+
+@pytest.mark.parametrize(
+    ("raw", "key", "reason"),
+    [
+        ({"objects": [{"name": "d", "kind": "ball", "position": [0.9, 0, 0.5]}]},
+         "objects[0].kind", "unknown kind 'ball'; use one of dice, clutter, place"),
+        ({"world": {"objects": [{"name": "d", "position": [0.9, 0, 0.5]}]}},
+         "world.objects[0].kind", "missing"),
+        ({"world": {"objects": [{"name": "p", "kind": "place", "position": [1, 0, 0.4],
+                                 "size_m": 0.1}]}},
+         "world.objects[0].size_m", "unknown key; known keys: name, kind, position, yaw_deg"),
+        ({"world": {"objects": [{"name": "p", "kind": "place", "position": [3, 0, 0.4]}]}},
+         "world.objects[0].position", "place 'p' at (3.000, 0.000) m is off the table"),
+        ({"cameras": [{"name": "a", "fov_deg": 500, "distance": 2.5, "azimuth": 0,
+                       "elevation": 0}]},
+         "cameras[0].fov_deg", "Input should be less than or equal to 120"),
+        ({"robot": {"motion": "teleport"}}, "robot.motion", "Input should be 'dynamic' or"),
+        ({"robot": {"seed": True}}, "robot.seed", "Input should be a valid integer"),
+    ],
+)  # fmt: skip
+def test_problems_name_the_key_as_written(raw: dict[str, object], key: str, reason: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        parse_config(raw)
+    assert info.value.details["key"] == key
+    assert str(info.value.details["reason"]).startswith(reason)
+
+
+@pytest.mark.parametrize(
+    ("raw", "key", "sentence"),
+    [
+        ({"robot": {"driver": "abb"}}, "robot.driver",
+         "the 'abb' driver is not part of this build yet (issue #13 adds it)"),
+        ({"robot": {"driver": "abb-egm", "host": "10.0.0.2"}}, "robot.driver",
+         "the 'abb-egm' driver is not part of this build yet (issue #13 adds it)"),
+        ({"cameras": [{"name": "c", "source": "sim", "distance": 2.5, "azimuth": 0,
+                       "elevation": 0}, {"name": "d", "source": "opencv", "device": 0}]},
+         "cameras[1].source",
+         "the 'opencv' camera source is not part of this build yet (issue #15 adds it)"),
+        ({"cameras": [{"name": "r", "source": "replay"}]}, "cameras[0].source",
+         "the 'replay' camera source is not part of this build yet (issue #15 adds it)"),
+        ({"robot": {"driver": "kuka"}}, "robot.driver",
+         "unknown driver 'kuka'; this build has sim (later: abb, abb-egm)"),
+    ],
+)  # fmt: skip
+def test_kinds_this_build_lacks_are_refused_in_one_sentence(
+    raw: dict[str, object], key: str, sentence: str
+) -> None:
+    with pytest.raises(ConfigError) as info:
+        parse_config(raw)
+    assert info.value.message == f"the configuration: {key}: {sentence}"
+    assert info.value.details["key"] == key
+
+
+def test_simulator_keys_in_a_cell_that_simulates_nothing_are_refused() -> None:
+    real = {"robot": {"driver": "abb"}, "cameras": [{"name": "c", "source": "opencv"}]}
+    for key, world in (("world", {}), ("objects", []), ("table", {"height_m": 0.5})):
+        with pytest.raises(ConfigError) as info:
+            parse_config({**real, key: world})
+        assert info.value.details["key"] == key
+        assert info.value.message == (
+            f"the configuration: {key}: only the simulator reads this, and this cell "
+            "simulates nothing (robot.driver is 'abb' and no camera has source: sim)"
+        )
+
+
+def test_the_simulated_robot_owns_time_and_seed() -> None:
+    cfg = parse_config({"robot": {"time": "wall", "seed": 7, "motion": "instant"}})
+    assert (cfg.time_mode, cfg.seed, cfg.scene().robot.motion) == ("wall", 7, "instant")
+    assert cfg.simulates and cfg.driver == "sim"
+
+
+_NO_SIMULATOR = """
+import sys
+from cell.config import load_config
+cfg = load_config(sys.argv[1] if len(sys.argv) > 1 else None, env={})
+assert cfg.driver == "sim" and cfg.scene().cameras
+loaded = sorted(m for m in sys.modules if m.split(".")[0] in ("drivers", "pybullet"))
+print(" ".join(loaded))
+"""
+
+
+@pytest.mark.parametrize("text", [None, DESIGN_EXAMPLE, OLD_SCENE])
+def test_loading_imports_no_simulator_and_no_driver(tmp_path: Path, text: str | None) -> None:
+    """Reading a config loads the drivers' config models only: no pybullet, no driver."""
+    args = [] if text is None else [str(_write(tmp_path, text))]
+    out = subprocess.run(
+        [sys.executable, "-c", _NO_SIMULATOR, *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
+    assert out.returncode == 0, out.stderr
+    loaded = set(out.stdout.split())
+    assert "pybullet" not in loaded
+    # the sim's config model and the pure geometry it checks cameras and objects with
+    assert loaded == {
+        "drivers",
+        "drivers.sim",
+        "drivers.sim.config",
+        "drivers.sim.model",
+        "drivers.sim.optics",
+    }
+
+
+# --- environment overrides (pydantic-settings) -------------------------------------------
+
+
+def test_environment_is_read_from_the_process(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("CELL_API_TOKEN", "t" * 20)
+    monkeypatch.setenv("CELL_API_HOST", "0.0.0.0")
+    monkeypatch.setenv("CELL_API_PORT", "8123")
+    monkeypatch.setenv("CELL_TELEMETRY", "spawn")
+    monkeypatch.setenv("CELL_STORE_PATH", "")  # empty: not set
+    cfg = load_config(None)
+    assert (cfg.api.token, cfg.api.host, cfg.api.port) == ("t" * 20, "0.0.0.0", 8123)
+    assert cfg.telemetry.rerun.mode == "spawn" and cfg.store.path == "var/cell.db"
+
+
+def test_environment_overrides_a_short_form(tmp_path: Path) -> None:
+    path = _write(tmp_path, "telemetry: {rerun: spawn}\n")
+    cfg = load_config(path, env={"CELL_TELEMETRY": "off"})
+    assert cfg.telemetry.rerun.mode == "off"
+
+
+@pytest.mark.parametrize(
+    ("env", "message"),
+    [
+        ({"CELL_API_PORT": "eighty"}, "CELL_API_PORT: Input should be a valid integer"),
+        ({"CELL_TELEMETRY": "loud"}, "CELL_TELEMETRY: Input should be 'off', 'save'"),
+        (
+            {"CELL_CONTROL_RATE_HZ": "500"},
+            "the built-in configuration: control.rate_hz: Input should be less than or "
+            "equal to 250 (set by CELL_CONTROL_RATE_HZ)",
+        ),
+        ({"CELL_API_TOKEN": "short"}, "api.token: String should have at least 16 characters"),
+    ],
+)
+def test_bad_environment_values_name_the_variable(env: dict[str, str], message: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        load_config(None, env=env)
+    assert message in info.value.message
+
+
+# --- the command line ------------------------------------------------------------------
+
+
+def _cell(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    base = {k: v for k, v in os.environ.items() if not k.startswith("CELL_")}
+    return subprocess.run(
+        [sys.executable, "-m", "tools.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+        env={**base, "PYTHONPATH": str(ROOT), **(env or {})},
+    )
+
+
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [
+        ("robot: {driver: abb}\ncameras: [{name: c, source: opencv}]\n", "robot.driver"),
+        ("cameras:\n  - {name: c, source: opencv, device: 0}\n", "cameras[0].source"),
+    ],
+)
+def test_serve_with_a_driver_not_built_fails_at_start_in_one_line(
+    tmp_path: Path, text: str, key: str
+) -> None:
+    path = _write(tmp_path, text)
+    out = _cell("serve", "--config", str(path))
+    assert out.returncode == 2
+    assert out.stdout == ""
+    assert out.stderr.count("\n") == 1 and "Traceback" not in out.stderr
+    assert out.stderr.startswith(f"cell serve: {path}: {key}: the ")
+    assert "is not part of this build yet" in out.stderr
+
+
+def test_config_check_prints_the_resolved_config_that_loads_again(tmp_path: Path) -> None:
+    path = _write(tmp_path, OLD_SCENE + "control: {rate_hz: 60}\n")
+    out = _cell("config", "check", str(path), env={"CELL_API_PORT": "9001"})
+    assert out.returncode == 0, out.stderr
+    resolved = yaml.safe_load(out.stdout)
+    assert resolved["api"]["port"] == 9001 and resolved["control"]["rate_hz"] == 60
+    assert resolved["world"]["table"]["height_m"] == 0.45  # top-level table, as world
+    assert resolved["control"]["gains"]["p"] == 4.0  # every default filled in
+    again = _write(tmp_path, out.stdout, "resolved.yaml")
+    assert load_config(again, env={}) == load_config(path, env={"CELL_API_PORT": "9001"})
+
+    as_json = _cell("config", "check", str(path), "--format", "json")
+    assert json.loads(as_json.stdout)["cameras"][1]["noise_px"] == 0.2
+
+
+def test_config_check_never_prints_the_token() -> None:
+    out = _cell("config", "check", env={"CELL_API_TOKEN": "s3cret-token-0123456789"})
+    assert out.returncode == 0
+    assert "s3cret" not in out.stdout + out.stderr
+    assert "api.token is set (not shown)" in out.stderr
+
+
+@pytest.mark.parametrize(
+    ("text", "line"),
+    [
+        ("control: {rate_hz: 500}\n", "control.rate_hz: Input should be less than or equal"),
+        ("cameras: [{name: a, source: replay}]\n", "cameras[0].source: the 'replay' camera"),
+        ("control: [1, 2\n", "is not valid YAML at line 2"),
+    ],
+)
+def test_config_check_refuses_a_bad_file_in_one_line(tmp_path: Path, text: str, line: str) -> None:
+    path = _write(tmp_path, text)
+    out = _cell("config", "check", str(path))
+    assert out.returncode == 2 and out.stdout == ""
+    assert out.stderr.count("\n") == 1 and line in out.stderr
+
+
+def test_config_schema_is_the_json_schema_of_every_section() -> None:
+    out = _cell("config", "schema")
+    assert out.returncode == 0, out.stderr
+    schema = json.loads(out.stdout)
+    assert set(schema["properties"]) >= {"robot", "cameras", "world", "control", "api"}
+    kinds = json.dumps(schema["$defs"]["WorldConfig"])
+    assert "PlaceConfig" in kinds and "ObjectConfig" in kinds
+    assert schema["$defs"]["RobotConfig"]["properties"]["driver"]["const"] == "sim"
