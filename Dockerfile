@@ -14,6 +14,8 @@ COPY cell ./cell
 COPY drivers ./drivers
 COPY api ./api
 COPY tasks ./tasks
+# the console script `cell` is tools.cli:main
+COPY tools ./tools
 RUN pip install --no-cache-dir -c constraints.txt .
 
 RUN useradd --create-home cell
