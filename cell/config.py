@@ -37,6 +37,7 @@ from pydantic import BaseModel, Field, ValidationError, field_validator, model_v
 from pydantic_settings import BaseSettings, EnvSettingsSource, SettingsConfigDict
 from pydantic_settings.sources.utils import parse_env_vars
 
+from cell.core.control import BroydenConfig, ErrorMode, Gain, GainDiagonal, LookaheadS
 from cell.core.errors import ConfigError
 from cell.core.schema import Section, config_error
 from drivers.sim.config import CameraConfig as SimCameraConfig
@@ -91,19 +92,23 @@ def _kind(
 
 
 class GainsConfig(Section):
-    """``control.gains``: PID gains on the affine error, and the diagonal gain matrix G."""
+    """``control.gains``: PID gains on the affine error, and the diagonal gain matrix G.
 
-    p: float = Field(4.0, gt=0, description="proportional gain P (1/s)")
-    i: float = Field(0.0, ge=0, description="integral gain I (1/s²)")
-    d: float = Field(0.0, ge=0, description="derivative gain D (dimensionless)")
-    g: list[float] | None = Field(
+    Each is the controller's own setting (:mod:`cell.core.control`); the file also refuses
+    a P of 0 (the loop would never move) and G entries that are not positive.
+    """
+
+    p: Annotated[Gain, Field(gt=0)] = Field(4.0, description="proportional gain P (1/s)")
+    i: Gain = Field(0.0, description="integral gain I (1/s²)")
+    d: Gain = Field(0.0, description="derivative gain D (dimensionless)")
+    g: GainDiagonal | None = Field(
         None, description="diagonal of G, 6 per camera (or 6, repeated); default all 1"
     )
 
     @field_validator("g")
     @classmethod
-    def _g(cls, v: list[float] | None) -> list[float] | None:
-        if v is not None and (not v or len(v) % 6 or any(not x > 0 for x in v)):
+    def _g(cls, v: tuple[float, ...] | None) -> tuple[float, ...] | None:
+        if v is not None and any(not x > 0 for x in v):
             raise ValueError("give 6 (or 6 per camera) positive gain-matrix entries")
         return v
 
@@ -114,8 +119,8 @@ class ControlConfig(Section):
     rate_hz: float = Field(50.0, ge=10, le=250)
     gains: GainsConfig = GainsConfig()
     stale_ms: float = Field(150.0, gt=0, le=5000)
-    error: Literal["vector", "group"] = "vector"
-    lookahead_s: float = Field(0.0, ge=0, le=1.0)
+    error: ErrorMode = "vector"
+    lookahead_s: LookaheadS = 0.0
     max_joint_speed_deg_s: float = Field(
         30.0, gt=0, le=450, description="velocity clamp on every joint while servoing"
     )
@@ -129,7 +134,9 @@ class ControlConfig(Section):
         0.3, gt=0, le=1, description="gain factor after the trajectory ends (noise averaging)"
     )
     timeout_s: float = Field(30.0, gt=0, description="a move not arrived by then fails")
-    broyden: bool = Field(False, description="refine the Jacobian online while moving")
+    broyden: BroydenConfig = Field(
+        BroydenConfig(), description="online Jacobian refinement; true: on, with the defaults"
+    )
     degrade: bool = Field(False, description="carry on with the remaining cameras when one is lost")
     realtime_priority: bool = Field(
         True,
@@ -477,6 +484,8 @@ def parse_config(raw: Mapping[str, Any], where: str = "the configuration") -> Ce
     top_level = "world" not in data and any(k in data for k in ("objects", "table"))
     try:
         return CellConfig.model_validate(data)
+    except ConfigError as exc:  # raised by a section's own check, key named already
+        raise ConfigError(f"{where}: {exc.message}", **exc.details) from None
     except ValidationError as exc:
         raise config_error(
             exc, CellConfig, where=f"{where}: ", rename={"world.": ""} if top_level else None

@@ -72,17 +72,27 @@ Errors::
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import Annotated, Any, Final, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from cell.core import lie
 from cell.core.errors import ConfigError, UnstableGain
 from cell.core.jacobian import JacobianEstimate, mode_label, weighted_pinv
 from cell.core.lie import AffineError
+from cell.core.schema import Section, config_error
 
 __all__ = [
     "AffinePoseMeter",
@@ -91,6 +101,9 @@ __all__ = [
     "ControlConfig",
     "ControlState",
     "Controller",
+    "Gain",
+    "GainDiagonal",
+    "LookaheadS",
     "StabilityReport",
     "StepInfo",
     "affine_pose",
@@ -242,9 +255,65 @@ def rms_px(displacement: ArrayLike) -> float:
 # --- configuration -------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class BroydenConfig:
-    """Online Jacobian refinement (off by default).
+def _finite_tuple(v: Any) -> Any:
+    """Arrays and lists as plain tuples, so configs compare, hash and serialise like data."""
+    if isinstance(v, np.ndarray | list):
+        return tuple(np.asarray(v, dtype=np.float64).ravel().tolist())
+    return v
+
+
+def _six(v: tuple[float, ...]) -> tuple[float, ...]:
+    if len(v) != N_JOINTS:
+        raise ValueError("needs six positive, finite speeds in rad/s")
+    return v
+
+
+def _six_k(v: tuple[float, ...]) -> tuple[float, ...]:
+    if not v or len(v) % 6:
+        raise ValueError("needs 6 (per mode) or 6k (per mode per camera) entries")
+    return v
+
+
+# One definition of each controller setting, shared by the controller's ControlConfig and
+# the config file's ``control:`` section (cell.config), which adds its own file units.
+Gain = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+"""A PID gain: P (1/s), I (1/s²) or D (dimensionless); finite, ≥ 0."""
+GainDiagonal = Annotated[
+    tuple[Annotated[float, Field(allow_inf_nan=False)], ...],
+    BeforeValidator(_finite_tuple),
+    AfterValidator(_six_k),
+]
+"""The diagonal of G: 6 entries (repeated for every camera) or 6 per camera."""
+LookaheadS = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
+"""How far ahead the feed-forward reads the reference (s), 0..1."""
+
+
+# The controller's names for the keys an operator writes in the file.
+_CONTROL_KEYS: Final = {
+    "control.p": "control.gains.p",
+    "control.i": "control.gains.i",
+    "control.d": "control.gains.d",
+}
+
+
+def _validated(
+    init: Callable[..., None],
+    data: dict[str, Any],
+    model: type[BaseModel],
+    prefix: str,
+    rename: dict[str, str] | None = None,
+) -> None:
+    """Run a model's pydantic ``__init__``; a problem becomes ``ConfigError`` naming the key."""
+    try:
+        init(**data)
+    except ValidationError as exc:
+        raise config_error(exc, model, prefix=prefix, rename=rename) from None
+
+
+class BroydenConfig(Section):
+    """Online Jacobian refinement (thesis §5.4; off by default): ``control.broyden``.
+
+    The file may give ``broyden: true`` for ``{enabled: true}`` with the defaults.
 
     Attributes:
         enabled: refine J during motion.
@@ -258,35 +327,31 @@ class BroydenConfig:
             otherwise grows without bound along unexcited directions when λ < 1.
     """
 
-    enabled: bool = False
-    forgetting: float = 0.98
-    min_step_rad: float = 0.01
-    max_condition_ratio: float = 3.0
-    max_covariance: float = 1e4
+    enabled: bool = Field(False, description="refine the Jacobian online while moving")
+    forgetting: float = Field(0.98, gt=0.0, le=1.0, description="λ, weight of old data")
+    min_step_rad: float = Field(
+        0.01, gt=0.0, allow_inf_nan=False, description="joint motion between updates (rad)"
+    )
+    max_condition_ratio: float = Field(
+        3.0, ge=1.0, description="roll back above this multiple of the calibrated cond(W·J)"
+    )
+    max_covariance: float = Field(1e4, gt=0.0, description="cap on the RLS covariance (rad⁻²)")
 
-    def __post_init__(self) -> None:
-        if not (0.0 < self.forgetting <= 1.0):
-            raise ConfigError(
-                "control.broyden.forgetting must lie in (0, 1]", key="control.broyden.forgetting"
-            )
-        if not (self.min_step_rad > 0.0 and math.isfinite(self.min_step_rad)):
-            raise ConfigError(
-                "control.broyden.min_step_rad must be > 0", key="control.broyden.min_step_rad"
-            )
-        if not self.max_condition_ratio >= 1.0:
-            raise ConfigError(
-                "control.broyden.max_condition_ratio must be ≥ 1",
-                key="control.broyden.max_condition_ratio",
-            )
-        if not self.max_covariance > 0.0:
-            raise ConfigError(
-                "control.broyden.max_covariance must be > 0", key="control.broyden.max_covariance"
-            )
+    @model_validator(mode="before")
+    @classmethod
+    def _short_form(cls, v: Any) -> Any:
+        return {"enabled": v} if isinstance(v, bool) else v
+
+    def __init__(self, **data: Any) -> None:
+        _validated(super().__init__, data, type(self), "control.broyden.")
 
 
-@dataclass(frozen=True)
-class ControlConfig:
-    """Gains and limits of the servo (thesis §3.5, §4.2.5, §4.3).
+class ControlConfig(Section):
+    """Gains and limits of the servo (thesis §3.5, §4.2.5, §4.3), in the controller's units.
+
+    Built from the file's ``control:`` section (:mod:`cell.config`), which shares these
+    settings' definitions (:data:`Gain`, :data:`GainDiagonal`, :data:`LookaheadS`,
+    :class:`BroydenConfig`). A malformed value raises ``ConfigError`` naming the key.
 
     Attributes:
         h: sampling period in s (the control tick).
@@ -301,62 +366,34 @@ class ControlConfig:
         broyden: online Jacobian refinement.
     """
 
-    h: float
-    max_joint_speed: tuple[float, ...]
-    p: float = 4.0
-    i: float = 0.0
-    d: float = 0.0
-    gain_matrix: tuple[float, ...] = (1.0,) * 6
-    integral_limit: float | tuple[float, ...] = math.inf
-    lookahead_s: float = 0.0
+    h: float = Field(gt=0.0, allow_inf_nan=False)
+    max_joint_speed: Annotated[
+        tuple[Annotated[float, Field(gt=0.0, allow_inf_nan=False)], ...],
+        BeforeValidator(_finite_tuple),
+        AfterValidator(_six),
+    ]
+    p: Gain = 4.0
+    i: Gain = 0.0
+    d: Gain = 0.0
+    gain_matrix: GainDiagonal = (1.0,) * 6
+    integral_limit: Annotated[
+        Annotated[float, Field(gt=0.0)] | tuple[Annotated[float, Field(gt=0.0)], ...],
+        BeforeValidator(_finite_tuple),
+    ] = math.inf
+    lookahead_s: LookaheadS = 0.0
     feed_forward: bool = True
     error: ErrorMode = "vector"
-    broyden: BroydenConfig = field(default_factory=BroydenConfig)
+    broyden: BroydenConfig = Field(default_factory=BroydenConfig)
 
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.h) and self.h > 0.0):
-            raise ConfigError("control.h must be a positive period in seconds", key="control.h")
-        v = np.asarray(self.max_joint_speed, dtype=np.float64)
-        if v.shape != (N_JOINTS,) or not np.all(v > 0.0) or not np.isfinite(v).all():
-            raise ConfigError(
-                "control.max_joint_speed needs six positive, finite speeds in rad/s",
-                key="control.max_joint_speed",
-            )
-        for key in ("p", "i", "d"):
-            val = getattr(self, key)
-            if not math.isfinite(val) or val < 0.0:
-                raise ConfigError(
-                    f"control.gains.{key} must be a finite number ≥ 0", key=f"control.gains.{key}"
-                )
-        g = np.asarray(self.gain_matrix, dtype=np.float64)
-        if g.ndim != 1 or g.size == 0 or g.size % 6 or not np.isfinite(g).all():
-            raise ConfigError(
-                "control.gain_matrix needs 6 (per mode) or 6k (per mode per camera) entries",
-                key="control.gain_matrix",
-            )
-        lim = np.asarray(self.integral_limit, dtype=np.float64)
-        if lim.ndim > 1 or (lim.ndim == 1 and lim.size % 6) or np.any(lim <= 0.0):
-            raise ConfigError(
-                "control.integral_limit must be > 0: a scalar or 6/6k entries",
-                key="control.integral_limit",
-            )
-        # Plain tuples and floats, so configs compare, hash and serialise like data.
-        object.__setattr__(self, "max_joint_speed", tuple(float(x) for x in v))
-        object.__setattr__(self, "gain_matrix", tuple(float(x) for x in g))
-        object.__setattr__(
-            self,
-            "integral_limit",
-            float(lim) if lim.ndim == 0 else tuple(float(x) for x in lim),
-        )
-        if not (math.isfinite(self.lookahead_s) and self.lookahead_s >= 0.0):
-            raise ConfigError(
-                "control.lookahead_s must be a finite number ≥ 0", key="control.lookahead_s"
-            )
-        if self.error not in ("vector", "group"):
-            raise ConfigError(
-                f"control.error must be 'vector' or 'group', got {self.error!r}",
-                key="control.error",
-            )
+    @field_validator("integral_limit")
+    @classmethod
+    def _per_mode_limit(cls, v: float | tuple[float, ...]) -> float | tuple[float, ...]:
+        if isinstance(v, tuple) and (not v or len(v) % 6):
+            raise ValueError("must be a scalar or 6/6k entries")
+        return v
+
+    def __init__(self, **data: Any) -> None:
+        _validated(super().__init__, data, type(self), "control.", _CONTROL_KEYS)
 
     def gains_for(self, k: int) -> FloatArray:
         """G's diagonal for k cameras, (6k,)."""

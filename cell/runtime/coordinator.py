@@ -774,7 +774,7 @@ class CellRuntime:
             gain_matrix=tuple(float(x) for x in gmat),
             lookahead_s=c.lookahead_s,
             error=c.error,
-            broyden=control.BroydenConfig(enabled=c.broyden),
+            broyden=c.broyden,
         )
         return control.Controller(cfg, est)
 

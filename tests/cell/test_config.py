@@ -371,3 +371,41 @@ def test_config_schema_is_the_json_schema_of_every_section() -> None:
     kinds = json.dumps(schema["$defs"]["WorldConfig"])
     assert "PlaceConfig" in kinds and "ObjectConfig" in kinds
     assert schema["$defs"]["RobotConfig"]["properties"]["driver"]["const"] == "sim"
+
+
+# --- one definition per setting: the file's control section and the controller agree -------
+
+
+@pytest.mark.parametrize(
+    ("file_key", "file_value", "core_kwargs"),
+    [
+        ("lookahead_s", 1.5, {"lookahead_s": 1.5}),
+        ("error", "polar", {"error": "polar"}),
+        ("gains", {"i": -1.0}, {"i": -1.0}),
+        ("gains", {"d": float("inf")}, {"d": float("inf")}),
+        ("gains", {"g": [1.0] * 7}, {"gain_matrix": (1.0,) * 7}),
+        ("broyden", {"forgetting": 0.0}, {"broyden": {"forgetting": 0.0}}),
+        ("broyden", {"min_step_rad": -1.0}, {"broyden": {"min_step_rad": -1.0}}),
+    ],
+)
+def test_the_file_and_the_controller_refuse_the_same_values(
+    file_key: str, file_value: object, core_kwargs: dict[str, object]
+) -> None:
+    from cell.core.control import ControlConfig as Controller
+
+    with pytest.raises(ConfigError, match=rf"control\.{file_key}"):
+        parse_config({"control": {file_key: file_value}})
+    with pytest.raises(ConfigError, match=r"^control\."):
+        Controller(h=0.02, max_joint_speed=(1.0,) * 6, **core_kwargs)  # type: ignore[arg-type]
+
+
+def test_the_file_hands_the_controller_its_own_broyden_model() -> None:
+    from cell.core.control import BroydenConfig
+
+    cfg = parse_config({"control": {"broyden": {"enabled": True, "forgetting": 0.9}}})
+    assert isinstance(cfg.control.broyden, BroydenConfig)
+    assert cfg.control.broyden == BroydenConfig(enabled=True, forgetting=0.9)
+    assert parse_config({"control": {"broyden": True}}).control.broyden == BroydenConfig(
+        enabled=True
+    )
+    assert not parse_config({}).control.broyden.enabled
