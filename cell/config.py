@@ -261,6 +261,7 @@ class CellConfig(Section):
 
     robot: RobotSection = Field(default_factory=SimRobotConfig)
     cameras: list[CameraSection] = Field(
+        default_factory=lambda: list(SceneConfig().cameras),
         min_length=1,
         max_length=16,
         description="the cameras; omitted means the built-in cell's two simulated cameras",
