@@ -26,9 +26,10 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/cell bench all
 
-# Re-pin every dependency after editing pyproject.toml.
+# Re-pin every dependency after editing pyproject.toml (--all: setuptools is pinned too,
+# since tests/test_packaging.py builds the wheel with it offline).
 lock: $(STAMP)
-	$(BIN)/python -m pip freeze --exclude-editable | grep -v '^cell-controller' > constraints.txt.new
+	$(BIN)/python -m pip freeze --all --exclude-editable | grep -v -e '^cell-controller' -e '^pip==' > constraints.txt.new
 	{ echo '# Pinned versions for a reproducible install: pip install -c constraints.txt -e ".[dev]".'; \
 	  echo '# Regenerate with `make lock` after changing dependencies in pyproject.toml.'; \
 	  cat constraints.txt.new; } > constraints.txt && rm constraints.txt.new
