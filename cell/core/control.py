@@ -74,7 +74,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Annotated, Any, Final, Literal
+from typing import Annotated, Any, Final, Literal, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -83,6 +83,7 @@ from pydantic import (
     BaseModel,
     BeforeValidator,
     Field,
+    ModelWrapValidatorHandler,
     ValidationError,
     field_validator,
     model_validator,
@@ -288,6 +289,8 @@ LookaheadS = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
 """How far ahead the feed-forward reads the reference (s), 0..1."""
 
 
+_M = TypeVar("_M", bound=BaseModel)
+
 # The controller's names for the keys an operator writes in the file.
 _CONTROL_KEYS: Final = {
     "control.p": "control.gains.p",
@@ -297,15 +300,16 @@ _CONTROL_KEYS: Final = {
 
 
 def _validated(
-    init: Callable[..., None],
-    data: dict[str, Any],
+    handler: Callable[[Any], _M],
+    data: Any,
     model: type[BaseModel],
     prefix: str,
     rename: dict[str, str] | None = None,
-) -> None:
-    """Run a model's pydantic ``__init__``; a problem becomes ``ConfigError`` naming the key."""
+) -> _M:
+    """Validate with pydantic; a problem becomes ``ConfigError`` naming the key (a
+    ``ConfigError`` is no ``ValueError``, so pydantic lets it through unchanged)."""
     try:
-        init(**data)
+        return handler(data)
     except ValidationError as exc:
         raise config_error(exc, model, prefix=prefix, rename=rename) from None
 
@@ -337,13 +341,14 @@ class BroydenConfig(Section):
     )
     max_covariance: float = Field(1e4, gt=0.0, description="cap on the RLS covariance (rad⁻²)")
 
-    @model_validator(mode="before")
+    @model_validator(mode="wrap")
     @classmethod
-    def _short_form(cls, v: Any) -> Any:
-        return {"enabled": v} if isinstance(v, bool) else v
-
-    def __init__(self, **data: Any) -> None:
-        _validated(super().__init__, data, type(self), "control.broyden.")
+    def _checked(
+        cls, data: Any, handler: ModelWrapValidatorHandler[BroydenConfig]
+    ) -> BroydenConfig:
+        if isinstance(data, bool):  # the short form: broyden: true
+            data = {"enabled": data}
+        return _validated(handler, data, cls, "control.broyden.")
 
 
 class ControlConfig(Section):
@@ -392,8 +397,12 @@ class ControlConfig(Section):
             raise ValueError("must be a scalar or 6/6k entries")
         return v
 
-    def __init__(self, **data: Any) -> None:
-        _validated(super().__init__, data, type(self), "control.", _CONTROL_KEYS)
+    @model_validator(mode="wrap")
+    @classmethod
+    def _checked(
+        cls, data: Any, handler: ModelWrapValidatorHandler[ControlConfig]
+    ) -> ControlConfig:
+        return _validated(handler, data, cls, "control.", _CONTROL_KEYS)
 
     def gains_for(self, k: int) -> FloatArray:
         """G's diagonal for k cameras, (6k,)."""
