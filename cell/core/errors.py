@@ -15,7 +15,17 @@
           ├── Halted                    HALTED             the halt latch is set
           ├── Busy                      BUSY               a motion job is running
           ├── TargetUnknown             TARGET_UNKNOWN     no taught target of that name
-          └── TaskUnknown               TASK_UNKNOWN       no task of that name in the library
+          ├── TargetUnreachable         TARGET_UNREACHABLE the goal is no motion the marker makes
+          ├── TaskUnknown               TASK_UNKNOWN       no task of that name in the library
+          └── MoveFault                 FAULT              the servo loop stopped; robot holding
+               ├── StaleMeasurement     MARKER_NOT_VISIBLE a camera lost the marker or went
+               │                                           quiet mid-move (also a MarkerNotVisible)
+               ├── Diverged             DIVERGED           the tracking error kept growing
+               ├── Overrun              OVERRUN            the loop missed its period too often
+               └── MoveTimeout          MOVE_TIMEOUT       not settled within control.timeout_s
+
+A ``MoveFault`` is a fault of the cell (it enters the FAULT state and needs a reset), not of
+the request: it only ever ends a job.
 
 Drivers own their exceptions and translate them into these at their boundary.
 """
@@ -92,3 +102,33 @@ class TargetUnreachable(CellError):
 
 class TaskUnknown(CellError):
     code = "TASK_UNKNOWN"
+
+
+class MoveFault(CellError):
+    """A fault raised inside the servo loop; the robot has been told to hold."""
+
+    code = "FAULT"
+
+
+class StaleMeasurement(MoveFault, MarkerNotVisible):
+    """A camera in use had no fresh marker measurement within ``control.stale_ms``."""
+
+    code = "MARKER_NOT_VISIBLE"
+
+
+class Diverged(MoveFault):
+    """The tracking error grew for too many ticks, or past a factor of its start."""
+
+    code = "DIVERGED"
+
+
+class Overrun(MoveFault):
+    """The loop overran its period h on too many consecutive ticks (wall time)."""
+
+    code = "OVERRUN"
+
+
+class MoveTimeout(MoveFault):
+    """The move did not settle within ``control.timeout_s`` after its trajectory."""
+
+    code = "MOVE_TIMEOUT"

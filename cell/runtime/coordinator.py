@@ -19,7 +19,6 @@ loop; on wall time it sleeps against absolute deadlines. The same code runs on b
 from __future__ import annotations
 
 import asyncio
-import collections
 import contextlib
 import logging
 import math
@@ -31,7 +30,7 @@ from typing import Any, Literal
 import numpy as np
 
 from cell.config import CellConfig
-from cell.core import control, jacobian, lie, trajectory
+from cell.core import control, jacobian
 from cell.core.errors import (
     Busy,
     CellError,
@@ -40,20 +39,15 @@ from cell.core.errors import (
     GraspFailed,
     Halted,
     JacobianIllConditioned,
-    LimitViolation,
     MarkerNotVisible,
+    MoveFault,
     NotCalibrated,
     TargetUnknown,
-    TargetUnreachable,
 )
 from cell.core.safety import (
-    DivergenceWatchdog,
     HaltLatch,
-    OverrunWatchdog,
     SafetyLimits,
     check_joint_target,
-    limit_command,
-    stale_cameras,
 )
 from cell.core.states import Event, State, StateMachine, Transition
 from cell.core.types import FloatArray, Frame
@@ -68,6 +62,16 @@ from cell.runtime.pipeline import (
     TrackerStage,
 )
 from cell.runtime.rtthread import LoopThread, tune_interpreter, untune_interpreter
+from cell.runtime.servo_loop import (
+    Goal,
+    Profile,
+    ServoContext,
+    ServoLoop,
+    ServoRequest,
+    ServoResult,
+    check_reachable,
+    compose_relative,
+)
 from cell.runtime.store import JobRecord, Store, TargetRecord
 from cell.runtime.telemetry import Telemetry, TelemetrySettings
 from drivers.base import Camera, RobotDriver
@@ -76,56 +80,6 @@ log = logging.getLogger(__name__)
 
 
 _GIL_SWITCH_S = 0.0001  # wall time: the longest a thread waits for the GIL (s)
-_REACH_FRACTION = 0.05  # of a move's length, allowed outside J's range (curvature)
-
-
-class MoveFault(CellError):
-    """A fault raised inside the servo loop; the robot has been told to hold."""
-
-    code = "FAULT"
-
-
-class StaleMeasurement(MoveFault):
-    code = "MARKER_NOT_VISIBLE"
-
-
-class Diverged(MoveFault):
-    code = "DIVERGED"
-
-
-class Overrun(MoveFault):
-    code = "OVERRUN"
-
-
-class MoveTimeout(MoveFault):
-    code = "MOVE_TIMEOUT"
-
-
-@dataclass
-class ServoResult:
-    """How a servo move ended.
-
-    Attributes:
-        residual_px: RMS over all dots of all cameras in use of each dot's displacement
-            from its target, the displacement averaged over the settle window (px).
-        ticks: control ticks run.
-        duration_s: cell time from start to arrival (s).
-        cameras: cameras used at the end (fewer than configured after degradation).
-    """
-
-    residual_px: float
-    ticks: int
-    duration_s: float
-    cameras: list[str]
-
-    def as_dict(self) -> dict[str, Any]:
-        """Plain JSON data."""
-        return {
-            "residual_px": self.residual_px,
-            "ticks": self.ticks,
-            "duration_s": self.duration_s,
-            "cameras": self.cameras,
-        }
 
 
 @dataclass
@@ -164,7 +118,7 @@ class CellRuntime:
         self.telemetry = Telemetry(
             TelemetrySettings(rr_cfg.mode, rr_cfg.save, rr_cfg.url, rr_cfg.image_every)
         )
-        self._target_px: dict[str, FloatArray] = {}
+        self._servo: ServoLoop | None = None  # the running or last servo loop
         self.machine = StateMachine(on_transition=self._on_transition)
         self.halt_latch = HaltLatch()
         self.faults: list[dict[str, Any]] = []
@@ -179,7 +133,6 @@ class CellRuntime:
         self._workers: list[CameraWorker] = []
         self._job: _ActiveJob | None = None
         self._motion_lock = asyncio.Lock()
-        self._q_cmd: FloatArray | None = None
         lo, hi = robot.joint_limits
         self.limits = SafetyLimits(
             lower=np.asarray(lo, dtype=float),
@@ -228,7 +181,6 @@ class CellRuntime:
             self.events.publish("job", job_id=job_id, state="failed", reason="interrupted")
         self.telemetry.start()
         await self.robot.connect()
-        self._q_cmd = (await self.robot.state()).q.copy()
         if self.config.control.realtime_priority and isinstance(self.clock, WallClock):
             self._loop_clock = DedicatedWallClock(self.clock.origin)
             self._loop_thread = LoopThread()
@@ -299,7 +251,7 @@ class CellRuntime:
             frame.t_capture,
             frame.image,
             m.raw,
-            self._target_px.get(frame.camera),
+            None if self._servo is None else self._servo.goal_image(frame.camera),
         )
 
     def _event_to_telemetry(self, ev: CellEvent) -> None:
@@ -391,7 +343,6 @@ class CellRuntime:
         self.faults.clear()
         if self.state is not State.IDLE:
             self.machine.apply(Event.RESET, "reset by the operator")
-        self._q_cmd = (await self.robot.state()).q.copy()
 
     def _check_can_move(self) -> None:
         if self.halt_latch.is_set:
@@ -486,8 +437,6 @@ class CellRuntime:
     async def _hold(self) -> None:
         with contextlib.suppress(Exception):
             await self.robot.stop()
-        with contextlib.suppress(Exception):
-            self._q_cmd = (await self.robot.state()).q.copy()
 
     async def wait_job(self, job_id: str) -> JobRecord:
         """Wait until job ``job_id`` has ended and return its record."""
@@ -684,12 +633,12 @@ class CellRuntime:
             if len(pts) == len(cameras):
                 start = control.affine_pose(ref, np.stack(pts))
                 aim = (
-                    _compose_relative(start, goal.relative)
+                    compose_relative(start, goal.relative)
                     if goal.relative is not None
                     else goal.affine
                 )
                 assert aim is not None
-                self._check_reachable(ref, est, start, aim)
+                check_reachable(ref, est, start, aim, self.config.control.converge_px)
         request = {
             "target": target,
             "affine": affine,
@@ -700,33 +649,21 @@ class CellRuntime:
 
         async def body(job: _ActiveJob) -> dict[str, Any]:
             res = await self._run_servo(
-                cameras, ref, est, ctl, goal, duration_s, profile, job.progress
+                ServoRequest(
+                    cameras,
+                    ref,
+                    est,
+                    ctl,
+                    goal,
+                    start_points=await self._fresh_points(cameras),
+                    duration_s=duration_s,
+                    profile=_profile(profile),
+                    progress=job.progress,
+                )
             )
             return res.as_dict()
 
         return self._launch("move", request, Event.MOVE, body)
-
-    def _check_reachable(
-        self, ref: FloatArray, est: jacobian.JacobianEstimate, start: FloatArray, goal: FloatArray
-    ) -> None:
-        """Refuse an affine goal that no joint motion reaches, before the robot moves.
-
-        The first-order part of the goal outside J's range is what the servo would be left
-        with; beyond ``converge_px`` it could never settle. The 5 % allowance is for J's
-        curvature: goals taught by showing read up to 3.4 % on a 69 px move.
-        """
-        off_px, move_px = control.unreachable_part(ref, start, goal, est.jacobian, est.pinv)
-        limit = max(self.config.control.converge_px, _REACH_FRACTION * move_px)
-        if off_px > limit:
-            raise TargetUnreachable(
-                f"the goal is not a motion the marker can make: {off_px:.2f} px of the "
-                f"{move_px:.2f} px move is outside what any joint motion produces (limit "
-                f"{limit:.2f} px). Several cameras' goals must agree (the same image shift "
-                "in two cameras is rarely a rigid motion); teach the pose by showing instead",
-                unreachable_px=off_px,
-                move_px=move_px,
-                limit_px=limit,
-            )
 
     def _goal(
         self,
@@ -735,7 +672,7 @@ class CellRuntime:
         target: str | None,
         affine: list[float] | None,
         relative: list[float] | None,
-    ) -> _Goal:
+    ) -> Goal:
         given = [x for x in (target, affine, relative) if x is not None]
         if len(given) != 1:
             raise ConfigError("give exactly one of target, affine or relative")
@@ -749,15 +686,15 @@ class CellRuntime:
                     f"target {target!r} was taught with cameras {rec.cameras}, but the "
                     f"calibration uses {cameras}; teach it again"
                 )
-            return _Goal(np.asarray(rec.affine, float), None, np.asarray(rec.points, float))
+            return Goal(np.asarray(rec.affine, float), None, np.asarray(rec.points, float))
         vec = np.asarray(affine if affine is not None else relative, dtype=float)
         if vec.shape != (6 * k,) or not np.isfinite(vec).all():
             raise ConfigError(
                 f"an affine goal needs {6 * k} finite numbers (6 per camera, {k} cameras)"
             )
         if relative is not None:
-            return _Goal(None, vec, None, check_reach=True)
-        return _Goal(vec, None, _points_of(ref, vec), check_reach=True)
+            return Goal(None, vec, None, check_reach=True)
+        return Goal(vec, None, control.pose_points(ref, vec), check_reach=True)
 
     def _controller(
         self,
@@ -787,197 +724,34 @@ class CellRuntime:
         )
         return control.Controller(cfg, est)
 
-    async def _run_servo(self, *args: Any) -> ServoResult:
-        """Run the servo loop, in the real-time loop thread when there is one."""
-        if self._loop_thread is not None:
-            return await self._loop_thread.run(self._servo(*args))
-        return await self._servo(*args)
-
-    async def _servo(
-        self,
-        cameras: list[str],
-        ref: FloatArray,
-        est: jacobian.JacobianEstimate,
-        ctl: control.Controller,
-        goal: _Goal,
-        duration_s: float,
-        profile: str,
-        progress: dict[str, Any],
-    ) -> ServoResult:
-        """Servo the marker image along a geodesic to ``goal`` and hold until it settles.
-
-        Every tick: latest measurements (stale → hold and fault, or degrade), affine pose,
-        one pure controller step, safety limiting, one streamed set-point. Raises a
-        ``MoveFault`` (robot holding) on a stale camera, divergence, overrun or timeout.
-        """
-        c = self.config.control
-        h = 1.0 / c.rate_hz
-        active = list(range(len(cameras)))
-        meter = control.AffinePoseMeter(ref)
-        now_pts = await self._fresh_points(cameras)
-        start = meter(now_pts)
-        if goal.relative is not None:
-            goal_vec = _compose_relative(start, goal.relative)
-            goal = _Goal(goal_vec, None, _points_of(ref, goal_vec), goal.check_reach)
-        assert goal.affine is not None and goal.points is not None
-        if goal.check_reach:
-            self._check_reachable(ref, est, start, goal.affine)
-        prof: Literal["ramp", "min_jerk"] = "ramp" if profile == "ramp" else "min_jerk"
-        traj = trajectory.AffineTrajectory.line(start, goal.affine, duration_s, profile=prof)
-        goal_pts = goal.points
-        self._target_px = {name: goal_pts[i] for i, name in enumerate(cameras)}
-        last_tick: float | None = None
-        q_cmd = (await self.robot.state()).q.copy()
-        v_prev = np.zeros(6)
-        state = ctl.initial_state()
-        fine = self._controller(ctl.estimate, len(cameras), None, c.settle_gain)
-        dog = DivergenceWatchdog(
-            grow_ticks=self.config.safety.divergence_ticks,
-            factor=self.config.safety.divergence_factor,
-            floor=5.0,
-        )
-        overrun = OverrunWatchdog(self.config.safety.overrun_ticks)
-        stale_s = c.stale_ms / 1e3
-        last_seq = {name: -1 for name in cameras}
+    def servo_loop(self, request: ServoRequest) -> ServoLoop:
+        """A servo loop for ``request`` on this cell's robot, measurements and clock."""
         # On its own thread the loop may block while it waits for a tick.
         clock = self._loop_clock if self._loop_thread is not None else self.clock
-        t0 = clock.now()
-        if not clock.virtual:
-            # Ticks on the grid k·h of the cell clock, the grid triggered cameras aim at.
-            t0 = math.ceil(t0 / h) * h
-        deadline = t0
-        settle_ticks = max(1, round(c.settle_s / h))
-        window: collections.deque[FloatArray] = collections.deque(maxlen=settle_ticks)
-        ticks = 0
-        residual = math.inf
-        self.stats.restart()
-        while True:
-            deadline += h
-            await clock.sleep_until(deadline)
-            tick_start = clock.now()
-            self.stats.tick(tick_start, deadline)
-            if self.halt_latch.is_set:
-                raise Halted(f"halted: {self.halt_latch.reason}")
-            w0 = time.perf_counter()
-            # The newest accepted measurement per camera; its age decides staleness.
-            ms = {cameras[i]: self.measurements.last_seen(cameras[i]) for i in active}
-            ages = {name: None if m is None else tick_start - m.t_capture for name, m in ms.items()}
-            bad = stale_cameras(ages, stale_s)
-            if bad:
-                keep = [i for i in active if cameras[i] not in bad]
-                rows = [6 * i + r for i in keep for r in range(6)]
-                sub = _restrict(est, rows) if keep else None
-                if c.degrade and sub is not None and sub.diagnostics.rank == 6:
-                    active = keep
-                    ctl = self._controller(sub, len(keep), rows)
-                    fine = self._controller(sub, len(keep), rows, c.settle_gain)
-                    state = ctl.initial_state()
-                    meter = control.AffinePoseMeter(ref[active])
-                    self.events.publish(
-                        "fault",
-                        code="CAMERA_DROPPED",
-                        message=f"camera(s) {', '.join(bad)} lost; continuing without them",
-                    )
-                    continue
-                await self._hold()
-                lost = [n for n in bad if _marker_lost(self.measurements.latest(n))]
-                raise StaleMeasurement(
-                    (
-                        f"the marker is lost in camera(s) {', '.join(lost)}"
-                        if lost
-                        else f"no fresh marker measurement from camera(s) {', '.join(bad)} "
-                        f"within {c.stale_ms:g} ms"
-                    )
-                    + "; the robot is holding",
-                    cameras=bad,
-                )
-            pts = np.stack([_points(ms[cameras[i]]) for i in active])
-            measured = meter(pts)
-            t = tick_start - t0
-            ref_now = _rows(traj.sample(t), active)
-            ref_next = _rows(traj.sample(ctl.feed_forward_time(t)), active)
-            w1 = time.perf_counter()
-            # After the trajectory, a lower gain averages the dots' pixel noise over more
-            # frames while the marker settles on its target.
-            law = ctl if t < traj.duration else fine
-            dq, state, _info = law.step(state, measured, ref_now, ref_next)
-            w2 = time.perf_counter()
-            try:
-                cmd = limit_command(self.limits, q_cmd, q_cmd + dq, v_prev, h)
-            except LimitViolation:
-                await self._hold()
-                raise
-            await self.robot.stream(cmd.q)
-            t_cmd = clock.now()
-            q_cmd, v_prev = cmd.q, cmd.velocity
-            self._q_cmd = q_cmd
-            w3 = time.perf_counter()
-            for name, m in ms.items():
-                if m is not None and m.seq != last_seq[name]:
-                    last_seq[name] = m.seq
-                    self.stats.stage("capture_to_command", t_cmd - m.t_capture)
-                    # where that latency goes: camera (exposure to host), tracker, loop
-                    t_rx = m.t_capture if m.t_received is None else m.t_received
-                    self.stats.stage("frame_delivery", t_rx - m.t_capture)
-                    self.stats.stage("tracking", m.t_done - t_rx)
-                    self.stats.stage("measurement_wait", t_cmd - m.t_done)
-                    # the same latency counted from the frame's arrival, as a camera that
-                    # stamps frames on arrival (OpenCV capture) would report it
-                    self.stats.stage("arrival_to_command", t_cmd - t_rx)
-            ticks += 1
-            sub_goal = goal_pts[active]
-            residual = control.rms_px(pts - sub_goal)
-            tracking = control.rms_px(pts - _points_of(ref[active], ref_now))
-            reason = dog.update(tracking)
-            if reason is not None:
-                await self._hold()
-                raise Diverged(f"the move diverged: {reason}; the robot is holding")
-            self.stats.stage("measure", w1 - w0)
-            self.stats.stage("control", w2 - w1)
-            self.stats.stage("command", w3 - w2)
-            if not self.clock.virtual and time.perf_counter() - w0 > h:
-                self.stats.overrun()
-                why = overrun.update(True)
-                if why is not None:
-                    await self._hold()
-                    raise Overrun(why)
-            else:
-                overrun.update(False)
-            progress.update(t=t, residual_px=residual, tracking_px=tracking, ticks=ticks)
-            if self.telemetry.enabled:
-                period = None if last_tick is None else (tick_start - last_tick) * 1e3
-                self.telemetry.tick(
-                    self.stats.ticks,
-                    tick_start,
-                    [cameras[i] for i in active],
-                    measured,
-                    ref_now,
-                    q_cmd,
-                    tracking,
-                    period,
-                )
-            last_tick = tick_start
-            if t >= traj.duration:
-                # Arrival: the residual averaged over the last settle_s is below the bound
-                # (a single frame's residual carries the dots' pixel noise).
-                window.append(pts - sub_goal)
-                if len(window) >= settle_ticks:
-                    # Average the dots' displacement first: pixel noise cancels, an offset
-                    # from the target does not.
-                    settled_px = control.rms_px(np.mean(np.stack(window), axis=0))
-                    if settled_px < c.converge_px:
-                        residual = settled_px
-                        break
-                if t > traj.duration + c.timeout_s:
-                    await self._hold()
-                    raise MoveTimeout(
-                        f"the move did not converge within {c.timeout_s:g} s after its "
-                        f"trajectory ended (residual {_window_rms(window):.2f} px, "
-                        f"bound {c.converge_px:g} px)",
-                        residual_px=_window_rms(window),
-                    )
-        await self._hold()
-        return ServoResult(residual, ticks, self.clock.now() - t0, [cameras[i] for i in active])
+        ctx = ServoContext(
+            robot=self.robot,
+            measurements=self.measurements,
+            clock=clock,
+            limits=self.limits,
+            halt=self.halt_latch,
+            stats=self.stats,
+            telemetry=self.telemetry,
+            control=self.config.control,
+            safety=self.config.safety,
+            controller_for=self._controller,
+            publish=self.events.publish,
+        )
+        return ServoLoop(ctx, request)
+
+    async def _run_servo(self, request: ServoRequest) -> ServoResult:
+        """Run one servo move, in the real-time loop thread when there is one.
+
+        The loop owns the ticks; the caller records what it returns or raises.
+        """
+        loop = self._servo = self.servo_loop(request)
+        if self._loop_thread is not None:
+            return await self._loop_thread.run(loop.run())
+        return await loop.run()
 
     # --- gripper ----------------------------------------------------------------------------
 
@@ -1043,14 +817,16 @@ class CellRuntime:
             )
             ctl = self._controller(est, len(cameras))
             res = await self._run_servo(
-                cameras,
-                ref,
-                est,
-                ctl,
-                goal,
-                float(step.get("duration_s", 3.0)),
-                str(step.get("profile", "min_jerk")),
-                {},
+                ServoRequest(
+                    cameras,
+                    ref,
+                    est,
+                    ctl,
+                    goal,
+                    start_points=await self._fresh_points(cameras),
+                    duration_s=float(step.get("duration_s", 3.0)),
+                    profile=_profile(str(step.get("profile", "min_jerk"))),
+                )
             )
             return res.as_dict()
         if kind == "wait":
@@ -1070,7 +846,6 @@ class CellRuntime:
         speed = math.radians(self.config.control.max_joint_speed_deg_s)
         duration = max(0.2, float(np.max(np.abs(q - q_now))) / speed)
         await self.robot.move_joints(q, duration)
-        self._q_cmd = np.asarray(q, dtype=float).copy()
 
     async def _settle(self) -> None:
         await self.clock.sleep(0.25)
@@ -1116,15 +891,11 @@ class CellRuntime:
         return out
 
 
-@dataclass(frozen=True)
-class _Goal:
-    affine: FloatArray | None
-    relative: FloatArray | None
-    points: FloatArray | None
-    check_reach: bool = False  # a given affine goal, not one taught by showing
-
-
 _STEP_KINDS = ("calibrate", "jog", "teach", "move", "wait", "grip")
+
+
+def _profile(name: str) -> Profile:
+    return "ramp" if name == "ramp" else "min_jerk"
 
 
 def _virtual_capture(cam: Camera, stage: TrackerStage) -> Callable[[float], None]:
@@ -1153,49 +924,6 @@ def _sigma_floor(reference: FloatArray, accuracy_px: float) -> FloatArray:
         lin = accuracy_px / max(radius, 1.0)
         out.extend([accuracy_px, accuracy_px, lin, lin, lin, lin])
     return np.asarray(out, dtype=np.float64)
-
-
-def _points(m: Any) -> FloatArray:
-    pts: FloatArray = m.points
-    return pts
-
-
-def _marker_lost(m: Any) -> bool:
-    return m is None or m.raw is None
-
-
-def _rows(v: FloatArray, active: list[int]) -> FloatArray:
-    return np.concatenate([v[6 * i : 6 * i + 6] for i in active])
-
-
-def _points_of(ref: FloatArray, vec: FloatArray) -> FloatArray:
-    """Marker points (k, 4, 2) that the affine pose ``vec`` (6k) gives the reference."""
-    return control.pose_points(ref, vec)
-
-
-def _restrict(est: jacobian.JacobianEstimate, rows: list[int]) -> jacobian.JacobianEstimate:
-    """The estimate restricted to some cameras' rows (graceful degradation)."""
-    return jacobian.JacobianEstimate(
-        jacobian=est.jacobian[rows],
-        sigma=est.sigma[rows],
-        weighting=est.weighting,
-        damping=est.damping,
-        q0=est.q0,
-        excitation=est.excitation,
-        movements=est.movements,
-    )
-
-
-def _compose_relative(start: FloatArray, rel: FloatArray) -> FloatArray:
-    """Goal = exp(rel)·exp(start) per camera, back in algebra coordinates."""
-    out = []
-    for i in range(0, start.size, 6):
-        out.append(lie.log(lie.compose(lie.exp(rel[i : i + 6]), lie.exp(start[i : i + 6]))))
-    return np.concatenate(out)
-
-
-def _window_rms(window: collections.deque[FloatArray]) -> float:
-    return control.rms_px(np.mean(np.stack(window), axis=0)) if window else math.inf
 
 
 def _jsonable(x: Any) -> Any:

@@ -7,79 +7,18 @@ precision figures from the simulator's ground truth, never on wall-clock time.
 
 from __future__ import annotations
 
-import asyncio
-import shutil
-from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
-from cell.config import parse_config
 from cell.core.errors import Busy, Halted, LimitViolation, NotCalibrated, TargetUnknown
 from cell.core.states import State
 from cell.runtime.coordinator import CellRuntime
 from cell.runtime.store import Store
-from tools.bench.runtime import TEACH_DELTA_DEG, tool_error
-
-
-def _config(db: Path, **control: Any) -> Any:
-    return parse_config(
-        {"store": {"path": str(db)}, "control": control}
-        if control
-        else {"store": {"path": str(db)}}
-    )
-
-
-def run(coro_fn: Callable[[CellRuntime], Awaitable[Any]], db: Path, **control: Any) -> Any:
-    async def main() -> Any:
-        rt = CellRuntime.from_config(_config(db, **control))
-        await rt.start()
-        try:
-            return await coro_fn(rt)
-        finally:
-            await rt.close()
-
-    return asyncio.run(main())
-
-
-async def wait_ticks(rt: CellRuntime, n: int) -> None:
-    """Let the running move take ``n`` control ticks."""
-    while rt._job is None or rt._job.progress.get("ticks", 0) < n:
-        await asyncio.sleep(0)
-
-
-@pytest.fixture(scope="session")
-def calibrated_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A store holding one calibration at home and a taught target 'a'."""
-    db = tmp_path_factory.mktemp("cal") / "cell.db"
-
-    async def calibrate(rt: CellRuntime) -> dict[str, Any]:
-        job = rt.start_calibration()
-        rec = await rt.wait_job(job.id)
-        assert rec.state == "succeeded", rec.error
-        await rt.jog(delta_deg=list(TEACH_DELTA_DEG))
-        truth = rt.truth()
-        await rt.teach("a")
-        await rt.jog(delta_deg=[-x for x in TEACH_DELTA_DEG])
-        return {"pose": truth["tool_pose"].tolist(), "result": rec.result}
-
-    out = run(calibrate, db)
-    (db.parent / "target_pose.npy").write_bytes(np.asarray(out["pose"]).tobytes())
-    return db
-
-
-@pytest.fixture
-def db(calibrated_db: Path, tmp_path: Path) -> Path:
-    copy = tmp_path / "cell.db"
-    shutil.copy(calibrated_db, copy)
-    return copy
-
-
-def _target_pose(calibrated_db: Path) -> np.ndarray:
-    raw = (calibrated_db.parent / "target_pose.npy").read_bytes()
-    return np.frombuffer(raw, dtype=np.float64).reshape(4, 4)
+from tests.cell.runtime.simcell import run, target_pose, wait_ticks
+from tools.bench.runtime import tool_error
 
 
 def test_calibration_is_persisted_with_diagnostics(db: Path) -> None:
@@ -104,7 +43,7 @@ def test_move_converges_to_taught_target(db: Path, calibrated_db: Path) -> None:
         return rec.result or {}, rt.truth()["tool_pose"]
 
     result, pose = run(move, db)
-    dp, ang = tool_error(pose, _target_pose(calibrated_db))
+    dp, ang = tool_error(pose, target_pose(calibrated_db))
     assert result["residual_px"] < 0.2
     assert dp < 1.0, f"tool position error {dp:.3f} mm"
     assert ang < 0.2, f"tool orientation error {ang:.3f} deg"

@@ -1,0 +1,564 @@
+"""The servo loop: one visual-servo move at the control rate h, and nothing else.
+
+Shaped like ros2_control's ``controller_manager``: the loop owns time (absolute deadlines
+on the cell clock, the overrun count) and calls the same named stages every tick::
+
+    wait for the tick ─▶ measure ─▶ step ─▶ command ─▶ watch ─▶ arrival
+                          │          │        │          │        │
+                          │          │        │          │        └ settled on the goal?
+                          │          │        │          └ divergence and overrun watchdogs
+                          │          │        └ safety.limit_command, robot.stream(q)
+                          │          └ the pure Controller.step on the affine pose
+                          └ newest measurement per camera; stale → degrade or fault
+
+The coordinator builds a :class:`ServoRequest` (what to servo to and with which Jacobian),
+starts a :class:`ServoLoop` on it, cancels it through its task, and records the
+:class:`ServoResult` or the :class:`~cell.core.errors.MoveFault` it raises. The loop never
+touches the state machine, the store or a job.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol
+
+import numpy as np
+
+from cell.config import ControlConfig, SafetyConfig
+from cell.core import control, jacobian, lie, trajectory
+from cell.core.errors import (
+    CellError,
+    Diverged,
+    Halted,
+    MoveTimeout,
+    Overrun,
+    StaleMeasurement,
+    TargetUnreachable,
+)
+from cell.core.safety import (
+    DivergenceWatchdog,
+    HaltLatch,
+    OverrunWatchdog,
+    SafetyLimits,
+    limit_command,
+    stale_cameras,
+)
+from cell.core.types import FloatArray
+from cell.runtime.clock import Clock
+from cell.runtime.loopstats import LoopStats
+from cell.runtime.pipeline import Measurement, MeasurementStore
+from cell.runtime.telemetry import Telemetry
+from drivers.base import RobotDriver
+
+_REACH_FRACTION = 0.05  # of a move's length, allowed outside J's range (curvature)
+_DIVERGENCE_FLOOR_PX = 5.0  # tracking errors below this never count as divergence (px)
+
+Profile = Literal["ramp", "min_jerk"]
+
+
+class ControllerFactory(Protocol):
+    """Builds the controller for an estimate (the coordinator's gain configuration).
+
+    ``rows`` restricts the configured gain matrix to some cameras' rows (degraded mode);
+    ``p_scale`` multiplies the proportional gain (the settle gain). Raises ``UnstableGain``.
+    """
+
+    def __call__(
+        self,
+        est: jacobian.JacobianEstimate,
+        k: int,
+        rows: list[int] | None = None,
+        p_scale: float = 1.0,
+    ) -> control.Controller: ...
+
+
+@dataclass(frozen=True)
+class Goal:
+    """Where a move goes, in the active calibration's cameras.
+
+    Exactly one of ``affine`` (with ``points``) or ``relative`` is set.
+
+    Attributes:
+        affine: goal pose A* (6k), algebra coordinates against the reference image.
+        relative: a goal relative to the start pose (6k): A* = exp(rel)·exp(A_start) per
+            camera, resolved when the move starts.
+        points: the goal's marker image (k, 4, 2) px, for the residual and the arrival.
+        check_reach: a given affine goal (not one taught by showing): refuse it when no
+            joint motion reaches it.
+    """
+
+    affine: FloatArray | None
+    relative: FloatArray | None
+    points: FloatArray | None
+    check_reach: bool = False
+
+
+@dataclass
+class ServoRequest:
+    """One servo move, fully resolved before the loop starts.
+
+    Attributes:
+        cameras: the calibration's cameras, in its row order.
+        reference: the calibration's reference marker image (k, 4, 2) px.
+        estimate: the Jacobian estimate J (6k × 6).
+        controller: the law over ``estimate`` (already checked for stability).
+        goal: where to go.
+        start_points: the marker image (k, 4, 2) px the move starts from.
+        duration_s: the reference trajectory's length (s).
+        profile: the trajectory's time profile.
+        progress: a dict the loop keeps up to date for ``/status`` (t, residual_px,
+            tracking_px, ticks).
+    """
+
+    cameras: list[str]
+    reference: FloatArray
+    estimate: jacobian.JacobianEstimate
+    controller: control.Controller
+    goal: Goal
+    start_points: FloatArray
+    duration_s: float = 3.0
+    profile: Profile = "min_jerk"
+    progress: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class ServoResult:
+    """How a servo move ended.
+
+    Attributes:
+        residual_px: RMS over all dots of all cameras in use of each dot's displacement
+            from its target, the displacement averaged over the settle window (px).
+        ticks: control ticks run.
+        duration_s: cell time from start to arrival (s).
+        cameras: cameras used at the end (fewer than configured after degradation).
+    """
+
+    residual_px: float
+    ticks: int
+    duration_s: float
+    cameras: list[str]
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain JSON data."""
+        return {
+            "residual_px": self.residual_px,
+            "ticks": self.ticks,
+            "duration_s": self.duration_s,
+            "cameras": self.cameras,
+        }
+
+
+@dataclass
+class ServoContext:
+    """What the loop talks to, given by the coordinator once.
+
+    Attributes:
+        robot: the robot driver; the loop streams set-points and holds it on a fault.
+        measurements: the newest marker measurement per camera.
+        clock: the clock the loop ticks on (the loop thread's own on wall time).
+        limits: joint, speed and acceleration limits for every set-point.
+        halt: the operator's halt latch, read every tick.
+        stats: the loop's timing statistics.
+        telemetry: the per-tick recorder.
+        control: the ``control`` config section.
+        safety: the ``safety`` config section.
+        controller_for: builds controllers (the settle law, degraded subsets).
+        publish: the event bus (``CAMERA_DROPPED``).
+    """
+
+    robot: RobotDriver
+    measurements: MeasurementStore
+    clock: Clock
+    limits: SafetyLimits
+    halt: HaltLatch
+    stats: LoopStats
+    telemetry: Telemetry
+    control: ControlConfig
+    safety: SafetyConfig
+    controller_for: ControllerFactory
+    publish: Callable[..., object]
+
+
+@dataclass
+class _Tick:
+    """One tick's reading: when it began and what the cameras in use saw."""
+
+    start: float  # cell time (s)
+    t: float  # since the move began (s)
+    seen: dict[str, Measurement | None]
+    points: FloatArray | None = None  # (k_active, 4, 2) px
+    measured: FloatArray | None = None  # A (6·k_active)
+    ref_now: FloatArray | None = None  # A_ref(t)
+
+
+class ServoLoop:
+    """Servo the marker image along a geodesic to the goal and hold until it settles.
+
+    Every tick: the newest measurements (stale → hold and fault, or degrade), the affine
+    pose, one pure controller step, safety limiting, one streamed set-point, the
+    watchdogs, and the arrival check. :meth:`run` raises a ``MoveFault`` (the robot
+    holding) on a stale camera, divergence, overrun or timeout, and ``LimitViolation`` for
+    a set-point beyond the limits.
+    """
+
+    def __init__(self, ctx: ServoContext, request: ServoRequest) -> None:
+        self.ctx = ctx
+        self.req = request
+        c = ctx.control
+        self.h = 1.0 / c.rate_hz
+        cams = request.cameras
+        self.active = list(range(len(cams)))  # indices into request.cameras still in use
+        self.meter = control.AffinePoseMeter(request.reference)
+        self.law = request.controller
+        self.fine = ctx.controller_for(request.controller.estimate, len(cams), None, c.settle_gain)
+        self.state = self.law.initial_state()
+        self.dog = DivergenceWatchdog(
+            grow_ticks=ctx.safety.divergence_ticks,
+            factor=ctx.safety.divergence_factor,
+            floor=_DIVERGENCE_FLOOR_PX,
+        )
+        self.overrun = OverrunWatchdog(ctx.safety.overrun_ticks)
+        self.settle_ticks = max(1, round(c.settle_s / self.h))
+        self.window: collections.deque[FloatArray] = collections.deque(maxlen=self.settle_ticks)
+        self.ticks = 0
+        self.residual = math.inf
+        self.q_cmd = np.zeros(6)
+        self.v_prev = np.zeros(6)
+        self._last_seq = {name: -1 for name in cams}
+        self._last_tick: float | None = None
+        self.traj: trajectory.AffineTrajectory | None = None
+        self.goal_points = np.zeros((0, 4, 2))
+        self.t0 = 0.0
+
+    @property
+    def cameras(self) -> list[str]:
+        """The cameras in use now, in the calibration's order."""
+        return [self.req.cameras[i] for i in self.active]
+
+    def goal_image(self, camera: str) -> FloatArray | None:
+        """The goal's marker points (4, 2) px in ``camera``, once the goal is resolved."""
+        if camera not in self.req.cameras or not len(self.goal_points):
+            return None
+        out: FloatArray = self.goal_points[self.req.cameras.index(camera)]
+        return out
+
+    # --- the loop: timing and nothing else ----------------------------------------------
+
+    async def run(self) -> ServoResult:
+        """Run the move to arrival; the robot holds at the end, and on any fault."""
+        try:
+            await self.begin()
+            clock = self.ctx.clock
+            deadline = self.t0
+            while True:
+                deadline += self.h
+                await clock.sleep_until(deadline)
+                tick = self._tick_start(deadline)
+                w0 = time.perf_counter()
+                if not self.measure(tick):
+                    continue  # degraded: the next tick runs on fewer cameras
+                w1 = time.perf_counter()
+                dq = self.step(tick)
+                w2 = time.perf_counter()
+                t_cmd = await self.command(dq)
+                w3 = time.perf_counter()
+                self._record_latency(tick, t_cmd)
+                self.ticks += 1
+                tracking = self.watch(tick, w0)
+                self.ctx.stats.stage("measure", w1 - w0)
+                self.ctx.stats.stage("control", w2 - w1)
+                self.ctx.stats.stage("command", w3 - w2)
+                self._report(tick, tracking)
+                if tick.t >= self.duration:
+                    assert tick.points is not None
+                    settled = self.arrival(tick.t, tick.points - self.goal_points[self.active])
+                    if settled is not None:
+                        self.residual = settled
+                        break
+        except CellError:
+            await self._hold()
+            raise
+        await self._hold()
+        return ServoResult(self.residual, self.ticks, self.ctx.clock.now() - self.t0, self.cameras)
+
+    @property
+    def duration(self) -> float:
+        """The reference trajectory's length (s); arrival is checked after it."""
+        return math.inf if self.traj is None else self.traj.duration
+
+    async def begin(self) -> None:
+        """Resolve the goal against the start image, build the trajectory, start the clock.
+
+        :meth:`run` calls it first. Raises ``TargetUnreachable`` for a given affine goal
+        that no joint motion reaches.
+        """
+        req, c = self.req, self.ctx.control
+        start = self.meter(req.start_points)
+        goal = req.goal
+        if goal.relative is not None:
+            vec = compose_relative(start, goal.relative)
+            goal = Goal(vec, None, control.pose_points(req.reference, vec), goal.check_reach)
+        assert goal.affine is not None and goal.points is not None
+        if goal.check_reach:
+            check_reachable(req.reference, req.estimate, start, goal.affine, c.converge_px)
+        self.traj = trajectory.AffineTrajectory.line(
+            start, goal.affine, req.duration_s, profile=req.profile
+        )
+        self.goal_points = goal.points
+        self.q_cmd = (await self.ctx.robot.state()).q.copy()
+        t0 = self.ctx.clock.now()
+        if not self.ctx.clock.virtual:
+            # Ticks on the grid k·h of the cell clock, the grid triggered cameras aim at.
+            t0 = math.ceil(t0 / self.h) * self.h
+        self.t0 = t0
+        self.ctx.stats.restart()
+
+    def _tick_start(self, deadline: float) -> _Tick:
+        now = self.ctx.clock.now()
+        self.ctx.stats.tick(now, deadline)
+        if self.ctx.halt.is_set:
+            raise Halted(f"halted: {self.ctx.halt.reason}")
+        return _Tick(start=now, t=now - self.t0, seen={})
+
+    # --- the stages -------------------------------------------------------------------------
+
+    def measure(self, tick: _Tick) -> bool:
+        """Read the newest measurement of every camera in use into ``tick``.
+
+        Returns False when a stale camera was dropped (degraded mode) and this tick is
+        skipped. Raises ``StaleMeasurement`` when a camera is stale and the move cannot
+        carry on without it.
+        """
+        cams = self.req.cameras
+        # The newest accepted measurement per camera; its age decides staleness.
+        seen = {cams[i]: self.ctx.measurements.last_seen(cams[i]) for i in self.active}
+        ages = {n: None if m is None else tick.start - m.t_capture for n, m in seen.items()}
+        bad = stale_cameras(ages, self.ctx.control.stale_ms / 1e3)
+        if bad:
+            self.degrade(bad)
+            return False
+        tick.seen = seen
+        tick.points = np.stack([_points(seen[cams[i]]) for i in self.active])
+        tick.measured = self.meter(tick.points)
+        return True
+
+    def degrade(self, bad: list[str]) -> None:
+        """Carry on without the stale cameras ``bad`` when allowed and J keeps rank 6.
+
+        Raises ``StaleMeasurement`` otherwise.
+        """
+        c = self.ctx.control
+        cams = self.req.cameras
+        keep = [i for i in self.active if cams[i] not in bad]
+        rows = [6 * i + r for i in keep for r in range(6)]
+        sub = _restrict(self.req.estimate, rows) if keep else None
+        if c.degrade and sub is not None and sub.diagnostics.rank == 6:
+            self.active = keep
+            self.law = self.ctx.controller_for(sub, len(keep), rows)
+            self.fine = self.ctx.controller_for(sub, len(keep), rows, c.settle_gain)
+            self.state = self.law.initial_state()
+            self.meter = control.AffinePoseMeter(self.req.reference[self.active])
+            self.ctx.publish(
+                "fault",
+                code="CAMERA_DROPPED",
+                message=f"camera(s) {', '.join(bad)} lost; continuing without them",
+            )
+            return
+        lost = [n for n in bad if _marker_lost(self.ctx.measurements.latest(n))]
+        raise StaleMeasurement(
+            (
+                f"the marker is lost in camera(s) {', '.join(lost)}"
+                if lost
+                else f"no fresh marker measurement from camera(s) {', '.join(bad)} "
+                f"within {c.stale_ms:g} ms"
+            )
+            + "; the robot is holding",
+            cameras=bad,
+        )
+
+    def step(self, tick: _Tick) -> FloatArray:
+        """One pure controller step on the tick's affine pose: the joint increment dq (rad)."""
+        assert self.traj is not None and tick.measured is not None
+        law = self.law
+        tick.ref_now = _rows(self.traj.sample(tick.t), self.active)
+        ref_next = _rows(self.traj.sample(law.feed_forward_time(tick.t)), self.active)
+        # After the trajectory, a lower gain averages the dots' pixel noise over more
+        # frames while the marker settles on its target.
+        if tick.t >= self.traj.duration:
+            law = self.fine
+        dq, self.state, _info = law.step(self.state, tick.measured, tick.ref_now, ref_next)
+        return dq
+
+    async def command(self, dq: FloatArray) -> float:
+        """Limit the set-point q_cmd + dq and stream it; returns the cell time it was sent.
+
+        Raises ``LimitViolation`` for a set-point beyond the limits less the margin.
+        """
+        cmd = limit_command(self.ctx.limits, self.q_cmd, self.q_cmd + dq, self.v_prev, self.h)
+        await self.ctx.robot.stream(cmd.q)
+        t_cmd = self.ctx.clock.now()
+        self.q_cmd, self.v_prev = cmd.q, cmd.velocity
+        return t_cmd
+
+    def watch(self, tick: _Tick, w0: float) -> float:
+        """The watchdogs: divergence of the tracking error, and overruns of the period h.
+
+        Returns the tracking error (px); raises ``Diverged`` or ``Overrun``.
+        """
+        assert tick.points is not None and tick.ref_now is not None
+        ref = self.req.reference[self.active]
+        self.residual = control.rms_px(tick.points - self.goal_points[self.active])
+        tracking = control.rms_px(tick.points - control.pose_points(ref, tick.ref_now))
+        reason = self.dog.update(tracking)
+        if reason is not None:
+            raise Diverged(f"the move diverged: {reason}; the robot is holding")
+        if not self.ctx.clock.virtual and time.perf_counter() - w0 > self.h:
+            self.ctx.stats.overrun()
+            why = self.overrun.update(True)
+            if why is not None:
+                raise Overrun(why)
+        else:
+            self.overrun.update(False)
+        return tracking
+
+    def arrival(self, t: float, displacement: FloatArray) -> float | None:
+        """The arrival check, once the trajectory has ended.
+
+        Arrived when the dots' displacement from the goal (k_active, 4, 2) px, averaged over
+        the last ``settle_s`` (a single frame's displacement carries the dots' pixel noise),
+        has an RMS below ``control.converge_px``.
+
+        Returns the settled residual (px) on arrival, else None. Raises ``MoveTimeout``
+        ``timeout_s`` after the trajectory's end.
+        """
+        c = self.ctx.control
+        self.window.append(displacement)
+        if len(self.window) >= self.settle_ticks:
+            # Average the dots' displacement first: pixel noise cancels, an offset from the
+            # target does not.
+            settled_px = _window_rms(self.window)
+            if settled_px < c.converge_px:
+                return settled_px
+        if t > self.duration + c.timeout_s:
+            raise MoveTimeout(
+                f"the move did not converge within {c.timeout_s:g} s after its "
+                f"trajectory ended (residual {_window_rms(self.window):.2f} px, "
+                f"bound {c.converge_px:g} px)",
+                residual_px=_window_rms(self.window),
+            )
+        return None
+
+    # --- bookkeeping ------------------------------------------------------------------------
+
+    def _record_latency(self, tick: _Tick, t_cmd: float) -> None:
+        stats = self.ctx.stats
+        for name, m in tick.seen.items():
+            if m is not None and m.seq != self._last_seq[name]:
+                self._last_seq[name] = m.seq
+                stats.stage("capture_to_command", t_cmd - m.t_capture)
+                # where that latency goes: camera (exposure to host), tracker, loop
+                t_rx = m.t_capture if m.t_received is None else m.t_received
+                stats.stage("frame_delivery", t_rx - m.t_capture)
+                stats.stage("tracking", m.t_done - t_rx)
+                stats.stage("measurement_wait", t_cmd - m.t_done)
+                # the same latency counted from the frame's arrival, as a camera that
+                # stamps frames on arrival (OpenCV capture) would report it
+                stats.stage("arrival_to_command", t_cmd - t_rx)
+
+    def _report(self, tick: _Tick, tracking: float) -> None:
+        self.req.progress.update(
+            t=tick.t, residual_px=self.residual, tracking_px=tracking, ticks=self.ticks
+        )
+        tel = self.ctx.telemetry
+        if tel.enabled:
+            assert tick.measured is not None and tick.ref_now is not None
+            last = self._last_tick
+            period = None if last is None else (tick.start - last) * 1e3
+            tel.tick(
+                self.ctx.stats.ticks,
+                tick.start,
+                self.cameras,
+                tick.measured,
+                tick.ref_now,
+                self.q_cmd,
+                tracking,
+                period,
+            )
+        self._last_tick = tick.start
+
+    async def _hold(self) -> None:
+        with contextlib.suppress(Exception):
+            await self.ctx.robot.stop()
+
+
+def check_reachable(
+    reference: FloatArray,
+    est: jacobian.JacobianEstimate,
+    start: FloatArray,
+    goal: FloatArray,
+    converge_px: float,
+) -> None:
+    """Refuse an affine goal that no joint motion reaches, before the robot moves.
+
+    The first-order part of the goal outside J's range is what the servo would be left
+    with; beyond ``converge_px`` it could never settle. The 5 % allowance is for J's
+    curvature: goals taught by showing read up to 3.4 % on a 69 px move.
+
+    Raises:
+        TargetUnreachable: with the unreachable and total move lengths (px).
+    """
+    off_px, move_px = control.unreachable_part(reference, start, goal, est.jacobian, est.pinv)
+    limit = max(converge_px, _REACH_FRACTION * move_px)
+    if off_px > limit:
+        raise TargetUnreachable(
+            f"the goal is not a motion the marker can make: {off_px:.2f} px of the "
+            f"{move_px:.2f} px move is outside what any joint motion produces (limit "
+            f"{limit:.2f} px). Several cameras' goals must agree (the same image shift "
+            "in two cameras is rarely a rigid motion); teach the pose by showing instead",
+            unreachable_px=off_px,
+            move_px=move_px,
+            limit_px=limit,
+        )
+
+
+def compose_relative(start: FloatArray, rel: FloatArray) -> FloatArray:
+    """Goal = exp(rel)·exp(start) per camera, back in algebra coordinates (6k)."""
+    out = []
+    for i in range(0, start.size, 6):
+        out.append(lie.log(lie.compose(lie.exp(rel[i : i + 6]), lie.exp(start[i : i + 6]))))
+    return np.concatenate(out)
+
+
+def _points(m: Measurement | None) -> FloatArray:
+    assert m is not None and m.points is not None
+    return m.points
+
+
+def _marker_lost(m: Measurement | None) -> bool:
+    return m is None or m.raw is None
+
+
+def _rows(v: FloatArray, active: list[int]) -> FloatArray:
+    return np.concatenate([v[6 * i : 6 * i + 6] for i in active])
+
+
+def _restrict(est: jacobian.JacobianEstimate, rows: list[int]) -> jacobian.JacobianEstimate:
+    """The estimate restricted to some cameras' rows (graceful degradation)."""
+    return jacobian.JacobianEstimate(
+        jacobian=est.jacobian[rows],
+        sigma=est.sigma[rows],
+        weighting=est.weighting,
+        damping=est.damping,
+        q0=est.q0,
+        excitation=est.excitation,
+        movements=est.movements,
+    )
+
+
+def _window_rms(window: collections.deque[FloatArray]) -> float:
+    return control.rms_px(np.mean(np.stack(window), axis=0)) if window else math.inf

@@ -1,0 +1,45 @@
+"""One calibration per test session, copied for each test that needs a calibrated cell.
+
+The test movements take ~20 s of simulated time, so they are made once.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from cell.runtime.coordinator import CellRuntime
+from tests.cell.runtime.simcell import run
+from tools.bench.runtime import TEACH_DELTA_DEG
+
+
+@pytest.fixture(scope="session")
+def calibrated_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A store holding one calibration at home and a taught target 'a'."""
+    db = tmp_path_factory.mktemp("cal") / "cell.db"
+
+    async def calibrate(rt: CellRuntime) -> dict[str, Any]:
+        job = rt.start_calibration()
+        rec = await rt.wait_job(job.id)
+        assert rec.state == "succeeded", rec.error
+        await rt.jog(delta_deg=list(TEACH_DELTA_DEG))
+        truth = rt.truth()
+        await rt.teach("a")
+        await rt.jog(delta_deg=[-x for x in TEACH_DELTA_DEG])
+        return {"pose": truth["tool_pose"].tolist(), "result": rec.result}
+
+    out = run(calibrate, db)
+    (db.parent / "target_pose.npy").write_bytes(np.asarray(out["pose"]).tobytes())
+    return db
+
+
+@pytest.fixture
+def db(calibrated_db: Path, tmp_path: Path) -> Path:
+    """A copy of the calibrated store for one test."""
+    copy = tmp_path / "cell.db"
+    shutil.copy(calibrated_db, copy)
+    return copy

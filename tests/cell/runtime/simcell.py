@@ -1,0 +1,47 @@
+"""Helpers for the runtime tests on the simulated cell, on virtual time."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cell.config import CellConfig, parse_config
+from cell.runtime.coordinator import CellRuntime
+
+
+def config(db: Path, **control: Any) -> CellConfig:
+    """The built-in simulated cell with its store at ``db`` and ``control`` overrides."""
+    raw: dict[str, Any] = {"store": {"path": str(db)}}
+    if control:
+        raw["control"] = control
+    return parse_config(raw)
+
+
+def run(coro_fn: Callable[[CellRuntime], Awaitable[Any]], db: Path, **control: Any) -> Any:
+    """Start the simulated cell on ``db``, run ``coro_fn`` on it, and close it."""
+
+    async def main() -> Any:
+        rt = CellRuntime.from_config(config(db, **control))
+        await rt.start()
+        try:
+            return await coro_fn(rt)
+        finally:
+            await rt.close()
+
+    return asyncio.run(main())
+
+
+async def wait_ticks(rt: CellRuntime, n: int) -> None:
+    """Let the running move take ``n`` control ticks."""
+    while rt._job is None or rt._job.progress.get("ticks", 0) < n:
+        await asyncio.sleep(0)
+
+
+def target_pose(calibrated_db: Path) -> np.ndarray:
+    """The tool pose (4×4, m) at which the fixture taught target 'a'."""
+    raw = (calibrated_db.parent / "target_pose.npy").read_bytes()
+    return np.frombuffer(raw, dtype=np.float64).reshape(4, 4)
