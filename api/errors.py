@@ -12,7 +12,6 @@ path, wrong method) into the same body. A 5xx means a bug or a lost device, neve
 from __future__ import annotations
 
 import logging
-import math
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -21,6 +20,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from cell.core.errors import CellError
+from cell.core.jsonable import jsonable as jsonable  # api.events imports it from here
 from cell.core.states import TransitionError
 
 log = logging.getLogger(__name__)
@@ -94,22 +94,6 @@ def error_response(
         status_code=status_for(code) if status is None else status,
         headers=headers,
     )
-
-
-def jsonable(x: Any) -> Any:
-    """Plain JSON data: numpy values unwrapped, NaN and infinities as null, other objects
-    as their text."""
-    if isinstance(x, dict):
-        return {str(k): jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [jsonable(v) for v in x]
-    if hasattr(x, "tolist") and callable(x.tolist):  # numpy arrays and scalars
-        return jsonable(x.tolist())
-    if isinstance(x, bool) or x is None or isinstance(x, int | str):
-        return x
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    return str(x)
 
 
 def _validation_details(exc: RequestValidationError) -> dict[str, Any]:

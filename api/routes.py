@@ -139,7 +139,7 @@ def build_router(*, with_sim: bool) -> APIRouter:
     @p.get("/status", tags=["cell"], summary="State, joints, cameras, loop, job, faults")
     async def status(request: Request) -> s.Status:
         st = await _runtime(request).status()
-        return s.Status.model_validate(jsonable(st))
+        return s.Status.model_validate(st, from_attributes=True)
 
     @p.post(
         "/calibrate",
@@ -158,7 +158,8 @@ def build_router(*, with_sim: bool) -> APIRouter:
         responses=_errors("NOT_CALIBRATED"),
     )
     async def calibration(request: Request) -> s.Calibration:
-        return s.Calibration.model_validate(jsonable(_runtime(request).calibration_info()))
+        info = _runtime(request).calibration_info()
+        return s.Calibration.model_validate(info, from_attributes=True)
 
     @p.post(
         "/jog",
@@ -189,7 +190,7 @@ def build_router(*, with_sim: bool) -> APIRouter:
             out = await rt.jog(joints_deg=list(body.joints_deg))
         else:
             out = await rt.jog(delta_deg=list(body.delta_deg))
-        return s.Joints.model_validate(jsonable(out))
+        return s.Joints.model_validate(out, from_attributes=True)
 
     @p.post(
         "/teach",
@@ -226,7 +227,7 @@ def build_router(*, with_sim: bool) -> APIRouter:
     )
     async def grip(request: Request, body: s.GripRequest) -> s.GripResult:
         out = await _runtime(request).grip(body.closed)
-        return s.GripResult.model_validate(jsonable(out))
+        return s.GripResult.model_validate(out, from_attributes=True)
 
     @p.post(
         "/move",

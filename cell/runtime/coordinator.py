@@ -38,12 +38,11 @@ from cell.core.errors import (
     DriverUnavailable,
     GraspFailed,
     Halted,
-    JacobianIllConditioned,
-    MarkerNotVisible,
     MoveFault,
     NotCalibrated,
     TargetUnknown,
 )
+from cell.core.jsonable import jsonable
 from cell.core.safety import (
     HaltLatch,
     SafetyLimits,
@@ -51,6 +50,15 @@ from cell.core.safety import (
 )
 from cell.core.states import Event, State, StateMachine, Transition
 from cell.core.types import FloatArray, Frame
+from cell.runtime.calibration import (
+    ActiveCalibration,
+    CalibrationInfo,
+    CalibrationResult,
+    Stills,
+    active_calibration,
+    calibrate,
+    calibration_info,
+)
 from cell.runtime.clock import Clock, DedicatedWallClock, VirtualClock, WallClock
 from cell.runtime.events import CellEvent, EventBus
 from cell.runtime.loopstats import LoopStats
@@ -61,10 +69,17 @@ from cell.runtime.pipeline import (
     TickAlignedTrigger,
     TrackerStage,
 )
+from cell.runtime.results import (
+    CameraStatus,
+    CellStatus,
+    CurrentJob,
+    FaultEntry,
+    GripResult,
+    JointsResult,
+)
 from cell.runtime.rtthread import LoopThread, tune_interpreter, untune_interpreter
 from cell.runtime.servo_loop import (
     Goal,
-    Profile,
     ServoContext,
     ServoLoop,
     ServoRequest,
@@ -72,6 +87,7 @@ from cell.runtime.servo_loop import (
     check_reachable,
     compose_relative,
 )
+from cell.runtime.steps import StepInterpreter, StepsResult, TeachResult, WaitResult, check_steps
 from cell.runtime.store import JobRecord, Store, TargetRecord
 from cell.runtime.telemetry import Telemetry, TelemetrySettings
 from drivers.base import Camera, RobotDriver
@@ -121,7 +137,7 @@ class CellRuntime:
         self._servo: ServoLoop | None = None  # the running or last servo loop
         self.machine = StateMachine(on_transition=self._on_transition)
         self.halt_latch = HaltLatch()
-        self.faults: list[dict[str, Any]] = []
+        self.faults: list[FaultEntry] = []
         self.measurements = MeasurementStore(list(cameras))
         self.stats = LoopStats(1.0 / config.control.rate_hz)
         self.stages = {
@@ -130,6 +146,7 @@ class CellRuntime:
             )
             for name in cameras
         }
+        self.stills = Stills(self.measurements, {n: c.rate_hz for n, c in cameras.items()}, clock)
         self._workers: list[CameraWorker] = []
         self._job: _ActiveJob | None = None
         self._motion_lock = asyncio.Lock()
@@ -275,54 +292,49 @@ class CellRuntime:
         )
 
     def _fault(self, err: CellError) -> None:
-        entry = {"code": err.code, "message": err.message, "t": time.time()}
+        entry = FaultEntry(err.code, err.message, time.time())
         self.faults.append(entry)
         del self.faults[:-50]
-        self.events.publish("fault", **entry)
+        self.events.publish("fault", code=entry.code, message=entry.message, t=entry.t)
         if self.machine.allowed(Event.FAULT):
             self.machine.apply(Event.FAULT, err.message)
 
-    async def status(self) -> dict[str, Any]:
+    async def status(self) -> CellStatus:
         """State, joints, per-camera marker visibility and age, loop stats, job, faults."""
         js = await self.robot.state()
         now = self.clock.now()
-        cams: dict[str, Any] = {}
+        dropped = {w.camera: w.mailbox.dropped for w in self._workers}
+        cams: dict[str, CameraStatus] = {}
         for name in self.cameras:
             m = self.measurements.latest(name)
             seen = self.measurements.last_seen(name)
             stage = self.stages[name]
-            cams[name] = {
-                "marker_visible": m is not None and m.points is not None,
-                "age_ms": None if seen is None else max(0.0, (now - seen.t_capture) * 1e3),
-                "frames": stage.processed,
-                "tracker_errors": stage.errors,
-                "dropped_frames": 0,
-            }
-        for w in self._workers:
-            cams[w.camera]["dropped_frames"] = w.mailbox.dropped
+            cams[name] = CameraStatus(
+                marker_visible=m is not None and m.points is not None,
+                age_ms=None if seen is None else max(0.0, (now - seen.t_capture) * 1e3),
+                frames=stage.processed,
+                tracker_errors=stage.errors,
+                dropped_frames=dropped.get(name, 0),
+            )
         cal = self.store.active_calibration()
         job = None
         if self._job is not None and not self._job.task.done():
-            job = {
-                "id": self._job.record.id,
-                "kind": self._job.record.kind,
-                "progress": self._job.progress,
-            }
-        return {
-            "state": self.state.value,
-            "halted": self.halt_latch.is_set,
-            "halt_reason": self.halt_latch.reason,
-            "time_s": now,
-            "virtual_time": isinstance(self.clock, VirtualClock),
-            "joints_deg": [math.degrees(x) for x in js.q],
-            "gripper_closed": js.gripper_closed,
-            "holding": js.holding,
-            "cameras": cams,
-            "loop": {**self.stats.report(), "thread": self.loop_priority},
-            "job": job,
-            "calibration_id": None if cal is None else cal.id,
-            "faults": list(self.faults[-10:]),
-        }
+            job = CurrentJob(self._job.record.id, self._job.record.kind, dict(self._job.progress))
+        return CellStatus(
+            state=self.state.value,
+            halted=self.halt_latch.is_set,
+            halt_reason=self.halt_latch.reason,
+            time_s=now,
+            virtual_time=isinstance(self.clock, VirtualClock),
+            joints_deg=[math.degrees(x) for x in js.q],
+            gripper_closed=js.gripper_closed,
+            holding=js.holding,
+            cameras=cams,
+            loop={**self.stats.report(), "thread": self.loop_priority},
+            job=job,
+            calibration_id=None if cal is None else cal.id,
+            faults=list(self.faults[-10:]),
+        )
 
     # --- operator commands ------------------------------------------------------------------
 
@@ -348,7 +360,7 @@ class CellRuntime:
         if self.halt_latch.is_set:
             raise Halted(f"the cell is halted ({self.halt_latch.reason}); reset it first")
         if self.state is State.FAULT:
-            last = self.faults[-1]["message"] if self.faults else "a fault"
+            last = self.faults[-1].message if self.faults else "a fault"
             raise Halted(f"the cell has a fault ({last}); reset it first")
         if self._motion_lock.locked() or (self._job is not None and not self._job.task.done()):
             raise Busy("another motion job is running; wait for it or cancel it")
@@ -360,7 +372,7 @@ class CellRuntime:
         kind: str,
         request: dict[str, Any],
         event: Event,
-        body: Callable[[_ActiveJob], Awaitable[dict[str, Any]]],
+        body: Callable[[_ActiveJob], Awaitable[Any]],
     ) -> JobRecord:
         self._check_can_move()
         record = self.store.create_job(kind, request)
@@ -393,7 +405,7 @@ class CellRuntime:
                         error={
                             "code": err.code,
                             "message": err.message,
-                            "details": _jsonable(err.details),
+                            "details": jsonable(err.details),
                         },
                     )
                     self.events.publish(
@@ -422,7 +434,7 @@ class CellRuntime:
                     )
                     self._fault(CellError(f"internal error in {kind} job: {exc}"))
                     return
-                self.store.update_job(record.id, "succeeded", result=_jsonable(result))
+                self.store.update_job(record.id, "succeeded", result=jsonable(result))
                 self.events.publish("job", job_id=record.id, state="succeeded")
                 self._done()
 
@@ -464,102 +476,37 @@ class CellRuntime:
         """Start the test movements that estimate the Jacobian; returns the job."""
         return self._launch("calibrate", {}, Event.CALIBRATE, self._calibrate_job)
 
-    async def _calibrate_job(self, job: _ActiveJob) -> dict[str, Any]:
-        return await self._calibrate(job.progress)
+    async def _calibrate_job(self, job: _ActiveJob) -> CalibrationResult:
+        return await self.calibrate_now(job.progress)
 
-    async def _calibrate(self, progress: dict[str, Any]) -> dict[str, Any]:
-        cfg = self.config.calibration
-        q0 = (await self.robot.state()).q.copy()
-        steps = cfg.step_deg if isinstance(cfg.step_deg, list) else [cfg.step_deg] * 6
-        plan = jacobian.CalibrationPlan(
-            steps_deg=tuple(float(x) for x in steps),
-            central=cfg.mode == "central",
-            frames=cfg.frames,
-            start_frames=max(cfg.frames, 10),
+    async def calibrate_now(self, progress: dict[str, Any]) -> CalibrationResult:
+        """Make the test movements from where the robot stands (the job holds the lock)."""
+        result, estimate = await calibrate(
+            self.config.calibration,
+            cameras=list(self.cameras),
+            limits=self.limits,
+            joints=self._joints,
+            move_joints=self._move_joints,
+            stills=self.stills,
+            store=self.store,
+            progress=progress,
         )
-        stops = plan.stops(q0, self.limits.safe_lower, self.limits.safe_upper)
-        names = list(self.cameras)
-        meter: control.AffinePoseMeter | None = None
-        samples: list[FloatArray] = []
-        reached: list[FloatArray] = []
-        for i, stop in enumerate(stops):
-            progress.update(stop=i + 1, of=len(stops))
-            if i > 0:
-                await self._move_joints(stop.q)
-            pts = await self._collect(stop.frames, names)
-            frames = [np.stack([pts[n][f] for n in names]) for f in range(stop.frames)]
-            if meter is None:
-                # The first stop is the start pose: its mean image is the reference image.
-                reference = np.mean(frames, axis=0)
-                meter = control.AffinePoseMeter(reference)
-            samples.append(np.stack([meter(f) for f in frames]))
-            reached.append((await self.robot.state()).q.copy())
-        assert meter is not None
-        estimate = jacobian.estimate_from_stops(
-            stops, samples, reached, sigma_floor=_sigma_floor(meter.reference, cfg.accuracy_px)
-        )
-        diag = estimate.diagnostics
-        cond = float(diag.condition_number)
-        if not math.isfinite(cond) or cond > cfg.max_condition or diag.rank < 6:
-            raise JacobianIllConditioned(
-                f"the Jacobian is ill-conditioned (condition number {cond:.3g}, rank "
-                f"{diag.rank}); place the cameras so they see the marker from more "
-                "different directions",
-                condition_number=cond if math.isfinite(cond) else None,
-                rank=diag.rank,
-                warnings=[w.to_dict() for w in diag.warnings],
-            )
-        record = {"estimate": estimate.to_dict(), "reference_points": meter.reference.tolist()}
-        rec = self.store.save_calibration(names, q0.tolist(), record)
-        self.telemetry.singular_values(diag.singular_values)
-        self.events.publish("info", message="calibrated", calibration_id=rec.id)
-        return {
-            "calibration_id": rec.id,
-            "condition_number": cond,
-            "singular_values": diag.singular_values.tolist(),
-            "warnings": [w.to_dict() for w in diag.warnings],
-        }
+        self.telemetry.singular_values(estimate.diagnostics.singular_values)
+        self.events.publish("info", message="calibrated", calibration_id=result.calibration_id)
+        return result
 
-    def calibration_info(self) -> dict[str, Any]:
+    def calibration_info(self) -> CalibrationInfo:
         """The active calibration: Jacobian, singular values, condition number, weak modes."""
-        rec = self.store.active_calibration()
-        if rec is None:
-            raise NotCalibrated("the cell is not calibrated yet; run a calibration first")
-        est = jacobian.JacobianEstimate.from_dict(rec.estimate["estimate"])
-        d = est.diagnostics.to_dict()
-        return {
-            "id": rec.id,
-            "created_at": rec.created_at,
-            "cameras": rec.cameras,
-            "joints_deg": [math.degrees(x) for x in rec.joints],
-            "jacobian": est.jacobian.tolist(),
-            "sigma": est.sigma.tolist(),
-            "singular_values": d["singular_values"],
-            "condition_number": d["condition_number"],
-            "rank": d["rank"],
-            "weak_modes": d["weak_modes"],
-            "warnings": d["warnings"],
-            "diagnostics": d,
-        }
+        return calibration_info(self.store)
 
-    def _active_calibration(self) -> tuple[list[str], FloatArray, jacobian.JacobianEstimate]:
-        rec = self.store.active_calibration()
-        if rec is None:
-            raise NotCalibrated("the cell is not calibrated yet; run a calibration first")
-        missing = [c for c in rec.cameras if c not in self.cameras]
-        if missing:
-            raise NotCalibrated(
-                f"the active calibration uses cameras {missing} that this cell does not have; "
-                "calibrate again"
-            )
-        ref = np.asarray(rec.estimate["reference_points"], dtype=float)
-        return rec.cameras, ref, jacobian.JacobianEstimate.from_dict(rec.estimate["estimate"])
+    def _active_calibration(self) -> ActiveCalibration:
+        return active_calibration(self.store, list(self.cameras))
 
     # --- jog and teach ----------------------------------------------------------------------
 
     async def jog(
         self, joints_deg: list[float] | None = None, delta_deg: list[float] | None = None
-    ) -> dict[str, Any]:
+    ) -> JointsResult:
         """Point-to-point joint move for teaching: absolute ``joints_deg`` or ``delta_deg``.
 
         Refused before any motion when the target is beyond the limits.
@@ -567,37 +514,59 @@ class CellRuntime:
         if (joints_deg is None) == (delta_deg is None):
             raise ConfigError("give exactly one of joints_deg or delta_deg")
         self._check_can_move()
-        q_now = (await self.robot.state()).q
-        given = joints_deg if joints_deg is not None else delta_deg
-        vals = np.radians(np.asarray(given, dtype=float))
-        q = vals if joints_deg is not None else q_now + vals
-        check_joint_target(self.limits, q, what="the jog target")
+        q = await self._jog_target(joints_deg, delta_deg)
         async with self._motion_lock:
             await self._move_joints(q)
-            await self._settle()
-        js = await self.robot.state()
-        return {"joints_deg": [math.degrees(x) for x in js.q]}
+            await self.stills.settle()
+        return JointsResult([math.degrees(x) for x in await self._joints()])
+
+    async def jog_now(
+        self, joints_deg: list[float] | None, delta_deg: list[float] | None
+    ) -> JointsResult:
+        """A jog inside a running job (which holds the motion lock)."""
+        q = await self._jog_target(joints_deg, delta_deg)
+        await self._move_joints(q)
+        await self.stills.settle()
+        return JointsResult([math.degrees(x) for x in await self._joints()])
+
+    async def _jog_target(
+        self, joints_deg: list[float] | None, delta_deg: list[float] | None
+    ) -> FloatArray:
+        """The jog's joint target (rad); raises ``LimitViolation`` beyond the limits."""
+        q: FloatArray
+        if joints_deg is not None:
+            q = np.radians(np.asarray(joints_deg, dtype=float))
+        elif delta_deg is not None:
+            q = await self._joints() + np.radians(np.asarray(delta_deg, dtype=float))
+        else:
+            raise ConfigError("give exactly one of joints_deg or delta_deg")
+        check_joint_target(self.limits, q, what="the jog target")
+        return q
 
     async def teach(self, name: str) -> TargetRecord:
         """Store the current marker image, per camera, as the named affine target."""
         self._active_calibration()
         if self._motion_lock.locked():
             raise Busy("cannot teach while the robot is moving")
-        return await self._teach_now(name)
+        return await self._teach(name)
 
-    async def _teach_now(self, name: str) -> TargetRecord:
+    async def teach_now(self, name: str) -> TeachResult:
+        """Teach inside a running job (the robot stands still between its steps)."""
+        return TeachResult((await self._teach(name)).name)
+
+    async def _teach(self, name: str) -> TargetRecord:
         """Teach ``name`` from the current images; the caller owns the motion lock or knows
         the robot stands still."""
-        cameras, ref, _ = self._active_calibration()
-        pts = await self._collect(self.config.calibration.teach_frames, cameras)
+        cal = self._active_calibration()
+        cameras = cal.cameras
+        pts = await self.stills.collect(self.config.calibration.teach_frames, cameras)
         mean = np.stack([np.mean(pts[n], axis=0) for n in cameras])
-        affine = control.affine_pose(ref, mean)
-        cal = self.store.active_calibration()
+        affine = control.affine_pose(cal.reference, mean)
         js = await self.robot.state()
         rec = TargetRecord(
             name=name,
             created_at=time.time(),
-            calibration=None if cal is None else cal.id,
+            calibration=cal.id,
             cameras=list(cameras),
             affine=[float(x) for x in affine],
             points=mean.tolist(),
@@ -623,22 +592,24 @@ class CellRuntime:
         Raises (before any motion): ``NotCalibrated``, ``TargetUnknown``, ``ConfigError``
         for a malformed goal, ``UnstableGain`` for gains outside the stability bound.
         """
-        cameras, ref, est = self._active_calibration()
-        goal = self._goal(cameras, ref, target, affine, relative)
-        ctl = self._controller(est, len(cameras))
+        cal = self._active_calibration()
+        goal = self._goal(cal, target, affine, relative)
+        ctl = self._controller(cal.estimate, len(cal.cameras))
         if goal.check_reach:
             # Refuse at once when the marker's pose is known; the servo checks again.
-            seen = [self.measurements.latest(c) for c in cameras]
+            seen = [self.measurements.latest(c) for c in cal.cameras]
             pts = [m.points for m in seen if m is not None and m.points is not None]
-            if len(pts) == len(cameras):
-                start = control.affine_pose(ref, np.stack(pts))
+            if len(pts) == len(cal.cameras):
+                start = control.affine_pose(cal.reference, np.stack(pts))
                 aim = (
                     compose_relative(start, goal.relative)
                     if goal.relative is not None
                     else goal.affine
                 )
                 assert aim is not None
-                check_reachable(ref, est, start, aim, self.config.control.converge_px)
+                check_reachable(
+                    cal.reference, cal.estimate, start, aim, self.config.control.converge_px
+                )
         request = {
             "target": target,
             "affine": affine,
@@ -647,28 +618,52 @@ class CellRuntime:
             "profile": profile,
         }
 
-        async def body(job: _ActiveJob) -> dict[str, Any]:
-            res = await self._run_servo(
-                ServoRequest(
-                    cameras,
-                    ref,
-                    est,
-                    ctl,
-                    goal,
-                    start_points=await self._fresh_points(cameras),
-                    duration_s=duration_s,
-                    profile=_profile(profile),
-                    progress=job.progress,
-                )
-            )
-            return res.as_dict()
+        async def body(job: _ActiveJob) -> ServoResult:
+            return await self._servo_to(cal, goal, ctl, duration_s, profile, job.progress)
 
         return self._launch("move", request, Event.MOVE, body)
 
+    async def move_now(
+        self,
+        *,
+        target: str | None,
+        affine: list[float] | None,
+        relative: list[float] | None,
+        duration_s: float,
+        profile: str,
+        progress: dict[str, Any],
+    ) -> ServoResult:
+        """A servo move inside a running job (which holds the motion lock)."""
+        cal = self._active_calibration()
+        goal = self._goal(cal, target, affine, relative)
+        ctl = self._controller(cal.estimate, len(cal.cameras))
+        return await self._servo_to(cal, goal, ctl, duration_s, profile, progress)
+
+    async def _servo_to(
+        self,
+        cal: ActiveCalibration,
+        goal: Goal,
+        ctl: control.Controller,
+        duration_s: float,
+        profile: str,
+        progress: dict[str, Any],
+    ) -> ServoResult:
+        request = ServoRequest(
+            cameras=cal.cameras,
+            reference=cal.reference,
+            estimate=cal.estimate,
+            controller=ctl,
+            goal=goal,
+            start_points=await self.stills.fresh_points(cal.cameras),
+            duration_s=duration_s,
+            profile="ramp" if profile == "ramp" else "min_jerk",
+            progress=progress,
+        )
+        return await self._run_servo(request)
+
     def _goal(
         self,
-        cameras: list[str],
-        ref: FloatArray,
+        cal: ActiveCalibration,
         target: str | None,
         affine: list[float] | None,
         relative: list[float] | None,
@@ -676,6 +671,7 @@ class CellRuntime:
         given = [x for x in (target, affine, relative) if x is not None]
         if len(given) != 1:
             raise ConfigError("give exactly one of target, affine or relative")
+        cameras, ref = cal.cameras, cal.reference
         k = len(cameras)
         if target is not None:
             rec = self.store.get_target(target)
@@ -755,91 +751,47 @@ class CellRuntime:
 
     # --- gripper ----------------------------------------------------------------------------
 
-    async def grip(self, closed: bool) -> dict[str, Any]:
+    async def grip(self, closed: bool) -> GripResult:
         """Close or open the gripper; a close that grasps nothing raises ``GraspFailed``."""
         self._check_can_move()
+        return await self.grip_now(closed)
+
+    async def grip_now(self, closed: bool) -> GripResult:
+        """The gripper command itself (also a step of a running job)."""
         res = await self.robot.set_gripper(closed)
         if closed and res.holding is False:
             raise GraspFailed(f"the gripper closed on nothing: {res.reason}")
-        return {"closed": res.closed, "holding": res.holding, "reason": res.reason}
+        return GripResult(res.closed, res.holding, res.reason)
 
     # --- steps ------------------------------------------------------------------------------
 
     def start_steps(self, steps: list[dict[str, Any]]) -> JobRecord:
-        """Run a sequence of steps (calibrate, jog, teach, move, wait, grip) as one job."""
-        if not steps:
-            raise ConfigError("a job needs at least one step")
-        for i, step in enumerate(steps):
-            kind = step.get("step")
-            if kind not in _STEP_KINDS:
-                raise ConfigError(
-                    f"step {i + 1}: unknown step {kind!r}; known: {', '.join(_STEP_KINDS)}"
+        """Run a sequence of steps (calibrate, jog, teach, move, wait, grip) as one job.
+
+        Raises ``ConfigError`` for an empty sequence or an unknown step, before any motion.
+        """
+        check_steps(steps)
+
+        async def body(job: _ActiveJob) -> StepsResult:
+            def on_step(i: int, of: int, kind: str) -> None:
+                job.progress.update(step=i, of=of, kind=kind)
+                self.events.publish(
+                    "job", job_id=job.record.id, state="running", step=i, of=of, kind=kind
                 )
 
-        async def body(job: _ActiveJob) -> dict[str, Any]:
-            results = []
-            for i, step in enumerate(steps):
-                job.progress.update(step=i + 1, of=len(steps), kind=step["step"])
-                self.events.publish(
-                    "job",
-                    job_id=job.record.id,
-                    state="running",
-                    step=i + 1,
-                    of=len(steps),
-                    kind=step["step"],
-                )
-                results.append(await self._run_step(step))
-            return {"steps": results}
+            return await StepInterpreter(self, on_step).run(steps)
 
         return self._launch("steps", {"steps": steps}, Event.RUN_TASK, body)
 
-    async def _run_step(self, step: dict[str, Any]) -> dict[str, Any]:
-        kind = step["step"]
-        if kind == "calibrate":
-            return await self._calibrate({})
-        if kind == "jog":
-            q_now = (await self.robot.state()).q
-            if "joints_deg" in step:
-                q = np.radians(np.asarray(step["joints_deg"], float))
-            else:
-                q = q_now + np.radians(np.asarray(step["delta_deg"], float))
-            check_joint_target(self.limits, q, what="the jog target")
-            await self._move_joints(q)
-            await self._settle()
-            return {"joints_deg": [math.degrees(x) for x in (await self.robot.state()).q]}
-        if kind == "teach":
-            rec = await self._teach_now(step["name"])
-            return {"name": rec.name}
-        if kind == "move":
-            cameras, ref, est = self._active_calibration()
-            goal = self._goal(
-                cameras, ref, step.get("target"), step.get("affine"), step.get("relative")
-            )
-            ctl = self._controller(est, len(cameras))
-            res = await self._run_servo(
-                ServoRequest(
-                    cameras,
-                    ref,
-                    est,
-                    ctl,
-                    goal,
-                    start_points=await self._fresh_points(cameras),
-                    duration_s=float(step.get("duration_s", 3.0)),
-                    profile=_profile(str(step.get("profile", "min_jerk"))),
-                )
-            )
-            return res.as_dict()
-        if kind == "wait":
-            await self.clock.sleep(float(step["seconds"]))
-            return {"waited_s": float(step["seconds"])}
-        if kind == "grip":
-            grip = await self.robot.set_gripper(bool(step["closed"]))
-            if step["closed"] and grip.holding is False:
-                raise GraspFailed(f"the gripper closed on nothing: {grip.reason}")
-            return {"closed": grip.closed, "holding": grip.holding}
-        raise ConfigError(f"unknown step {kind!r}")
+    async def wait_now(self, seconds: float) -> WaitResult:
+        """Wait on the cell clock (s): a step of a running job."""
+        await self.clock.sleep(seconds)
+        return WaitResult(seconds)
 
     # --- helpers ----------------------------------------------------------------------------
+
+    async def _joints(self) -> FloatArray:
+        return (await self.robot.state()).q.copy()
 
     async def _move_joints(self, q: FloatArray) -> None:
         q_now = (await self.robot.state()).q
@@ -847,55 +799,12 @@ class CellRuntime:
         duration = max(0.2, float(np.max(np.abs(q - q_now))) / speed)
         await self.robot.move_joints(q, duration)
 
-    async def _settle(self) -> None:
-        await self.clock.sleep(0.25)
-
-    async def _collect(self, n: int, cameras: list[str]) -> dict[str, list[FloatArray]]:
-        """Wait for ``n`` new raw marker detections from each camera, robot standing still."""
-        await self._settle()
-        start = {c: self.measurements.newest_seq(c) for c in cameras}
-        rate = min(self.cameras[c].rate_hz for c in cameras)
-        limit = self.clock.now() + 3.0 * n / rate + 1.0
-        while True:
-            got = {
-                c: [m.raw for m in self.measurements.since(c, start[c]) if m.raw is not None]
-                for c in cameras
-            }
-            if all(len(v) >= n for v in got.values()):
-                return {c: v[:n] for c, v in got.items()}
-            if self.clock.now() > limit:
-                missing = [c for c, v in got.items() if len(v) < n]
-                raise MarkerNotVisible(
-                    f"the marker is not visible in camera(s) {', '.join(missing)}",
-                    cameras=missing,
-                )
-            await self.clock.sleep(0.5 / rate)
-
-    async def _fresh_points(self, cameras: list[str]) -> FloatArray:
-        pts = []
-        for c in cameras:
-            m = self.measurements.latest(c)
-            if m is None or m.points is None:
-                await self._collect(1, [c])
-                m = self.measurements.latest(c)
-            if m is None or m.points is None:
-                raise MarkerNotVisible(f"the marker is not visible in camera {c}", cameras=[c])
-            pts.append(m.points)
-        return np.stack(pts)
-
     def truth(self) -> dict[str, Any]:
         """Simulation only: the simulator's ground truth (see ``drivers.sim``)."""
         if self.sim is None:
             raise DriverUnavailable("ground truth exists only on the simulated cell")
         out: dict[str, Any] = self.sim.truth()
         return out
-
-
-_STEP_KINDS = ("calibrate", "jog", "teach", "move", "wait", "grip")
-
-
-def _profile(name: str) -> Profile:
-    return "ramp" if name == "ramp" else "min_jerk"
 
 
 def _virtual_capture(cam: Camera, stage: TrackerStage) -> Callable[[float], None]:
@@ -908,31 +817,3 @@ def _virtual_capture(cam: Camera, stage: TrackerStage) -> Callable[[float], None
         stage.process(frame)
 
     return capture
-
-
-def _sigma_floor(reference: FloatArray, accuracy_px: float) -> FloatArray:
-    """Per-mode noise floor (6k) from the tracker's accuracy and each marker image's size.
-
-    Still frames show only the temporal noise; a tracker's systematic sub-pixel errors do
-    not flicker. Flooring σ at the accuracy (px for translations, px over the marker's RMS
-    radius for the dimensionless modes) keeps one noise-free camera from taking all the
-    weight in J⁺_W.
-    """
-    out = []
-    for pts in reference:
-        radius = float(np.sqrt(np.mean(np.sum((pts - pts.mean(axis=0)) ** 2, axis=1))))
-        lin = accuracy_px / max(radius, 1.0)
-        out.extend([accuracy_px, accuracy_px, lin, lin, lin, lin])
-    return np.asarray(out, dtype=np.float64)
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.floating | np.integer):
-        return x.item()
-    return x

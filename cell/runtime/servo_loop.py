@@ -143,15 +143,6 @@ class ServoResult:
     duration_s: float
     cameras: list[str]
 
-    def as_dict(self) -> dict[str, Any]:
-        """Plain JSON data."""
-        return {
-            "residual_px": self.residual_px,
-            "ticks": self.ticks,
-            "duration_s": self.duration_s,
-            "cameras": self.cameras,
-        }
-
 
 @dataclass
 class ServoContext:

@@ -151,9 +151,9 @@ async def realtime_run(
         job = rt.start_move(target="bench-realtime", duration_s=seconds)
         rec = await rt.wait_job(job.id)
         st = await rt.status()
-        loop = st["loop"]
-        dropped = sum(c["dropped_frames"] for c in st["cameras"].values())
-        frames = sum(c["frames"] for c in st["cameras"].values())
+        loop = st.loop
+        dropped = sum(c.dropped_frames for c in st.cameras.values())
+        frames = sum(c.frames for c in st.cameras.values())
         lat = rt.stats.samples("capture_to_command")
 
         def ms(stage: str, q: float) -> float | None:
@@ -161,7 +161,7 @@ async def realtime_run(
             return float(np.percentile(x, q)) * 1e3 if x.size else None
 
         return {
-            "loop_thread": st["loop"]["thread"],
+            "loop_thread": st.loop["thread"],
             "residual_px": (rec.result or {}).get("residual_px"),
             **{f"{k}_p{q}_ms": ms(k, q) for k in _LATENCY_PARTS for q in (50, 99)},
             "state": rec.state,

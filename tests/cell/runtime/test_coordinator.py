@@ -62,7 +62,7 @@ def test_restart_keeps_calibration_targets_and_jobs(db: Path) -> None:
         job = rt.store.get_job(job_id)
         assert job is not None and job.state == "succeeded"
         info = rt.calibration_info()
-        assert info["rank"] == 6
+        assert info.rank == 6
 
     run(second, db)
 

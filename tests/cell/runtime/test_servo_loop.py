@@ -30,7 +30,7 @@ async def _request(rt: CellRuntime, goal: Goal, duration_s: float = 1.0) -> Serv
         estimate=est,
         controller=rt._controller(est, len(cal.cameras)),
         goal=goal,
-        start_points=await rt._fresh_points(cal.cameras),
+        start_points=await rt.stills.fresh_points(cal.cameras),
         duration_s=duration_s,
     )
 

@@ -1,0 +1,291 @@
+"""Calibration: the test movements that estimate the image Jacobian, and the still frames.
+
+The robot visits the plan's stops (:class:`~cell.core.jacobian.CalibrationPlan`), standing
+still at each while every camera delivers a few frames; the first stop's mean image is the
+reference image, and each stop's affine pose against it gives one column's finite
+difference. The estimate (J, the per-mode noise σ, diagnostics) is stored with the
+reference image and becomes the active calibration.
+
+:class:`Stills` collects frames from a robot standing still; teaching and the servo's first
+image use it too.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from cell.config import CalibrationConfig
+from cell.core import control, jacobian
+from cell.core.errors import JacobianIllConditioned, MarkerNotVisible, NotCalibrated
+from cell.core.safety import SafetyLimits
+from cell.core.types import FloatArray
+from cell.runtime.clock import Clock
+from cell.runtime.pipeline import MeasurementStore
+from cell.runtime.store import Store
+
+SETTLE_S = 0.25  # after a point-to-point move, before frames count as still (s)
+
+
+class Stills:
+    """Frames of a marker standing still, from the measurement store.
+
+    Args:
+        measurements: the pipeline's measurements.
+        rates_hz: camera name -> frame rate (Hz), to bound the wait.
+        clock: the cell clock.
+    """
+
+    def __init__(self, measurements: MeasurementStore, rates_hz: dict[str, float], clock: Clock):
+        self.measurements = measurements
+        self.rates_hz = rates_hz
+        self.clock = clock
+
+    async def settle(self) -> None:
+        """Let a point-to-point move's last vibration die out."""
+        await self.clock.sleep(SETTLE_S)
+
+    async def collect(self, n: int, cameras: list[str]) -> dict[str, list[FloatArray]]:
+        """Wait for ``n`` new raw marker detections (4, 2) px from each camera.
+
+        Raises:
+            MarkerNotVisible: a camera did not deliver ``n`` within three frame periods
+                each, plus a second.
+        """
+        await self.settle()
+        start = {c: self.measurements.newest_seq(c) for c in cameras}
+        rate = min(self.rates_hz[c] for c in cameras)
+        limit = self.clock.now() + 3.0 * n / rate + 1.0
+        while True:
+            got = {
+                c: [m.raw for m in self.measurements.since(c, start[c]) if m.raw is not None]
+                for c in cameras
+            }
+            if all(len(v) >= n for v in got.values()):
+                return {c: v[:n] for c, v in got.items()}
+            if self.clock.now() > limit:
+                missing = [c for c, v in got.items() if len(v) < n]
+                raise MarkerNotVisible(
+                    f"the marker is not visible in camera(s) {', '.join(missing)}",
+                    cameras=missing,
+                )
+            await self.clock.sleep(0.5 / rate)
+
+    async def fresh_points(self, cameras: list[str]) -> FloatArray:
+        """The newest filtered marker points per camera (k, 4, 2) px, waiting for one
+        where there is none."""
+        pts = []
+        for c in cameras:
+            m = self.measurements.latest(c)
+            if m is None or m.points is None:
+                await self.collect(1, [c])
+                m = self.measurements.latest(c)
+            if m is None or m.points is None:
+                raise MarkerNotVisible(f"the marker is not visible in camera {c}", cameras=[c])
+            pts.append(m.points)
+        return np.stack(pts)
+
+
+@dataclass(frozen=True)
+class ActiveCalibration:
+    """The calibration the controller uses.
+
+    Attributes:
+        id: the stored calibration's id.
+        cameras: its cameras, in the order of J's row blocks.
+        reference: the reference marker image (k, 4, 2) px.
+        estimate: the Jacobian estimate.
+    """
+
+    id: str
+    cameras: list[str]
+    reference: FloatArray
+    estimate: jacobian.JacobianEstimate
+
+
+def active_calibration(store: Store, present: list[str]) -> ActiveCalibration:
+    """The active calibration, checked against the cameras ``present`` on this cell.
+
+    Raises:
+        NotCalibrated: there is none, or it uses a camera this cell does not have.
+    """
+    rec = store.active_calibration()
+    if rec is None:
+        raise NotCalibrated("the cell is not calibrated yet; run a calibration first")
+    missing = [c for c in rec.cameras if c not in present]
+    if missing:
+        raise NotCalibrated(
+            f"the active calibration uses cameras {missing} that this cell does not have; "
+            "calibrate again"
+        )
+    return ActiveCalibration(
+        id=rec.id,
+        cameras=list(rec.cameras),
+        reference=np.asarray(rec.estimate["reference_points"], dtype=float),
+        estimate=jacobian.JacobianEstimate.from_dict(rec.estimate["estimate"]),
+    )
+
+
+@dataclass(frozen=True)
+class CalibrationResult:
+    """What a calibration job reports.
+
+    Attributes:
+        calibration_id: the stored calibration, now active.
+        condition_number: of the weighted Jacobian W·J.
+        singular_values: of W·J.
+        warnings: the diagnostics' findings (code, message, details).
+    """
+
+    calibration_id: str
+    condition_number: float
+    singular_values: list[float]
+    warnings: list[dict[str, Any]] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class CalibrationInfo:
+    """The active calibration, for ``GET /calibration``.
+
+    Attributes:
+        id, created_at: the stored calibration (Unix time, s).
+        cameras: in the order their rows are stacked in J.
+        joints_deg: the joint pose of the test movements (deg).
+        jacobian: J, 6k rows × 6 joints (per rad).
+        sigma: the noise σ of each of the 6k affine modes.
+        singular_values, condition_number, rank, weak_modes, warnings: of W·J.
+        diagnostics: every diagnostic figure (:meth:`JacobianDiagnostics.to_dict`).
+    """
+
+    id: str
+    created_at: float
+    cameras: list[str]
+    joints_deg: list[float]
+    jacobian: list[list[float]]
+    sigma: list[float]
+    singular_values: list[float]
+    condition_number: float | None
+    rank: int
+    weak_modes: list[str]
+    warnings: list[dict[str, Any]]
+    diagnostics: dict[str, Any]
+
+
+def calibration_info(store: Store) -> CalibrationInfo:
+    """The active calibration's Jacobian and diagnostics; raises ``NotCalibrated``."""
+    rec = store.active_calibration()
+    if rec is None:
+        raise NotCalibrated("the cell is not calibrated yet; run a calibration first")
+    est = jacobian.JacobianEstimate.from_dict(rec.estimate["estimate"])
+    d = est.diagnostics.to_dict()
+    return CalibrationInfo(
+        id=rec.id,
+        created_at=rec.created_at,
+        cameras=list(rec.cameras),
+        joints_deg=[math.degrees(x) for x in rec.joints],
+        jacobian=est.jacobian.tolist(),
+        sigma=est.sigma.tolist(),
+        singular_values=d["singular_values"],
+        condition_number=d["condition_number"],
+        rank=d["rank"],
+        weak_modes=d["weak_modes"],
+        warnings=d["warnings"],
+        diagnostics=d,
+    )
+
+
+async def calibrate(
+    cfg: CalibrationConfig,
+    *,
+    cameras: list[str],
+    limits: SafetyLimits,
+    joints: Callable[[], Awaitable[FloatArray]],
+    move_joints: Callable[[FloatArray], Awaitable[None]],
+    stills: Stills,
+    store: Store,
+    progress: dict[str, Any],
+) -> tuple[CalibrationResult, jacobian.JacobianEstimate]:
+    """Make the test movements from where the robot stands and store the estimate.
+
+    Args:
+        cfg: the ``calibration`` config section.
+        cameras: the cameras to calibrate, in the order of J's row blocks.
+        limits: the plan stays within the limits less the margin.
+        joints: reads the robot's joint position (rad).
+        move_joints: a point-to-point joint move (rad) that returns on arrival.
+        stills: still-frame collection.
+        store: where the calibration is saved (and made active).
+        progress: updated with the stop count for ``/status``.
+
+    Raises:
+        JacobianIllConditioned: the weighted J is rank-deficient or worse than
+            ``cfg.max_condition``; nothing is stored.
+        MarkerNotVisible: a camera lost the marker at a stop.
+    """
+    q0 = (await joints()).copy()
+    steps = cfg.step_deg if isinstance(cfg.step_deg, list) else [cfg.step_deg] * 6
+    plan = jacobian.CalibrationPlan(
+        steps_deg=tuple(float(x) for x in steps),
+        central=cfg.mode == "central",
+        frames=cfg.frames,
+        start_frames=max(cfg.frames, 10),
+    )
+    stops = plan.stops(q0, limits.safe_lower, limits.safe_upper)
+    meter: control.AffinePoseMeter | None = None
+    samples: list[FloatArray] = []
+    reached: list[FloatArray] = []
+    for i, stop in enumerate(stops):
+        progress.update(stop=i + 1, of=len(stops))
+        if i > 0:
+            await move_joints(stop.q)
+        pts = await stills.collect(stop.frames, cameras)
+        frames = [np.stack([pts[n][f] for n in cameras]) for f in range(stop.frames)]
+        if meter is None:
+            # The first stop is the start pose: its mean image is the reference image.
+            meter = control.AffinePoseMeter(np.mean(frames, axis=0))
+        samples.append(np.stack([meter(f) for f in frames]))
+        reached.append((await joints()).copy())
+    assert meter is not None
+    estimate = jacobian.estimate_from_stops(
+        stops, samples, reached, sigma_floor=sigma_floor(meter.reference, cfg.accuracy_px)
+    )
+    diag = estimate.diagnostics
+    cond = float(diag.condition_number)
+    if not math.isfinite(cond) or cond > cfg.max_condition or diag.rank < 6:
+        raise JacobianIllConditioned(
+            f"the Jacobian is ill-conditioned (condition number {cond:.3g}, rank "
+            f"{diag.rank}); place the cameras so they see the marker from more "
+            "different directions",
+            condition_number=cond if math.isfinite(cond) else None,
+            rank=diag.rank,
+            warnings=[w.to_dict() for w in diag.warnings],
+        )
+    record = {"estimate": estimate.to_dict(), "reference_points": meter.reference.tolist()}
+    rec = store.save_calibration(cameras, q0.tolist(), record)
+    result = CalibrationResult(
+        calibration_id=rec.id,
+        condition_number=cond,
+        singular_values=diag.singular_values.tolist(),
+        warnings=[w.to_dict() for w in diag.warnings],
+    )
+    return result, estimate
+
+
+def sigma_floor(reference: FloatArray, accuracy_px: float) -> FloatArray:
+    """Per-mode noise floor (6k) from the tracker's accuracy and each marker image's size.
+
+    Still frames show only the temporal noise; a tracker's systematic sub-pixel errors do
+    not flicker. Flooring σ at the accuracy (px for translations, px over the marker's RMS
+    radius for the dimensionless modes) keeps one noise-free camera from taking all the
+    weight in J⁺_W.
+    """
+    out = []
+    for pts in reference:
+        radius = float(np.sqrt(np.mean(np.sum((pts - pts.mean(axis=0)) ** 2, axis=1))))
+        lin = accuracy_px / max(radius, 1.0)
+        out.extend([accuracy_px, accuracy_px, lin, lin, lin, lin])
+    return np.asarray(out, dtype=np.float64)

@@ -1,0 +1,104 @@
+"""The typed values the runtime reports: its status, and what its commands and jobs return.
+
+Plain frozen dataclasses. The API builds its response models from them by attribute
+(``model_validate(value, from_attributes=True)``); a job's result is stored as
+:func:`cell.core.types.jsonable` of the value. Units: joints in degrees, times in seconds
+(``age_ms`` in ms), pixels in px.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass(frozen=True)
+class JointsResult:
+    """Where the robot stands after a jog (deg, J1..J6)."""
+
+    joints_deg: list[float]
+
+
+@dataclass(frozen=True)
+class GripResult:
+    """The gripper after a command.
+
+    Attributes:
+        closed: the gripper's state.
+        holding: an object is held (None when the gripper cannot tell).
+        reason: why a grasp did not form, or "".
+    """
+
+    closed: bool
+    holding: bool | None
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class FaultEntry:
+    """One fault the cell raised: its stable code, the operator's sentence, Unix time (s)."""
+
+    code: str
+    message: str
+    t: float
+
+
+@dataclass(frozen=True)
+class CameraStatus:
+    """One camera's pipeline.
+
+    Attributes:
+        marker_visible: the latest filtered measurement has the marker.
+        age_ms: age of the last accepted detection (ms), None if none yet.
+        frames: frames processed.
+        tracker_errors: frames the tracker failed on.
+        dropped_frames: frames dropped by the one-slot mailbox (wall time only).
+    """
+
+    marker_visible: bool
+    age_ms: float | None
+    frames: int
+    tracker_errors: int
+    dropped_frames: int = 0
+
+
+@dataclass(frozen=True)
+class CurrentJob:
+    """The motion job running now and its progress (keys depend on the job's kind)."""
+
+    id: str
+    kind: str
+    progress: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class CellStatus:
+    """A snapshot of the cell for ``/status``.
+
+    Attributes:
+        state: the state machine's state (idle, calibrating, moving, ...).
+        halted, halt_reason: the halt latch.
+        time_s: the cell clock (s), wall or virtual.
+        virtual_time: the clock is the simulation's.
+        joints_deg: the robot's joints (deg).
+        gripper_closed, holding: the gripper.
+        cameras: camera name -> its pipeline.
+        loop: the control loop's timing report (:meth:`LoopStats.report`) and its thread.
+        job: the running motion job, if any.
+        calibration_id: the active calibration, if any.
+        faults: the last ten faults, oldest first.
+    """
+
+    state: str
+    halted: bool
+    halt_reason: str | None
+    time_s: float
+    virtual_time: bool
+    joints_deg: list[float]
+    gripper_closed: bool
+    holding: bool
+    cameras: dict[str, CameraStatus]
+    loop: dict[str, Any]
+    job: CurrentJob | None
+    calibration_id: str | None
+    faults: list[FaultEntry]

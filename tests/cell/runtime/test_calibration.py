@@ -1,0 +1,64 @@
+"""Calibration's pieces around the test movements: the stored calibration and the σ floor.
+
+The test movements themselves run in the session fixture (``conftest.calibrated_db``) on
+the simulated cell; these tests read what it stored.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from cell.core.errors import NotCalibrated
+from cell.runtime.calibration import active_calibration, calibration_info, sigma_floor
+from cell.runtime.store import Store
+
+
+def test_active_calibration_is_typed_and_checked_against_the_cameras(db: Path) -> None:
+    store = Store(db)
+    try:
+        cal = active_calibration(store, ["left", "right"])
+        assert cal.cameras == ["left", "right"]
+        assert cal.reference.shape == (2, 4, 2)
+        assert cal.estimate.jacobian.shape == (12, 6)
+        with pytest.raises(NotCalibrated, match=r"cameras \['right'\] that this cell"):
+            active_calibration(store, ["left"])
+        info = calibration_info(store)
+        assert info.id == cal.id and info.rank == 6
+        assert np.asarray(info.jacobian).shape == (12, 6)
+        assert info.condition_number is not None and info.condition_number < 1000
+    finally:
+        store.close()
+
+
+def test_no_calibration_is_not_calibrated(tmp_path: Path) -> None:
+    store = Store(tmp_path / "empty.db")
+    try:
+        with pytest.raises(NotCalibrated, match="not calibrated yet"):
+            active_calibration(store, ["left"])
+        with pytest.raises(NotCalibrated):
+            calibration_info(store)
+    finally:
+        store.close()
+
+
+@given(
+    radius=st.floats(1.0, 500.0),
+    accuracy=st.floats(0.001, 5.0),
+    centre=st.tuples(st.floats(-1e3, 1e3), st.floats(-1e3, 1e3)),
+)
+def test_sigma_floor_is_the_accuracy_over_the_marker_radius(
+    radius: float, accuracy: float, centre: tuple[float, float]
+) -> None:
+    square = np.array([[-1.0, 1.0], [1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]]) / np.sqrt(2.0)
+    ref = np.stack([square * radius + centre, square * 2.0 * radius + centre])
+    out = sigma_floor(ref, accuracy)
+    assert out.shape == (12,)
+    # translations in px; the dimensionless modes in px over the RMS radius
+    assert np.allclose(out[[0, 1, 6, 7]], accuracy)
+    assert np.allclose(out[2:6], accuracy / radius, rtol=1e-9)
+    assert np.allclose(out[8:12], accuracy / (2.0 * radius), rtol=1e-9)
