@@ -16,7 +16,6 @@ from typing import Any
 
 from cell.config import load_config
 from cell.core.errors import CellError
-from cell.core.jsonable import jsonable
 
 
 def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -103,7 +102,7 @@ async def _calibrate(rt: Any, _args: argparse.Namespace) -> dict[str, Any]:
 
 
 async def _jog(rt: Any, args: argparse.Namespace) -> dict[str, Any]:
-    res: dict[str, Any] = jsonable(await rt.jog(joints_deg=args.joints, delta_deg=args.delta))
+    res: dict[str, Any] = await rt.jog(joints_deg=args.joints, delta_deg=args.delta)
     return res
 
 
@@ -120,5 +119,5 @@ async def _move(rt: Any, args: argparse.Namespace) -> dict[str, Any]:
 
 
 async def _status(rt: Any, _args: argparse.Namespace) -> dict[str, Any]:
-    res: dict[str, Any] = jsonable(await rt.status())
+    res: dict[str, Any] = await rt.status()
     return res
