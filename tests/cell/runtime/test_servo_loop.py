@@ -87,3 +87,19 @@ def test_arrival_averages_noise_but_not_an_offset(db: Path) -> None:
         assert exc.value.details["residual_px"] == pytest.approx(0.1)
 
     run(scenario, db)
+
+
+def test_a_move_that_cannot_settle_fails_move_timeout_and_faults(db: Path) -> None:
+    from cell.core.states import State
+
+    async def scenario(rt: CellRuntime) -> None:
+        job = rt.start_move(target="a", duration_s=1.0)
+        rec = await rt.wait_job(job.id)
+        assert rec.state == "failed"
+        assert rec.error is not None and rec.error["code"] == "MOVE_TIMEOUT"
+        assert "did not converge within 0.5 s" in rec.error["message"]
+        assert rec.error["details"]["residual_px"] > 1e-9
+        assert rt.state is State.FAULT
+        assert rt.faults[-1].code == "MOVE_TIMEOUT"
+
+    run(scenario, db, converge_px=1e-9, timeout_s=0.5)
