@@ -20,11 +20,13 @@ from api.auth import ApiToken, resolve_token
 from api.errors import ERROR_CODES, error_response, install_error_handlers
 from api.routes import build_router
 from cell.config import CellConfig
-from cell.runtime.coordinator import CellRuntime
+from cell.runtime.coordinator import BuiltCell, build_runtime
 
 log = logging.getLogger(__name__)
 
-RuntimeFactory = Callable[[CellConfig], CellRuntime]
+#: Builds the cell at start-up: the runtime, and the simulated world beside it (whose
+#: ground truth serves ``/sim/truth``; the runtime itself never holds it).
+RuntimeFactory = Callable[[CellConfig], BuiltCell]
 
 API_VERSION = "1.0.0"
 
@@ -40,22 +42,25 @@ def create_app(
     Args:
         config: the validated cell configuration; ``config.api`` sets the token, the body
             limit and CORS.
-        runtime_factory: builds the runtime at start-up; default ``CellRuntime.from_config``.
+        runtime_factory: builds the runtime (and, for a simulated cell, its world) at
+            start-up; default :func:`~cell.runtime.coordinator.build_runtime`.
         token: the bearer token; default from ``resolve_token(config)`` (which generates,
             stores and prints one when none is configured).
     """
-    factory = runtime_factory or CellRuntime.from_config
+    factory = runtime_factory or build_runtime
     api_token = token or resolve_token(config)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         try:
-            runtime = factory(config)
+            built = factory(config)
+            runtime = built.runtime
             await runtime.start()
         except Exception as exc:
             app.state.startup_error = exc  # for ServerThread's message; uvicorn logs it too
             raise
         app.state.runtime = runtime
+        app.state.truth = built.truth
         try:
             yield
         finally:
@@ -70,6 +75,7 @@ def create_app(
     )
     app.state.config = config
     app.state.startup_error = None
+    app.state.truth = None
     app.state.token = api_token
     install_error_handlers(app)
     app.include_router(build_router(with_sim=config.driver == "sim"))

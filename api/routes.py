@@ -16,7 +16,7 @@ from api import schemas as s
 from api.auth import bearer_scheme, check_request
 from api.errors import ERROR_CODES, ApiError, jsonable
 from api.events import EventStreamResponse, event_stream
-from cell.core.errors import NotCalibrated, TargetUnknown, TaskUnknown
+from cell.core.errors import DriverUnavailable, NotCalibrated, TargetUnknown, TaskUnknown
 from cell.core.states import State
 from cell.runtime.coordinator import CellRuntime
 from cell.runtime.store import JobRecord, TargetRecord
@@ -469,7 +469,10 @@ def build_router(*, with_sim: bool) -> APIRouter:
             responses=_errors("DRIVER_UNAVAILABLE"),
         )
         async def truth(request: Request) -> s.SimTruth:
-            raw = jsonable(_runtime(request).truth())
+            truth = request.app.state.truth
+            if truth is None:
+                raise DriverUnavailable("ground truth exists only on the simulated cell")
+            raw = jsonable(truth())
             raw["joints_deg"] = [math.degrees(x) for x in raw.pop("joints")]
             return s.SimTruth.model_validate(raw)
 

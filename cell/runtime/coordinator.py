@@ -25,7 +25,7 @@ import math
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
@@ -105,11 +105,61 @@ class _ActiveJob:
     progress: dict[str, Any] = field(default_factory=dict)
 
 
+Truth = Callable[[], dict[str, Any]]
+
+
+@dataclass(frozen=True)
+class BuiltCell:
+    """A runtime built from a config, and the simulated world beside it.
+
+    The world's ground truth is for the API's ``/sim/truth``, the tools and the tests; the
+    controller never sees it.
+
+    Attributes:
+        runtime: the cell controller.
+        world: the simulated world (``drivers.sim.SimCell``), or None where nothing is
+            simulated. The runtime closes it with itself.
+    """
+
+    runtime: CellRuntime
+    world: Any | None = None
+
+    @property
+    def truth(self) -> Truth | None:
+        """The simulator's ground truth (poses in m, joints in rad), or None."""
+        world = self.world
+        if world is None:
+            return None
+        truth: Truth = world.truth
+        return truth
+
+
+def build_runtime(config: CellConfig, *, store: Store | None = None) -> BuiltCell:
+    """Build the devices ``config`` describes (:func:`~cell.runtime.build.build_cell`) and
+    the runtime over them, its store at ``config.store.path`` unless given."""
+    from cell.runtime.build import build_cell
+
+    parts = build_cell(config)
+    world = parts.sim
+    runtime = CellRuntime(
+        config,
+        robot=parts.robot,
+        cameras=parts.cameras,
+        clock=parts.clock,
+        store=store or Store(config.store.path),
+        detectors=parts.detectors,
+        release=None if world is None else world.close,
+    )
+    return BuiltCell(runtime, world)
+
+
 class CellRuntime:
     """The running cell controller.
 
-    Build it with :meth:`from_config` (the simulated cell) or with explicit drivers, then
-    ``await start()``; ``await close()`` stops it and leaves the robot holding.
+    Build it with :func:`build_runtime` (or :meth:`from_config`) or with explicit drivers,
+    then ``await start()``; ``await close()`` stops it and leaves the robot holding.
+    ``release``, when given, is called last in ``close()``: it frees what the drivers share
+    (the simulated world).
     """
 
     def __init__(
@@ -121,14 +171,14 @@ class CellRuntime:
         clock: Clock,
         store: Store,
         detectors: dict[str, Callable[..., Any]],
-        sim: Any | None = None,
+        release: Callable[[], None] | None = None,
     ) -> None:
         self.config = config
         self.robot = robot
         self.cameras = cameras
         self.clock = clock
         self.store = store
-        self.sim = sim
+        self._release = release
         self.events = EventBus(listener=self._event_to_telemetry)
         rr_cfg = config.telemetry.rerun
         self.telemetry = Telemetry(
@@ -169,18 +219,7 @@ class CellRuntime:
     @classmethod
     def from_config(cls, config: CellConfig, *, store: Store | None = None) -> CellRuntime:
         """Build the runtime for ``config``: its devices come from :func:`build_cell`."""
-        from cell.runtime.build import build_cell
-
-        parts = build_cell(config)
-        return cls(
-            config,
-            robot=parts.robot,
-            cameras=parts.cameras,
-            clock=parts.clock,
-            store=store or Store(config.store.path),
-            detectors=parts.detectors,
-            sim=parts.sim,
-        )
+        return build_runtime(config, store=store).runtime
 
     async def start(self) -> None:
         """Connect the robot, start the cameras, and fail jobs a crash left behind."""
@@ -245,8 +284,8 @@ class CellRuntime:
             await self.robot.close()
         for cam in self.cameras.values():
             cam.close()
-        if self.sim is not None:
-            self.sim.close()
+        if self._release is not None:
+            self._release()
         self.telemetry.close()
         self.store.close()
 
@@ -789,13 +828,6 @@ class CellRuntime:
         speed = math.radians(self.config.control.max_joint_speed_deg_s)
         duration = max(0.2, float(np.max(np.abs(q - q_now))) / speed)
         await self.robot.move_joints(q, duration)
-
-    def truth(self) -> dict[str, Any]:
-        """Simulation only: the simulator's ground truth (see ``drivers.sim``)."""
-        if self.sim is None:
-            raise DriverUnavailable("ground truth exists only on the simulated cell")
-        out: dict[str, Any] = self.sim.truth()
-        return out
 
 
 def _virtual_capture(cam: Camera, stage: TrackerStage) -> Callable[[float], None]:

@@ -212,7 +212,7 @@ def test_the_wall_time_runtime_sees_a_dead_worker_and_close_stops_them_all(
     tmp_path: Path,
 ) -> None:
     from cell.config import parse_config
-    from cell.runtime.coordinator import CellRuntime
+    from cell.runtime.coordinator import build_runtime
 
     cfg = parse_config(
         {
@@ -224,14 +224,15 @@ def test_the_wall_time_runtime_sees_a_dead_worker_and_close_stops_them_all(
             ],
         }
     )
-    rt = CellRuntime.from_config(cfg)
-    assert rt.sim is not None
+    cell = build_runtime(cfg)
+    rt, sim = cell.runtime, cell.world
+    assert sim is not None
 
     async def scenario() -> None:
         await rt.start()
         # simulated cameras take a trigger: their exposures are timed to the loop's ticks
         assert all(w.trigger is not None for w in rt._workers)
-        procs = {name: w.process for name, w in rt.sim._renderers.items()}
+        procs = {name: w.process for name, w in sim._renderers.items()}
         os.kill(procs["left"].pid, signal.SIGKILL)
         left = next(w for w in rt._workers if w.camera == "left")
         for _ in range(200):  # the capture thread meets the dead worker within a frame or two

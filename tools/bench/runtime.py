@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from cell.config import parse_config
-from cell.runtime.coordinator import CellRuntime
+from cell.runtime.coordinator import CellRuntime, build_runtime
 from drivers.sim.scene import load_scene
 
 # Joint offsets (deg) from home that move the tool 150 mm and 15.1°.
@@ -65,7 +65,9 @@ async def precision_run(db: Path, cameras: list[dict[str, Any]] | None) -> dict[
     raw: dict[str, Any] = {"store": {"path": str(db)}}
     if cameras is not None:
         raw["cameras"] = cameras
-    rt = CellRuntime.from_config(parse_config(raw))
+    cell = build_runtime(parse_config(raw))
+    rt, truth = cell.runtime, cell.truth
+    assert truth is not None  # the simulated cell
     await rt.start()
     out: dict[str, Any] = {}
     try:
@@ -76,14 +78,14 @@ async def precision_run(db: Path, cameras: list[dict[str, Any]] | None) -> dict[
         out["condition_number"] = (cal.result or {}).get("condition_number")
         out["warnings"] = [w["code"] for w in (cal.result or {}).get("warnings", [])]
         await rt.jog(delta_deg=list(TEACH_DELTA_DEG))
-        taught = rt.truth()["tool_pose"]
+        taught = truth()["tool_pose"]
         await rt.teach("bench")
         await rt.jog(delta_deg=[-x for x in TEACH_DELTA_DEG])
         job = await rt.wait_job(rt.start_move(target="bench", duration_s=3.0).id)
         if job.state != "succeeded":
             out["error"] = job.error
             return out
-        dp, da = tool_error(rt.truth()["tool_pose"], taught)
+        dp, da = tool_error(truth()["tool_pose"], taught)
         out.update(residual_px=(job.result or {})["residual_px"], tool_mm=dp, tool_deg=da)
         return out
     finally:

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from cell.runtime.coordinator import CellRuntime
-from tests.cell.runtime.simcell import run
+from tests.cell.runtime.simcell import run, truth
 from tools.bench.runtime import TEACH_DELTA_DEG
 
 
@@ -27,10 +27,10 @@ def calibrated_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
         rec = await rt.wait_job(job.id)
         assert rec.state == "succeeded", rec.error
         await rt.jog(delta_deg=list(TEACH_DELTA_DEG))
-        truth = rt.truth()
+        seen = truth(rt)
         await rt.teach("a")
         await rt.jog(delta_deg=[-x for x in TEACH_DELTA_DEG])
-        return {"pose": truth["tool_pose"].tolist(), "result": rec.result}
+        return {"pose": seen["tool_pose"].tolist(), "result": rec.result}
 
     out = run(calibrate, db)
     (db.parent / "target_pose.npy").write_bytes(np.asarray(out["pose"]).tobytes())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import weakref
 from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any
@@ -10,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from cell.config import CellConfig, parse_config
-from cell.runtime.coordinator import CellRuntime
+from cell.runtime.coordinator import CellRuntime, build_runtime
 
 
 def config(db: Path, **control: Any) -> CellConfig:
@@ -21,11 +22,30 @@ def config(db: Path, **control: Any) -> CellConfig:
     return parse_config(raw)
 
 
+_WORLDS: weakref.WeakKeyDictionary[CellRuntime, Any] = weakref.WeakKeyDictionary()
+
+
+def world(rt: CellRuntime) -> Any:
+    """The simulated world beside ``rt`` (for fault injection: ``set_covered``)."""
+    return _WORLDS[rt]
+
+
+def truth(rt: CellRuntime) -> dict[str, Any]:
+    """The simulator's ground truth beside ``rt``: ``tool_pose`` (4×4, m), ``joints`` (rad)."""
+    out: dict[str, Any] = _WORLDS[rt].truth()
+    return out
+
+
 def run(coro_fn: Callable[[CellRuntime], Awaitable[Any]], db: Path, **control: Any) -> Any:
-    """Start the simulated cell on ``db``, run ``coro_fn`` on it, and close it."""
+    """Start the simulated cell on ``db``, run ``coro_fn`` on it, and close it.
+
+    The runtime never holds the simulator; :func:`truth` and :func:`world` reach it.
+    """
 
     async def main() -> Any:
-        rt = CellRuntime.from_config(config(db, **control))
+        cell = build_runtime(config(db, **control))
+        rt = cell.runtime
+        _WORLDS[rt] = cell.world
         await rt.start()
         try:
             return await coro_fn(rt)

@@ -17,7 +17,7 @@ from cell.core.errors import Busy, Halted, LimitViolation, NotCalibrated, Target
 from cell.core.states import State
 from cell.runtime.coordinator import CellRuntime
 from cell.runtime.store import Store
-from tests.cell.runtime.simcell import run, target_pose, wait_ticks
+from tests.cell.runtime.simcell import run, target_pose, truth, wait_ticks, world
 from tools.bench.runtime import tool_error
 
 
@@ -40,7 +40,7 @@ def test_move_converges_to_taught_target(db: Path, calibrated_db: Path) -> None:
         rec = await rt.wait_job(job.id)
         assert rec.state == "succeeded", rec.error
         assert rt.state is State.IDLE
-        return rec.result or {}, rt.truth()["tool_pose"]
+        return rec.result or {}, truth(rt)["tool_pose"]
 
     result, pose = run(move, db)
     dp, ang = tool_error(pose, target_pose(calibrated_db))
@@ -69,10 +69,10 @@ def test_restart_keeps_calibration_targets_and_jobs(db: Path) -> None:
 
 def test_jog_beyond_limits_is_refused_before_motion(db: Path) -> None:
     async def jog(rt: CellRuntime) -> None:
-        before = rt.truth()["joints"].copy()
+        before = truth(rt)["joints"].copy()
         with pytest.raises(LimitViolation, match="J3"):
             await rt.jog(delta_deg=[0, 0, 70, 0, 0, 0])
-        assert np.allclose(rt.truth()["joints"], before)
+        assert np.allclose(truth(rt)["joints"], before)
 
     run(jog, db)
 
@@ -115,9 +115,9 @@ def test_halt_stops_within_a_tick_and_latches(db: Path) -> None:
         assert rt.state is State.HALTED
         # Once halted, the arm comes to rest and stays there.
         await rt.clock.sleep(1.0)
-        q1 = rt.truth()["joints"].copy()
+        q1 = truth(rt)["joints"].copy()
         await rt.clock.sleep(0.5)
-        assert np.allclose(rt.truth()["joints"], q1, atol=1e-6)
+        assert np.allclose(truth(rt)["joints"], q1, atol=1e-6)
         with pytest.raises(Halted, match="reset it first"):
             rt.start_move(target="a")
         await rt.reset()
@@ -130,17 +130,16 @@ def test_lost_marker_holds_and_faults(db: Path) -> None:
     async def lost(rt: CellRuntime) -> None:
         job = rt.start_move(target="a", duration_s=3.0)
         await wait_ticks(rt, 20)
-        assert rt.sim is not None
-        rt.sim.set_covered("right", True)
+        world(rt).set_covered("right", True)
         rec = await rt.wait_job(job.id)
         assert rec.state == "failed"
         assert rec.error is not None and rec.error["code"] == "MARKER_NOT_VISIBLE"
         assert "right" in rec.error["message"]
         assert rt.state is State.FAULT
         await rt.clock.sleep(1.0)
-        q1 = rt.truth()["joints"].copy()
+        q1 = truth(rt)["joints"].copy()
         await rt.clock.sleep(0.5)
-        assert np.allclose(rt.truth()["joints"], q1, atol=1e-6)
+        assert np.allclose(truth(rt)["joints"], q1, atol=1e-6)
 
     run(lost, db)
 
@@ -163,8 +162,7 @@ def test_degraded_mode_carries_on_with_one_camera(db: Path, calibrated_db: Path)
     async def degrade(rt: CellRuntime) -> dict[str, Any]:
         job = rt.start_move(target="a", duration_s=3.0)
         await wait_ticks(rt, 20)
-        assert rt.sim is not None
-        rt.sim.set_covered("right", True)
+        world(rt).set_covered("right", True)
         rec = await rt.wait_job(job.id)
         assert rec.state == "succeeded", rec.error
         return rec.result or {}
@@ -198,7 +196,7 @@ def test_a_goal_off_the_jacobians_range_is_refused_before_any_motion(db: Path) -
     from cell.core.errors import TargetUnreachable
 
     async def scenario(rt: CellRuntime) -> None:
-        q0 = rt.truth()["joints"].copy()
+        q0 = truth(rt)["joints"].copy()
         shift = [3.0, -2.0, 0.0, 0.0, 0.0, 0.0] * 2  # the same shift in both cameras
         with pytest.raises(TargetUnreachable) as exc:
             rt.start_move(relative=shift, duration_s=1.0)
@@ -207,6 +205,6 @@ def test_a_goal_off_the_jacobians_range_is_refused_before_any_motion(db: Path) -
         job = rt.start_steps([{"step": "move", "relative": shift, "duration_s": 1.0}])
         rec = await rt.wait_job(job.id)
         assert rec.state == "failed" and (rec.error or {}).get("code") == "TARGET_UNREACHABLE"
-        assert np.allclose(rt.truth()["joints"], q0, atol=1e-9)
+        assert np.allclose(truth(rt)["joints"], q0, atol=1e-9)
 
     run(scenario, db)
