@@ -49,7 +49,9 @@ Duration = Annotated[
     Field(gt=0.0, le=120.0, allow_inf_nan=False, description="trajectory duration (s)"),
 ]
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
-CellStateName = Literal["idle", "calibrating", "moving", "running_task", "halted", "fault"]
+CellStateName = Literal[
+    "idle", "calibrating", "moving", "running_task", "jogging", "halted", "fault"
+]
 
 
 class _Request(BaseModel):

@@ -17,6 +17,7 @@
           ├── TargetUnknown             TARGET_UNKNOWN     no taught target of that name
           ├── TargetUnreachable         TARGET_UNREACHABLE the goal is no motion the marker makes
           ├── TaskUnknown               TASK_UNKNOWN       no task of that name in the library
+          ├── InvalidState              INVALID_STATE      the state machine refused the event
           └── MoveFault                 FAULT              the servo loop stopped; robot holding
                ├── StaleMeasurement     MARKER_NOT_VISIBLE a camera lost the marker or went
                │                                           quiet mid-move (also a MarkerNotVisible)
@@ -102,6 +103,12 @@ class TargetUnreachable(CellError):
 
 class TaskUnknown(CellError):
     code = "TASK_UNKNOWN"
+
+
+class InvalidState(CellError):
+    """The cell's state machine does not allow what was asked, in its present state."""
+
+    code = "INVALID_STATE"
 
 
 class MoveFault(CellError):

@@ -5,6 +5,7 @@
     idle ──calibrate──▶ calibrating ──done──▶ idle
     idle ──move───────▶ moving      ──done──▶ idle
     idle ──run_task───▶ running_task──done──▶ idle
+    idle ──jog────────▶ jogging     ──done──▶ idle
     any  ──halt───────▶ halted      ──reset─▶ idle
     any  ──fault──────▶ fault       ──reset─▶ idle
 
@@ -27,6 +28,7 @@ class State(enum.StrEnum):
     CALIBRATING = "calibrating"
     MOVING = "moving"
     RUNNING_TASK = "running_task"
+    JOGGING = "jogging"
     HALTED = "halted"
     FAULT = "fault"
 
@@ -37,13 +39,14 @@ class Event(enum.StrEnum):
     CALIBRATE = "calibrate"
     MOVE = "move"
     RUN_TASK = "run_task"
+    JOG = "jog"
     DONE = "done"
     HALT = "halt"
     FAULT = "fault"
     RESET = "reset"
 
 
-_BUSY = (State.CALIBRATING, State.MOVING, State.RUNNING_TASK)
+_BUSY = (State.CALIBRATING, State.MOVING, State.RUNNING_TASK, State.JOGGING)
 _ANY = tuple(State)
 
 # (event, from-states, to-state). The one place the transitions are listed.
@@ -51,6 +54,7 @@ TRANSITIONS: tuple[tuple[Event, tuple[State, ...], State], ...] = (
     (Event.CALIBRATE, (State.IDLE,), State.CALIBRATING),
     (Event.MOVE, (State.IDLE,), State.MOVING),
     (Event.RUN_TASK, (State.IDLE,), State.RUNNING_TASK),
+    (Event.JOG, (State.IDLE,), State.JOGGING),
     # A task runs moves and calibrations inside itself: it stays running_task.
     (Event.MOVE, (State.RUNNING_TASK,), State.RUNNING_TASK),
     (Event.CALIBRATE, (State.RUNNING_TASK,), State.RUNNING_TASK),

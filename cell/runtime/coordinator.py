@@ -38,6 +38,7 @@ from cell.core.errors import (
     DriverUnavailable,
     GraspFailed,
     Halted,
+    InvalidState,
     MoveFault,
     NotCalibrated,
     TargetUnknown,
@@ -48,7 +49,7 @@ from cell.core.safety import (
     SafetyLimits,
     check_joint_target,
 )
-from cell.core.states import Event, State, StateMachine, Transition
+from cell.core.states import Event, State, StateMachine, Transition, TransitionError
 from cell.core.types import FloatArray, Frame
 from cell.runtime.calibration import (
     ActiveCalibration,
@@ -103,6 +104,7 @@ class _ActiveJob:
     record: JobRecord
     task: asyncio.Task[None]
     progress: dict[str, Any] = field(default_factory=dict)
+    started: bool = False  # its coroutine has begun (a task cancelled before never runs)
 
 
 Truth = Callable[[], dict[str, Any]]
@@ -386,13 +388,14 @@ class CellRuntime:
         if self.state is not State.IDLE:
             self.machine.apply(Event.RESET, "reset by the operator")
 
-    def _check_can_move(self) -> None:
+    def _check_can_move(self, *, locked: bool = False) -> None:
         if self.halt_latch.is_set:
             raise Halted(f"the cell is halted ({self.halt_latch.reason}); reset it first")
         if self.state is State.FAULT:
             last = self.faults[-1].message if self.faults else "a fault"
             raise Halted(f"the cell has a fault ({last}); reset it first")
-        if self._motion_lock.locked() or (self._job is not None and not self._job.task.done()):
+        busy_lock = self._motion_lock.locked() and not locked
+        if busy_lock or (self._job is not None and not self._job.task.done()):
             raise Busy("another motion job is running; wait for it or cancel it")
 
     # --- jobs -------------------------------------------------------------------------------
@@ -410,67 +413,73 @@ class CellRuntime:
 
         async def run() -> None:
             active = holder["job"]
-            async with self._motion_lock:
-                try:
+            active.started = True
+            try:
+                async with self._motion_lock:
+                    if self.halt_latch.is_set:
+                        # halted between the request and the job's start: it never moves
+                        raise asyncio.CancelledError
                     self.machine.apply(event, f"{kind} job {record.id}")
                     self.store.update_job(record.id, "running")
                     self.events.publish("job", job_id=record.id, kind=kind, state="running")
                     result = await body(active)
-                except asyncio.CancelledError:
-                    await self._hold()
-                    reason = self.halt_latch.reason or "cancelled by the operator"
-                    self.store.update_job(
-                        record.id,
-                        "cancelled",
-                        error={"code": "CANCELLED", "message": reason, "details": {}},
-                    )
-                    self.events.publish("job", job_id=record.id, state="cancelled")
-                    self._done()
-                    return
-                except CellError as err:
-                    await self._hold()
-                    self.store.update_job(
-                        record.id,
-                        "failed",
-                        error={
-                            "code": err.code,
-                            "message": err.message,
-                            "details": jsonable(err.details),
-                        },
-                    )
-                    self.events.publish(
-                        "job",
-                        job_id=record.id,
-                        state="failed",
-                        code=err.code,
-                        message=err.message,
-                    )
-                    if isinstance(err, MoveFault | DriverUnavailable):
-                        self._fault(err)
-                    else:
-                        self._done()
-                    return
-                except Exception as exc:  # a bug: fail the job loudly, hold the robot
-                    log.exception("job %s crashed", record.id)
-                    await self._hold()
-                    self.store.update_job(
-                        record.id,
-                        "failed",
-                        error={
-                            "code": "INTERNAL",
-                            "message": f"internal error: {exc}",
-                            "details": {},
-                        },
-                    )
-                    self._fault(CellError(f"internal error in {kind} job: {exc}"))
-                    return
-                self.store.update_job(record.id, "succeeded", result=jsonable(result))
-                self.events.publish("job", job_id=record.id, state="succeeded")
+            except asyncio.CancelledError:
+                await self._hold()
+                self._record_cancelled(record)
                 self._done()
+                return
+            except (CellError, TransitionError) as exc:
+                err = exc if isinstance(exc, CellError) else InvalidState(str(exc))
+                await self._hold()
+                self.store.update_job(
+                    record.id,
+                    "failed",
+                    error={
+                        "code": err.code,
+                        "message": err.message,
+                        "details": jsonable(err.details),
+                    },
+                )
+                self.events.publish(
+                    "job", job_id=record.id, state="failed", code=err.code, message=err.message
+                )
+                if isinstance(err, MoveFault | DriverUnavailable):
+                    self._fault(err)
+                else:
+                    self._done()
+                return
+            except Exception as exc:  # a bug: fail the job loudly, hold the robot
+                log.exception("job %s crashed", record.id)
+                await self._hold()
+                self.store.update_job(
+                    record.id,
+                    "failed",
+                    error={"code": "INTERNAL", "message": f"internal error: {exc}", "details": {}},
+                )
+                self._fault(CellError(f"internal error in {kind} job: {exc}"))
+                return
+            self.store.update_job(record.id, "succeeded", result=jsonable(result))
+            self.events.publish("job", job_id=record.id, state="succeeded")
+            self._done()
+
+        def unstarted(task: asyncio.Task[None]) -> None:
+            # A task cancelled before its first step never runs run(): end its job here.
+            if task.cancelled() and not holder["job"].started:
+                self._record_cancelled(record)
 
         task = asyncio.get_running_loop().create_task(run(), name=f"job-{record.id}")
+        task.add_done_callback(unstarted)
         holder["job"] = self._job = _ActiveJob(record, task)
         return record
+
+    def _record_cancelled(self, record: JobRecord) -> None:
+        reason = self.halt_latch.reason or "cancelled by the operator"
+        self.store.update_job(
+            record.id,
+            "cancelled",
+            error={"code": "CANCELLED", "message": reason, "details": {}},
+        )
+        self.events.publish("job", job_id=record.id, state="cancelled", reason=reason)
 
     def _done(self) -> None:
         if self.machine.allowed(Event.DONE):
@@ -546,8 +555,21 @@ class CellRuntime:
         self._check_can_move()
         q = await self._jog_target(joints_deg, delta_deg)
         async with self._motion_lock:
-            await self._move_joints(q)
-            await self.stills.settle()
+            self._check_can_move(locked=True)  # a halt may have come while we waited
+            self.machine.apply(Event.JOG, "jog")
+            try:
+                await self._move_joints(q)
+                await self.stills.settle()
+                if self.halt_latch.is_set:  # the halt superseded the move: it returned early
+                    raise Halted(
+                        f"the jog was halted ({self.halt_latch.reason}); the robot holds",
+                        joints_deg=[math.degrees(x) for x in await self._joints()],
+                    )
+            except asyncio.CancelledError:
+                await self._hold()
+                raise
+            finally:
+                self._done()
         return JointsResult([math.degrees(x) for x in await self._joints()])
 
     async def jog_now(

@@ -7,6 +7,7 @@ precision figures from the simulator's ground truth, never on wall-clock time.
 
 from __future__ import annotations
 
+import asyncio
 from pathlib import Path
 from typing import Any
 
@@ -206,5 +207,67 @@ def test_a_goal_off_the_jacobians_range_is_refused_before_any_motion(db: Path) -
         rec = await rt.wait_job(job.id)
         assert rec.state == "failed" and (rec.error or {}).get("code") == "TARGET_UNREACHABLE"
         assert np.allclose(truth(rt)["joints"], q0, atol=1e-9)
+
+    run(scenario, db)
+
+
+def test_a_job_cancelled_before_it_starts_ends_cancelled(db: Path) -> None:
+    async def scenario(rt: CellRuntime) -> None:
+        job = rt.start_move(target="a", duration_s=2.0)
+        rec = await rt.cancel_job(job.id)  # before the job's task has run at all
+        assert rec.state == "cancelled", rec.state
+        assert rec.error is not None and rec.error["code"] == "CANCELLED"
+        assert rt.state is State.IDLE
+        # and the cell takes the next job
+        again = await rt.wait_job(rt.start_move(target="a", duration_s=1.0).id)
+        assert again.state == "succeeded", again.error
+
+    run(scenario, db)
+
+
+def test_a_job_halted_before_it_starts_ends_cancelled_with_the_halt(db: Path) -> None:
+    async def scenario(rt: CellRuntime) -> None:
+        q0 = truth(rt)["joints"].copy()
+        job = rt.start_move(target="a", duration_s=2.0)
+        await rt.halt("e-stop pressed")
+        rec = await rt.wait_job(job.id)
+        assert rec.state == "cancelled", rec.state
+        assert rec.error is not None and rec.error["message"] == "e-stop pressed"
+        assert rt.state is State.HALTED
+        assert np.allclose(truth(rt)["joints"], q0, atol=1e-9)
+
+    run(scenario, db)
+
+
+def test_a_job_that_waits_for_a_jog_and_is_halted_ends_cancelled(db: Path) -> None:
+    async def scenario(rt: CellRuntime) -> None:
+        jog = asyncio.create_task(rt.jog(delta_deg=[10.0, 0, 0, 0, 0, 0]))
+        while rt.state is not State.JOGGING:
+            await asyncio.sleep(0)
+        with pytest.raises(Busy):
+            rt.start_move(target="a")
+        await rt.halt("stop")
+        with pytest.raises(Halted, match=r"the jog was halted \(stop\)"):
+            await jog
+        assert rt.state is State.HALTED
+        with pytest.raises(Halted):
+            await rt.jog(delta_deg=[1.0, 0, 0, 0, 0, 0])
+
+    run(scenario, db)
+
+
+def test_a_jog_is_a_motion_of_the_state_machine(db: Path) -> None:
+    async def scenario(rt: CellRuntime) -> None:
+        seen: list[State] = []
+        jog = asyncio.create_task(rt.jog(delta_deg=[3.0, 0, 0, 0, 0, 0]))
+        while not jog.done():
+            seen.append(rt.state)
+            st = await rt.status()
+            assert st.state == rt.state.value
+            await rt.clock.sleep(0.05)
+        res = await jog
+        assert State.JOGGING in seen
+        assert rt.state is State.IDLE
+        assert res.joints_deg == pytest.approx(list(np.degrees(truth(rt)["joints"])), abs=1e-6)
 
     run(scenario, db)
