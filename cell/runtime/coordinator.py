@@ -751,7 +751,9 @@ class CellRuntime:
         rows: list[int] | None = None,
         p_scale: float = 1.0,
     ) -> control.Controller:
-        """The controller for ``est``; raises ``UnstableGain`` before any motion."""
+        """The controller for ``est`` over ``k`` cameras' gain matrix, its ``rows`` only
+        when given (see :class:`~cell.runtime.servo_loop.ControllerFactory`); raises
+        ``UnstableGain`` before any motion."""
         c = self.config.control
         g = c.gains.g or [1.0] * 6
         gmat = np.asarray(g * k if len(g) == 6 else g, dtype=float)

@@ -64,8 +64,10 @@ Profile = Literal["ramp", "min_jerk"]
 class ControllerFactory(Protocol):
     """Builds the controller for an estimate (the coordinator's gain configuration).
 
-    ``rows`` restricts the configured gain matrix to some cameras' rows (degraded mode);
-    ``p_scale`` multiplies the proportional gain (the settle gain). Raises ``UnstableGain``.
+    ``k`` is the number of cameras the gain matrix is configured for (the calibration's);
+    ``rows`` picks the rows of that 6k gain matrix that ``est`` has (degraded mode: ``est``
+    is restricted to the same rows). ``p_scale`` multiplies the proportional gain (the
+    settle gain). Raises ``UnstableGain``.
     """
 
     def __call__(
@@ -350,10 +352,13 @@ class ServoLoop:
         sub = _restrict(self.req.estimate, rows) if keep else None
         if c.degrade and sub is not None and sub.diagnostics.rank == 6:
             self.active = keep
-            self.law = self.ctx.controller_for(sub, len(keep), rows)
-            self.fine = self.ctx.controller_for(sub, len(keep), rows, c.settle_gain)
+            # The gain matrix is configured for all the calibration's cameras: pick the
+            # kept cameras' rows from it, as from J.
+            self.law = self.ctx.controller_for(sub, len(cams), rows)
+            self.fine = self.ctx.controller_for(sub, len(cams), rows, c.settle_gain)
             self.state = self.law.initial_state()
             self.meter = control.AffinePoseMeter(self.req.reference[self.active])
+            self.reset_arrival()
             self.ctx.publish(
                 "fault",
                 code="CAMERA_DROPPED",
@@ -416,6 +421,11 @@ class ServoLoop:
         else:
             self.overrun.update(False)
         return tracking
+
+    def reset_arrival(self) -> None:
+        """Forget the settle window: the cameras in use changed (degraded mode), so the
+        displacements before and after are of different cameras and a different law."""
+        self.window.clear()
 
     def arrival(self, t: float, displacement: FloatArray) -> float | None:
         """The arrival check, once the trajectory has ended.

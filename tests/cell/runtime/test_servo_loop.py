@@ -6,8 +6,10 @@ stages (measure, step, command, watch, arrival) are exercised without a job arou
 
 from __future__ import annotations
 
+import asyncio
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -16,7 +18,7 @@ from cell.core import jacobian
 from cell.core.errors import MoveFault, MoveTimeout
 from cell.runtime.coordinator import CellRuntime
 from cell.runtime.servo_loop import Goal, ServoLoop, ServoRequest, ServoResult
-from tests.cell.runtime.simcell import run
+from tests.cell.runtime.simcell import run, wait_ticks, world
 
 
 async def _request(rt: CellRuntime, goal: Goal, duration_s: float = 1.0) -> ServoRequest:
@@ -103,3 +105,57 @@ def test_a_move_that_cannot_settle_fails_move_timeout_and_faults(db: Path) -> No
         assert rt.faults[-1].code == "MOVE_TIMEOUT"
 
     run(scenario, db, converge_px=1e-9, timeout_s=0.5)
+
+
+async def _lose(rt: CellRuntime, camera: str, phase: str, duration_s: float) -> dict[str, Any]:
+    """Move to 'a' and cover ``camera`` during the trajectory or while settling."""
+    job = rt.start_move(target="a", duration_s=duration_s)
+    active = rt._job
+    assert active is not None
+    if phase == "trajectory":
+        await wait_ticks(rt, 20)
+    else:  # the trajectory has ended: the settle window is filling
+        while active.progress.get("t", 0.0) < duration_s + 0.2:
+            await asyncio.sleep(0)
+    world(rt).set_covered(camera, True)
+    rec = await rt.wait_job(job.id)
+    assert rec.state == "succeeded", rec.error
+    return rec.result or {}
+
+
+@pytest.mark.parametrize("phase", ["trajectory", "settling"])
+@pytest.mark.parametrize("camera", ["left", "right"])
+def test_degraded_mode_carries_on_without_any_one_camera(db: Path, camera: str, phase: str) -> None:
+    async def scenario(rt: CellRuntime) -> dict[str, Any]:
+        return await _lose(rt, camera, phase, 2.0)
+
+    result = run(scenario, db, degrade=True)
+    assert result["cameras"] == [c for c in ("left", "right") if c != camera]
+    assert result["residual_px"] < 0.2
+
+
+def test_degraded_mode_keeps_a_per_camera_gain_matrix(db: Path) -> None:
+    g = [1.0, 1.0, 0.8, 0.8, 0.8, 0.8, 0.9, 0.9, 0.7, 0.7, 0.7, 0.7]
+
+    async def scenario(rt: CellRuntime) -> dict[str, Any]:
+        return await _lose(rt, "left", "trajectory", 2.0)
+
+    result = run(scenario, db, degrade=True, gains={"g": g})
+    assert result["cameras"] == ["right"]
+    assert result["residual_px"] < 0.2
+
+
+def test_a_lost_camera_without_degraded_mode_faults_naming_it(db: Path) -> None:
+    from cell.core.states import State
+
+    async def scenario(rt: CellRuntime) -> None:
+        job = rt.start_move(target="a", duration_s=2.0)
+        await wait_ticks(rt, 20)
+        world(rt).set_covered("left", True)
+        rec = await rt.wait_job(job.id)
+        assert rec.state == "failed" and rec.error is not None
+        assert rec.error["code"] == "MARKER_NOT_VISIBLE"
+        assert rec.error["details"]["cameras"] == ["left"]
+        assert rt.state is State.FAULT
+
+    run(scenario, db)
