@@ -711,7 +711,24 @@ class CellRuntime:
             profile="ramp" if profile == "ramp" else "min_jerk",
             progress=progress,
         )
-        return await self._run_servo(request)
+        loop = self._servo = self.servo_loop(request)
+        result = await self._run_loop(loop)
+        refined = loop.refined_estimate()
+        if refined is not None:
+            result.refined_calibration_id = self._store_refined(cal, refined)
+        return result
+
+    def _store_refined(self, cal: ActiveCalibration, refined: jacobian.JacobianEstimate) -> str:
+        """Store the J refined during a move as the active calibration, around the same
+        reference image; returns its id."""
+        rec = self.store.active_calibration()
+        joints = rec.joints if rec is not None and rec.id == cal.id else []
+        record = {"estimate": refined.to_dict(), "reference_points": cal.reference.tolist()}
+        new = self.store.save_calibration(cal.cameras, joints, record)
+        self.events.publish(
+            "info", message="stored the refined Jacobian", calibration_id=new.id, source=cal.id
+        )
+        return new.id
 
     def _goal(
         self,
@@ -793,12 +810,11 @@ class CellRuntime:
         )
         return ServoLoop(ctx, request)
 
-    async def _run_servo(self, request: ServoRequest) -> ServoResult:
+    async def _run_loop(self, loop: ServoLoop) -> ServoResult:
         """Run one servo move, in the real-time loop thread when there is one.
 
         The loop owns the ticks; the caller records what it returns or raises.
         """
-        loop = self._servo = self.servo_loop(request)
         if self._loop_thread is not None:
             return await self._loop_thread.run(loop.run())
         return await loop.run()

@@ -138,12 +138,16 @@ class ServoResult:
         ticks: control ticks run.
         duration_s: cell time from start to arrival (s).
         cameras: cameras used at the end (fewer than configured after degradation).
+        jacobian_updates: Broyden updates of J during the move (0 when refinement is off).
+        refined_calibration_id: the calibration stored with the refined J, if one was.
     """
 
     residual_px: float
     ticks: int
     duration_s: float
     cameras: list[str]
+    jacobian_updates: int = 0
+    refined_calibration_id: str | None = None
 
 
 @dataclass
@@ -187,6 +191,7 @@ class _Tick:
     points: FloatArray | None = None  # (k_active, 4, 2) px
     measured: FloatArray | None = None  # A (6·k_active)
     ref_now: FloatArray | None = None  # A_ref(t)
+    joints: FloatArray | None = None  # the robot's joint reading (rad), for refinement
 
 
 class ServoLoop:
@@ -255,6 +260,8 @@ class ServoLoop:
                 w0 = time.perf_counter()
                 if not self.measure(tick):
                     continue  # degraded: the next tick runs on fewer cameras
+                if self.refining:
+                    await self.read_joints(tick)
                 w1 = time.perf_counter()
                 dq = self.step(tick)
                 w2 = time.perf_counter()
@@ -277,7 +284,27 @@ class ServoLoop:
             await self._hold()
             raise
         await self._hold()
-        return ServoResult(self.residual, self.ticks, self.ctx.clock.now() - self.t0, self.cameras)
+        b = self.state.broyden
+        return ServoResult(
+            self.residual,
+            self.ticks,
+            self.ctx.clock.now() - self.t0,
+            self.cameras,
+            jacobian_updates=0 if b is None else b.updates,
+        )
+
+    @property
+    def refining(self) -> bool:
+        """The law refines J online (Broyden, ``control.broyden``)."""
+        return bool(self.law.config.broyden.enabled)
+
+    def refined_estimate(self) -> jacobian.JacobianEstimate | None:
+        """The estimate with the J refined during the move, to store; None when refinement
+        is off, made no update, or ran on fewer cameras than calibrated (a part of J)."""
+        b = self.state.broyden
+        if b is None or b.updates == 0 or len(self.active) != len(self.req.cameras):
+            return None
+        return self.law.refined_estimate(self.state)
 
     @property
     def duration(self) -> float:
@@ -377,6 +404,12 @@ class ServoLoop:
             cameras=bad,
         )
 
+    async def read_joints(self, tick: _Tick) -> None:
+        """Read the robot's joints into ``tick``: the secant of the online refinement is
+        taken over the motion that happened (after limit_command and the robot's own
+        tracking), not over the controller's unlimited dq."""
+        tick.joints = (await self.ctx.robot.state()).q.copy()
+
     def step(self, tick: _Tick) -> FloatArray:
         """One pure controller step on the tick's affine pose: the joint increment dq (rad)."""
         assert self.traj is not None and tick.measured is not None
@@ -387,7 +420,9 @@ class ServoLoop:
         # frames while the marker settles on its target.
         if tick.t >= self.traj.duration:
             law = self.fine
-        dq, self.state, _info = law.step(self.state, tick.measured, tick.ref_now, ref_next)
+        dq, self.state, _info = law.step(
+            self.state, tick.measured, tick.ref_now, ref_next, q=tick.joints
+        )
         return dq
 
     async def command(self, dq: FloatArray) -> float:
