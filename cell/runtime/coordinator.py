@@ -746,12 +746,7 @@ class CellRuntime:
             rec = self.store.get_target(target)
             if rec is None:
                 raise TargetUnknown(f"there is no taught target named {target!r}", name=target)
-            if rec.cameras != cameras:
-                raise NotCalibrated(
-                    f"target {target!r} was taught with cameras {rec.cameras}, but the "
-                    f"calibration uses {cameras}; teach it again"
-                )
-            return Goal(np.asarray(rec.affine, float), None, np.asarray(rec.points, float))
+            return taught_goal(rec, cal)
         vec = np.asarray(affine if affine is not None else relative, dtype=float)
         if vec.shape != (6 * k,) or not np.isfinite(vec).all():
             raise ConfigError(
@@ -868,6 +863,37 @@ class CellRuntime:
         speed = math.radians(self.config.control.max_joint_speed_deg_s)
         duration = max(0.2, float(np.max(np.abs(q - q_now))) / speed)
         await self.robot.move_joints(q, duration)
+
+
+def taught_goal(rec: TargetRecord, cal: ActiveCalibration) -> Goal:
+    """The goal of a target taught by showing, in the active calibration.
+
+    A target keeps what the cameras saw (the dots per camera, px), so it survives any
+    re-calibration with the same cameras in place: its affine pose is taken against the
+    calibration in use now, never against the reference image it was taught under (the
+    stored ``affine`` is for the record). Cameras are matched by name.
+
+    Raises:
+        NotCalibrated: the calibration uses a camera the target has no image from.
+        ConfigError: the stored image is not 4 finite dots per camera.
+    """
+    missing = [c for c in cal.cameras if c not in rec.cameras]
+    if missing:
+        raise NotCalibrated(
+            f"target {rec.name!r} was taught with cameras {rec.cameras}, and has no image "
+            f"from camera(s) {', '.join(missing)} that the calibration uses; teach it again",
+            name=rec.name,
+            cameras=missing,
+        )
+    seen = np.asarray(rec.points, dtype=float)
+    if seen.shape != (len(rec.cameras), 4, 2) or not np.isfinite(seen).all():
+        raise ConfigError(
+            f"target {rec.name!r} holds no usable marker image ({list(seen.shape)} points); "
+            "teach it again",
+            name=rec.name,
+        )
+    points = np.stack([seen[rec.cameras.index(c)] for c in cal.cameras])
+    return Goal(control.affine_pose(cal.reference, points), None, points)
 
 
 def _virtual_capture(cam: Camera, stage: TrackerStage) -> Callable[[float], None]:

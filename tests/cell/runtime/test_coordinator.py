@@ -8,6 +8,7 @@ precision figures from the simulator's ground truth, never on wall-clock time.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -271,3 +272,54 @@ def test_a_jog_is_a_motion_of_the_state_machine(db: Path) -> None:
         assert res.joints_deg == pytest.approx(list(np.degrees(truth(rt)["joints"])), abs=1e-6)
 
     run(scenario, db)
+
+
+def test_a_taught_target_survives_a_recalibration_elsewhere(db: Path, calibrated_db: Path) -> None:
+    async def scenario(rt: CellRuntime) -> tuple[dict[str, Any], np.ndarray]:
+        old = rt.store.active_calibration()
+        assert old is not None
+        # calibrate again from another pose: a new reference image
+        await rt.jog(delta_deg=[-3.0, 2.0, -2.0, -5.0, -4.0, 4.0])
+        cal = await rt.wait_job(rt.start_calibration().id)
+        assert cal.state == "succeeded", cal.error
+        new = rt.store.active_calibration()
+        assert new is not None and new.id != old.id
+        assert not np.allclose(
+            new.estimate["reference_points"], old.estimate["reference_points"], atol=1.0
+        )
+        rec = await rt.wait_job(rt.start_move(target="a", duration_s=3.0).id)
+        assert rec.state == "succeeded", rec.error
+        return rec.result or {}, truth(rt)["tool_pose"]
+
+    result, pose = run(scenario, db)
+    dp, ang = tool_error(pose, target_pose(calibrated_db))
+    assert result["residual_px"] < 0.2
+    assert dp < 1.0, f"tool position error {dp:.3f} mm"
+    assert ang < 0.2, f"tool orientation error {ang:.3f} deg"
+
+
+def test_a_taught_goal_matches_cameras_by_name(db: Path) -> None:
+    from cell.runtime.calibration import active_calibration
+    from cell.runtime.coordinator import taught_goal
+
+    store = Store(db)
+    try:
+        cal = active_calibration(store, ["left", "right"])
+        rec = store.get_target("a")
+        assert rec is not None
+        goal = taught_goal(rec, cal)
+        assert goal.points is not None and goal.affine is not None
+        assert np.allclose(goal.points, rec.points)
+        # the same image stored in the other camera order gives the same goal
+        swapped = dataclasses.replace(
+            rec, cameras=rec.cameras[::-1], points=rec.points[::-1], affine=[]
+        )
+        again = taught_goal(swapped, cal)
+        assert again.affine is not None
+        assert np.allclose(again.affine, goal.affine) and np.allclose(again.points, goal.points)
+        # a target without an image from a camera the calibration uses is refused
+        one = dataclasses.replace(rec, cameras=["left"], points=rec.points[:1])
+        with pytest.raises(NotCalibrated, match=r"no image from camera\(s\) right"):
+            taught_goal(one, cal)
+    finally:
+        store.close()
