@@ -1,19 +1,26 @@
-"""The asyncio runtime: the coordinator that owns the robot, the cameras and the control loop.
+"""The asyncio runtime: the coordinator that owns the robot, the cameras and the jobs.
 
 It is the only thing that talks to drivers. The API (and the CLI) call its public coroutines
-and read its state; they never touch a driver. One motion job runs at a time.
+and read its state; they never touch a driver. One motion (a job, or a jog) runs at a time,
+through the state machine (:mod:`cell.core.states`).
 
 ::
 
     cameras ─▶ pipeline (capture thread, tracker, filter) ─▶ MeasurementStore
                                                                    │
-    job executor ─▶ calibrate / jog / teach / move ─▶ servo loop ◀─┘ (fixed rate h)
-                                                        │  control.step (pure)
-                                                        ▼  safety.limit_command
-                                                    robot.stream(q)
+    job executor ─▶ calibrate (calibration.py)                     │
+                    steps (steps.py)                               │
+                    move ─▶ ServoRequest ─▶ ServoLoop (servo_loop.py, fixed rate h)
+                                              │  measure, step (pure control.step),
+                                              ▼  command (safety.limit_command), arrival
+                                          robot.stream(q) ─▶ ServoResult | MoveFault
 
-On virtual time (the simulated cell) the clock steps the simulation in lockstep with the
-loop; on wall time it sleeps against absolute deadlines. The same code runs on both.
+The coordinator builds the servo request, starts the loop, cancels it through the job's
+task and records its outcome; the loop owns the ticks. On virtual time (the simulated
+cell) the clock steps the simulation in lockstep with the loop; on wall time it sleeps
+against absolute deadlines. The same code runs on both. The simulated world, when there
+is one, stays beside the runtime (:class:`BuiltCell`): its ground truth is for the API and
+the tools, never for the controller.
 """
 
 from __future__ import annotations
