@@ -16,10 +16,22 @@ from api import schemas as s
 from api.auth import bearer_scheme, check_request
 from api.errors import ERROR_CODES, ApiError, jsonable
 from api.events import EventStreamResponse, event_stream
-from cell.core.errors import NotCalibrated, TargetUnknown, TaskUnknown
+from cell.core.errors import DriverUnavailable, NotCalibrated, TargetUnknown, TaskUnknown
 from cell.core.states import State
 from cell.runtime.coordinator import CellRuntime
 from cell.runtime.store import JobRecord, TargetRecord
+
+# One server-sent event as a client parses it: every field is text, ``data`` holds JSON.
+_SSE_EVENT_SCHEMA: dict[str, object] = {
+    "type": "object",
+    "properties": {
+        "id": {"type": "string"},
+        "event": {"type": "string", "enum": ["state", "job", "fault", "info"]},
+        "data": {"type": "string", "description": "the event as JSON"},
+        "retry": {"type": "integer"},
+    },
+    "required": ["data"],
+}
 
 
 class ProtectedRoute(APIRoute):
@@ -29,14 +41,30 @@ class ProtectedRoute(APIRoute):
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         inner = super().get_route_handler()
         takes_body = self.body_field is not None
+        known_query = frozenset(p.alias for p in self.dependant.query_params)
 
         async def handler(request: Request) -> Response:
             check_request(request, request.app.state.token)
+            _check_query(request, known_query)
             if takes_body:
                 _check_json_body(request)
             return await inner(request)
 
         return handler
+
+
+def _check_query(request: Request, known: frozenset[str]) -> None:
+    """Refuse query parameters the endpoint does not take, as the config refuses unknown
+    keys: a misspelt ``?sinse=5`` would otherwise be ignored without a word."""
+    unknown = sorted({k for k in request.query_params if k not in known})
+    if unknown:
+        takes = ", ".join(sorted(known)) or "none"
+        raise ApiError(
+            "VALIDATION_ERROR",
+            f"unknown query parameter(s) {', '.join(repr(k) for k in unknown)}; "
+            f"this endpoint takes: {takes}",
+            problems=[{"location": f"query.{k}", "reason": "unknown parameter"} for k in unknown],
+        )
 
 
 def _check_json_body(request: Request) -> None:
@@ -188,7 +216,7 @@ def build_router(*, with_sim: bool) -> APIRouter:
     @p.get("/status", tags=["cell"], summary="State, joints, cameras, loop, job, faults")
     async def status(request: Request) -> s.Status:
         st = await _runtime(request).status()
-        return s.Status.model_validate(jsonable(st))
+        return s.Status.model_validate(st, from_attributes=True)
 
     @p.post(
         "/calibrate",
@@ -207,7 +235,8 @@ def build_router(*, with_sim: bool) -> APIRouter:
         responses=_errors("NOT_CALIBRATED"),
     )
     async def calibration(request: Request) -> s.Calibration:
-        return s.Calibration.model_validate(jsonable(_runtime(request).calibration_info()))
+        info = _runtime(request).calibration_info()
+        return s.Calibration.model_validate(info, from_attributes=True)
 
     @p.post(
         "/jog",
@@ -238,7 +267,7 @@ def build_router(*, with_sim: bool) -> APIRouter:
             out = await rt.jog(joints_deg=list(body.joints_deg))
         else:
             out = await rt.jog(delta_deg=list(body.delta_deg))
-        return s.Joints.model_validate(jsonable(out))
+        return s.Joints.model_validate(out, from_attributes=True)
 
     @p.post(
         "/teach",
@@ -275,7 +304,7 @@ def build_router(*, with_sim: bool) -> APIRouter:
     )
     async def grip(request: Request, body: s.GripRequest) -> s.GripResult:
         out = await _runtime(request).grip(body.closed)
-        return s.GripResult.model_validate(jsonable(out))
+        return s.GripResult.model_validate(out, from_attributes=True)
 
     @p.post(
         "/move",
@@ -439,7 +468,7 @@ def build_router(*, with_sim: bool) -> APIRouter:
             200: {
                 "description": "an endless `text/event-stream`; each event has an `id`, an "
                 "`event` (state, job, fault or info) and JSON `data`",
-                "content": {"text/event-stream": {"schema": {"type": "string"}}},
+                "content": {"text/event-stream": {"schema": _SSE_EVENT_SCHEMA}},
             }
         },
     )
@@ -468,7 +497,10 @@ def build_router(*, with_sim: bool) -> APIRouter:
             responses=_errors("DRIVER_UNAVAILABLE"),
         )
         async def truth(request: Request) -> s.SimTruth:
-            raw = jsonable(_runtime(request).truth())
+            truth = request.app.state.truth
+            if truth is None:
+                raise DriverUnavailable("ground truth exists only on the simulated cell")
+            raw = jsonable(truth())
             raw["joints_deg"] = [math.degrees(x) for x in raw.pop("joints")]
             return s.SimTruth.model_validate(raw)
 

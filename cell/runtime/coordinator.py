@@ -1,37 +1,43 @@
-"""The asyncio runtime: the coordinator that owns the robot, the cameras and the control loop.
+"""The asyncio runtime: the coordinator that owns the robot, the cameras and the jobs.
 
 It is the only thing that talks to drivers. The API (and the CLI) call its public coroutines
-and read its state; they never touch a driver. One motion job runs at a time.
+and read its state; they never touch a driver. One motion (a job, or a jog) runs at a time,
+through the state machine (:mod:`cell.core.states`).
 
 ::
 
     cameras ─▶ pipeline (capture thread, tracker, filter) ─▶ MeasurementStore
                                                                    │
-    job executor ─▶ calibrate / jog / teach / move ─▶ servo loop ◀─┘ (fixed rate h)
-                                                        │  control.step (pure)
-                                                        ▼  safety.limit_command
-                                                    robot.stream(q)
+    job executor ─▶ calibrate (calibration.py)                     │
+                    steps (steps.py)                               │
+                    move ─▶ ServoRequest ─▶ ServoLoop (servo_loop.py, fixed rate h)
+                                              │  measure, step (pure control.step),
+                                              ▼  command (safety.limit_command), arrival
+                                          robot.stream(q) ─▶ ServoResult | MoveFault
 
-On virtual time (the simulated cell) the clock steps the simulation in lockstep with the
-loop; on wall time it sleeps against absolute deadlines. The same code runs on both.
+The coordinator builds the servo request, starts the loop, cancels it through the job's
+task and records its outcome; the loop owns the ticks. On virtual time (the simulated
+cell) the clock steps the simulation in lockstep with the loop; on wall time it sleeps
+against absolute deadlines. The same code runs on both. The simulated world, when there
+is one, stays beside the runtime (:class:`BuiltCell`): its ground truth is for the API and
+the tools, never for the controller.
 """
 
 from __future__ import annotations
 
 import asyncio
-import collections
 import contextlib
 import logging
 import math
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
 from cell.config import CellConfig
-from cell.core import control, jacobian, lie, trajectory
+from cell.core import control, jacobian
 from cell.core.errors import (
     Busy,
     CellError,
@@ -39,24 +45,28 @@ from cell.core.errors import (
     DriverUnavailable,
     GraspFailed,
     Halted,
-    JacobianIllConditioned,
-    LimitViolation,
-    MarkerNotVisible,
+    InvalidState,
+    MoveFault,
     NotCalibrated,
     TargetUnknown,
-    TargetUnreachable,
 )
+from cell.core.jsonable import jsonable
 from cell.core.safety import (
-    DivergenceWatchdog,
     HaltLatch,
-    OverrunWatchdog,
     SafetyLimits,
     check_joint_target,
-    limit_command,
-    stale_cameras,
 )
-from cell.core.states import Event, State, StateMachine, Transition
+from cell.core.states import Event, State, StateMachine, Transition, TransitionError
 from cell.core.types import FloatArray, Frame
+from cell.runtime.calibration import (
+    ActiveCalibration,
+    CalibrationInfo,
+    CalibrationResult,
+    Stills,
+    active_calibration,
+    calibrate,
+    calibration_info,
+)
 from cell.runtime.clock import Clock, DedicatedWallClock, VirtualClock, WallClock
 from cell.runtime.events import CellEvent, EventBus
 from cell.runtime.loopstats import LoopStats
@@ -67,7 +77,25 @@ from cell.runtime.pipeline import (
     TickAlignedTrigger,
     TrackerStage,
 )
+from cell.runtime.results import (
+    CameraStatus,
+    CellStatus,
+    CurrentJob,
+    FaultEntry,
+    GripResult,
+    JointsResult,
+)
 from cell.runtime.rtthread import LoopThread, tune_interpreter, untune_interpreter
+from cell.runtime.servo_loop import (
+    Goal,
+    ServoContext,
+    ServoLoop,
+    ServoRequest,
+    ServoResult,
+    check_reachable,
+    compose_relative,
+)
+from cell.runtime.steps import StepInterpreter, StepsResult, TeachResult, WaitResult, check_steps
 from cell.runtime.store import JobRecord, Store, TargetRecord
 from cell.runtime.telemetry import Telemetry, TelemetrySettings
 from drivers.base import Camera, RobotDriver
@@ -76,56 +104,6 @@ log = logging.getLogger(__name__)
 
 
 _GIL_SWITCH_S = 0.0001  # wall time: the longest a thread waits for the GIL (s)
-_REACH_FRACTION = 0.05  # of a move's length, allowed outside J's range (curvature)
-
-
-class MoveFault(CellError):
-    """A fault raised inside the servo loop; the robot has been told to hold."""
-
-    code = "FAULT"
-
-
-class StaleMeasurement(MoveFault):
-    code = "MARKER_NOT_VISIBLE"
-
-
-class Diverged(MoveFault):
-    code = "DIVERGED"
-
-
-class Overrun(MoveFault):
-    code = "OVERRUN"
-
-
-class MoveTimeout(MoveFault):
-    code = "MOVE_TIMEOUT"
-
-
-@dataclass
-class ServoResult:
-    """How a servo move ended.
-
-    Attributes:
-        residual_px: RMS over all dots of all cameras in use of each dot's displacement
-            from its target, the displacement averaged over the settle window (px).
-        ticks: control ticks run.
-        duration_s: cell time from start to arrival (s).
-        cameras: cameras used at the end (fewer than configured after degradation).
-    """
-
-    residual_px: float
-    ticks: int
-    duration_s: float
-    cameras: list[str]
-
-    def as_dict(self) -> dict[str, Any]:
-        """Plain JSON data."""
-        return {
-            "residual_px": self.residual_px,
-            "ticks": self.ticks,
-            "duration_s": self.duration_s,
-            "cameras": self.cameras,
-        }
 
 
 @dataclass
@@ -133,13 +111,64 @@ class _ActiveJob:
     record: JobRecord
     task: asyncio.Task[None]
     progress: dict[str, Any] = field(default_factory=dict)
+    started: bool = False  # its coroutine has begun (a task cancelled before never runs)
+
+
+Truth = Callable[[], dict[str, Any]]
+
+
+@dataclass(frozen=True)
+class BuiltCell:
+    """A runtime built from a config, and the simulated world beside it.
+
+    The world's ground truth is for the API's ``/sim/truth``, the tools and the tests; the
+    controller never sees it.
+
+    Attributes:
+        runtime: the cell controller.
+        world: the simulated world (``drivers.sim.SimCell``), or None where nothing is
+            simulated. The runtime closes it with itself.
+    """
+
+    runtime: CellRuntime
+    world: Any | None = None
+
+    @property
+    def truth(self) -> Truth | None:
+        """The simulator's ground truth (poses in m, joints in rad), or None."""
+        world = self.world
+        if world is None:
+            return None
+        truth: Truth = world.truth
+        return truth
+
+
+def build_runtime(config: CellConfig, *, store: Store | None = None) -> BuiltCell:
+    """Build the devices ``config`` describes (:func:`~cell.runtime.build.build_cell`) and
+    the runtime over them, its store at ``config.store.path`` unless given."""
+    from cell.runtime.build import build_cell
+
+    parts = build_cell(config)
+    world = parts.sim
+    runtime = CellRuntime(
+        config,
+        robot=parts.robot,
+        cameras=parts.cameras,
+        clock=parts.clock,
+        store=store or Store(config.store.path),
+        detectors=parts.detectors,
+        release=None if world is None else world.close,
+    )
+    return BuiltCell(runtime, world)
 
 
 class CellRuntime:
     """The running cell controller.
 
-    Build it with :meth:`from_config` (the simulated cell) or with explicit drivers, then
-    ``await start()``; ``await close()`` stops it and leaves the robot holding.
+    Build it with :func:`build_runtime` (or :meth:`from_config`) or with explicit drivers,
+    then ``await start()``; ``await close()`` stops it and leaves the robot holding.
+    ``release``, when given, is called last in ``close()``: it frees what the drivers share
+    (the simulated world).
     """
 
     def __init__(
@@ -151,23 +180,23 @@ class CellRuntime:
         clock: Clock,
         store: Store,
         detectors: dict[str, Callable[..., Any]],
-        sim: Any | None = None,
+        release: Callable[[], None] | None = None,
     ) -> None:
         self.config = config
         self.robot = robot
         self.cameras = cameras
         self.clock = clock
         self.store = store
-        self.sim = sim
+        self._release = release
         self.events = EventBus(listener=self._event_to_telemetry)
         rr_cfg = config.telemetry.rerun
         self.telemetry = Telemetry(
             TelemetrySettings(rr_cfg.mode, rr_cfg.save, rr_cfg.url, rr_cfg.image_every)
         )
-        self._target_px: dict[str, FloatArray] = {}
+        self._servo: ServoLoop | None = None  # the running or last servo loop
         self.machine = StateMachine(on_transition=self._on_transition)
         self.halt_latch = HaltLatch()
-        self.faults: list[dict[str, Any]] = []
+        self.faults: list[FaultEntry] = []
         self.measurements = MeasurementStore(list(cameras))
         self.stats = LoopStats(1.0 / config.control.rate_hz)
         self.stages = {
@@ -176,10 +205,10 @@ class CellRuntime:
             )
             for name in cameras
         }
+        self.stills = Stills(self.measurements, {n: c.rate_hz for n, c in cameras.items()}, clock)
         self._workers: list[CameraWorker] = []
         self._job: _ActiveJob | None = None
         self._motion_lock = asyncio.Lock()
-        self._q_cmd: FloatArray | None = None
         lo, hi = robot.joint_limits
         self.limits = SafetyLimits(
             lower=np.asarray(lo, dtype=float),
@@ -199,18 +228,7 @@ class CellRuntime:
     @classmethod
     def from_config(cls, config: CellConfig, *, store: Store | None = None) -> CellRuntime:
         """Build the runtime for ``config``: its devices come from :func:`build_cell`."""
-        from cell.runtime.build import build_cell
-
-        parts = build_cell(config)
-        return cls(
-            config,
-            robot=parts.robot,
-            cameras=parts.cameras,
-            clock=parts.clock,
-            store=store or Store(config.store.path),
-            detectors=parts.detectors,
-            sim=parts.sim,
-        )
+        return build_runtime(config, store=store).runtime
 
     async def start(self) -> None:
         """Connect the robot, start the cameras, and fail jobs a crash left behind."""
@@ -219,7 +237,6 @@ class CellRuntime:
             self.events.publish("job", job_id=job_id, state="failed", reason="interrupted")
         self.telemetry.start()
         await self.robot.connect()
-        self._q_cmd = (await self.robot.state()).q.copy()
         if self.config.control.realtime_priority and isinstance(self.clock, WallClock):
             self._loop_clock = DedicatedWallClock(self.clock.origin)
             self._loop_thread = LoopThread()
@@ -276,8 +293,8 @@ class CellRuntime:
             await self.robot.close()
         for cam in self.cameras.values():
             cam.close()
-        if self.sim is not None:
-            self.sim.close()
+        if self._release is not None:
+            self._release()
         self.telemetry.close()
         self.store.close()
 
@@ -290,7 +307,7 @@ class CellRuntime:
             frame.t_capture,
             frame.image,
             m.raw,
-            self._target_px.get(frame.camera),
+            None if self._servo is None else self._servo.goal_image(frame.camera),
         )
 
     def _event_to_telemetry(self, ev: CellEvent) -> None:
@@ -314,54 +331,49 @@ class CellRuntime:
         )
 
     def _fault(self, err: CellError) -> None:
-        entry = {"code": err.code, "message": err.message, "t": time.time()}
+        entry = FaultEntry(err.code, err.message, time.time())
         self.faults.append(entry)
         del self.faults[:-50]
-        self.events.publish("fault", **entry)
+        self.events.publish("fault", code=entry.code, message=entry.message, t=entry.t)
         if self.machine.allowed(Event.FAULT):
             self.machine.apply(Event.FAULT, err.message)
 
-    async def status(self) -> dict[str, Any]:
+    async def status(self) -> CellStatus:
         """State, joints, per-camera marker visibility and age, loop stats, job, faults."""
         js = await self.robot.state()
         now = self.clock.now()
-        cams: dict[str, Any] = {}
+        dropped = {w.camera: w.mailbox.dropped for w in self._workers}
+        cams: dict[str, CameraStatus] = {}
         for name in self.cameras:
             m = self.measurements.latest(name)
             seen = self.measurements.last_seen(name)
             stage = self.stages[name]
-            cams[name] = {
-                "marker_visible": m is not None and m.points is not None,
-                "age_ms": None if seen is None else max(0.0, (now - seen.t_capture) * 1e3),
-                "frames": stage.processed,
-                "tracker_errors": stage.errors,
-                "dropped_frames": 0,
-            }
-        for w in self._workers:
-            cams[w.camera]["dropped_frames"] = w.mailbox.dropped
+            cams[name] = CameraStatus(
+                marker_visible=m is not None and m.points is not None,
+                age_ms=None if seen is None else max(0.0, (now - seen.t_capture) * 1e3),
+                frames=stage.processed,
+                tracker_errors=stage.errors,
+                dropped_frames=dropped.get(name, 0),
+            )
         cal = self.store.active_calibration()
         job = None
         if self._job is not None and not self._job.task.done():
-            job = {
-                "id": self._job.record.id,
-                "kind": self._job.record.kind,
-                "progress": self._job.progress,
-            }
-        return {
-            "state": self.state.value,
-            "halted": self.halt_latch.is_set,
-            "halt_reason": self.halt_latch.reason,
-            "time_s": now,
-            "virtual_time": isinstance(self.clock, VirtualClock),
-            "joints_deg": [math.degrees(x) for x in js.q],
-            "gripper_closed": js.gripper_closed,
-            "holding": js.holding,
-            "cameras": cams,
-            "loop": {**self.stats.report(), "thread": self.loop_priority},
-            "job": job,
-            "calibration_id": None if cal is None else cal.id,
-            "faults": list(self.faults[-10:]),
-        }
+            job = CurrentJob(self._job.record.id, self._job.record.kind, dict(self._job.progress))
+        return CellStatus(
+            state=self.state.value,
+            halted=self.halt_latch.is_set,
+            halt_reason=self.halt_latch.reason,
+            time_s=now,
+            virtual_time=isinstance(self.clock, VirtualClock),
+            joints_deg=[math.degrees(x) for x in js.q],
+            gripper_closed=js.gripper_closed,
+            holding=js.holding,
+            cameras=cams,
+            loop={**self.stats.report(), "thread": self.loop_priority},
+            job=job,
+            calibration_id=None if cal is None else cal.id,
+            faults=list(self.faults[-10:]),
+        )
 
     # --- operator commands ------------------------------------------------------------------
 
@@ -382,15 +394,15 @@ class CellRuntime:
         self.faults.clear()
         if self.state is not State.IDLE:
             self.machine.apply(Event.RESET, "reset by the operator")
-        self._q_cmd = (await self.robot.state()).q.copy()
 
-    def _check_can_move(self) -> None:
+    def _check_can_move(self, *, locked: bool = False) -> None:
         if self.halt_latch.is_set:
             raise Halted(f"the cell is halted ({self.halt_latch.reason}); reset it first")
         if self.state is State.FAULT:
-            last = self.faults[-1]["message"] if self.faults else "a fault"
+            last = self.faults[-1].message if self.faults else "a fault"
             raise Halted(f"the cell has a fault ({last}); reset it first")
-        if self._motion_lock.locked() or (self._job is not None and not self._job.task.done()):
+        busy_lock = self._motion_lock.locked() and not locked
+        if busy_lock or (self._job is not None and not self._job.task.done()):
             raise Busy("another motion job is running; wait for it or cancel it")
 
     # --- jobs -------------------------------------------------------------------------------
@@ -400,7 +412,7 @@ class CellRuntime:
         kind: str,
         request: dict[str, Any],
         event: Event,
-        body: Callable[[_ActiveJob], Awaitable[dict[str, Any]]],
+        body: Callable[[_ActiveJob], Awaitable[Any]],
     ) -> JobRecord:
         self._check_can_move()
         record = self.store.create_job(kind, request)
@@ -408,67 +420,73 @@ class CellRuntime:
 
         async def run() -> None:
             active = holder["job"]
-            async with self._motion_lock:
-                try:
+            active.started = True
+            try:
+                async with self._motion_lock:
+                    if self.halt_latch.is_set:
+                        # halted between the request and the job's start: it never moves
+                        raise asyncio.CancelledError
                     self.machine.apply(event, f"{kind} job {record.id}")
                     self.store.update_job(record.id, "running")
                     self.events.publish("job", job_id=record.id, kind=kind, state="running")
                     result = await body(active)
-                except asyncio.CancelledError:
-                    await self._hold()
-                    reason = self.halt_latch.reason or "cancelled by the operator"
-                    self.store.update_job(
-                        record.id,
-                        "cancelled",
-                        error={"code": "CANCELLED", "message": reason, "details": {}},
-                    )
-                    self.events.publish("job", job_id=record.id, state="cancelled")
-                    self._done()
-                    return
-                except CellError as err:
-                    await self._hold()
-                    self.store.update_job(
-                        record.id,
-                        "failed",
-                        error={
-                            "code": err.code,
-                            "message": err.message,
-                            "details": _jsonable(err.details),
-                        },
-                    )
-                    self.events.publish(
-                        "job",
-                        job_id=record.id,
-                        state="failed",
-                        code=err.code,
-                        message=err.message,
-                    )
-                    if isinstance(err, MoveFault | DriverUnavailable):
-                        self._fault(err)
-                    else:
-                        self._done()
-                    return
-                except Exception as exc:  # a bug: fail the job loudly, hold the robot
-                    log.exception("job %s crashed", record.id)
-                    await self._hold()
-                    self.store.update_job(
-                        record.id,
-                        "failed",
-                        error={
-                            "code": "INTERNAL",
-                            "message": f"internal error: {exc}",
-                            "details": {},
-                        },
-                    )
-                    self._fault(CellError(f"internal error in {kind} job: {exc}"))
-                    return
-                self.store.update_job(record.id, "succeeded", result=_jsonable(result))
-                self.events.publish("job", job_id=record.id, state="succeeded")
+            except asyncio.CancelledError:
+                await self._hold()
+                self._record_cancelled(record)
                 self._done()
+                return
+            except (CellError, TransitionError) as exc:
+                err = exc if isinstance(exc, CellError) else InvalidState(str(exc))
+                await self._hold()
+                self.store.update_job(
+                    record.id,
+                    "failed",
+                    error={
+                        "code": err.code,
+                        "message": err.message,
+                        "details": jsonable(err.details),
+                    },
+                )
+                self.events.publish(
+                    "job", job_id=record.id, state="failed", code=err.code, message=err.message
+                )
+                if isinstance(err, MoveFault | DriverUnavailable):
+                    self._fault(err)
+                else:
+                    self._done()
+                return
+            except Exception as exc:  # a bug: fail the job loudly, hold the robot
+                log.exception("job %s crashed", record.id)
+                await self._hold()
+                self.store.update_job(
+                    record.id,
+                    "failed",
+                    error={"code": "INTERNAL", "message": f"internal error: {exc}", "details": {}},
+                )
+                self._fault(CellError(f"internal error in {kind} job: {exc}"))
+                return
+            self.store.update_job(record.id, "succeeded", result=jsonable(result))
+            self.events.publish("job", job_id=record.id, state="succeeded")
+            self._done()
+
+        def unstarted(task: asyncio.Task[None]) -> None:
+            # A task cancelled before its first step never runs run(): end its job here.
+            if task.cancelled() and not holder["job"].started:
+                self._record_cancelled(record)
 
         task = asyncio.get_running_loop().create_task(run(), name=f"job-{record.id}")
+        task.add_done_callback(unstarted)
         holder["job"] = self._job = _ActiveJob(record, task)
         return record
+
+    def _record_cancelled(self, record: JobRecord) -> None:
+        reason = self.halt_latch.reason or "cancelled by the operator"
+        self.store.update_job(
+            record.id,
+            "cancelled",
+            error={"code": "CANCELLED", "message": reason, "details": {}},
+        )
+        self.events.publish("job", job_id=record.id, state="cancelled", reason=reason)
 
     def _done(self) -> None:
         if self.machine.allowed(Event.DONE):
@@ -477,8 +495,6 @@ class CellRuntime:
     async def _hold(self) -> None:
         with contextlib.suppress(Exception):
             await self.robot.stop()
-        with contextlib.suppress(Exception):
-            self._q_cmd = (await self.robot.state()).q.copy()
 
     async def wait_job(self, job_id: str) -> JobRecord:
         """Wait until job ``job_id`` has ended and return its record."""
@@ -506,102 +522,37 @@ class CellRuntime:
         """Start the test movements that estimate the Jacobian; returns the job."""
         return self._launch("calibrate", {}, Event.CALIBRATE, self._calibrate_job)
 
-    async def _calibrate_job(self, job: _ActiveJob) -> dict[str, Any]:
-        return await self._calibrate(job.progress)
+    async def _calibrate_job(self, job: _ActiveJob) -> CalibrationResult:
+        return await self.calibrate_now(job.progress)
 
-    async def _calibrate(self, progress: dict[str, Any]) -> dict[str, Any]:
-        cfg = self.config.calibration
-        q0 = (await self.robot.state()).q.copy()
-        steps = cfg.step_deg if isinstance(cfg.step_deg, list) else [cfg.step_deg] * 6
-        plan = jacobian.CalibrationPlan(
-            steps_deg=tuple(float(x) for x in steps),
-            central=cfg.mode == "central",
-            frames=cfg.frames,
-            start_frames=max(cfg.frames, 10),
+    async def calibrate_now(self, progress: dict[str, Any]) -> CalibrationResult:
+        """Make the test movements from where the robot stands (the job holds the lock)."""
+        result, estimate = await calibrate(
+            self.config.calibration,
+            cameras=list(self.cameras),
+            limits=self.limits,
+            joints=self._joints,
+            move_joints=self._move_joints,
+            stills=self.stills,
+            store=self.store,
+            progress=progress,
         )
-        stops = plan.stops(q0, self.limits.safe_lower, self.limits.safe_upper)
-        names = list(self.cameras)
-        meter: control.AffinePoseMeter | None = None
-        samples: list[FloatArray] = []
-        reached: list[FloatArray] = []
-        for i, stop in enumerate(stops):
-            progress.update(stop=i + 1, of=len(stops))
-            if i > 0:
-                await self._move_joints(stop.q)
-            pts = await self._collect(stop.frames, names)
-            frames = [np.stack([pts[n][f] for n in names]) for f in range(stop.frames)]
-            if meter is None:
-                # The first stop is the start pose: its mean image is the reference image.
-                reference = np.mean(frames, axis=0)
-                meter = control.AffinePoseMeter(reference)
-            samples.append(np.stack([meter(f) for f in frames]))
-            reached.append((await self.robot.state()).q.copy())
-        assert meter is not None
-        estimate = jacobian.estimate_from_stops(
-            stops, samples, reached, sigma_floor=_sigma_floor(meter.reference, cfg.accuracy_px)
-        )
-        diag = estimate.diagnostics
-        cond = float(diag.condition_number)
-        if not math.isfinite(cond) or cond > cfg.max_condition or diag.rank < 6:
-            raise JacobianIllConditioned(
-                f"the Jacobian is ill-conditioned (condition number {cond:.3g}, rank "
-                f"{diag.rank}); place the cameras so they see the marker from more "
-                "different directions",
-                condition_number=cond if math.isfinite(cond) else None,
-                rank=diag.rank,
-                warnings=[w.to_dict() for w in diag.warnings],
-            )
-        record = {"estimate": estimate.to_dict(), "reference_points": meter.reference.tolist()}
-        rec = self.store.save_calibration(names, q0.tolist(), record)
-        self.telemetry.singular_values(diag.singular_values)
-        self.events.publish("info", message="calibrated", calibration_id=rec.id)
-        return {
-            "calibration_id": rec.id,
-            "condition_number": cond,
-            "singular_values": diag.singular_values.tolist(),
-            "warnings": [w.to_dict() for w in diag.warnings],
-        }
+        self.telemetry.singular_values(estimate.diagnostics.singular_values)
+        self.events.publish("info", message="calibrated", calibration_id=result.calibration_id)
+        return result
 
-    def calibration_info(self) -> dict[str, Any]:
+    def calibration_info(self) -> CalibrationInfo:
         """The active calibration: Jacobian, singular values, condition number, weak modes."""
-        rec = self.store.active_calibration()
-        if rec is None:
-            raise NotCalibrated("the cell is not calibrated yet; run a calibration first")
-        est = jacobian.JacobianEstimate.from_dict(rec.estimate["estimate"])
-        d = est.diagnostics.to_dict()
-        return {
-            "id": rec.id,
-            "created_at": rec.created_at,
-            "cameras": rec.cameras,
-            "joints_deg": [math.degrees(x) for x in rec.joints],
-            "jacobian": est.jacobian.tolist(),
-            "sigma": est.sigma.tolist(),
-            "singular_values": d["singular_values"],
-            "condition_number": d["condition_number"],
-            "rank": d["rank"],
-            "weak_modes": d["weak_modes"],
-            "warnings": d["warnings"],
-            "diagnostics": d,
-        }
+        return calibration_info(self.store)
 
-    def _active_calibration(self) -> tuple[list[str], FloatArray, jacobian.JacobianEstimate]:
-        rec = self.store.active_calibration()
-        if rec is None:
-            raise NotCalibrated("the cell is not calibrated yet; run a calibration first")
-        missing = [c for c in rec.cameras if c not in self.cameras]
-        if missing:
-            raise NotCalibrated(
-                f"the active calibration uses cameras {missing} that this cell does not have; "
-                "calibrate again"
-            )
-        ref = np.asarray(rec.estimate["reference_points"], dtype=float)
-        return rec.cameras, ref, jacobian.JacobianEstimate.from_dict(rec.estimate["estimate"])
+    def _active_calibration(self) -> ActiveCalibration:
+        return active_calibration(self.store, list(self.cameras))
 
     # --- jog and teach ----------------------------------------------------------------------
 
     async def jog(
         self, joints_deg: list[float] | None = None, delta_deg: list[float] | None = None
-    ) -> dict[str, Any]:
+    ) -> JointsResult:
         """Point-to-point joint move for teaching: absolute ``joints_deg`` or ``delta_deg``.
 
         Refused before any motion when the target is beyond the limits.
@@ -609,37 +560,72 @@ class CellRuntime:
         if (joints_deg is None) == (delta_deg is None):
             raise ConfigError("give exactly one of joints_deg or delta_deg")
         self._check_can_move()
-        q_now = (await self.robot.state()).q
-        given = joints_deg if joints_deg is not None else delta_deg
-        vals = np.radians(np.asarray(given, dtype=float))
-        q = vals if joints_deg is not None else q_now + vals
-        check_joint_target(self.limits, q, what="the jog target")
+        q = await self._jog_target(joints_deg, delta_deg)
         async with self._motion_lock:
-            await self._move_joints(q)
-            await self._settle()
-        js = await self.robot.state()
-        return {"joints_deg": [math.degrees(x) for x in js.q]}
+            self._check_can_move(locked=True)  # a halt may have come while we waited
+            self.machine.apply(Event.JOG, "jog")
+            try:
+                await self._move_joints(q)
+                await self.stills.settle()
+                if self.halt_latch.is_set:  # the halt superseded the move: it returned early
+                    raise Halted(
+                        f"the jog was halted ({self.halt_latch.reason}); the robot holds",
+                        joints_deg=[math.degrees(x) for x in await self._joints()],
+                    )
+            except asyncio.CancelledError:
+                await self._hold()
+                raise
+            finally:
+                self._done()
+        return JointsResult([math.degrees(x) for x in await self._joints()])
+
+    async def jog_now(
+        self, joints_deg: list[float] | None, delta_deg: list[float] | None
+    ) -> JointsResult:
+        """A jog inside a running job (which holds the motion lock)."""
+        q = await self._jog_target(joints_deg, delta_deg)
+        await self._move_joints(q)
+        await self.stills.settle()
+        return JointsResult([math.degrees(x) for x in await self._joints()])
+
+    async def _jog_target(
+        self, joints_deg: list[float] | None, delta_deg: list[float] | None
+    ) -> FloatArray:
+        """The jog's joint target (rad); raises ``LimitViolation`` beyond the limits."""
+        q: FloatArray
+        if joints_deg is not None:
+            q = np.radians(np.asarray(joints_deg, dtype=float))
+        elif delta_deg is not None:
+            q = await self._joints() + np.radians(np.asarray(delta_deg, dtype=float))
+        else:
+            raise ConfigError("give exactly one of joints_deg or delta_deg")
+        check_joint_target(self.limits, q, what="the jog target")
+        return q
 
     async def teach(self, name: str) -> TargetRecord:
         """Store the current marker image, per camera, as the named affine target."""
         self._active_calibration()
         if self._motion_lock.locked():
             raise Busy("cannot teach while the robot is moving")
-        return await self._teach_now(name)
+        return await self._teach(name)
 
-    async def _teach_now(self, name: str) -> TargetRecord:
+    async def teach_now(self, name: str) -> TeachResult:
+        """Teach inside a running job (the robot stands still between its steps)."""
+        return TeachResult((await self._teach(name)).name)
+
+    async def _teach(self, name: str) -> TargetRecord:
         """Teach ``name`` from the current images; the caller owns the motion lock or knows
         the robot stands still."""
-        cameras, ref, _ = self._active_calibration()
-        pts = await self._collect(self.config.calibration.teach_frames, cameras)
+        cal = self._active_calibration()
+        cameras = cal.cameras
+        pts = await self.stills.collect(self.config.calibration.teach_frames, cameras)
         mean = np.stack([np.mean(pts[n], axis=0) for n in cameras])
-        affine = control.affine_pose(ref, mean)
-        cal = self.store.active_calibration()
+        affine = control.affine_pose(cal.reference, mean)
         js = await self.robot.state()
         rec = TargetRecord(
             name=name,
             created_at=time.time(),
-            calibration=None if cal is None else cal.id,
+            calibration=cal.id,
             cameras=list(cameras),
             affine=[float(x) for x in affine],
             points=mean.tolist(),
@@ -665,22 +651,24 @@ class CellRuntime:
         Raises (before any motion): ``NotCalibrated``, ``TargetUnknown``, ``ConfigError``
         for a malformed goal, ``UnstableGain`` for gains outside the stability bound.
         """
-        cameras, ref, est = self._active_calibration()
-        goal = self._goal(cameras, ref, target, affine, relative)
-        ctl = self._controller(est, len(cameras))
+        cal = self._active_calibration()
+        goal = self._goal(cal, target, affine, relative)
+        ctl = self._controller(cal.estimate, len(cal.cameras))
         if goal.check_reach:
             # Refuse at once when the marker's pose is known; the servo checks again.
-            seen = [self.measurements.latest(c) for c in cameras]
+            seen = [self.measurements.latest(c) for c in cal.cameras]
             pts = [m.points for m in seen if m is not None and m.points is not None]
-            if len(pts) == len(cameras):
-                start = control.affine_pose(ref, np.stack(pts))
+            if len(pts) == len(cal.cameras):
+                start = control.affine_pose(cal.reference, np.stack(pts))
                 aim = (
-                    _compose_relative(start, goal.relative)
+                    compose_relative(start, goal.relative)
                     if goal.relative is not None
                     else goal.affine
                 )
                 assert aim is not None
-                self._check_reachable(ref, est, start, aim)
+                check_reachable(
+                    cal.reference, cal.estimate, start, aim, self.config.control.converge_px
+                )
         request = {
             "target": target,
             "affine": affine,
@@ -689,66 +677,91 @@ class CellRuntime:
             "profile": profile,
         }
 
-        async def body(job: _ActiveJob) -> dict[str, Any]:
-            res = await self._run_servo(
-                cameras, ref, est, ctl, goal, duration_s, profile, job.progress
-            )
-            return res.as_dict()
+        async def body(job: _ActiveJob) -> ServoResult:
+            return await self._servo_to(cal, goal, ctl, duration_s, profile, job.progress)
 
         return self._launch("move", request, Event.MOVE, body)
 
-    def _check_reachable(
-        self, ref: FloatArray, est: jacobian.JacobianEstimate, start: FloatArray, goal: FloatArray
-    ) -> None:
-        """Refuse an affine goal that no joint motion reaches, before the robot moves.
-
-        The first-order part of the goal outside J's range is what the servo would be left
-        with; beyond ``converge_px`` it could never settle. The 5 % allowance is for J's
-        curvature: goals taught by showing read up to 3.4 % on a 69 px move.
-        """
-        off_px, move_px = control.unreachable_part(ref, start, goal, est.jacobian, est.pinv)
-        limit = max(self.config.control.converge_px, _REACH_FRACTION * move_px)
-        if off_px > limit:
-            raise TargetUnreachable(
-                f"the goal is not a motion the marker can make: {off_px:.2f} px of the "
-                f"{move_px:.2f} px move is outside what any joint motion produces (limit "
-                f"{limit:.2f} px). Several cameras' goals must agree (the same image shift "
-                "in two cameras is rarely a rigid motion); teach the pose by showing instead",
-                unreachable_px=off_px,
-                move_px=move_px,
-                limit_px=limit,
-            )
-
-    def _goal(
+    async def move_now(
         self,
-        cameras: list[str],
-        ref: FloatArray,
+        *,
         target: str | None,
         affine: list[float] | None,
         relative: list[float] | None,
-    ) -> _Goal:
+        duration_s: float,
+        profile: str,
+        progress: dict[str, Any],
+    ) -> ServoResult:
+        """A servo move inside a running job (which holds the motion lock)."""
+        cal = self._active_calibration()
+        goal = self._goal(cal, target, affine, relative)
+        ctl = self._controller(cal.estimate, len(cal.cameras))
+        return await self._servo_to(cal, goal, ctl, duration_s, profile, progress)
+
+    async def _servo_to(
+        self,
+        cal: ActiveCalibration,
+        goal: Goal,
+        ctl: control.Controller,
+        duration_s: float,
+        profile: str,
+        progress: dict[str, Any],
+    ) -> ServoResult:
+        request = ServoRequest(
+            cameras=cal.cameras,
+            reference=cal.reference,
+            estimate=cal.estimate,
+            controller=ctl,
+            goal=goal,
+            start_points=await self.stills.fresh_points(cal.cameras),
+            duration_s=duration_s,
+            profile="ramp" if profile == "ramp" else "min_jerk",
+            progress=progress,
+        )
+        loop = self._servo = self.servo_loop(request)
+        result = await self._run_loop(loop)
+        refined = loop.refined_estimate()
+        if refined is not None:
+            result.refined_calibration_id = self._store_refined(cal, refined)
+        return result
+
+    def _store_refined(self, cal: ActiveCalibration, refined: jacobian.JacobianEstimate) -> str:
+        """Store the J refined during a move as the active calibration, around the same
+        reference image; returns its id."""
+        rec = self.store.active_calibration()
+        joints = rec.joints if rec is not None and rec.id == cal.id else []
+        record = {"estimate": refined.to_dict(), "reference_points": cal.reference.tolist()}
+        new = self.store.save_calibration(cal.cameras, joints, record)
+        self.events.publish(
+            "info", message="stored the refined Jacobian", calibration_id=new.id, source=cal.id
+        )
+        return new.id
+
+    def _goal(
+        self,
+        cal: ActiveCalibration,
+        target: str | None,
+        affine: list[float] | None,
+        relative: list[float] | None,
+    ) -> Goal:
         given = [x for x in (target, affine, relative) if x is not None]
         if len(given) != 1:
             raise ConfigError("give exactly one of target, affine or relative")
+        cameras, ref = cal.cameras, cal.reference
         k = len(cameras)
         if target is not None:
             rec = self.store.get_target(target)
             if rec is None:
                 raise TargetUnknown(f"there is no taught target named {target!r}", name=target)
-            if rec.cameras != cameras:
-                raise NotCalibrated(
-                    f"target {target!r} was taught with cameras {rec.cameras}, but the "
-                    f"calibration uses {cameras}; teach it again"
-                )
-            return _Goal(np.asarray(rec.affine, float), None, np.asarray(rec.points, float))
+            return taught_goal(rec, cal)
         vec = np.asarray(affine if affine is not None else relative, dtype=float)
         if vec.shape != (6 * k,) or not np.isfinite(vec).all():
             raise ConfigError(
                 f"an affine goal needs {6 * k} finite numbers (6 per camera, {k} cameras)"
             )
         if relative is not None:
-            return _Goal(None, vec, None, check_reach=True)
-        return _Goal(vec, None, _points_of(ref, vec), check_reach=True)
+            return Goal(None, vec, None, check_reach=True)
+        return Goal(vec, None, control.pose_points(ref, vec), check_reach=True)
 
     def _controller(
         self,
@@ -757,7 +770,9 @@ class CellRuntime:
         rows: list[int] | None = None,
         p_scale: float = 1.0,
     ) -> control.Controller:
-        """The controller for ``est``; raises ``UnstableGain`` before any motion."""
+        """The controller for ``est`` over ``k`` cameras' gain matrix, its ``rows`` only
+        when given (see :class:`~cell.runtime.servo_loop.ControllerFactory`); raises
+        ``UnstableGain`` before any motion."""
         c = self.config.control
         g = c.gains.g or [1.0] * 6
         gmat = np.asarray(g * k if len(g) == 6 else g, dtype=float)
@@ -778,344 +793,114 @@ class CellRuntime:
         )
         return control.Controller(cfg, est)
 
-    async def _run_servo(self, *args: Any) -> ServoResult:
-        """Run the servo loop, in the real-time loop thread when there is one."""
-        if self._loop_thread is not None:
-            return await self._loop_thread.run(self._servo(*args))
-        return await self._servo(*args)
-
-    async def _servo(
-        self,
-        cameras: list[str],
-        ref: FloatArray,
-        est: jacobian.JacobianEstimate,
-        ctl: control.Controller,
-        goal: _Goal,
-        duration_s: float,
-        profile: str,
-        progress: dict[str, Any],
-    ) -> ServoResult:
-        """Servo the marker image along a geodesic to ``goal`` and hold until it settles.
-
-        Every tick: latest measurements (stale → hold and fault, or degrade), affine pose,
-        one pure controller step, safety limiting, one streamed set-point. Raises a
-        ``MoveFault`` (robot holding) on a stale camera, divergence, overrun or timeout.
-        """
-        c = self.config.control
-        h = 1.0 / c.rate_hz
-        active = list(range(len(cameras)))
-        meter = control.AffinePoseMeter(ref)
-        now_pts = await self._fresh_points(cameras)
-        start = meter(now_pts)
-        if goal.relative is not None:
-            goal_vec = _compose_relative(start, goal.relative)
-            goal = _Goal(goal_vec, None, _points_of(ref, goal_vec), goal.check_reach)
-        assert goal.affine is not None and goal.points is not None
-        if goal.check_reach:
-            self._check_reachable(ref, est, start, goal.affine)
-        prof: Literal["ramp", "min_jerk"] = "ramp" if profile == "ramp" else "min_jerk"
-        traj = trajectory.AffineTrajectory.line(start, goal.affine, duration_s, profile=prof)
-        goal_pts = goal.points
-        self._target_px = {name: goal_pts[i] for i, name in enumerate(cameras)}
-        last_tick: float | None = None
-        q_cmd = (await self.robot.state()).q.copy()
-        v_prev = np.zeros(6)
-        state = ctl.initial_state()
-        fine = self._controller(ctl.estimate, len(cameras), None, c.settle_gain)
-        dog = DivergenceWatchdog(
-            grow_ticks=self.config.safety.divergence_ticks,
-            factor=self.config.safety.divergence_factor,
-            floor=5.0,
-        )
-        overrun = OverrunWatchdog(self.config.safety.overrun_ticks)
-        stale_s = c.stale_ms / 1e3
-        last_seq = {name: -1 for name in cameras}
+    def servo_loop(self, request: ServoRequest) -> ServoLoop:
+        """A servo loop for ``request`` on this cell's robot, measurements and clock."""
         # On its own thread the loop may block while it waits for a tick.
         clock = self._loop_clock if self._loop_thread is not None else self.clock
-        t0 = clock.now()
-        if not clock.virtual:
-            # Ticks on the grid k·h of the cell clock, the grid triggered cameras aim at.
-            t0 = math.ceil(t0 / h) * h
-        deadline = t0
-        settle_ticks = max(1, round(c.settle_s / h))
-        window: collections.deque[FloatArray] = collections.deque(maxlen=settle_ticks)
-        ticks = 0
-        residual = math.inf
-        self.stats.restart()
-        while True:
-            deadline += h
-            await clock.sleep_until(deadline)
-            tick_start = clock.now()
-            self.stats.tick(tick_start, deadline)
-            if self.halt_latch.is_set:
-                raise Halted(f"halted: {self.halt_latch.reason}")
-            w0 = time.perf_counter()
-            # The newest accepted measurement per camera; its age decides staleness.
-            ms = {cameras[i]: self.measurements.last_seen(cameras[i]) for i in active}
-            ages = {name: None if m is None else tick_start - m.t_capture for name, m in ms.items()}
-            bad = stale_cameras(ages, stale_s)
-            if bad:
-                keep = [i for i in active if cameras[i] not in bad]
-                rows = [6 * i + r for i in keep for r in range(6)]
-                sub = _restrict(est, rows) if keep else None
-                if c.degrade and sub is not None and sub.diagnostics.rank == 6:
-                    active = keep
-                    ctl = self._controller(sub, len(keep), rows)
-                    fine = self._controller(sub, len(keep), rows, c.settle_gain)
-                    state = ctl.initial_state()
-                    meter = control.AffinePoseMeter(ref[active])
-                    self.events.publish(
-                        "fault",
-                        code="CAMERA_DROPPED",
-                        message=f"camera(s) {', '.join(bad)} lost; continuing without them",
-                    )
-                    continue
-                await self._hold()
-                lost = [n for n in bad if _marker_lost(self.measurements.latest(n))]
-                raise StaleMeasurement(
-                    (
-                        f"the marker is lost in camera(s) {', '.join(lost)}"
-                        if lost
-                        else f"no fresh marker measurement from camera(s) {', '.join(bad)} "
-                        f"within {c.stale_ms:g} ms"
-                    )
-                    + "; the robot is holding",
-                    cameras=bad,
-                )
-            pts = np.stack([_points(ms[cameras[i]]) for i in active])
-            measured = meter(pts)
-            t = tick_start - t0
-            ref_now = _rows(traj.sample(t), active)
-            ref_next = _rows(traj.sample(ctl.feed_forward_time(t)), active)
-            w1 = time.perf_counter()
-            # After the trajectory, a lower gain averages the dots' pixel noise over more
-            # frames while the marker settles on its target.
-            law = ctl if t < traj.duration else fine
-            dq, state, _info = law.step(state, measured, ref_now, ref_next)
-            w2 = time.perf_counter()
-            try:
-                cmd = limit_command(self.limits, q_cmd, q_cmd + dq, v_prev, h)
-            except LimitViolation:
-                await self._hold()
-                raise
-            await self.robot.stream(cmd.q)
-            t_cmd = clock.now()
-            q_cmd, v_prev = cmd.q, cmd.velocity
-            self._q_cmd = q_cmd
-            w3 = time.perf_counter()
-            for name, m in ms.items():
-                if m is not None and m.seq != last_seq[name]:
-                    last_seq[name] = m.seq
-                    self.stats.stage("capture_to_command", t_cmd - m.t_capture)
-                    # where that latency goes: camera (exposure to host), tracker, loop
-                    t_rx = m.t_capture if m.t_received is None else m.t_received
-                    self.stats.stage("frame_delivery", t_rx - m.t_capture)
-                    self.stats.stage("tracking", m.t_done - t_rx)
-                    self.stats.stage("measurement_wait", t_cmd - m.t_done)
-                    # the same latency counted from the frame's arrival, as a camera that
-                    # stamps frames on arrival (OpenCV capture) would report it
-                    self.stats.stage("arrival_to_command", t_cmd - t_rx)
-            ticks += 1
-            sub_goal = goal_pts[active]
-            residual = control.rms_px(pts - sub_goal)
-            tracking = control.rms_px(pts - _points_of(ref[active], ref_now))
-            reason = dog.update(tracking)
-            if reason is not None:
-                await self._hold()
-                raise Diverged(f"the move diverged: {reason}; the robot is holding")
-            self.stats.stage("measure", w1 - w0)
-            self.stats.stage("control", w2 - w1)
-            self.stats.stage("command", w3 - w2)
-            if not self.clock.virtual and time.perf_counter() - w0 > h:
-                self.stats.overrun()
-                why = overrun.update(True)
-                if why is not None:
-                    await self._hold()
-                    raise Overrun(why)
-            else:
-                overrun.update(False)
-            progress.update(t=t, residual_px=residual, tracking_px=tracking, ticks=ticks)
-            if self.telemetry.enabled:
-                period = None if last_tick is None else (tick_start - last_tick) * 1e3
-                self.telemetry.tick(
-                    self.stats.ticks,
-                    tick_start,
-                    [cameras[i] for i in active],
-                    measured,
-                    ref_now,
-                    q_cmd,
-                    tracking,
-                    period,
-                )
-            last_tick = tick_start
-            if t >= traj.duration:
-                # Arrival: the residual averaged over the last settle_s is below the bound
-                # (a single frame's residual carries the dots' pixel noise).
-                window.append(pts - sub_goal)
-                if len(window) >= settle_ticks:
-                    # Average the dots' displacement first: pixel noise cancels, an offset
-                    # from the target does not.
-                    settled_px = control.rms_px(np.mean(np.stack(window), axis=0))
-                    if settled_px < c.converge_px:
-                        residual = settled_px
-                        break
-                if t > traj.duration + c.timeout_s:
-                    await self._hold()
-                    raise MoveTimeout(
-                        f"the move did not converge within {c.timeout_s:g} s after its "
-                        f"trajectory ended (residual {_window_rms(window):.2f} px, "
-                        f"bound {c.converge_px:g} px)",
-                        residual_px=_window_rms(window),
-                    )
-        await self._hold()
-        return ServoResult(residual, ticks, self.clock.now() - t0, [cameras[i] for i in active])
+        ctx = ServoContext(
+            robot=self.robot,
+            measurements=self.measurements,
+            clock=clock,
+            limits=self.limits,
+            halt=self.halt_latch,
+            stats=self.stats,
+            telemetry=self.telemetry,
+            control=self.config.control,
+            safety=self.config.safety,
+            controller_for=self._controller,
+            publish=self.events.publish,
+        )
+        return ServoLoop(ctx, request)
+
+    async def _run_loop(self, loop: ServoLoop) -> ServoResult:
+        """Run one servo move, in the real-time loop thread when there is one.
+
+        The loop owns the ticks; the caller records what it returns or raises.
+        """
+        if self._loop_thread is not None:
+            return await self._loop_thread.run(loop.run())
+        return await loop.run()
 
     # --- gripper ----------------------------------------------------------------------------
 
-    async def grip(self, closed: bool) -> dict[str, Any]:
+    async def grip(self, closed: bool) -> GripResult:
         """Close or open the gripper; a close that grasps nothing raises ``GraspFailed``."""
         self._check_can_move()
+        return await self.grip_now(closed)
+
+    async def grip_now(self, closed: bool) -> GripResult:
+        """The gripper command itself (also a step of a running job)."""
         res = await self.robot.set_gripper(closed)
         if closed and res.holding is False:
             raise GraspFailed(f"the gripper closed on nothing: {res.reason}")
-        return {"closed": res.closed, "holding": res.holding, "reason": res.reason}
+        return GripResult(res.closed, res.holding, res.reason)
 
     # --- steps ------------------------------------------------------------------------------
 
     def start_steps(self, steps: list[dict[str, Any]]) -> JobRecord:
-        """Run a sequence of steps (calibrate, jog, teach, move, wait, grip) as one job."""
-        if not steps:
-            raise ConfigError("a job needs at least one step")
-        for i, step in enumerate(steps):
-            kind = step.get("step")
-            if kind not in _STEP_KINDS:
-                raise ConfigError(
-                    f"step {i + 1}: unknown step {kind!r}; known: {', '.join(_STEP_KINDS)}"
+        """Run a sequence of steps (calibrate, jog, teach, move, wait, grip) as one job.
+
+        Raises ``ConfigError`` for an empty sequence or an unknown step, before any motion.
+        """
+        check_steps(steps)
+
+        async def body(job: _ActiveJob) -> StepsResult:
+            def on_step(i: int, of: int, kind: str) -> None:
+                job.progress.update(step=i, of=of, kind=kind)
+                self.events.publish(
+                    "job", job_id=job.record.id, state="running", step=i, of=of, kind=kind
                 )
 
-        async def body(job: _ActiveJob) -> dict[str, Any]:
-            results = []
-            for i, step in enumerate(steps):
-                job.progress.update(step=i + 1, of=len(steps), kind=step["step"])
-                self.events.publish(
-                    "job",
-                    job_id=job.record.id,
-                    state="running",
-                    step=i + 1,
-                    of=len(steps),
-                    kind=step["step"],
-                )
-                results.append(await self._run_step(step))
-            return {"steps": results}
+            return await StepInterpreter(self, on_step).run(steps)
 
         return self._launch("steps", {"steps": steps}, Event.RUN_TASK, body)
 
-    async def _run_step(self, step: dict[str, Any]) -> dict[str, Any]:
-        kind = step["step"]
-        if kind == "calibrate":
-            return await self._calibrate({})
-        if kind == "jog":
-            q_now = (await self.robot.state()).q
-            if "joints_deg" in step:
-                q = np.radians(np.asarray(step["joints_deg"], float))
-            else:
-                q = q_now + np.radians(np.asarray(step["delta_deg"], float))
-            check_joint_target(self.limits, q, what="the jog target")
-            await self._move_joints(q)
-            await self._settle()
-            return {"joints_deg": [math.degrees(x) for x in (await self.robot.state()).q]}
-        if kind == "teach":
-            rec = await self._teach_now(step["name"])
-            return {"name": rec.name}
-        if kind == "move":
-            cameras, ref, est = self._active_calibration()
-            goal = self._goal(
-                cameras, ref, step.get("target"), step.get("affine"), step.get("relative")
-            )
-            ctl = self._controller(est, len(cameras))
-            res = await self._run_servo(
-                cameras,
-                ref,
-                est,
-                ctl,
-                goal,
-                float(step.get("duration_s", 3.0)),
-                str(step.get("profile", "min_jerk")),
-                {},
-            )
-            return res.as_dict()
-        if kind == "wait":
-            await self.clock.sleep(float(step["seconds"]))
-            return {"waited_s": float(step["seconds"])}
-        if kind == "grip":
-            grip = await self.robot.set_gripper(bool(step["closed"]))
-            if step["closed"] and grip.holding is False:
-                raise GraspFailed(f"the gripper closed on nothing: {grip.reason}")
-            return {"closed": grip.closed, "holding": grip.holding}
-        raise ConfigError(f"unknown step {kind!r}")
+    async def wait_now(self, seconds: float) -> WaitResult:
+        """Wait on the cell clock (s): a step of a running job."""
+        await self.clock.sleep(seconds)
+        return WaitResult(seconds)
 
     # --- helpers ----------------------------------------------------------------------------
+
+    async def _joints(self) -> FloatArray:
+        return (await self.robot.state()).q.copy()
 
     async def _move_joints(self, q: FloatArray) -> None:
         q_now = (await self.robot.state()).q
         speed = math.radians(self.config.control.max_joint_speed_deg_s)
         duration = max(0.2, float(np.max(np.abs(q - q_now))) / speed)
         await self.robot.move_joints(q, duration)
-        self._q_cmd = np.asarray(q, dtype=float).copy()
-
-    async def _settle(self) -> None:
-        await self.clock.sleep(0.25)
-
-    async def _collect(self, n: int, cameras: list[str]) -> dict[str, list[FloatArray]]:
-        """Wait for ``n`` new raw marker detections from each camera, robot standing still."""
-        await self._settle()
-        start = {c: self.measurements.newest_seq(c) for c in cameras}
-        rate = min(self.cameras[c].rate_hz for c in cameras)
-        limit = self.clock.now() + 3.0 * n / rate + 1.0
-        while True:
-            got = {
-                c: [m.raw for m in self.measurements.since(c, start[c]) if m.raw is not None]
-                for c in cameras
-            }
-            if all(len(v) >= n for v in got.values()):
-                return {c: v[:n] for c, v in got.items()}
-            if self.clock.now() > limit:
-                missing = [c for c, v in got.items() if len(v) < n]
-                raise MarkerNotVisible(
-                    f"the marker is not visible in camera(s) {', '.join(missing)}",
-                    cameras=missing,
-                )
-            await self.clock.sleep(0.5 / rate)
-
-    async def _fresh_points(self, cameras: list[str]) -> FloatArray:
-        pts = []
-        for c in cameras:
-            m = self.measurements.latest(c)
-            if m is None or m.points is None:
-                await self._collect(1, [c])
-                m = self.measurements.latest(c)
-            if m is None or m.points is None:
-                raise MarkerNotVisible(f"the marker is not visible in camera {c}", cameras=[c])
-            pts.append(m.points)
-        return np.stack(pts)
-
-    def truth(self) -> dict[str, Any]:
-        """Simulation only: the simulator's ground truth (see ``drivers.sim``)."""
-        if self.sim is None:
-            raise DriverUnavailable("ground truth exists only on the simulated cell")
-        out: dict[str, Any] = self.sim.truth()
-        return out
 
 
-@dataclass(frozen=True)
-class _Goal:
-    affine: FloatArray | None
-    relative: FloatArray | None
-    points: FloatArray | None
-    check_reach: bool = False  # a given affine goal, not one taught by showing
+def taught_goal(rec: TargetRecord, cal: ActiveCalibration) -> Goal:
+    """The goal of a target taught by showing, in the active calibration.
 
+    A target keeps what the cameras saw (the dots per camera, px), so it survives any
+    re-calibration with the same cameras in place: its affine pose is taken against the
+    calibration in use now, never against the reference image it was taught under (the
+    stored ``affine`` is for the record). Cameras are matched by name.
 
-_STEP_KINDS = ("calibrate", "jog", "teach", "move", "wait", "grip")
+    Raises:
+        NotCalibrated: the calibration uses a camera the target has no image from.
+        ConfigError: the stored image is not 4 finite dots per camera.
+    """
+    missing = [c for c in cal.cameras if c not in rec.cameras]
+    if missing:
+        raise NotCalibrated(
+            f"target {rec.name!r} was taught with cameras {rec.cameras}, and has no image "
+            f"from camera(s) {', '.join(missing)} that the calibration uses; teach it again",
+            name=rec.name,
+            cameras=missing,
+        )
+    seen = np.asarray(rec.points, dtype=float)
+    if seen.shape != (len(rec.cameras), 4, 2) or not np.isfinite(seen).all():
+        raise ConfigError(
+            f"target {rec.name!r} holds no usable marker image ({list(seen.shape)} points); "
+            "teach it again",
+            name=rec.name,
+        )
+    points = np.stack([seen[rec.cameras.index(c)] for c in cal.cameras])
+    return Goal(control.affine_pose(cal.reference, points), None, points)
 
 
 def _virtual_capture(cam: Camera, stage: TrackerStage) -> Callable[[float], None]:
@@ -1128,74 +913,3 @@ def _virtual_capture(cam: Camera, stage: TrackerStage) -> Callable[[float], None
         stage.process(frame)
 
     return capture
-
-
-def _sigma_floor(reference: FloatArray, accuracy_px: float) -> FloatArray:
-    """Per-mode noise floor (6k) from the tracker's accuracy and each marker image's size.
-
-    Still frames show only the temporal noise; a tracker's systematic sub-pixel errors do
-    not flicker. Flooring σ at the accuracy (px for translations, px over the marker's RMS
-    radius for the dimensionless modes) keeps one noise-free camera from taking all the
-    weight in J⁺_W.
-    """
-    out = []
-    for pts in reference:
-        radius = float(np.sqrt(np.mean(np.sum((pts - pts.mean(axis=0)) ** 2, axis=1))))
-        lin = accuracy_px / max(radius, 1.0)
-        out.extend([accuracy_px, accuracy_px, lin, lin, lin, lin])
-    return np.asarray(out, dtype=np.float64)
-
-
-def _points(m: Any) -> FloatArray:
-    pts: FloatArray = m.points
-    return pts
-
-
-def _marker_lost(m: Any) -> bool:
-    return m is None or m.raw is None
-
-
-def _rows(v: FloatArray, active: list[int]) -> FloatArray:
-    return np.concatenate([v[6 * i : 6 * i + 6] for i in active])
-
-
-def _points_of(ref: FloatArray, vec: FloatArray) -> FloatArray:
-    """Marker points (k, 4, 2) that the affine pose ``vec`` (6k) gives the reference."""
-    return control.pose_points(ref, vec)
-
-
-def _restrict(est: jacobian.JacobianEstimate, rows: list[int]) -> jacobian.JacobianEstimate:
-    """The estimate restricted to some cameras' rows (graceful degradation)."""
-    return jacobian.JacobianEstimate(
-        jacobian=est.jacobian[rows],
-        sigma=est.sigma[rows],
-        weighting=est.weighting,
-        damping=est.damping,
-        q0=est.q0,
-        excitation=est.excitation,
-        movements=est.movements,
-    )
-
-
-def _compose_relative(start: FloatArray, rel: FloatArray) -> FloatArray:
-    """Goal = exp(rel)·exp(start) per camera, back in algebra coordinates."""
-    out = []
-    for i in range(0, start.size, 6):
-        out.append(lie.log(lie.compose(lie.exp(rel[i : i + 6]), lie.exp(start[i : i + 6]))))
-    return np.concatenate(out)
-
-
-def _window_rms(window: collections.deque[FloatArray]) -> float:
-    return control.rms_px(np.mean(np.stack(window), axis=0)) if window else math.inf
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.floating | np.integer):
-        return x.item()
-    return x

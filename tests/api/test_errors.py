@@ -147,6 +147,15 @@ def test_unknown_path_is_not_found(srv: Server) -> None:
     assert error_of(resp)["code"] == "NOT_FOUND"
 
 
+def test_an_unknown_query_parameter_is_refused_by_name(srv: Server) -> None:
+    resp = srv.get("/jobs?limt=5")
+    assert resp.status_code == 422
+    err = error_of(resp)
+    assert err["code"] == "VALIDATION_ERROR"
+    assert "'limt'" in err["message"] and "limit" in err["message"]
+    assert srv.get("/jobs?limit=5").status_code == 200
+
+
 def test_wrong_method_names_the_allowed_ones(srv: Server) -> None:
     resp = srv.client.put("/status", headers=AUTH)
     assert resp.status_code == 405

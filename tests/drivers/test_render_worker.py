@@ -292,7 +292,7 @@ def test_the_wall_time_runtime_sees_a_dead_worker_and_close_stops_them_all(
     tmp_path: Path,
 ) -> None:
     from cell.config import parse_config
-    from cell.runtime.coordinator import CellRuntime
+    from cell.runtime.coordinator import build_runtime
 
     cfg = parse_config(
         {
@@ -304,14 +304,15 @@ def test_the_wall_time_runtime_sees_a_dead_worker_and_close_stops_them_all(
             ],
         }
     )
-    rt = CellRuntime.from_config(cfg)
-    assert rt.sim is not None
+    cell = build_runtime(cfg)
+    rt, sim = cell.runtime, cell.world
+    assert sim is not None
 
     async def scenario() -> None:
         await rt.start()
         # simulated cameras take a trigger: their exposures are timed to the loop's ticks
         assert all(w.trigger is not None for w in rt._workers)
-        procs = dict(rt.sim.render_workers)
+        procs = dict(sim.render_workers)
         os.kill(procs["left"].pid, signal.SIGKILL)
         left = next(w for w in rt._workers if w.camera == "left")
         for _ in range(200):  # the capture thread meets the dead worker within a frame or two

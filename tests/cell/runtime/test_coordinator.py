@@ -8,78 +8,19 @@ precision figures from the simulator's ground truth, never on wall-clock time.
 from __future__ import annotations
 
 import asyncio
-import shutil
-from collections.abc import Awaitable, Callable
+import dataclasses
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
-from cell.config import parse_config
 from cell.core.errors import Busy, Halted, LimitViolation, NotCalibrated, TargetUnknown
 from cell.core.states import State
 from cell.runtime.coordinator import CellRuntime
 from cell.runtime.store import Store
-from tools.bench.runtime import TEACH_DELTA_DEG, tool_error
-
-
-def _config(db: Path, **control: Any) -> Any:
-    return parse_config(
-        {"store": {"path": str(db)}, "control": control}
-        if control
-        else {"store": {"path": str(db)}}
-    )
-
-
-def run(coro_fn: Callable[[CellRuntime], Awaitable[Any]], db: Path, **control: Any) -> Any:
-    async def main() -> Any:
-        rt = CellRuntime.from_config(_config(db, **control))
-        await rt.start()
-        try:
-            return await coro_fn(rt)
-        finally:
-            await rt.close()
-
-    return asyncio.run(main())
-
-
-async def wait_ticks(rt: CellRuntime, n: int) -> None:
-    """Let the running move take ``n`` control ticks."""
-    while rt._job is None or rt._job.progress.get("ticks", 0) < n:
-        await asyncio.sleep(0)
-
-
-@pytest.fixture(scope="session")
-def calibrated_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A store holding one calibration at home and a taught target 'a'."""
-    db = tmp_path_factory.mktemp("cal") / "cell.db"
-
-    async def calibrate(rt: CellRuntime) -> dict[str, Any]:
-        job = rt.start_calibration()
-        rec = await rt.wait_job(job.id)
-        assert rec.state == "succeeded", rec.error
-        await rt.jog(delta_deg=list(TEACH_DELTA_DEG))
-        truth = rt.truth()
-        await rt.teach("a")
-        await rt.jog(delta_deg=[-x for x in TEACH_DELTA_DEG])
-        return {"pose": truth["tool_pose"].tolist(), "result": rec.result}
-
-    out = run(calibrate, db)
-    (db.parent / "target_pose.npy").write_bytes(np.asarray(out["pose"]).tobytes())
-    return db
-
-
-@pytest.fixture
-def db(calibrated_db: Path, tmp_path: Path) -> Path:
-    copy = tmp_path / "cell.db"
-    shutil.copy(calibrated_db, copy)
-    return copy
-
-
-def _target_pose(calibrated_db: Path) -> np.ndarray:
-    raw = (calibrated_db.parent / "target_pose.npy").read_bytes()
-    return np.frombuffer(raw, dtype=np.float64).reshape(4, 4)
+from tests.cell.runtime.simcell import run, target_pose, truth, wait_ticks, world
+from tools.bench.runtime import tool_error
 
 
 def test_calibration_is_persisted_with_diagnostics(db: Path) -> None:
@@ -101,10 +42,10 @@ def test_move_converges_to_taught_target(db: Path, calibrated_db: Path) -> None:
         rec = await rt.wait_job(job.id)
         assert rec.state == "succeeded", rec.error
         assert rt.state is State.IDLE
-        return rec.result or {}, rt.truth()["tool_pose"]
+        return rec.result or {}, truth(rt)["tool_pose"]
 
     result, pose = run(move, db)
-    dp, ang = tool_error(pose, _target_pose(calibrated_db))
+    dp, ang = tool_error(pose, target_pose(calibrated_db))
     assert result["residual_px"] < 0.2
     assert dp < 1.0, f"tool position error {dp:.3f} mm"
     assert ang < 0.2, f"tool orientation error {ang:.3f} deg"
@@ -123,17 +64,17 @@ def test_restart_keeps_calibration_targets_and_jobs(db: Path) -> None:
         job = rt.store.get_job(job_id)
         assert job is not None and job.state == "succeeded"
         info = rt.calibration_info()
-        assert info["rank"] == 6
+        assert info.rank == 6
 
     run(second, db)
 
 
 def test_jog_beyond_limits_is_refused_before_motion(db: Path) -> None:
     async def jog(rt: CellRuntime) -> None:
-        before = rt.truth()["joints"].copy()
+        before = truth(rt)["joints"].copy()
         with pytest.raises(LimitViolation, match="J3"):
             await rt.jog(delta_deg=[0, 0, 70, 0, 0, 0])
-        assert np.allclose(rt.truth()["joints"], before)
+        assert np.allclose(truth(rt)["joints"], before)
 
     run(jog, db)
 
@@ -171,16 +112,16 @@ def test_halt_stops_within_a_tick_and_latches(db: Path) -> None:
         h = 1.0 / rt.config.control.rate_hz
         job = rt.start_move(target="a", duration_s=3.0)
         await wait_ticks(rt, 39)
-        q_before = rt.truth()["joints"].copy()
+        q_before = truth(rt)["joints"].copy()
         await wait_ticks(rt, 40)  # 0.8 s into the move: the arm is speeding up
         active = rt._job
         assert active is not None
         ticks_at_halt = active.progress["ticks"]
-        qs = [q_before, rt.truth()["joints"].copy()]
+        qs = [q_before, truth(rt)["joints"].copy()]
         await rt.halt("test stop")
         for _ in range(25):  # the joints, tick by tick, from the halt on
             await rt.clock.sleep(h)
-            qs.append(rt.truth()["joints"].copy())
+            qs.append(truth(rt)["joints"].copy())
         rec = await rt.wait_job(job.id)
         assert rec.state == "cancelled"
         assert rt.state is State.HALTED
@@ -195,9 +136,9 @@ def test_halt_stops_within_a_tick_and_latches(db: Path) -> None:
         assert speed[-1] < np.radians(1e-3)
         # Once halted, the arm comes to rest and stays there.
         await rt.clock.sleep(1.0)
-        q1 = rt.truth()["joints"].copy()
+        q1 = truth(rt)["joints"].copy()
         await rt.clock.sleep(0.5)
-        assert np.allclose(rt.truth()["joints"], q1, atol=1e-6)
+        assert np.allclose(truth(rt)["joints"], q1, atol=1e-6)
         with pytest.raises(Halted, match="reset it first"):
             rt.start_move(target="a")
         await rt.reset()
@@ -210,17 +151,16 @@ def test_lost_marker_holds_and_faults(db: Path) -> None:
     async def lost(rt: CellRuntime) -> None:
         job = rt.start_move(target="a", duration_s=3.0)
         await wait_ticks(rt, 20)
-        assert rt.sim is not None
-        rt.sim.set_covered("right", True)
+        world(rt).set_covered("right", True)
         rec = await rt.wait_job(job.id)
         assert rec.state == "failed"
         assert rec.error is not None and rec.error["code"] == "MARKER_NOT_VISIBLE"
         assert "right" in rec.error["message"]
         assert rt.state is State.FAULT
         await rt.clock.sleep(1.0)
-        q1 = rt.truth()["joints"].copy()
+        q1 = truth(rt)["joints"].copy()
         await rt.clock.sleep(0.5)
-        assert np.allclose(rt.truth()["joints"], q1, atol=1e-6)
+        assert np.allclose(truth(rt)["joints"], q1, atol=1e-6)
 
     run(lost, db)
 
@@ -243,8 +183,7 @@ def test_degraded_mode_carries_on_with_one_camera(db: Path, calibrated_db: Path)
     async def degrade(rt: CellRuntime) -> dict[str, Any]:
         job = rt.start_move(target="a", duration_s=3.0)
         await wait_ticks(rt, 20)
-        assert rt.sim is not None
-        rt.sim.set_covered("right", True)
+        world(rt).set_covered("right", True)
         rec = await rt.wait_job(job.id)
         assert rec.state == "succeeded", rec.error
         return rec.result or {}
@@ -278,7 +217,7 @@ def test_a_goal_off_the_jacobians_range_is_refused_before_any_motion(db: Path) -
     from cell.core.errors import TargetUnreachable
 
     async def scenario(rt: CellRuntime) -> None:
-        q0 = rt.truth()["joints"].copy()
+        q0 = truth(rt)["joints"].copy()
         shift = [3.0, -2.0, 0.0, 0.0, 0.0, 0.0] * 2  # the same shift in both cameras
         with pytest.raises(TargetUnreachable) as exc:
             rt.start_move(relative=shift, duration_s=1.0)
@@ -287,6 +226,119 @@ def test_a_goal_off_the_jacobians_range_is_refused_before_any_motion(db: Path) -
         job = rt.start_steps([{"step": "move", "relative": shift, "duration_s": 1.0}])
         rec = await rt.wait_job(job.id)
         assert rec.state == "failed" and (rec.error or {}).get("code") == "TARGET_UNREACHABLE"
-        assert np.allclose(rt.truth()["joints"], q0, atol=1e-9)
+        assert np.allclose(truth(rt)["joints"], q0, atol=1e-9)
 
     run(scenario, db)
+
+
+def test_a_job_cancelled_before_it_starts_ends_cancelled(db: Path) -> None:
+    async def scenario(rt: CellRuntime) -> None:
+        job = rt.start_move(target="a", duration_s=2.0)
+        rec = await rt.cancel_job(job.id)  # before the job's task has run at all
+        assert rec.state == "cancelled", rec.state
+        assert rec.error is not None and rec.error["code"] == "CANCELLED"
+        assert rt.state is State.IDLE
+        # and the cell takes the next job
+        again = await rt.wait_job(rt.start_move(target="a", duration_s=1.0).id)
+        assert again.state == "succeeded", again.error
+
+    run(scenario, db)
+
+
+def test_a_job_halted_before_it_starts_ends_cancelled_with_the_halt(db: Path) -> None:
+    async def scenario(rt: CellRuntime) -> None:
+        q0 = truth(rt)["joints"].copy()
+        job = rt.start_move(target="a", duration_s=2.0)
+        await rt.halt("e-stop pressed")
+        rec = await rt.wait_job(job.id)
+        assert rec.state == "cancelled", rec.state
+        assert rec.error is not None and rec.error["message"] == "e-stop pressed"
+        assert rt.state is State.HALTED
+        assert np.allclose(truth(rt)["joints"], q0, atol=1e-9)
+
+    run(scenario, db)
+
+
+def test_a_job_that_waits_for_a_jog_and_is_halted_ends_cancelled(db: Path) -> None:
+    async def scenario(rt: CellRuntime) -> None:
+        jog = asyncio.create_task(rt.jog(delta_deg=[10.0, 0, 0, 0, 0, 0]))
+        while rt.state is not State.JOGGING:
+            await asyncio.sleep(0)
+        with pytest.raises(Busy):
+            rt.start_move(target="a")
+        await rt.halt("stop")
+        with pytest.raises(Halted, match=r"the jog was halted \(stop\)"):
+            await jog
+        assert rt.state is State.HALTED
+        with pytest.raises(Halted):
+            await rt.jog(delta_deg=[1.0, 0, 0, 0, 0, 0])
+
+    run(scenario, db)
+
+
+def test_a_jog_is_a_motion_of_the_state_machine(db: Path) -> None:
+    async def scenario(rt: CellRuntime) -> None:
+        seen: list[State] = []
+        jog = asyncio.create_task(rt.jog(delta_deg=[3.0, 0, 0, 0, 0, 0]))
+        while not jog.done():
+            seen.append(rt.state)
+            st = await rt.status()
+            assert st.state == rt.state.value
+            await rt.clock.sleep(0.05)
+        res = await jog
+        assert State.JOGGING in seen
+        assert rt.state is State.IDLE
+        assert res.joints_deg == pytest.approx(list(np.degrees(truth(rt)["joints"])), abs=1e-6)
+
+    run(scenario, db)
+
+
+def test_a_taught_target_survives_a_recalibration_elsewhere(db: Path, calibrated_db: Path) -> None:
+    async def scenario(rt: CellRuntime) -> tuple[dict[str, Any], np.ndarray]:
+        old = rt.store.active_calibration()
+        assert old is not None
+        # calibrate again from another pose: a new reference image
+        await rt.jog(delta_deg=[-3.0, 2.0, -2.0, -5.0, -4.0, 4.0])
+        cal = await rt.wait_job(rt.start_calibration().id)
+        assert cal.state == "succeeded", cal.error
+        new = rt.store.active_calibration()
+        assert new is not None and new.id != old.id
+        assert not np.allclose(
+            new.estimate["reference_points"], old.estimate["reference_points"], atol=1.0
+        )
+        rec = await rt.wait_job(rt.start_move(target="a", duration_s=3.0).id)
+        assert rec.state == "succeeded", rec.error
+        return rec.result or {}, truth(rt)["tool_pose"]
+
+    result, pose = run(scenario, db)
+    dp, ang = tool_error(pose, target_pose(calibrated_db))
+    assert result["residual_px"] < 0.2
+    assert dp < 1.0, f"tool position error {dp:.3f} mm"
+    assert ang < 0.2, f"tool orientation error {ang:.3f} deg"
+
+
+def test_a_taught_goal_matches_cameras_by_name(db: Path) -> None:
+    from cell.runtime.calibration import active_calibration
+    from cell.runtime.coordinator import taught_goal
+
+    store = Store(db)
+    try:
+        cal = active_calibration(store, ["left", "right"])
+        rec = store.get_target("a")
+        assert rec is not None
+        goal = taught_goal(rec, cal)
+        assert goal.points is not None and goal.affine is not None
+        assert np.allclose(goal.points, rec.points)
+        # the same image stored in the other camera order gives the same goal
+        swapped = dataclasses.replace(
+            rec, cameras=rec.cameras[::-1], points=rec.points[::-1], affine=[]
+        )
+        again = taught_goal(swapped, cal)
+        assert again.affine is not None
+        assert np.allclose(again.affine, goal.affine) and np.allclose(again.points, goal.points)
+        # a target without an image from a camera the calibration uses is refused
+        one = dataclasses.replace(rec, cameras=["left"], points=rec.points[:1])
+        with pytest.raises(NotCalibrated, match=r"no image from camera\(s\) right"):
+            taught_goal(one, cal)
+    finally:
+        store.close()
