@@ -65,12 +65,18 @@ class ControlConfig(_Section):
     max_joint_speed_deg_s: float = Field(
         30.0, gt=0, le=450, description="velocity clamp on every joint while servoing"
     )
-    converge_px: float = Field(
-        0.05,
+    converge_px: float | None = Field(
+        None,
         gt=0,
-        description="arrived when the dots' displacement, averaged over settle_s, is below this",
+        description="optional bound (px) on the dots' displacement averaged over settle_s; "
+        "by default arrival is decided from the noise measured during calibration",
     )
-    settle_s: float = Field(1.0, ge=0, description="window over which the residual is averaged")
+    settle_s: float = Field(
+        3.0,
+        ge=0,
+        description="still frames of the last settle_s are averaged to settle on the goal; "
+        "precision improves as 1/sqrt(settle_s)",
+    )
     settle_gain: float = Field(
         0.3, gt=0, le=1, description="gain factor after the trajectory ends (noise averaging)"
     )
@@ -95,7 +101,11 @@ class CalibrationConfig(_Section):
     mode: Literal["central", "forward"] = "central"
     frames: int = Field(5, ge=1, le=100, description="still frames averaged per measurement")
     teach_frames: int = Field(
-        20, ge=1, le=500, description="still frames averaged when a target is taught"
+        150,
+        ge=1,
+        le=1000,
+        description="still frames averaged when a target is taught: its precision, like "
+        "the settle's, improves as 1/sqrt(frames)",
     )
     max_condition: float = Field(
         1e4, gt=1, description="a weighted Jacobian worse than this is refused"

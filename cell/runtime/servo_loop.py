@@ -30,7 +30,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 
 from cell.config import ControlConfig, SafetyConfig
-from cell.core import control, jacobian, lie, trajectory
+from cell.core import arrival, control, jacobian, lie, trajectory
 from cell.core.errors import (
     CellError,
     Diverged,
@@ -57,6 +57,8 @@ from drivers.base import RobotDriver
 
 _REACH_FRACTION = 0.05  # of a move's length, allowed outside J's range (curvature)
 _DIVERGENCE_FLOOR_PX = 5.0  # tracking errors below this never count as divergence (px)
+# Off-range part of a given affine goal always allowed (px), when no converge_px is set.
+_REACH_FLOOR_PX = 0.05
 
 Profile = Literal["ramp", "min_jerk"]
 
@@ -225,6 +227,11 @@ class ServoLoop:
         self.overrun = OverrunWatchdog(ctx.safety.overrun_ticks)
         self.settle_ticks = max(1, round(c.settle_s / self.h))
         self.window: collections.deque[FloatArray] = collections.deque(maxlen=self.settle_ticks)
+        # Arrival from the noise calibration measured (cell.core.arrival).
+        self.criterion = arrival.ArrivalCriterion(settle_s=c.settle_s, converge_px=c.converge_px)
+        self.settle: arrival.SettleWindow | None = None
+        self.verdict: arrival.ArrivalVerdict | None = None
+        self._settle_seq: dict[str, int] = {}
         self.ticks = 0
         self.residual = math.inf
         self.q_cmd = np.zeros(6)
@@ -363,6 +370,8 @@ class ServoLoop:
             self.fine = self.ctx.controller_for(sub, len(keep), rows, c.settle_gain)
             self.state = self.law.initial_state()
             self.meter = control.AffinePoseMeter(self.req.reference[self.active])
+            self.settle = None  # the window's rows were those of the old camera set
+            self.window.clear()
             self.ctx.publish(
                 "fault",
                 code="CAMERA_DROPPED",
@@ -387,12 +396,34 @@ class ServoLoop:
         law = self.law
         tick.ref_now = _rows(self.traj.sample(tick.t), self.active)
         ref_next = _rows(self.traj.sample(law.feed_forward_time(tick.t)), self.active)
-        # After the trajectory, a lower gain averages the dots' pixel noise over more
-        # frames while the marker settles on its target.
-        if tick.t >= self.traj.duration:
-            law = self.fine
-        dq, self.state, _info = law.step(self.state, tick.measured, tick.ref_now, ref_next)
-        return dq
+        if tick.t < self.traj.duration:
+            dq, self.state, _info = law.step(self.state, tick.measured, tick.ref_now, ref_next)
+            return dq
+        # Settling: the settle law, its gain falling as k/(1 + k·t) so that the arm holds
+        # the mean of every frame since the trajectory ended, not the last few frames'
+        # noise (cell.core.arrival.averaging_gain).
+        self._add_to_window(tick)
+        dq, self.state, _info = self.fine.step(self.state, tick.measured, tick.ref_now, ref_next)
+        k = self.fine.config.p
+        return np.asarray(dq * arrival.averaging_gain(tick.t - self.traj.duration, k))
+
+    def _add_to_window(self, tick: _Tick) -> None:
+        """Put the tick's new frames into the settle window of the arrival test."""
+        assert tick.measured is not None and tick.ref_now is not None
+        if self.settle is None:
+            est = self.fine.estimate
+            self.settle = arrival.SettleWindow(
+                est.jacobian, est.sigma, window_s=max(self.ctx.control.settle_s, self.h)
+            )
+        goal = tick.ref_now  # the trajectory has ended: A_ref(t) is the goal
+        cams = self.req.cameras
+        for j, i in enumerate(self.active):
+            m = tick.seen.get(cams[i])
+            if m is None or self._settle_seq.get(cams[i]) == m.seq:
+                continue
+            self._settle_seq[cams[i]] = m.seq
+            e = goal[6 * j : 6 * j + 6] - tick.measured[6 * j : 6 * j + 6]
+            self.settle.add(j, m.t_capture, e, self.q_cmd)
 
     async def command(self, dq: FloatArray) -> float:
         """Limit the set-point q_cmd + dq and stream it; returns the cell time it was sent.
@@ -429,27 +460,36 @@ class ServoLoop:
     def arrival(self, t: float, displacement: FloatArray) -> float | None:
         """The arrival check, once the trajectory has ended.
 
-        Arrived when the dots' displacement from the goal (k_active, 4, 2) px, averaged over
-        the last ``settle_s`` (a single frame's displacement carries the dots' pixel noise),
-        has an RMS below ``control.converge_px``.
+        Arrived ``settle_s`` after the trajectory's end once the joint correction that the
+        frames of the last ``settle_s`` ask for is within its own standard error, from the
+        noise σ calibration
+        measured (:class:`cell.core.arrival.ArrivalCriterion`); with ``control.converge_px``
+        set, the dots' displacement from the goal (k_active, 4, 2) px, averaged over the
+        window, must also be below it.
 
         Returns the settled residual (px) on arrival, else None. Raises ``MoveTimeout``
         ``timeout_s`` after the trajectory's end.
         """
         c = self.ctx.control
         self.window.append(displacement)
-        if len(self.window) >= self.settle_ticks:
-            # Average the dots' displacement first: pixel noise cancels, an offset from the
-            # target does not.
-            settled_px = _window_rms(self.window)
-            if settled_px < c.converge_px:
-                return settled_px
+        # Average the dots' displacement first: pixel noise cancels, an offset does not.
+        settled_px = _window_rms(self.window)
+        if self.settle is None:
+            return None
+        verdict = self.criterion.decide(t - self.duration, self.settle, self.q_cmd, settled_px)
+        self.verdict = verdict
+        if verdict.arrived:
+            return settled_px
         if t > self.duration + c.timeout_s:
             raise MoveTimeout(
-                f"the move did not converge within {c.timeout_s:g} s after its "
-                f"trajectory ended (residual {_window_rms(self.window):.2f} px, "
-                f"bound {c.converge_px:g} px)",
-                residual_px=_window_rms(self.window),
+                f"the move did not settle within {c.timeout_s:g} s after its trajectory "
+                f"ended: {verdict.reason} (residual {settled_px:.3f} px, pixel noise "
+                f"alone {verdict.noise_px:.3f} px)",
+                residual_px=settled_px,
+                noise_px=verdict.noise_px,
+                statistic=verdict.statistic if math.isfinite(verdict.statistic) else None,
+                bound=verdict.bound,
+                converge_px=c.converge_px,
             )
         return None
 
@@ -501,7 +541,7 @@ def check_reachable(
     est: jacobian.JacobianEstimate,
     start: FloatArray,
     goal: FloatArray,
-    converge_px: float,
+    converge_px: float | None,
 ) -> None:
     """Refuse an affine goal that no joint motion reaches, before the robot moves.
 
@@ -513,7 +553,7 @@ def check_reachable(
         TargetUnreachable: with the unreachable and total move lengths (px).
     """
     off_px, move_px = control.unreachable_part(reference, start, goal, est.jacobian, est.pinv)
-    limit = max(converge_px, _REACH_FRACTION * move_px)
+    limit = max(converge_px or _REACH_FLOOR_PX, _REACH_FRACTION * move_px)
     if off_px > limit:
         raise TargetUnreachable(
             f"the goal is not a motion the marker can make: {off_px:.2f} px of the "

@@ -21,6 +21,7 @@ BENCHMARKS: dict[str, str] = {
     "sim": "tools.sim:bench_sim",
     "control": "tools.bench:bench_control",
     "runtime": "tools.bench.runtime:bench_runtime",
+    "noisy": "tools.bench.noisy:bench_noisy",
     "tracker": "tools.bench.tracker:bench_tracker",
     "api": "tools.bench.api:bench_api",
 }

@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 
 from cell.core import jacobian
+from cell.core.arrival import SettleWindow, pose_covariance
 from cell.core.errors import MoveFault, MoveTimeout
 from cell.runtime.coordinator import CellRuntime
 from cell.runtime.servo_loop import Goal, ServoLoop, ServoRequest, ServoResult
-from tests.cell.runtime.simcell import run
+from tests.cell.runtime.simcell import config, run
 
 
 async def _request(rt: CellRuntime, goal: Goal, duration_s: float = 1.0) -> ServoRequest:
@@ -50,8 +51,8 @@ def test_a_move_to_where_the_marker_is_settles_after_the_window(db: Path) -> Non
 
     res, progress, moved = run(scenario, db)
     h = 1.0 / 50.0
-    settle_ticks = round(1.0 / h)
-    # The window opens at the trajectory's end and must fill before the check can pass.
+    settle_ticks = round(config(db).control.settle_s / h)
+    # The window opens at the trajectory's end and must span settle_s before arrival.
     assert res.ticks >= round(0.5 / h) + settle_ticks - 1
     assert res.cameras == ["left", "right"]
     assert res.residual_px < 0.05
@@ -60,30 +61,64 @@ def test_a_move_to_where_the_marker_is_settles_after_the_window(db: Path) -> Non
     assert math.degrees(moved) < 0.2  # the arm only follows the noise when it stays
 
 
-def test_arrival_averages_noise_but_not_an_offset(db: Path) -> None:
+def _fill(loop: ServoLoop, end: float, noise: np.ndarray, offset_q: np.ndarray) -> None:
+    """Frames of 30 Hz cameras over the settle window: J·offset plus noise (6k per frame)."""
+    est = loop.law.estimate
+    win = SettleWindow(est.jacobian, est.sigma, loop.ctx.control.settle_s)
+    e = -est.jacobian @ offset_q
+    for i, n in enumerate(noise):
+        for c in range(2):
+            win.add(c, end + i / 30.0, (e + n)[6 * c : 6 * c + 6], loop.q_cmd)
+    loop.settle = win
+
+
+def test_arrival_is_decided_from_the_calibrated_noise(db: Path) -> None:
     async def scenario(rt: CellRuntime) -> None:
         loop: ServoLoop = rt.servo_loop(await _request(rt, _stay(), duration_s=0.5))
         await loop.begin()
-        n = loop.settle_ticks
+        c = loop.ctx.control
+        assert c.converge_px is None  # no pixel constant by default
         end = loop.duration
-        # Zero-mean noise of 0.3 px, well above the 0.05 px bound frame by frame: arrives
-        # exactly when the window is full.
+        sigma = loop.law.estimate.sigma
+        frames = round(c.settle_s * 30.0)
         rng = np.random.default_rng(1)
-        noise = rng.normal(0.0, 0.3, size=(n, 2, 4, 2))
-        noise -= noise.mean(axis=0)
-        for i in range(n - 1):
-            assert loop.arrival(end + i * loop.h, noise[i]) is None
-        settled = loop.arrival(end + (n - 1) * loop.h, noise[-1])
-        assert settled is not None and settled < 1e-9
+        # Frames as noisy as calibration measured (0.1 px per dot on the left camera, 20
+        # times the old 0.05 px bound over √90 frames), on the goal: arrives once settle_s
+        # has passed.
+        noise = rng.normal(size=(frames, 12)) * sigma
+        _fill(loop, end, noise, np.zeros(6))
+        still = np.zeros((2, 4, 2))
+        assert loop.arrival(end + 0.5 * c.settle_s, still) is None
+        assert loop.verdict is not None and "settling" in loop.verdict.reason
+        assert loop.arrival(end + c.settle_s, still) is not None
 
-        # A steady 0.1 px offset never averages away: the move times out.
-        loop.window.clear()
-        offset = np.full((2, 4, 2), 0.1 / math.sqrt(2.0))
-        for i in range(n + 5):
-            assert loop.arrival(end + i * loop.h, offset) is None
-        with pytest.raises(MoveTimeout, match="did not converge") as exc:
-            loop.arrival(end + loop.ctx.control.timeout_s + loop.h, offset)
+        # An offset of 10 standard errors of the window never averages away: timeout.
+        sd = np.sqrt(np.diag(pose_covariance(loop.law.estimate.jacobian, sigma, frames)))
+        offset = np.zeros(6)
+        offset[5] = 10.0 * sd[5]
+        _fill(loop, end, rng.normal(size=(frames, 12)) * sigma, offset)
+        assert loop.arrival(end + c.settle_s, still) is None
+        assert loop.verdict is not None and "standard errors" in loop.verdict.reason
+        with pytest.raises(MoveTimeout, match="did not settle") as exc:
+            loop.arrival(end + c.timeout_s + loop.h, still)
         assert isinstance(exc.value, MoveFault)
-        assert exc.value.details["residual_px"] == pytest.approx(0.1)
+        assert exc.value.details["noise_px"] > 0.0
 
     run(scenario, db)
+
+
+def test_a_user_bound_on_the_residual_still_applies(db: Path) -> None:
+    async def scenario(rt: CellRuntime) -> None:
+        loop: ServoLoop = rt.servo_loop(await _request(rt, _stay(), duration_s=0.5))
+        await loop.begin()
+        c = loop.ctx.control
+        end = loop.duration
+        _fill(loop, end, np.zeros((round(c.settle_s * 30.0), 12)), np.zeros(6))
+        off = np.full((2, 4, 2), 0.1 / math.sqrt(2.0))  # 0.1 px RMS, above the 0.05 px bound
+        assert loop.arrival(end + c.settle_s, off) is None
+        assert loop.verdict is not None and "converge_px" in loop.verdict.reason
+        assert loop.arrival(end + c.settle_s, np.zeros((2, 4, 2))) is None  # window mean
+        loop.window.clear()
+        assert loop.arrival(end + c.settle_s, np.zeros((2, 4, 2))) is not None
+
+    run(scenario, db, converge_px=0.05)

@@ -1,0 +1,204 @@
+"""The settle window and the arrival test: averaging, motion compensation, the χ² bound."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cell.core.arrival import (
+    ArrivalCriterion,
+    SettleWindow,
+    averaging_gain,
+    chi2_quantile,
+    dot_noise_px,
+    pose_covariance,
+)
+from cell.core.errors import ConfigError
+
+SIGMA = np.tile([0.1, 0.1, 0.008, 0.008, 0.008, 0.008], 2)  # two cameras, one frame (σ)
+
+
+def _jacobian(seed: int, k: int = 2) -> np.ndarray:
+    """A well-conditioned random J (6k × 6), rows scaled like the affine modes."""
+    rng = np.random.default_rng(seed)
+    scale = np.tile([300.0, 300.0, 1.0, 1.0, 1.0, 1.0], k)
+    j = rng.normal(size=(6 * k, 6)) * scale[:, None]
+    return j
+
+
+def test_chi2_quantile_of_six_dof() -> None:
+    # The table value: 99 % of χ²(6) lies below 16.81.
+    assert chi2_quantile(0.99, 6) == pytest.approx(16.812, abs=1e-3)
+
+
+def test_chi2_quantile_refuses_nonsense() -> None:
+    with pytest.raises(ConfigError):
+        chi2_quantile(1.0, 6)
+    with pytest.raises(ConfigError):
+        chi2_quantile(0.99, 0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    steps=st.lists(
+        st.lists(st.floats(-0.01, 0.01), min_size=6, max_size=6), min_size=1, max_size=12
+    ),
+)
+def test_frames_moved_by_j_read_the_current_error(seed: int, steps: list[list[float]]) -> None:
+    # A plant that is exactly linear, A(q) = J·q, with no noise: every frame, wherever the
+    # joints were, moved to the current joints reads the current error.
+    j = _jacobian(seed)
+    rng = np.random.default_rng(seed + 1)
+    goal = j @ rng.normal(scale=0.01, size=6)
+    win = SettleWindow(j, SIGMA, window_s=10.0)
+    q = np.zeros(6)
+    for i, dq in enumerate(steps):
+        for c in range(2):
+            win.add(c, 0.01 * i, (goal - j @ q)[6 * c : 6 * c + 6], q)
+        q = q + np.asarray(dq)
+    np.testing.assert_allclose(win.estimate(q), goal - j @ q, atol=1e-9)
+
+
+def test_the_window_forgets_frames_older_than_its_span() -> None:
+    win = SettleWindow(_jacobian(0), SIGMA, window_s=1.0)
+    for i in range(50):
+        win.add(0, 0.1 * i, np.full(6, float(i)), np.zeros(6))
+    assert win.counts.tolist() == [10, 0]
+    np.testing.assert_allclose(win.estimate(np.zeros(6))[:6], 44.5)  # frames 40..49
+    assert math.isinf(win.statistic(np.zeros(6)))  # camera 1 has no frame yet
+    win.clear()
+    assert win.counts.tolist() == [0, 0]
+
+
+def _still(seed: int, n: int, offset_q: np.ndarray) -> tuple[SettleWindow, np.ndarray]:
+    """n still frames per camera of a marker whose joints are ``offset_q`` off the goal."""
+    j = _jacobian(seed)
+    rng = np.random.default_rng(seed)
+    win = SettleWindow(j, SIGMA, window_s=100.0)
+    for i in range(n):
+        e = j @ offset_q + rng.normal(size=12) * SIGMA
+        for c in range(2):
+            win.add(c, 0.03 * i, e[6 * c : 6 * c + 6], np.zeros(6))
+    return win, j
+
+
+def test_a_marker_on_its_goal_passes_at_the_configured_confidence() -> None:
+    # Sitting on its goal, the statistic is χ²(6): mean 6, and 99 % of checks pass.
+    stats = [_still(s, 30, np.zeros(6))[0].statistic(np.zeros(6)) for s in range(300)]
+    assert np.mean(stats) == pytest.approx(6.0, rel=0.15)
+    bound = ArrivalCriterion(settle_s=1.0, confidence=0.99).bound
+    assert 0.97 <= np.mean(np.asarray(stats) <= bound) <= 1.0
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(10, 200), axis=st.integers(0, 5))
+def test_an_offset_of_eight_standard_errors_is_not_arrival(seed: int, n: int, axis: int) -> None:
+    # However many frames, an offset the frames resolve at 8 σ is refused, and the same
+    # offset at a hundredth of that reads far less.
+    j = _jacobian(seed)
+    sd = np.sqrt(np.diag(pose_covariance(j, SIGMA, frames=n)))
+    far = np.zeros(6)
+    far[axis] = 8.0 * sd[axis]
+    win, _ = _still(seed, n, far)
+    crit = ArrivalCriterion(settle_s=0.0, confidence=0.99)
+    verdict = crit.decide(1.0, win, np.zeros(6), residual_px=0.0)
+    assert not verdict.arrived and "standard errors" in verdict.reason
+    near, _ = _still(seed, n, far / 100.0)
+    assert near.statistic(np.zeros(6)) < verdict.statistic
+
+
+def test_correction_sd_falls_as_one_over_root_n() -> None:
+    j = _jacobian(3)
+    w10, _ = _still(3, 10, np.zeros(6))
+    w40, _ = _still(3, 40, np.zeros(6))
+    np.testing.assert_allclose(w10.correction_sd() / w40.correction_sd(), 2.0, rtol=1e-9)
+    np.testing.assert_allclose(
+        w40.correction_sd() ** 2, np.diag(pose_covariance(j, SIGMA, frames=40)), rtol=1e-9
+    )
+
+
+@given(t=st.floats(0.0, 100.0), k=st.floats(0.1, 20.0))
+def test_the_averaging_gain_falls_from_one_as_one_over_time(t: float, k: float) -> None:
+    g = averaging_gain(t, k)
+    assert 0.0 < g <= 1.0
+    assert g == pytest.approx(1.0 / (1.0 + k * t))
+    assert averaging_gain(0.0, k) == 1.0
+
+
+def test_a_loop_on_the_averaging_gain_holds_the_mean_of_its_frames() -> None:
+    # A first-order loop x ← x − h·k(t)·(x + noise) on 30 Hz frames: at a constant gain
+    # its error levels off at √(k·h/2)·σ; on the averaging gain it keeps falling as σ/√N.
+    rng = np.random.default_rng(4)
+    h, k, sigma, seconds = 1.0 / 30.0, 1.2, 1.0, 6.0
+    n = round(seconds / h)
+    finals = {"constant": [], "averaging": []}
+    for _ in range(400):
+        noise = rng.normal(scale=sigma, size=n)
+        for kind in finals:
+            x = 0.0
+            for i in range(n):
+                g = k if kind == "constant" else k * averaging_gain(i * h, k)
+                x -= h * g * (x + noise[i])
+            finals[kind].append(x)
+    rms = {kind: float(np.sqrt(np.mean(np.square(v)))) for kind, v in finals.items()}
+    assert rms["constant"] == pytest.approx(math.sqrt(k * h / 2.0) * sigma, rel=0.15)
+    # the mean of n + 1/(k·h) frames (the loop starts with 1/(k·h) frames' worth of gain)
+    assert rms["averaging"] == pytest.approx(sigma * math.sqrt(n) / (n + 1 / (k * h)), rel=0.15)
+    assert rms["averaging"] < 0.6 * rms["constant"]
+
+
+def test_noise_px_is_the_dots_noise_over_root_n() -> None:
+    assert dot_noise_px(SIGMA).tolist() == pytest.approx([0.2, 0.2])
+    win, _ = _still(0, 25, np.zeros(6))
+    # mean 2-D displacement of 25 frames of 0.2 px per coordinate: √2·0.2/5
+    assert win.noise_px() == pytest.approx(math.sqrt(2.0) * 0.2 / 5.0)
+
+
+def test_the_criterion_waits_for_the_settle_time_and_honours_a_user_bound() -> None:
+    win, _ = _still(5, 60, np.zeros(6))
+    crit = ArrivalCriterion(settle_s=2.0)
+    early = crit.decide(1.5, win, np.zeros(6), residual_px=0.01)
+    assert not early.arrived and "settling" in early.reason
+    assert crit.decide(2.0, win, np.zeros(6), residual_px=0.01).arrived
+    strict = ArrivalCriterion(settle_s=2.0, converge_px=0.005)
+    v = strict.decide(2.0, win, np.zeros(6), residual_px=0.01)
+    assert not v.arrived and "converge_px" in v.reason
+    few = ArrivalCriterion(settle_s=0.0, min_frames=100).decide(1.0, win, np.zeros(6), 0.0)
+    assert not few.arrived and "frames" in few.reason
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {"settle_s": -1.0},
+        {"settle_s": 1.0, "converge_px": 0.0},
+        {"settle_s": 1.0, "confidence": 1.5},
+    ],
+)
+def test_the_criterion_refuses_bad_settings(kw: dict[str, float]) -> None:
+    with pytest.raises(ConfigError):
+        ArrivalCriterion(**kw)  # type: ignore[arg-type]
+
+
+def test_the_window_refuses_bad_inputs() -> None:
+    j = _jacobian(0)
+    with pytest.raises(ConfigError):
+        SettleWindow(j, SIGMA[:6], window_s=1.0)
+    with pytest.raises(ConfigError):
+        SettleWindow(j, -SIGMA, window_s=1.0)
+    with pytest.raises(ConfigError):
+        SettleWindow(j, SIGMA, window_s=0.0)
+    win = SettleWindow(j, SIGMA, window_s=1.0)
+    with pytest.raises(ConfigError):
+        win.add(2, 0.0, np.zeros(6), np.zeros(6))
+    with pytest.raises(ConfigError):
+        win.add(0, 0.0, np.full(6, np.nan), np.zeros(6))
+    with pytest.raises(ConfigError):
+        averaging_gain(-1.0, 1.0)
+    with pytest.raises(ConfigError):
+        averaging_gain(1.0, 0.0)

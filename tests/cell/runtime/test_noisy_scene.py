@@ -1,0 +1,33 @@
+"""A move on a noisier scene than the default ends ``succeeded``, on the taught pose.
+
+Issue #11, item 3.1–3.2: two cameras 60° apart at 2.8 m with 0.2 px of dot noise. Before
+arrival was decided from the calibrated noise, this move timed out (``MOVE_TIMEOUT``,
+residual 0.08 px against a fixed 0.05 px bound) with the tool 0.13 mm / 0.34° off.
+Virtual time; the simulator's truth gives the tool error.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import shutil
+from pathlib import Path
+
+from tools.bench.noisy import SCENES, move, predicted_deg, prepare
+
+SCENE = SCENES / "noisy_60deg_2p8m.yaml"
+
+
+def test_a_move_on_a_noisy_scene_succeeds_on_the_taught_pose(tmp_path: Path) -> None:
+    db = tmp_path / "cell.db"
+    prep = asyncio.run(prepare(SCENE, db))
+    assert "error" not in prep, prep
+    copy = tmp_path / "move.db"
+    shutil.copy(db, copy)
+    res = asyncio.run(move(SCENE, copy, prep["taught"]))
+    assert res["state"] == "succeeded", res
+    assert res["settle_s"] is not None and res["settle_s"] < 2.0 * res["settle_setting_s"]
+    assert res["tool_mm"] < 1.0
+    # The target is 0.2°; the noise predicts an RMS of about 0.13° here (one frame reads
+    # the orientation to ~1.2°, averaged over the taught and the settle frames).
+    assert predicted_deg(prep, res["settle_setting_s"]) < 0.2
+    assert res["tool_deg"] < 0.25

@@ -1,0 +1,164 @@
+"""``cell bench noisy``: servo moves on noisier scenes than the default (issue #11, item 3.2).
+
+Every scene under ``tools/bench/scenes`` is calibrated at home, a pose about 120 mm and 13°
+away is taught, and a fresh cell servos from home back to it on virtual time, as
+``/work/shared/tools/try-move`` does over REST. Printed per scene: the job's state, the tool
+error against the taught pose from the simulator's truth (mm, deg), the settle time, and
+the orientation precision that the noise predicts (below). The 30°/3.5 m scene is also run
+for several ``control.settle_s``, precision against settle time. Figures are printed, never
+asserted. ``CELL_BENCH_SETTLE`` (default ``1,3,6,10``) sets the settle times of the sweep.
+
+The prediction (cell.core.arrival): one frame of all cameras reads the joints to
+``Cov(q) = (Jᵀ·diag(σ⁻²)·J)⁻¹``, with the noise σ that calibration measured; the tool's
+orientation then to ``F·Cov(q)·Fᵀ`` (F the rotation rows of the arm's Jacobian, from the
+simulator). N frames divide it by N: the taught target averages ``teach_frames``, the
+settle about ``rate·settle_s`` per camera, so the expected RMS error is
+``σ₁·√(1/N_teach + 1/(rate·settle_s))`` with σ₁ one frame's.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from scipy.spatial.transform import Rotation
+
+from cell.config import parse_config
+from cell.core import arrival, jacobian
+from cell.runtime.coordinator import CellRuntime
+from tools.bench.runtime import tool_error
+
+SCENES = Path(__file__).with_name("scenes")
+# Joint offsets (deg) from home of the taught pose: try-move's, about 120 mm and 13°.
+TEACH_DELTA_DEG = (6.0, -5.0, 4.0, 8.0, -6.0, 10.0)
+MOVE_S = 5.0  # try-move's move duration (s)
+
+
+def scene_config(path: Path, db: Path, **control: Any) -> dict[str, Any]:
+    """The scene file as a config mapping, with its store at ``db`` and control overrides."""
+    raw: dict[str, Any] = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    raw["store"] = {"path": str(db)}
+    if control:
+        raw["control"] = {**raw.get("control", {}), **control}
+    return raw
+
+
+def _rotation_rows(rt: CellRuntime, q: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    """d(tool rotation vector, deg)/dq (3×6) at joints ``q``, by central differences."""
+    assert rt.sim is not None
+    out = np.zeros((3, 6))
+    for i in range(6):
+        dq = np.zeros(6)
+        dq[i] = eps
+        a = rt.sim.forward_kinematics(q + dq)[:3, :3]
+        b = rt.sim.forward_kinematics(q - dq)[:3, :3]
+        out[:, i] = np.degrees(Rotation.from_matrix(b.T @ a).as_rotvec()) / (2 * eps)
+    return out
+
+
+def one_frame_deg(rt: CellRuntime, est: jacobian.JacobianEstimate, q: np.ndarray) -> float:
+    """RMS tool orientation error (deg) that one frame of every camera leaves at ``q``."""
+    f = _rotation_rows(rt, q)
+    cov = f @ arrival.pose_covariance(est.jacobian, est.sigma) @ f.T
+    return math.sqrt(float(np.trace(cov)))
+
+
+async def prepare(scene: Path, db: Path) -> dict[str, Any]:
+    """Calibrate at home and teach the pose ``TEACH_DELTA_DEG`` away into ``db``."""
+    rt = CellRuntime.from_config(parse_config(scene_config(scene, db)))
+    await rt.start()
+    try:
+        cal = await rt.wait_job(rt.start_calibration().id)
+        if cal.state != "succeeded":
+            return {"error": cal.error}
+        await rt.jog(delta_deg=list(TEACH_DELTA_DEG))
+        await rt.clock.sleep(0.3)
+        truth = rt.truth()
+        await rt.teach("bench-noisy")
+        _, _, est = rt._active_calibration()
+        rate = min(cam.rate_hz for cam in rt.cameras.values())
+        return {
+            "taught": truth["tool_pose"],
+            "one_frame_deg": one_frame_deg(rt, est, np.asarray(truth["joints"], float)),
+            "rate_hz": rate,
+            "teach_frames": rt.config.calibration.teach_frames,
+            "condition_number": (cal.result or {}).get("condition_number"),
+        }
+    finally:
+        await rt.close()
+
+
+async def move(scene: Path, db: Path, taught: np.ndarray, **control: Any) -> dict[str, Any]:
+    """A fresh cell at home servos to the taught target; state, tool error, settle time."""
+    rt = CellRuntime.from_config(parse_config(scene_config(scene, db, **control)))
+    await rt.start()
+    try:
+        job = await rt.wait_job(rt.start_move(target="bench-noisy", duration_s=MOVE_S).id)
+        dp, da = tool_error(rt.truth()["tool_pose"], taught)
+        res = job.result or {}
+        return {
+            "state": job.state,
+            "code": (job.error or {}).get("code"),
+            "tool_mm": dp,
+            "tool_deg": da,
+            "settle_s": None if "duration_s" not in res else res["duration_s"] - MOVE_S,
+            "residual_px": res.get("residual_px"),
+            "settle_setting_s": rt.config.control.settle_s,
+        }
+    finally:
+        await rt.close()
+
+
+def predicted_deg(prep: dict[str, Any], settle_s: float) -> float:
+    """Expected RMS orientation error (deg): teach and settle averages of one frame's."""
+    n_settle = max(1.0, prep["rate_hz"] * settle_s)
+    return float(prep["one_frame_deg"] * math.sqrt(1.0 / prep["teach_frames"] + 1.0 / n_settle))
+
+
+def _line(name: str, prep: dict[str, Any], res: dict[str, Any]) -> str:
+    settle = res["settle_s"]
+    return (
+        f"  {name}: job {res['state']}"
+        + (f" ({res['code']})" if res["code"] else "")
+        + f", tool {res['tool_mm']:.2f} mm / {res['tool_deg']:.3f}° (< 1 mm, < 0.2°), settled "
+        + ("n/a" if settle is None else f"{settle:.2f} s")
+        + f"; one frame reads {prep['one_frame_deg']:.2f}°, predicted RMS "
+        + f"{predicted_deg(prep, res['settle_setting_s']):.3f}°"
+    )
+
+
+def bench_noisy() -> dict[str, Any]:
+    """Print each noisy scene's move, and precision against settle time on the 30° scene."""
+    figures: dict[str, Any] = {}
+    sweep = [float(x) for x in os.environ.get("CELL_BENCH_SETTLE", "1,3,6,10").split(",")]
+    print(
+        "servo on noisy scenes, virtual time: calibrate, teach ~120 mm/13° away, servo back "
+        f"({MOVE_S:g} s trajectory)"
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        for scene in sorted(SCENES.glob("*.yaml")):
+            db = Path(tmp) / f"{scene.stem}.db"
+            prep = asyncio.run(prepare(scene, db))
+            if "error" in prep:
+                print(f"  {scene.stem}: calibration failed: {prep['error']}")
+                continue
+            copy = Path(tmp) / f"{scene.stem}-move.db"
+            shutil.copy(db, copy)
+            res = asyncio.run(move(scene, copy, prep["taught"]))
+            figures[scene.stem] = {**res, "one_frame_deg": prep["one_frame_deg"]}
+            print(_line(scene.stem, prep, res))
+            if scene.stem.startswith("noisy_30deg"):
+                print(f"  {scene.stem}, precision against control.settle_s:")
+                for s in sweep:
+                    shutil.copy(db, copy)
+                    r = asyncio.run(move(scene, copy, prep["taught"], settle_s=s))
+                    figures[f"{scene.stem}_settle_{s:g}"] = r
+                    print("  " + _line(f"settle_s {s:g} s", prep, r))
+    return figures
