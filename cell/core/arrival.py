@@ -53,6 +53,7 @@ __all__ = [
     "chi2_quantile",
     "dot_noise_px",
     "pose_covariance",
+    "systematic_floor",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -80,6 +81,26 @@ def dot_noise_px(sigma: ArrayLike) -> FloatArray:
     """
     s = _sigma(sigma)
     return np.asarray(2.0 * 0.5 * (s[0::6] + s[1::6]), dtype=np.float64)
+
+
+def systematic_floor(reference_points: ArrayLike, accuracy_px: float) -> FloatArray:
+    """Per-mode error (6k) of the tracker that does not flicker, so no averaging removes it.
+
+    ``accuracy_px`` for the translations and ``accuracy_px`` over each marker image's RMS
+    radius (px) for the dimensionless modes; ``reference_points`` is (k, N, 2) px. The same
+    floor bounds the noise σ that weights J⁺_W (still frames show only the temporal noise).
+    """
+    ref = np.asarray(reference_points, dtype=np.float64)
+    if ref.ndim != 3 or ref.shape[2] != 2 or ref.shape[0] == 0:
+        raise ConfigError("the reference must be (k, N, 2) points", key="reference")
+    if not (math.isfinite(accuracy_px) and accuracy_px > 0.0):
+        raise ConfigError("the tracker accuracy must be > 0 px", key="accuracy_px")
+    out = []
+    for pts in ref:
+        radius = float(np.sqrt(np.mean(np.sum((pts - pts.mean(axis=0)) ** 2, axis=1))))
+        lin = accuracy_px / max(radius, 1.0)
+        out.extend([accuracy_px, accuracy_px, lin, lin, lin, lin])
+    return np.asarray(out, dtype=np.float64)
 
 
 def pose_covariance(jacobian: ArrayLike, sigma: ArrayLike, frames: float = 1.0) -> FloatArray:
@@ -132,16 +153,28 @@ class SettleWindow:
         jacobian: J (6k × 6) of the cameras in use, affine modes per rad.
         sigma: (6k,) per-mode noise σ of one frame (calibration).
         window_s: how far back frames count (s); older ones are dropped.
+        floor: (6k,) per-mode error that does not average away (:func:`systematic_floor`);
+            the mean's standard error is ``√(σ²/N + floor²)``. None: zero.
 
     Raises:
         ConfigError: for mismatched shapes, non-positive σ or window.
     """
 
-    def __init__(self, jacobian: ArrayLike, sigma: ArrayLike, window_s: float) -> None:
+    def __init__(
+        self,
+        jacobian: ArrayLike,
+        sigma: ArrayLike,
+        window_s: float,
+        floor: ArrayLike | None = None,
+    ) -> None:
         self.jacobian = _jacobian(jacobian)
         self.sigma = _sigma(sigma)
         if self.sigma.shape != (self.jacobian.shape[0],):
             raise ConfigError(f"sigma needs {self.jacobian.shape[0]} entries", key="sigma")
+        fl = np.zeros_like(self.sigma) if floor is None else np.asarray(floor, np.float64)
+        if fl.shape != self.sigma.shape or not (np.isfinite(fl).all() and (fl >= 0).all()):
+            raise ConfigError(f"floor needs {self.sigma.size} entries ≥ 0", key="floor")
+        self.floor = fl
         if not (math.isfinite(window_s) and window_s > 0.0):
             raise ConfigError("the settle window must be a positive time (s)", key="settle_s")
         self.window_s = float(window_s)
@@ -190,12 +223,13 @@ class SettleWindow:
     def statistic(self, q: ArrayLike) -> float:
         """χ² (6 dof when arrived) of the joint correction ê asks for, against its noise.
 
-        With ``z = √N·ê/σ`` and ``B = √N·J/σ`` (per camera), ``‖B·(BᵀB)⁻¹·Bᵀ·z‖²``.
+        With ``z = ê/s`` and ``B = J/s`` for the mean's standard error
+        ``s = √(σ²/N + floor²)`` (per mode), ``‖B·(BᵀB)⁻¹·Bᵀ·z‖²``.
         """
         n = np.repeat(self.counts.astype(np.float64), 6)
         if not (n > 0).all():
             return math.inf
-        root = np.sqrt(n) / self.sigma
+        root = 1.0 / self._standard_error(n)
         z = root * self.estimate(q)
         b = root[:, None] * self.jacobian
         coef, *_ = np.linalg.lstsq(b, z, rcond=None)
@@ -205,8 +239,11 @@ class SettleWindow:
     def correction_sd(self) -> FloatArray:
         """Standard deviation (6, rad) of each joint's correction read from the window."""
         n = np.repeat(np.maximum(self.counts, 1).astype(np.float64), 6)
-        b = self.jacobian * (np.sqrt(n) / self.sigma)[:, None]
+        b = self.jacobian / self._standard_error(n)[:, None]
         return np.asarray(np.sqrt(np.diag(np.linalg.pinv(b.T @ b))), dtype=np.float64)
+
+    def _standard_error(self, n: FloatArray) -> FloatArray:
+        return np.asarray(np.sqrt(self.sigma**2 / n + self.floor**2), dtype=np.float64)
 
     def noise_px(self) -> float:
         """The RMS (px) that the window's mean dot displacement reads from noise alone."""

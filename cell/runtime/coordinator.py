@@ -30,7 +30,7 @@ from typing import Any, Literal
 import numpy as np
 
 from cell.config import CellConfig
-from cell.core import control, jacobian
+from cell.core import arrival, control, jacobian
 from cell.core.errors import (
     Busy,
     CellError,
@@ -740,6 +740,7 @@ class CellRuntime:
             safety=self.config.safety,
             controller_for=self._controller,
             publish=self.events.publish,
+            accuracy_px=self.config.calibration.accuracy_px,
         )
         return ServoLoop(ctx, request)
 
@@ -918,12 +919,7 @@ def _sigma_floor(reference: FloatArray, accuracy_px: float) -> FloatArray:
     radius for the dimensionless modes) keeps one noise-free camera from taking all the
     weight in J⁺_W.
     """
-    out = []
-    for pts in reference:
-        radius = float(np.sqrt(np.mean(np.sum((pts - pts.mean(axis=0)) ** 2, axis=1))))
-        lin = accuracy_px / max(radius, 1.0)
-        out.extend([accuracy_px, accuracy_px, lin, lin, lin, lin])
-    return np.asarray(out, dtype=np.float64)
+    return arrival.systematic_floor(reference, accuracy_px)
 
 
 def _jsonable(x: Any) -> Any:

@@ -171,6 +171,7 @@ class ServoContext:
         safety: the ``safety`` config section.
         controller_for: builds controllers (the settle law, degraded subsets).
         publish: the event bus (``CAMERA_DROPPED``).
+        accuracy_px: the tracker's systematic accuracy (``calibration.accuracy_px``), px.
     """
 
     robot: RobotDriver
@@ -184,6 +185,7 @@ class ServoContext:
     safety: SafetyConfig
     controller_for: ControllerFactory
     publish: Callable[..., object]
+    accuracy_px: float = 0.05
 
 
 @dataclass
@@ -412,8 +414,12 @@ class ServoLoop:
         assert tick.measured is not None and tick.ref_now is not None
         if self.settle is None:
             est = self.fine.estimate
+            # The tracker's systematic sub-pixel error does not average away: it bounds the
+            # window's standard error (a noise-free camera would otherwise read an offset
+            # of a hundredth of a pixel as significant).
+            floor = arrival.systematic_floor(self.req.reference[self.active], self.ctx.accuracy_px)
             self.settle = arrival.SettleWindow(
-                est.jacobian, est.sigma, window_s=max(self.ctx.control.settle_s, self.h)
+                est.jacobian, est.sigma, max(self.ctx.control.settle_s, self.h), floor
             )
         goal = tick.ref_now  # the trajectory has ended: A_ref(t) is the goal
         cams = self.req.cameras

@@ -11,7 +11,10 @@ asserted. ``CELL_BENCH_SETTLE`` (default ``1,3,6,10``) sets the settle times of 
 The prediction (cell.core.arrival): one frame of all cameras reads the joints to
 ``Cov(q) = (Jᵀ·diag(σ⁻²)·J)⁻¹``, with the noise σ that calibration measured; the tool's
 orientation then to ``F·Cov(q)·Fᵀ`` (F the rotation rows of the arm's Jacobian, from the
-simulator). N frames divide it by N: the taught target averages ``teach_frames``, the
+simulator). Away from the calibration pose J_est is wrong, and the servo's fixed point
+moves by ``M·n = (J⁺_W·J)⁻¹·J⁺_W·n`` for image noise n (J the true Jacobian there, from
+the simulator's exact projection): one frame's figure is ``√tr(F·M·diag(σ²)·Mᵀ·Fᵀ)``.
+N frames divide the variance by N: the taught target averages ``teach_frames``, the
 settle about ``rate·settle_s`` per camera, so the expected RMS error is
 ``σ₁·√(1/N_teach + 1/(rate·settle_s))`` with σ₁ one frame's.
 """
@@ -31,7 +34,7 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from cell.config import parse_config
-from cell.core import arrival, jacobian
+from cell.core import arrival, control, jacobian
 from cell.runtime.coordinator import CellRuntime
 from tools.bench.runtime import tool_error
 
@@ -39,12 +42,16 @@ SCENES = Path(__file__).with_name("scenes")
 # Joint offsets (deg) from home of the taught pose: try-move's, about 120 mm and 13°.
 TEACH_DELTA_DEG = (6.0, -5.0, 4.0, 8.0, -6.0, 10.0)
 MOVE_S = 5.0  # try-move's move duration (s)
+SWEEP_SEEDS = (1, 2, 3)  # noise seeds of the settle-time sweep
 
 
-def scene_config(path: Path, db: Path, **control: Any) -> dict[str, Any]:
-    """The scene file as a config mapping, with its store at ``db`` and control overrides."""
+def scene_config(path: Path, db: Path, seed: int | None = None, **control: Any) -> dict[str, Any]:
+    """The scene file as a config mapping, with its store at ``db``, the simulation's noise
+    ``seed`` and control overrides."""
     raw: dict[str, Any] = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
     raw["store"] = {"path": str(db)}
+    if seed is not None:
+        raw["robot"] = {**raw.get("robot", {}), "seed": seed}
     if control:
         raw["control"] = {**raw.get("control", {}), **control}
     return raw
@@ -63,11 +70,39 @@ def _rotation_rows(rt: CellRuntime, q: np.ndarray, eps: float = 1e-6) -> np.ndar
     return out
 
 
-def one_frame_deg(rt: CellRuntime, est: jacobian.JacobianEstimate, q: np.ndarray) -> float:
-    """RMS tool orientation error (deg) that one frame of every camera leaves at ``q``."""
+def one_frame_deg(
+    rt: CellRuntime,
+    est: jacobian.JacobianEstimate,
+    ref: np.ndarray,
+    q: np.ndarray,
+    tool_points: np.ndarray,
+) -> tuple[float, float]:
+    """RMS tool orientation error (deg) that one frame of every camera leaves at ``q``.
+
+    Returns (the estimate's own figure, with J_est; the figure at ``q``): the servo's fixed
+    point moves by ``(J⁺_W·J)⁻¹·J⁺_W·n`` for image noise n, with J the true Jacobian at q
+    (from the simulator's exact projection of the marker's ``tool_points``, 4×3 m in the
+    tool frame) and J⁺_W that of the calibration: where J_est is wrong, noise is amplified.
+    """
+    assert rt.sim is not None
+    sim = rt.sim
+    cams = list(rt.cameras)
     f = _rotation_rows(rt, q)
-    cov = f @ arrival.pose_covariance(est.jacobian, est.sigma) @ f.T
-    return math.sqrt(float(np.trace(cov)))
+    sigma2 = np.diag(est.sigma**2)
+    own = f @ arrival.pose_covariance(est.jacobian, est.sigma) @ f.T
+
+    def pose(qq: np.ndarray) -> np.ndarray:
+        t = sim.forward_kinematics(qq)
+        world = tool_points @ t[:3, :3].T + t[:3, 3]
+        pts = np.stack([sim.camera_model(c).project(world) for c in cams])
+        return control.affine_pose(ref, pts)
+
+    eps = 1e-4
+    j_true = np.stack([(pose(q + d) - pose(q - d)) / (2 * eps) for d in np.eye(6) * eps], 1)
+    pinv = est.pinv
+    m = np.linalg.solve(pinv @ j_true, pinv)
+    there = f @ m @ sigma2 @ m.T @ f.T
+    return math.sqrt(float(np.trace(own))), math.sqrt(float(np.trace(there)))
 
 
 async def prepare(scene: Path, db: Path) -> dict[str, Any]:
@@ -82,11 +117,16 @@ async def prepare(scene: Path, db: Path) -> dict[str, Any]:
         await rt.clock.sleep(0.3)
         truth = rt.truth()
         await rt.teach("bench-noisy")
-        _, _, est = rt._active_calibration()
+        _, ref, est = rt._active_calibration()
         rate = min(cam.rate_hz for cam in rt.cameras.values())
+        tool = np.asarray(truth["tool_pose"], float)
+        dots = np.asarray(truth["marker_world"], float)
+        in_tool = (dots - tool[:3, 3]) @ tool[:3, :3]
+        own, there = one_frame_deg(rt, est, ref, np.asarray(truth["joints"], float), in_tool)
         return {
             "taught": truth["tool_pose"],
-            "one_frame_deg": one_frame_deg(rt, est, np.asarray(truth["joints"], float)),
+            "one_frame_deg": there,
+            "one_frame_est_deg": own,
             "rate_hz": rate,
             "teach_frames": rt.config.calibration.teach_frames,
             "condition_number": (cal.result or {}).get("condition_number"),
@@ -95,9 +135,11 @@ async def prepare(scene: Path, db: Path) -> dict[str, Any]:
         await rt.close()
 
 
-async def move(scene: Path, db: Path, taught: np.ndarray, **control: Any) -> dict[str, Any]:
+async def move(
+    scene: Path, db: Path, taught: np.ndarray, seed: int | None = None, **control: Any
+) -> dict[str, Any]:
     """A fresh cell at home servos to the taught target; state, tool error, settle time."""
-    rt = CellRuntime.from_config(parse_config(scene_config(scene, db, **control)))
+    rt = CellRuntime.from_config(parse_config(scene_config(scene, db, seed, **control)))
     await rt.start()
     try:
         job = await rt.wait_job(rt.start_move(target="bench-noisy", duration_s=MOVE_S).id)
@@ -129,8 +171,24 @@ def _line(name: str, prep: dict[str, Any], res: dict[str, Any]) -> str:
         + (f" ({res['code']})" if res["code"] else "")
         + f", tool {res['tool_mm']:.2f} mm / {res['tool_deg']:.3f}° (< 1 mm, < 0.2°), settled "
         + ("n/a" if settle is None else f"{settle:.2f} s")
-        + f"; one frame reads {prep['one_frame_deg']:.2f}°, predicted RMS "
+        + f"; one frame reads {prep['one_frame_deg']:.2f}° ({prep['one_frame_est_deg']:.2f}° "
+        + "by J_est), predicted RMS "
         + f"{predicted_deg(prep, res['settle_setting_s']):.3f}°"
+    )
+
+
+def _sweep_line(settle: float, prep: dict[str, Any], runs: list[dict[str, Any]]) -> str:
+    deg = [r["tool_deg"] for r in runs]
+    mm = [r["tool_mm"] for r in runs]
+    ok = sum(r["state"] == "succeeded" for r in runs)
+    took = [r["settle_s"] for r in runs if r["settle_s"] is not None]
+    return (
+        f"    settle_s {settle:g} s: {ok}/{len(runs)} succeeded, orientation RMS "
+        f"{math.sqrt(float(np.mean(np.square(deg)))):.3f}° (each "
+        + ", ".join(f"{d:.2f}" for d in deg)
+        + f"), position RMS {math.sqrt(float(np.mean(np.square(mm)))):.2f} mm, settled in "
+        + (f"{max(took):.1f} s at most" if took else "n/a")
+        + f"; predicted RMS {predicted_deg(prep, settle):.3f}°"
     )
 
 
@@ -155,10 +213,17 @@ def bench_noisy() -> dict[str, Any]:
             figures[scene.stem] = {**res, "one_frame_deg": prep["one_frame_deg"]}
             print(_line(scene.stem, prep, res))
             if scene.stem.startswith("noisy_30deg"):
-                print(f"  {scene.stem}, precision against control.settle_s:")
-                for s in sweep:
-                    shutil.copy(db, copy)
-                    r = asyncio.run(move(scene, copy, prep["taught"], settle_s=s))
-                    figures[f"{scene.stem}_settle_{s:g}"] = r
-                    print("  " + _line(f"settle_s {s:g} s", prep, r))
+                print(
+                    f"  {scene.stem}, precision against control.settle_s "
+                    f"(noise seeds {', '.join(map(str, SWEEP_SEEDS))}; RMS over them):"
+                )
+                for settle in sweep:
+                    runs = []
+                    for seed in SWEEP_SEEDS:
+                        shutil.copy(db, copy)
+                        runs.append(
+                            asyncio.run(move(scene, copy, prep["taught"], seed, settle_s=settle))
+                        )
+                    figures[f"{scene.stem}_settle_{settle:g}"] = runs
+                    print(_sweep_line(settle, prep, runs))
     return figures

@@ -16,6 +16,7 @@ from cell.core.arrival import (
     chi2_quantile,
     dot_noise_px,
     pose_covariance,
+    systematic_floor,
 )
 from cell.core.errors import ConfigError
 
@@ -202,3 +203,27 @@ def test_the_window_refuses_bad_inputs() -> None:
         averaging_gain(-1.0, 1.0)
     with pytest.raises(ConfigError):
         averaging_gain(1.0, 0.0)
+
+
+def test_the_tracker_floor_bounds_the_standard_error() -> None:
+    # A noise-free camera repeats the same frame: the mean of N of them is no more exact
+    # than the tracker's systematic error, which no averaging removes.
+    ref = np.array([[[-20.0, 10.0], [20.0, 10.0], [15.0, -10.0], [-15.0, -10.0]]] * 2)
+    floor = systematic_floor(ref, 0.05)
+    radius = math.sqrt(float(np.mean(np.sum(ref[0] ** 2, axis=1))))
+    assert floor[:6] == pytest.approx([0.05, 0.05] + [0.05 / radius] * 4)
+    j = _jacobian(7)
+    offset = j @ np.full(6, 1e-4)  # steady: many standard errors of N frames, under the floor
+    bare = SettleWindow(j, SIGMA, window_s=10.0)
+    floored = SettleWindow(j, SIGMA, window_s=10.0, floor=floor)
+    for i in range(200):
+        for c in range(2):
+            bare.add(c, 0.03 * i, offset[6 * c : 6 * c + 6], np.zeros(6))
+            floored.add(c, 0.03 * i, offset[6 * c : 6 * c + 6], np.zeros(6))
+    bound = ArrivalCriterion(settle_s=0.0).bound
+    assert floored.statistic(np.zeros(6)) < bound < bare.statistic(np.zeros(6))
+    assert np.all(floored.correction_sd() > bare.correction_sd())
+    with pytest.raises(ConfigError):
+        SettleWindow(j, SIGMA, window_s=1.0, floor=-floor)
+    with pytest.raises(ConfigError):
+        systematic_floor(ref, 0.0)
