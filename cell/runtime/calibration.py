@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from cell.config import CalibrationConfig
-from cell.core import control, jacobian
+from cell.core import arrival, control, jacobian
 from cell.core.errors import JacobianIllConditioned, MarkerNotVisible, NotCalibrated
 from cell.core.safety import SafetyLimits
 from cell.core.types import FloatArray
@@ -279,13 +279,7 @@ def sigma_floor(reference: FloatArray, accuracy_px: float) -> FloatArray:
     """Per-mode noise floor (6k) from the tracker's accuracy and each marker image's size.
 
     Still frames show only the temporal noise; a tracker's systematic sub-pixel errors do
-    not flicker. Flooring σ at the accuracy (px for translations, px over the marker's RMS
-    radius for the dimensionless modes) keeps one noise-free camera from taking all the
-    weight in J⁺_W.
+    not flicker. Flooring σ at the accuracy keeps one noise-free camera from taking all the
+    weight in J⁺_W (:func:`cell.core.arrival.systematic_floor`).
     """
-    out = []
-    for pts in reference:
-        radius = float(np.sqrt(np.mean(np.sum((pts - pts.mean(axis=0)) ** 2, axis=1))))
-        lin = accuracy_px / max(radius, 1.0)
-        out.extend([accuracy_px, accuracy_px, lin, lin, lin, lin])
-    return np.asarray(out, dtype=np.float64)
+    return arrival.systematic_floor(reference, accuracy_px)

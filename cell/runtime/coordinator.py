@@ -809,6 +809,7 @@ class CellRuntime:
             safety=self.config.safety,
             controller_for=self._controller,
             publish=self.events.publish,
+            accuracy_px=self.config.calibration.accuracy_px,
         )
         return ServoLoop(ctx, request)
 
