@@ -39,7 +39,7 @@ from pydantic_settings.sources.utils import parse_env_vars
 
 from cell.core.control import BroydenConfig, ErrorMode, Gain, GainDiagonal, LookaheadS
 from cell.core.errors import ConfigError
-from cell.core.schema import Section, config_error
+from cell.core.schema import Section, config_error, unique_names
 from cell.vision.filter import FilterConfig
 from cell.vision.marker import TrackerConfig
 from drivers.sim.config import CameraConfig as SimCameraConfig
@@ -372,10 +372,7 @@ class CellConfig(Section):
     @field_validator("cameras")
     @classmethod
     def _unique_cameras(cls, v: list[CameraSection]) -> list[CameraSection]:
-        names = [c.name for c in v]
-        dup = {n for n in names if names.count(n) > 1}
-        if dup:
-            raise ValueError(f"camera names must be unique; repeated: {', '.join(sorted(dup))}")
+        unique_names([c.name for c in v], "camera")
         return v
 
     @property

@@ -16,13 +16,20 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 
 from cell.core.errors import ConfigError
 
-__all__ = ["Section", "config_error", "error_key"]
+__all__ = ["Section", "config_error", "error_key", "unique_names"]
 
 
 class Section(BaseModel):
     """A config section: unknown keys are refused with their name; values are immutable."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def unique_names(names: list[str], what: str) -> None:
+    """Raise ``ValueError`` (for a pydantic validator) naming every repeated name."""
+    dup = {n for n in names if names.count(n) > 1}
+    if dup:
+        raise ValueError(f"{what} names must be unique; repeated: {', '.join(sorted(dup))}")
 
 
 def _flatten(annotation: Any) -> list[Any]:

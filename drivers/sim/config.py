@@ -39,7 +39,7 @@ from pydantic import (
 )
 
 from cell.core.errors import ConfigError
-from cell.core.schema import Section, config_error
+from cell.core.schema import Section, config_error, unique_names
 from drivers.sim import model
 from drivers.sim.optics import PinholeCamera, look_at_pose, orbit_position
 
@@ -478,10 +478,7 @@ class SceneConfig(Section):
     @field_validator("cameras")
     @classmethod
     def _unique_cameras(cls, v: list[CameraConfig]) -> list[CameraConfig]:
-        names = [c.name for c in v]
-        dup = {n for n in names if names.count(n) > 1}
-        if dup:
-            raise ValueError(f"camera names must be unique; repeated: {', '.join(sorted(dup))}")
+        unique_names([c.name for c in v], "camera")
         return v
 
     @property

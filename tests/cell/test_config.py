@@ -409,3 +409,9 @@ def test_the_file_hands_the_controller_its_own_broyden_model() -> None:
         enabled=True
     )
     assert not parse_config({}).control.broyden.enabled
+
+
+def test_repeated_camera_names_are_refused_naming_them() -> None:
+    cam = {"name": "left", "position": [3.2, -0.96, 1.3]}
+    with pytest.raises(ConfigError, match=r"cameras: .*repeated: left"):
+        parse_config({"cameras": [cam, dict(cam, position=[3.2, 0.96, 1.3])]})
