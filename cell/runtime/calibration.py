@@ -57,14 +57,18 @@ class Stills:
                 each, plus a second.
         """
         await self.settle()
-        start = {c: self.measurements.newest_seq(c) for c in cameras}
+        last = {c: self.measurements.newest_seq(c) for c in cameras}
         rate = min(self.rates_hz[c] for c in cameras)
         limit = self.clock.now() + 3.0 * n / rate + 1.0
+        got: dict[str, list[FloatArray]] = {c: [] for c in cameras}
         while True:
-            got = {
-                c: [m.raw for m in self.measurements.since(c, start[c]) if m.raw is not None]
-                for c in cameras
-            }
+            # Gathered as they come, each frame (seq) once: the store keeps only a short
+            # history, fewer frames than calibration.teach_frames may ask for.
+            for c in cameras:
+                for m in self.measurements.since(c, last[c]):
+                    last[c] = max(last[c], m.seq)
+                    if m.raw is not None:
+                        got[c].append(m.raw)
             if all(len(v) >= n for v in got.values()):
                 return {c: v[:n] for c, v in got.items()}
             if self.clock.now() > limit:

@@ -6,6 +6,7 @@ the simulated cell; these tests read what it stored.
 
 from __future__ import annotations
 
+import asyncio
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +15,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from cell.core.errors import NotCalibrated
-from cell.runtime.calibration import active_calibration, calibration_info, sigma_floor
+from cell.runtime.calibration import Stills, active_calibration, calibration_info, sigma_floor
+from cell.runtime.clock import Clock
+from cell.runtime.pipeline import Measurement, MeasurementStore
 from cell.runtime.store import Store
 
 
@@ -62,3 +65,39 @@ def test_sigma_floor_is_the_accuracy_over_the_marker_radius(
     assert np.allclose(out[[0, 1, 6, 7]], accuracy)
     assert np.allclose(out[2:6], accuracy / radius, rtol=1e-9)
     assert np.allclose(out[8:12], accuracy / (2.0 * radius), rtol=1e-9)
+
+
+class _FrameClock(Clock):
+    """A clock whose every sleep delivers ``per_sleep`` new frames of camera ``a``; every
+    other frame has no marker. Dot x of frame seq is seq, so a frame counted twice shows."""
+
+    def __init__(self, store: MeasurementStore, per_sleep: int) -> None:
+        self.t = 0.0
+        self.seq = -1
+        self.store = store
+        self.per_sleep = per_sleep
+
+    def now(self) -> float:
+        return self.t
+
+    async def sleep_until(self, t: float) -> None:
+        self.t = max(self.t, t)
+        for _ in range(self.per_sleep):
+            self.seq += 1
+            pts = np.full((4, 2), float(self.seq))
+            raw = None if self.seq % 2 else pts
+            self.store.put(Measurement("a", self.seq, self.t, self.t, raw, raw, None))
+
+
+@pytest.mark.parametrize("per_sleep", [1, 3, 4])
+def test_stills_collects_more_frames_than_the_history_each_once(per_sleep: int) -> None:
+    # teach_frames may exceed the store's short history: frames are gathered as they come.
+    store = MeasurementStore(["a"], history=4)
+    clock = _FrameClock(store, per_sleep)
+    stills = Stills(store, {"a": 30.0}, clock)
+    got = asyncio.run(stills.collect(20, ["a"]))["a"]
+    seqs = [int(p[0, 0]) for p in got]
+    assert len(seqs) == 20
+    assert seqs == sorted(set(seqs))  # each frame once, oldest first, none skipped...
+    assert all(s % 2 == 0 for s in seqs)  # ...and only frames that saw the marker
+    assert np.all(np.diff(seqs) == 2)
