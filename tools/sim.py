@@ -13,8 +13,8 @@ import cv2
 import numpy as np
 
 from cell.core.types import Image
+from drivers.sim.config import SceneConfig, load_scene
 from drivers.sim.rendering import compose
-from drivers.sim.scene import SceneConfig, load_scene
 from drivers.sim.timing import DT
 from drivers.sim.world import SimCell
 

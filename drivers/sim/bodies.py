@@ -20,7 +20,7 @@ from scipy.spatial.transform import Rotation
 
 from cell.core.types import FloatArray
 from drivers.sim import model
-from drivers.sim.scene import ObjectConfig, TableConfig
+from drivers.sim.config import ObjectConfig, TableConfig
 
 DICE_DENSITY: Final = 700.0  # kg/m³, wood
 CLUTTER_DENSITY: Final = 300.0

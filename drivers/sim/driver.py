@@ -20,7 +20,7 @@ from drivers.base import Camera, DriverCapabilities, GripperResult, RobotDriver
 from drivers.sim.timing import DT, PHYSICS_HZ
 
 if TYPE_CHECKING:
-    from drivers.sim.scene import CameraConfig
+    from drivers.sim.config import CameraConfig
 
 _YIELD_EVERY_STEPS = 24  # 0.1 s of virtual time between yields to the event loop
 _MOVE_TIMEOUT_S = 30.0  # beyond the planned duration; the servo always settles long before

@@ -23,9 +23,9 @@ from cell.core.errors import LimitViolation
 from cell.core.types import FloatArray
 from drivers.sim import model
 from drivers.sim.bodies import Bodies
+from drivers.sim.config import RobotConfig
 from drivers.sim.gripper import Gripper
 from drivers.sim.motion import JointServo, PointToPoint
-from drivers.sim.scene import RobotConfig
 from drivers.sim.timing import DT
 
 

@@ -48,7 +48,7 @@ import numpy as np
 
 from cell.core.errors import DriverUnavailable
 from cell.core.types import Image
-from drivers.sim.scene import SceneConfig
+from drivers.sim.config import SceneConfig
 
 READY_TIMEOUT_S: Final = 120.0  # building a world in a fresh interpreter: ~1–2 s, more when loaded
 FRAME_TIMEOUT_S: Final = 10.0  # a frame takes ~20 ms; beyond this the worker is hung

@@ -25,8 +25,8 @@ from cell.core.errors import ConfigError
 from cell.core.types import FloatArray, Image
 from drivers.sim import bodies, model
 from drivers.sim.bodies import DOT_LIFT, Bodies
+from drivers.sim.config import CameraConfig, SceneConfig
 from drivers.sim.optics import PinholeCamera
-from drivers.sim.scene import CameraConfig, SceneConfig
 
 # Lighting for the TinyRenderer: a light above and in front of the robot.
 _LIGHT: Final[dict[str, Any]] = {

@@ -11,9 +11,9 @@ import numpy as np
 
 from cell.core.types import FloatArray
 from drivers.sim.bodies import DOT_LIFT, Bodies
+from drivers.sim.config import COLOURS
 from drivers.sim.gripper import Gripper
 from drivers.sim.rendering import CameraState
-from drivers.sim.scene import COLOURS
 
 
 def ground_truth(

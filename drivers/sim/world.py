@@ -37,13 +37,13 @@ from cell.core.errors import ConfigError, DriverUnavailable, LimitViolation
 from cell.core.types import FloatArray, Image
 from drivers.base import GripperResult
 from drivers.sim import model
+from drivers.sim.config import CameraConfig, SceneConfig, load_scene
 from drivers.sim.driver import SimCamera, SimRobot
 from drivers.sim.gripper import Gripper
 from drivers.sim.optics import PinholeCamera
 from drivers.sim.physics import Physics
 from drivers.sim.render_worker import RenderWorker
 from drivers.sim.rendering import build_scene, compose
-from drivers.sim.scene import CameraConfig, SceneConfig, load_scene
 from drivers.sim.timing import DT, PHYSICS_HZ
 from drivers.sim.truth import ground_truth
 

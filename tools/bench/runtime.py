@@ -20,7 +20,7 @@ import numpy as np
 
 from cell.config import parse_config
 from cell.runtime.coordinator import CellRuntime, build_runtime
-from drivers.sim.scene import load_scene
+from drivers.sim.config import load_scene
 
 # Joint offsets (deg) from home that move the tool 150 mm and 15.1°.
 TEACH_DELTA_DEG = (5.0, -3.0, 4.0, 10.0, 8.0, 8.0)
