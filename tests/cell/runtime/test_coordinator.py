@@ -36,6 +36,14 @@ def test_calibration_is_persisted_with_diagnostics(db: Path) -> None:
     store.close()
 
 
+def _assert_on_target(result: dict[str, Any], pose: np.ndarray, calibrated_db: Path) -> None:
+    """The move's residual and the tool's truth error against the taught pose: the targets."""
+    dp, ang = tool_error(pose, target_pose(calibrated_db))
+    assert result["residual_px"] < 0.2
+    assert dp < 1.0, f"tool position error {dp:.3f} mm"
+    assert ang < 0.2, f"tool orientation error {ang:.3f} deg"
+
+
 def test_move_converges_to_taught_target(db: Path, calibrated_db: Path) -> None:
     async def move(rt: CellRuntime) -> tuple[dict[str, Any], np.ndarray]:
         job = rt.start_move(target="a", duration_s=3.0)
@@ -45,10 +53,7 @@ def test_move_converges_to_taught_target(db: Path, calibrated_db: Path) -> None:
         return rec.result or {}, truth(rt)["tool_pose"]
 
     result, pose = run(move, db)
-    dp, ang = tool_error(pose, target_pose(calibrated_db))
-    assert result["residual_px"] < 0.2
-    assert dp < 1.0, f"tool position error {dp:.3f} mm"
-    assert ang < 0.2, f"tool orientation error {ang:.3f} deg"
+    _assert_on_target(result, pose, calibrated_db)
 
 
 def test_restart_keeps_calibration_targets_and_jobs(db: Path) -> None:
@@ -311,10 +316,7 @@ def test_a_taught_target_survives_a_recalibration_elsewhere(db: Path, calibrated
         return rec.result or {}, truth(rt)["tool_pose"]
 
     result, pose = run(scenario, db)
-    dp, ang = tool_error(pose, target_pose(calibrated_db))
-    assert result["residual_px"] < 0.2
-    assert dp < 1.0, f"tool position error {dp:.3f} mm"
-    assert ang < 0.2, f"tool orientation error {ang:.3f} deg"
+    _assert_on_target(result, pose, calibrated_db)
 
 
 def test_a_taught_goal_matches_cameras_by_name(db: Path) -> None:
