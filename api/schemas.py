@@ -120,6 +120,7 @@ class CameraStatus(_Response):
     frames: int = Field(description="frames processed")
     tracker_errors: int = Field(description="frames the tracker failed on")
     dropped_frames: int = Field(description="frames dropped by the one-slot mailbox")
+    fault: str | None = Field(None, description="why the camera delivers no frames now, or null")
 
 
 class LoopStatsOut(BaseModel):

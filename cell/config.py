@@ -8,8 +8,9 @@ The cell's parts are discriminated unions, and each driver owns the model of its
 ``robot.driver`` picks the robot's model (``sim``: :class:`drivers.sim.config.RobotConfig`),
 each ``cameras[].source`` a camera's (``sim``: :class:`drivers.sim.config.CameraConfig`),
 and ``world`` (:class:`drivers.sim.config.WorldConfig`) is the simulated world, read
-wherever the cell simulates something. Kinds that later issues add (``abb``, ``abb-egm``;
-``opencv``, ``replay``) are refused with one sentence naming the key. Loading a config
+wherever the cell simulates something. ``opencv`` and ``replay`` cameras
+(:mod:`drivers.camera.config`) are real and recorded ones. Kinds that later issues add
+(``abb``, ``abb-egm``) are refused with one sentence naming the key. Loading a config
 imports only these config models: no pybullet, no driver.
 
 Environment overrides (applied after the file), read with pydantic-settings:
@@ -42,6 +43,7 @@ from cell.core.errors import ConfigError
 from cell.core.schema import Section, config_error, unique_names
 from cell.vision.filter import FilterConfig
 from cell.vision.marker import TrackerConfig
+from drivers.camera.config import OpenCVCameraConfig, ReplayCameraConfig
 from drivers.sim.config import CameraConfig as SimCameraConfig
 from drivers.sim.config import RobotConfig as SimRobotConfig
 from drivers.sim.config import SceneConfig, WorldConfig, lift_world
@@ -51,10 +53,14 @@ from drivers.sim.config import SceneConfig, WorldConfig, lift_world
 #: ``robot.driver`` -> the model of that driver's keys (its own ``drivers/<kind>/config.py``).
 ROBOT_DRIVERS: Final[dict[str, type[BaseModel]]] = {"sim": SimRobotConfig}
 #: ``cameras[].source`` -> the model of that source's keys.
-CAMERA_SOURCES: Final[dict[str, type[BaseModel]]] = {"sim": SimCameraConfig}
+CAMERA_SOURCES: Final[dict[str, type[BaseModel]]] = {
+    "sim": SimCameraConfig,
+    "opencv": OpenCVCameraConfig,
+    "replay": ReplayCameraConfig,
+}
 #: Kinds that later issues add; a file naming one is refused with one sentence.
 PLANNED_DRIVERS: Final = {"abb": "issue #13", "abb-egm": "issue #13"}
-PLANNED_SOURCES: Final = {"opencv": "issue #15", "replay": "issue #15"}
+PLANNED_SOURCES: Final[dict[str, str]] = {}
 
 
 def _tagged(models: Mapping[str, type[BaseModel]], tag: str) -> Any:
@@ -68,7 +74,7 @@ def _tagged(models: Mapping[str, type[BaseModel]], tag: str) -> Any:
 
 if TYPE_CHECKING:
     RobotSection = SimRobotConfig
-    CameraSection = SimCameraConfig
+    CameraSection = SimCameraConfig | OpenCVCameraConfig | ReplayCameraConfig
 else:
     RobotSection = _tagged(ROBOT_DRIVERS, "driver")
     CameraSection = _tagged(CAMERA_SOURCES, "source")
@@ -308,7 +314,7 @@ class CellConfig(Section):
 
     robot: RobotSection = Field(default_factory=SimRobotConfig)
     cameras: list[CameraSection] = Field(
-        default_factory=lambda: list(SceneConfig().cameras),
+        default_factory=lambda: list[CameraSection](SceneConfig().cameras),
         min_length=1,
         max_length=16,
         description="the cameras; omitted means the built-in cell's two simulated cameras",

@@ -21,13 +21,16 @@ class DriverCapabilities:
         streaming: accepts one joint set-point per control tick through ``stream``.
         max_rate_hz: the highest set-point rate it sustains.
         gripper: has a gripper that ``set_gripper`` drives.
-        virtual_time: runs on the cell's virtual clock (simulation only).
+        virtual_time: runs on the cell's virtual clock (simulation, replay).
+        motion: the robot moves at all; False for a measurement-only cell (a replay),
+            whose motion requests the runtime refuses.
     """
 
     streaming: bool
     max_rate_hz: float
     gripper: bool = True
     virtual_time: bool = False
+    motion: bool = True
 
 
 @dataclass(frozen=True)

@@ -117,6 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     local.add_commands(sub)
 
+    from tools import cameras
+
+    cameras.add_commands(sub)
+
     bench = sub.add_parser("bench", help="run a benchmark and print its figures")
     bench.add_argument("name", choices=[*BENCHMARKS, "all"], help="which benchmark")
     bench.set_defaults(func=_cmd_bench)

@@ -18,6 +18,8 @@
           ├── TargetUnreachable         TARGET_UNREACHABLE the goal is no motion the marker makes
           ├── TaskUnknown               TASK_UNKNOWN       no task of that name in the library
           ├── InvalidState              INVALID_STATE      the state machine refused the event
+          │    └── MeasurementOnly      INVALID_STATE      a replayed cell never moves
+          │                                                (details: reason MEASUREMENT_ONLY)
           └── MoveFault                 FAULT              the servo loop stopped; robot holding
                ├── StaleMeasurement     MARKER_NOT_VISIBLE a camera lost the marker or went
                │                                           quiet mid-move (also a MarkerNotVisible)
@@ -109,6 +111,10 @@ class InvalidState(CellError):
     """The cell's state machine does not allow what was asked, in its present state."""
 
     code = "INVALID_STATE"
+
+
+class MeasurementOnly(InvalidState):
+    """A motion asked of a measurement-only cell (a replay): tracking runs, nothing moves."""
 
 
 class MoveFault(CellError):

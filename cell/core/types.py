@@ -26,12 +26,19 @@ class Frame:
         seq: capture sequence number, counting from 0 per camera.
         t_capture: capture time in seconds on the cell's clock (wall or virtual).
         image: H×W×3 BGR uint8 image, as a real camera delivers it.
+        t_exposure: when the exposure happened (s, cell clock), where the camera's
+            backend reports it (a V4L2 buffer's timestamp); None where it does not.
+        t_arrival: when the frame reached the host (s, cell clock): what latency is
+            counted from. None where the camera does not say (a simulated camera, whose
+            frames arrive at ``t_capture``).
     """
 
     camera: str
     seq: int
     t_capture: float
     image: Image
+    t_exposure: float | None = None
+    t_arrival: float | None = None
 
 
 @dataclass(frozen=True)

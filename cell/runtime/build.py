@@ -9,6 +9,7 @@ here, in one sentence, should a config be built by hand.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -50,9 +51,22 @@ def _build_sim(config: CellConfig) -> CellParts:
     pacing: Literal["virtual", "realtime"] = (
         "virtual" if config.time_mode == "virtual" else "realtime"
     )
+    if not any(c.source == "sim" for c in config.cameras):
+        raise ConfigError(
+            "cameras: a simulated robot needs a simulated camera; real cameras watch a real "
+            "robot, or replay a recording (source: replay)",
+            key="cameras",
+        )
     sim = SimCell(config.scene(), seed=config.seed, pacing=pacing)
     clock: Clock = VirtualClock(sim) if pacing == "virtual" else WallClock(sim.wall_origin)
-    cams: dict[str, Camera] = {name: sim.cameras[name] for name in sim.camera_names}
+    try:
+        real = real_cameras(config, origin=sim.wall_origin)
+    except Exception:
+        sim.close()
+        raise
+    cams: dict[str, Camera] = {
+        c.name: real[c.name] if c.name in real else sim.cameras[c.name] for c in config.cameras
+    }
     try:
         detectors = {
             name: build_detector(config, name, camera_rate_hz=cam.rate_hz)
@@ -60,8 +74,79 @@ def _build_sim(config: CellConfig) -> CellParts:
         }
     except Exception:
         sim.close()  # a refused tracker setting must not leave the world running
+        for cam in real.values():
+            cam.close()
         raise
     return CellParts(robot=sim.robot, cameras=cams, clock=clock, detectors=detectors, sim=sim)
+
+
+def real_cameras(config: CellConfig, *, origin: float) -> dict[str, Camera]:
+    """The config's ``source: opencv`` cameras, opened, on the wall clock whose 0 is the
+    ``time.monotonic()`` reading ``origin`` (s).
+
+    Raises:
+        ConfigError: an opencv camera in a cell on virtual time.
+        DriverUnavailable: a device that cannot be opened.
+    """
+    from drivers.camera.config import OpenCVCameraConfig
+
+    entries = [(i, c) for i, c in enumerate(config.cameras) if isinstance(c, OpenCVCameraConfig)]
+    if not entries:
+        return {}
+    if config.time_mode == "virtual":
+        i = entries[0][0]
+        raise ConfigError(
+            f"cameras[{i}].source: an opencv camera runs on the wall clock; set robot.time: wall",
+            key=f"cameras[{i}].source",
+        )
+    from drivers.camera.opencv import OpenCVCamera  # imports OpenCV's capture: on demand
+
+    out: dict[str, Camera] = {}
+    try:
+        for _, c in entries:
+            out[c.name] = OpenCVCamera(c, origin=origin)
+    except Exception:
+        for cam in out.values():
+            cam.close()
+        raise
+    return out
+
+
+def _build_replay(config: CellConfig) -> CellParts:
+    """A replayed cell: every camera plays a recording; the robot never moves."""
+    from drivers.camera.config import ReplayCameraConfig
+    from drivers.camera.recording import Recording
+    from drivers.camera.replay import ReplayCamera, ReplayRobot, ReplayTimeline
+    from drivers.sim.model import IRB2000
+
+    entries = [c for c in config.cameras if isinstance(c, ReplayCameraConfig)]
+    times = {c.time for c in entries}
+    if len(entries) != len(config.cameras) or len(times) != 1:
+        raise ConfigError(
+            "cameras: a replay plays every camera from recordings, all on one time "
+            "(wall or virtual); do not mix it with live cameras",
+            key="cameras",
+        )
+    recordings = {p: Recording(p) for p in {c.path for c in entries}}
+    timeline = ReplayTimeline() if times == {"virtual"} else None
+    origin = time.monotonic()
+    # keep the cameras of one recording in step: each starts at the recording's first time
+    t0 = {
+        p: min((r[0].t_capture for n in rec.cameras if (r := rec.records(n))), default=0.0)
+        for p, rec in recordings.items()
+    }
+    cams: dict[str, Camera] = {}
+    replays = []
+    for c in entries:
+        cam = ReplayCamera(c, recordings[c.path], timeline=timeline, origin=origin, t0=t0[c.path])
+        cams[c.name] = cam
+        replays.append(cam)
+    clock: Clock = VirtualClock(timeline) if timeline is not None else WallClock(origin)
+    detectors = {
+        name: build_detector(config, name, camera_rate_hz=cam.rate_hz) for name, cam in cams.items()
+    }
+    robot = ReplayRobot(replays[0], IRB2000.limits)
+    return CellParts(robot=robot, cameras=cams, clock=clock, detectors=detectors)
 
 
 #: robot.driver -> builder. A camera source other than the robot's own comes with the
@@ -72,9 +157,14 @@ _BUILDERS: dict[str, Callable[[CellConfig], CellParts]] = {"sim": _build_sim}
 def build_cell(config: CellConfig) -> CellParts:
     """Build the robot driver, the cameras and the clock that ``config`` describes.
 
+    A config whose cameras are ``source: replay`` builds a replayed, measurement-only cell
+    (its ``robot`` section is not read); ``source: opencv`` cameras join any robot's.
+
     Raises:
         ConfigError: the config names a driver or a camera source this build lacks.
     """
+    if any(c.source == "replay" for c in config.cameras):
+        return _build_replay(config)
     builder = _BUILDERS.get(config.driver)
     if builder is None:
         raise ConfigError(
@@ -82,7 +172,7 @@ def build_cell(config: CellConfig) -> CellParts:
             key="robot.driver",
         )
     for i, cam in enumerate(config.cameras):
-        if cam.source != config.driver:
+        if cam.source not in (config.driver, "opencv"):
             raise ConfigError(
                 f"cameras[{i}].source: a {cam.source!r} camera with a {config.driver!r} "
                 "robot is not part of this build yet",

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
 import math
 import time
@@ -46,6 +47,7 @@ from cell.core.errors import (
     GraspFailed,
     Halted,
     InvalidState,
+    MeasurementOnly,
     MoveFault,
     NotCalibrated,
     TargetUnknown,
@@ -251,6 +253,7 @@ class CellRuntime:
             await vclock.sleep(1e-6)
         else:
             h = 1.0 / self.config.control.rate_hz
+            loop = asyncio.get_running_loop()
             for i, (name, cam) in enumerate(self.cameras.items()):
                 trigger = None
                 if self.config.control.align_capture and cam.triggerable:
@@ -265,6 +268,7 @@ class CellRuntime:
                     now=self.clock.now,
                     trigger=trigger,
                     capture_at=cam.capture_at if trigger is not None else None,
+                    on_fault=functools.partial(self._camera_fault_from_thread, loop, name),
                 )
                 worker.start()
                 self._workers.append(worker)
@@ -338,11 +342,25 @@ class CellRuntime:
         if self.machine.allowed(Event.FAULT):
             self.machine.apply(Event.FAULT, err.message)
 
+    def _camera_fault_from_thread(
+        self, loop: asyncio.AbstractEventLoop, camera: str, message: str | None
+    ) -> None:
+        with contextlib.suppress(RuntimeError):  # the loop has closed: nobody to tell
+            loop.call_soon_threadsafe(self._camera_fault, camera, message)
+
+    def _camera_fault(self, camera: str, message: str | None) -> None:
+        """A camera's capture failed (``message``) or delivers again (None)."""
+        if message is not None:
+            self._fault(DriverUnavailable(f"camera {camera!r}: {message}", camera=camera))
+        else:
+            self.events.publish("info", message=f"camera {camera!r} delivers frames again")
+
     async def status(self) -> CellStatus:
         """State, joints, per-camera marker visibility and age, loop stats, job, faults."""
         js = await self.robot.state()
         now = self.clock.now()
         dropped = {w.camera: w.mailbox.dropped for w in self._workers}
+        camera_faults = {w.camera: w.last_error for w in self._workers}
         cams: dict[str, CameraStatus] = {}
         for name in self.cameras:
             m = self.measurements.latest(name)
@@ -354,6 +372,7 @@ class CellRuntime:
                 frames=stage.processed,
                 tracker_errors=stage.errors,
                 dropped_frames=dropped.get(name, 0),
+                fault=camera_faults.get(name),
             )
         cal = self.store.active_calibration()
         job = None
@@ -396,6 +415,12 @@ class CellRuntime:
             self.machine.apply(Event.RESET, "reset by the operator")
 
     def _check_can_move(self, *, locked: bool = False) -> None:
+        if not self.robot.capabilities.motion:
+            raise MeasurementOnly(
+                "this cell is measurement only (a replay): it tracks and measures, and "
+                "refuses every motion",
+                reason="MEASUREMENT_ONLY",
+            )
         if self.halt_latch.is_set:
             raise Halted(f"the cell is halted ({self.halt_latch.reason}); reset it first")
         if self.state is State.FAULT:

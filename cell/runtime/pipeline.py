@@ -294,7 +294,10 @@ class CameraWorker:
     """Wall time: a capture thread and a tracker thread for one camera.
 
     With a ``trigger`` the capture thread exposes the camera at the trigger's times
-    (``capture_at``); without one it takes whatever ``capture`` delivers.
+    (``capture_at``); without one it takes whatever ``capture`` delivers. A frame's
+    arrival is the camera's own ``Frame.t_arrival`` where it gives one, else the moment
+    ``capture`` returned. ``on_fault(message)`` is called from the capture thread when
+    ``capture`` starts failing (the message) and when frames flow again (None).
     """
 
     def __init__(
@@ -305,6 +308,7 @@ class CameraWorker:
         now: Callable[[], float] | None = None,
         trigger: TickAlignedTrigger | None = None,
         capture_at: Callable[[float], Frame] | None = None,
+        on_fault: Callable[[str | None], None] | None = None,
     ) -> None:
         if trigger is not None and (capture_at is None or now is None):
             raise ValueError("a triggered camera needs capture_at and now")
@@ -318,6 +322,7 @@ class CameraWorker:
         self._stop = threading.Event()
         self.capture_errors = 0
         self.last_error: str | None = None
+        self._on_fault = on_fault
         self._threads = [
             threading.Thread(
                 target=self._capture_loop, name=f"capture-{stage.camera}", daemon=True
@@ -346,10 +351,23 @@ class CameraWorker:
                     frame = self._capture()
             except Exception as exc:  # the camera is gone; staleness raises the fault
                 self.capture_errors += 1
+                if str(exc) != self.last_error:
+                    self._notify(str(exc))
                 self.last_error = str(exc)
                 self._stop.wait(0.1)
                 continue
-            self.mailbox.put(_Received(frame, self._now()))
+            if self.last_error is not None:
+                self.last_error = None
+                self._notify(None)
+            arrival = frame.t_arrival if frame.t_arrival is not None else self._now()
+            self.mailbox.put(_Received(frame, arrival))
+
+    def _notify(self, message: str | None) -> None:
+        if self._on_fault is not None:
+            try:
+                self._on_fault(message)
+            except Exception:  # a listener's bug must not stop the camera
+                log.exception("camera fault listener failed on %s", self.camera)
 
     def _track_loop(self) -> None:
         while not self._stop.is_set():

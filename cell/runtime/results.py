@@ -53,6 +53,7 @@ class CameraStatus:
         frames: frames processed.
         tracker_errors: frames the tracker failed on.
         dropped_frames: frames dropped by the one-slot mailbox (wall time only).
+        fault: why the camera delivers no frames now (wall time), or None.
     """
 
     marker_visible: bool
@@ -60,6 +61,7 @@ class CameraStatus:
     frames: int
     tracker_errors: int
     dropped_frames: int = 0
+    fault: str | None = None
 
 
 @dataclass(frozen=True)

@@ -181,12 +181,6 @@ def test_problems_name_the_key_as_written(raw: dict[str, object], key: str, reas
          "the 'abb' driver is not part of this build yet (issue #13 adds it)"),
         ({"robot": {"driver": "abb-egm", "host": "10.0.0.2"}}, "robot.driver",
          "the 'abb-egm' driver is not part of this build yet (issue #13 adds it)"),
-        ({"cameras": [{"name": "c", "source": "sim", "distance": 2.5, "azimuth": 0,
-                       "elevation": 0}, {"name": "d", "source": "opencv", "device": 0}]},
-         "cameras[1].source",
-         "the 'opencv' camera source is not part of this build yet (issue #15 adds it)"),
-        ({"cameras": [{"name": "r", "source": "replay"}]}, "cameras[0].source",
-         "the 'replay' camera source is not part of this build yet (issue #15 adds it)"),
         ({"robot": {"driver": "kuka"}}, "robot.driver",
          "unknown driver 'kuka'; this build has sim (later: abb, abb-egm)"),
     ],
@@ -243,9 +237,12 @@ def test_loading_imports_no_simulator_and_no_driver(tmp_path: Path, text: str | 
     assert out.returncode == 0, out.stderr
     loaded = set(out.stdout.split())
     assert "pybullet" not in loaded
-    # the sim's config model and the pure geometry it checks cameras and objects with
+    # the sim's config model and the pure geometry it checks cameras and objects with,
+    # and the camera sources' config model (no OpenCV capture, no device)
     assert loaded == {
         "drivers",
+        "drivers.camera",
+        "drivers.camera.config",
         "drivers.sim",
         "drivers.sim.config",
         "drivers.sim.model",
@@ -311,7 +308,6 @@ def _cell(*args: str, env: dict[str, str] | None = None) -> subprocess.Completed
     ("text", "key"),
     [
         ("robot: {driver: abb}\ncameras: [{name: c, source: opencv}]\n", "robot.driver"),
-        ("cameras:\n  - {name: c, source: opencv, device: 0}\n", "cameras[0].source"),
     ],
 )
 def test_serve_with_a_driver_not_built_fails_at_start_in_one_line(
@@ -352,7 +348,7 @@ def test_config_check_never_prints_the_token() -> None:
     ("text", "line"),
     [
         ("control: {rate_hz: 500}\n", "control.rate_hz: Input should be less than or equal"),
-        ("cameras: [{name: a, source: replay}]\n", "cameras[0].source: the 'replay' camera"),
+        ("cameras: [{name: a, source: replay}]\n", "cameras[0].path: Field required"),
         ("control: [1, 2\n", "is not valid YAML at line 2"),
     ],
 )
