@@ -39,7 +39,7 @@ from drivers.base import Camera
 from drivers.camera.config import OpenCVCameraConfig, ReplayCameraConfig
 from drivers.camera.recording import CODECS, Codec, Recording, RecordingWriter
 
-__all__ = ["add_commands", "list_devices", "record", "snapshot"]
+__all__ = ["add_commands", "list_devices", "record", "replay_report", "snapshot"]
 
 #: Resolutions ``cell cameras`` asks each device for (width, height), px.
 PROBE_RESOLUTIONS = ((320, 240), (640, 480), (800, 600), (1280, 720), (1920, 1080))
@@ -368,6 +368,17 @@ def add_commands(sub: Any) -> None:
         help="simulated arm only: move J1, J4-J6 slowly about home by DEG degrees",
     )
     rec.set_defaults(func=_cmd_record)
+    rep = sub.add_parser(
+        "replay", help="replay a recording (measurement only) and report tracking and error"
+    )
+    rep.add_argument("dir", help="the recording's directory (cell record --out)")
+    rep.add_argument(
+        "--time",
+        choices=["virtual", "wall"],
+        default="virtual",
+        help="virtual: frame by frame, fast; wall: at the recorded speed (latency measured)",
+    )
+    rep.set_defaults(func=_cmd_replay)
     cams = sub.add_parser("cameras", help="list the cameras OpenCV opens; snapshot a config's")
     cams.set_defaults(func=_cmd_cameras, cameras_command=None)
     cams_sub = cams.add_subparsers(dest="cameras_command", metavar="ACTION")
@@ -375,3 +386,132 @@ def add_commands(sub: Any) -> None:
     snap.add_argument("--out", required=True, help="directory for <camera>.png")
     snap.add_argument("--config", metavar="F", help="cell YAML file (default: built-in cell)")
     snap.set_defaults(func=_cmd_cameras)
+
+
+# --- analysing a recording ------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ReplayReport:
+    """One replayed camera, analysed.
+
+    Attributes:
+        camera: the camera's name.
+        recorded: frames in the recording.
+        tracked: frames the runtime tracked (wall time may drop some; virtual time none).
+        found: fraction of the tracked frames with the marker.
+        latency_ms: (median, p95) from arrival at the host to the tracked measurement, ms,
+            on wall time (None on virtual time, where it is 0 by construction).
+        error_px: (median, p95, max) distance of the tracked dots from the recorded truth,
+            px, where the recording has truth; else None.
+    """
+
+    camera: str
+    recorded: int
+    tracked: int
+    found: float
+    latency_ms: tuple[float, float] | None
+    error_px: tuple[float, float, float] | None
+
+
+def replay_report(
+    path: str | Path, *, time_mode: str = "virtual", store: str | Path | None = None
+) -> list[ReplayReport]:
+    """Replay every camera of the recording at ``path`` through the runtime, measurement
+    only, and report tracking, latency and (for a simulation) the error against truth."""
+    import asyncio
+
+    from cell.config import parse_config
+    from cell.runtime.coordinator import build_runtime
+    from cell.runtime.pipeline import Measurement
+    from drivers.camera.replay import ReplayCamera
+
+    rec = Recording(path)
+    raw = {
+        "cameras": [
+            {"name": n, "source": "replay", "path": str(path), "time": time_mode}
+            for n in rec.cameras
+        ],
+        "store": {"path": str(store or Path(path) / "replay.db")},
+        "control": {"realtime_priority": False},
+    }
+    config = parse_config(raw)
+    span = max((c.frames / c.rate_hz for c in rec.cameras.values()), default=0.0)
+
+    async def run() -> dict[str, list[Measurement]]:
+        rt = build_runtime(config).runtime
+        got: dict[str, list[Measurement]] = {n: [] for n in rec.cameras}
+        await rt.start()
+        try:
+            t_end = rt.clock.now() + span + 2.0
+            while rt.clock.now() < t_end:
+                await rt.clock.sleep(0.1)
+                for n in got:
+                    last = got[n][-1].seq if got[n] else -1
+                    got[n].extend(rt.measurements.since(n, last))
+                cams = [c for c in rt.cameras.values() if isinstance(c, ReplayCamera)]
+                if all(c.delivered >= c.recorded.frames for c in cams):
+                    await rt.clock.sleep(0.2)  # the last frames' tracking
+                    for n in got:
+                        last = got[n][-1].seq if got[n] else -1
+                        got[n].extend(rt.measurements.since(n, last))
+                    break
+        finally:
+            await rt.close()
+        return got
+
+    measured = asyncio.run(run())
+    out = []
+    for name, ms in measured.items():
+        truth = {r.seq: r.marker_px for r in rec.records(name)}
+        errs = [
+            np.linalg.norm(m.raw - t, axis=1)
+            for m in ms
+            if m.raw is not None and (t := truth.get(m.seq)) is not None
+        ]
+        err = np.concatenate(errs) if errs else None
+        lat = [(m.t_done - m.t_received) * 1e3 for m in ms if m.t_received is not None]
+        out.append(
+            ReplayReport(
+                name,
+                rec.cameras[name].frames,
+                len(ms),
+                sum(m.raw is not None for m in ms) / max(len(ms), 1),
+                None
+                if time_mode == "virtual" or not lat
+                else (float(np.median(lat)), float(np.quantile(lat, 0.95))),
+                None
+                if err is None
+                else (float(np.median(err)), float(np.quantile(err, 0.95)), float(err.max())),
+            )
+        )
+    return out
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    try:
+        reports = replay_report(args.dir, time_mode=args.time)
+    except CellError as exc:
+        print(f"cell replay: {exc.message}", file=sys.stderr)
+        return 2
+    for r in reports:
+        lat = (
+            ""
+            if r.latency_ms is None
+            else (
+                f", arrival→tracked {r.latency_ms[0]:.1f} ms median, {r.latency_ms[1]:.1f} ms p95"
+            )
+        )
+        err = (
+            ""
+            if r.error_px is None
+            else (
+                f", dots vs truth {r.error_px[0]:.3f} px median, {r.error_px[1]:.3f} p95, "
+                f"{r.error_px[2]:.3f} max"
+            )
+        )
+        print(
+            f"{r.camera}: {r.tracked} of {r.recorded} frames tracked, marker in "
+            f"{r.found:.1%}{lat}{err}"
+        )
+    return 0

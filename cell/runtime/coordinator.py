@@ -930,12 +930,17 @@ def taught_goal(rec: TargetRecord, cal: ActiveCalibration) -> Goal:
 
 
 def _virtual_capture(cam: Camera, stage: TrackerStage) -> Callable[[float], None]:
+    failing: list[str] = []  # the error being reported, logged once (not every period)
+
     def capture(_t: float) -> None:
         try:
             frame = cam.capture()
-        except Exception:  # a lost camera shows up as a stale measurement
-            log.exception("camera %s failed", cam.name)
+        except Exception as exc:  # a lost camera shows up as a stale measurement
+            if failing != [str(exc)]:
+                log.exception("camera %s failed", cam.name)
+                failing[:] = [str(exc)]
             return
+        failing.clear()
         stage.process(frame)
 
     return capture

@@ -187,3 +187,18 @@ def test_cell_cameras_snapshot_writes_one_png_per_configured_camera(
     first = next(Recording(recording).frames("right"))[1]
     png = cv2.imread(str(tmp_path / "snap" / "file.png"))
     assert png.shape == first.shape and np.abs(png.astype(int) - first).mean() < 1.0
+
+
+def test_cell_replay_reports_tracking_and_the_error_against_the_truth(
+    recording: Path, tmp_path: Path
+) -> None:
+    from tools.cameras import replay_report
+
+    reports = replay_report(recording, time_mode="virtual", store=tmp_path / "r.db")
+    assert [r.camera for r in reports] == ["left", "right"]
+    for r in reports:
+        assert (r.recorded, r.tracked, r.found) == (45, 45, 1.0)
+        assert r.latency_ms is None  # virtual time: no delivery to measure
+        assert r.error_px is not None
+        median, p95, worst = r.error_px
+        assert 0.0 < median <= p95 <= worst < BOUND_MAX_PX
