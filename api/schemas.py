@@ -119,7 +119,9 @@ class CameraStatus(_Response):
     age_ms: float | None = Field(description="age of the last detection (ms), null if none")
     frames: int = Field(description="frames processed")
     tracker_errors: int = Field(description="frames the tracker failed on")
-    dropped_frames: int = Field(description="frames dropped by the one-slot mailbox")
+    dropped_frames: int = Field(
+        description="frames dropped by the one-slot mailbox or lost by the camera itself"
+    )
     fault: str | None = Field(None, description="why the camera delivers no frames now, or null")
 
 

@@ -124,5 +124,11 @@ class Camera(abc.ABC):
         """
         raise NotImplementedError(f"camera {self.name!r} cannot be triggered")
 
+    @property
+    def dropped_frames(self) -> int:
+        """Frames the camera itself lost before ``capture`` returned them (a real device's
+        skipped or overwritten frames); 0 for a camera that loses none."""
+        return 0
+
     def close(self) -> None:  # noqa: B027 - optional hook, most cameras need nothing
         """Release the device."""

@@ -371,7 +371,7 @@ class CellRuntime:
                 age_ms=None if seen is None else max(0.0, (now - seen.t_capture) * 1e3),
                 frames=stage.processed,
                 tracker_errors=stage.errors,
-                dropped_frames=dropped.get(name, 0),
+                dropped_frames=dropped.get(name, 0) + self.cameras[name].dropped_frames,
                 fault=camera_faults.get(name),
             )
         cal = self.store.active_calibration()

@@ -52,7 +52,8 @@ class CameraStatus:
         age_ms: age of the last accepted detection (ms), None if none yet.
         frames: frames processed.
         tracker_errors: frames the tracker failed on.
-        dropped_frames: frames dropped by the one-slot mailbox (wall time only).
+        dropped_frames: frames dropped by the one-slot mailbox (wall time only), plus
+            those the camera itself lost (``Camera.dropped_frames``).
         fault: why the camera delivers no frames now (wall time), or None.
     """
 

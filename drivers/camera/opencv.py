@@ -251,6 +251,11 @@ class OpenCVCamera(Camera):
         with self._cond:
             return self._fault
 
+    @property
+    def dropped_frames(self) -> int:
+        """Frames the device skipped plus frames overwritten before ``capture`` took them."""
+        return self.stats().dropped
+
     def stats(self) -> CameraStats:
         """Frame, drop and reconnection counters."""
         with self._cond:

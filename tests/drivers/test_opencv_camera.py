@@ -158,3 +158,25 @@ def test_an_opencv_camera_on_virtual_time_is_refused_when_built(tmp_path: Path) 
         build_cell(cfg)
     assert info.value.details["key"] == "cameras[1].source"
     assert "runs on the wall clock" in info.value.message
+
+
+def test_a_stream_read_faster_than_taken_counts_what_it_overwrote(tmp_path: Path) -> None:
+    # through FFmpeg's file: protocol the video is a stream, as a device or a URL is:
+    # the reader never waits for capture(), and a frame not taken in time is dropped
+    url = f"file:{_video(tmp_path / 'v.avi')}"
+    cfg = OpenCVCameraConfig(name="s", device=url, read_timeout_s=0.5, reconnect_s=(3.0, 5.0))
+    cam = OpenCVCamera(cfg)
+    try:
+        deadline = time.monotonic() + 5.0
+        while cam.fault is None and time.monotonic() < deadline:
+            time.sleep(0.02)  # let the reader run through the whole stream untaken
+        last = cam.capture()  # the newest frame is still there to take
+        stats = cam.stats()
+        assert last.seq == N_FRAMES - 1
+        assert stats.frames == N_FRAMES and stats.delivered == 1
+        assert stats.dropped_overwritten == N_FRAMES - 1 == cam.dropped_frames
+        with pytest.raises(DriverUnavailable) as info:
+            cam.capture()
+        assert "reconnecting" in info.value.message  # a stream that stops is reopened
+    finally:
+        cam.close()
