@@ -1,4 +1,5 @@
-"""Camera commands: ``cell record``, ``cell cameras`` and ``cell cameras snapshot``.
+"""What the camera commands do (their parsers: :mod:`tools.camera_commands`): record,
+replay, list and snapshot.
 
 ``cell record --out DIR [--seconds N] [--config F]`` records every camera of a config,
 the simulated ones included, to a recording (:mod:`drivers.camera.recording`): one
@@ -16,30 +17,27 @@ the real-camera counterpart of ``cell sim snapshot``, for checking a set-up.
 
 from __future__ import annotations
 
-import argparse
 import glob
 import math
 import os
-import sys
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import cv2
 import numpy as np
 
-from cell.config import CellConfig, load_config
+from cell.config import CellConfig
 from cell.core.errors import CellError, ConfigError
 from cell.core.types import Frame, Image
-from cell.runtime.build import build_cell
-from cell.runtime.clock import VirtualClock
+from cell.runtime.build import real_cameras
 from drivers.base import Camera
 from drivers.camera.config import OpenCVCameraConfig, ReplayCameraConfig
-from drivers.camera.recording import CODECS, Codec, Recording, RecordingWriter
+from drivers.camera.recording import Codec, Recording, RecordingWriter
 
-__all__ = ["add_commands", "list_devices", "record", "replay_report", "snapshot"]
+__all__ = ["list_devices", "record", "replay_report", "snapshot"]
 
 #: Resolutions ``cell cameras`` asks each device for (width, height), px.
 PROBE_RESOLUTIONS = ((320, 240), (640, 480), (800, 600), (1280, 720), (1920, 1080))
@@ -93,27 +91,49 @@ def record(
     what it delivers. ``wiggle_deg`` moves a simulated arm slowly about home (J1, J4–J6,
     that amplitude in degrees), so that the recording is not of a still marker.
 
+    Only the cameras are built, not the robot: real cameras record with any ``robot``
+    section, and on the wall clock.
+
     Raises:
-        ConfigError: a bad config or codec; DriverUnavailable: a camera that cannot open.
+        ConfigError: a bad config or codec, or a replayed camera (play the recording's own
+            files instead); DriverUnavailable: a camera that cannot open.
     """
-    parts = build_cell(config)
-    world = parts.sim
-    simulated = set() if world is None else set(world.camera_names)
-    frames = dict.fromkeys(parts.cameras, 0)
-    faults = dict.fromkeys(parts.cameras, 0)
+    replayed = [c.name for c in config.cameras if isinstance(c, ReplayCameraConfig)]
+    if replayed:
+        raise ConfigError(
+            f"camera {replayed[0]!r} is a replay: it is recorded already", key="cameras"
+        )
+    world: Any = None
+    cameras: dict[str, Camera] = {}
     try:
+        if any(c.source == "sim" for c in config.cameras):
+            from drivers.sim.world import SimCell
+
+            pacing: Literal["virtual", "realtime"] = (
+                "virtual" if config.time_mode == "virtual" else "realtime"
+            )
+            world = SimCell(config.scene(), seed=config.seed, pacing=pacing)
+        origin = world.wall_origin if world is not None else time.monotonic()
+        real = real_cameras(config, origin=origin)
+        cameras = {
+            c.name: real[c.name] if c.name in real else world.cameras[c.name]
+            for c in config.cameras
+        }
+        simulated = {c.name for c in config.cameras if c.source == "sim"}
+        frames = dict.fromkeys(cameras, 0)
+        faults = dict.fromkeys(cameras, 0)
         writer = RecordingWriter(Path(out), codec, quality)
-        for name, cam in parts.cameras.items():
+        for name, cam in cameras.items():
             writer.add_camera(name, cam.resolution, cam.rate_hz, simulated=name in simulated)
         try:
-            if isinstance(parts.clock, VirtualClock) and world is not None:
-                _record_virtual(world, parts.cameras, writer, seconds, wiggle_deg, frames)
+            if world is not None and world.pacing == "virtual":
+                _record_virtual(world, cameras, writer, seconds, wiggle_deg, frames)
             else:
-                _record_wall(world, simulated, parts.cameras, writer, seconds, frames, faults)
+                _record_wall(world, simulated, cameras, writer, seconds, frames, faults)
         finally:
             writer.close()
     finally:
-        for cam in parts.cameras.values():
+        for cam in cameras.values():
             cam.close()
         if world is not None:
             world.close()
@@ -305,89 +325,6 @@ def snapshot(config: CellConfig, out: str | Path) -> list[tuple[Path, list[str]]
     return written
 
 
-# --- the command line -----------------------------------------------------------------------
-
-
-def _cmd_record(args: argparse.Namespace) -> int:
-    try:
-        config = load_config(args.config)
-        summary = record(
-            config, args.out, seconds=args.seconds, codec=args.codec, wiggle_deg=args.wiggle
-        )
-    except CellError as exc:
-        print(f"cell record: {exc.message}", file=sys.stderr)
-        return 2
-    for name, n in summary.frames.items():
-        fault = f", {summary.faults[name]} capture faults" if summary.faults[name] else ""
-        print(f"{name}: {n} frames{fault}")
-    print(summary.out)
-    return 0
-
-
-def _cmd_cameras(args: argparse.Namespace) -> int:
-    if getattr(args, "cameras_command", None) == "snapshot":
-        try:
-            written = snapshot(load_config(args.config), args.out)
-        except CellError as exc:
-            print(f"cell cameras snapshot: {exc.message}", file=sys.stderr)
-            return 2
-        for path, lines in written:
-            for line in lines:
-                print(line, file=sys.stderr)
-            print(path)
-        return 0
-    devices = list_devices()
-    usable = [d for d in devices if d.opened]
-    for d in devices:
-        if d.opened:
-            res = ", ".join(f"{w}x{h}" for w, h in d.resolutions) or "none of the probed"
-            fps = f", {d.rate_hz:g} Hz" if d.rate_hz else ""
-            print(f"{d.device}: {d.backend}{fps}; resolutions {res}")
-        else:
-            print(f"{d.device}: not usable ({d.note})")
-    if not usable:
-        print(
-            "no camera that OpenCV can open on this machine (no V4L2 device answers); "
-            "video files and stream URLs still work as device:"
-        )
-    return 0
-
-
-def add_commands(sub: Any) -> None:
-    """Add ``record`` and ``cameras`` to the ``cell`` command's sub-parsers."""
-    rec = sub.add_parser("record", help="record every camera of a config to videos + sidecars")
-    rec.add_argument("--out", required=True, help="directory of the recording")
-    rec.add_argument("--seconds", type=float, default=5.0, help="how long (s; default 5)")
-    rec.add_argument("--config", metavar="F", help="cell YAML file (default: built-in cell)")
-    rec.add_argument("--codec", choices=list(CODECS), default="MJPG", help="video codec")
-    rec.add_argument(
-        "--wiggle",
-        type=float,
-        default=0.0,
-        metavar="DEG",
-        help="simulated arm only: move J1, J4-J6 slowly about home by DEG degrees",
-    )
-    rec.set_defaults(func=_cmd_record)
-    rep = sub.add_parser(
-        "replay", help="replay a recording (measurement only) and report tracking and error"
-    )
-    rep.add_argument("dir", help="the recording's directory (cell record --out)")
-    rep.add_argument(
-        "--time",
-        choices=["virtual", "wall"],
-        default="virtual",
-        help="virtual: frame by frame, fast; wall: at the recorded speed (latency measured)",
-    )
-    rep.set_defaults(func=_cmd_replay)
-    cams = sub.add_parser("cameras", help="list the cameras OpenCV opens; snapshot a config's")
-    cams.set_defaults(func=_cmd_cameras, cameras_command=None)
-    cams_sub = cams.add_subparsers(dest="cameras_command", metavar="ACTION")
-    snap = cams_sub.add_parser("snapshot", help="write one PNG per configured camera")
-    snap.add_argument("--out", required=True, help="directory for <camera>.png")
-    snap.add_argument("--config", metavar="F", help="cell YAML file (default: built-in cell)")
-    snap.set_defaults(func=_cmd_cameras)
-
-
 # --- analysing a recording ------------------------------------------------------------------
 
 
@@ -486,32 +423,3 @@ def replay_report(
             )
         )
     return out
-
-
-def _cmd_replay(args: argparse.Namespace) -> int:
-    try:
-        reports = replay_report(args.dir, time_mode=args.time)
-    except CellError as exc:
-        print(f"cell replay: {exc.message}", file=sys.stderr)
-        return 2
-    for r in reports:
-        lat = (
-            ""
-            if r.latency_ms is None
-            else (
-                f", arrival→tracked {r.latency_ms[0]:.1f} ms median, {r.latency_ms[1]:.1f} ms p95"
-            )
-        )
-        err = (
-            ""
-            if r.error_px is None
-            else (
-                f", dots vs truth {r.error_px[0]:.3f} px median, {r.error_px[1]:.3f} p95, "
-                f"{r.error_px[2]:.3f} max"
-            )
-        )
-        print(
-            f"{r.camera}: {r.tracked} of {r.recorded} frames tracked, marker in "
-            f"{r.found:.1%}{lat}{err}"
-        )
-    return 0

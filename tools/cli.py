@@ -117,9 +117,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     local.add_commands(sub)
 
-    from tools import cameras
+    from tools import camera_commands
 
-    cameras.add_commands(sub)
+    camera_commands.add_commands(sub)
 
     bench = sub.add_parser("bench", help="run a benchmark and print its figures")
     bench.add_argument("name", choices=[*BENCHMARKS, "all"], help="which benchmark")

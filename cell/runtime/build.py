@@ -85,7 +85,7 @@ def real_cameras(config: CellConfig, *, origin: float) -> dict[str, Camera]:
     ``time.monotonic()`` reading ``origin`` (s).
 
     Raises:
-        ConfigError: an opencv camera in a cell on virtual time.
+        ConfigError: an opencv camera beside simulated cameras on virtual time.
         DriverUnavailable: a device that cannot be opened.
     """
     from drivers.camera.config import OpenCVCameraConfig
@@ -93,7 +93,7 @@ def real_cameras(config: CellConfig, *, origin: float) -> dict[str, Camera]:
     entries = [(i, c) for i, c in enumerate(config.cameras) if isinstance(c, OpenCVCameraConfig)]
     if not entries:
         return {}
-    if config.time_mode == "virtual":
+    if config.time_mode == "virtual" and any(c.source == "sim" for c in config.cameras):
         i = entries[0][0]
         raise ConfigError(
             f"cameras[{i}].source: an opencv camera runs on the wall clock; set robot.time: wall",

@@ -202,3 +202,23 @@ def test_cell_replay_reports_tracking_and_the_error_against_the_truth(
         assert r.error_px is not None
         median, p95, worst = r.error_px
         assert 0.0 < median <= p95 <= worst < BOUND_MAX_PX
+
+
+def test_cell_record_records_a_real_camera_on_the_wall_clock(
+    recording: Path, tmp_path: Path
+) -> None:
+    from drivers.camera.recording import CODECS
+    from tools.camera_commands import CODEC_NAMES
+
+    assert set(CODEC_NAMES) == set(CODECS)  # the parser offers what the writer writes
+    cfg = tmp_path / "cell.yaml"
+    video = recording / "left.avi"  # an opencv source, paced at its 30 Hz
+    cfg.write_text(f"cameras:\n  - {{name: usb, source: opencv, device: '{video}'}}\n")
+    out = _cell("record", "--out", str(tmp_path / "rec"), "--seconds", "0.5", "--config", str(cfg))
+    assert out.returncode == 0, out.stderr
+    n = int(out.stdout.split("usb: ")[1].split(" frames")[0])
+    assert 8 <= n <= 16
+    lines = Recording(tmp_path / "rec").records("usb")
+    assert [r.seq for r in lines] == list(range(n)) and all(r.truth is None for r in lines)
+    arrivals = [r.t_arrival for r in lines]
+    assert all(a is not None for a in arrivals) and arrivals == sorted(arrivals)  # type: ignore[type-var]
