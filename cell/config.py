@@ -93,10 +93,8 @@ def _kind(
             f"({planned[value]} adds it)"
         )
     known = ", ".join(built)
-    later = ", ".join(planned)
-    raise ValueError(
-        f"{section}.{tag}: unknown {noun} {value!r}; this build has {known} (later: {later})"
-    )
+    later = f" (later: {', '.join(planned)})" if planned else ""
+    raise ValueError(f"{section}.{tag}: unknown {noun} {value!r}; this build has {known}{later}")
 
 
 class GainsConfig(Section):

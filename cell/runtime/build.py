@@ -116,7 +116,7 @@ def _build_replay(config: CellConfig) -> CellParts:
     """A replayed cell: every camera plays a recording; the robot never moves."""
     from drivers.camera.config import ReplayCameraConfig
     from drivers.camera.recording import Recording
-    from drivers.camera.replay import ReplayCamera, ReplayRobot, ReplayTimeline
+    from drivers.camera.replay import PlaybackStart, ReplayCamera, ReplayRobot, ReplayTimeline
     from drivers.sim.model import IRB2000
 
     entries = [c for c in config.cameras if isinstance(c, ReplayCameraConfig)]
@@ -135,10 +135,18 @@ def _build_replay(config: CellConfig) -> CellParts:
         p: min((r[0].t_capture for n in rec.cameras if (r := rec.records(n))), default=0.0)
         for p, rec in recordings.items()
     }
+    starts = {p: PlaybackStart() for p in recordings}  # a recording's cameras play in step
     cams: dict[str, Camera] = {}
     replays = []
     for c in entries:
-        cam = ReplayCamera(c, recordings[c.path], timeline=timeline, origin=origin, t0=t0[c.path])
+        cam = ReplayCamera(
+            c,
+            recordings[c.path],
+            timeline=timeline,
+            origin=origin,
+            t0=t0[c.path],
+            start=starts[c.path],
+        )
         cams[c.name] = cam
         replays.append(cam)
     clock: Clock = VirtualClock(timeline) if timeline is not None else WallClock(origin)

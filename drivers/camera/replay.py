@@ -26,7 +26,7 @@ from drivers.base import Camera, DriverCapabilities, GripperResult, RobotDriver
 from drivers.camera.config import ReplayCameraConfig
 from drivers.camera.recording import FrameRecord, Recording
 
-__all__ = ["ReplayCamera", "ReplayRobot", "ReplayTimeline"]
+__all__ = ["PlaybackStart", "ReplayCamera", "ReplayRobot", "ReplayTimeline"]
 
 
 class ReplayTimeline:
@@ -45,6 +45,22 @@ class ReplayTimeline:
         self._t = max(self._t, float(t))
 
 
+class PlaybackStart:
+    """The moment a wall-time replay starts (``time.monotonic()``), shared by the cameras of
+    one recording so that they stay in step: the first camera's first capture sets it."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._t: float | None = None
+
+    def get(self) -> float:
+        """The start, set now if nobody has yet."""
+        with self._lock:
+            if self._t is None:
+                self._t = time.monotonic()
+            return self._t
+
+
 class ReplayCamera(Camera):
     """One recorded camera, played back.
 
@@ -56,6 +72,8 @@ class ReplayCamera(Camera):
             playback starts at the first ``capture``.
         t0: wall time: the recorded time (s) that plays at the start (default: this
             camera's first frame; give the earliest of all cameras to keep them in step).
+        start: wall time: the playback's start, shared with the recording's other
+            cameras (default: this camera's own, at its first capture).
     """
 
     def __init__(
@@ -66,6 +84,7 @@ class ReplayCamera(Camera):
         timeline: ReplayTimeline | None = None,
         origin: float = 0.0,
         t0: float | None = None,
+        start: PlaybackStart | None = None,
     ) -> None:
         rec = recording.camera(config.recorded)
         self.config = config
@@ -79,7 +98,7 @@ class ReplayCamera(Camera):
         self._records = recording.records(config.recorded)
         self._t0 = t0 if t0 is not None else (self._records[0].t_capture if self._records else 0.0)
         self._frames: Iterator[tuple[FrameRecord, Image]] = recording.frames(config.recorded)
-        self._start: float | None = None  # wall time: monotonic reading at the first frame
+        self._playback = start or PlaybackStart()
         self._lock = threading.Lock()
         self._closed = False
         self.delivered = 0
@@ -112,13 +131,12 @@ class ReplayCamera(Camera):
                 t = self._timeline.time
                 frame = Frame(self.name, rec.seq, t, image)
             else:
-                if self._start is None:
-                    self._start = time.monotonic()
-                base = self._start - self._origin - self._t0  # recorded time -> cell clock
-                due = self._start + (rec.t_capture - self._t0)
+                start = self._playback.get()
+                base = start - self._origin - self._t0  # recorded time -> cell clock
+                due = start + (rec.t_capture - self._t0)
                 # a frame arrives when it arrived: wait for the later of the two times
                 if rec.t_arrival is not None:
-                    due = max(due, self._start + (rec.t_arrival - self._t0))
+                    due = max(due, start + (rec.t_arrival - self._t0))
                 delay = due - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)

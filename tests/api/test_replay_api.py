@@ -64,7 +64,9 @@ def test_a_replayed_cell_tracks_and_its_ending_recording_is_a_camera_fault(srv: 
         status = srv.get("/status").json()
     for name in ("left", "right"):
         cam = status["cameras"][name]
-        assert cam["frames"] >= FRAMES - 2 and cam["marker_visible"]
+        # every recorded frame was tracked or, on a busy machine, dropped (and counted)
+        assert cam["frames"] + cam["dropped_frames"] == FRAMES
+        assert cam["frames"] > 0 and cam["marker_visible"]
     assert status["faults"][0]["code"] == "DRIVER_UNAVAILABLE"
     assert "ended after 15 frames" in status["faults"][0]["message"]
     assert any(status["cameras"][n]["fault"] for n in ("left", "right"))

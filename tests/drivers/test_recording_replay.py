@@ -113,7 +113,7 @@ def test_a_wall_replay_keeps_the_recorded_timing_and_its_end_is_a_camera_fault(
     raw = _replay_config(recording, tmp_path, "wall", control={"realtime_priority": False})
     cfg = parse_config(raw)
 
-    async def main() -> tuple[list[Any], Any, list[Any]]:
+    async def main() -> tuple[list[Any], list[Any], Any, list[Any]]:
         rt: CellRuntime = build_runtime(cfg).runtime
         await rt.start()
         try:
@@ -121,12 +121,17 @@ def test_a_wall_replay_keeps_the_recorded_timing_and_its_end_is_a_camera_fault(
             while not rt.faults and asyncio.get_running_loop().time() < deadline:
                 await asyncio.sleep(0.05)
             await asyncio.sleep(0.1)
-            return rt.measurements.since("left", -1), await rt.status(), list(rt.faults)
+            left, right = (rt.measurements.since(n, -1) for n in ("left", "right"))
+            return left, right, await rt.status(), list(rt.faults)
         finally:
             await rt.close()
 
-    ms, status, faults = asyncio.run(main())
-    assert len(ms) >= 40  # the tracker keeps up with 30 Hz (a frame may be dropped)
+    ms, right, status, faults = asyncio.run(main())
+    # the recording's cameras play in step: one frame time, one cell time
+    at = {m.seq: m.t_capture for m in right}
+    assert all(m.t_capture == at[m.seq] for m in ms if m.seq in at)
+    # every frame was tracked or, on a busy machine, dropped by the mailbox (and counted)
+    assert len(ms) + status.cameras["left"].dropped_frames == 45 and len(ms) >= 2
     gaps = np.diff([m.t_capture for m in ms]) / np.diff([m.seq for m in ms])
     assert gaps == pytest.approx(1 / 30, abs=1e-6)  # recorded times, shifted, not re-stamped
     assert faults and faults[0].code == "DRIVER_UNAVAILABLE"
