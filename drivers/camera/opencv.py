@@ -127,8 +127,10 @@ def open_capture(config: OpenCVCameraConfig) -> cv2.VideoCapture:
     device = _device_arg(config.device)
     api = _BACKENDS[config.backend]
     params: list[int] = []
-    if not _is_file(device) and isinstance(device, str):
-        params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, int(config.read_timeout_s * 1000)]
+    if isinstance(device, str) and "://" in device:  # a network stream (FFmpeg's timeouts)
+        # a stream that stalls must come back from grab(), so that its fault is seen
+        ms = int(config.read_timeout_s * 1000)
+        params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, ms, cv2.CAP_PROP_READ_TIMEOUT_MSEC, ms]
     cap = cv2.VideoCapture(device, api, params) if params else cv2.VideoCapture(device, api)
     if not cap.isOpened():
         cap.release()
