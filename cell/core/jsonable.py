@@ -1,9 +1,9 @@
 """The one conversion of the cell's values to plain JSON data.
 
 Used wherever a value leaves the process: the store's job results, the API's bodies, the
-event stream. Dataclasses become dicts of their fields, numpy arrays and scalars become
-lists and numbers, NaN and infinities become null (JSON has neither), and any other object
-becomes its text.
+event stream. Dataclasses become dicts of their fields, pydantic models their dumps, numpy
+arrays and scalars become lists and numbers, NaN and infinities become null (JSON has
+neither), and any other object becomes its text.
 """
 
 from __future__ import annotations
@@ -17,6 +17,8 @@ def jsonable(x: Any) -> Any:
     """``x`` as plain JSON data (dict, list, str, int, float, bool, None)."""
     if dataclasses.is_dataclass(x) and not isinstance(x, type):
         return {f.name: jsonable(getattr(x, f.name)) for f in dataclasses.fields(x)}
+    if hasattr(x, "model_dump") and callable(x.model_dump) and not isinstance(x, type):
+        return jsonable(x.model_dump())  # a pydantic model (a task's result)
     if isinstance(x, dict):
         return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, list | tuple):

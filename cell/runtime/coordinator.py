@@ -856,6 +856,36 @@ class CellRuntime:
 
         return self._launch("steps", {"steps": steps}, Event.RUN_TASK, body)
 
+    # --- tasks ------------------------------------------------------------------------------
+
+    def start_task(
+        self,
+        name: str,
+        request: dict[str, Any],
+        body: Callable[[Callable[..., None]], Awaitable[Any]],
+    ) -> JobRecord:
+        """Run a named task's ``body(progress)`` as one job (event RUN_TASK).
+
+        ``progress(step, **details)`` names the step the task works on now: the job's
+        progress becomes ``{"step": step, **details}`` (JSON details), and each call
+        publishes a ``job`` event. What ``body`` returns is stored as the job's result
+        (``jsonable``: dataclasses and pydantic models alike). Raises ``Busy`` or
+        ``Halted`` before the job starts; the caller validated ``request`` already.
+        """
+
+        async def run(job: _ActiveJob) -> Any:
+            def progress(step: str, **details: Any) -> None:
+                data = jsonable(details)
+                job.progress.clear()
+                job.progress.update(step=step, **data)
+                self.events.publish(
+                    "job", **{**data, "job_id": job.record.id, "state": "running", "step": step}
+                )
+
+            return await body(progress)
+
+        return self._launch(name, request, Event.RUN_TASK, run)
+
     async def wait_now(self, seconds: float) -> WaitResult:
         """Wait on the cell clock (s): a step of a running job."""
         await self.clock.sleep(seconds)

@@ -1,6 +1,7 @@
-"""One calibration per test session, copied for each test that needs a calibrated cell.
+"""Fixtures shared by the test packages.
 
-The test movements take ~20 s of simulated time, so they are made once.
+One calibration per test session: the test movements take ~20 s of simulated time, so the
+runtime, task and API tests share one calibrated store and each copies it.
 """
 
 from __future__ import annotations

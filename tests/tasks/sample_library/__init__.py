@@ -1,0 +1,1 @@
+"""A task library of the tests' own, to check that the registry collects a package's SPECs."""
