@@ -21,6 +21,7 @@ from api.errors import ERROR_CODES, error_response, install_error_handlers
 from api.routes import build_router
 from cell.config import CellConfig
 from cell.runtime.coordinator import BuiltCell, build_runtime
+from tasks.sequence import catalogue
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +78,8 @@ def create_app(
     app.state.startup_error = None
     app.state.truth = None
     app.state.token = api_token
+    # the users' sequence files are checked now: a bad one stops the server, with its path
+    app.state.tasks = catalogue(config.tasks.dirs)
     install_error_handlers(app)
     app.include_router(build_router(with_sim=config.driver == "sim"))
     _use_error_body_in_openapi(app)

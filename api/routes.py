@@ -16,10 +16,12 @@ from api import schemas as s
 from api.auth import bearer_scheme, check_request
 from api.errors import ERROR_CODES, ApiError, jsonable
 from api.events import EventStreamResponse, event_stream
-from cell.core.errors import DriverUnavailable, NotCalibrated, TargetUnknown, TaskUnknown
+from cell.core.errors import DriverUnavailable, TargetUnknown
 from cell.core.states import State
 from cell.runtime.coordinator import CellRuntime
+from cell.runtime.steps import Via, check_ready, parse_steps
 from cell.runtime.store import JobRecord, TargetRecord
+from tasks.registry import TaskSpec, start_task
 
 # One server-sent event as a client parses it: every field is text, ``data`` holds JSON.
 _SSE_EVENT_SCHEMA: dict[str, object] = {
@@ -352,12 +354,15 @@ def build_router(*, with_sim: bool) -> APIRouter:
         relative = list(body.relative) if isinstance(body, s.MoveRelative) else None
         _check_goal(rt, affine, "body.affine")
         _check_goal(rt, relative, "body.relative")
+        for i, v in enumerate(body.via):
+            _check_goal(rt, v.affine, f"body.via.{i}.affine")
         rec = rt.start_move(
             target=target,
             affine=affine,
             relative=relative,
             duration_s=body.duration_s,
             profile=body.profile,
+            via=[Via(target=v.target, affine=v.affine, share=v.share) for v in body.via],
         )
         return _accepted(rec, response)
 
@@ -366,7 +371,10 @@ def build_router(*, with_sim: bool) -> APIRouter:
         tags=["jobs"],
         status_code=202,
         summary="Run a named task, or a sequence of steps, as one job",
-        responses={**_ACCEPTED, **_errors(*_BODY, *_MOTION, "TASK_UNKNOWN", "NOT_CALIBRATED")},
+        responses={
+            **_ACCEPTED,
+            **_errors(*_BODY, *_MOTION, "TASK_UNKNOWN", "TARGET_UNKNOWN", "NOT_CALIBRATED"),
+        },
     )
     async def start_job(
         request: Request,
@@ -386,25 +394,32 @@ def build_router(*, with_sim: bool) -> APIRouter:
     ) -> s.JobAccepted:
         rt = _runtime(request)
         if isinstance(body, s.TaskJob):
-            raise TaskUnknown(
-                f"there is no task named {body.task!r}: the task library is empty so far; "
-                "send {'steps': [...]} instead",
-                task=body.task,
-                known=[],
-            )
-        steps = [st.model_dump() for st in body.steps]
+            rec = start_task(rt, body.task, body.params, request.app.state.tasks)
+            return _accepted(rec, response)
+        steps = [st.model_dump(exclude_none=True) for st in body.steps]
         for i, st in enumerate(steps):
             for field in ("affine", "relative"):
                 if st.get(field) is not None:
                     _check_goal(rt, st[field], f"body.steps.{i}.{field}")
-        if rt.store.active_calibration() is None and any(
-            st["step"] in ("teach", "move") for st in _until_calibrate(steps)
-        ):
-            raise NotCalibrated(
-                "a teach or move step comes before any calibrate step, and the cell is not "
-                "calibrated yet"
-            )
-        return _accepted(rt.start_steps(steps), response)
+            for j, v in enumerate(st.get("via", [])):
+                _check_goal(rt, v.get("affine"), f"body.steps.{i}.via.{j}.affine")
+        typed = parse_steps(steps)  # the API's models are stricter: this cannot fail
+        check_ready(
+            typed,
+            known=lambda name: rt.store.get_target(name) is not None,
+            calibrated=rt.store.active_calibration() is not None,
+        )
+        return _accepted(rt.start_steps(typed), response)
+
+    @p.get("/tasks", tags=["jobs"], summary="The tasks POST /jobs runs, with their parameters")
+    async def tasks(request: Request) -> s.TaskList:
+        specs: dict[str, TaskSpec] = request.app.state.tasks
+        return s.TaskList(
+            tasks=[
+                s.TaskInfo(name=t.name, summary=t.summary, source=t.source, params=t.schema())
+                for t in sorted(specs.values(), key=lambda t: t.name)
+            ]
+        )
 
     @p.get("/jobs", tags=["jobs"], summary="Jobs, newest first")
     async def jobs(
@@ -506,12 +521,3 @@ def build_router(*, with_sim: bool) -> APIRouter:
 
     router.include_router(p)
     return router
-
-
-def _until_calibrate(steps: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    out = []
-    for st in steps:
-        if st["step"] == "calibrate":
-            break
-        out.append(st)
-    return out

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, model_validator
 
 # --- shared value types ---------------------------------------------------------------------
 
@@ -409,9 +409,47 @@ class GripResult(_Response):
 # --- moves ----------------------------------------------------------------------------------
 
 
+class ViaPoint(_Request):
+    """A pose the move passes through on the way: a taught target or an affine pose, with
+    the share of the move's duration spent reaching it from the pose before."""
+
+    target: TargetName | None = None
+    affine: AffineVector | None = None
+    share: float | None = Field(
+        None,
+        gt=0.0,
+        lt=1.0,
+        allow_inf_nan=False,
+        description="fraction of duration_s for the segment that ends here; omitted, the "
+        "segments without a share split what the others leave equally",
+    )
+
+    @model_validator(mode="after")
+    def _one_pose(self) -> ViaPoint:
+        if (self.target is None) == (self.affine is None):
+            raise ValueError("a via point needs exactly one of target or affine")
+        return self
+
+
 class _MoveOptions(_Request):
     duration_s: Duration = 3.0
     profile: Profile = Field("min_jerk", description="trajectory profile in affine space")
+    via: list[ViaPoint] = Field(
+        default_factory=list,
+        max_length=16,
+        description="poses the trajectory passes through, in order (thesis Fig. 4.15: above "
+        "the die, then straight down); the reference rests at each with min_jerk",
+    )
+
+    @model_validator(mode="after")
+    def _shares_leave_time(self) -> _MoveOptions:
+        given = sum(v.share for v in self.via if v.share is not None)
+        if given >= 1.0:
+            raise ValueError(
+                f"the via points' shares add up to {given:g}; keep their sum below 1, so "
+                "that the move to the goal has time too"
+            )
+        return self
 
 
 class MoveToTarget(_MoveOptions):
@@ -500,6 +538,12 @@ class GripStep(_Request):
     closed: bool
 
 
+class ReleaseStep(_Request):
+    """Open the gripper."""
+
+    step: Literal["release"]
+
+
 def _step_tag(v: Any) -> str | None:
     """Which step model a raw step is, so that an error names only that model's fields."""
     if isinstance(v, BaseModel):
@@ -513,7 +557,7 @@ def _step_tag(v: Any) -> str | None:
         if "affine" in v:
             return "move_affine"
         return "move_relative" if "relative" in v else "move_target"
-    return kind if kind in ("calibrate", "teach", "wait", "grip") else None
+    return kind if kind in ("calibrate", "teach", "wait", "grip", "release") else None
 
 
 Step = Annotated[
@@ -525,11 +569,13 @@ Step = Annotated[
     | Annotated[MoveAffineStep, Tag("move_affine")]
     | Annotated[MoveRelativeStep, Tag("move_relative")]
     | Annotated[WaitStep, Tag("wait")]
-    | Annotated[GripStep, Tag("grip")],
+    | Annotated[GripStep, Tag("grip")]
+    | Annotated[ReleaseStep, Tag("release")],
     Discriminator(
         _step_tag,
         custom_error_type="unknown_step",
-        custom_error_message="each step needs 'step': calibrate, jog, teach, move, wait or grip",
+        custom_error_message="each step needs 'step': calibrate, jog, teach, move, wait, grip "
+        "or release",
     ),
 ]
 
@@ -563,13 +609,40 @@ class TaskJob(_Request):
     """A named task from the task library."""
 
     model_config = ConfigDict(
-        extra="forbid", strict=True, json_schema_extra={"examples": [{"task": "dice_tower"}]}
+        extra="forbid",
+        strict=True,
+        json_schema_extra={
+            "examples": [
+                {
+                    "task": "dice_tower",
+                    "params": {"grasp": "grasp", "place": "place", "count": 3},
+                }
+            ]
+        },
     )
 
     task: str = Field(min_length=1, max_length=64)
+    params: dict[str, Any] = Field(
+        default_factory=dict, description="the task's parameters: see its schema in GET /tasks"
+    )
 
 
 JobRequest = TaskJob | StepsJob
+
+
+class TaskInfo(_Response):
+    """A task that ``POST /jobs {"task": name, "params": {...}}`` runs."""
+
+    name: str
+    summary: str
+    source: str = Field(description="'builtin' (tasks/library) or the sequence file's path")
+    params: dict[str, Any] = Field(description="the parameters' JSON schema")
+
+
+class TaskList(_Response):
+    """The built-in tasks and the users' sequences, by name."""
+
+    tasks: list[TaskInfo]
 
 
 # --- simulation -----------------------------------------------------------------------------

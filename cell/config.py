@@ -296,6 +296,20 @@ class StoreConfig(Section):
     path: str = "var/cell.db"
 
 
+class TasksConfig(Section):
+    """``tasks``: where the users' own sequences are (tasks/sequence.py's YAML format).
+
+    Every ``*.yaml`` / ``*.yml`` file in each of ``dirs`` (relative paths from the working
+    directory, like ``store.path``) is loaded at start-up as a task of its ``name``, listed
+    by ``GET /tasks`` beside the built-in ones; a file that does not validate stops the
+    server with its path, step and field.
+    """
+
+    dirs: list[str] = Field(
+        default_factory=list, max_length=32, description="folders of sequence files"
+    )
+
+
 class CellConfig(Section):
     """The whole file.
 
@@ -323,6 +337,7 @@ class CellConfig(Section):
     api: ApiConfig = ApiConfig()
     telemetry: TelemetryConfig = TelemetryConfig()
     store: StoreConfig = StoreConfig()
+    tasks: TasksConfig = TasksConfig()
 
     @model_validator(mode="before")
     @classmethod

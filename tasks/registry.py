@@ -65,7 +65,9 @@ class TaskSpec:
         run: ``run(runtime, params, progress)``, the job's body; returns the result model,
             stored as JSON.
         check: ``check(runtime, params)`` at submission, before any motion; raises a
-            ``CellError`` (``TargetUnknown``, ``NotCalibrated``, ...).
+            ``CellError`` (``TargetUnknown``, ``NotCalibrated``, ...). Not a
+            ``ConfigError``: the API reports that as the server's misconfiguration.
+        source: ``"builtin"`` (tasks/library), or the path of a user's sequence file.
     """
 
     name: str
@@ -73,6 +75,7 @@ class TaskSpec:
     params: type[pydantic.BaseModel]
     run: Callable[[CellRuntime, Any, ProgressFn], Awaitable[pydantic.BaseModel]]
     check: Callable[[CellRuntime, Any], None] | None = None
+    source: str = "builtin"
 
     def schema(self) -> dict[str, Any]:
         """The parameters' JSON schema."""

@@ -40,7 +40,7 @@ from cell.core import lie
 from cell.core.errors import ConfigError
 from cell.core.lie import AffineError
 
-__all__ = ["PROFILES", "AffineTrajectory", "Profile", "profile_value"]
+__all__ = ["PROFILES", "AffineTrajectory", "Profile", "profile_value", "split_duration"]
 
 FloatArray = NDArray[np.float64]
 Profile = Literal["ramp", "min_jerk"]
@@ -56,6 +56,38 @@ def profile_value(profile: Profile, tau: float) -> float:
         # min() keeps rounding from overshooting 1 near τ = 1.
         return min(1.0, x * x * x * (10.0 + x * (-15.0 + 6.0 * x)))
     raise ConfigError(f"unknown profile {profile!r}; known: {', '.join(PROFILES)}", key="profile")
+
+
+def split_duration(total_s: float, shares: Sequence[float | None]) -> list[float]:
+    """The segment durations (s) of a move of ``total_s`` through ``len(shares)`` via points.
+
+    ``shares[i]`` is the fraction of ``total_s`` spent on the segment that ends at via
+    point i, or None; the segments without a share (those of the None vias, and the last
+    one, to the target) split what is left equally. Returns ``len(shares) + 1`` durations
+    that sum to ``total_s``.
+
+    Raises:
+        ConfigError: a share outside (0, 1), or shares that leave nothing for the segments
+            without one (key ``via``).
+    """
+    if not (math.isfinite(total_s) and total_s > 0.0):
+        raise ConfigError(f"a move's duration must be > 0 s, got {total_s}", key="duration_s")
+    for i, share in enumerate(shares):
+        if share is not None and not (math.isfinite(share) and 0.0 < share < 1.0):
+            raise ConfigError(
+                f"via point {i}: its share must lie in (0, 1), got {share}", key="via", index=i
+            )
+    given = sum(x for x in shares if x is not None)
+    free = 1 + sum(1 for x in shares if x is None)
+    rest = 1.0 - given
+    if rest <= 1e-9:
+        raise ConfigError(
+            f"the via points' shares add up to {given:g}, leaving nothing for the rest of "
+            "the move; keep their sum below 1",
+            key="via",
+        )
+    fractions = [rest / free if x is None else x for x in shares] + [rest / free]
+    return [total_s * f for f in fractions]
 
 
 @dataclass(frozen=True)

@@ -30,14 +30,14 @@ import contextlib
 import logging
 import math
 import time
-from collections.abc import Awaitable, Callable
-from dataclasses import dataclass, field
+from collections.abc import Awaitable, Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from cell.config import CellConfig
-from cell.core import control, jacobian
+from cell.core import control, jacobian, trajectory
 from cell.core.errors import (
     Busy,
     CellError,
@@ -92,10 +92,19 @@ from cell.runtime.servo_loop import (
     ServoLoop,
     ServoRequest,
     ServoResult,
+    ViaPose,
     check_reachable,
     compose_relative,
 )
-from cell.runtime.steps import StepInterpreter, StepsResult, TeachResult, WaitResult, check_steps
+from cell.runtime.steps import (
+    Step,
+    StepInterpreter,
+    StepsResult,
+    TeachResult,
+    Via,
+    WaitResult,
+    parse_steps,
+)
 from cell.runtime.store import JobRecord, Store, TargetRecord
 from cell.runtime.telemetry import Telemetry, TelemetrySettings
 from drivers.base import Camera, RobotDriver
@@ -645,14 +654,20 @@ class CellRuntime:
         relative: list[float] | None = None,
         duration_s: float = 3.0,
         profile: str = "min_jerk",
+        via: Sequence[Via] = (),
     ) -> JobRecord:
         """Validate a servo move now, then run it as a job; returns the job.
 
-        Raises (before any motion): ``NotCalibrated``, ``TargetUnknown``, ``ConfigError``
-        for a malformed goal, ``UnstableGain`` for gains outside the stability bound.
+        ``via``: poses the trajectory passes through on the way (taught targets or affine
+        poses), each with an optional share of ``duration_s``.
+
+        Raises (before any motion): ``NotCalibrated``, ``TargetUnknown`` (the goal or a
+        via point), ``ConfigError`` for a malformed goal, ``UnstableGain`` for gains
+        outside the stability bound.
         """
         cal = self._active_calibration()
-        goal = self._goal(cal, target, affine, relative)
+        goal = self._goal(cal, target, affine, relative, via)
+        trajectory.split_duration(duration_s, [v.share for v in via])
         ctl = self._controller(cal.estimate, len(cal.cameras))
         if goal.check_reach:
             # Refuse at once when the marker's pose is known; the servo checks again.
@@ -666,16 +681,20 @@ class CellRuntime:
                     else goal.affine
                 )
                 assert aim is not None
-                check_reachable(
-                    cal.reference, cal.estimate, start, aim, self.config.control.converge_px
-                )
-        request = {
+                converge = self.config.control.converge_px
+                check_reachable(cal.reference, cal.estimate, start, aim, converge)
+                for v in goal.via:
+                    if v.check_reach:
+                        check_reachable(cal.reference, cal.estimate, start, v.affine, converge)
+        request: dict[str, Any] = {
             "target": target,
             "affine": affine,
             "relative": relative,
             "duration_s": duration_s,
             "profile": profile,
         }
+        if via:
+            request["via"] = [v.model_dump(exclude_none=True) for v in via]
 
         async def body(job: _ActiveJob) -> ServoResult:
             return await self._servo_to(cal, goal, ctl, duration_s, profile, job.progress)
@@ -691,10 +710,12 @@ class CellRuntime:
         duration_s: float,
         profile: str,
         progress: dict[str, Any],
+        via: Sequence[Via] = (),
     ) -> ServoResult:
-        """A servo move inside a running job (which holds the motion lock)."""
+        """A servo move inside a running job (which holds the motion lock), through the
+        ``via`` poses when given."""
         cal = self._active_calibration()
-        goal = self._goal(cal, target, affine, relative)
+        goal = self._goal(cal, target, affine, relative, via)
         ctl = self._controller(cal.estimate, len(cal.cameras))
         return await self._servo_to(cal, goal, ctl, duration_s, profile, progress)
 
@@ -743,25 +764,43 @@ class CellRuntime:
         target: str | None,
         affine: list[float] | None,
         relative: list[float] | None,
+        via: Sequence[Via] = (),
     ) -> Goal:
         given = [x for x in (target, affine, relative) if x is not None]
         if len(given) != 1:
             raise ConfigError("give exactly one of target, affine or relative")
-        cameras, ref = cal.cameras, cal.reference
-        k = len(cameras)
+        poses = tuple(self._via_pose(cal, v, i) for i, v in enumerate(via))
         if target is not None:
-            rec = self.store.get_target(target)
-            if rec is None:
-                raise TargetUnknown(f"there is no taught target named {target!r}", name=target)
-            return taught_goal(rec, cal)
-        vec = np.asarray(affine if affine is not None else relative, dtype=float)
+            return replace(self._taught(cal, target), via=poses)
+        vec = self._affine_vector(cal, affine if affine is not None else relative, "goal")
+        if relative is not None:
+            return Goal(None, vec, None, check_reach=True, via=poses)
+        return Goal(vec, None, control.pose_points(cal.reference, vec), True, poses)
+
+    def _taught(self, cal: ActiveCalibration, name: str, what: str = "target") -> Goal:
+        rec = self.store.get_target(name)
+        if rec is None:
+            raise TargetUnknown(f"there is no taught {what} named {name!r}", name=name)
+        return taught_goal(rec, cal)
+
+    def _affine_vector(
+        self, cal: ActiveCalibration, raw: Sequence[float] | None, what: str
+    ) -> FloatArray:
+        k = len(cal.cameras)
+        vec = np.asarray(raw, dtype=float)
         if vec.shape != (6 * k,) or not np.isfinite(vec).all():
             raise ConfigError(
-                f"an affine goal needs {6 * k} finite numbers (6 per camera, {k} cameras)"
+                f"an affine {what} needs {6 * k} finite numbers (6 per camera, {k} cameras)"
             )
-        if relative is not None:
-            return Goal(None, vec, None, check_reach=True)
-        return Goal(vec, None, control.pose_points(ref, vec), check_reach=True)
+        return vec
+
+    def _via_pose(self, cal: ActiveCalibration, via: Via, i: int) -> ViaPose:
+        """Via point ``i`` as a pose of the active calibration."""
+        if via.target is not None:
+            taught = self._taught(cal, via.target, f"target (via point {i})")
+            assert taught.affine is not None
+            return ViaPose(taught.affine, via.share)
+        return ViaPose(self._affine_vector(cal, via.affine, f"via point ({i})"), via.share, True)
 
     def _controller(
         self,
@@ -838,12 +877,13 @@ class CellRuntime:
 
     # --- steps ------------------------------------------------------------------------------
 
-    def start_steps(self, steps: list[dict[str, Any]]) -> JobRecord:
-        """Run a sequence of steps (calibrate, jog, teach, move, wait, grip) as one job.
+    def start_steps(self, steps: Sequence[Mapping[str, Any] | Step]) -> JobRecord:
+        """Run a sequence of steps (calibrate, jog, teach, move, wait, grip, release) as one
+        job.
 
-        Raises ``ConfigError`` for an empty sequence or an unknown step, before any motion.
+        Raises ``ConfigError`` for an empty sequence or a malformed step, before any motion.
         """
-        check_steps(steps)
+        typed = parse_steps(steps)
 
         async def body(job: _ActiveJob) -> StepsResult:
             def on_step(i: int, of: int, kind: str) -> None:
@@ -852,9 +892,10 @@ class CellRuntime:
                     "job", job_id=job.record.id, state="running", step=i, of=of, kind=kind
                 )
 
-            return await StepInterpreter(self, on_step).run(steps)
+            return await StepInterpreter(self, on_step).run(typed)
 
-        return self._launch("steps", {"steps": steps}, Event.RUN_TASK, body)
+        request = {"steps": [st.model_dump(mode="json", exclude_none=True) for st in typed]}
+        return self._launch("steps", request, Event.RUN_TASK, body)
 
     # --- tasks ------------------------------------------------------------------------------
 

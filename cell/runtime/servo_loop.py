@@ -82,6 +82,23 @@ class ControllerFactory(Protocol):
 
 
 @dataclass(frozen=True)
+class ViaPose:
+    """A pose the trajectory passes through (thesis Fig. 4.15: above the die, then down).
+
+    Attributes:
+        affine: the stacked pose (6k), algebra coordinates against the reference image.
+        share: the fraction of the move's duration spent reaching it from the pose before,
+            or None for an equal split of what the other shares leave
+            (:func:`cell.core.trajectory.split_duration`).
+        check_reach: a given affine pose: refuse it when no joint motion reaches it.
+    """
+
+    affine: FloatArray
+    share: float | None = None
+    check_reach: bool = False
+
+
+@dataclass(frozen=True)
 class Goal:
     """Where a move goes, in the active calibration's cameras.
 
@@ -94,12 +111,14 @@ class Goal:
         points: the goal's marker image (k, 4, 2) px, for the residual and the arrival.
         check_reach: a given affine goal (not one taught by showing): refuse it when no
             joint motion reaches it.
+        via: the poses the reference trajectory passes through on the way, in order.
     """
 
     affine: FloatArray | None
     relative: FloatArray | None
     points: FloatArray | None
     check_reach: bool = False
+    via: tuple[ViaPose, ...] = ()
 
 
 @dataclass
@@ -333,12 +352,17 @@ class ServoLoop:
         goal = req.goal
         if goal.relative is not None:
             vec = compose_relative(start, goal.relative)
-            goal = Goal(vec, None, control.pose_points(req.reference, vec), goal.check_reach)
+            points = control.pose_points(req.reference, vec)
+            goal = Goal(vec, None, points, goal.check_reach, goal.via)
         assert goal.affine is not None and goal.points is not None
         if goal.check_reach:
             check_reachable(req.reference, req.estimate, start, goal.affine, c.converge_px)
-        self.traj = trajectory.AffineTrajectory.line(
-            start, goal.affine, req.duration_s, profile=req.profile
+        for via in goal.via:
+            if via.check_reach:
+                check_reachable(req.reference, req.estimate, start, via.affine, c.converge_px)
+        durations = trajectory.split_duration(req.duration_s, [v.share for v in goal.via])
+        self.traj = trajectory.AffineTrajectory(
+            [start, *(v.affine for v in goal.via), goal.affine], durations, profile=req.profile
         )
         self.goal_points = goal.points
         self.q_cmd = (await self.ctx.robot.state()).q.copy()

@@ -220,16 +220,16 @@ def test_a_chunked_body_over_the_limit_is_refused(srv: Server) -> None:
 
 
 def test_unknown_task_is_task_unknown(srv: Server) -> None:
-    resp = srv.post("/jobs", json={"task": "dice_tower"})
+    resp = srv.post("/jobs", json={"task": "dance_party"})
     assert resp.status_code == 404
     err = error_of(resp)
-    assert err["code"] == "TASK_UNKNOWN" and err["details"]["task"] == "dice_tower"
+    assert err["code"] == "TASK_UNKNOWN" and err["details"]["task"] == "dance_party"
 
 
 def test_unknown_step_is_refused_by_name(srv: Server) -> None:
     resp = srv.post("/jobs", json={"steps": [{"step": "dance"}]})
     assert resp.status_code == 422
-    assert "calibrate, jog, teach, move, wait or grip" in resp.text
+    assert "calibrate, jog, teach, move, wait, grip or release" in resp.text
 
 
 def test_a_step_with_a_wrong_field_names_it(srv: Server) -> None:

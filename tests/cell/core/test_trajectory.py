@@ -15,7 +15,7 @@ from cell.core import lie
 from cell.core.control import ControlConfig, Controller, affine_pose, pose_points
 from cell.core.errors import ConfigError
 from cell.core.jacobian import CalibrationPlan
-from cell.core.trajectory import PROFILES, AffineTrajectory, profile_value
+from cell.core.trajectory import PROFILES, AffineTrajectory, profile_value, split_duration
 from tests.cell.core import plant as rig
 
 profiles = st.sampled_from(PROFILES)
@@ -168,3 +168,32 @@ def test_plant_follows_a_via_point_approach_with_feed_forward() -> None:
     # It really went above first: at the via time the marker is ~30 px higher than at grasp.
     lift = pl.image_points(run.q[150])[:, :, 1].mean() - grasp[:, :, 1].mean()
     assert lift == pytest.approx(-30.0, abs=1.5)
+
+
+@given(
+    total=st.floats(0.1, 100.0),
+    shares=st.lists(st.one_of(st.none(), st.floats(0.01, 0.3)), max_size=3),
+)
+def test_split_duration_gives_each_share_and_splits_the_rest(
+    total: float, shares: list[float | None]
+) -> None:
+    out = split_duration(total, shares)
+    assert len(out) == len(shares) + 1 and all(d > 0.0 for d in out)
+    assert math.fsum(out) == pytest.approx(total, rel=1e-9)
+    for d, share in zip(out, shares, strict=False):
+        if share is not None:
+            assert d == pytest.approx(share * total)
+    free = [d for d, x in zip(out, [*shares, None], strict=True) if x is None]
+    assert max(free) == pytest.approx(min(free))
+
+
+@pytest.mark.parametrize(
+    ("shares", "match"),
+    [([0.6, 0.4], "add up to 1"), ([1.0], "share must lie in"), ([0.0], "share must lie in")],
+)
+def test_split_duration_refuses_shares_that_leave_no_time(
+    shares: list[float | None], match: str
+) -> None:
+    with pytest.raises(ConfigError, match=match) as e:
+        split_duration(2.0, shares)
+    assert e.value.details["key"] == "via"
