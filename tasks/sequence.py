@@ -60,6 +60,7 @@ __all__ = [
     "load_sequences",
     "resolve",
     "sequence_task",
+    "shown_steps",
 ]
 
 ParamType = Literal["target", "number", "integer", "boolean", "string", "joints", "affine"]
@@ -208,6 +209,20 @@ def load_sequence(path: str | Path) -> tuple[SequenceFile, list[Step]]:
     except ConfigError as exc:
         raise ConfigError(f"sequence {p}: {exc.message}", path=str(p), **exc.details) from None
     return seq, steps
+
+
+def shown_steps(seq: SequenceFile, steps: Sequence[Step]) -> list[dict[str, Any]]:
+    """The steps of :func:`load_sequence` for an operator to read: every default filled
+    in, a reference to a parameter without a default left as ``${name}``."""
+    values: dict[str, Any] = {
+        n: d.default if d.default is not None else f"${{{n}}}" for n, d in seq.params.items()
+    }
+    out = []
+    for raw, st in zip(seq.steps, steps, strict=True):
+        shown = _substitute(raw, values, str)
+        typed = st.model_dump(mode="json", exclude_none=True)
+        out.append({k: shown[k] if "${" in str(shown.get(k)) else v for k, v in typed.items()})
+    return out
 
 
 def _check_defaults(seq: SequenceFile, path: Path) -> None:

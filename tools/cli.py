@@ -63,6 +63,34 @@ def _cmd_config_schema(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_task_check(args: argparse.Namespace) -> int:
+    import yaml
+
+    from cell.core.errors import ConfigError
+    from tasks.sequence import load_sequence, shown_steps
+
+    try:
+        seq, steps = load_sequence(args.file)
+    except ConfigError as err:
+        print(f"cell task check: {err.message}", file=sys.stderr)
+        return 2
+    params = {
+        n: {"type": d.type, "default": d.default} if d.default is not None else {"type": d.type}
+        for n, d in seq.params.items()
+    }
+    required = [n for n, d in seq.params.items() if d.default is None]
+    out = {
+        "name": seq.name,
+        "summary": seq.summary,
+        "params": params,
+        "steps": shown_steps(seq, steps),
+    }
+    print(yaml.safe_dump(out, sort_keys=False, default_flow_style=None), end="")
+    if required:
+        print(f"# required at submission: {', '.join(required)}")
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from tools import bench
 
@@ -112,6 +140,15 @@ def build_parser() -> argparse.ArgumentParser:
     check.set_defaults(func=_cmd_config_check)
     schema = config_sub.add_parser("schema", help="print the config file's JSON schema")
     schema.set_defaults(func=_cmd_config_schema)
+
+    task = sub.add_parser("task", help="users' own sequences of steps (YAML)")
+    task_sub = task.add_subparsers(dest="task_command", required=True, metavar="ACTION")
+    task_check = task_sub.add_parser(
+        "check",
+        help="validate a sequence file and print its resolved steps; exit 2 on a problem",
+    )
+    task_check.add_argument("file", metavar="F", help="sequence YAML file")
+    task_check.set_defaults(func=_cmd_task_check)
 
     from tools import local
 
