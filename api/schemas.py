@@ -582,7 +582,27 @@ class SimObject(BaseModel):
 
     pose: list[list[float]] = Field(description="4×4 pose in the world (m)")
     size_m: float | list[float]
-    color: str
+    color: str | list[float]
+    grasp_joints_deg: list[float] | None = Field(
+        default=None,
+        description="dice only: the operator's stand-in, 6 joint angles (deg) that grasp "
+        "it from above, or null where unreachable",
+    )
+
+
+class SimPlace(BaseModel):
+    """A place of the simulated scene: a thin flat pad on the table."""
+
+    model_config = ConfigDict(extra="allow")
+
+    pose: list[list[float]] = Field(description="4×4 pose of the pad's top-face centre (m)")
+    size_m: list[float] = Field(description="[x, y] extents of the pad (m)")
+    thickness_m: float
+    color: str | list[float]
+    grasp_joints_deg: list[float] | None = Field(
+        description="the operator's stand-in: 6 joint angles (deg) that hold a die with its "
+        "bottom resting on the pad, or null where unreachable"
+    )
 
 
 class SimGripper(BaseModel):
@@ -621,5 +641,6 @@ class SimTruth(BaseModel):
     marker_in_view: dict[str, bool]
     dice: dict[str, SimObject]
     clutter: dict[str, SimObject]
+    places: dict[str, SimPlace] = Field(default_factory=dict)
     gripper: SimGripper
     cameras: dict[str, SimCamera]

@@ -149,3 +149,15 @@ def test_the_rule_catches_a_violation(tmp_path: Path) -> None:
     assert not _allows("drivers.*.config", "drivers.sim.world")
     assert not _allows("drivers.*.config", "drivers.sim")
     assert not any(_allows(a, "drivers.sim") for a in ALLOWED["cell.config"])
+
+
+def test_only_the_ground_truth_and_the_tools_reach_the_operators_stand_in() -> None:
+    """``grasp_joints_deg`` (drivers.sim.standin) is for demos and checks: the controller,
+    the tasks and the API never compute it; the API only passes the truth on."""
+    users = {
+        _module_name(path)
+        for path in _sources()
+        for _, name in _imports(path, _module_name(path))
+        if _allows("drivers.sim.standin", name)
+    }
+    assert users == {"drivers.sim.truth"} | {u for u in users if u.startswith("tools")}

@@ -20,7 +20,7 @@ from scipy.spatial.transform import Rotation
 
 from cell.core.types import FloatArray
 from drivers.sim import model
-from drivers.sim.config import ObjectConfig, TableConfig
+from drivers.sim.config import ObjectConfig, PlaceConfig, TableConfig
 
 DICE_DENSITY: Final = 700.0  # kg/m³, wood
 CLUTTER_DENSITY: Final = 300.0
@@ -98,6 +98,7 @@ class StaticLayer:
 
     visuals: list[int] = field(default_factory=list)
     table: int = -1
+    pads: dict[str, int] = field(default_factory=dict)  # place name -> its pad's body
 
 
 @dataclass
@@ -147,8 +148,8 @@ def _static_box(
     return body
 
 
-def build_static(cid: int, table: TableConfig) -> StaticLayer:
-    """The floor, the wall, the robot's pedestal and the table with its legs."""
+def build_static(cid: int, table: TableConfig, places: list[PlaceConfig]) -> StaticLayer:
+    """The floor, the wall, the robot's pedestal, the table with its legs and the pads."""
     layer = StaticLayer()
     _static_box(cid, layer, (6.0, 6.0, 0.05), (0.0, 0.0, -0.05), _FLOOR_RGBA)
     _static_box(cid, layer, (0.05, 6.0, 2.0), (-2.0, 0.0, 2.0), _WALL_RGBA, collide=False)
@@ -165,7 +166,34 @@ def build_static(cid: int, table: TableConfig) -> StaticLayer:
         for ey in (-1, 1):
             pos = (cx + ex * (sx / 2 - leg), cy + ey * (sy / 2 - leg), (h - thick) / 2)
             _static_box(cid, layer, (leg, leg, (h - thick) / 2), pos, rgba, collide=False)
+    for place in places:
+        layer.pads[place.name] = build_pad(cid, layer, place)
     return layer
+
+
+def build_pad(cid: int, layer: StaticLayer, place: PlaceConfig) -> int:
+    """A place's pad: a thin fixed box on the table; dice put down on it rest on it."""
+    half = (place.size_m[0] / 2, place.size_m[1] / 2, place.thickness_m / 2)
+    vis = p.createVisualShape(
+        p.GEOM_BOX, halfExtents=half, rgbaColor=(*place.color, 1.0), physicsClientId=cid
+    )
+    col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
+    x, y, z = place.position
+    orn = p.getQuaternionFromEuler([0.0, 0.0, math.radians(place.yaw_deg)])
+    body = int(
+        p.createMultiBody(
+            0.0,
+            col,
+            vis,
+            basePosition=(x, y, z + place.thickness_m / 2),
+            baseOrientation=orn,
+            physicsClientId=cid,
+        )
+    )
+    # the dice's own contact parameters, so a die put down on the pad grips it like wood
+    p.changeDynamics(body, -1, lateralFriction=0.8, restitution=0.0, physicsClientId=cid)
+    layer.visuals.append(body)
+    return body
 
 
 def hide(cid: int, layer: StaticLayer) -> None:

@@ -288,6 +288,8 @@ def _default_objects() -> list[ObjectConfig | PlaceConfig]:
             position=(0.85, 0.3, 0.42),
             yaw_deg=-35.0,
         ),
+        # the tower's base: behind the dice as the cameras see it, so that no die hides it
+        PlaceConfig(name="pad", kind="place", position=(0.75, 0.0, 0.40)),
     ]
 
 
@@ -334,21 +336,64 @@ def _rect_circle(table: TableConfig, radius: float) -> bool:
     return math.hypot(dx, dy) < radius
 
 
+PAD_SATURATION_MAX: Final = 0.35
+"""The most saturation (HSV, 0..1) a pad's colour may have: the dice finder looks for
+strongly coloured blobs, so a pale pad is never taken for a die."""
+
+
 class PlaceConfig(Section):
-    """One entry of ``objects:`` of kind ``place``: a spot on the table where a task puts
-    something (the base of a dice tower, say). Nothing is simulated there; the simulator's
-    ground truth reports it.
+    """One entry of ``objects:`` of kind ``place``: a thin flat pad on the table where a task
+    puts something (the base of a dice tower, say). The pad is a fixed body: rendered, and
+    solid (a die put down on it rests on it), but not graspable; its pale colour keeps the
+    dice finder from reporting it.
 
     Attributes:
-        position: the spot's centre, on the surface it marks (z: that surface's height), m;
-            over the table and not below its top.
-        yaw_deg: the orientation a die should take there, deg about the vertical.
+        position: the centre of the pad's underside, on the table top (z: the table's
+            height), m; the pad's top, where a die rests, is ``thickness_m`` higher.
+        yaw_deg: the pad's orientation, and the one a die should take there, deg about
+            the vertical.
+        size_m: the pad's [x, y] extents before its yaw, m.
+        thickness_m: the pad's thickness, m.
+        color: a colour name or [r, g, b] in 0..1, pale (HSV saturation at most 0.35).
     """
 
     name: str = Field(pattern=r"^[A-Za-z0-9_\-]{1,32}$")
     kind: Literal["place"]
     position: Vec3
     yaw_deg: float = Field(default=0.0, ge=-360.0, le=360.0)
+    size_m: tuple[
+        Annotated[float, Field(ge=0.02, le=0.5)], Annotated[float, Field(ge=0.02, le=0.5)]
+    ] = (0.08, 0.08)
+    thickness_m: float = Field(default=0.005, ge=0.005, le=0.02)
+    color: Colour = COLOURS["white"]
+
+    @field_validator("color")
+    @classmethod
+    def _pale(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        hi, lo = max(v), min(v)
+        sat = 0.0 if hi <= 0.0 else (hi - lo) / hi
+        if sat > PAD_SATURATION_MAX:
+            raise ValueError(
+                f"a pad must be pale (HSV saturation at most {PAD_SATURATION_MAX}, this one "
+                f"{sat:.2f}) so that the dice finder does not take it for a die"
+            )
+        return v
+
+    @property
+    def top_z(self) -> float:
+        """Height of the pad's top face, where a die's bottom rests, m."""
+        return self.position[2] + self.thickness_m
+
+    def box(self) -> ObjectConfig:
+        """The pad as a box (its centre and extents), for the overlap checks."""
+        x, y, z = self.position
+        return ObjectConfig(
+            name=self.name,
+            kind="clutter",
+            size_m=(*self.size_m, self.thickness_m),
+            position=(x, y, z + self.thickness_m / 2),
+            yaw_deg=self.yaw_deg,
+        )
 
 
 WorldObject = Annotated[ObjectConfig | PlaceConfig, Field(discriminator="kind")]
@@ -360,7 +405,7 @@ class WorldConfig(Section):
     cameras watching a real one); a cell that simulates nothing refuses it.
 
     Attributes:
-        objects: dice, clutter and places; default the built-in three dice.
+        objects: dice, clutter and places; default the built-in three dice and a pad.
         table: the table they stand on.
     """
 
@@ -392,11 +437,20 @@ class WorldConfig(Section):
                         f"{key}.position: place {item.name!r} at ({x:.3f}, {y:.3f}) m is off "
                         f"the table, whose top spans x {self._span(0)} and y {self._span(1)} m"
                     )
-                if z < self.table.height_m - 0.001:
+                if abs(z - self.table.height_m) > 0.001:
+                    where = "inside" if z < self.table.height_m else "above"
                     raise ValueError(
-                        f"{key}.position: place {item.name!r} at z {z:.3f} m is inside the "
-                        f"table (top at {self.table.height_m:.3f} m)"
+                        f"{key}.position: place {item.name!r} at z {z:.3f} m is {where} the "
+                        f"table; a pad lies on the table top, z {self.table.height_m:.3f} m"
                     )
+                obj = item.box()
+                if not self.table.contains_xy((x, y), _footprint(obj)):
+                    raise ValueError(
+                        f"{key}.position: pad {item.name!r} at ({x:.3f}, {y:.3f}) m overhangs "
+                        f"the table, whose top spans x {self._span(0)} and y {self._span(1)} m"
+                    )
+                self._check_overlap(key, i, obj, bodies)
+                bodies.append((i, obj))
                 continue
             obj = item
             if not self.table.contains_xy((x, y), _footprint(obj)):
@@ -418,12 +472,7 @@ class WorldConfig(Section):
                         f"{key}.position: {obj.name!r} at ({x:.3f}, {y:.3f}, {z:.3f}) m is "
                         "inside the robot at its home pose"
                     )
-            for j, other in bodies:
-                gap = np.abs(centre - np.array(other.position))
-                if np.all(gap < (np.array(_extent(obj)) + np.array(_extent(other))) / 2):
-                    raise ValueError(
-                        f"{key}.position: {obj.name!r} overlaps {other.name!r} (objects[{j}])"
-                    )
+            self._check_overlap(key, i, obj, bodies)
             bodies.append((i, obj))
         # the robot's pedestal must stand clear of the table
         if self.table.contains_xy((0.0, 0.0), (0.0, 0.0)) or _rect_circle(self.table, 0.32):
@@ -431,6 +480,18 @@ class WorldConfig(Section):
                 "table.position: the table overlaps the robot's base (radius 0.32 m at the origin)"
             )
         return self
+
+    @staticmethod
+    def _check_overlap(
+        key: str, i: int, obj: ObjectConfig, others: list[tuple[int, ObjectConfig]]
+    ) -> None:
+        centre = np.array(obj.position)
+        for j, other in others:
+            gap = np.abs(centre - np.array(other.position))
+            if np.all(gap < (np.array(_extent(obj)) + np.array(_extent(other))) / 2):
+                raise ValueError(
+                    f"{key}.position: {obj.name!r} overlaps {other.name!r} (objects[{j}])"
+                )
 
     def _span(self, i: int) -> str:
         c, s = self.table.position[i], self.table.size_m[i]
@@ -488,7 +549,7 @@ class SceneConfig(Section):
 
     @property
     def places(self) -> list[PlaceConfig]:
-        """The world's places (spots on the table; no body)."""
+        """The world's places (pads on the table)."""
         return self.world.places
 
     @property

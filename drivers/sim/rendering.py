@@ -107,7 +107,7 @@ def build_scene(
     passes the depth test: decals before the plate, and dots before the trapezoid, let
     the depth test skip what they cover (the same picture, less work).
     """
-    static = bodies.build_static(cid, scene.table)
+    static = bodies.build_static(cid, scene.table, scene.places)
     cams: dict[str, CameraState] = {}
     for i, cfg in enumerate(scene.cameras):
         pin = cfg.pinhole()

@@ -375,7 +375,14 @@ class SimCell:
             self.check_open()
             self.physics.present(self._time)
             q = self.physics.joint_state()[0]
-            return ground_truth(self._time, q, self.bodies, self.gripper, self.renderer.cameras)
+            return ground_truth(
+                self._time,
+                q,
+                self.bodies,
+                self.gripper,
+                self.renderer.cameras,
+                self.scene.places,
+            )
 
     # --- the end ------------------------------------------------------------------
 

@@ -33,6 +33,12 @@ def test_sim_truth_comes_from_the_built_world(tmp_path: Path) -> None:
     body = resp.json()
     assert np.asarray(body["tool_pose"]).shape == (4, 4)
     assert len(body["joints_deg"]) == 6
+    # the operator's stand-in: joints (deg) for every die and for the pad
+    assert len(body["dice"]) >= 3 and set(body["places"]) == {"pad"}
+    for item in [*body["dice"].values(), *body["places"].values()]:
+        assert len(item["grasp_joints_deg"]) == 6
+        assert all(abs(a) <= 200.0 for a in item["grasp_joints_deg"])
+    assert body["places"]["pad"]["thickness_m"] == 0.005
 
 
 def test_without_a_truth_provider_sim_truth_is_unavailable(tmp_path: Path) -> None:

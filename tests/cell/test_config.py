@@ -156,8 +156,9 @@ def test_a_bad_top_level_object_is_named_as_the_file_wrote_it() -> None:
         ({"world": {"objects": [{"name": "d", "position": [0.9, 0, 0.5]}]}},
          "world.objects[0].kind", "missing"),
         ({"world": {"objects": [{"name": "p", "kind": "place", "position": [1, 0, 0.4],
-                                 "size_m": 0.1}]}},
-         "world.objects[0].size_m", "unknown key; known keys: name, kind, position, yaw_deg"),
+                                 "mass_kg": 0.1}]}},
+         "world.objects[0].mass_kg", "unknown key; known keys: name, kind, position, yaw_deg, "
+         "size_m, thickness_m, color"),
         ({"world": {"objects": [{"name": "p", "kind": "place", "position": [3, 0, 0.4]}]}},
          "world.objects[0].position", "place 'p' at (3.000, 0.000) m is off the table"),
         ({"cameras": [{"name": "a", "fov_deg": 500, "distance": 2.5, "azimuth": 0,

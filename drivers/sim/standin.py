@@ -1,0 +1,146 @@
+"""The operator's stand-in: the joint angles a person with a teach pendant would reach.
+
+For each die, the grasp pose; for each place, the pose that holds a die whose bottom rests
+on the pad. Computed from the simulator's model (the arm's parameter table), for demos
+and checks only: the controller never sees them.
+
+The rules (issue #12, item 5):
+
+- the gripper vertical (tool z pointing straight down), its TCP at the die's centre, or
+  at a held die's centre over the pad;
+- the fingers across two opposite faces of the die: of the die's four symmetric yaws
+  (one per 90°) the one nearest the gripper's yaw at home, so the marker keeps facing the
+  cameras as it does at home;
+- the inverse-kinematics solution on the arm's usual branch (wrist not flipped, J5 on the
+  side of home) nearest the home joints;
+- ``None`` where that pose is out of reach within the joint limits, or where a die does not
+  stand on a face (no vertical grasp squares it).
+
+Pure numpy over :mod:`drivers.sim.model`; no pybullet.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+from typing import Final
+
+import numpy as np
+
+from cell.core.types import FloatArray
+from drivers.sim import model
+
+UPRIGHT_TOL_DEG: Final = 8.0
+"""How far (deg) a die's nearest-to-vertical axis may lean for a vertical grasp: the
+grasp rule's squareness tolerance (:mod:`drivers.sim.gripper`)."""
+
+
+def home_yaw(params: model.ArmParameters = model.IRB2000) -> float:
+    """The gripper's yaw at home, rad: the direction of the tool's x axis (the marker's
+    normal) in the horizontal plane, from world +x towards +y."""
+    r = model.forward_kinematics(params.home, params)[:3, :3]
+    return math.atan2(float(r[1, 0]), float(r[0, 0]))
+
+
+def tool_down(position: FloatArray, yaw: float) -> FloatArray:
+    """The TCP pose (4×4, world) pointing straight down at ``position`` (m), the tool's x
+    axis (the marker's normal) at ``yaw`` (rad) in the horizontal plane."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    t = np.eye(4)
+    # columns: tool x horizontal at yaw, tool y = z × x, tool z down
+    t[:3, :3] = np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
+    t[:3, 3] = position
+    return t
+
+
+def nearest_symmetric_yaw(yaw: float, reference: float) -> float:
+    """Of ``yaw + k·90°`` (rad), the one nearest ``reference`` (rad)."""
+    quarter = math.pi / 2
+    return reference + math.remainder(yaw - reference, quarter)
+
+
+def standing_yaw(rotation: FloatArray) -> float | None:
+    """The yaw (rad) of a die standing on a face, from its orientation (3×3, world): the
+    angle of one of its horizontal axes; ``None`` when no axis is within
+    :data:`UPRIGHT_TOL_DEG` of vertical."""
+    r = np.asarray(rotation, dtype=float)
+    up = int(np.argmax(np.abs(r[2, :])))
+    if math.degrees(math.acos(min(1.0, abs(float(r[2, up]))))) > UPRIGHT_TOL_DEG:
+        return None
+    side = r[:, (up + 1) % 3]
+    return math.atan2(float(side[1]), float(side[0]))
+
+
+def usual_branch(q: FloatArray, params: model.ArmParameters = model.IRB2000) -> bool:
+    """Whether joints ``q`` (rad) lie on the arm's usual branch: the wrist bent to the
+    same side as at home (J5 of the same sign), J4 within a half-turn of home."""
+    home = params.home
+    return bool(q[4] * home[4] > 0 and abs(q[3] - home[3]) < math.pi / 2)
+
+
+def ik_nearest_home(
+    target: FloatArray, params: model.ArmParameters = model.IRB2000
+) -> FloatArray | None:
+    """The inverse kinematics of ``target`` (TCP pose, 4×4, world) on the usual branch
+    nearest the home joints (rad), or ``None`` when no such solution is within the limits.
+
+    Solved from a few starting points (home, and home turned about J1 towards the target)
+    and the solution nearest home kept.
+    """
+    home = params.home
+    x, y = float(target[0, 3]), float(target[1, 3])
+    turned = home.copy()
+    turned[0] = math.atan2(y, x)
+    turned[5] = home[5] + turned[0]  # keep the tool's yaw roughly where home has it
+    found: list[FloatArray] = []
+    for q0 in (home, turned):
+        try:
+            q = model.inverse_kinematics(target, q0, params)
+        except ValueError:
+            continue
+        if usual_branch(q, params):
+            found.append(q)
+    if not found:
+        return None
+    return min(found, key=lambda q: float(np.linalg.norm(q - home)))
+
+
+def grasp_pose(
+    centre: FloatArray, rotation: FloatArray, params: model.ArmParameters = model.IRB2000
+) -> FloatArray | None:
+    """The TCP pose (4×4, world) that grasps a die at ``centre`` (m) with orientation
+    ``rotation`` (3×3, world), by the module's rules; ``None`` when it does not stand on
+    a face."""
+    yaw = standing_yaw(rotation)
+    if yaw is None:
+        return None
+    return tool_down(np.asarray(centre, dtype=float), nearest_symmetric_yaw(yaw, home_yaw(params)))
+
+
+@lru_cache(maxsize=512)
+def _cached_ik(key: tuple[float, ...]) -> tuple[float, ...] | None:
+    x, y, z, yaw = key
+    q = ik_nearest_home(tool_down(np.array([x, y, z]), yaw))
+    return None if q is None else tuple(float(v) for v in q)
+
+
+def grasp_joints(centre: FloatArray, rotation: FloatArray) -> FloatArray | None:
+    """Joint angles (rad) that grasp the die at ``centre`` (m, world) with orientation
+    ``rotation`` (3×3, world) for the default arm; ``None`` where unreachable or the die
+    does not stand on a face. Cached on the pose rounded to 0.1 mm and 0.01°, as a die at
+    rest barely moves between two looks."""
+    t = grasp_pose(centre, rotation)
+    if t is None:
+        return None
+    yaw = math.atan2(float(t[1, 0]), float(t[0, 0]))
+    key = (*(round(float(v), 4) for v in t[:3, 3]), round(yaw, 4))
+    q = _cached_ik(key)
+    return None if q is None else np.array(q)
+
+
+def place_joints(top_centre: FloatArray, place_yaw: float, die_size: float) -> FloatArray | None:
+    """Joint angles (rad) that hold a die of edge ``die_size`` (m) with its bottom resting on
+    a pad whose top face is centred at ``top_centre`` (m, world), the die squared to the
+    pad's yaw ``place_yaw`` (rad); ``None`` where unreachable."""
+    centre = np.asarray(top_centre, dtype=float) + np.array([0.0, 0.0, die_size / 2])
+    return grasp_joints(centre, model.rot_z(place_yaw))
