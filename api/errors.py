@@ -50,6 +50,11 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
     "GRASP_FAILED": (409, "the gripper closed on nothing"),
     "LIMIT_VIOLATION": (422, "the requested joints are beyond the limits less the margin"),
     "TARGET_UNREACHABLE": (422, "the affine goal is not a motion the marker can make"),
+    "TARGET_NEEDS_OBJECT": (
+        422,
+        "the target was taught at a die: a job (pick_place, dice_tower) finds the die for it",
+    ),
+    "OBJECT_NOT_FOUND": (409, "vision found no die (or too few) where the request needs one"),
     # A job's error only (GET /jobs/{id}); should one come back from a request, it is a
     # state of the cell, hence 409.
     "DIVERGED": (409, "job: the control error kept growing; the robot holds"),

@@ -146,6 +146,7 @@ def _target_out(rec: TargetRecord) -> s.Target:
                 "affine": rec.affine,
                 "points": rec.points,
                 "joints_deg": [math.degrees(x) for x in rec.joints],
+                "object": rec.object,
             }
         )
     )
@@ -273,10 +274,12 @@ def build_router(*, with_sim: bool) -> APIRouter:
         "/teach",
         tags=["teaching"],
         summary="Store the current marker image, per camera, as a named target",
-        responses=_errors(*_BODY, "BUSY", "NOT_CALIBRATED", "MARKER_NOT_VISIBLE"),
+        responses=_errors(
+            *_BODY, "BUSY", "NOT_CALIBRATED", "MARKER_NOT_VISIBLE", "OBJECT_NOT_FOUND"
+        ),
     )
     async def teach(request: Request, body: s.TeachRequest) -> s.Target:
-        return _target_out(await _runtime(request).teach(body.name))
+        return _target_out(await _runtime(request).teach(body.name, body.object))
 
     @p.get("/targets", tags=["teaching"], summary="Taught targets")
     async def targets(request: Request) -> s.TargetList:
@@ -319,6 +322,7 @@ def build_router(*, with_sim: bool) -> APIRouter:
                 "NOT_CALIBRATED",
                 "TARGET_UNKNOWN",
                 "TARGET_UNREACHABLE",
+                "TARGET_NEEDS_OBJECT",
                 "UNSTABLE_GAIN",
             ),
         },

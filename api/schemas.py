@@ -359,13 +359,25 @@ class Joints(_Response):
 
 
 class TeachRequest(_Request):
-    """Teach-by-showing: the marker image now, per camera, becomes a named target."""
+    """Teach-by-showing: the marker image now, per camera, becomes a named target.
+
+    With ``object: "dice"`` the gripper stands at a grasp pose at one die: the die nearest
+    the gripper (its image from before the fingers hid it) is stored with the marker's
+    image, the relation between the two, which a job applies to any die found.
+    """
 
     model_config = ConfigDict(
-        extra="forbid", strict=True, json_schema_extra={"examples": [{"name": "above_dice1"}]}
+        extra="forbid",
+        strict=True,
+        json_schema_extra={
+            "examples": [{"name": "above_dice1"}, {"name": "grasp", "object": "dice"}]
+        },
     )
 
     name: TargetName
+    object: Literal["dice"] | None = Field(
+        None, description='"dice": taught at a grasp pose at a die (teach-by-showing, §3.2)'
+    )
 
 
 class Target(_Response):
@@ -378,6 +390,11 @@ class Target(_Response):
     affine: list[float] = Field(description="6 algebra coordinates per camera")
     points: list[list[list[float]]] = Field(description="per camera, 4×2 marker points (px)")
     joints_deg: list[float] = Field(description="joints when taught (for the record only)")
+    object: dict[str, Any] | None = Field(
+        None,
+        description="for a target taught at a die: the die's image per camera (top-face "
+        "centre, corners, vertical edge, px); null for a pose",
+    )
 
 
 class TargetList(_Response):

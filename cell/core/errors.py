@@ -16,6 +16,9 @@
           ├── Busy                      BUSY               a motion job is running
           ├── TargetUnknown             TARGET_UNKNOWN     no taught target of that name
           ├── TargetUnreachable         TARGET_UNREACHABLE the goal is no motion the marker makes
+          ├── TargetNeedsObject         TARGET_NEEDS_OBJECT a target taught at a die, moved to
+          │                                           without one
+          ├── ObjectNotFound            OBJECT_NOT_FOUND   vision found no (or too few) dice
           ├── TaskUnknown               TASK_UNKNOWN       no task of that name in the library
           ├── InvalidState              INVALID_STATE      the state machine refused the event
           └── MoveFault                 FAULT              the servo loop stopped; robot holding
@@ -99,6 +102,18 @@ class TargetUnknown(CellError):
 
 class TargetUnreachable(CellError):
     code = "TARGET_UNREACHABLE"
+
+
+class TargetNeedsObject(CellError):
+    """A move to a target taught at an object (a die): it needs that object found."""
+
+    code = "TARGET_NEEDS_OBJECT"
+
+
+class ObjectNotFound(CellError):
+    """Vision did not find the object (a die) a step needs, in the cameras it needs."""
+
+    code = "OBJECT_NOT_FOUND"
 
 
 class TaskUnknown(CellError):

@@ -65,12 +65,15 @@ class DiceDetection:
             the corner nearest the image's upper-left; they give the affine frame that
             teach-by-showing needs.
         area_px: area of the die's whole silhouette in pixels².
+        edge: the image of the die's vertical edge, from a top-face corner down to the
+            bottom corner below it (2, px), or None where the silhouette shows no side.
     """
 
     color: str
     center: FloatArray
     corners: FloatArray
     area_px: float
+    edge: FloatArray | None = None
 
 
 @dataclass(frozen=True)

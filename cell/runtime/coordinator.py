@@ -48,6 +48,8 @@ from cell.core.errors import (
     InvalidState,
     MoveFault,
     NotCalibrated,
+    ObjectNotFound,
+    TargetNeedsObject,
     TargetUnknown,
 )
 from cell.core.jsonable import jsonable
@@ -68,6 +70,7 @@ from cell.runtime.calibration import (
     calibration_info,
 )
 from cell.runtime.clock import Clock, DedicatedWallClock, VirtualClock, WallClock
+from cell.runtime.dice_view import DiceView
 from cell.runtime.events import CellEvent, EventBus
 from cell.runtime.loopstats import LoopStats
 from cell.runtime.pipeline import (
@@ -206,6 +209,7 @@ class CellRuntime:
             for name in cameras
         }
         self.stills = Stills(self.measurements, {n: c.rate_hz for n, c in cameras.items()}, clock)
+        self.dice_view = DiceView(list(cameras))
         self._workers: list[CameraWorker] = []
         self._job: _ActiveJob | None = None
         self._motion_lock = asyncio.Lock()
@@ -538,6 +542,7 @@ class CellRuntime:
             progress=progress,
         )
         self.telemetry.singular_values(estimate.diagnostics.singular_values)
+        await self.look_for_dice()
         self.events.publish("info", message="calibrated", calibration_id=result.calibration_id)
         return result
 
@@ -567,6 +572,7 @@ class CellRuntime:
             try:
                 await self._move_joints(q)
                 await self.stills.settle()
+                await self.look_for_dice()
                 if self.halt_latch.is_set:  # the halt superseded the move: it returned early
                     raise Halted(
                         f"the jog was halted ({self.halt_latch.reason}); the robot holds",
@@ -586,6 +592,7 @@ class CellRuntime:
         q = await self._jog_target(joints_deg, delta_deg)
         await self._move_joints(q)
         await self.stills.settle()
+        await self.look_for_dice()
         return JointsResult([math.degrees(x) for x in await self._joints()])
 
     async def _jog_target(
@@ -602,24 +609,92 @@ class CellRuntime:
         check_joint_target(self.limits, q, what="the jog target")
         return q
 
-    async def teach(self, name: str) -> TargetRecord:
-        """Store the current marker image, per camera, as the named affine target."""
+    async def teach(self, name: str, obj: str | None = None) -> TargetRecord:
+        """Store the current marker image, per camera, as the named affine target.
+
+        With ``obj="dice"`` the target is taught by showing at a die (thesis §3.2): the
+        operator has put the gripper at its grasp pose at one die; the die nearest the
+        gripper, in its last unoccluded view, is stored with the marker's image, the
+        relation between the two (see :meth:`_teach`).
+        """
         self._active_calibration()
         if self._motion_lock.locked():
             raise Busy("cannot teach while the robot is moving")
-        return await self._teach(name)
+        return await self._teach(name, obj)
 
-    async def teach_now(self, name: str) -> TeachResult:
+    async def teach_now(self, name: str, obj: str | None = None) -> TeachResult:
         """Teach inside a running job (the robot stands still between its steps)."""
-        return TeachResult((await self._teach(name)).name)
+        return TeachResult((await self._teach(name, obj)).name)
 
-    async def _teach(self, name: str) -> TargetRecord:
+    async def look_for_dice(self) -> None:
+        """Find the dice in the newest frame of every camera (the robot stands still)."""
+        images = {}
+        for name, stage in self.stages.items():
+            if stage.last is not None:
+                frame, m = stage.last
+                images[name] = (frame.image, m.detection)
+        if not images:
+            return
+        with contextlib.suppress(Exception):
+            holding = (await self.robot.state()).holding
+            self.dice_view.observe(images, self.clock.now(), holding=holding)
+
+    def _die_at_gripper(self, cameras: list[str], points: FloatArray) -> dict[str, Any]:
+        """The die nearest the gripper, as stored with a target taught at a die: per
+        camera its top-face centre, corners, vertical edge and top-face area (px).
+
+        Nearest: the smallest sum over cameras of the image distance from the die's
+        top-face centre to the marker's lowest dots' midpoint (the fingers hang below).
+
+        Raises:
+            ObjectNotFound: no die is seen in every camera.
+        """
+        best: tuple[float, Any] | None = None
+        for die in self.dice_view.dice():
+            if any(c not in die.views for c in cameras):
+                continue
+            d = 0.0
+            for i, c in enumerate(cameras):
+                low = points[i][np.argsort(points[i][:, 1])[2:]].mean(axis=0)
+                d += float(np.linalg.norm(die.views[c].center - low))
+            if best is None or d < best[0]:
+                best = (d, die)
+        if best is None:
+            raise ObjectNotFound(
+                "no die is seen in every camera: a target taught at a die needs the die's "
+                "image from before the gripper came down on it",
+                object="dice",
+                cameras=cameras,
+            )
+        die = best[1]
+        views = {}
+        for c in cameras:
+            v = die.views[c]
+            if v.edge is None:
+                raise ObjectNotFound(
+                    f"{die.label}'s side is not in view in camera {c}: its image gives no "
+                    "vertical edge",
+                    object="dice",
+                    cameras=[c],
+                )
+            views[c] = {
+                "center": v.center.tolist(),
+                "corners": v.corners.tolist(),
+                "edge": v.edge.tolist(),
+                "top_area_px": v.top_area_px,
+            }
+        return {"kind": "dice", "label": die.label, "color": die.color, "views": views}
+
+    async def _teach(self, name: str, obj: str | None = None) -> TargetRecord:
         """Teach ``name`` from the current images; the caller owns the motion lock or knows
         the robot stands still."""
         cal = self._active_calibration()
         cameras = cal.cameras
+        if obj not in (None, "dice"):
+            raise ConfigError(f"unknown object {obj!r}; known: dice", key="object")
         pts = await self.stills.collect(self.config.calibration.teach_frames, cameras)
         mean = np.stack([np.mean(pts[n], axis=0) for n in cameras])
+        shown = None if obj is None else self._die_at_gripper(cameras, mean)
         affine = control.affine_pose(cal.reference, mean)
         js = await self.robot.state()
         rec = TargetRecord(
@@ -630,6 +705,7 @@ class CellRuntime:
             affine=[float(x) for x in affine],
             points=mean.tolist(),
             joints=[float(x) for x in js.q],
+            object=shown,
         )
         self.store.save_target(rec)
         self.events.publish("info", message=f"taught target {name}")
@@ -698,6 +774,23 @@ class CellRuntime:
         ctl = self._controller(cal.estimate, len(cal.cameras))
         return await self._servo_to(cal, goal, ctl, duration_s, profile, progress)
 
+    async def servo_points_now(
+        self, points: FloatArray, *, duration_s: float, profile: str, progress: dict[str, Any]
+    ) -> ServoResult:
+        """A servo move inside a running job to a marker image (k, 4, 2) px given in the
+        calibration's camera order: a goal built from the images (teach-by-showing at an
+        object, eq. 3.8), like a taught target's, so no reach refusal beyond J's range."""
+        cal = self._active_calibration()
+        pts = np.asarray(points, dtype=float)
+        if pts.shape != (len(cal.cameras), 4, 2) or not np.isfinite(pts).all():
+            raise ConfigError(
+                f"a marker image goal needs ({len(cal.cameras)}, 4, 2) finite points",
+                shape=list(pts.shape),
+            )
+        goal = Goal(control.affine_pose(cal.reference, pts), None, pts)
+        ctl = self._controller(cal.estimate, len(cal.cameras))
+        return await self._servo_to(cal, goal, ctl, duration_s, profile, progress)
+
     async def _servo_to(
         self,
         cal: ActiveCalibration,
@@ -720,6 +813,7 @@ class CellRuntime:
         )
         loop = self._servo = self.servo_loop(request)
         result = await self._run_loop(loop)
+        await self.look_for_dice()
         refined = loop.refined_estimate()
         if refined is not None:
             result.refined_calibration_id = self._store_refined(cal, refined)
@@ -753,6 +847,14 @@ class CellRuntime:
             rec = self.store.get_target(target)
             if rec is None:
                 raise TargetUnknown(f"there is no taught target named {target!r}", name=target)
+            if rec.object is not None:
+                raise TargetNeedsObject(
+                    f"target {target!r} was taught at a {rec.object['kind']}: it is a relation "
+                    "between the gripper and a die, not a pose; a job such as pick_place "
+                    "finds the die and moves there",
+                    name=target,
+                    object=rec.object["kind"],
+                )
             return taught_goal(rec, cal)
         vec = np.asarray(affine if affine is not None else relative, dtype=float)
         if vec.shape != (6 * k,) or not np.isfinite(vec).all():

@@ -135,6 +135,9 @@ class TrackerStage:
         self.errors = 0
         self.processed = 0
         self.busy_s = 0.0
+        # The newest frame and its measurement, for looking at what else is in view (the
+        # dice) while the robot stands still.
+        self.last: tuple[Frame, Measurement] | None = None
 
     def process(self, frame: Frame, t_received: float | None = None) -> Measurement:
         """Track one frame and store the result.
@@ -161,6 +164,7 @@ class TrackerStage:
             t_received=frame.t_capture if t_received is None else t_received,
         )
         self._store.put(m)
+        self.last = (frame, m)
         if self._observer is not None:
             try:
                 self._observer(frame, m)

@@ -39,6 +39,10 @@ CREATE TABLE IF NOT EXISTS targets (
     points      TEXT NOT NULL,      -- JSON: per camera 4x2 marker points (px)
     joints      TEXT NOT NULL       -- JSON list, joint pose (rad) when taught
 );
+CREATE TABLE IF NOT EXISTS target_objects (
+    name        TEXT PRIMARY KEY,   -- the target taught at an object (a die)
+    object      TEXT NOT NULL       -- JSON: the object's image per camera when taught
+);
 CREATE TABLE IF NOT EXISTS jobs (
     id          TEXT PRIMARY KEY,
     created_at  REAL NOT NULL,
@@ -87,6 +91,9 @@ class TargetRecord:
         affine: 6k algebra coordinates (px for translations, rad or ln-scale otherwise).
         points: per camera, the 4×2 marker points (px) seen when it was taught.
         joints: the joint pose (rad) when it was taught (for the record, never for control).
+        object: for a target taught by showing at an object (thesis §3.2), that object's
+            image per camera (a die: ``{"kind": "dice", "label", "color", "views": {camera:
+            {"center", "corners", "edge", "top_area_px"}}}``, px); None for a pose.
     """
 
     name: str
@@ -96,6 +103,7 @@ class TargetRecord:
     affine: list[float]
     points: list[list[list[float]]]
     joints: list[float]
+    object: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -226,21 +234,28 @@ class Store:
                     json.dumps(target.joints),
                 ),
             )
+            db.execute("DELETE FROM target_objects WHERE name = ?", (target.name,))
+            if target.object is not None:
+                db.execute(
+                    "INSERT INTO target_objects (name, object) VALUES (?, ?)",
+                    (target.name, json.dumps(target.object)),
+                )
         return target
 
     def get_target(self, name: str) -> TargetRecord | None:
         """A taught target by name."""
-        rows = self._query("SELECT * FROM targets WHERE name = ?", (name,))
+        rows = self._query(_TARGETS + " WHERE t.name = ?", (name,))
         return _target(rows[0]) if rows else None
 
     def list_targets(self) -> list[TargetRecord]:
         """All taught targets, by name."""
-        return [_target(r) for r in self._query("SELECT * FROM targets ORDER BY name")]
+        return [_target(r) for r in self._query(_TARGETS + " ORDER BY t.name")]
 
     def delete_target(self, name: str) -> bool:
         """Delete a taught target; False when there was none of that name."""
         with self._tx() as db:
             cur = db.execute("DELETE FROM targets WHERE name = ?", (name,))
+            db.execute("DELETE FROM target_objects WHERE name = ?", (name,))
             return cur.rowcount > 0
 
     # --- jobs ------------------------------------------------------------------------------
@@ -331,6 +346,9 @@ def _calibration(r: sqlite3.Row) -> CalibrationRecord:
     )
 
 
+_TARGETS = "SELECT t.*, o.object FROM targets t LEFT JOIN target_objects o ON o.name = t.name"
+
+
 def _target(r: sqlite3.Row) -> TargetRecord:
     return TargetRecord(
         name=r["name"],
@@ -340,6 +358,7 @@ def _target(r: sqlite3.Row) -> TargetRecord:
         affine=json.loads(r["affine"]),
         points=json.loads(r["points"]),
         joints=json.loads(r["joints"]),
+        object=None if r["object"] is None else json.loads(r["object"]),
     )
 
 

@@ -150,7 +150,15 @@ def _find_dice(
                 continue
             top = _order_from_upper_left(top)
             centre = _diagonal_intersection(top)
-            out.append(DiceDetection(color=name, center=centre, corners=top, area_px=float(area)))
+            out.append(
+                DiceDetection(
+                    color=name,
+                    center=centre,
+                    corners=top,
+                    area_px=float(area),
+                    edge=_vertical_edge(c, top),
+                )
+            )
     out.sort(key=lambda d: float(d.center[0]))
     return out
 
@@ -179,6 +187,20 @@ def _top_face(contour: NDArray[Any], val: NDArray[np.uint8]) -> FloatArray | Non
     if top_quad is None:
         return None
     return _refine_polygon(top.reshape(-1, 2).astype(np.float64), top_quad)
+
+
+def _vertical_edge(contour: NDArray[Any], top: FloatArray) -> FloatArray | None:
+    """The image of a vertical edge (px): from the lowest top-face corner to the lowest
+    silhouette point, which is the bottom corner under it for a cube seen from above."""
+    pts = contour.reshape(-1, 2).astype(np.float64)
+    low = top[int(np.argmax(top[:, 1]))]
+    bottom = pts[pts[:, 1] >= pts[:, 1].max() - 0.5]
+    # the bottom corner, of the lowest pixels the one nearest below the top corner
+    foot = bottom[int(np.argmin(np.abs(bottom[:, 0] - low[0])))] + np.array([0.0, _EDGE_OFFSET])
+    edge: FloatArray = foot - low
+    if edge[1] < 1.0:
+        return None  # no side face in view: the die is seen from straight above
+    return edge
 
 
 def _is_cube_hexagon(hexagon: FloatArray) -> bool:

@@ -1,0 +1,175 @@
+"""Pick dice and stack them on a taught place: the body of ``pick_place`` and ``dice_tower``.
+
+The operator teaches two poses: ``grasp`` at one die (``{"object": "dice"}``) and ``place``
+(an absolute pose, holding nothing, at the height where a held die rests on the pad).
+Everything else comes from the images (thesis §3.2, §4.4, Fig. 4.15 and 4.17): for each die
+
+    approach   servo to the hover via point, HOVER_EDGES die edges above it (eq. 3.8's
+               translation and scale; the reach is checked first)
+    hover      measure the die against the gripper again, correct, take the way down
+    turn       the die's yaw (mod 90°) through the flange joint
+    descend    straight down; grip; lift straight up; turn back
+    to_place   level 0: the taught place (hover, then down);
+               level n: the die below, found in the images, one edge higher (hover,
+               measure again, down)
+    release    open, lift straight up, find the die just placed: the next one's base.
+
+Before any motion, every die the job will take is found and checked for reach
+(``OBJECT_NOT_FOUND``, ``TARGET_UNREACHABLE``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from cell.core.errors import NotCalibrated, ObjectNotFound, TargetUnknown
+from cell.runtime.coordinator import CellRuntime, taught_goal
+from cell.runtime.dice_view import Die
+from tasks.primitives import (
+    HOVER_EDGES,
+    GraspReport,
+    MoveReport,
+    PlacedReport,
+    Primitives,
+    ProgressFn,
+    TaughtGrasp,
+    edge_of,
+)
+
+_NAME = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
+_RELEASE_CLEARANCE_EDGES = 0.05  # a die is let go this far above the one below (fraction)
+
+
+class StackParams(BaseModel):
+    """The taught grasp (at a die) and place, and the segment times (s)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    grasp: str = Field("grasp", pattern=_NAME, description="target taught at a die")
+    place: str = Field("place", pattern=_NAME, description="target taught at the place")
+    approach_s: float = Field(3.0, gt=0.0, le=60.0, description="time of a long move (s)")
+    short_s: float = Field(1.5, gt=0.0, le=60.0, description="time of a short move (s)")
+
+
+class StackResult(BaseModel):
+    """Each move's final residual, each grasp, each die placed, and how many."""
+
+    moves: list[MoveReport]
+    grasps: list[GraspReport]
+    placed: list[PlacedReport]
+    count: int
+
+
+def check(runtime: CellRuntime, params: StackParams) -> None:
+    """At submission: a calibration, a grasp taught at a die and a taught place."""
+    if runtime.store.active_calibration() is None:
+        raise NotCalibrated("the job servos on the Jacobian: calibrate the cell first")
+    TaughtGrasp.load(runtime, params.grasp)
+    rec = runtime.store.get_target(params.place)
+    if rec is None:
+        raise TargetUnknown(f"there is no taught target named {params.place!r}", name=params.place)
+
+
+def _near(dice: list[Die], points: np.ndarray, cams: list[str], within: float) -> list[Die]:
+    """Dice whose top centre lies within ``within`` die edges of ``points`` (k, 2) in every
+    camera, nearest first."""
+    out = []
+    for d in dice:
+        if any(c not in d.views or d.views[c].edge is None for c in cams):
+            continue
+        rel = [
+            float(np.linalg.norm(d.views[c].center - points[i]) / np.linalg.norm(edge_of(d, c)))
+            for i, c in enumerate(cams)
+        ]
+        if max(rel) < within:
+            out.append((sum(rel), d))
+    return [d for _, d in sorted(out, key=lambda x: x[0])]
+
+
+async def stack(
+    runtime: CellRuntime, params: StackParams, progress: ProgressFn, count: int
+) -> StackResult:
+    """Stack ``count`` dice on the place; see the module docstring."""
+    p = Primitives(runtime, progress)
+    cams = p.cameras
+    grasp = TaughtGrasp.load(runtime, params.grasp)
+    place_rec = runtime.store.get_target(params.place)
+    if place_rec is None:
+        raise TargetUnknown(f"there is no taught target named {params.place!r}", name=params.place)
+    place = taught_goal(place_rec, runtime._active_calibration()).points
+    assert place is not None
+    await p.do_testmovements()
+    progress("find_dice")
+    gripper = await p.find_gripper()
+    dice = await p.find_dice()
+    at_place = p.held(grasp, place)
+    taken = {d.label for d in _near(dice, at_place, cams, 3.0)}
+    free = [d for d in dice if d.label not in taken and all(c in d.views for c in cams)]
+    if len(free) < count:
+        raise ObjectNotFound(
+            f"found {len(free)} dice seen by every camera away from the place; the job needs "
+            f"{count}",
+            found=[d.label for d in free],
+            needed=count,
+        )
+    chosen = free[:count]
+    for d in chosen:  # before any motion: every die the job takes must be in reach
+        hover = p.determine_affine_transformation(gripper, d, grasp, above_edges=HOVER_EDGES)
+        await p.check_reach(hover, f"{d.label} ({d.color})")
+    placed: list[PlacedReport] = []
+    below: Die | None = None
+    for level, die in enumerate(chosen):
+        label = die.label
+        hover = p.determine_affine_transformation(gripper, die, grasp, above_edges=HOVER_EDGES)
+        await p.check_reach(hover, f"{label} ({die.color})")
+        await p.move(None, hover, params.approach_s, step="approach", die=label)
+        down = await p.align_above(grasp, die, HOVER_EDGES, params.short_s, step="hover", die=label)
+        yaw = p.die_yaw(die, grasp)
+        await p.turn(yaw, die=label)
+        await p.shift(down, params.short_s, step="descend", die=label)
+        await p.grip(label)
+        runtime.dice_view.forget(label)
+        await p.shift(-down, params.short_s, step="lift", die=label)
+        await p.turn(-yaw, die=label)
+        if below is None:
+            ups = -grasp.edge
+            await p.move(
+                None,
+                place,
+                params.approach_s,
+                via=[place + HOVER_EDGES * ups[:, None, :]],
+                step="to_place",
+                die=label,
+            )
+            up = HOVER_EDGES * ups
+        else:
+            hover = p.determine_affine_transformation(
+                gripper, below, grasp, above_edges=1.0 + HOVER_EDGES
+            )
+            await p.move(None, hover, params.approach_s, step="to_tower", die=label)
+            down = await p.align_above(
+                grasp,
+                below,
+                HOVER_EDGES,
+                params.short_s,
+                step="over_tower",
+                die=label,
+                offset_edges=1.0 + _RELEASE_CLEARANCE_EDGES,
+            )
+            await p.shift(down, params.short_s, step="put_down", die=label)
+            up = -down
+        await p.release()
+        placed.append(PlacedReport(die=label, level=level))
+        await p.shift(up, params.short_s, step="clear", die=label)
+        if level + 1 < count:
+            progress("find_tower")
+            tops = _near(await p.find_dice(), at_place, cams, 2.0 + 1.5 * (level + 1))
+            if not tops:
+                raise ObjectNotFound(
+                    f"the die just placed ({label}) is not found on the place",
+                    die=label,
+                )
+            # the tower's top: of the dice at the place, the one highest in the images
+            below = min(tops, key=lambda d: sum(float(d.views[c].center[1]) for c in cams))
+    return StackResult(moves=p.moves, grasps=p.grasps, placed=placed, count=len(placed))

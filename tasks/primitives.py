@@ -1,0 +1,545 @@
+"""Motion primitives after the thesis's §4.4, on a running cell.
+
+The thesis's pseudo-code for one approach to a die::
+
+    10 J = do_testmovements
+    20 object = vision_find_gripper
+    30 dice = vision_find_dice
+    40 affinetrans = determine_affine_transformation(object, dice)
+    50 time = 10s
+    60 move(object, affinetrans, time, J)
+
+is, here, :class:`Primitives` over a :class:`~cell.runtime.coordinator.CellRuntime`. Each
+primitive runs inside the runtime through its ``*_now`` methods, under the job's motion
+lock, so the servo loop's safety supervisor (limits, halt, watchdogs) guards every one.
+
+Teach-by-showing at a die (§3.2, eq. 3.8). The operator taught once, per camera, the
+marker's dots M_g at a grasp and that die's image: its top-face centre c₀, corners and
+vertical edge. Eq. 3.8 composes the die's image motion with the gripper's. It holds for
+the die's *translation* (and depth, its scale): a translation of the tool moves every point
+rigidly attached to it, the marker's dots and the held die's top, by the same image shift
+under weak perspective. It does not hold for the die's *rotation*: the die's top face is
+horizontal and the marker vertical, so a yaw of the die turns its top-face image but
+foreshortens the marker's. So:
+
+1. translation: the goal puts the point the held die's top centre would take, A(c₀) with
+   A the affine map M_g → M of the marker's image, onto the die's top centre c (plus a
+   hover height of vertical edges): :func:`grasp_goal`, :func:`held_point`;
+2. rotation: the die's yaw relative to the taught die, modulo 90°, in its own plane, from
+   the 2×2 linear part of the map between the two top-face images (a conjugate of a planar
+   rotation, trace 2·cosθ; of the 4 cyclic corner correspondences the one with the
+   smallest |θ|): :func:`relative_yaw`. It is applied through the joint that turns the
+   tool about its vertical axis, the flange joint (J6), which leaves the tool centre point
+   in place, so the translation found before still holds after it;
+3. the hover above the die is a via point: there the die is measured against the gripper
+   again (the gripper is near it, so the transfer's perspective error is small), the
+   straight-down vector to the grasp taken, the yaw applied, and the gripper descends
+   (Fig. 4.15).
+
+Units: pixels, radians, seconds. Camera order: the active calibration's.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel
+
+from cell.core import control, jacobian
+from cell.core.errors import (
+    GraspFailed,
+    LimitViolation,
+    ObjectNotFound,
+    TargetUnknown,
+    TargetUnreachable,
+)
+from cell.core.safety import check_joint_target
+from cell.core.types import FloatArray
+from cell.runtime.coordinator import CellRuntime
+from cell.runtime.dice_view import Die
+
+__all__ = [
+    "GraspReport",
+    "MoveReport",
+    "PlacedReport",
+    "Primitives",
+    "TaughtGrasp",
+    "grasp_goal",
+    "held_point",
+    "relative_yaw",
+]
+
+ProgressFn = Callable[..., None]
+
+HOVER_EDGES = 2.0  # the hover via point: this many die edges above the grasp
+CORRECT_PX = 0.3  # at the hover, a mismatch above this (px) is corrected before descending
+YAW_JOINT = 5  # J6, the flange joint: turns the tool about its own (vertical) axis
+_SIM_FOV_DEG = 30.0  # a simulated camera's field of view when its config gives none
+MAX_JOINT_STEP_RAD = math.radians(75.0)  # beyond this, J's linear prediction is not trusted
+
+
+class MoveReport(BaseModel):
+    """One servo move of a job: its final residual and how long it took."""
+
+    step: str
+    die: str | None
+    residual_px: float
+    duration_s: float
+    state: str
+
+
+class GraspReport(BaseModel):
+    """One grasp: the die aimed at and what the gripper holds (the cell's label)."""
+
+    die: str
+    holding: str | None
+    closed: bool
+
+
+class PlacedReport(BaseModel):
+    """One die put down: level 0 is on the place, level n on the n-th die."""
+
+    die: str
+    level: int
+
+
+@dataclass(frozen=True)
+class TaughtGrasp:
+    """A grasp taught by showing at a die: per camera the marker's dots M_g (4, 2) and the
+    die's top-face centre c₀ (2,), corners (4, 2), vertical edge (2,) and top area, px."""
+
+    name: str
+    cameras: list[str]
+    marker: FloatArray  # (k, 4, 2)
+    center: FloatArray  # (k, 2)
+    corners: FloatArray  # (k, 4, 2)
+    edge: FloatArray  # (k, 2), top corner to bottom corner (down)
+
+    @classmethod
+    def load(cls, rt: CellRuntime, name: str) -> TaughtGrasp:
+        """The grasp target ``name``, in the active calibration's camera order.
+
+        Raises:
+            TargetUnknown: no such target, or it was not taught at a die.
+        """
+        rec = rt.store.get_target(name)
+        if rec is None:
+            raise TargetUnknown(f"there is no taught target named {name!r}", name=name)
+        if rec.object is None or rec.object.get("kind") != "dice":
+            raise TargetUnknown(
+                f"target {name!r} was not taught at a die: teach it with "
+                '{"name": ..., "object": "dice"} at a grasp pose',
+                name=name,
+            )
+        cams = rt._active_calibration().cameras
+        missing = [c for c in cams if c not in rec.cameras or c not in rec.object["views"]]
+        if missing:
+            raise TargetUnknown(
+                f"target {name!r} has no image from camera(s) {', '.join(missing)}",
+                name=name,
+                cameras=missing,
+            )
+        views = rec.object["views"]
+        pts = np.asarray(rec.points, dtype=float)
+        return cls(
+            name=name,
+            cameras=cams,
+            marker=np.stack([pts[rec.cameras.index(c)] for c in cams]),
+            center=np.array([views[c]["center"] for c in cams], dtype=float),
+            corners=np.array([views[c]["corners"] for c in cams], dtype=float),
+            edge=np.array([views[c]["edge"] for c in cams], dtype=float),
+        )
+
+
+# --- the geometry (pure) ----------------------------------------------------------------
+
+
+def _affine(src: FloatArray, dst: FloatArray) -> FloatArray:
+    """The least-squares 2-D affine map (3×3) taking points ``src`` (N, 2) to ``dst``."""
+    a = np.column_stack([src, np.ones(len(src))])
+    sol, *_ = np.linalg.lstsq(a, dst, rcond=None)
+    m = np.eye(3)
+    m[:2, :] = sol.T
+    return m
+
+
+def held_point(taught: FloatArray, center0: FloatArray, marker: FloatArray) -> FloatArray:
+    """Where the held die's top-face centre appears (2,) px, for a marker image (4, 2).
+
+    The taught die's top centre ``center0`` carried by the affine map from the taught
+    marker image ``taught`` to ``marker``: exact for the part of the offset in the marker's
+    plane; the part along the marker's normal (the fingers are behind the plate) is
+    carried only by the map's translation and scale.
+    """
+    m = _affine(taught, marker)
+    out: FloatArray = m[:2, :2] @ center0 + m[:2, 2]
+    return out
+
+
+def grasp_goal(
+    taught: FloatArray, center0: FloatArray, aim: FloatArray, scale: float
+) -> FloatArray:
+    """The marker image (4, 2) px that puts the held die's top centre at ``aim`` (2,),
+    the taught image shifted there and scaled by ``scale`` about it (depth): eq. 3.8's
+    translation and dilation, without its rotation."""
+    out: FloatArray = aim + scale * (taught - center0)
+    return out
+
+
+def relative_yaw(corners0: FloatArray, corners: FloatArray) -> tuple[float, float]:
+    """A die's yaw in its top-face plane relative to the taught die's, modulo 90° (rad),
+    from their top-face images (4, 2) px, and the fit's residual (px).
+
+    The 2×2 linear part L of the affine map from one top-face image to the other is a
+    conjugate P·R(θ)·P⁻¹ of a rotation (times a scale): tr L / √det L = 2 cos θ and
+    det(L/√det L − cos θ·I) = sin²θ, the sign of sin θ that of L₁₀ − L₀₁ (image axes, y
+    down). Of the 4 cyclic corner correspondences the one with the smallest |θ| is taken.
+    The angle is in image coordinates: a camera above the table sees a yaw that turns
+    counter-clockwise from above as a negative angle.
+    """
+    best = (math.inf, math.inf)
+    for k in range(4):
+        dst = np.roll(corners, -k, axis=0)
+        m = _affine(corners0, dst)
+        lin = m[:2, :2]
+        det = float(np.linalg.det(lin))
+        if det <= 0:
+            continue
+        n = lin / math.sqrt(det)
+        c = 0.5 * float(np.trace(n))
+        s2 = float(np.linalg.det(n - c * np.eye(2)))
+        s = math.copysign(math.sqrt(max(s2, 0.0)), float(n[1, 0] - n[0, 1]))
+        theta = math.atan2(s, c)
+        res = float(np.sqrt(np.mean(np.sum((corners0 @ m[:2, :2].T + m[:2, 2] - dst) ** 2, 1))))
+        if abs(theta) < abs(best[0]):
+            best = (theta, res)
+    return best
+
+
+def sight_azimuth(
+    point: FloatArray, focal_px: float, centre: FloatArray, cos_elevation: float
+) -> float:
+    """The horizontal direction (rad, positive towards the image's right) of the line of
+    sight through image point ``point`` (px), relative to the optical axis's, for a
+    camera without roll; ``cos_elevation`` is the cosine of that line's angle below the
+    horizontal (from the die's own image: :func:`cos_elevation`)."""
+    d = np.array([(point[0] - centre[0]) / focal_px, (point[1] - centre[1]) / focal_px, 1.0])
+    lateral = float(d[0] / np.linalg.norm(d))
+    return math.asin(max(-1.0, min(1.0, lateral / max(cos_elevation, 1e-6))))
+
+
+def cos_elevation(corners: FloatArray, edge: FloatArray) -> float:
+    """Cosine of the angle below the horizontal at which a camera sees a die, from its
+    top-face corners (4, 2) and vertical edge (2,) px: the top edges' horizontal image
+    components are not foreshortened (s² = a_x² + b_x²), the vertical edge is, by cos."""
+    a = corners[1] - corners[0]
+    b = corners[3] - corners[0]
+    side = math.hypot(float(a[0]), float(b[0]))
+    return max(0.05, min(1.0, float(np.linalg.norm(edge)) / max(side, 1e-9)))
+
+
+def _up(die_edge: FloatArray) -> FloatArray:
+    """The image of one die edge upwards (2,) px from its vertical edge (drawn downwards)."""
+    out: FloatArray = -np.asarray(die_edge, dtype=float)
+    return out
+
+
+# --- the primitives -------------------------------------------------------------------------
+
+
+class Primitives:
+    """The §4.4 primitives on a running cell, inside a job (see the module docstring).
+
+    Args:
+        rt: the runtime; the job holds its motion lock.
+        progress: the job's progress callback, ``progress(step, **details)``.
+    """
+
+    def __init__(self, rt: CellRuntime, progress: ProgressFn) -> None:
+        self.rt = rt
+        self.progress = progress
+        self.moves: list[MoveReport] = []
+        self.grasps: list[GraspReport] = []
+        self.cameras = rt._active_calibration().cameras
+
+    # 10 J = do_testmovements
+    async def do_testmovements(self, *, fresh: bool = False) -> jacobian.JacobianEstimate:
+        """The Jacobian J near where the robot stands: the active calibration's, or new test
+        movements from here when ``fresh`` (the thesis calibrates before each task)."""
+        if fresh:
+            self.progress("do_testmovements")
+            await self.rt.calibrate_now({})
+        return self.rt._active_calibration().estimate
+
+    # 20 object = vision_find_gripper
+    async def find_gripper(self) -> FloatArray:
+        """The marker's image now (k, 4, 2) px, in the calibration's camera order."""
+        return await self.rt.stills.fresh_points(self.cameras)
+
+    # 30 dice = vision_find_dice
+    async def find_dice(self) -> list[Die]:
+        """The dice the cameras see now, each matched across cameras, with the last
+        unoccluded view of each."""
+        await self.rt.look_for_dice()
+        return self.rt.dice_view.dice()
+
+    # 40 affinetrans = determine_affine_transformation(object, dice)
+    def determine_affine_transformation(
+        self,
+        gripper: FloatArray,
+        die: Die,
+        grasp: TaughtGrasp,
+        *,
+        above_edges: float = 0.0,
+    ) -> FloatArray:
+        """The marker image (k, 4, 2) px that brings the held die's top centre onto
+        ``die``'s top centre, raised by ``above_edges`` die edges: eq. 3.8's translation
+        and scale (the die's image size against the taught die's), not its rotation.
+
+        Raises:
+            ObjectNotFound: a camera has no view of the die, or no vertical edge of it.
+        """
+        out = []
+        for i, cam in enumerate(self.cameras):
+            v = die.views.get(cam)
+            if v is None or v.edge is None:
+                raise ObjectNotFound(
+                    f"{die.label} is not seen (or shows no side) in camera {cam}",
+                    die=die.label,
+                    cameras=[cam],
+                )
+            scale = float(np.linalg.norm(v.edge) / np.linalg.norm(grasp.edge[i]))
+            aim = v.center + above_edges * _up(v.edge)
+            out.append(grasp_goal(grasp.marker[i], grasp.center[i], aim, scale))
+        del gripper  # the goal is absolute: the servo starts from wherever the gripper is
+        return np.stack(out)
+
+    def die_yaw(self, die: Die, grasp: TaughtGrasp) -> float:
+        """The flange-joint turn (rad) that squares the gripper to ``die`` as it was to the
+        taught die: the die's yaw relative to the taught die's, modulo 90°.
+
+        Per camera, the top-face images give the yaw relative to the line of sight
+        (:func:`relative_yaw`, negative for a counter-clockwise turn seen from above, as
+        a camera above the table sees it); the line of sight to the die is turned from
+        the one to the taught die by the difference of their :func:`sight_azimuth`
+        (perspective: a die 0.3 m to the side at 2.5 m is seen 7° from another side).
+        The cameras' values are averaged, weighted by top-face area. A turn of J6 by +x
+        turns a tool pointing down by −x about the vertical, the same sense as the image
+        angle, so the turn is the image angle plus the sight-line correction.
+        """
+        num = den = 0.0
+        for i, cam in enumerate(self.cameras):
+            v = die.views[cam]
+            theta, _ = relative_yaw(grasp.corners[i], v.corners)
+            f = focal_px(self.rt, cam)
+            if f is not None and v.edge is not None:
+                w, h = self.rt.cameras[cam].resolution
+                c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+                a0 = sight_azimuth(
+                    grasp.center[i], f, c, cos_elevation(grasp.corners[i], grasp.edge[i])
+                )
+                a1 = sight_azimuth(v.center, f, c, cos_elevation(v.corners, v.edge))
+                theta += a1 - a0
+            num += v.top_area_px * theta
+            den += v.top_area_px
+        return num / den
+
+    async def check_reach(self, goal: FloatArray, what: str) -> None:
+        """Refuse a goal before any motion towards it when the cell's own measurements say
+        it is out of reach: the marker would leave a camera's image, or the joint motion
+        J predicts (q + J⁺·ΔA) exceeds the joint limits or the range J can be trusted in.
+
+        Raises:
+            TargetUnreachable: naming ``what`` and why.
+        """
+        rt = self.rt
+        for i, cam in enumerate(self.cameras):
+            w, h = rt.cameras[cam].resolution
+            p = goal[i]
+            if (p < 0).any() or (p[:, 0] > w - 1).any() or (p[:, 1] > h - 1).any():
+                raise TargetUnreachable(
+                    f"{what} is out of reach: the marker would leave camera {cam}'s image there",
+                    camera=cam,
+                )
+        cal = rt._active_calibration()
+        start = control.affine_pose(cal.reference, await self.find_gripper())
+        aim = control.affine_pose(cal.reference, goal)
+        dq = cal.estimate.pinv @ (aim - start)  # J's first-order prediction
+        q = (await rt.robot.state()).q
+        worst = float(np.max(np.abs(dq)))
+        if worst > MAX_JOINT_STEP_RAD:
+            raise TargetUnreachable(
+                f"{what} is out of reach: J predicts a {math.degrees(worst):.0f}° joint motion, "
+                f"beyond the {math.degrees(MAX_JOINT_STEP_RAD):.0f}° its calibration is "
+                "trusted for",
+                predicted_deg=[math.degrees(x) for x in dq],
+            )
+        try:
+            check_joint_target(rt.limits, q + dq, what=what)
+        except LimitViolation as exc:
+            raise TargetUnreachable(
+                f"{what} is out of reach: {exc.message}",
+                predicted_deg=[math.degrees(x) for x in q + dq],
+            ) from exc
+
+    # 60 move(object, affinetrans, time, J)
+    async def move(
+        self,
+        gripper: FloatArray | None,
+        affinetrans: FloatArray,
+        time_s: float,
+        j: jacobian.JacobianEstimate | None = None,
+        *,
+        via: Sequence[FloatArray] = (),
+        step: str = "move",
+        die: str | None = None,
+    ) -> MoveReport:
+        """Servo the marker from where it is (``gripper``, or its image now) through the
+        ``via`` marker images to ``affinetrans`` (each (k, 4, 2) px), ``time_s`` per
+        segment, on the active calibration's J (``j`` is the one it returns).
+
+        Each segment is one servo move that settles on its via point before the next.
+        """
+        del gripper  # the runtime measures the start itself
+        report = None
+        for k, wanted in enumerate([*via, affinetrans]):
+            name = step if k == len(via) else f"{step}:via{k}"
+            self.progress(name, die=die)
+            goal = await self.reachable(wanted, j)
+            res = await self.rt.servo_points_now(
+                goal, duration_s=time_s, profile="min_jerk", progress={}
+            )
+            report = MoveReport(
+                step=name,
+                die=die,
+                residual_px=res.residual_px,
+                duration_s=res.duration_s,
+                state="succeeded",
+            )
+            self.moves.append(report)
+        assert report is not None
+        return report
+
+    async def reachable(
+        self, wanted: FloatArray, j: jacobian.JacobianEstimate | None = None
+    ) -> FloatArray:
+        """The part of a goal image (k, 4, 2) px that a joint motion makes, to first order:
+        A_now + J·J⁺·(A_wanted − A_now). A goal built from the images (a die's translation
+        and scale carried to the marker) is not exactly the image of any pose (perspective
+        changes the marker's foreshortening with the line of sight); the servo would never
+        settle on what no motion reaches."""
+        cal = self.rt._active_calibration()
+        est = j or cal.estimate
+        now = control.affine_pose(cal.reference, await self.find_gripper())
+        aim = control.affine_pose(cal.reference, wanted)
+        dq = est.pinv @ (aim - now)  # J's weighted least squares over all modes
+        return control.pose_points(cal.reference, now + est.jacobian @ dq)
+
+    async def shift(self, delta: FloatArray, time_s: float, *, step: str, die: str | None) -> None:
+        """Translate the marker's image by ``delta`` (k, 2) px from where it is now: a
+        straight line of the tool (a pure translation moves every attached point alike)."""
+        now = await self.find_gripper()
+        await self.move(now, now + delta[:, None, :], time_s, step=step, die=die)
+
+    async def turn(self, angle: float, *, die: str | None) -> None:
+        """Turn the tool about its own axis by ``angle`` (rad) with the flange joint."""
+        self.progress("turn", die=die, angle_deg=math.degrees(angle))
+        delta = [0.0] * 6
+        delta[YAW_JOINT] = math.degrees(angle)
+        await self.rt.jog_now(None, delta)
+
+    async def grip(self, die: str) -> GraspReport:
+        """Close the gripper on ``die``.
+
+        Raises:
+            GraspFailed: it closed on nothing (the report is kept).
+        """
+        self.progress("grip", die=die)
+        try:
+            res = await self.rt.grip_now(True)
+        except GraspFailed:
+            self.grasps.append(GraspReport(die=die, holding=None, closed=True))
+            raise
+        report = GraspReport(die=die, holding=die if res.holding else None, closed=res.closed)
+        self.grasps.append(report)
+        return report
+
+    async def release(self) -> None:
+        """Open the gripper."""
+        self.progress("release")
+        await self.rt.grip_now(False)
+
+    async def wait(self, seconds: float) -> None:
+        """Wait on the cell clock (s)."""
+        self.progress("wait", seconds=seconds)
+        await self.rt.wait_now(seconds)
+
+    # --- composite: approach a die and grasp it ----------------------------------------
+
+    def held(self, grasp: TaughtGrasp, marker: FloatArray) -> FloatArray:
+        """Where the held die's top centre appears now (k, 2) px."""
+        return np.stack(
+            [
+                held_point(grasp.marker[i], grasp.center[i], marker[i])
+                for i in range(len(self.cameras))
+            ]
+        )
+
+    async def align_above(
+        self,
+        grasp: TaughtGrasp,
+        target: Die,
+        above_edges: float,
+        time_s: float,
+        *,
+        step: str,
+        die: str,
+        offset_edges: float = 0.0,
+    ) -> FloatArray:
+        """At the hover, measure the target die against the gripper and correct until the
+        held die's top centre is ``above_edges`` (+ ``offset_edges``) edges above the
+        target's top centre; returns the straight-down shift (k, 2) px to ``offset_edges``
+        above it."""
+        for attempt in range(3):
+            dice = await self.find_dice()
+            target = next((d for d in dice if d.label == target.label), target)
+            marker = await self.find_gripper()
+            held = self.held(grasp, marker)
+            tops = np.stack([target.views[c].center for c in self.cameras])
+            ups = np.stack([_up(edge_of(target, c)) for c in self.cameras])
+            err = tops + (above_edges + offset_edges) * ups - held
+            if float(np.max(np.linalg.norm(err, axis=1))) <= CORRECT_PX or attempt == 2:
+                break
+            await self.move(
+                marker, marker + err[:, None, :], time_s, step=f"{step}:correct", die=die
+            )
+        down: FloatArray = tops + offset_edges * ups - held
+        return down
+
+
+def focal_px(rt: CellRuntime, camera: str) -> float | None:
+    """The camera's focal length (px) from its configured model (``focal_px``, or
+    ``fov_deg`` over the image height): a datasheet figure, not a hand-eye calibration;
+    None when the config gives neither."""
+    for cfg in rt.config.cameras:
+        if cfg.name != camera:
+            continue
+        f = getattr(cfg, "focal_px", None)
+        if f:
+            return float(f)
+        res = getattr(cfg, "resolution", None)
+        if res is None or not hasattr(cfg, "fov_deg"):
+            return None
+        fov = float(cfg.fov_deg or _SIM_FOV_DEG)
+        return float(res[1]) / 2.0 / math.tan(math.radians(fov) / 2.0)
+    return None
+
+
+def edge_of(die: Die, cam: str) -> FloatArray:
+    e = die.views[cam].edge
+    if e is None:
+        raise ObjectNotFound(f"{die.label} shows no side in camera {cam}", die=die.label)
+    return e
