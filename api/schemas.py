@@ -359,13 +359,25 @@ class Joints(_Response):
 
 
 class TeachRequest(_Request):
-    """Teach-by-showing: the marker image now, per camera, becomes a named target."""
+    """Teach-by-showing: the marker image now, per camera, becomes a named target.
+
+    With ``object: "dice"`` the gripper stands at a grasp pose at one die: the die nearest
+    the gripper (its image from before the fingers hid it) is stored with the marker's
+    image, the relation between the two, which a job applies to any die found.
+    """
 
     model_config = ConfigDict(
-        extra="forbid", strict=True, json_schema_extra={"examples": [{"name": "above_dice1"}]}
+        extra="forbid",
+        strict=True,
+        json_schema_extra={
+            "examples": [{"name": "above_dice1"}, {"name": "grasp", "object": "dice"}]
+        },
     )
 
     name: TargetName
+    object: Literal["dice"] | None = Field(
+        None, description='"dice": taught at a grasp pose at a die (teach-by-showing, §3.2)'
+    )
 
 
 class Target(_Response):
@@ -378,6 +390,11 @@ class Target(_Response):
     affine: list[float] = Field(description="6 algebra coordinates per camera")
     points: list[list[list[float]]] = Field(description="per camera, 4×2 marker points (px)")
     joints_deg: list[float] = Field(description="joints when taught (for the record only)")
+    object: dict[str, Any] | None = Field(
+        None,
+        description="for a target taught at a die: the die's image per camera (top-face "
+        "centre, corners, vertical edge, px); null for a pose",
+    )
 
 
 class TargetList(_Response):
@@ -655,7 +672,27 @@ class SimObject(BaseModel):
 
     pose: list[list[float]] = Field(description="4×4 pose in the world (m)")
     size_m: float | list[float]
-    color: str
+    color: str | list[float]
+    grasp_joints_deg: list[float] | None = Field(
+        default=None,
+        description="dice only: the operator's stand-in, 6 joint angles (deg) that grasp "
+        "it from above, or null where unreachable",
+    )
+
+
+class SimPlace(BaseModel):
+    """A place of the simulated scene: a thin flat pad on the table."""
+
+    model_config = ConfigDict(extra="allow")
+
+    pose: list[list[float]] = Field(description="4×4 pose of the pad's top-face centre (m)")
+    size_m: list[float] = Field(description="[x, y] extents of the pad (m)")
+    thickness_m: float
+    color: str | list[float]
+    grasp_joints_deg: list[float] | None = Field(
+        description="the operator's stand-in: 6 joint angles (deg) that hold a die with its "
+        "bottom resting on the pad, or null where unreachable"
+    )
 
 
 class SimGripper(BaseModel):
@@ -694,5 +731,6 @@ class SimTruth(BaseModel):
     marker_in_view: dict[str, bool]
     dice: dict[str, SimObject]
     clutter: dict[str, SimObject]
+    places: dict[str, SimPlace] = Field(default_factory=dict)
     gripper: SimGripper
     cameras: dict[str, SimCamera]
