@@ -19,7 +19,7 @@ from api.events import EventStreamResponse, event_stream
 from cell.core.errors import DriverUnavailable, TargetUnknown
 from cell.core.states import State
 from cell.runtime.coordinator import CellRuntime
-from cell.runtime.steps import Via, check_ready, parse_steps
+from cell.runtime.steps import Via
 from cell.runtime.store import JobRecord, TargetRecord
 from tasks.registry import TaskSpec, start_task
 
@@ -359,14 +359,15 @@ def build_router(*, with_sim: bool) -> APIRouter:
         _check_goal(rt, affine, "body.affine")
         _check_goal(rt, relative, "body.relative")
         for i, v in enumerate(body.via):
-            _check_goal(rt, v.affine, f"body.via.{i}.affine")
+            if isinstance(v, s.ViaAffine):
+                _check_goal(rt, v.affine, f"body.via.{i}.affine")
         rec = rt.start_move(
             target=target,
             affine=affine,
             relative=relative,
             duration_s=body.duration_s,
             profile=body.profile,
-            via=[Via(target=v.target, affine=v.affine, share=v.share) for v in body.via],
+            via=[Via.model_validate(v.model_dump()) for v in body.via],
         )
         return _accepted(rec, response)
 
@@ -407,13 +408,7 @@ def build_router(*, with_sim: bool) -> APIRouter:
                     _check_goal(rt, st[field], f"body.steps.{i}.{field}")
             for j, v in enumerate(st.get("via", [])):
                 _check_goal(rt, v.get("affine"), f"body.steps.{i}.via.{j}.affine")
-        typed = parse_steps(steps)  # the API's models are stricter: this cannot fail
-        check_ready(
-            typed,
-            known=lambda name: rt.store.get_target(name) is not None,
-            calibrated=rt.store.active_calibration() is not None,
-        )
-        return _accepted(rt.start_steps(typed), response)
+        return _accepted(rt.start_steps(steps), response)
 
     @p.get("/tasks", tags=["jobs"], summary="The tasks POST /jobs runs, with their parameters")
     async def tasks(request: Request) -> s.TaskList:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, model_validator
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag
 
 # --- shared value types ---------------------------------------------------------------------
 
@@ -426,26 +426,30 @@ class GripResult(_Response):
 # --- moves ----------------------------------------------------------------------------------
 
 
-class ViaPoint(_Request):
-    """A pose the move passes through on the way: a taught target or an affine pose, with
-    the share of the move's duration spent reaching it from the pose before."""
+_SHARE_DESCRIPTION = (
+    "fraction of duration_s for the segment that ends here; the segments without a share "
+    "split what the others leave equally (the shares must add up to less than 1)"
+)
+Share = Annotated[
+    float | None, Field(gt=0.0, lt=1.0, allow_inf_nan=False, description=_SHARE_DESCRIPTION)
+]
 
-    target: TargetName | None = None
-    affine: AffineVector | None = None
-    share: float | None = Field(
-        None,
-        gt=0.0,
-        lt=1.0,
-        allow_inf_nan=False,
-        description="fraction of duration_s for the segment that ends here; omitted, the "
-        "segments without a share split what the others leave equally",
-    )
 
-    @model_validator(mode="after")
-    def _one_pose(self) -> ViaPoint:
-        if (self.target is None) == (self.affine is None):
-            raise ValueError("a via point needs exactly one of target or affine")
-        return self
+class ViaTarget(_Request):
+    """Pass through a taught target on the way."""
+
+    target: TargetName
+    share: Share = None
+
+
+class ViaAffine(_Request):
+    """Pass through an affine pose (6 per camera, against the reference image)."""
+
+    affine: AffineVector
+    share: Share = None
+
+
+ViaPoint = ViaTarget | ViaAffine
 
 
 class _MoveOptions(_Request):
@@ -457,16 +461,6 @@ class _MoveOptions(_Request):
         description="poses the trajectory passes through, in order (thesis Fig. 4.15: above "
         "the die, then straight down); the reference rests at each with min_jerk",
     )
-
-    @model_validator(mode="after")
-    def _shares_leave_time(self) -> _MoveOptions:
-        given = sum(v.share for v in self.via if v.share is not None)
-        if given >= 1.0:
-            raise ValueError(
-                f"the via points' shares add up to {given:g}; keep their sum below 1, so "
-                "that the move to the goal has time too"
-            )
-        return self
 
 
 class MoveToTarget(_MoveOptions):

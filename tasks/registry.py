@@ -29,7 +29,7 @@ from typing import Any
 
 import pydantic
 
-from cell.core.errors import CellError, TaskUnknown
+from cell.core.errors import CellError, RequestInvalid, TaskUnknown
 from cell.runtime.coordinator import CellRuntime
 from cell.runtime.store import JobRecord
 
@@ -48,10 +48,8 @@ ProgressFn = Callable[..., None]
 """``progress(step: str, **details)``: names the step a task works on now (JSON details)."""
 
 
-class TaskParamsInvalid(CellError):
+class TaskParamsInvalid(RequestInvalid):
     """A task's parameters do not fit its schema; the message names the parameter."""
-
-    code = "VALIDATION_ERROR"
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,8 @@
     Exception
      └── CellError                      code: INTERNAL
           ├── ConfigError               VALIDATION_ERROR   bad config, scene or request
+          ├── RequestInvalid            VALIDATION_ERROR   a request's values do not fit
+          │                                           together (the message names the field)
           ├── LimitViolation            LIMIT_VIOLATION    a move beyond joint/speed limits
           ├── DriverUnavailable         DRIVER_UNAVAILABLE robot or camera link down
           ├── MarkerNotVisible          MARKER_NOT_VISIBLE the tracker lost the marker
@@ -57,6 +59,13 @@ class CellError(Exception):
 
 
 class ConfigError(CellError):
+    code = "VALIDATION_ERROR"
+
+
+class RequestInvalid(CellError):
+    """A request (a job's steps, a task's parameters) the runtime refuses before any
+    motion; unlike a ``ConfigError``, never the server's configuration."""
+
     code = "VALIDATION_ERROR"
 
 

@@ -49,6 +49,7 @@ from cell.core.errors import (
     MoveFault,
     NotCalibrated,
     ObjectNotFound,
+    RequestInvalid,
     TargetNeedsObject,
     TargetUnknown,
 )
@@ -106,6 +107,7 @@ from cell.runtime.steps import (
     TeachResult,
     Via,
     WaitResult,
+    check_ready,
     parse_steps,
 )
 from cell.runtime.store import JobRecord, Store, TargetRecord
@@ -743,7 +745,10 @@ class CellRuntime:
         """
         cal = self._active_calibration()
         goal = self._goal(cal, target, affine, relative, via)
-        trajectory.split_duration(duration_s, [v.share for v in via])
+        try:
+            trajectory.split_duration(duration_s, [v.share for v in via])
+        except ConfigError as exc:
+            raise RequestInvalid(exc.message, field="via") from None
         ctl = self._controller(cal.estimate, len(cal.cameras))
         if goal.check_reach:
             # Refuse at once when the marker's pose is known; the servo checks again.
@@ -983,9 +988,17 @@ class CellRuntime:
         """Run a sequence of steps (calibrate, jog, teach, move, wait, grip, release) as one
         job.
 
-        Raises ``ConfigError`` for an empty sequence or a malformed step, before any motion.
+        Raises, before any motion: ``Busy`` or ``Halted``; ``ConfigError`` for an empty
+        sequence or a malformed step; what :func:`~cell.runtime.steps.check_ready` raises
+        (``NotCalibrated``, ``TargetUnknown``, ``RequestInvalid``).
         """
+        self._check_can_move()
         typed = parse_steps(steps)
+        check_ready(
+            typed,
+            known=lambda name: self.store.get_target(name) is not None,
+            calibrated=self.store.active_calibration() is not None,
+        )
 
         async def body(job: _ActiveJob) -> StepsResult:
             def on_step(i: int, of: int, kind: str) -> None:

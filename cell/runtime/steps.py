@@ -20,7 +20,7 @@ from typing import Annotated, Any, Literal, Protocol
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
-from cell.core.errors import ConfigError, NotCalibrated, TargetUnknown
+from cell.core.errors import ConfigError, NotCalibrated, RequestInvalid, TargetUnknown
 from cell.runtime.calibration import CalibrationResult
 from cell.runtime.results import GripResult, JointsResult
 from cell.runtime.servo_loop import ServoResult
@@ -190,11 +190,12 @@ def check_steps(steps: Sequence[Mapping[str, Any] | BaseModel]) -> None:
 def check_ready(steps: Sequence[Step], *, known: Callable[[str], bool], calibrated: bool) -> None:
     """Refuse, before any motion, a sequence that would fail for want of a target or a
     calibration: a move (or via point) to a target neither taught yet (``known``) nor by an
-    earlier teach step, or a teach or move before any calibrate step on an uncalibrated
-    cell.
+    earlier teach step, a teach or move before any calibrate step on an uncalibrated cell,
+    or via points whose shares leave the move no time for its goal.
 
     Raises:
-        NotCalibrated, TargetUnknown: naming the step (1-based index and kind).
+        NotCalibrated, TargetUnknown, RequestInvalid: naming the step (1-based index and
+            kind).
     """
     taught: set[str] = set()
     for i, st in enumerate(steps, start=1):
@@ -210,6 +211,16 @@ def check_ready(steps: Sequence[Step], *, known: Callable[[str], bool], calibrat
         if isinstance(st, TeachStep):
             taught.add(st.name)
         elif isinstance(st, MoveStep):
+            given = sum(v.share for v in st.via if v.share is not None)
+            if given >= 1.0:
+                raise RequestInvalid(
+                    f"step {i} (move): field 'via': the via points' shares add up to "
+                    f"{given:g}; keep their sum below 1, so that the move to the goal has "
+                    "time too",
+                    step=i,
+                    kind="move",
+                    field="via",
+                )
             names = [("target", st.target)] + [
                 (f"via.{j}.target", v.target) for j, v in enumerate(st.via)
             ]

@@ -31,7 +31,14 @@ def server(calibrated_db: Path, tmp_path_factory: pytest.TempPathFactory) -> Ite
     """A calibrated cell (target 'a' taught) with the example sequences listed."""
     tmp = tmp_path_factory.mktemp("client")
     shutil.copy(calibrated_db, tmp / "cell.db")
-    srv = start_server(cell_config(tmp, tasks={"dirs": [str(ROOT / "examples/sequences")]}))
+    # shorter settles and teaches than the defaults keep the test quick (virtual time)
+    config = cell_config(
+        tmp,
+        tasks={"dirs": [str(ROOT / "examples/sequences")]},
+        control={"settle_s": 1.0},
+        calibration={"teach_frames": 30},
+    )
+    srv = start_server(config)
     yield srv
     srv.client.close()
     srv.thread.stop()
@@ -62,6 +69,7 @@ def test_refusals_carry_the_apis_code_and_nothing_moves(cell: Cell) -> None:
     with pytest.raises(CellApiError) as e:
         cell.move("a", via=[{"target": "a", "share": 0.7}, {"target": "a", "share": 0.3}])
     assert e.value.code == "VALIDATION_ERROR" and "keep their sum below 1" in e.value.message
+    assert e.value.status == 422
     with pytest.raises(CellApiError) as e:
         cell.run_steps([{"step": "move", "target": "a", "via": [{"target": "b"}]}])
     assert e.value.code == "TARGET_UNKNOWN" and e.value.details["field"] == "via.0.target"

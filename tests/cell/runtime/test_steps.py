@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from cell.core.errors import ConfigError, NotCalibrated, TargetUnknown
+from cell.core.errors import ConfigError, NotCalibrated, RequestInvalid, TargetUnknown
 from cell.runtime.coordinator import CellRuntime
 from cell.runtime.pipeline import Measurement
 from cell.runtime.steps import MoveStep, ReleaseStep, Via, check_ready, check_steps, parse_steps
@@ -129,3 +129,11 @@ def test_a_steps_job_passes_through_its_via_point_and_reports_each_steps_result(
         # and at the move's two ends (home)
         off_b = np.linalg.norm(path - np.asarray(b.points[c]), axis=2).max(axis=1)
         assert off_b.min() < 1.0 and min(off_b[0], off_b[-1]) > 10.0, (cam, off_b.min())
+
+
+def test_via_shares_that_leave_the_goal_no_time_are_refused_by_step() -> None:
+    steps = parse_steps(
+        [{"step": "move", "target": "a", "via": [{"target": "a", "share": 0.5}] * 2}]
+    )
+    with pytest.raises(RequestInvalid, match=r"step 1 \(move\): field 'via': .* add up to 1"):
+        check_ready(steps, known={"a"}.__contains__, calibrated=True)
