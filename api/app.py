@@ -217,7 +217,9 @@ with uncalibrated cameras, on the Lie group of 2-D affine maps.
 
 **Jobs.** `POST /calibrate`, `POST /move` and `POST /jobs` answer 202 with `{{job_id, href}}`;
 poll `href`, or cancel with `POST /jobs/{{id}}/cancel`. One motion job runs at a time; a
-second gets 409 `BUSY`.
+second gets 409 `BUSY`. `GET /tasks` lists the tasks that `POST /jobs {{"task", "params"}}`
+runs (the built-in jobs and the users' sequence files) with their parameters' JSON schemas;
+a job's progress names its current step, and each step is a `job` event on `/events`.
 
 **Units.** Joints in degrees; affine poses in the algebra coordinates of GA(2), 6 per camera
 (x, y in px; rotation in rad; dilation and two shears, log-scale); times in seconds.

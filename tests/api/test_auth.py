@@ -14,7 +14,7 @@ from api.auth import ApiToken, resolve_token
 from cell.core.errors import ConfigError
 from tests.api.conftest import AUTH, TOKEN, Server, cell_config, error_of
 
-# DESIGN.md's contract table (plus POST /grip): every row must be served.
+# DESIGN.md's contract table (plus POST /grip and GET /tasks): every row must be served.
 CONTRACT = {
     ("GET", "/health"),
     ("GET", "/status"),
@@ -35,6 +35,7 @@ CONTRACT = {
     ("GET", "/events"),
     ("GET", "/sim/truth"),
     ("POST", "/grip"),
+    ("GET", "/tasks"),
 }
 
 
