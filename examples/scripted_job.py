@@ -40,7 +40,7 @@ def run(cell: Cell) -> dict[str, Any]:
     above = list(taught["affine"])
     for c in range(len(taught["cameras"])):
         above[6 * c + 1] -= ABOVE_PX
-    move = cell.move("scripted_pose", via=[{"affine": above, "share": 0.6}], duration_s=3.0)
+    move = cell.move("scripted_pose", via=[{"affine": above, "share": 0.6}], duration_s=2.0)
     out["move_residual_px"] = move["result"]["residual_px"]
     print(f"move via {ABOVE_PX:g} px above: residual {out['move_residual_px']:.3f} px")
 

@@ -7,7 +7,7 @@ summary: Teach where the robot stands, servo to the goal through a point above i
 params:
   goal: {type: target, description: the taught target to visit}
   above: {type: affine, default: [0, -20, 0, 0, 0, 0, 0, -20, 0, 0, 0, 0],
-          description: "a pose 20 px up in both cameras, passed on the way"}
+          description: "passed on the way: the reference pose, 20 px up in both images"}
   dwell_s: {type: number, default: 0.5, description: how long to stay at the goal (s)}
   label: {type: string, default: start}
 steps:
@@ -15,7 +15,7 @@ steps:
   - step: move
     target: "${goal}"
     via: [{affine: "${above}", share: 0.6}]
-    duration_s: 3.0
+    duration_s: 2.0
   - {step: wait, seconds: "${dwell_s}"}
   - {step: release}
-  - {step: move, target: "${label}_pose", duration_s: 2.0}
+  - {step: move, target: "${label}_pose", duration_s: 1.5}
