@@ -21,6 +21,7 @@ from api.errors import ERROR_CODES, error_response, install_error_handlers
 from api.routes import build_router
 from cell.config import CellConfig
 from cell.runtime.coordinator import BuiltCell, build_runtime
+from tasks.sequence import catalogue
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +78,8 @@ def create_app(
     app.state.startup_error = None
     app.state.truth = None
     app.state.token = api_token
+    # the users' sequence files are checked now: a bad one stops the server, with its path
+    app.state.tasks = catalogue(config.tasks.dirs)
     install_error_handlers(app)
     app.include_router(build_router(with_sim=config.driver == "sim"))
     _use_error_body_in_openapi(app)
@@ -214,7 +217,9 @@ with uncalibrated cameras, on the Lie group of 2-D affine maps.
 
 **Jobs.** `POST /calibrate`, `POST /move` and `POST /jobs` answer 202 with `{{job_id, href}}`;
 poll `href`, or cancel with `POST /jobs/{{id}}/cancel`. One motion job runs at a time; a
-second gets 409 `BUSY`.
+second gets 409 `BUSY`. `GET /tasks` lists the tasks that `POST /jobs {{"task", "params"}}`
+runs (the built-in jobs and the users' sequence files) with their parameters' JSON schemas;
+a job's progress names its current step, and each step is a `job` event on `/events`.
 
 **Units.** Joints in degrees; affine poses in the algebra coordinates of GA(2), 6 per camera
 (x, y in px; rotation in rad; dilation and two shears, log-scale); times in seconds.

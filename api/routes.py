@@ -16,10 +16,12 @@ from api import schemas as s
 from api.auth import bearer_scheme, check_request
 from api.errors import ERROR_CODES, ApiError, jsonable
 from api.events import EventStreamResponse, event_stream
-from cell.core.errors import DriverUnavailable, NotCalibrated, TargetUnknown, TaskUnknown
+from cell.core.errors import DriverUnavailable, TargetUnknown
 from cell.core.states import State
 from cell.runtime.coordinator import CellRuntime
+from cell.runtime.steps import Via
 from cell.runtime.store import JobRecord, TargetRecord
+from tasks.registry import TaskSpec, start_task
 
 # One server-sent event as a client parses it: every field is text, ``data`` holds JSON.
 _SSE_EVENT_SCHEMA: dict[str, object] = {
@@ -146,6 +148,7 @@ def _target_out(rec: TargetRecord) -> s.Target:
                 "affine": rec.affine,
                 "points": rec.points,
                 "joints_deg": [math.degrees(x) for x in rec.joints],
+                "object": rec.object,
             }
         )
     )
@@ -273,10 +276,12 @@ def build_router(*, with_sim: bool) -> APIRouter:
         "/teach",
         tags=["teaching"],
         summary="Store the current marker image, per camera, as a named target",
-        responses=_errors(*_BODY, "BUSY", "NOT_CALIBRATED", "MARKER_NOT_VISIBLE"),
+        responses=_errors(
+            *_BODY, "BUSY", "NOT_CALIBRATED", "MARKER_NOT_VISIBLE", "OBJECT_NOT_FOUND"
+        ),
     )
     async def teach(request: Request, body: s.TeachRequest) -> s.Target:
-        return _target_out(await _runtime(request).teach(body.name))
+        return _target_out(await _runtime(request).teach(body.name, body.object))
 
     @p.get("/targets", tags=["teaching"], summary="Taught targets")
     async def targets(request: Request) -> s.TargetList:
@@ -319,6 +324,7 @@ def build_router(*, with_sim: bool) -> APIRouter:
                 "NOT_CALIBRATED",
                 "TARGET_UNKNOWN",
                 "TARGET_UNREACHABLE",
+                "TARGET_NEEDS_OBJECT",
                 "UNSTABLE_GAIN",
             ),
         },
@@ -352,12 +358,16 @@ def build_router(*, with_sim: bool) -> APIRouter:
         relative = list(body.relative) if isinstance(body, s.MoveRelative) else None
         _check_goal(rt, affine, "body.affine")
         _check_goal(rt, relative, "body.relative")
+        for i, v in enumerate(body.via):
+            if isinstance(v, s.ViaAffine):
+                _check_goal(rt, v.affine, f"body.via.{i}.affine")
         rec = rt.start_move(
             target=target,
             affine=affine,
             relative=relative,
             duration_s=body.duration_s,
             profile=body.profile,
+            via=[Via.model_validate(v.model_dump()) for v in body.via],
         )
         return _accepted(rec, response)
 
@@ -366,7 +376,10 @@ def build_router(*, with_sim: bool) -> APIRouter:
         tags=["jobs"],
         status_code=202,
         summary="Run a named task, or a sequence of steps, as one job",
-        responses={**_ACCEPTED, **_errors(*_BODY, *_MOTION, "TASK_UNKNOWN", "NOT_CALIBRATED")},
+        responses={
+            **_ACCEPTED,
+            **_errors(*_BODY, *_MOTION, "TASK_UNKNOWN", "TARGET_UNKNOWN", "NOT_CALIBRATED"),
+        },
     )
     async def start_job(
         request: Request,
@@ -386,25 +399,26 @@ def build_router(*, with_sim: bool) -> APIRouter:
     ) -> s.JobAccepted:
         rt = _runtime(request)
         if isinstance(body, s.TaskJob):
-            raise TaskUnknown(
-                f"there is no task named {body.task!r}: the task library is empty so far; "
-                "send {'steps': [...]} instead",
-                task=body.task,
-                known=[],
-            )
-        steps = [st.model_dump() for st in body.steps]
+            rec = start_task(rt, body.task, body.params, request.app.state.tasks)
+            return _accepted(rec, response)
+        steps = [st.model_dump(exclude_none=True) for st in body.steps]
         for i, st in enumerate(steps):
             for field in ("affine", "relative"):
                 if st.get(field) is not None:
                     _check_goal(rt, st[field], f"body.steps.{i}.{field}")
-        if rt.store.active_calibration() is None and any(
-            st["step"] in ("teach", "move") for st in _until_calibrate(steps)
-        ):
-            raise NotCalibrated(
-                "a teach or move step comes before any calibrate step, and the cell is not "
-                "calibrated yet"
-            )
+            for j, v in enumerate(st.get("via", [])):
+                _check_goal(rt, v.get("affine"), f"body.steps.{i}.via.{j}.affine")
         return _accepted(rt.start_steps(steps), response)
+
+    @p.get("/tasks", tags=["jobs"], summary="The tasks POST /jobs runs, with their parameters")
+    async def tasks(request: Request) -> s.TaskList:
+        specs: dict[str, TaskSpec] = request.app.state.tasks
+        return s.TaskList(
+            tasks=[
+                s.TaskInfo(name=t.name, summary=t.summary, source=t.source, params=t.schema())
+                for t in sorted(specs.values(), key=lambda t: t.name)
+            ]
+        )
 
     @p.get("/jobs", tags=["jobs"], summary="Jobs, newest first")
     async def jobs(
@@ -506,12 +520,3 @@ def build_router(*, with_sim: bool) -> APIRouter:
 
     router.include_router(p)
     return router
-
-
-def _until_calibrate(steps: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    out = []
-    for st in steps:
-        if st["step"] == "calibrate":
-            break
-        out.append(st)
-    return out

@@ -362,13 +362,25 @@ class Joints(_Response):
 
 
 class TeachRequest(_Request):
-    """Teach-by-showing: the marker image now, per camera, becomes a named target."""
+    """Teach-by-showing: the marker image now, per camera, becomes a named target.
+
+    With ``object: "dice"`` the gripper stands at a grasp pose at one die: the die nearest
+    the gripper (its image from before the fingers hid it) is stored with the marker's
+    image, the relation between the two, which a job applies to any die found.
+    """
 
     model_config = ConfigDict(
-        extra="forbid", strict=True, json_schema_extra={"examples": [{"name": "above_dice1"}]}
+        extra="forbid",
+        strict=True,
+        json_schema_extra={
+            "examples": [{"name": "above_dice1"}, {"name": "grasp", "object": "dice"}]
+        },
     )
 
     name: TargetName
+    object: Literal["dice"] | None = Field(
+        None, description='"dice": taught at a grasp pose at a die (teach-by-showing, §3.2)'
+    )
 
 
 class Target(_Response):
@@ -381,6 +393,11 @@ class Target(_Response):
     affine: list[float] = Field(description="6 algebra coordinates per camera")
     points: list[list[list[float]]] = Field(description="per camera, 4×2 marker points (px)")
     joints_deg: list[float] = Field(description="joints when taught (for the record only)")
+    object: dict[str, Any] | None = Field(
+        None,
+        description="for a target taught at a die: the die's image per camera (top-face "
+        "centre, corners, vertical edge, px); null for a pose",
+    )
 
 
 class TargetList(_Response):
@@ -412,9 +429,41 @@ class GripResult(_Response):
 # --- moves ----------------------------------------------------------------------------------
 
 
+_SHARE_DESCRIPTION = (
+    "fraction of duration_s for the segment that ends here; the segments without a share "
+    "split what the others leave equally (the shares must add up to less than 1)"
+)
+Share = Annotated[
+    float | None, Field(gt=0.0, lt=1.0, allow_inf_nan=False, description=_SHARE_DESCRIPTION)
+]
+
+
+class ViaTarget(_Request):
+    """Pass through a taught target on the way."""
+
+    target: TargetName
+    share: Share = None
+
+
+class ViaAffine(_Request):
+    """Pass through an affine pose (6 per camera, against the reference image)."""
+
+    affine: AffineVector
+    share: Share = None
+
+
+ViaPoint = ViaTarget | ViaAffine
+
+
 class _MoveOptions(_Request):
     duration_s: Duration = 3.0
     profile: Profile = Field("min_jerk", description="trajectory profile in affine space")
+    via: list[ViaPoint] = Field(
+        default_factory=list,
+        max_length=16,
+        description="poses the trajectory passes through, in order (thesis Fig. 4.15: above "
+        "the die, then straight down); the reference rests at each with min_jerk",
+    )
 
 
 class MoveToTarget(_MoveOptions):
@@ -503,6 +552,12 @@ class GripStep(_Request):
     closed: bool
 
 
+class ReleaseStep(_Request):
+    """Open the gripper."""
+
+    step: Literal["release"]
+
+
 def _step_tag(v: Any) -> str | None:
     """Which step model a raw step is, so that an error names only that model's fields."""
     if isinstance(v, BaseModel):
@@ -516,7 +571,7 @@ def _step_tag(v: Any) -> str | None:
         if "affine" in v:
             return "move_affine"
         return "move_relative" if "relative" in v else "move_target"
-    return kind if kind in ("calibrate", "teach", "wait", "grip") else None
+    return kind if kind in ("calibrate", "teach", "wait", "grip", "release") else None
 
 
 Step = Annotated[
@@ -528,11 +583,13 @@ Step = Annotated[
     | Annotated[MoveAffineStep, Tag("move_affine")]
     | Annotated[MoveRelativeStep, Tag("move_relative")]
     | Annotated[WaitStep, Tag("wait")]
-    | Annotated[GripStep, Tag("grip")],
+    | Annotated[GripStep, Tag("grip")]
+    | Annotated[ReleaseStep, Tag("release")],
     Discriminator(
         _step_tag,
         custom_error_type="unknown_step",
-        custom_error_message="each step needs 'step': calibrate, jog, teach, move, wait or grip",
+        custom_error_message="each step needs 'step': calibrate, jog, teach, move, wait, grip "
+        "or release",
     ),
 ]
 
@@ -566,13 +623,40 @@ class TaskJob(_Request):
     """A named task from the task library."""
 
     model_config = ConfigDict(
-        extra="forbid", strict=True, json_schema_extra={"examples": [{"task": "dice_tower"}]}
+        extra="forbid",
+        strict=True,
+        json_schema_extra={
+            "examples": [
+                {
+                    "task": "dice_tower",
+                    "params": {"grasp": "grasp", "place": "place", "count": 3},
+                }
+            ]
+        },
     )
 
     task: str = Field(min_length=1, max_length=64)
+    params: dict[str, Any] = Field(
+        default_factory=dict, description="the task's parameters: see its schema in GET /tasks"
+    )
 
 
 JobRequest = TaskJob | StepsJob
+
+
+class TaskInfo(_Response):
+    """A task that ``POST /jobs {"task": name, "params": {...}}`` runs."""
+
+    name: str
+    summary: str
+    source: str = Field(description="'builtin' (tasks/library) or the sequence file's path")
+    params: dict[str, Any] = Field(description="the parameters' JSON schema")
+
+
+class TaskList(_Response):
+    """The built-in tasks and the users' sequences, by name."""
+
+    tasks: list[TaskInfo]
 
 
 # --- simulation -----------------------------------------------------------------------------
@@ -585,7 +669,27 @@ class SimObject(BaseModel):
 
     pose: list[list[float]] = Field(description="4×4 pose in the world (m)")
     size_m: float | list[float]
-    color: str
+    color: str | list[float]
+    grasp_joints_deg: list[float] | None = Field(
+        default=None,
+        description="dice only: the operator's stand-in, 6 joint angles (deg) that grasp "
+        "it from above, or null where unreachable",
+    )
+
+
+class SimPlace(BaseModel):
+    """A place of the simulated scene: a thin flat pad on the table."""
+
+    model_config = ConfigDict(extra="allow")
+
+    pose: list[list[float]] = Field(description="4×4 pose of the pad's top-face centre (m)")
+    size_m: list[float] = Field(description="[x, y] extents of the pad (m)")
+    thickness_m: float
+    color: str | list[float]
+    grasp_joints_deg: list[float] | None = Field(
+        description="the operator's stand-in: 6 joint angles (deg) that hold a die with its "
+        "bottom resting on the pad, or null where unreachable"
+    )
 
 
 class SimGripper(BaseModel):
@@ -624,5 +728,6 @@ class SimTruth(BaseModel):
     marker_in_view: dict[str, bool]
     dice: dict[str, SimObject]
     clutter: dict[str, SimObject]
+    places: dict[str, SimPlace] = Field(default_factory=dict)
     gripper: SimGripper
     cameras: dict[str, SimCamera]

@@ -5,6 +5,8 @@
     Exception
      └── CellError                      code: INTERNAL
           ├── ConfigError               VALIDATION_ERROR   bad config, scene or request
+          ├── RequestInvalid            VALIDATION_ERROR   a request's values do not fit
+          │                                           together (the message names the field)
           ├── LimitViolation            LIMIT_VIOLATION    a move beyond joint/speed limits
           ├── DriverUnavailable         DRIVER_UNAVAILABLE robot or camera link down
           ├── MarkerNotVisible          MARKER_NOT_VISIBLE the tracker lost the marker
@@ -16,6 +18,9 @@
           ├── Busy                      BUSY               a motion job is running
           ├── TargetUnknown             TARGET_UNKNOWN     no taught target of that name
           ├── TargetUnreachable         TARGET_UNREACHABLE the goal is no motion the marker makes
+          ├── TargetNeedsObject         TARGET_NEEDS_OBJECT a target taught at a die, moved to
+          │                                           without one
+          ├── ObjectNotFound            OBJECT_NOT_FOUND   vision found no (or too few) dice
           ├── TaskUnknown               TASK_UNKNOWN       no task of that name in the library
           ├── InvalidState              INVALID_STATE      the state machine refused the event
           │    └── MeasurementOnly      INVALID_STATE      a replayed cell never moves
@@ -56,6 +61,13 @@ class CellError(Exception):
 
 
 class ConfigError(CellError):
+    code = "VALIDATION_ERROR"
+
+
+class RequestInvalid(CellError):
+    """A request (a job's steps, a task's parameters) the runtime refuses before any
+    motion; unlike a ``ConfigError``, never the server's configuration."""
+
     code = "VALIDATION_ERROR"
 
 
@@ -101,6 +113,18 @@ class TargetUnknown(CellError):
 
 class TargetUnreachable(CellError):
     code = "TARGET_UNREACHABLE"
+
+
+class TargetNeedsObject(CellError):
+    """A move to a target taught at an object (a die): it needs that object found."""
+
+    code = "TARGET_NEEDS_OBJECT"
+
+
+class ObjectNotFound(CellError):
+    """Vision did not find the object (a die) a step needs, in the cameras it needs."""
+
+    code = "OBJECT_NOT_FOUND"
 
 
 class TaskUnknown(CellError):
