@@ -19,7 +19,6 @@ touches the state machine, the store or a job.
 
 from __future__ import annotations
 
-import collections
 import contextlib
 import math
 import time
@@ -136,7 +135,8 @@ class ServoResult:
 
     Attributes:
         residual_px: RMS over all dots of all cameras in use of each dot's displacement
-            from its target, the displacement averaged over the settle window (px).
+            from its target, as the settle window reads it at the final set-point: the
+            window's frames moved there by J and averaged (px).
         ticks: control ticks run.
         duration_s: cell time from start to arrival (s).
         cameras: cameras used at the end (fewer than configured after degradation).
@@ -225,8 +225,6 @@ class ServoLoop:
             floor=_DIVERGENCE_FLOOR_PX,
         )
         self.overrun = OverrunWatchdog(ctx.safety.overrun_ticks)
-        self.settle_ticks = max(1, round(c.settle_s / self.h))
-        self.window: collections.deque[FloatArray] = collections.deque(maxlen=self.settle_ticks)
         # Arrival from the noise calibration measured (cell.core.arrival).
         self.criterion = arrival.ArrivalCriterion(settle_s=c.settle_s, converge_px=c.converge_px)
         self.settle: arrival.SettleWindow | None = None
@@ -286,8 +284,7 @@ class ServoLoop:
                 self.ctx.stats.stage("command", w3 - w2)
                 self._report(tick, tracking)
                 if tick.t >= self.duration:
-                    assert tick.points is not None
-                    settled = self.arrival(tick.t, tick.points - self.goal_points[self.active])
+                    settled = self.arrival(tick.t)
                     if settled is not None:
                         self.residual = settled
                         break
@@ -501,30 +498,27 @@ class ServoLoop:
     def reset_arrival(self) -> None:
         """Forget the settle window: the cameras in use changed (degraded mode), so the
         displacements before and after are of different cameras and a different law."""
-        self.window.clear()
         self.settle = None  # the arrival test's rows were those of the old camera set
         # The new law starts its average afresh: full gain, a full settle_s of its own frames.
         self.settle_start = None
 
-    def arrival(self, t: float, displacement: FloatArray) -> float | None:
+    def arrival(self, t: float) -> float | None:
         """The arrival check, once the trajectory has ended.
 
         Arrived ``settle_s`` after the trajectory's end once the joint correction that the
         frames of the last ``settle_s`` ask for is within its own standard error, from the
         noise σ calibration
         measured (:class:`cell.core.arrival.ArrivalCriterion`); with ``control.converge_px``
-        set, the dots' displacement from the goal (k_active, 4, 2) px, averaged over the
-        window, must also be below it.
+        set, the dots' displacement from the goal that the window reads at the current
+        set-point (:meth:`_settled_px`) must also be below it.
 
-        Returns the settled residual (px) on arrival, else None. Raises ``MoveTimeout``
+        Returns that settled residual (px) on arrival, else None. Raises ``MoveTimeout``
         ``timeout_s`` after the trajectory's end.
         """
         c = self.ctx.control
-        self.window.append(displacement)
-        # Average the dots' displacement first: pixel noise cancels, an offset does not.
-        settled_px = _window_rms(self.window)
         if self.settle is None:
             return None
+        settled_px = self._settled_px()
         since = t - (self.duration if self.settle_start is None else self.settle_start)
         verdict = self.criterion.decide(since, self.settle, self.q_cmd, settled_px)
         self.verdict = verdict
@@ -542,6 +536,22 @@ class ServoLoop:
                 converge_px=c.converge_px,
             )
         return None
+
+    def _settled_px(self) -> float:
+        """The dots' displacement from the goal (RMS, px) that the settle window reads at the
+        current set-point: each camera's mean error, moved by J from the set-points its
+        frames were seen at (:meth:`cell.core.arrival.SettleWindow.estimate`), as dots.
+
+        The plain mean of the displacements over ``settle_s`` would also count the
+        approach: a marker converging from 0.3 px onto its goal within the window reads
+        as a fraction of that 0.3 px however close it ended.
+        """
+        assert self.settle is not None and self.traj is not None
+        ref = self.req.reference[self.active]
+        goal = _rows(self.traj.sample(self.traj.duration), self.active)
+        at_goal = control.pose_points(ref, goal)
+        seen = control.pose_points(ref, goal - self.settle.estimate(self.q_cmd))
+        return control.rms_px(seen - at_goal)
 
     # --- bookkeeping ------------------------------------------------------------------------
 
@@ -648,7 +658,3 @@ def _restrict(est: jacobian.JacobianEstimate, rows: list[int]) -> jacobian.Jacob
         excitation=est.excitation,
         movements=est.movements,
     )
-
-
-def _window_rms(window: collections.deque[FloatArray]) -> float:
-    return control.rms_px(np.mean(np.stack(window), axis=0)) if window else math.inf

@@ -57,37 +57,42 @@ def scene_config(path: Path, db: Path, seed: int | None = None, **control: Any) 
     return raw
 
 
-def _rotation_rows(world: Any, q: np.ndarray, eps: float = 1e-6) -> np.ndarray:
-    """d(tool rotation vector, deg)/dq (3×6) at joints ``q``, by central differences."""
-    out = np.zeros((3, 6))
+def _tool_rows(world: Any, q: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    """d(tool rotation vector deg, tool position mm)/dq (6×6) at joints ``q``, by central
+    differences; rows 0–2 the rotation, 3–5 the position (base frame)."""
+    out = np.zeros((6, 6))
     for i in range(6):
         dq = np.zeros(6)
         dq[i] = eps
-        a = world.forward_kinematics(q + dq)[:3, :3]
-        b = world.forward_kinematics(q - dq)[:3, :3]
-        out[:, i] = np.degrees(Rotation.from_matrix(b.T @ a).as_rotvec()) / (2 * eps)
-    return out
+        a = world.forward_kinematics(q + dq)
+        b = world.forward_kinematics(q - dq)
+        out[:3, i] = np.degrees(Rotation.from_matrix(b[:3, :3].T @ a[:3, :3]).as_rotvec())
+        out[3:, i] = 1e3 * (a[:3, 3] - b[:3, 3])
+    return out / (2 * eps)
 
 
-def one_frame_deg(
+def one_frame(
     rt: CellRuntime,
     sim: Any,
     est: jacobian.JacobianEstimate,
     ref: np.ndarray,
     q: np.ndarray,
     tool_points: np.ndarray,
-) -> tuple[float, float]:
-    """RMS tool orientation error (deg) that one frame of every camera leaves at ``q``.
+) -> dict[str, float]:
+    """RMS tool error that one frame of every camera leaves at ``q``: orientation (deg) and
+    position (mm).
 
-    Returns (the estimate's own figure, with J_est; the figure at ``q``): the servo's fixed
-    point moves by ``(J⁺_W·J)⁻¹·J⁺_W·n`` for image noise n, with J the true Jacobian at q
-    (from the simulator's exact projection of the marker's ``tool_points``, 4×3 m in the
-    tool frame) and J⁺_W that of the calibration: where J_est is wrong, noise is amplified.
+    Returns ``deg``/``mm``, the figures at ``q``, and ``est_deg``/``est_mm``, the
+    estimate's own (with J_est): the servo's fixed point moves by ``(J⁺_W·J)⁻¹·J⁺_W·n``
+    for image noise n, with J the true Jacobian at q (from the simulator's exact projection
+    of the marker's ``tool_points``, 4×3 m in the tool frame) and J⁺_W that of the
+    calibration: where J_est is wrong, noise is amplified. ``best_deg``/``best_mm``: the
+    Cramér–Rao bound, the weighted least squares on the true J (the least any estimator
+    reads from one frame with this noise).
     """
     cams = list(rt.cameras)
-    f = _rotation_rows(sim, q)
+    f = _tool_rows(sim, q)
     sigma2 = np.diag(est.sigma**2)
-    own = f @ arrival.pose_covariance(est.jacobian, est.sigma) @ f.T
 
     def pose(qq: np.ndarray) -> np.ndarray:
         t = sim.forward_kinematics(qq)
@@ -99,8 +104,18 @@ def one_frame_deg(
     j_true = np.stack([(pose(q + d) - pose(q - d)) / (2 * eps) for d in np.eye(6) * eps], 1)
     pinv = est.pinv
     m = np.linalg.solve(pinv @ j_true, pinv)
-    there = f @ m @ sigma2 @ m.T @ f.T
-    return math.sqrt(float(np.trace(own))), math.sqrt(float(np.trace(there)))
+    covs = {
+        "": m @ sigma2 @ m.T,
+        "est_": arrival.pose_covariance(est.jacobian, est.sigma),
+        "best_": arrival.pose_covariance(j_true, est.sigma),
+    }
+    lam = np.linalg.eigvals(pinv @ j_true)
+    out: dict[str, float] = {"slowest": float(lam.real.min()), "fastest": float(lam.real.max())}
+    for name, cov in covs.items():
+        c = f @ cov @ f.T
+        out[f"{name}deg"] = math.sqrt(float(np.trace(c[:3, :3])))
+        out[f"{name}mm"] = math.sqrt(float(np.trace(c[3:, 3:])))
+    return out
 
 
 async def prepare(scene: Path, db: Path) -> dict[str, Any]:
@@ -123,11 +138,12 @@ async def prepare(scene: Path, db: Path) -> dict[str, Any]:
         tool = np.asarray(truth["tool_pose"], float)
         dots = np.asarray(truth["marker_world"], float)
         in_tool = (dots - tool[:3, 3]) @ tool[:3, :3]
-        own, there = one_frame_deg(rt, sim, est, ref, np.asarray(truth["joints"], float), in_tool)
+        one = one_frame(rt, sim, est, ref, np.asarray(truth["joints"], float), in_tool)
         return {
             "taught": truth["tool_pose"],
-            "one_frame_deg": there,
-            "one_frame_est_deg": own,
+            "one_frame_deg": one["deg"],
+            "one_frame_est_deg": one["est_deg"],
+            "one_frame": one,
             "rate_hz": rate,
             "teach_frames": rt.config.calibration.teach_frames,
             "condition_number": (cal.result or {}).get("condition_number"),
@@ -163,8 +179,43 @@ async def move(
 
 def predicted_deg(prep: dict[str, Any], settle_s: float) -> float:
     """Expected RMS orientation error (deg): teach and settle averages of one frame's."""
+    return budget(prep, settle_s)["deg"]
+
+
+def budget(prep: dict[str, Any], settle_s: float) -> dict[str, float]:
+    """Where the expected RMS tool error goes after ``settle_s`` (deg and mm).
+
+    ``teach_deg``/``settle_deg``: the taught target's average (``teach_frames``) and the
+    settle's (``rate·settle_s`` frames), each one frame's figure over √N; ``deg`` both
+    together; ``jacobian_deg``: the part the calibration's J adds, where it is wrong at the
+    goal, over the Cramér–Rao figure with the true J (``best_deg``); the same in mm. The
+    reference image adds nothing at the goal (the goal's dots and the measured dots are
+    read against the same reference, so its noise cancels at A = A*), and the tracker's
+    systematic error is common to the teach and the move at the same pose.
+    """
+    one = prep["one_frame"]
+    n_teach = float(prep["teach_frames"])
     n_settle = max(1.0, prep["rate_hz"] * settle_s)
-    return float(prep["one_frame_deg"] * math.sqrt(1.0 / prep["teach_frames"] + 1.0 / n_settle))
+    spread = math.sqrt(1.0 / n_teach + 1.0 / n_settle)
+    out: dict[str, float] = {}
+    for unit in ("deg", "mm"):
+        out[f"teach_{unit}"] = one[unit] / math.sqrt(n_teach)
+        out[f"settle_{unit}"] = one[unit] / math.sqrt(n_settle)
+        out[unit] = one[unit] * spread
+        out[f"best_{unit}"] = one[f"best_{unit}"] * spread
+        out[f"jacobian_{unit}"] = math.sqrt(max(0.0, out[unit] ** 2 - out[f"best_{unit}"] ** 2))
+    return out
+
+
+def _budget_text(prep: dict[str, Any], settle_s: float) -> str:
+    b = budget(prep, settle_s)
+    one = prep["one_frame"]
+    return (
+        f"one frame reads {one['deg']:.2f}° / {one['mm']:.1f} mm (Cramér–Rao "
+        f"{one['best_deg']:.2f}° / {one['best_mm']:.1f} mm with the true J); predicted RMS "
+        f"{b['deg']:.3f}° / {b['mm']:.2f} mm = teach {b['teach_deg']:.3f}° ⊕ settle "
+        f"{b['settle_deg']:.3f}°, of which J_est's error {b['jacobian_deg']:.3f}°"
+    )
 
 
 def _line(name: str, prep: dict[str, Any], res: dict[str, Any]) -> str:
@@ -174,9 +225,8 @@ def _line(name: str, prep: dict[str, Any], res: dict[str, Any]) -> str:
         + (f" ({res['code']})" if res["code"] else "")
         + f", tool {res['tool_mm']:.2f} mm / {res['tool_deg']:.3f}° (< 1 mm, < 0.2°), settled "
         + ("n/a" if settle is None else f"{settle:.2f} s")
-        + f"; one frame reads {prep['one_frame_deg']:.2f}° ({prep['one_frame_est_deg']:.2f}° "
-        + "by J_est), predicted RMS "
-        + f"{predicted_deg(prep, res['settle_setting_s']):.3f}°"
+        + "; "
+        + _budget_text(prep, res["settle_setting_s"])
     )
 
 
@@ -185,13 +235,15 @@ def _sweep_line(settle: float, prep: dict[str, Any], runs: list[dict[str, Any]])
     mm = [r["tool_mm"] for r in runs]
     ok = sum(r["state"] == "succeeded" for r in runs)
     took = [r["settle_s"] for r in runs if r["settle_s"] is not None]
+    b = budget(prep, settle)
     return (
         f"    settle_s {settle:g} s: {ok}/{len(runs)} succeeded, orientation RMS "
         f"{math.sqrt(float(np.mean(np.square(deg)))):.3f}° (each "
         + ", ".join(f"{d:.2f}" for d in deg)
         + f"), position RMS {math.sqrt(float(np.mean(np.square(mm)))):.2f} mm, settled in "
         + (f"{max(took):.1f} s at most" if took else "n/a")
-        + f"; predicted RMS {predicted_deg(prep, settle):.3f}°"
+        + f"; predicted RMS {b['deg']:.3f}° / {b['mm']:.2f} mm (floor with the true J "
+        f"{b['best_deg']:.3f}°, teach alone {b['teach_deg']:.3f}°)"
     )
 
 
@@ -213,7 +265,7 @@ def bench_noisy() -> dict[str, Any]:
             copy = Path(tmp) / f"{scene.stem}-move.db"
             shutil.copy(db, copy)
             res = asyncio.run(move(scene, copy, prep["taught"]))
-            figures[scene.stem] = {**res, "one_frame_deg": prep["one_frame_deg"]}
+            figures[scene.stem] = {**res, "one_frame": prep["one_frame"]}
             print(_line(scene.stem, prep, res))
             if scene.stem.startswith("noisy_30deg"):
                 print(

@@ -14,8 +14,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from cell.core import jacobian
-from cell.core.arrival import SettleWindow, pose_covariance
+from cell.core import control, jacobian
+from cell.core.arrival import SettleWindow, pose_covariance, systematic_floor
 from cell.core.errors import MoveFault, MoveTimeout
 from cell.runtime.coordinator import CellRuntime
 from cell.runtime.servo_loop import Goal, ServoLoop, ServoRequest, ServoResult
@@ -89,20 +89,19 @@ def test_arrival_is_decided_from_the_calibrated_noise(db: Path) -> None:
         # has passed.
         noise = rng.normal(size=(frames, 12)) * sigma
         _fill(loop, end, noise, np.zeros(6))
-        still = np.zeros((2, 4, 2))
-        assert loop.arrival(end + 0.5 * c.settle_s, still) is None
+        assert loop.arrival(end + 0.5 * c.settle_s) is None
         assert loop.verdict is not None and "settling" in loop.verdict.reason
-        assert loop.arrival(end + c.settle_s, still) is not None
+        assert loop.arrival(end + c.settle_s) is not None
 
         # An offset of 10 standard errors of the window never averages away: timeout.
         sd = np.sqrt(np.diag(pose_covariance(loop.law.estimate.jacobian, sigma, frames)))
         offset = np.zeros(6)
         offset[5] = 10.0 * sd[5]
         _fill(loop, end, rng.normal(size=(frames, 12)) * sigma, offset)
-        assert loop.arrival(end + c.settle_s, still) is None
+        assert loop.arrival(end + c.settle_s) is None
         assert loop.verdict is not None and "standard errors" in loop.verdict.reason
         with pytest.raises(MoveTimeout, match="did not settle") as exc:
-            loop.arrival(end + c.timeout_s + loop.h, still)
+            loop.arrival(end + c.timeout_s + loop.h)
         assert isinstance(exc.value, MoveFault)
         assert exc.value.details["noise_px"] > 0.0
 
@@ -187,12 +186,82 @@ def test_a_user_bound_on_the_residual_still_applies(db: Path) -> None:
         await loop.begin()
         c = loop.ctx.control
         end = loop.duration
-        _fill(loop, end, np.zeros((round(c.settle_s * 30.0), 12)), np.zeros(6))
-        off = np.full((2, 4, 2), 0.1 / math.sqrt(2.0))  # 0.1 px RMS, above the 0.05 px bound
-        assert loop.arrival(end + c.settle_s, off) is None
+        frames = round(c.settle_s * 30.0)
+        # Noise-free frames a joint-5 offset off the goal that reads 0.1 px RMS: within the
+        # χ² bound's standard errors (the tracker floor), above the user's 0.05 px.
+        est = loop.law.estimate
+        ref = loop.req.reference
+        goal = loop.traj.sample(loop.traj.duration) if loop.traj else None
+        assert goal is not None
+        offset = np.zeros(6)
+        offset[5] = 1e-3
+        px = control.rms_px(
+            control.pose_points(ref, goal - est.jacobian @ offset) - control.pose_points(ref, goal)
+        )
+        offset *= 0.1 / px
+        win = SettleWindow(est.jacobian, est.sigma, c.settle_s, systematic_floor(ref, 0.05))
+        for i in range(frames):
+            for cam in range(2):
+                e = -est.jacobian @ offset
+                win.add(cam, end + i / 30.0, e[6 * cam : 6 * cam + 6], loop.q_cmd)
+        loop.settle = win
+        assert loop.arrival(end + c.settle_s) is None
         assert loop.verdict is not None and "converge_px" in loop.verdict.reason
-        assert loop.arrival(end + c.settle_s, np.zeros((2, 4, 2))) is None  # window mean
-        loop.window.clear()
-        assert loop.arrival(end + c.settle_s, np.zeros((2, 4, 2))) is not None
+        assert loop.verdict.residual_px > 0.05
+        _fill(loop, end, np.zeros((frames, 12)), np.zeros(6))
+        assert loop.arrival(end + c.settle_s) is not None
 
     run(scenario, db, converge_px=0.05)
+
+
+def test_the_residual_is_where_the_window_reads_the_marker_now(db: Path) -> None:
+    """The settled residual is the window's frames moved by J to the final set-point.
+
+    Frames seen while the set-point closed a 0.3 px offset read the goal once moved to
+    where the arm is now. Before, the residual was the plain mean of the displacements over
+    settle_s and reported about half of that approach (0.26 px on the single-camera bench
+    for a marker within 0.03 px of its goal).
+    """
+
+    async def scenario(rt: CellRuntime) -> tuple[float, float]:
+        loop: ServoLoop = rt.servo_loop(await _request(rt, _stay(), duration_s=0.5))
+        await loop.begin()
+        c = loop.ctx.control
+        est = loop.law.estimate
+        end = loop.duration
+        frames = round(c.settle_s * 30.0)
+        win = SettleWindow(est.jacobian, est.sigma, c.settle_s)
+        q_now = loop.q_cmd.copy()
+        # A joint offset that reads 0.3 px RMS at the start, closed linearly over the window.
+        step = np.zeros(6)
+        step[5] = 1e-3
+        ref = loop.req.reference
+        goal = loop.traj.sample(loop.traj.duration) if loop.traj else None
+        assert goal is not None
+        px = control.rms_px(
+            control.pose_points(ref, goal - est.jacobian @ step) - control.pose_points(ref, goal)
+        )
+        step *= 0.3 / px
+        for i in range(frames):
+            q_i = q_now - step * (1.0 - i / frames)  # the set-point the frame was seen at
+            e = est.jacobian @ (q_now - q_i)  # the marker was off by J·(q_now − q_i)
+            for cam in range(2):
+                win.add(cam, end + i / 30.0, e[6 * cam : 6 * cam + 6], q_i)
+        loop.settle = win
+        settled = loop.arrival(end + c.settle_s)
+        assert settled is not None
+        mean_approach = control.rms_px(
+            np.mean(
+                [
+                    control.pose_points(ref, goal - est.jacobian @ (step * (1.0 - i / frames)))
+                    - control.pose_points(ref, goal)
+                    for i in range(frames)
+                ],
+                axis=0,
+            )
+        )
+        return settled, mean_approach
+
+    settled, mean_approach = run(scenario, db)
+    assert mean_approach > 0.1  # what the plain mean over the window read
+    assert settled < 0.01
