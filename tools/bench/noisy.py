@@ -16,7 +16,12 @@ moves by ``M·n = (J⁺_W·J)⁻¹·J⁺_W·n`` for image noise n (J the true Ja
 the simulator's exact projection): one frame's figure is ``√tr(F·M·diag(σ²)·Mᵀ·Fᵀ)``.
 N frames divide the variance by N: the taught target averages ``teach_frames``, the
 settle about ``rate·settle_s`` per camera, so the expected RMS error is
-``σ₁·√(1/N_teach + 1/(rate·settle_s))`` with σ₁ one frame's.
+``σ₁·√(1/N_teach + 1/(rate·settle_s))`` with σ₁ one frame's. Each line splits it
+(:func:`budget`): the teach's and the settle's share, and the part J_est's error adds over
+the Cramér–Rao figure (the weighted least squares on the true J at the goal), in degrees
+and millimetres. The reference image's noise cancels at the goal (goal and measured dots
+are read against the same reference), and the tracker's systematic error is common to the
+teach and the move at the same pose, so neither appears.
 """
 
 from __future__ import annotations

@@ -27,7 +27,8 @@ def test_a_move_on_a_noisy_scene_succeeds_on_the_taught_pose(tmp_path: Path) -> 
     assert res["state"] == "succeeded", res
     assert res["settle_s"] is not None and res["settle_s"] < 2.0 * res["settle_setting_s"]
     assert res["tool_mm"] < 1.0
-    # The target is 0.2°; the noise predicts an RMS of about 0.13° here (one frame reads
-    # the orientation to ~1.2°, averaged over the taught and the settle frames).
+    # The target is 0.2°; the noise predicts an RMS of about 0.17° here (one frame reads
+    # the orientation to 1.25°, averaged over 150 taught and ~90 settle frames: cell bench
+    # noisy prints the budget).
     assert predicted_deg(prep, res["settle_setting_s"]) < 0.2
     assert res["tool_deg"] < 0.25
