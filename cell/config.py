@@ -22,7 +22,7 @@ CELL_API_HOST          api.host
 CELL_API_PORT          api.port
 CELL_STORE_PATH        store.path
 CELL_CONTROL_RATE_HZ   control.rate_hz
-CELL_TELEMETRY         telemetry.rerun.mode (off, save, spawn, connect)
+CELL_TELEMETRY         telemetry.rerun.mode (off, on, save, spawn, connect, serve)
 =====================  ==============================
 """
 
@@ -255,33 +255,85 @@ class ApiConfig(Section):
     cors_origins: list[str] = Field(default_factory=list)
 
 
-class RerunConfig(Section):
-    """``telemetry.rerun``: where live telemetry goes.
+class RerunServe(Section):
+    """``telemetry.rerun.serve``: a gRPC server that remote Rerun viewers connect to.
 
-    Accepts DESIGN.md's short forms: ``off``, ``spawn``, ``{save: PATH}``,
-    ``{connect: URL}``, or the explicit ``{mode, save, url, image_every}``.
+    It carries camera images and has no token, so it binds to loopback unless ``host``
+    names another interface (``0.0.0.0`` for all).
     """
 
-    mode: Literal["off", "save", "spawn", "connect"] = "off"
+    port: int = Field(9876, ge=0, le=65535, description="gRPC port (0: any free port)")
+    host: str = Field("127.0.0.1", description="interface to bind; loopback by default")
+    memory_limit: str = Field(
+        "512MiB", description="data kept for late viewers, e.g. 512MiB or 10%"
+    )
+
+
+#: The sinks a RerunConfig can name, in the order they are opened.
+RERUN_SINKS: Final = ("spawn", "connect", "serve", "save")
+
+
+class RerunConfig(Section):
+    """``telemetry.rerun``: where live telemetry goes, to several sinks at once.
+
+    Sinks: ``spawn: true`` (start a local viewer), ``connect: URL`` (a running viewer,
+    ``rerun+http://HOST:9876/proxy``), ``serve: {port, host}`` (a gRPC server for remote
+    viewers, loopback unless ``host`` says otherwise), ``save: PATH`` (an .rrd file,
+    rotated every ``rotate_mb`` MB or ``rotate_s`` s when set). ``mode`` is the one-sink
+    short form (``off`` turns every sink off; ``on`` opens the sinks named). DESIGN.md's
+    short forms load too: ``off``, ``spawn``, ``{save: PATH}``, ``{connect: URL}``.
+    """
+
+    mode: Literal["off", "save", "spawn", "connect", "serve", "on"] = "off"
+    spawn: bool = False
     save: str | None = None
-    url: str | None = None
+    url: str | None = Field(None, description="viewer address for connect")
+    serve: RerunServe | None = None
+    rotate_mb: float | None = Field(None, gt=0, description="start a new .rrd past this size")
+    rotate_s: float | None = Field(None, gt=0, description="start a new .rrd after this time")
     image_every: int = Field(10, ge=1, le=1000, description="log every n-th camera frame")
+    jpeg_quality: int = Field(75, ge=1, le=100, description="JPEG quality of logged images")
+    dice: bool = Field(True, description="find the dice in each logged image")
+    queue_size: int = Field(4000, ge=10, description="records held before new ones drop")
 
     @model_validator(mode="before")
     @classmethod
     def _short_forms(cls, v: Any) -> Any:
         if isinstance(v, str):
-            return {"mode": v}
+            v = {"mode": v}
         if isinstance(v, dict):
             v = dict(v)
             if "connect" in v:
                 v["url"] = v.pop("connect")
-                v.setdefault("mode", "connect")
-            if v.get("save") and "mode" not in v:
-                v["mode"] = "save"
-            if v.get("mode") == "save" and not v.get("save"):
+            serve = v.get("serve")
+            if serve is True or (isinstance(serve, int) and not isinstance(serve, bool)):
+                v["serve"] = {} if serve is True else {"port": serve}
+            elif serve is False:
+                v["serve"] = None
+            named = bool(v.get("spawn") or v.get("url") or v.get("serve") or v.get("save"))
+            if "mode" not in v and named:
+                v["mode"] = "on"
+            mode = v.get("mode")
+            if mode == "save" and not v.get("save"):
                 v["save"] = "runs/cell.rrd"
+            if mode == "serve" and not v.get("serve"):
+                v["serve"] = {}
+            if mode == "spawn":
+                v["spawn"] = True
         return v
+
+    @property
+    def sinks(self) -> tuple[str, ...]:
+        """The sinks to open (a subset of :data:`RERUN_SINKS`); empty when ``off``."""
+        if self.mode == "off":
+            return ()
+        on = {
+            "spawn": self.spawn,
+            "connect": self.mode == "connect" or self.url is not None,
+            "serve": self.serve is not None,
+            "save": self.save is not None,
+        }
+        return tuple(s for s in RERUN_SINKS if on[s])
 
 
 class TelemetryConfig(Section):
@@ -422,7 +474,7 @@ class EnvOverrides(BaseSettings):
     api_port: int | None = Field(None, json_schema_extra={"key": "api.port"})
     store_path: str | None = Field(None, json_schema_extra={"key": "store.path"})
     control_rate_hz: float | None = Field(None, json_schema_extra={"key": "control.rate_hz"})
-    telemetry: Literal["off", "save", "spawn", "connect"] | None = Field(
+    telemetry: Literal["off", "save", "spawn", "connect", "serve", "on"] | None = Field(
         None, json_schema_extra={"key": "telemetry.rerun.mode"}
     )
 

@@ -34,6 +34,7 @@ class CellParts:
         detectors: camera name -> the tracker stage's detect-and-filter callable.
         sim: the simulated world (ground truth, for the API's ``/sim/truth`` and the
             tools), or None where nothing is simulated.
+        urdf: the arm's URDF text, for the telemetry's 3-D view, or None.
     """
 
     robot: RobotDriver
@@ -41,11 +42,13 @@ class CellParts:
     clock: Clock
     detectors: dict[str, Callable[[Frame], StageResult]]
     sim: Any | None = None
+    urdf: str | None = None
 
 
 def _build_sim(config: CellConfig) -> CellParts:
     """The simulated robot and its simulated cameras, in one pybullet world."""
     from drivers.sim import SimCell  # imports pybullet: only for a simulated cell
+    from drivers.sim.model import urdf
 
     pacing: Literal["virtual", "realtime"] = (
         "virtual" if config.time_mode == "virtual" else "realtime"
@@ -61,7 +64,14 @@ def _build_sim(config: CellConfig) -> CellParts:
     except Exception:
         sim.close()  # a refused tracker setting must not leave the world running
         raise
-    return CellParts(robot=sim.robot, cameras=cams, clock=clock, detectors=detectors, sim=sim)
+    return CellParts(
+        robot=sim.robot,
+        cameras=cams,
+        clock=clock,
+        detectors=detectors,
+        sim=sim,
+        urdf=urdf(sim.params),
+    )
 
 
 #: robot.driver -> builder. A camera source other than the robot's own comes with the

@@ -97,7 +97,7 @@ from cell.runtime.servo_loop import (
 )
 from cell.runtime.steps import StepInterpreter, StepsResult, TeachResult, WaitResult, check_steps
 from cell.runtime.store import JobRecord, Store, TargetRecord
-from cell.runtime.telemetry import Telemetry, TelemetrySettings
+from cell.runtime.telemetry import Telemetry, TelemetryScene, TelemetrySettings, next_step
 from drivers.base import Camera, RobotDriver
 
 log = logging.getLogger(__name__)
@@ -158,6 +158,11 @@ def build_runtime(config: CellConfig, *, store: Store | None = None) -> BuiltCel
         store=store or Store(config.store.path),
         detectors=parts.detectors,
         release=None if world is None else world.close,
+        telemetry_scene=TelemetryScene(
+            urdf=parts.urdf,
+            truth=None if world is None else world.truth,
+            image_sizes={c.name: (c.resolution[0], c.resolution[1]) for c in config.cameras},
+        ),
     )
     return BuiltCell(runtime, world)
 
@@ -181,6 +186,7 @@ class CellRuntime:
         store: Store,
         detectors: dict[str, Callable[..., Any]],
         release: Callable[[], None] | None = None,
+        telemetry_scene: TelemetryScene | None = None,
     ) -> None:
         self.config = config
         self.robot = robot
@@ -189,9 +195,10 @@ class CellRuntime:
         self.store = store
         self._release = release
         self.events = EventBus(listener=self._event_to_telemetry)
-        rr_cfg = config.telemetry.rerun
+        # The scene (URDF, and the simulator's truth for frusta and dice) comes from the
+        # build layer and goes straight to the telemetry thread: the controller never reads it.
         self.telemetry = Telemetry(
-            TelemetrySettings(rr_cfg.mode, rr_cfg.save, rr_cfg.url, rr_cfg.image_every)
+            TelemetrySettings.from_config(config.telemetry.rerun), telemetry_scene
         )
         self._servo: ServoLoop | None = None  # the running or last servo loop
         self.machine = StateMachine(on_transition=self._on_transition)
@@ -235,7 +242,13 @@ class CellRuntime:
         interrupted = self.store.fail_interrupted_jobs()
         for job_id in interrupted:
             self.events.publish("job", job_id=job_id, state="failed", reason="interrupted")
-        self.telemetry.start()
+        self.telemetry.start(list(self.cameras), self.robot.joint_limits)
+        for problem in self.telemetry.problems:
+            self.events.publish("info", message=f"telemetry: {problem}; running without it")
+        if self.telemetry.enabled:
+            # the calibration in force, so a viewer opened later still sees its health
+            with contextlib.suppress(NotCalibrated):
+                self.telemetry.calibration(self._active_calibration().estimate.diagnostics)
         await self.robot.connect()
         if self.config.control.realtime_priority and isinstance(self.clock, WallClock):
             self._loop_clock = DedicatedWallClock(self.clock.origin)
@@ -301,18 +314,40 @@ class CellRuntime:
     # --- telemetry --------------------------------------------------------------------------
 
     def _observe(self, frame: Frame, m: Measurement) -> None:
+        if not self.telemetry.enabled:
+            return
+        servo = self._servo
         self.telemetry.frame(
             frame.camera,
             frame.seq,
             frame.t_capture,
             frame.image,
             m.raw,
-            None if self._servo is None else self._servo.goal_image(frame.camera),
+            None if servo is None else servo.goal_image(frame.camera),
+            None if servo is None else servo.reference_image(frame.camera),
         )
 
     def _event_to_telemetry(self, ev: CellEvent) -> None:
-        level = "WARN" if ev.type == "fault" else "INFO"
-        self.telemetry.event(f"{ev.type}: {ev.data}", level)
+        d = ev.data
+        if ev.type == "fault":
+            code = str(d.get("code", "FAULT"))
+            text = f"FAULT {code}: {d.get('message', '')} Next: {next_step(code)}."
+            self.telemetry.event(text, "ERROR" if code != "CAMERA_DROPPED" else "WARN")
+        elif ev.type == "state":
+            text = f"state {d.get('source')} -> {d.get('target')} ({d.get('event')})"
+            reason = d.get("reason")
+            self.telemetry.event(f"{text}: {reason}" if reason else text, "INFO")
+        elif ev.type == "job":
+            self.telemetry.event(
+                "job " + ", ".join(f"{k}={v}" for k, v in d.items()),
+                "WARN" if d.get("state") in ("failed", "cancelled") else "INFO",
+            )
+            if "step" in d and "of" in d:
+                self.telemetry.job_step(
+                    int(d["job_id"]), int(d["step"]), int(d["of"]), str(d.get("kind", ""))
+                )
+        else:
+            self.telemetry.event(str(d.get("message", d)), "INFO")
 
     # --- state ------------------------------------------------------------------------------
 
@@ -537,7 +572,7 @@ class CellRuntime:
             store=self.store,
             progress=progress,
         )
-        self.telemetry.singular_values(estimate.diagnostics.singular_values)
+        self.telemetry.calibration(estimate.diagnostics)
         self.events.publish("info", message="calibrated", calibration_id=result.calibration_id)
         return result
 

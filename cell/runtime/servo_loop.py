@@ -191,6 +191,7 @@ class _Tick:
 
     start: float  # cell time (s)
     t: float  # since the move began (s)
+    late: float  # how late the tick began after its deadline (s)
     seen: dict[str, Measurement | None]
     points: FloatArray | None = None  # (k_active, 4, 2) px
     measured: FloatArray | None = None  # A (6·k_active)
@@ -242,12 +243,25 @@ class ServoLoop:
         self._last_tick: float | None = None
         self.traj: trajectory.AffineTrajectory | None = None
         self.goal_points = np.zeros((0, 4, 2))
+        self._ref_now: tuple[FloatArray | None, list[int]] = (None, [])
         self.t0 = 0.0
 
     @property
     def cameras(self) -> list[str]:
         """The cameras in use now, in the calibration's order."""
         return [self.req.cameras[i] for i in self.active]
+
+    def reference_image(self, camera: str) -> FloatArray | None:
+        """Where the trajectory's reference puts the marker points now, (4, 2) px in
+        ``camera``, once the loop has ticked; for telemetry (read from any thread)."""
+        ref_now, active = self._ref_now  # one read: the loop replaces the pair each tick
+        names = [self.req.cameras[i] for i in active]
+        if ref_now is None or camera not in names:
+            return None
+        row = names.index(camera)
+        ref = self.req.reference[self.req.cameras.index(camera)][None]
+        out: FloatArray = control.pose_points(ref, ref_now[6 * row : 6 * row + 6])[0]
+        return out
 
     def goal_image(self, camera: str) -> FloatArray | None:
         """The goal's marker points (4, 2) px in ``camera``, once the goal is resolved."""
@@ -354,7 +368,7 @@ class ServoLoop:
         self.ctx.stats.tick(now, deadline)
         if self.ctx.halt.is_set:
             raise Halted(f"halted: {self.ctx.halt.reason}")
-        return _Tick(start=now, t=now - self.t0, seen={})
+        return _Tick(start=now, t=now - self.t0, late=max(0.0, now - deadline), seen={})
 
     # --- the stages -------------------------------------------------------------------------
 
@@ -578,7 +592,10 @@ class ServoLoop:
                 self.q_cmd,
                 tracking,
                 period,
+                tick.late * 1e3,
+                tick.joints,
             )
+            self._ref_now = (tick.ref_now, list(self.active))
         self._last_tick = tick.start
 
     async def _hold(self) -> None:
