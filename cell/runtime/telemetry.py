@@ -57,7 +57,7 @@ from urllib.parse import urlparse
 import numpy as np
 
 from cell.core.lie import MODE_NAMES
-from cell.core.types import FloatArray, Image
+from cell.core.types import FloatArray, Image, MarkerDetection
 
 if TYPE_CHECKING:
     from cell.config import RerunConfig
@@ -192,16 +192,29 @@ def _rotated_path(base: Path, index: int) -> Path:
     return base.with_name(f"{base.stem}-{stamp}-{index:03d}{base.suffix or '.rrd'}")
 
 
-def _probe(url: str | None, timeout_s: float = 0.3) -> str | None:
-    """Why a viewer at ``url`` cannot be reached (None: something listens there)."""
+def _probe(url: str | None, timeout_s: float = 0.3, wait_s: float = 0.0) -> str | None:
+    """Why a viewer at ``url`` cannot be reached (None: something listens there), trying
+    for up to ``wait_s`` (s) for one that is starting."""
     parsed = urlparse(url or "rerun+http://127.0.0.1:9876/proxy")
     host = parsed.hostname or "127.0.0.1"
     port = parsed.port or (443 if parsed.scheme.endswith("https") else 9876)
-    try:
-        with socket.create_connection((host, port), timeout=timeout_s):
-            return None
-    except OSError as exc:
-        return exc.strerror or type(exc).__name__
+    until = time.monotonic() + wait_s
+    while True:
+        try:
+            with socket.create_connection((host, port), timeout=timeout_s):
+                return None
+        except OSError as exc:
+            if time.monotonic() >= until:
+                return exc.strerror or type(exc).__name__
+        time.sleep(0.1)
+
+
+def _rerun_executable() -> str | None:
+    """The viewer beside this Python (a virtual environment's bin/), or None: on PATH."""
+    import sys
+
+    exe = Path(sys.executable).parent / "rerun"
+    return str(exe) if exe.exists() else None
 
 
 class _Ticks:
@@ -334,13 +347,28 @@ class Telemetry:
 
         s = self.settings
         sinks: list[Any] = []
+        rec = self._new_stream()
         if "spawn" in s.sinks:
+            port = _free_port()
+            url = f"rerun+http://127.0.0.1:{port}/proxy"
             try:
-                port = _free_port()
-                rr.spawn(port=port, connect=False, hide_welcome_screen=True)
-                sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{port}/proxy"))
+                rr.spawn(
+                    port=port,
+                    connect=False,
+                    hide_welcome_screen=True,
+                    executable_path=_rerun_executable(),
+                    recording=rec,
+                )
+                why = _probe(url, timeout_s=0.5, wait_s=5.0)
             except Exception as exc:
-                self._problem(f"cannot spawn a Rerun viewer ({exc})")
+                why = str(exc)
+            if why is None:
+                sinks.append(rr.GrpcSink(url))
+            else:
+                self._problem(
+                    f"cannot spawn a Rerun viewer ({why}): it needs a display; use "
+                    "telemetry.rerun.serve and open it from another desk instead"
+                )
         if "connect" in s.sinks:
             why = _probe(s.url)
             if why is None:
@@ -365,7 +393,6 @@ class Telemetry:
                 server = None
         if not sinks:
             return
-        rec = self._new_stream()
         try:
             rec.set_sinks(*sinks, default_blueprint=self.blueprint())
         except Exception as exc:
@@ -460,7 +487,14 @@ class Telemetry:
             name="Jacobian",
         )
         left = rrb.Vertical(
-            rrb.Spatial3DView(origin="/world", name="cell (3-D)"),
+            rrb.Spatial3DView(
+                origin="/world",
+                name="cell (3-D)",
+                # from the side, above the table: the arm, the dice and both cameras
+                eye_controls=rrb.EyeControls3D(
+                    position=[1.9, -3.9, 2.3], look_target=[1.3, 0.0, 0.6], eye_up=[0, 0, 1]
+                ),
+            ),
             rrb.TextLogView(origin="/", contents=["/events", "/job/progress"], name="log"),
             row_shares=[3, 1],
         )
@@ -847,7 +881,9 @@ class Telemetry:
         if self.settings.dice:
             from cell.vision.dice import find_dice
 
-            found = find_dice(image)
+            # the marker's blue plate is no die: skip the blob holding its dots
+            marker = [] if points is None else [MarkerDetection(points, np.zeros(4), 0.0)]
+            found = find_dice(image, exclude=marker)
             strips = [np.vstack([d.corners, d.corners[:1]]) for d in found]
             self._log(
                 f"{base}/dice",
