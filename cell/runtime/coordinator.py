@@ -328,6 +328,14 @@ class CellRuntime:
         )
 
     def _event_to_telemetry(self, ev: CellEvent) -> None:
+        if not self.telemetry.enabled:
+            return
+        try:
+            self._log_event(ev)
+        except Exception:  # telemetry must never fail the publisher (a job, the loop)
+            log.warning("telemetry could not log event %s", ev.type, exc_info=True)
+
+    def _log_event(self, ev: CellEvent) -> None:
         d = ev.data
         if ev.type == "fault":
             code = str(d.get("code", "FAULT"))
@@ -344,7 +352,7 @@ class CellRuntime:
             )
             if "step" in d and "of" in d:
                 self.telemetry.job_step(
-                    int(d["job_id"]), int(d["step"]), int(d["of"]), str(d.get("kind", ""))
+                    str(d["job_id"]), int(d["step"]), int(d["of"]), str(d.get("kind", ""))
                 )
         else:
             self.telemetry.event(str(d.get("message", d)), "INFO")
@@ -906,6 +914,8 @@ class CellRuntime:
         speed = math.radians(self.config.control.max_joint_speed_deg_s)
         duration = max(0.2, float(np.max(np.abs(q - q_now))) / speed)
         await self.robot.move_joints(q, duration)
+        if self.telemetry.enabled:
+            self.telemetry.joints(self.clock.now(), (await self.robot.state()).q)
 
 
 def taught_goal(rec: TargetRecord, cal: ActiveCalibration) -> Goal:

@@ -489,10 +489,12 @@ class Telemetry:
         left = rrb.Vertical(
             rrb.Spatial3DView(
                 origin="/world",
+                # the URDF's collision boxes would hide its visual ones
+                contents=["+ /world/**", "- /world/*/collision_geometries/**"],
                 name="cell (3-D)",
                 # from the side, above the table: the arm, the dice and both cameras
                 eye_controls=rrb.EyeControls3D(
-                    position=[1.9, -3.9, 2.3], look_target=[1.3, 0.0, 0.6], eye_up=[0, 0, 1]
+                    position=[1.4, -5.2, 2.9], look_target=[1.5, 0.0, 0.6], eye_up=[0, 0, 1]
                 ),
             ),
             rrb.TextLogView(origin="/", contents=["/events", "/job/progress"], name="log"),
@@ -503,7 +505,7 @@ class Telemetry:
         parts = [p for p in (left, middle, right) if p is not None]
         return rrb.Blueprint(
             rrb.Horizontal(*parts, column_shares=[3, 2, 4][-len(parts) :]),
-            rrb.TimePanel(timeline="capture_time"),
+            rrb.TimePanel(timeline="capture_time", play_state="following"),
             collapse_panels=True,
         )
 
@@ -710,12 +712,17 @@ class Telemetry:
             (float(d.condition_number), "\n".join(lines)),
         )
 
+    def joints(self, t: float, q: FloatArray) -> None:
+        """A joint reading (rad) at cell time ``t`` (s) outside the servo loop (after a
+        jog or a calibration movement): the robot in 3-D and the joint positions."""
+        self._put("joints", t, time.time(), np.asarray(q, dtype=float).copy())
+
     def event(self, text: str, level: str = "INFO") -> None:
         """A state change, job progress or fault, as a text log line."""
         self._put("event", text, level, time.time())
 
-    def job_step(self, job_id: int, step: int, of: int, kind: str) -> None:
-        """A job's current step (0-based ``step`` of ``of``), as text and a step marker."""
+    def job_step(self, job_id: str, step: int, of: int, kind: str) -> None:
+        """A job's current step (1-based ``step`` of ``of``), as text and a step marker."""
         self._put("step", job_id, step, of, kind, time.time())
 
     # --- the writer thread ------------------------------------------------------------------
@@ -748,6 +755,8 @@ class Telemetry:
                 self._guard(kind, self._send_event, *args)
             elif kind == "step":
                 self._guard(kind, self._send_step, *args)
+            elif kind == "joints":
+                self._guard(kind, self._send_joints, *args)
             now = time.monotonic()
             if self.scene.truth is not None and now - self._last_truth >= self.scene.truth_period_s:
                 self._last_truth = now
@@ -896,6 +905,19 @@ class Telemetry:
             )
         self.logged += 1
 
+    def _send_joints(self, t: float, wall: float, q: FloatArray) -> None:
+        import rerun as rr
+
+        self._set_times(t=t, wall=wall)
+        for jn, value in zip(self.scene.joint_names, q, strict=False):
+            self._log(f"joints/{jn}/position", rr.Scalars(math.degrees(float(value))))
+            joint = None if self._urdf is None else self._urdf.get_joint_by_name(jn)
+            if joint is not None:
+                self._log(
+                    f"world/robot/tf/{jn}", joint.compute_transform(float(value), clamp=False)
+                )
+        self.logged += 1
+
     def _send_calibration(self, values: FloatArray, extra: tuple[float, str] | None) -> None:
         import rerun as rr
 
@@ -915,12 +937,14 @@ class Telemetry:
         self._log("events", rr.TextLog(text, level=level))
         self.logged += 1
 
-    def _send_step(self, job_id: int, step: int, of: int, kind: str, wall: float) -> None:
+    def _send_step(self, job_id: str, step: int, of: int, kind: str, wall: float) -> None:
         import rerun as rr
 
         self._set_times(t=None, wall=wall)
-        self._log("job/progress", rr.TextLog(f"job {job_id}: step {step + 1} of {of}: {kind}"))
-        self._log("job/step", rr.Scalars(float(step + 1)))
+        self._log(
+            "job/progress", rr.TextLog(f"job {job_id}: step {step} of {of}: {kind}", level="INFO")
+        )
+        self._log("job/step", rr.Scalars(float(step)))
         self.logged += 1
 
 

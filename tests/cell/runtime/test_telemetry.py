@@ -21,7 +21,6 @@ from cell.core.lie import MODE_NAMES
 from cell.runtime.coordinator import build_runtime
 from cell.runtime.telemetry import Telemetry, TelemetryScene, TelemetrySettings, next_step
 from drivers.sim.model import IRB2000, urdf
-from tests.cell.runtime.simcell import wait_ticks
 
 LIMITS = IRB2000.limits
 
@@ -40,7 +39,9 @@ def _texts(path: Path, entity: str) -> list[tuple[str, str]]:
     for chunk in RrdReader(path).stream():
         if chunk.entity_path.lstrip("/") == entity:
             rb = chunk.to_record_batch()
-            levels = rb.column("TextLog:level").to_pylist()
+            names = rb.schema.names
+            levels = rb.column("TextLog:level").to_pylist() if "TextLog:level" in names else []
+            levels += [[""]] * (rb.num_rows - len(levels))
             texts = rb.column("TextLog:text").to_pylist()
             out += [(lv[0], tx[0]) for lv, tx in zip(levels, texts, strict=True)]
     return out
@@ -76,7 +77,8 @@ def test_records_reach_the_rrd_file_with_layout_and_robot(tmp_path: Path) -> Non
     tel.start(["left"], LIMITS)
     _feed(tel, 25)
     tel.event("FAULT DIVERGED: x", "ERROR")
-    tel.job_step(1, 0, 3, "move")
+    tel.job_step("j1", 1, 3, "move")
+    tel.joints(1.0, np.full(6, 0.2))
     tel.close()
     assert tel.dropped == 0 and tel.problems == []
     rows = _rows(path)
@@ -93,8 +95,9 @@ def test_records_reach_the_rrd_file_with_layout_and_robot(tmp_path: Path) -> Non
         "control/error_norm": 25,
         "control/loop_period_ms": 25,
         "control/lateness_ms": 25,
-        "world/robot/tf/j1": 25,
-        "world/robot/tf/j6": 25,
+        "world/robot/tf/j1": 25 + 1,
+        "world/robot/tf/j6": 25 + 1,
+        "joints/j2/position": 1 + 1,
         "world/robot/tf_static": 1,
         "events": 1,
         "job/progress": 1,
@@ -243,9 +246,13 @@ def test_a_short_servo_is_recorded_and_a_dead_viewer_is_said_once(
         rt = cell.runtime
         await rt.start()
         try:
-            # 50 ticks of a servo, then a camera goes dark: a fault with a next step
-            job = rt.start_move(target="a", duration_s=3.0)
-            await wait_ticks(rt, 50)
+            # a job of steps whose move runs 50 ticks, then a camera goes dark: a fault
+            # with a next step
+            job = rt.start_steps(
+                [{"step": "wait", "seconds": 0.02}, {"step": "move", "target": "a"}]
+            )
+            while rt.stats.ticks < 50:
+                await asyncio.sleep(0)
             cell.world.set_covered("left", True)
             rec = await rt.wait_job(job.id)
             return rec.state, list(rt.telemetry.problems), [e.data for e in rt.events.recent()]
@@ -280,6 +287,9 @@ def test_a_short_servo_is_recorded_and_a_dead_viewer_is_said_once(
     assert any("/irb2000_class/visual_geometries/" in e for e in rows)
     assert _blueprints(rrd) == 1
     log = _texts(rrd, "events")
+    steps = [t for _, t in _texts(rrd, "job/progress")]
+    assert len(steps) == 2 and steps[1].endswith("step 2 of 2: move"), steps
+    assert rows["job/step"] >= 1 + 2
     faults = [(lvl, t) for lvl, t in log if t.startswith("FAULT MARKER_NOT_VISIBLE")]
     assert faults and faults[0][0] == "ERROR" and "Next: check that the marker" in faults[0][1]
 
