@@ -494,7 +494,7 @@ class Telemetry:
                 name="cell (3-D)",
                 # from the side, above the table: the arm, the dice and both cameras
                 eye_controls=rrb.EyeControls3D(
-                    position=[1.4, -5.2, 2.9], look_target=[1.5, 0.0, 0.6], eye_up=[0, 0, 1]
+                    position=[2.3, -3.0, 1.9], look_target=[1.4, 0.1, 0.7], eye_up=[0, 0, 1]
                 ),
             ),
             rrb.TextLogView(origin="/", contents=["/events", "/job/progress"], name="log"),
@@ -955,7 +955,7 @@ def _dots(points: FloatArray | None, colour: tuple[int, int, int], label: str) -
         return rr.Points2D.cleared()
     pts = np.asarray(points, dtype=float).reshape(-1, 2)
     return rr.Points2D(
-        pts, radii=3.0, colors=[colour], labels=[label] * len(pts), show_labels=False
+        pts, radii=5.0, colors=[colour], labels=[label] * len(pts), show_labels=False
     )
 
 
