@@ -298,7 +298,9 @@ class ServoLoop:
                 self.ctx.stats.stage("measure", w1 - w0)
                 self.ctx.stats.stage("control", w2 - w1)
                 self.ctx.stats.stage("command", w3 - w2)
+                w4 = time.perf_counter()
                 self._report(tick, tracking)
+                self.ctx.stats.stage("report", time.perf_counter() - w4)  # telemetry's share
                 if tick.t >= self.duration:
                     assert tick.points is not None
                     settled = self.arrival(tick.t, tick.points - self.goal_points[self.active])

@@ -6,8 +6,11 @@ and with everything on: an .rrd file (rotating), a gRPC server on loopback, imag
 from its URDF, the frusta and dice from the simulator. Figures are printed, never
 asserted. ``CELL_BENCH_SECONDS`` (default 10) sets the length of each run.
 
-The overhead is the tick's added work (measure + control + command, wall ms, mean and
-p99) as a share of the 10 ms period, beside the period error of both runs.
+The cameras render at 320×240 and a measurement may be 1 s old before the move holds:
+on a loaded machine the simulator's renders come late, and neither changes what telemetry
+costs the tick. The overhead is the tick's added work (the stages measure, control,
+command and report, which holds the telemetry call; wall ms, mean and p99) as a share of
+the 10 ms period, beside the period error of both runs.
 """
 
 from __future__ import annotations
@@ -23,13 +26,17 @@ from typing import Any
 import numpy as np
 
 from cell.config import parse_config
+from cell.core.errors import CellError
 from cell.runtime.coordinator import build_runtime
 from tools.bench import time_calls
-from tools.bench.runtime import REALTIME_DELTA_DEG, calibrate_run
+from tools.bench.runtime import REALTIME_DELTA_DEG, stereo_cameras
 
 RATE_HZ = 100.0
 IMAGE_EVERY = 3  # of 30 Hz cameras: images at 10 Hz
-_STAGES = ("measure", "control", "command")
+_STAGES = ("measure", "control", "command", "report")
+STALE_MS = 1000.0
+# The default cameras at 320×240: rendering is the simulator's cost, not the cell's.
+CAMERAS = stereo_cameras(320, 240)
 
 
 def _free_port() -> int:
@@ -53,8 +60,15 @@ async def servo_run(db: Path, seconds: float, rerun: Any) -> dict[str, Any]:
     """Servo on wall time at 100 Hz for ``seconds`` with ``telemetry.rerun`` = ``rerun``."""
     raw: dict[str, Any] = {
         "store": {"path": str(db)},
+        "cameras": CAMERAS,
         "robot": {"time": "wall"},
-        "control": {"rate_hz": RATE_HZ, "timeout_s": 10.0, "realtime_priority": True},
+        # a loaded machine renders late: a generous staleness keeps the move going
+        "control": {
+            "rate_hz": RATE_HZ,
+            "timeout_s": 10.0,
+            "realtime_priority": True,
+            "stale_ms": STALE_MS,
+        },
         "telemetry": {"rerun": rerun},
     }
     rt = build_runtime(parse_config(raw)).runtime
@@ -67,9 +81,6 @@ async def servo_run(db: Path, seconds: float, rerun: Any) -> dict[str, Any]:
             if all(m is not None and now - m.t_capture < 0.1 for m in seen):
                 break
             await asyncio.sleep(0.05)
-        await rt.jog(delta_deg=list(REALTIME_DELTA_DEG))
-        await rt.teach("bench-telemetry")
-        await rt.jog(delta_deg=[-x for x in REALTIME_DELTA_DEG])
         rec = await rt.wait_job(rt.start_move(target="bench-telemetry", duration_s=seconds).id)
         st = await rt.status()
         parts = [rt.stats.samples(s) for s in _STAGES]
@@ -78,6 +89,7 @@ async def servo_run(db: Path, seconds: float, rerun: Any) -> dict[str, Any]:
         tel = rt.telemetry
         return {
             "state": rec.state,
+            "error": rec.error,
             "ticks": st.loop["ticks"],
             "work_mean_ms": float(work.mean()) if n else None,
             "work_p99_ms": float(np.percentile(work, 99)) if n else None,
@@ -87,6 +99,23 @@ async def servo_run(db: Path, seconds: float, rerun: Any) -> dict[str, Any]:
             "dropped": tel.dropped,
             "problems": list(tel.problems),
         }
+    finally:
+        await rt.close()
+
+
+async def prepare(db: Path) -> dict[str, Any]:
+    """On virtual time: calibrate at home, teach a pose nearby, go home (the job's error)."""
+    rt = build_runtime(parse_config({"store": {"path": str(db)}, "cameras": CAMERAS})).runtime
+    await rt.start()
+    try:
+        rec = await rt.wait_job(rt.start_calibration().id)
+        if rec.state != "succeeded":
+            return {"error": rec.error}
+        # a slow move to a pose taught nearby keeps the loop servoing for the whole run
+        await rt.jog(delta_deg=list(REALTIME_DELTA_DEG))
+        await rt.teach("bench-telemetry")
+        await rt.jog(delta_deg=[-x for x in REALTIME_DELTA_DEG])
+        return {}
     finally:
         await rt.close()
 
@@ -111,7 +140,7 @@ def bench_telemetry() -> dict[str, Any]:
     figures: dict[str, Any] = {"producer_us": _producer_us()}
     with tempfile.TemporaryDirectory() as tmp:
         db = Path(tmp) / "cell.db"
-        cal = asyncio.run(calibrate_run(db, None))
+        cal = asyncio.run(prepare(db))
         if "error" in cal:
             print(f"calibration failed: {cal['error']}")
             return figures
@@ -119,7 +148,10 @@ def bench_telemetry() -> dict[str, Any]:
         for i in range(4):  # interleaved, so drift in the machine's load hits both alike
             which = "off" if i % 2 == 0 else "on"
             rerun = "off" if which == "off" else telemetry_on(Path(tmp))
-            runs[which].append(asyncio.run(servo_run(db, seconds, rerun)))
+            try:
+                runs[which].append(asyncio.run(servo_run(db, seconds, rerun)))
+            except CellError as exc:  # a starved machine: say so, and go on
+                print(f"  run {i + 1} (telemetry {which}) stopped: {exc.code}: {exc.message}")
         rrds = sorted(Path(tmp).glob("bench*.rrd"))
         figures["rrd_mb"] = sum(f.stat().st_size for f in rrds) / 1e6
     figures["runs"] = runs
@@ -148,6 +180,11 @@ def bench_telemetry() -> dict[str, Any]:
         f"(target ≤ 5 %), p99 {_fmt(figures.get('overhead_p99_pct'))} %; producer calls "
         f"{figures['producer_us']:.1f} µs a tick; .rrd {figures.get('rrd_mb', 0):.1f} MB"
     )
+    for which in ("off", "on"):
+        for x in runs[which]:
+            if x.get("error"):
+                err = x["error"]
+                print(f"  a telemetry-{which} job stopped: {err.get('code')}: {err.get('message')}")
     problems = {p for x in runs["on"] for p in x["problems"]}
     if problems:
         print(f"  sinks not opened: {sorted(problems)}")
