@@ -88,6 +88,7 @@ NEXT_STEP: dict[str, str] = {
     "GRASP_FAILED": "check the object's position and the gripper, then retry the pick",
     "TARGET_UNREACHABLE": "teach the goal by showing, or pick a goal all cameras agree on",
 }
+_DICE_EVERY = 5  # logged images per dice search
 _TICK_BYTES = 600  # about what one control tick's columns add to a file
 _DEFAULT_NEXT = "read the message, fix the cause, reset the cell (POST /reset) and retry"
 
@@ -120,7 +121,7 @@ class TelemetrySettings:
         rotate_s: start a new .rrd file after this long (s); None: never.
         image_every: log every n-th frame of each camera.
         jpeg_quality: JPEG quality (1..100) of the logged images.
-        dice: find the dice in each logged image.
+        dice: find the dice (in every 5th logged image).
         queue_size: records held before new ones are dropped.
         batch_ticks: control ticks sent per ``send_columns`` batch.
     """
@@ -258,6 +259,7 @@ class Telemetry:
             settings.queue_size
         )
         self._frames: dict[str, int] = {}
+        self._dice_frames: dict[str, int] = {}  # logged images per camera
         self._thread: threading.Thread | None = None
         self._live: Any = None  # the stream to the viewers (spawn, connect, serve)
         self._file: Any = None  # the stream to the current .rrd file
@@ -859,6 +861,7 @@ class Telemetry:
         for rec in self._streams():
             for path, idx, cols in sends:
                 rec.send_columns(path, indexes=idx, columns=cols)
+                time.sleep(0)  # hand the GIL to the control loop between sends
         self.logged += len(b)
         self._file_bytes += _TICK_BYTES * len(b)
 
@@ -881,15 +884,20 @@ class Telemetry:
         ok, jpeg = cv2.imencode(
             ".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.settings.jpeg_quality]
         )
+        time.sleep(0)
         if ok:
             self._log(base, rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
             self._file_bytes += int(jpeg.size)
         self._log(f"{base}/detected", _dots(points, (255, 230, 0), "detected"))
         self._log(f"{base}/reference", _dots(reference, (60, 160, 255), "reference"))
         self._log(f"{base}/target", _dots(target, (40, 230, 80), "target"))
-        if self.settings.dice:
+        n = self._dice_frames.get(camera, 0)
+        self._dice_frames[camera] = n + 1
+        # the dice rarely move: look for them in every 5th logged image only
+        if self.settings.dice and n % _DICE_EVERY == 0:
             from cell.vision.dice import find_dice
 
+            time.sleep(0)
             # the marker's blue plate is no die: skip the blob holding its dots
             marker = [] if points is None else [MarkerDetection(points, np.zeros(4), 0.0)]
             found = find_dice(image, exclude=marker)

@@ -89,7 +89,7 @@ def test_records_reach_the_rrd_file_with_layout_and_robot(tmp_path: Path) -> Non
         "cameras/left/image/detected": 13,
         "cameras/left/image/reference": 13,
         "cameras/left/image/target": 13,
-        "cameras/left/image/dice": 13,
+        "cameras/left/image/dice": 3,
         "joints/j1/command": 25,
         "joints/j6/limits": 25,
         "control/error_norm": 25,
