@@ -35,6 +35,7 @@ class CellParts:
         detectors: camera name -> the tracker stage's detect-and-filter callable.
         sim: the simulated world (ground truth, for the API's ``/sim/truth`` and the
             tools), or None where nothing is simulated.
+        urdf: the arm's URDF text, for the telemetry's 3-D view, or None.
     """
 
     robot: RobotDriver
@@ -42,11 +43,13 @@ class CellParts:
     clock: Clock
     detectors: dict[str, Callable[[Frame], StageResult]]
     sim: Any | None = None
+    urdf: str | None = None
 
 
 def _build_sim(config: CellConfig) -> CellParts:
     """The simulated robot and its simulated cameras, in one pybullet world."""
     from drivers.sim import SimCell  # imports pybullet: only for a simulated cell
+    from drivers.sim.model import urdf
 
     pacing: Literal["virtual", "realtime"] = (
         "virtual" if config.time_mode == "virtual" else "realtime"
@@ -77,7 +80,14 @@ def _build_sim(config: CellConfig) -> CellParts:
         for cam in real.values():
             cam.close()
         raise
-    return CellParts(robot=sim.robot, cameras=cams, clock=clock, detectors=detectors, sim=sim)
+    return CellParts(
+        robot=sim.robot,
+        cameras=cams,
+        clock=clock,
+        detectors=detectors,
+        sim=sim,
+        urdf=urdf(sim.params),
+    )
 
 
 def real_cameras(config: CellConfig, *, origin: float) -> dict[str, Camera]:

@@ -25,6 +25,7 @@ BENCHMARKS: dict[str, str] = {
     "tracker": "tools.bench.tracker:bench_tracker",
     "api": "tools.bench.api:bench_api",
     "recording": "tools.bench.recording:bench_recording",
+    "telemetry": "tools.bench.telemetry:bench_telemetry",
 }
 
 
