@@ -158,7 +158,7 @@ def _cell_state(rt: CellRuntime) -> s.CellState:
 
 
 # The cell answers in these but cannot move until an operator resets it.
-_NOT_READY = (State.HALTED, State.FAULT)
+_NOT_READY = (State.HALTED, State.FAULT, State.LINK_LOST)
 
 # The last four of each camera's six modes are rotation and log-scales: beyond this they
 # mean a marker turned inside out or scaled a hundredfold, never a reachable goal.

@@ -50,7 +50,7 @@ Duration = Annotated[
 ]
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 CellStateName = Literal[
-    "idle", "calibrating", "moving", "running_task", "jogging", "halted", "fault"
+    "idle", "calibrating", "moving", "running_task", "jogging", "halted", "fault", "link_lost"
 ]
 
 
@@ -156,6 +156,16 @@ class Fault(_Response):
     t: float = Field(description="Unix time (s)")
 
 
+class RobotLink(_Response):
+    """The link to a networked robot controller (``driver: abb``)."""
+
+    up: bool = Field(description="both sockets are connected and the state stream is fresh")
+    state_age_ms: float | None = Field(description="age of the last joint state (ms)")
+    state_rate_hz: float | None = Field(description="the state stream's measured rate")
+    reconnects: int = Field(description="reconnections since the driver connected")
+    last_error: str | None = Field(description="why the link was last lost")
+
+
 class Status(_Response):
     """Everything an operator panel shows."""
 
@@ -203,6 +213,9 @@ class Status(_Response):
     job: CurrentJob | None
     calibration_id: str | None
     faults: list[Fault]
+    robot_link: RobotLink | None = Field(
+        None, description="the robot link's health (a networked robot, e.g. ABB); null in sim"
+    )
 
 
 class CellState(_Response):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass
+from typing import Any
 
 from cell.core.types import FloatArray, Frame, JointState
 
@@ -62,6 +63,17 @@ class RobotDriver(abc.ABC):
     @abc.abstractmethod
     def max_joint_speed(self) -> FloatArray:
         """Per-joint speed limits in rad/s."""
+
+    @property
+    def link_up(self) -> bool:
+        """Whether the link to the robot is up now (a driver over a network may lose it and
+        reconnect by itself; the cell is ``link_lost`` meanwhile). In-process: always."""
+        return True
+
+    def link_report(self) -> dict[str, Any] | None:
+        """The link's health for ``/status`` (up, the state stream's age, reconnections),
+        or None for a driver without a network link."""
+        return None
 
     @abc.abstractmethod
     async def connect(self) -> None:

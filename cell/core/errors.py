@@ -7,6 +7,8 @@
           ├── ConfigError               VALIDATION_ERROR   bad config, scene or request
           ├── LimitViolation            LIMIT_VIOLATION    a move beyond joint/speed limits
           ├── DriverUnavailable         DRIVER_UNAVAILABLE robot or camera link down
+          │    └── LinkLost             DRIVER_UNAVAILABLE the robot's link dropped; the
+          │                                                cell enters link_lost
           ├── MarkerNotVisible          MARKER_NOT_VISIBLE the tracker lost the marker
           ├── NotCalibrated             NOT_CALIBRATED     no Jacobian yet
           ├── JacobianIllConditioned    JACOBIAN_ILL_CONDITIONED
@@ -62,6 +64,13 @@ class LimitViolation(CellError):
 
 
 class DriverUnavailable(CellError):
+    code = "DRIVER_UNAVAILABLE"
+
+
+class LinkLost(DriverUnavailable):
+    """The link to the robot controller dropped; the driver reconnects by itself, and the
+    cell stays in ``link_lost`` until a reset after the link is back."""
+
     code = "DRIVER_UNAVAILABLE"
 
 

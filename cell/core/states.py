@@ -8,6 +8,7 @@
     idle ──jog────────▶ jogging     ──done──▶ idle
     any  ──halt───────▶ halted      ──reset─▶ idle
     any  ──fault──────▶ fault       ──reset─▶ idle
+    any  ──link_lost──▶ link_lost   ──reset─▶ idle   (once the driver has reconnected)
 
 The runtime (one scheduler) applies events; this module only says what is allowed and
 records each transition with its reason.
@@ -31,6 +32,7 @@ class State(enum.StrEnum):
     JOGGING = "jogging"
     HALTED = "halted"
     FAULT = "fault"
+    LINK_LOST = "link_lost"
 
 
 class Event(enum.StrEnum):
@@ -43,6 +45,7 @@ class Event(enum.StrEnum):
     DONE = "done"
     HALT = "halt"
     FAULT = "fault"
+    LINK_LOST = "link_lost"
     RESET = "reset"
 
 
@@ -60,8 +63,11 @@ TRANSITIONS: tuple[tuple[Event, tuple[State, ...], State], ...] = (
     (Event.CALIBRATE, (State.RUNNING_TASK,), State.RUNNING_TASK),
     (Event.DONE, _BUSY, State.IDLE),
     (Event.HALT, _ANY, State.HALTED),
-    (Event.FAULT, tuple(s for s in _ANY if s is not State.HALTED), State.FAULT),
-    (Event.RESET, (State.HALTED, State.FAULT, State.IDLE), State.IDLE),
+    (Event.FAULT, tuple(s for s in _ANY if s not in (State.HALTED, State.LINK_LOST)), State.FAULT),
+    # The robot's link dropped (a network driver): nothing moves until it is back and the
+    # operator resets. A halt still latches over it; a later fault does not hide it.
+    (Event.LINK_LOST, tuple(s for s in _ANY if s is not State.HALTED), State.LINK_LOST),
+    (Event.RESET, (State.HALTED, State.FAULT, State.LINK_LOST, State.IDLE), State.IDLE),
 )
 
 _TABLE: dict[tuple[Event, State], State] = {

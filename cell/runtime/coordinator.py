@@ -46,6 +46,7 @@ from cell.core.errors import (
     GraspFailed,
     Halted,
     InvalidState,
+    LinkLost,
     MoveFault,
     NotCalibrated,
     TargetUnknown,
@@ -335,11 +336,20 @@ class CellRuntime:
         self.faults.append(entry)
         del self.faults[:-50]
         self.events.publish("fault", code=entry.code, message=entry.message, t=entry.t)
-        if self.machine.allowed(Event.FAULT):
+        if isinstance(err, LinkLost) or not self.robot.link_up:
+            if self.machine.allowed(Event.LINK_LOST) and self.state is not State.LINK_LOST:
+                self.machine.apply(Event.LINK_LOST, err.message)
+        elif self.machine.allowed(Event.FAULT):
             self.machine.apply(Event.FAULT, err.message)
+
+    def _watch_link(self) -> None:
+        """Enter ``link_lost`` when the robot's link is down (a network driver reports it)."""
+        if not self.robot.link_up and self.state not in (State.LINK_LOST, State.HALTED):
+            self._fault(LinkLost("the link to the robot controller is down"))
 
     async def status(self) -> CellStatus:
         """State, joints, per-camera marker visibility and age, loop stats, job, faults."""
+        self._watch_link()
         js = await self.robot.state()
         now = self.clock.now()
         dropped = {w.camera: w.mailbox.dropped for w in self._workers}
@@ -373,6 +383,7 @@ class CellRuntime:
             job=job,
             calibration_id=None if cal is None else cal.id,
             faults=list(self.faults[-10:]),
+            robot_link=self.robot.link_report(),
         )
 
     # --- operator commands ------------------------------------------------------------------
@@ -390,12 +401,23 @@ class CellRuntime:
         """Clear the halt latch and the faults; the cell returns to idle."""
         if self._job is not None and not self._job.task.done():
             raise Busy("a job is still running; cancel it before resetting")
+        if not self.robot.link_up:
+            raise LinkLost(
+                "the link to the robot controller is still down; the driver is reconnecting, "
+                "reset once it is back"
+            )
         self.halt_latch.reset()
         self.faults.clear()
         if self.state is not State.IDLE:
             self.machine.apply(Event.RESET, "reset by the operator")
 
     def _check_can_move(self, *, locked: bool = False) -> None:
+        self._watch_link()
+        if self.state is State.LINK_LOST:
+            raise LinkLost(
+                "the link to the robot controller was lost"
+                + ("; it is back, reset the cell" if self.robot.link_up else "; reconnecting")
+            )
         if self.halt_latch.is_set:
             raise Halted(f"the cell is halted ({self.halt_latch.reason}); reset it first")
         if self.state is State.FAULT:

@@ -87,6 +87,7 @@ class CellStatus:
         job: the running motion job, if any.
         calibration_id: the active calibration, if any.
         faults: the last ten faults, oldest first.
+        robot_link: the robot link's health (a network driver's ``link_report``), or None.
     """
 
     state: str
@@ -102,3 +103,4 @@ class CellStatus:
     job: CurrentJob | None
     calibration_id: str | None
     faults: list[FaultEntry]
+    robot_link: dict[str, Any] | None = None

@@ -311,10 +311,14 @@ class FrameParser:
     name: str = "simple_message"
     stats: ParserStats = field(default_factory=ParserStats)
     desynced: bool = False
+    #: (msg_type, comm_type) of each frame the last ``feed`` skipped, as the header read
+    #: them (a server replies FAILURE to a skipped REQUEST).
+    rejected: list[tuple[int, int]] = field(default_factory=list)
     _buf: bytearray = field(default_factory=bytearray)
 
     def feed(self, data: bytes) -> list[Message]:
         """Take ``data``; the messages it completes, in order."""
+        self.rejected = []
         if self.desynced or not data:
             return []
         self.stats.bytes += len(data)
@@ -339,6 +343,9 @@ class FrameParser:
                 self.stats.messages += 1
             except DecodeError as err:
                 setattr(self.stats, err.reason, getattr(self.stats, err.reason) + 1)
+                if len(frame) >= HEADER.size:
+                    kind, comm, _ = HEADER.unpack_from(frame)
+                    self.rejected.append((kind, comm))
                 log.warning("%s: skipped a frame: %s", self.name, err)
         if frames > 1:
             self.stats.merged += 1

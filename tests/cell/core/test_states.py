@@ -45,3 +45,18 @@ def test_every_state_can_halt_and_every_fault_can_reset() -> None:
     sm.apply(Event.FAULT, "camera lost")
     sm.apply(Event.RESET, "ok")
     assert sm.state is State.IDLE
+
+
+def test_a_lost_link_holds_until_reset_and_a_fault_does_not_hide_it() -> None:
+    sm = StateMachine()
+    sm.apply(Event.MOVE, "a")
+    sm.apply(Event.LINK_LOST, "motion socket closed")
+    assert sm.state is State.LINK_LOST
+    for ev in (Event.MOVE, Event.CALIBRATE, Event.JOG, Event.RUN_TASK, Event.FAULT):
+        assert not sm.allowed(ev)
+    sm.apply(Event.HALT, "stop pressed")  # a halt still latches over it
+    sm.apply(Event.RESET, "reconnected")
+    assert sm.state is State.IDLE
+    sm.apply(Event.LINK_LOST, "state stream silent")
+    sm.apply(Event.RESET, "reconnected")
+    assert sm.state is State.IDLE
