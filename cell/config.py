@@ -5,10 +5,12 @@ with no file just works. Angles in the file are in degrees, times in ms or s as 
 says, positions in metres. Unknown keys are refused with their name.
 
 The cell's parts are discriminated unions, and each driver owns the model of its own keys:
-``robot.driver`` picks the robot's model (``sim``: :class:`drivers.sim.config.RobotConfig`),
+``robot.driver`` picks the robot's model (``sim``: :class:`drivers.sim.config.RobotConfig`;
+``abb``: :class:`drivers.abb.config.AbbRobotConfig`, whose ``source: sim`` cameras render
+a simulated world that mirrors the real arm),
 each ``cameras[].source`` a camera's (``sim``: :class:`drivers.sim.config.CameraConfig`),
 and ``world`` (:class:`drivers.sim.config.WorldConfig`) is the simulated world, read
-wherever the cell simulates something. Kinds that later issues add (``abb``, ``abb-egm``;
+wherever the cell simulates something. Kinds that later issues add (``abb-egm``;
 ``opencv``, ``replay``) are refused with one sentence naming the key. Loading a config
 imports only these config models: no pybullet, no driver.
 
@@ -42,6 +44,7 @@ from cell.core.errors import ConfigError
 from cell.core.schema import Section, config_error, unique_names
 from cell.vision.filter import FilterConfig
 from cell.vision.marker import TrackerConfig
+from drivers.abb.config import AbbRobotConfig
 from drivers.sim.config import CameraConfig as SimCameraConfig
 from drivers.sim.config import RobotConfig as SimRobotConfig
 from drivers.sim.config import SceneConfig, WorldConfig, lift_world
@@ -49,11 +52,11 @@ from drivers.sim.config import SceneConfig, WorldConfig, lift_world
 # --- the kinds of robot and camera this build has -----------------------------------------
 
 #: ``robot.driver`` -> the model of that driver's keys (its own ``drivers/<kind>/config.py``).
-ROBOT_DRIVERS: Final[dict[str, type[BaseModel]]] = {"sim": SimRobotConfig}
+ROBOT_DRIVERS: Final[dict[str, type[BaseModel]]] = {"sim": SimRobotConfig, "abb": AbbRobotConfig}
 #: ``cameras[].source`` -> the model of that source's keys.
 CAMERA_SOURCES: Final[dict[str, type[BaseModel]]] = {"sim": SimCameraConfig}
 #: Kinds that later issues add; a file naming one is refused with one sentence.
-PLANNED_DRIVERS: Final = {"abb": "issue #13", "abb-egm": "issue #13"}
+PLANNED_DRIVERS: Final = {"abb-egm": "issue #13"}
 PLANNED_SOURCES: Final = {"opencv": "issue #15", "replay": "issue #15"}
 
 
@@ -67,7 +70,7 @@ def _tagged(models: Mapping[str, type[BaseModel]], tag: str) -> Any:
 
 
 if TYPE_CHECKING:
-    RobotSection = SimRobotConfig
+    RobotSection = SimRobotConfig | AbbRobotConfig
     CameraSection = SimCameraConfig
 else:
     RobotSection = _tagged(ROBOT_DRIVERS, "driver")

@@ -9,6 +9,7 @@ here, in one sentence, should a config be built by hand.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -64,9 +65,45 @@ def _build_sim(config: CellConfig) -> CellParts:
     return CellParts(robot=sim.robot, cameras=cams, clock=clock, detectors=detectors, sim=sim)
 
 
+def _build_abb(config: CellConfig) -> CellParts:
+    """An IRC5 over simple_message; its ``source: sim`` cameras watch a simulated world
+    whose arm mirrors the joints the driver reads back (mirror mode)."""
+    from drivers.abb.config import AbbRobotConfig
+    from drivers.abb.driver import AbbRobot
+
+    assert isinstance(config.robot, AbbRobotConfig)
+    origin = time.monotonic()
+    robot = AbbRobot(config.robot, time_origin=origin)
+    cams: dict[str, Camera] = {}
+    sim = None
+    if config.simulates:
+        from drivers.sim import SimCell  # imports pybullet: only for simulated cameras
+        from drivers.sim.mirror import MirrorCamera
+
+        sim = SimCell(config.scene(), seed=config.seed, pacing="virtual")
+        cams = {
+            name: MirrorCamera(sim, name, robot.latest_joints, origin) for name in sim.camera_names
+        }
+    try:
+        detectors = {
+            name: build_detector(config, name, camera_rate_hz=cam.rate_hz)
+            for name, cam in cams.items()
+        }
+    except Exception:
+        if sim is not None:
+            sim.close()
+        raise
+    return CellParts(
+        robot=robot, cameras=cams, clock=WallClock(origin), detectors=detectors, sim=sim
+    )
+
+
 #: robot.driver -> builder. A camera source other than the robot's own comes with the
-#: drivers that add one (issue #15); the simulated robot brings its simulated cameras.
-_BUILDERS: dict[str, Callable[[CellConfig], CellParts]] = {"sim": _build_sim}
+#: drivers that add one (issue #15); the simulated robot brings its simulated cameras, and
+#: a real one may be watched by simulated cameras (mirror mode).
+_BUILDERS: dict[str, Callable[[CellConfig], CellParts]] = {"sim": _build_sim, "abb": _build_abb}
+#: robot.driver -> the camera sources its builder takes.
+_SOURCES: dict[str, tuple[str, ...]] = {"sim": ("sim",), "abb": ("sim",)}
 
 
 def build_cell(config: CellConfig) -> CellParts:
@@ -82,7 +119,7 @@ def build_cell(config: CellConfig) -> CellParts:
             key="robot.driver",
         )
     for i, cam in enumerate(config.cameras):
-        if cam.source != config.driver:
+        if cam.source not in _SOURCES.get(config.driver, ()):
             raise ConfigError(
                 f"cameras[{i}].source: a {cam.source!r} camera with a {config.driver!r} "
                 "robot is not part of this build yet",

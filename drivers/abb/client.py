@@ -27,7 +27,7 @@ import numpy as np
 from cell.core.errors import DriverUnavailable, LinkLost
 from cell.core.types import FloatArray
 from drivers.abb import simple_message as sm
-from drivers.abb.config import RobotConfig
+from drivers.abb.config import AbbRobotConfig
 from drivers.abb.joints import from_controller, to_controller
 
 log = logging.getLogger(__name__)
@@ -65,7 +65,7 @@ class ControllerState:
 class AbbClient:
     """The two sockets of an IRC5's RAPID server, on the running event loop."""
 
-    def __init__(self, config: RobotConfig) -> None:
+    def __init__(self, config: AbbRobotConfig) -> None:
         self.config = config
         self.latest: ControllerState | None = None
         self.epoch = 0

@@ -52,7 +52,7 @@ class ReconnectConfig(Section):
     max_s: float = Field(5.0, gt=0, le=60)
 
 
-class RobotConfig(Section):
+class AbbRobotConfig(Section):
     """``robot:`` with ``driver: abb``.
 
     Attributes:
@@ -91,7 +91,7 @@ class RobotConfig(Section):
     rws: RwsConfig = RwsConfig()
 
     @model_validator(mode="after")
-    def _check(self) -> RobotConfig:
+    def _check(self) -> AbbRobotConfig:
         lo, hi = self.joint_limits_deg
         if any(a >= b for a, b in zip(lo, hi, strict=True)):
             raise ValueError("joint_limits_deg: each lower limit must be below its upper")

@@ -35,7 +35,7 @@ import numpy as np
 from cell.core.errors import DriverUnavailable, LimitViolation, LinkLost
 from cell.core.types import FloatArray, JointState
 from drivers.abb.client import AbbClient
-from drivers.abb.config import RobotConfig
+from drivers.abb.config import AbbRobotConfig
 from drivers.abb.joints import move_time
 from drivers.base import DriverCapabilities, GripperResult, RobotDriver
 
@@ -77,7 +77,7 @@ class AbbRobot(RobotDriver):
             joint state's ``t``).
     """
 
-    def __init__(self, config: RobotConfig, time_origin: float = 0.0) -> None:
+    def __init__(self, config: AbbRobotConfig, time_origin: float = 0.0) -> None:
         self.config = config
         self.time_origin = time_origin
         self._lo = np.radians(config.joint_limits_deg[0])
@@ -135,6 +135,12 @@ class AbbRobot(RobotDriver):
             "reconnects": c.reconnects,
             "last_error": c.last_error,
         }
+
+    def latest_joints(self) -> FloatArray | None:
+        """The joints (rad) the controller last reported, from any thread; None before the
+        first reading (the simulated cameras of mirror mode draw the arm there)."""
+        s = None if self._client is None else self._client.latest
+        return None if s is None else s.q.copy()
 
     @property
     def state_age_s(self) -> float | None:
@@ -370,6 +376,6 @@ class AbbRobot(RobotDriver):
             raise RuntimeError(f"{signal} reads {got} after being set to {int(value)}")
 
 
-async def _make_client(config: RobotConfig) -> AbbClient:
+async def _make_client(config: AbbRobotConfig) -> AbbClient:
     """The client, built on the loop it will run on."""
     return AbbClient(config)

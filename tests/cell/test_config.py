@@ -177,8 +177,6 @@ def test_problems_name_the_key_as_written(raw: dict[str, object], key: str, reas
 @pytest.mark.parametrize(
     ("raw", "key", "sentence"),
     [
-        ({"robot": {"driver": "abb"}}, "robot.driver",
-         "the 'abb' driver is not part of this build yet (issue #13 adds it)"),
         ({"robot": {"driver": "abb-egm", "host": "10.0.0.2"}}, "robot.driver",
          "the 'abb-egm' driver is not part of this build yet (issue #13 adds it)"),
         ({"cameras": [{"name": "c", "source": "sim", "distance": 2.5, "azimuth": 0,
@@ -188,7 +186,7 @@ def test_problems_name_the_key_as_written(raw: dict[str, object], key: str, reas
         ({"cameras": [{"name": "r", "source": "replay"}]}, "cameras[0].source",
          "the 'replay' camera source is not part of this build yet (issue #15 adds it)"),
         ({"robot": {"driver": "kuka"}}, "robot.driver",
-         "unknown driver 'kuka'; this build has sim (later: abb, abb-egm)"),
+         "unknown driver 'kuka'; this build has sim, abb (later: abb-egm)"),
     ],
 )  # fmt: skip
 def test_kinds_this_build_lacks_are_refused_in_one_sentence(
@@ -243,9 +241,11 @@ def test_loading_imports_no_simulator_and_no_driver(tmp_path: Path, text: str | 
     assert out.returncode == 0, out.stderr
     loaded = set(out.stdout.split())
     assert "pybullet" not in loaded
-    # the sim's config model and the pure geometry it checks cameras and objects with
+    # the drivers' config models and the pure geometry they check against
     assert loaded == {
         "drivers",
+        "drivers.abb",
+        "drivers.abb.config",
         "drivers.sim",
         "drivers.sim.config",
         "drivers.sim.model",
@@ -310,7 +310,7 @@ def _cell(*args: str, env: dict[str, str] | None = None) -> subprocess.Completed
 @pytest.mark.parametrize(
     ("text", "key"),
     [
-        ("robot: {driver: abb}\ncameras: [{name: c, source: opencv}]\n", "robot.driver"),
+        ("robot: {driver: abb}\ncameras: [{name: c, source: opencv}]\n", "cameras[0].source"),
         ("cameras:\n  - {name: c, source: opencv, device: 0}\n", "cameras[0].source"),
     ],
 )
@@ -415,3 +415,23 @@ def test_repeated_camera_names_are_refused_naming_them() -> None:
     cam = {"name": "left", "position": [3.2, -0.96, 1.3]}
     with pytest.raises(ConfigError, match=r"cameras: .*repeated: left"):
         parse_config({"cameras": [cam, dict(cam, position=[3.2, 0.96, 1.3])]})
+
+
+def test_the_abb_driver_owns_its_robot_section() -> None:
+    cam = {"name": "c", "distance": 2.5, "azimuth": 0, "elevation": 10}
+    cfg = parse_config({"robot": {"driver": "abb", "host": "10.0.0.5"}, "cameras": [cam]})
+    robot = cfg.robot
+    assert robot.driver == "abb" and cfg.driver == "abb"
+    assert (robot.host, robot.motion_port, robot.state_port) == ("10.0.0.5", 11000, 11002)  # type: ignore[union-attr]
+    assert robot.max_points == 200  # type: ignore[union-attr]
+    assert cfg.time_mode == "wall" and cfg.simulates  # mirror mode: simulated cameras
+    with pytest.raises(ConfigError) as info:
+        parse_config({"robot": {"driver": "abb", "motion_prt": 1}, "cameras": [cam]})
+    assert info.value.details["key"] == "robot.motion_prt"
+    with pytest.raises(ConfigError, match=r"rws\.gripper_signal needs rws\.url"):
+        parse_config(
+            {"robot": {"driver": "abb", "rws": {"gripper_signal": "DO1"}}, "cameras": [cam]}
+        )
+    with pytest.raises(ConfigError) as info:
+        parse_config({"robot": {"driver": "abb", "max_points": 1}, "cameras": [cam]})
+    assert info.value.details["key"] == "robot.max_points"

@@ -28,7 +28,7 @@ def test_a_simulated_cell_gets_the_configs_cameras_and_clock(time: str, clock: t
 def test_a_driver_this_build_lacks_is_refused_even_in_a_hand_built_config() -> None:
     cfg = parse_config({"cameras": [SOLO]})
     # model_copy skips validation, as code that assembles a config by hand might
-    abb = cfg.model_copy(update={"robot": cfg.robot.model_copy(update={"driver": "abb"})})
+    kuka = cfg.model_copy(update={"robot": cfg.robot.model_copy(update={"driver": "kuka"})})
     with pytest.raises(ConfigError) as info:
-        build_cell(abb)
-    assert info.value.message == "robot.driver: the 'abb' driver is not part of this build yet"
+        build_cell(kuka)
+    assert info.value.message == "robot.driver: the 'kuka' driver is not part of this build yet"

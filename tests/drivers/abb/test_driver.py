@@ -15,7 +15,7 @@ import pytest
 
 from cell.core.errors import DriverUnavailable, LimitViolation, LinkLost
 from drivers.abb import simple_message as sm
-from drivers.abb.config import RobotConfig
+from drivers.abb.config import AbbRobotConfig
 from drivers.abb.driver import AbbRobot
 from drivers.abb.emulator import AbbControllerEmulator
 from drivers.sim.model import IRB2000
@@ -41,7 +41,7 @@ async def cell(
         "rws": {"url": emu.url(), "gripper_signal": "DO_GRIPPER"},
         **robot_kw,
     }
-    robot = AbbRobot(RobotConfig(**kw), time_origin=time.monotonic())
+    robot = AbbRobot(AbbRobotConfig(**kw), time_origin=time.monotonic())
     try:
         await robot.connect()
         yield emu, robot
@@ -298,7 +298,9 @@ def test_an_unreachable_controller_is_driver_unavailable() -> None:
         port = s.getsockname()[1]  # nothing listens there once closed
 
     async def body() -> None:
-        robot = AbbRobot(RobotConfig(motion_port=port, state_port=port + 1, connect_timeout_s=0.5))
+        robot = AbbRobot(
+            AbbRobotConfig(motion_port=port, state_port=port + 1, connect_timeout_s=0.5)
+        )
         with pytest.raises(DriverUnavailable, match="cannot be reached"):
             await robot.connect()
         assert not robot.link_up
