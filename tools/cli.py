@@ -113,9 +113,10 @@ def build_parser() -> argparse.ArgumentParser:
     schema = config_sub.add_parser("schema", help="print the config file's JSON schema")
     schema.set_defaults(func=_cmd_config_schema)
 
-    from tools import local
+    from tools import emulate, local
 
     local.add_commands(sub)
+    emulate.add_commands(sub)
 
     bench = sub.add_parser("bench", help="run a benchmark and print its figures")
     bench.add_argument("name", choices=[*BENCHMARKS, "all"], help="which benchmark")

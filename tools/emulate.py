@@ -1,0 +1,107 @@
+"""``cell emulate-abb``: the emulated IRC5 (:mod:`drivers.abb.emulator`) as a program.
+
+With no arguments it listens on 127.0.0.1: motion 11000, state 11002, RWS 8080. Fault
+injection flags set :class:`drivers.abb.emulator.Faults` from the start. It prints one line
+when it listens and runs until interrupted (Ctrl-C or SIGTERM).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import signal
+import sys
+from collections.abc import Callable
+
+from drivers.abb.emulator import AbbControllerEmulator, Faults
+
+#: Other parts of the emulated controller (the EGM robot) register here: each is called
+#: with the parsed arguments and the controller, and returns a coroutine that runs beside
+#: it (cancelled at exit).
+COMPANIONS: list[Callable[[argparse.Namespace, AbbControllerEmulator], object]] = []
+
+
+def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Register ``emulate-abb``."""
+    p = sub.add_parser(
+        "emulate-abb",
+        help="emulate an ABB IRC5 running the open RAPID server (simple_message, RWS)",
+    )
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on")
+    p.add_argument("--motion-port", type=int, default=11000)
+    p.add_argument("--state-port", type=int, default=11002)
+    p.add_argument("--rws-port", type=int, default=8080, help="RWS over HTTP; 0: any free port")
+    p.add_argument("--max-points", type=int, default=200, help="the RAPID trajectory buffer")
+    p.add_argument("--state-rate-hz", type=float, default=10.0)
+    p.add_argument("--j23-coupled", action="store_true", help="report J3 against the horizontal")
+    p.add_argument("--signal", action="append", default=None, metavar="NAME",
+                   help="a digital output the I/O system has (default: DO_GRIPPER)")  # fmt: skip
+    f = p.add_argument_group("fault injection")
+    f.add_argument("--drop-after", type=int, metavar="N", help="drop the motion link after N")
+    f.add_argument("--delay-ms", type=float, default=0.0, help="delay every reply and broadcast")
+    f.add_argument("--corrupt-every", type=int, metavar="N", help="corrupt every n-th frame sent")
+    f.add_argument("--stall-state", action="store_true", help="never broadcast the state")
+    f.add_argument("--power-off", action="store_true", help="start with the drives off")
+    p.add_argument("-v", "--verbose", action="store_true", help="log every connection")
+    p.set_defaults(func=run)
+
+
+def build(args: argparse.Namespace) -> AbbControllerEmulator:
+    """The emulator the arguments describe."""
+    emu = AbbControllerEmulator(
+        args.host,
+        args.motion_port,
+        args.state_port,
+        args.rws_port,
+        max_points=args.max_points,
+        state_rate_hz=args.state_rate_hz,
+        j23_coupled=args.j23_coupled,
+        signals=dict.fromkeys(args.signal or ["DO_GRIPPER"], 0),
+        faults=Faults(
+            drop_after=args.drop_after,
+            delay_s=args.delay_ms / 1e3,
+            corrupt_every=args.corrupt_every,
+            stall_state=args.stall_state,
+        ),
+    )
+    if args.power_off:
+        emu.power_off()
+    return emu
+
+
+async def _serve(args: argparse.Namespace) -> int:
+    emu = build(args)
+    try:
+        await emu.start()
+    except OSError as err:
+        print(f"cell emulate-abb: cannot listen on {args.host}: {err.strerror}", file=sys.stderr)
+        return 2
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError):
+            loop.add_signal_handler(sig, stop.set)
+    others = [asyncio.ensure_future(c(args, emu)) for c in COMPANIONS]  # type: ignore[call-overload]
+    print(
+        f"emulated IRC5 on {emu.host}: motion {emu.motion_port}, state {emu.state_port}, "
+        f"RWS {emu.url() if emu.rws_port is not None else 'off'}",
+        flush=True,
+    )
+    try:
+        await stop.wait()
+    finally:
+        for task in others:
+            task.cancel()
+        await emu.close()
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry point of ``cell emulate-abb``."""
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    return asyncio.run(_serve(args))
