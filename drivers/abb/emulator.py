@@ -151,6 +151,7 @@ class AbbControllerEmulator:
         self._servers: list[asyncio.Server] = []
         self._tasks: set[asyncio.Task[Any]] = set()
         self._writers: set[asyncio.StreamWriter] = set()
+        self._handlers: set[asyncio.Task[Any]] = set()
         self._locks = {"motion": asyncio.Lock(), "state": asyncio.Lock()}
         self._sent = 0
         self._rng = random.Random(0)
@@ -264,8 +265,11 @@ class AbbControllerEmulator:
         for server in self._servers:
             server.close()
         self.drop_connections()
-        for task in list(self._tasks):
+        for task in [*self._tasks, *self._handlers]:
             task.cancel()
+        for task in list(self._handlers):
+            with contextlib.suppress(BaseException):
+                await task
         for task in list(self._tasks):
             with contextlib.suppress(BaseException):
                 await task
@@ -305,6 +309,9 @@ class AbbControllerEmulator:
     ) -> None:
         """Serve one client at a time on ``port``: the next one waits for the lock."""
         self._writers.add(writer)
+        me = asyncio.current_task()
+        if me is not None:
+            self._handlers.add(me)
         try:
             async with self._locks[port]:
                 self.stats.connections[port] += 1
@@ -317,6 +324,8 @@ class AbbControllerEmulator:
             pass
         finally:
             self._writers.discard(writer)
+            if me is not None:
+                self._handlers.discard(me)
             writer.close()
 
     async def _serve_motion(
