@@ -41,6 +41,8 @@ from drivers.base import DriverCapabilities, GripperResult, RobotDriver
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
+#: At rest but not at the goal this long after a move's time: the controller stopped short.
+_SHORT_STOP_S = 0.3
 
 
 class _IoThread:
@@ -286,7 +288,16 @@ class AbbRobot(RobotDriver):
                 and time.monotonic() >= t_sent + 0.5 * total
             ):
                 return
-            if time.monotonic() > deadline:
+            now = time.monotonic()
+            if status_fresh and not s.in_motion and now >= t_sent + total + _SHORT_STOP_S:
+                off = float(np.degrees(np.max(np.abs(s.q - goal))))
+                raise DriverUnavailable(
+                    f"the ABB controller stopped {off:.2f}° short of the goal: it may have "
+                    "dropped points past its trajectory buffer (check robot.max_points) or "
+                    "aborted the move",
+                    off_deg=off,
+                )
+            if now > deadline:
                 raise DriverUnavailable(
                     f"the ABB controller did not arrive within {total + 3.0:.1f} s "
                     f"(off by {np.degrees(np.max(np.abs(s.q - goal))):.2f}°)"
@@ -319,10 +330,14 @@ class AbbRobot(RobotDriver):
             target = self._setpoint
             here = client.latest
             if here is not None and (self._sent is None or not np.array_equal(target, self._sent)):
-                dur = move_time(here.q, target, period, self._vmax)
+                # The first point is where the arm stands: the last set-point once it has
+                # been reached (the controller skips a first point within 0.1° of the arm,
+                # and a stale reading of a moving arm would send it back), else the reading.
+                start = here.q if self._sent is None else self._sent
+                dur = move_time(start, target, period, self._vmax)
                 t0 = time.perf_counter()
                 try:
-                    await client.send_trajectory([(here.q, 0.0), (target, dur)])
+                    await client.send_trajectory([(start, 0.0), (target, dur)])
                 except (LinkLost, DriverUnavailable) as err:
                     log.warning("stream: %s", err)
                     return

@@ -51,8 +51,9 @@ from drivers.sim.model import IRB2000, ArmParameters
 log = logging.getLogger(__name__)
 
 MOTION_TICK_S = 0.004  # the emulated servo's update period (the IRC5's 4 ms)
-#: A first trajectory point this close (rad, every joint) to where the arm stands is skipped.
-FIRST_POINT_NEAR_RAD = math.radians(5.0)
+#: A first trajectory point this close (rad, every joint) to where the arm stands is skipped,
+#: as the RAPID motion task does (0.1°).
+FIRST_POINT_NEAR_RAD = math.radians(0.1)
 
 
 @dataclass
@@ -94,7 +95,8 @@ class EmulatorStats:
     trajectories: int = 0  # trajectories started (END received)
     points_executed: int = 0  # MoveAbsJ moves finished
     stops: int = 0
-    refused: int = 0  # FAILURE replies
+    refused: int = 0  # frames or trajectories not taken
+    dropped_points: int = 0  # points past the buffer's size
     connections: dict[str, int] = field(default_factory=lambda: {"motion": 0, "state": 0})
     executed: list[list[tuple[float, ...]]] = field(default_factory=list)
 
@@ -342,10 +344,9 @@ class AbbControllerEmulator:
                 if not data:
                     return
                 msgs = parser.feed(data)
-                for kind, comm in parser.rejected:
-                    self.stats.refused += 1
-                    if comm == sm.CommType.REQUEST and kind in sm.BODY_SIZE:
-                        await self._reply(writer, _empty(sm.MsgType(kind)), ok=False)
+                # A frame the server cannot read (wrong type, a body that is not 52 bytes)
+                # is logged and gets no reply, as the RAPID server raises and skips it.
+                self.stats.refused += len(parser.rejected)
                 if parser.desynced:
                     log.warning("motion: stream lost; closing the connection")
                     return
@@ -359,23 +360,23 @@ class AbbControllerEmulator:
 
         await self._one_client("motion", writer, body)
 
-    async def _reply(self, writer: asyncio.StreamWriter, body: sm.Body, *, ok: bool) -> None:
-        code = sm.ReplyCode.SUCCESS if ok else sm.ReplyCode.FAILURE
-        await self._send(writer, sm.encode(body, sm.CommType.REPLY, code))
-
     async def _on_motion(
         self, writer: asyncio.StreamWriter, msg: sm.Message, buffer: list[sm.JointTrajPt]
     ) -> None:
-        ok = True
         pt = msg.body
-        if isinstance(pt, sm.JointTrajPt):
-            ok = self._on_point(pt, buffer)
-        elif not isinstance(pt, sm.Ping):
-            ok = False  # the motion server reads trajectory points (and pings) only
-        if not ok:
+        if isinstance(pt, sm.Ping):
+            # an extension: the RAPID server reads trajectory points only
+            if msg.comm_type == sm.CommType.REQUEST:
+                await self._send(writer, sm.encode(pt, sm.CommType.REPLY, sm.ReplyCode.SUCCESS))
+            return
+        if not isinstance(pt, sm.JointTrajPt):
             self.stats.refused += 1
+            log.warning("motion: a %s message is not a trajectory point", msg.msg_type.name)
+            return
+        ok = self._on_point(pt, buffer)
         if msg.comm_type == sm.CommType.REQUEST:
-            await self._reply(writer, pt, ok=ok)
+            code = sm.ReplyCode.SUCCESS if ok else sm.ReplyCode.FAILURE
+            await self._send(writer, sm.encode_reply(sm.MsgType.JOINT_TRAJ_PT, code))
 
     def _on_point(self, pt: sm.JointTrajPt, buffer: list[sm.JointTrajPt]) -> bool:
         seq = pt.seq
@@ -384,21 +385,26 @@ class AbbControllerEmulator:
             self.stop_motion()
             return True
         if seq == sm.SpecialSeq.START_STREAMING:
+            # not a code the RAPID server knows: it is taken as a plain point there; the
+            # emulator refuses it so that a client that tries to stream finds out
             log.warning("motion: streaming is not supported by this server")
+            self.stats.refused += 1
             return False
         if seq == sm.SpecialSeq.START_DOWNLOAD:
             buffer.clear()
         if len(buffer) >= self.max_points:
-            log.warning("motion: trajectory over %d points refused", self.max_points)
-            buffer.clear()
-            return False
-        buffer.append(pt)
+            # as the RAPID server: the point is dropped with a warning, the reply is SUCCESS
+            log.warning("motion: trajectory is at its maximum of %d points", self.max_points)
+            self.stats.dropped_points += 1
+        else:
+            buffer.append(pt)
         if seq == sm.SpecialSeq.END:
             points = list(buffer)
             buffer.clear()
             if not self.motion_possible:
-                log.warning("motion: trajectory refused, motion is not possible")
-                return False
+                log.warning("motion: motors off; the trajectory is not executed")
+                self.stats.refused += 1
+                return True
             self.execute(points)
         return True
 
@@ -417,17 +423,6 @@ class AbbControllerEmulator:
                 await asyncio.sleep(max(0.0, next_t - time.monotonic()))
 
         await self._one_client("state", writer, body)
-
-
-def _empty(kind: sm.MsgType) -> sm.Body:
-    """A zero body of ``kind``, for the FAILURE reply to a frame that could not be read."""
-    if kind is sm.MsgType.JOINT_TRAJ_PT:
-        return sm.JointTrajPt(0, (0.0,) * sm.N_JOINTS)
-    if kind is sm.MsgType.JOINT_POSITION:
-        return sm.JointPosition(0, (0.0,) * sm.N_JOINTS)
-    if kind is sm.MsgType.STATUS:
-        return sm.Status()
-    return sm.Ping()
 
 
 class RwsEmulator:

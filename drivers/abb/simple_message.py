@@ -17,6 +17,7 @@ Bodies:
 - JOINT_POSITION: int32 seq, 10 float32 joints (rad): 44 bytes.
 - JOINT_TRAJ_PT: int32 seq, 10 float32 joints (rad), float32 velocity, float32 duration
   (s): 52 bytes. seq −1 starts a download, −2 streaming, −3 ends it, −4 stops.
+- A REPLY may carry its header only (the RAPID server's replies to JOINT_TRAJ_PT do).
 - STATUS: seven int32: drives_powered, e_stopped, error_code, in_error, in_motion, mode,
   motion_possible. All but error_code and mode are tri-states (−1 unknown, 0, 1); mode
   is −1 unknown, 1 manual, 2 auto.
@@ -147,12 +148,16 @@ Body = Ping | JointPosition | JointTrajPt | Status
 
 @dataclass(frozen=True)
 class Message:
-    """One simple_message: header and decoded body."""
+    """One simple_message: header and decoded body.
+
+    ``body`` is None for a REPLY that carries its header only, as the RAPID motion server
+    answers every JOINT_TRAJ_PT request.
+    """
 
     msg_type: MsgType
     comm_type: CommType
     reply_code: ReplyCode
-    body: Body
+    body: Body | None
 
 
 _TYPE_OF: Final[dict[type, MsgType]] = {
@@ -202,8 +207,15 @@ def encode(
     return LENGTH.pack(len(head) + len(payload)) + head + payload
 
 
+def encode_reply(msg_type: MsgType, reply_code: ReplyCode) -> bytes:
+    """A header-only REPLY (no body), as the RAPID server sends."""
+    return LENGTH.pack(HEADER.size) + HEADER.pack(msg_type, CommType.REPLY, reply_code)
+
+
 def encode_message(msg: Message) -> bytes:
     """The frame of ``msg``."""
+    if msg.body is None:
+        return encode_reply(msg.msg_type, msg.reply_code)
     return encode(msg.body, msg.comm_type, msg.reply_code)
 
 
@@ -247,7 +259,10 @@ def decode_frame(frame: bytes) -> Message:
         raise DecodeError(
             "bad_header", f"comm_type {raw_comm} / reply_code {raw_reply} is not valid"
         ) from None
-    body = decode_body(msg_type, frame[HEADER.size :])
+    data = frame[HEADER.size :]
+    if comm is CommType.REPLY and not data and msg_type is not MsgType.PING:
+        return Message(msg_type, comm, reply, None)
+    body = decode_body(msg_type, data)
     if isinstance(body, JointPosition | JointTrajPt):
         nums = body.joints if isinstance(body, JointPosition) else (*body.joints, body.duration)
         if not all(math.isfinite(v) for v in nums):

@@ -101,10 +101,11 @@ def test_long_paths_are_cut_at_max_points_and_the_buffer_cap_is_enforced() -> No
             # each trajectory starts where the last one ended
             np.testing.assert_allclose(emu.stats.executed[1][0], emu.stats.executed[0][-1])
         async with cell({"max_points": 3}, max_points=5) as (emu, robot):
+            # the RAPID server drops points past its buffer and still answers SUCCESS
             path = [(HOME + np.radians([1.0 * k, 0, 0, 0, 0, 0]), 0.05) for k in range(1, 5)]
-            with pytest.raises(DriverUnavailable, match="refused trajectory point 4 of 5"):
+            with pytest.raises(DriverUnavailable, match="short of the goal"):
                 await robot.follow(path)
-            assert emu.stats.trajectories == 0
+            assert emu.stats.dropped_points == 2 and [len(t) for t in emu.stats.executed] == [3]
 
     run(body())
 
@@ -120,17 +121,22 @@ def test_the_server_checks_the_body_and_replies_only_to_requests() -> None:
         try:
             r, w = await asyncio.open_connection("127.0.0.1", emu.motion_port)
             w.write(_frame(1, 1, b""))  # a TOPIC ping: no reply
-            w.write(_frame(11, 2, b"\x00" * 48))  # a 48-byte point: FAILURE
-            w.write(_frame(1, 2, b""))  # a REQUEST ping: SUCCESS
+            w.write(_frame(11, 2, b"\x00" * 48))  # a 48-byte point: skipped, no reply
+            w.write(_frame(10, 2, b"\x00" * 44))  # not a trajectory point: no reply
+            w.write(_frame(11, 1, sm.encode_body(sm.JointTrajPt(-4, (0.0,) * 10))))  # TOPIC
+            w.write(_frame(11, 2, sm.encode_body(sm.JointTrajPt(-4, (0.0,) * 10))))  # REQUEST
             await w.drain()
             parser = sm.FrameParser()
             got: list[sm.Message] = []
-            while len(got) < 2:
+            while not got:
                 got += parser.feed(await asyncio.wait_for(r.read(4096), 2.0))
-            assert [(m.msg_type, m.comm_type, m.reply_code) for m in got] == [
-                (sm.MsgType.JOINT_TRAJ_PT, sm.CommType.REPLY, sm.ReplyCode.FAILURE),
-                (sm.MsgType.PING, sm.CommType.REPLY, sm.ReplyCode.SUCCESS),
+            with pytest.raises(TimeoutError):  # nothing else comes
+                await asyncio.wait_for(r.read(4096), 0.2)
+            # one reply, the header alone, as the RAPID server sends
+            assert got == [
+                sm.Message(sm.MsgType.JOINT_TRAJ_PT, sm.CommType.REPLY, sm.ReplyCode.SUCCESS, None)
             ]
+            assert emu.stats.stops == 2 and emu.stats.refused == 2
             w.close()
         finally:
             await emu.close()

@@ -77,6 +77,10 @@ GOLDEN = [
             JointTrajPt(SpecialSeq.END, (0.0,) * 10),
         ),
     ),
+    (  # the RAPID server's reply to a trajectory point: the header alone
+        _hex("0c000000", "0b000000", "03000000", "01000000"),
+        Message(MsgType.JOINT_TRAJ_PT, CommType.REPLY, ReplyCode.SUCCESS, None),
+    ),
     (
         _hex("28000000", "0d000000", "01000000", "00000000")
         + _hex("01000000", "00000000", "39300000", "00000000", "01000000", "02000000", "ffffffff"),
