@@ -29,6 +29,10 @@ ALLOWED: dict[str, tuple[str, ...]] = {
     "cell.runtime": ("cell", "drivers.base", "drivers.*.config"),
     "cell.runtime.build": ("cell", "drivers"),
     "drivers": ("cell.core", "drivers"),
+    # The ABB driver sees the core, the driver interface and itself; and the arm's
+    # parameter table (drivers.sim.model, pure numpy, no pybullet), which gives the
+    # controller's default joint limits and the emulator's joint speed limits.
+    "drivers.abb": ("cell.core", "drivers.base", "drivers.abb", "drivers.sim.model"),
     "tasks": ("cell", "drivers.base", "tasks"),
     "api": ("cell", "tasks", "api"),
     "tools": PACKAGES,
