@@ -173,6 +173,11 @@ class AbbRobot(RobotDriver):
                 await io.run(client.close())
         io.stop()
         self._io = self._client = None
+        if self._rws is not None:
+            # log out (a controller serves a limited number of RWS sessions), off the loop
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(asyncio.to_thread(self._rws.close), 2.0)
+            self._rws = None
 
     async def state(self) -> JointState:
         """The latest joint state; ``t`` is when it arrived (cell clock). While the link is

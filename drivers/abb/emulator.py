@@ -440,6 +440,7 @@ class RwsEmulator:
         self.port = port
         self.requests = 0
         self._server: asyncio.Server | None = None
+        self._clients: dict[asyncio.Task[Any], asyncio.StreamWriter] = {}
 
     async def start(self) -> None:
         """Listen."""
@@ -447,11 +448,20 @@ class RwsEmulator:
         self.port = self._server.sockets[0].getsockname()[1]
 
     async def close(self) -> None:
-        """Stop listening."""
+        """Stop listening and close every client connection (RWS clients keep theirs open)."""
         if self._server is not None:
             self._server.close()
+        for task, writer in list(self._clients.items()):
+            writer.close()
+            task.cancel()
+        for task in list(self._clients):
+            with contextlib.suppress(BaseException):
+                await task
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        me = asyncio.current_task()
+        if me is not None:
+            self._clients[me] = writer
         try:
             while True:
                 line = await reader.readline()
@@ -475,7 +485,11 @@ class RwsEmulator:
                 await writer.drain()
         except (ConnectionError, asyncio.IncompleteReadError, ValueError):
             return
+        except asyncio.CancelledError:
+            return  # shutting down (see AbbControllerEmulator._one_client)
         finally:
+            if me is not None:
+                self._clients.pop(me, None)
             writer.close()
 
     def handle(self, method: str, target: str, body: str) -> tuple[int, Any]:

@@ -95,7 +95,13 @@ def srv(emulator: EmulatorThread, tmp_path_factory: pytest.TempPathFactory) -> I
                 "settle_s": 0.5,
                 "timeout_s": 20,
             },
-            "calibration": {"step_deg": 2.0, "mode": "forward", "frames": 2, "teach_frames": 5},
+            "calibration": {
+                "step_deg": 2.0,
+                "mode": "forward",
+                "frames": 2,
+                "teach_frames": 5,
+                "accuracy_px": 0.2,  # the tracker on a quarter of the pixels
+            },
             "store": {"path": str(tmp / "cell.db")},
             "api": {"token_file": str(tmp / "api-token")},
         }

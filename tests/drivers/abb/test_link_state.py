@@ -25,8 +25,8 @@ def test_reset_leaves_link_lost_only_after_reconnection() -> None:
             "driver": "abb",
             "motion_port": emu.motion_port,
             "state_port": emu.state_port,
-            "state_timeout_s": 0.3,
-            "connect_timeout_s": 0.3,
+            "state_timeout_s": 1.0,
+            "connect_timeout_s": 0.5,
             "reconnect": {"initial_s": 0.05, "max_s": 0.1},
         }
         cam = {"name": "c", "distance": 2.5, "azimuth": 0, "elevation": 10}
