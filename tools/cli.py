@@ -150,9 +150,10 @@ def build_parser() -> argparse.ArgumentParser:
     task_check.add_argument("file", metavar="F", help="sequence YAML file")
     task_check.set_defaults(func=_cmd_task_check)
 
-    from tools import local
+    from tools import emulate, local
 
     local.add_commands(sub)
+    emulate.add_commands(sub)
 
     from tools import camera_commands
 

@@ -167,9 +167,50 @@ def _build_replay(config: CellConfig) -> CellParts:
     return CellParts(robot=robot, cameras=cams, clock=clock, detectors=detectors)
 
 
+def _build_abb(config: CellConfig) -> CellParts:
+    """An IRC5 over simple_message; its ``source: sim`` cameras watch a simulated world
+    whose arm mirrors the joints the driver reads back (mirror mode)."""
+    from drivers.abb.config import AbbRobotConfig
+    from drivers.abb.driver import AbbRobot
+
+    assert isinstance(config.robot, AbbRobotConfig)
+    origin = time.monotonic()
+    robot = AbbRobot(config.robot, time_origin=origin)
+    cams: dict[str, Camera] = {}
+    sim = None
+    if config.simulates:
+        from drivers.sim import SimCell  # imports pybullet: only for simulated cameras
+        from drivers.sim.mirror import MirrorCamera
+
+        sim = SimCell(config.scene(), seed=config.seed, pacing="virtual")
+        cams = {
+            name: MirrorCamera(sim, name, robot.latest_joints, origin) for name in sim.camera_names
+        }
+    real: dict[str, Camera] = {}
+    try:
+        real = real_cameras(config, origin=origin)
+        cams = {c.name: real[c.name] if c.name in real else cams[c.name] for c in config.cameras}
+        detectors = {
+            name: build_detector(config, name, camera_rate_hz=cam.rate_hz)
+            for name, cam in cams.items()
+        }
+    except Exception:
+        if sim is not None:
+            sim.close()
+        for cam in real.values():
+            cam.close()
+        raise
+    return CellParts(
+        robot=robot, cameras=cams, clock=WallClock(origin), detectors=detectors, sim=sim
+    )
+
+
 #: robot.driver -> builder. A camera source other than the robot's own comes with the
-#: drivers that add one (issue #15); the simulated robot brings its simulated cameras.
-_BUILDERS: dict[str, Callable[[CellConfig], CellParts]] = {"sim": _build_sim}
+#: drivers that add one (issue #15); the simulated robot brings its simulated cameras, and
+#: a real one may be watched by simulated cameras (mirror mode).
+_BUILDERS: dict[str, Callable[[CellConfig], CellParts]] = {"sim": _build_sim, "abb": _build_abb}
+#: robot.driver -> the camera sources its builder takes.
+_SOURCES: dict[str, tuple[str, ...]] = {"sim": ("sim", "opencv"), "abb": ("sim", "opencv")}
 
 
 def build_cell(config: CellConfig) -> CellParts:
@@ -190,7 +231,7 @@ def build_cell(config: CellConfig) -> CellParts:
             key="robot.driver",
         )
     for i, cam in enumerate(config.cameras):
-        if cam.source not in (config.driver, "opencv"):
+        if cam.source not in _SOURCES.get(config.driver, ()):
             raise ConfigError(
                 f"cameras[{i}].source: a {cam.source!r} camera with a {config.driver!r} "
                 "robot is not part of this build yet",

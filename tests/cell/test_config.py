@@ -178,12 +178,10 @@ def test_problems_name_the_key_as_written(raw: dict[str, object], key: str, reas
 @pytest.mark.parametrize(
     ("raw", "key", "sentence"),
     [
-        ({"robot": {"driver": "abb"}}, "robot.driver",
-         "the 'abb' driver is not part of this build yet (issue #13 adds it)"),
         ({"robot": {"driver": "abb-egm", "host": "10.0.0.2"}}, "robot.driver",
          "the 'abb-egm' driver is not part of this build yet (issue #13 adds it)"),
         ({"robot": {"driver": "kuka"}}, "robot.driver",
-         "unknown driver 'kuka'; this build has sim (later: abb, abb-egm)"),
+         "unknown driver 'kuka'; this build has sim, abb (later: abb-egm)"),
     ],
 )  # fmt: skip
 def test_kinds_this_build_lacks_are_refused_in_one_sentence(
@@ -238,10 +236,12 @@ def test_loading_imports_no_simulator_and_no_driver(tmp_path: Path, text: str | 
     assert out.returncode == 0, out.stderr
     loaded = set(out.stdout.split())
     assert "pybullet" not in loaded
-    # the sim's config model and the pure geometry it checks cameras and objects with,
-    # and the camera sources' config model (no OpenCV capture, no device)
+    # the drivers' config models and the pure geometry they check against (no OpenCV
+    # capture, no device, no socket)
     assert loaded == {
         "drivers",
+        "drivers.abb",
+        "drivers.abb.config",
         "drivers.camera",
         "drivers.camera.config",
         "drivers.sim",
@@ -308,7 +308,7 @@ def _cell(*args: str, env: dict[str, str] | None = None) -> subprocess.Completed
 @pytest.mark.parametrize(
     ("text", "key"),
     [
-        ("robot: {driver: abb}\ncameras: [{name: c, source: opencv}]\n", "robot.driver"),
+        ("robot: {driver: abb-egm, host: 10.0.0.2}\n", "robot.driver"),
     ],
 )
 def test_serve_with_a_driver_not_built_fails_at_start_in_one_line(
@@ -412,3 +412,23 @@ def test_repeated_camera_names_are_refused_naming_them() -> None:
     cam = {"name": "left", "position": [3.2, -0.96, 1.3]}
     with pytest.raises(ConfigError, match=r"cameras: .*repeated: left"):
         parse_config({"cameras": [cam, dict(cam, position=[3.2, 0.96, 1.3])]})
+
+
+def test_the_abb_driver_owns_its_robot_section() -> None:
+    cam = {"name": "c", "distance": 2.5, "azimuth": 0, "elevation": 10}
+    cfg = parse_config({"robot": {"driver": "abb", "host": "10.0.0.5"}, "cameras": [cam]})
+    robot = cfg.robot
+    assert robot.driver == "abb" and cfg.driver == "abb"
+    assert (robot.host, robot.motion_port, robot.state_port) == ("10.0.0.5", 11000, 11002)  # type: ignore[union-attr]
+    assert robot.max_points == 200  # type: ignore[union-attr]
+    assert cfg.time_mode == "wall" and cfg.simulates  # mirror mode: simulated cameras
+    with pytest.raises(ConfigError) as info:
+        parse_config({"robot": {"driver": "abb", "motion_prt": 1}, "cameras": [cam]})
+    assert info.value.details["key"] == "robot.motion_prt"
+    with pytest.raises(ConfigError, match=r"rws\.gripper_signal needs rws\.url"):
+        parse_config(
+            {"robot": {"driver": "abb", "rws": {"gripper_signal": "DO1"}}, "cameras": [cam]}
+        )
+    with pytest.raises(ConfigError) as info:
+        parse_config({"robot": {"driver": "abb", "max_points": 1}, "cameras": [cam]})
+    assert info.value.details["key"] == "robot.max_points"

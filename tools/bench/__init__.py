@@ -26,6 +26,7 @@ BENCHMARKS: dict[str, str] = {
     "api": "tools.bench.api:bench_api",
     "recording": "tools.bench.recording:bench_recording",
     "telemetry": "tools.bench.telemetry:bench_telemetry",
+    "abb-sm": "tools.bench.abb_sm:bench_abb_sm",
 }
 
 
