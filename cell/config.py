@@ -42,6 +42,7 @@ from cell.core.errors import ConfigError
 from cell.core.schema import Section, config_error, unique_names
 from cell.vision.filter import FilterConfig
 from cell.vision.marker import TrackerConfig
+from drivers.abb.egm_config import EgmRobotConfig
 from drivers.sim.config import CameraConfig as SimCameraConfig
 from drivers.sim.config import RobotConfig as SimRobotConfig
 from drivers.sim.config import SceneConfig, WorldConfig, lift_world
@@ -49,11 +50,14 @@ from drivers.sim.config import SceneConfig, WorldConfig, lift_world
 # --- the kinds of robot and camera this build has -----------------------------------------
 
 #: ``robot.driver`` -> the model of that driver's keys (its own ``drivers/<kind>/config.py``).
-ROBOT_DRIVERS: Final[dict[str, type[BaseModel]]] = {"sim": SimRobotConfig}
+ROBOT_DRIVERS: Final[dict[str, type[BaseModel]]] = {
+    "sim": SimRobotConfig,
+    "abb-egm": EgmRobotConfig,
+}
 #: ``cameras[].source`` -> the model of that source's keys.
 CAMERA_SOURCES: Final[dict[str, type[BaseModel]]] = {"sim": SimCameraConfig}
 #: Kinds that later issues add; a file naming one is refused with one sentence.
-PLANNED_DRIVERS: Final = {"abb": "issue #13", "abb-egm": "issue #13"}
+PLANNED_DRIVERS: Final = {"abb": "issue #13"}
 PLANNED_SOURCES: Final = {"opencv": "issue #15", "replay": "issue #15"}
 
 
@@ -67,7 +71,7 @@ def _tagged(models: Mapping[str, type[BaseModel]], tag: str) -> Any:
 
 
 if TYPE_CHECKING:
-    RobotSection = SimRobotConfig
+    RobotSection = SimRobotConfig | EgmRobotConfig
     CameraSection = SimCameraConfig
 else:
     RobotSection = _tagged(ROBOT_DRIVERS, "driver")

@@ -25,8 +25,15 @@ ALLOWED: dict[str, tuple[str, ...]] = {
     # is plain pydantic: drivers.<kind>.config imports neither pybullet nor a socket.
     # (Importing drivers.sim.config runs drivers/sim/__init__.py, which loads pybullet
     # only on first use of SimCell; tests/cell/test_config.py checks that.)
-    "cell.config": ("cell.core", "cell.vision", "cell.config", "drivers.*.config"),
-    "cell.runtime": ("cell", "drivers.base", "drivers.*.config"),
+    # drivers.abb holds two drivers, so the EGM backend's model is drivers.abb.egm_config.
+    "cell.config": (
+        "cell.core",
+        "cell.vision",
+        "cell.config",
+        "drivers.*.config",
+        "drivers.abb.egm_config",
+    ),
+    "cell.runtime": ("cell", "drivers.base", "drivers.*.config", "drivers.abb.egm_config"),
     "cell.runtime.build": ("cell", "drivers"),
     "drivers": ("cell.core", "drivers"),
     "tasks": ("cell", "drivers.base", "tasks"),

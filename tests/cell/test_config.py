@@ -179,8 +179,6 @@ def test_problems_name_the_key_as_written(raw: dict[str, object], key: str, reas
     [
         ({"robot": {"driver": "abb"}}, "robot.driver",
          "the 'abb' driver is not part of this build yet (issue #13 adds it)"),
-        ({"robot": {"driver": "abb-egm", "host": "10.0.0.2"}}, "robot.driver",
-         "the 'abb-egm' driver is not part of this build yet (issue #13 adds it)"),
         ({"cameras": [{"name": "c", "source": "sim", "distance": 2.5, "azimuth": 0,
                        "elevation": 0}, {"name": "d", "source": "opencv", "device": 0}]},
          "cameras[1].source",
@@ -188,7 +186,7 @@ def test_problems_name_the_key_as_written(raw: dict[str, object], key: str, reas
         ({"cameras": [{"name": "r", "source": "replay"}]}, "cameras[0].source",
          "the 'replay' camera source is not part of this build yet (issue #15 adds it)"),
         ({"robot": {"driver": "kuka"}}, "robot.driver",
-         "unknown driver 'kuka'; this build has sim (later: abb, abb-egm)"),
+         "unknown driver 'kuka'; this build has sim, abb-egm (later: abb)"),
     ],
 )  # fmt: skip
 def test_kinds_this_build_lacks_are_refused_in_one_sentence(
@@ -246,6 +244,8 @@ def test_loading_imports_no_simulator_and_no_driver(tmp_path: Path, text: str | 
     # the sim's config model and the pure geometry it checks cameras and objects with
     assert loaded == {
         "drivers",
+        "drivers.abb",
+        "drivers.abb.egm_config",
         "drivers.sim",
         "drivers.sim.config",
         "drivers.sim.model",
