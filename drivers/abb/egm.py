@@ -13,8 +13,7 @@ this module hands out or takes is in rad, rad/s and s, the cell's units. Pure: n
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Any, Final
+from typing import Any, Final, NamedTuple
 
 import numpy as np
 from abb_robot_client._egm_protobuf import egm_pb2
@@ -42,16 +41,20 @@ _MOTORS_ON: Final = 1
 _MOTORS_OFF: Final = 2
 _RAPID_STOPPED: Final = 1
 _RAPID_RUNNING: Final = 2
+_EMPTY: Final[FloatArray] = np.zeros(0)
+_EMPTY.flags.writeable = False
 #: Largest datagram either side sends; an EgmRobot in joint mode is about 150 bytes.
 MAX_DATAGRAM: Final = 1400
+
+
+# Messages are NamedTuples: one is built every 4 ms, and a tuple is built fastest.
 
 
 class EgmCodecError(ValueError):
     """A datagram that is no valid EGM message of the expected kind."""
 
 
-@dataclass(frozen=True)
-class RobotMessage:
+class RobotMessage(NamedTuple):
     """One ``EgmRobot``: what the controller reports each cycle.
 
     Attributes:
@@ -73,7 +76,7 @@ class RobotMessage:
     seqno: int
     tm_ms: int
     q: FloatArray
-    q_planned: FloatArray = field(default_factory=lambda: np.zeros(0))
+    q_planned: FloatArray = _EMPTY
     motors_on: bool | None = None
     rapid_running: bool | None = None
     mci_state: str = "undefined"
@@ -81,8 +84,7 @@ class RobotMessage:
     feedback_time_s: float | None = None
 
 
-@dataclass(frozen=True)
-class SensorMessage:
+class SensorMessage(NamedTuple):
     """One ``EgmSensor`` in joint mode: the sensor's reply.
 
     Attributes:
@@ -95,15 +97,14 @@ class SensorMessage:
     seqno: int
     tm_ms: int
     q: FloatArray
-    dq: FloatArray = field(default_factory=lambda: np.zeros(0))
+    dq: FloatArray = _EMPTY
 
 
-def _deg(q: FloatArray) -> list[float]:
-    return [math.degrees(float(x)) for x in np.asarray(q, dtype=float).ravel()]
+# The conversions below run on every 4 ms cycle: plain lists, as few numpy calls as can be.
 
 
 def _rad(values: Any) -> FloatArray:
-    out: FloatArray = np.radians(np.fromiter(values, dtype=float))
+    out: FloatArray = np.radians(np.array(values[:], dtype=float))
     return out
 
 
@@ -113,11 +114,12 @@ def _u32(name: str, v: int) -> int:
     return v
 
 
-def _finite(name: str, q: FloatArray) -> FloatArray:
-    arr: FloatArray = np.asarray(q, dtype=float).ravel()
-    if not np.all(np.isfinite(arr)):
-        raise EgmCodecError(f"{name} holds a value that is not finite: {arr.tolist()}")
-    return arr
+def _deg(name: str, q: FloatArray) -> list[float]:
+    """``q`` (rad) as a list of degrees; raises on a value that is not finite."""
+    out: list[float] = np.degrees(np.asarray(q, dtype=float).ravel()).tolist()
+    if not all(map(math.isfinite, out)):
+        raise EgmCodecError(f"{name} holds a value that is not finite: {out}")
+    return out
 
 
 def encode_robot(msg: RobotMessage) -> bytes:
@@ -126,13 +128,13 @@ def encode_robot(msg: RobotMessage) -> bytes:
     pb.header.seqno = _u32("seqno", msg.seqno)
     pb.header.tm = _u32("tm", msg.tm_ms % 2**32)
     pb.header.mtype = MSGTYPE_DATA
-    pb.feedBack.joints.joints.extend(_deg(_finite("q", msg.q)))
+    pb.feedBack.joints.joints.extend(_deg("q", msg.q))
     if msg.feedback_time_s is not None:
         usec = round(msg.feedback_time_s * 1e6)
         pb.feedBack.time.sec = usec // 1_000_000
         pb.feedBack.time.usec = usec % 1_000_000
     if len(msg.q_planned):
-        pb.planned.joints.joints.extend(_deg(_finite("q_planned", msg.q_planned)))
+        pb.planned.joints.joints.extend(_deg("q_planned", msg.q_planned))
     if msg.motors_on is not None:
         pb.motorState.state = _MOTORS_ON if msg.motors_on else _MOTORS_OFF
     if msg.mci_state != "undefined":
@@ -185,9 +187,9 @@ def encode_sensor(msg: SensorMessage) -> bytes:
     pb.header.seqno = _u32("seqno", msg.seqno)
     pb.header.tm = _u32("tm", msg.tm_ms % 2**32)
     pb.header.mtype = MSGTYPE_CORRECTION
-    pb.planned.joints.joints.extend(_deg(_finite("q", msg.q)))
+    pb.planned.joints.joints.extend(_deg("q", msg.q))
     if len(msg.dq):
-        pb.speedRef.joints.joints.extend(_deg(_finite("dq", msg.dq)))
+        pb.speedRef.joints.joints.extend(_deg("dq", msg.dq))
     data: bytes = pb.SerializeToString()
     return data
 

@@ -35,7 +35,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Final, Literal
+from typing import Final, Literal, NamedTuple
 
 import numpy as np
 
@@ -114,8 +114,7 @@ class LinkStats:
     turnaround_s: deque[float] = field(default_factory=lambda: deque(maxlen=_TURNAROUNDS))
 
 
-@dataclass(frozen=True)
-class _Feedback:
+class _Feedback(NamedTuple):
     msg: RobotMessage
     q: FloatArray  # the cell's joint convention, rad
     dq: FloatArray
@@ -362,8 +361,8 @@ class EgmLink:
             assert self._ref is not None and self._last_sent is not None
             target = self._ref.at(t_wake)
             dt = min(max(t_wake - self._t_last_sent, CYCLE_S), 2 * CYCLE_S)
-            step = np.clip(target - self._last_sent, -self.max_speed * dt, self.max_speed * dt)
-            ref = self._last_sent + step
+            lim = self.max_speed * dt
+            ref = self._last_sent + np.minimum(np.maximum(target - self._last_sent, -lim), lim)
             self._last_sent = ref
             self._t_last_sent = t_wake
         self._seqno = (self._seqno + 1) % 2**32

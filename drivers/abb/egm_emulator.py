@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import select
 import socket
 import threading
@@ -118,6 +119,8 @@ class EgmRobotEmulator:
         comm_timeout_s: no reply for this long stops EGM with a communication timeout.
         bind: the robot's own (address, port); port 0 picks a free one.
         cycle_s: the EGM cycle, s.
+        fifo_priority: run the robot's thread at this SCHED_FIFO priority where allowed
+            (a controller is a real-time system); None: normal priority.
     """
 
     def __init__(
@@ -128,11 +131,14 @@ class EgmRobotEmulator:
         comm_timeout_s: float = 1.0,
         bind: tuple[str, int] = ("127.0.0.1", 0),
         cycle_s: float = CYCLE_S,
+        fifo_priority: int | None = None,
     ) -> None:
         self.sensor = sensor
         self.arm: ArmJoints = arm if arm is not None else EmulatedArm()
         self.comm_timeout_s = comm_timeout_s
         self.cycle_s = cycle_s
+        self.fifo_priority = fifo_priority
+        self.priority = "normal"
         self.stats = EgmEmulatorStats()
         self.error: str | None = None
         self.motors_on = True
@@ -249,6 +255,12 @@ class EgmRobotEmulator:
     def _main(self) -> None:
         sock = self._sock
         assert sock is not None
+        if self.fifo_priority is not None:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.fifo_priority))
+                self.priority = f"SCHED_FIFO {self.fifo_priority}"
+            except (AttributeError, OSError) as exc:
+                self.priority = f"normal (SCHED_FIFO not allowed: {exc})"
         try:
             self._run(sock)
         except Exception as exc:  # a bug must not leave a silent robot looking alive
