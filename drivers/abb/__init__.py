@@ -1,5 +1,5 @@
-"""The ABB IRC5 drivers: simple_message over TCP, EGM over UDP, and their emulators.
-
-Importing the package imports nothing: each module is loaded where it is used, so that a
-config loads its models (``drivers.abb.egm_config``) without a socket or protobuf.
+"""The ABB driver: an IRC5 running the open RAPID server (ROS-Industrial abb_driver), over
+the simple_message protocol on TCP (:mod:`drivers.abb.simple_message`,
+:mod:`drivers.abb.client`, :mod:`drivers.abb.driver`), and its controller emulator
+(:mod:`drivers.abb.emulator`). ``drivers.abb.config`` is the ``robot:`` section's model.
 """

@@ -7,9 +7,9 @@ its speed limits. A cycle that ends without a reply is a missed cycle; when no r
 come for ``comm_timeout_s`` the robot stops, as a controller does on an EGM communication
 timeout: it holds, sends nothing more, and ``error`` says why.
 
-The joints live in an :class:`EmulatedArm` that others may share (the simple_message
-emulator reads and broadcasts the same joints): anything with ``position()`` and
-``servo(q_ref, dt)`` will do.
+The joints live in an :class:`EmulatedArm`, or in another emulator's ``q`` attribute
+through :class:`AttributeArm` (so that the simple_message emulator broadcasts the joints
+EGM moves): anything with ``position()``, ``servo(q_ref, dt)`` and ``motors_on()`` will do.
 
 What it does not reproduce: EGM's filters and gains (``\\PosCorrGain``, ``\\LpFilter``),
 the controller's path planning latency, the Cartesian and path-correction modes, and
@@ -41,7 +41,7 @@ from drivers.abb.egm import (
 )
 from drivers.sim.model import IRB2000
 
-__all__ = ["ArmJoints", "EgmEmulatorStats", "EgmRobotEmulator", "EmulatedArm"]
+__all__ = ["ArmJoints", "AttributeArm", "EgmEmulatorStats", "EgmRobotEmulator", "EmulatedArm"]
 
 log = logging.getLogger(__name__)
 
@@ -50,11 +50,19 @@ _RTTS: Final = 20_000  # last round trips kept (80 s at 250 Hz)
 
 
 class ArmJoints(Protocol):
-    """The joints an emulated controller drives: positions in rad."""
+    """The joints an emulated controller drives: positions in rad; motors on or off."""
 
     def position(self) -> FloatArray: ...
 
     def servo(self, q_ref: FloatArray, dt: float) -> None: ...
+
+    def motors_on(self) -> bool: ...
+
+
+class HasJoints(Protocol):
+    """Another emulator's joint state: ``q`` in rad (e.g. the simple_message emulator's)."""
+
+    q: FloatArray
 
 
 class EmulatedArm:
@@ -66,6 +74,7 @@ class EmulatedArm:
     def __init__(self, q0: FloatArray | None = None, max_speed: FloatArray | None = None) -> None:
         self._q = np.array(IRB2000.home if q0 is None else q0, dtype=float)
         self.max_speed = np.array(IRB2000.max_speed if max_speed is None else max_speed)
+        self.powered = True
         self._lock = threading.Lock()
 
     def position(self) -> FloatArray:
@@ -80,9 +89,46 @@ class EmulatedArm:
 
     def servo(self, q_ref: FloatArray, dt: float) -> None:
         """Move toward ``q_ref`` (rad) for ``dt`` s, no joint faster than its limit."""
+        if not self.powered:
+            return
         with self._lock:
             lim = self.max_speed * dt
             self._q = self._q + np.clip(q_ref - self._q, -lim, lim)
+
+    def motors_on(self) -> bool:
+        """Whether the drives are on (``powered``)."""
+        return self.powered
+
+
+class AttributeArm:
+    """The joints of another emulated part of the controller, kept in its ``q`` (rad).
+
+    With the simple_message emulator's controller as ``owner``, EGM moves the same arm
+    that its state port broadcasts. The owner's ``drives_powered``, where it has one,
+    says whether the motors are on; with them off the arm does not move. Only one
+    motion source should drive ``q`` at a time, as on a controller, where a RAPID task
+    is either in EGMRunJoint or executing moves.
+    """
+
+    def __init__(self, owner: HasJoints, max_speed: FloatArray | None = None) -> None:
+        self.owner = owner
+        self.max_speed = np.array(IRB2000.max_speed if max_speed is None else max_speed)
+
+    def position(self) -> FloatArray:
+        """The owner's joints, rad."""
+        return np.array(self.owner.q, dtype=float)
+
+    def servo(self, q_ref: FloatArray, dt: float) -> None:
+        """Move the owner's joints toward ``q_ref`` (rad) within the speed limits."""
+        if not self.motors_on():
+            return
+        q = np.array(self.owner.q, dtype=float)
+        lim = self.max_speed * dt
+        self.owner.q = q + np.clip(q_ref - q, -lim, lim)  # one reference swap: atomic
+
+    def motors_on(self) -> bool:
+        """The owner's ``drives_powered`` (True when it has none)."""
+        return bool(getattr(self.owner, "drives_powered", True))
 
 
 @dataclass
@@ -141,7 +187,6 @@ class EgmRobotEmulator:
         self.priority = "normal"
         self.stats = EgmEmulatorStats()
         self.error: str | None = None
-        self.motors_on = True
         self._bind = bind
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
@@ -214,7 +259,7 @@ class EgmRobotEmulator:
                 tm_ms=int(t * 1000),
                 q=q,
                 q_planned=q if ref is None else ref,
-                motors_on=self.motors_on,
+                motors_on=self.arm.motors_on(),
                 rapid_running=True,
                 mci_state="running",
                 convergence_met=err < math.radians(0.1),

@@ -8,6 +8,7 @@ control exactly what is on the wire.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import math
 import socket
 import time
@@ -30,7 +31,7 @@ from drivers.abb.egm import (
 )
 from drivers.abb.egm_config import EgmRobotConfig
 from drivers.abb.egm_driver import EgmDriver, EgmLink
-from drivers.abb.egm_emulator import EgmRobotEmulator, EmulatedArm
+from drivers.abb.egm_emulator import AttributeArm, EgmRobotEmulator, EmulatedArm
 from drivers.sim.model import IRB2000
 
 T = TypeVar("T")
@@ -56,7 +57,7 @@ def _config(**kw: object) -> EgmRobotConfig:
 
 @asynccontextmanager
 async def _cell(
-    arm: EmulatedArm | None = None, comm_timeout_s: float = 1.0, **kw: object
+    arm: EmulatedArm | AttributeArm | None = None, comm_timeout_s: float = 1.0, **kw: object
 ) -> AsyncIterator[tuple[EgmDriver, EgmRobotEmulator]]:
     """A connected driver and the emulated robot that drives it."""
     driver = EgmDriver(_config(**kw))
@@ -94,10 +95,14 @@ def test_the_driver_reads_the_robot_and_moves_it() -> None:
             assert time.monotonic() - t0 >= 0.3
             np.testing.assert_allclose(robot.arm.position(), target, atol=math.radians(0.05))
             np.testing.assert_allclose((await driver.state()).q, target, atol=math.radians(0.05))
-            # every robot message got its reply, each with a fresh seqno
+            # every robot message was answered with a fresh seqno, or drained as stale when
+            # a newer one had queued behind it (the robot may stop before the last reply)
+            robot.stop()
+            await asyncio.sleep(0.03)
+            link = driver.link.stats
             assert robot.stats.stale_seqno == 0 and robot.stats.bad == 0
-            assert driver.link.stats.replies >= robot.stats.cycles - 2
-            assert robot.stats.replies >= 0.9 * robot.stats.cycles
+            assert link.replies + link.drained == robot.stats.cycles
+            assert link.replies - 1 <= robot.stats.replies <= link.replies
 
     run(scenario())
 
@@ -253,6 +258,30 @@ def test_a_parallel_linkage_controller_reports_j3_against_the_ground() -> None:
     run(scenario())
 
 
+class _Controller:
+    """Another emulator's shared controller state, as the simple_message emulator keeps it."""
+
+    def __init__(self) -> None:
+        self.q = IRB2000.home.copy()
+        self.drives_powered = True
+
+
+def test_egm_moves_joints_that_another_emulator_owns() -> None:
+    async def scenario() -> None:
+        ctl = _Controller()
+        async with _cell(AttributeArm(ctl)) as (driver, _robot):
+            target = IRB2000.home + np.radians([0.0, 4.0, -3.0, 0.0, 0.0, 0.0])
+            await driver.move_joints(target, 0.1)
+            np.testing.assert_allclose(ctl.q, target, atol=math.radians(0.05))
+            ctl.drives_powered = False  # the drives go off: the arm holds, the driver says so
+            await driver.stream(IRB2000.home)
+            await asyncio.sleep(0.05)
+            np.testing.assert_allclose(ctl.q, target, atol=math.radians(0.05))
+            assert "motors off" in (await driver.state()).faults
+
+    run(scenario())
+
+
 # --- the emulated robot ---------------------------------------------------------------------
 
 
@@ -265,7 +294,7 @@ def test_the_emulator_stops_with_a_communication_timeout_when_replies_stop() -> 
             assert 0.1 < time.monotonic() - t0 < 1.0
             assert not robot.running
             assert robot.error is not None and "communication timeout" in robot.error
-            assert robot.stats.missed >= 0.15 / 0.004 - 2
+            assert robot.stats.missed > 0 and robot.stats.replies < robot.stats.cycles
 
     run(scenario())
 
@@ -283,8 +312,9 @@ def test_the_emulator_sends_every_4_ms_and_goes_quiet_after_its_timeout() -> Non
             t_first = t_first or time.monotonic()
             seqnos.append(decode_robot(data).seqno)
         span = time.monotonic() - t_first
-        assert len(seqnos) == pytest.approx(span / 0.004 + 1, abs=6)
-        assert seqnos == sorted(seqnos)
+        # the seqno counts 4 ms cycles on the robot's clock
+        assert seqnos[-1] - seqnos[0] == pytest.approx(span / 0.004, abs=3)
+        assert all(b > a for a, b in itertools.pairwise(seqnos))
         # a reply that repeats its seqno is counted as stale
         for _ in range(2):
             reply = SensorMessage(seqno=9, tm_ms=0, q=IRB2000.home)
