@@ -12,7 +12,7 @@ def test_the_egm_benchmark_runs_the_loop_and_its_baseline(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     assert BENCHMARKS["abb"] == "tools.bench.abb:bench_abb"
-    figures = bench_abb(duration_s=1.0, baseline_s=0.5)
+    figures = bench_abb(duration_s=1.0, baseline_s=0.5, loaded_s=0)
     # 250 cycles a second, each answered or counted as missed; no figure is timed here
     assert 200 <= figures["cycles"] <= 260
     assert 0 <= figures["missed_cycles"] < figures["cycles"]

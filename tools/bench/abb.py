@@ -133,6 +133,14 @@ def _receive(proc: Any, conn: Connection, timeout_s: float) -> dict[str, Any]:
     return figures
 
 
+def _burn(stop: threading.Event) -> None:
+    """Pure-Python work that holds the GIL, as a busy thread of a whole cell would."""
+    x = 0
+    while not stop.is_set():
+        for i in range(1000):
+            x += i * i
+
+
 async def _egm_run(duration_s: float) -> tuple[dict[str, Any], dict[str, Any]]:
     from drivers.abb.egm_config import EgmRobotConfig
     from drivers.abb.egm_driver import EgmDriver
@@ -206,10 +214,31 @@ def _echo_run(duration_s: float) -> dict[str, Any]:
         sock.close()
 
 
-def bench_abb(duration_s: float = DURATION_S, baseline_s: float = BASELINE_S) -> dict[str, Any]:
-    """The EGM loop at 250 Hz for ``duration_s``: missed cycles, reply latency p50/p99."""
+def _loaded_run(duration_s: float) -> dict[str, Any]:
+    """The EGM loop again with a CPU-bound Python thread in the driver's process."""
+    stop = threading.Event()
+    burner = threading.Thread(target=_burn, args=(stop,), name="gil-load", daemon=True)
+    burner.start()
+    try:
+        robot, _ = asyncio.run(_egm_run(duration_s))
+    finally:
+        stop.set()
+        burner.join(1.0)
+    return robot
+
+
+def bench_abb(
+    duration_s: float = DURATION_S, baseline_s: float = BASELINE_S, loaded_s: float = BASELINE_S
+) -> dict[str, Any]:
+    """The EGM loop at 250 Hz for ``duration_s``: missed cycles, reply latency p50/p99.
+
+    Then the baseline (a bare UDP echo) for ``baseline_s``, and the loop once more for
+    ``loaded_s`` with a CPU-bound Python thread beside the driver (0: skip it), which
+    shows what the GIL costs the EGM thread when the process is busy.
+    """
     robot, side = asyncio.run(_egm_run(duration_s))
     base = _echo_run(baseline_s)
+    loaded = _loaded_run(loaded_s) if loaded_s > 0 else None
     p50, p99, pmax = _percentiles_us(robot["rtt_s"])
     t50, t99, tmax = _percentiles_us(side["turnaround_s"])
     b50, b99, bmax = _percentiles_us(base["rtt_s"])
@@ -260,4 +289,19 @@ def bench_abb(duration_s: float = DURATION_S, baseline_s: float = BASELINE_S) ->
     print(f"  round trip p50 / p99        : {b50:7.1f} / {b99:7.1f} µs (max {bmax:.0f} µs)")
     if robot["error"]:
         print(f"  robot: {robot['error']}")
+    if loaded is not None:
+        l50, l99, lmax = _percentiles_us(loaded["rtt_s"])
+        ln = max(loaded["cycles"], 1)
+        figures.update(
+            loaded_cycles=loaded["cycles"],
+            loaded_missed=loaded["missed"],
+            loaded_p50_us=l50,
+            loaded_p99_us=l99,
+        )
+        print(f"EGM loop, {loaded_s:g} s, with a CPU-bound Python thread in the driver's process")
+        print(
+            f"  missed cycles               : {loaded['missed']} of {loaded['cycles']} "
+            f"({100 * loaded['missed'] / ln:.1f} %)"
+        )
+        print(f"  reply latency p50 / p99     : {l50:7.1f} / {l99:7.1f} µs (max {lmax:.0f} µs)")
     return figures
