@@ -41,7 +41,10 @@ class EgmRobotConfig(Section):
             close to its target.
         j23_coupled: the controller reports J3 relative to the ground (a parallel-linkage
             arm such as the IRB 2000): the cell's J3 is the controller's J3 minus J2.
-        realtime_priority: run the EGM thread at SCHED_FIFO where allowed.
+        realtime_priority: run the EGM loop at SCHED_FIFO where allowed.
+        link: ``process`` runs the EGM loop in a child process, out of reach of the cell's
+            GIL; ``thread`` in a thread of the cell's process (misses cycles whenever a
+            Python thread there is busy).
     """
 
     driver: Literal["abb-egm"] = "abb-egm"
@@ -63,6 +66,7 @@ class EgmRobotConfig(Section):
     arrive_tol_deg: float = Field(0.05, gt=0.0, le=5.0)
     j23_coupled: bool = False
     realtime_priority: bool = True
+    link: Literal["process", "thread"] = "process"
 
     @field_validator("host")
     @classmethod

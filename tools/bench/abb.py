@@ -2,10 +2,10 @@
 
 The robot is :class:`drivers.abb.egm_emulator.EgmRobotEmulator` in a process of its own
 (as a controller is another machine); the sensor is :class:`drivers.abb.egm_driver.EgmDriver`
-in this one, with a 250 Hz asyncio loop calling ``stream`` as a servo loop at full rate
-would. The robot measures each cycle's reply latency, from its ``EgmRobot`` leaving to the
-``EgmSensor`` arriving, and counts the cycles that ended without a reply. The target is a
-p99 below 1 ms.
+in this one (its link in a child process), with a 250 Hz asyncio loop calling ``stream``
+as a servo loop at full rate would. The robot measures each cycle's reply latency, from
+its ``EgmRobot`` leaving to the ``EgmSensor`` arriving, and counts the cycles that ended
+without a reply. The target is a p99 below 1 ms.
 
 The baseline, in the same run, is the floor this machine sets: the same kind of paced
 sender in a child process, and a bare UDP echo (``recvfrom`` then ``sendto`` of the same
@@ -24,7 +24,7 @@ import socket
 import threading
 import time
 from multiprocessing.connection import Connection
-from typing import Any, Final
+from typing import Any, Final, Literal
 
 import numpy as np
 
@@ -141,14 +141,21 @@ def _burn(stop: threading.Event) -> None:
             x += i * i
 
 
-async def _egm_run(duration_s: float) -> tuple[dict[str, Any], dict[str, Any]]:
+async def _egm_run(
+    duration_s: float, link: Literal["process", "thread"] = "process"
+) -> tuple[dict[str, Any], dict[str, Any]]:
     from drivers.abb.egm_config import EgmRobotConfig
     from drivers.abb.egm_driver import EgmDriver
     from drivers.sim.model import IRB2000
 
     # connect_timeout_s: the child imports numpy and protobuf before its first message
     cfg = EgmRobotConfig(
-        host="127.0.0.1", bind_host="127.0.0.1", egm_port=0, timeout_ms=200, connect_timeout_s=60
+        host="127.0.0.1",
+        bind_host="127.0.0.1",
+        egm_port=0,
+        timeout_ms=200,
+        connect_timeout_s=60,
+        link=link,
     )
     driver = EgmDriver(cfg)
     port = driver.listen()
@@ -168,15 +175,15 @@ async def _egm_run(duration_s: float) -> tuple[dict[str, Any], dict[str, Any]]:
             await driver.stream(home + sway * np.array([1.0, 0, 0, 0, 0, 1.0]))
             k += 1
             await asyncio.sleep(max(t0 + k * CYCLE_S - time.monotonic(), 0.0))
-        link = driver.link
-        stats = link.stats
+        egm = driver.link
+        stats = egm.stats
         side = {
             "replies": stats.replies,
             "drained": stats.drained,
             "bad": stats.bad,
             "max_gap_s": stats.max_gap_s,
             "turnaround_s": list(stats.turnaround_s),
-            "priority": link.priority,
+            "priority": egm.priority,
             "streams": k,
         }
         await driver.close()
@@ -214,13 +221,13 @@ def _echo_run(duration_s: float) -> dict[str, Any]:
         sock.close()
 
 
-def _loaded_run(duration_s: float) -> dict[str, Any]:
-    """The EGM loop again with a CPU-bound Python thread in the driver's process."""
+def _loaded_run(duration_s: float, link: Literal["process", "thread"]) -> dict[str, Any]:
+    """The EGM loop again with a CPU-bound Python thread in the cell's process."""
     stop = threading.Event()
     burner = threading.Thread(target=_burn, args=(stop,), name="gil-load", daemon=True)
     burner.start()
     try:
-        robot, _ = asyncio.run(_egm_run(duration_s))
+        robot, _ = asyncio.run(_egm_run(duration_s, link))
     finally:
         stop.set()
         burner.join(1.0)
@@ -232,13 +239,15 @@ def bench_abb(
 ) -> dict[str, Any]:
     """The EGM loop at 250 Hz for ``duration_s``: missed cycles, reply latency p50/p99.
 
-    Then the baseline (a bare UDP echo) for ``baseline_s``, and the loop once more for
-    ``loaded_s`` with a CPU-bound Python thread beside the driver (0: skip it), which
-    shows what the GIL costs the EGM thread when the process is busy.
+    Then the baseline (a bare UDP echo) for ``baseline_s``, and the loop twice more for
+    ``loaded_s`` each (0: skip them) with a CPU-bound Python thread in the cell's process:
+    with the link in its own process (the default), and in a thread of the cell's
+    process, which shows what the GIL would cost it.
     """
     robot, side = asyncio.run(_egm_run(duration_s))
     base = _echo_run(baseline_s)
-    loaded = _loaded_run(loaded_s) if loaded_s > 0 else None
+    kinds: tuple[Literal["process", "thread"], ...] = ("process", "thread")
+    loaded = {k: _loaded_run(loaded_s, k) for k in kinds} if loaded_s > 0 else {}
     p50, p99, pmax = _percentiles_us(robot["rtt_s"])
     t50, t99, tmax = _percentiles_us(side["turnaround_s"])
     b50, b99, bmax = _percentiles_us(base["rtt_s"])
@@ -279,7 +288,7 @@ def bench_abb(
     )
     print(
         f"  robot sender overruns       : {robot['overruns']}; robot thread: "
-        f"{robot['priority']}, EGM thread: {side['priority']}"
+        f"{robot['priority']}, EGM link: {side['priority']}"
     )
     print(
         f"baseline: bare UDP echo, 250 Hz, {baseline_s:g} s, same machine "
@@ -289,19 +298,22 @@ def bench_abb(
     print(f"  round trip p50 / p99        : {b50:7.1f} / {b99:7.1f} µs (max {bmax:.0f} µs)")
     if robot["error"]:
         print(f"  robot: {robot['error']}")
-    if loaded is not None:
-        l50, l99, lmax = _percentiles_us(loaded["rtt_s"])
-        ln = max(loaded["cycles"], 1)
+    for kind, run in loaded.items():
+        l50, l99, lmax = _percentiles_us(run["rtt_s"])
+        ln = max(run["cycles"], 1)
         figures.update(
-            loaded_cycles=loaded["cycles"],
-            loaded_missed=loaded["missed"],
-            loaded_p50_us=l50,
-            loaded_p99_us=l99,
+            {
+                f"loaded_{kind}_cycles": run["cycles"],
+                f"loaded_{kind}_missed": run["missed"],
+                f"loaded_{kind}_p50_us": l50,
+                f"loaded_{kind}_p99_us": l99,
+            }
         )
-        print(f"EGM loop, {loaded_s:g} s, with a CPU-bound Python thread in the driver's process")
+        where = "its own process" if kind == "process" else "a thread of the cell's process"
+        print(f"EGM loop, {loaded_s:g} s, a CPU-bound Python thread busy; the link in {where}")
         print(
-            f"  missed cycles               : {loaded['missed']} of {loaded['cycles']} "
-            f"({100 * loaded['missed'] / ln:.1f} %)"
+            f"  missed cycles               : {run['missed']} of {run['cycles']} "
+            f"({100 * run['missed'] / ln:.1f} %)"
         )
         print(f"  reply latency p50 / p99     : {l50:7.1f} / {l99:7.1f} µs (max {lmax:.0f} µs)")
     return figures

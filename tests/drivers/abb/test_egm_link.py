@@ -82,9 +82,10 @@ def _udp() -> socket.socket:
 # --- the backend against the emulated robot ------------------------------------------------
 
 
-def test_the_driver_reads_the_robot_and_moves_it() -> None:
+@pytest.mark.parametrize("link", ["process", "thread"])
+def test_the_driver_reads_the_robot_and_moves_it(link: str) -> None:
     async def scenario() -> None:
-        async with _cell() as (driver, robot):
+        async with _cell(link=link) as (driver, robot):
             js = await driver.state()
             np.testing.assert_allclose(js.q, IRB2000.home, atol=1e-9)
             assert js.faults == ()
@@ -99,10 +100,10 @@ def test_the_driver_reads_the_robot_and_moves_it() -> None:
             # a newer one had queued behind it (the robot may stop before the last reply)
             robot.stop()
             await asyncio.sleep(0.03)
-            link = driver.link.stats
+            counts = driver.link.stats
             assert robot.stats.stale_seqno == 0 and robot.stats.bad == 0
-            assert link.replies + link.drained == robot.stats.cycles
-            assert link.replies - 1 <= robot.stats.replies <= link.replies
+            assert counts.replies + counts.drained == robot.stats.cycles
+            assert counts.replies - 1 <= robot.stats.replies <= counts.replies
 
     run(scenario())
 
