@@ -12,7 +12,7 @@ the link samples.
   250 Hz reference.
 - ``move_joints(q, duration)``: a minimum-jerk profile, stretched to the joint speed and
   acceleration limits, sampled by the link every cycle; it returns on arrival.
-- Every cycle the socket is drained: datagrams that queued while the thread was late are
+- Every cycle the socket is drained: datagrams that queued while the link was late are
   stale, and only the newest is answered (the others are counted).
 - Each reply's reference moves no joint faster than its speed limit from the previous one.
 - Silence: no message for ``timeout_ms`` is a fault (``stream``/``move_joints`` raise

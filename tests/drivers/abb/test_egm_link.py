@@ -30,8 +30,9 @@ from drivers.abb.egm import (
     encode_sensor,
 )
 from drivers.abb.egm_config import EgmRobotConfig
-from drivers.abb.egm_driver import EgmDriver, EgmLink
+from drivers.abb.egm_driver import EgmDriver
 from drivers.abb.egm_emulator import AttributeArm, EgmRobotEmulator, EmulatedArm
+from drivers.abb.egm_link import EgmLink
 from drivers.sim.model import IRB2000
 
 T = TypeVar("T")
