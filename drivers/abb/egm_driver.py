@@ -171,6 +171,11 @@ class EgmDriver(RobotDriver):
 
     def _live(self) -> EgmLink:
         link = self.link
+        if isinstance(link, EgmLinkProcess) and not link.running:
+            raise DriverUnavailable(
+                "the EGM link's process has exited: nothing answers the robot, which holds; "
+                "reconnect the driver",
+            )
         if link.lost:
             raise DriverUnavailable(
                 f"the robot has sent no EGM message for {link.silent_for() * 1e3:.0f} ms "

@@ -32,7 +32,7 @@ from drivers.abb.egm import (
 from drivers.abb.egm_config import EgmRobotConfig
 from drivers.abb.egm_driver import EgmDriver
 from drivers.abb.egm_emulator import AttributeArm, EgmRobotEmulator, EmulatedArm
-from drivers.abb.egm_link import EgmLink
+from drivers.abb.egm_link import EgmLink, EgmLinkProcess
 from drivers.sim.model import IRB2000
 
 T = TypeVar("T")
@@ -191,6 +191,19 @@ def test_a_silent_robot_is_a_fault_and_a_resumed_one_restarts_where_it_is() -> N
             assert ref is not None
             np.testing.assert_allclose(ref, moved, atol=1e-9)  # no jump to a stale reference
             np.testing.assert_allclose(arm.position(), moved, atol=1e-9)
+
+    run(scenario())
+
+
+def test_a_dead_link_process_is_a_fault() -> None:
+    async def scenario() -> None:
+        async with _cell() as (driver, _robot):
+            link = driver.link
+            assert isinstance(link, EgmLinkProcess) and link.running
+            link._proc.kill()
+            link._proc.join(2.0)
+            with pytest.raises(DriverUnavailable, match="link's process has exited"):
+                await driver.stream(IRB2000.home)
 
     run(scenario())
 
