@@ -21,7 +21,7 @@ the link samples.
   again the reference restarts at the robot's own position, never at a stale one.
 
 Units: rad, rad/s and s here; degrees only on the wire (:mod:`drivers.abb.egm`). Times are
-``time.monotonic()`` seconds, less ``origin`` (the cell clock's zero) where they leave.
+``time.monotonic()`` seconds, less ``time_origin`` (the cell clock's zero) where they leave.
 """
 
 from __future__ import annotations
@@ -55,16 +55,17 @@ class EgmDriver(RobotDriver):
 
     Args:
         config: the ``robot`` section.
-        origin: the ``time.monotonic()`` value the cell clock reads as 0 (JointState.t).
+        time_origin: the ``time.monotonic()`` value the cell clock reads as 0
+            (``JointState.t``; the build's ``WallClock(origin)``).
         host_filter: accept datagrams only from ``config.host`` (off for a test peer that
             sends from an address of its own).
     """
 
     def __init__(
-        self, config: EgmRobotConfig, origin: float = 0.0, *, host_filter: bool = True
+        self, config: EgmRobotConfig, time_origin: float = 0.0, *, host_filter: bool = True
     ) -> None:
         self.config = config
-        self.origin = origin
+        self.origin = time_origin
         self._host_filter = host_filter
         if config.limits_deg is not None:
             lo, hi = config.limits_deg
@@ -229,6 +230,21 @@ class EgmDriver(RobotDriver):
     def feedback_age_s(self) -> float:
         """Seconds since the freshest robot message arrived."""
         return self.link.silent_for()
+
+    def latest_joints(self) -> FloatArray | None:
+        """The joints (rad) of the freshest robot message, from any thread; None before the
+        first (the simulated cameras of mirror mode draw the arm there)."""
+        link = self._link or self._pending
+        fb = None if link is None else link.feedback()
+        return None if fb is None else fb.q.copy()
+
+    @property
+    def state_age_s(self) -> float | None:
+        """Seconds since the freshest robot message (its freshness), or None before one."""
+        link = self._link or self._pending
+        if link is None or link.feedback() is None:
+            return None
+        return link.silent_for()
 
     async def move_joints(self, q: FloatArray, duration: float) -> None:
         """Minimum-jerk move to ``q`` (rad) in at least ``duration`` s; returns on arrival.

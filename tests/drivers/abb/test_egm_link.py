@@ -90,7 +90,13 @@ def test_the_driver_reads_the_robot_and_moves_it(link: str) -> None:
             js = await driver.state()
             np.testing.assert_allclose(js.q, IRB2000.home, atol=1e-9)
             assert js.faults == ()
+            assert 0.0 <= time.monotonic() - js.t < 0.05  # the cell clock (time_origin 0)
             assert driver.feedback_age_s() < 0.05
+            age = driver.state_age_s
+            assert age is not None and age < 0.05
+            latest = await asyncio.to_thread(driver.latest_joints)  # from another thread
+            assert latest is not None
+            np.testing.assert_allclose(latest, IRB2000.home, atol=1e-9)
             target = IRB2000.home + np.radians([5.0, -3.0, 2.0, 10.0, -4.0, 20.0])
             t0 = time.monotonic()
             await driver.move_joints(target, 0.3)
