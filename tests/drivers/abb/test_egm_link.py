@@ -1,5 +1,9 @@
 """The EGM backend and the EGM robot emulator, over real loopback UDP.
 
+The link runs in its own process by default; tests of what its loop does with the
+references use the in-process ``link: thread`` (the same loop, a second less to start),
+and the process link is tried for reading, moving, silence, resumption and its death.
+
 The driver is tested against the emulator, the emulator against abb-robot-client's own
 EGM client (code nobody here wrote), and both against raw sockets where a test needs to
 control exactly what is on the wire.
@@ -117,7 +121,7 @@ def test_the_driver_reads_the_robot_and_moves_it(link: str) -> None:
 
 def test_stream_ramps_the_reference_within_the_speed_limits() -> None:
     async def scenario() -> None:
-        async with _cell() as (driver, robot):
+        async with _cell(link="thread") as (driver, robot):
             q = IRB2000.home.copy()
             for _ in range(20):  # a 50 Hz servo loop nudging J1 and J6
                 q[0] += math.radians(0.1)
@@ -142,7 +146,7 @@ def test_stream_ramps_the_reference_within_the_speed_limits() -> None:
 
 def test_targets_outside_the_limits_are_refused_before_any_motion() -> None:
     async def scenario() -> None:
-        async with _cell() as (driver, robot):
+        async with _cell(link="thread") as (driver, robot):
             bad = IRB2000.home.copy()
             bad[1] = math.radians(150.0)
             with pytest.raises(LimitViolation, match="J2"):
@@ -159,7 +163,7 @@ def test_targets_outside_the_limits_are_refused_before_any_motion() -> None:
 
 def test_stream_and_stop_supersede_a_move() -> None:
     async def scenario() -> None:
-        async with _cell() as (driver, robot):
+        async with _cell(link="thread") as (driver, robot):
             target = IRB2000.home + np.radians([30.0, 0, 0, 0, 0, 0])
             move = asyncio.create_task(driver.move_joints(target, 2.0))
             await asyncio.sleep(0.3)
@@ -268,7 +272,7 @@ def test_the_socket_is_drained_and_only_the_newest_message_answered() -> None:
 def test_a_parallel_linkage_controller_reports_j3_against_the_ground() -> None:
     async def scenario() -> None:
         arm = EmulatedArm(q0=np.radians([0.0, 10.0, 40.0, 0.0, 0.0, 0.0]))
-        async with _cell(arm, j23_coupled=True) as (driver, robot):
+        async with _cell(arm, j23_coupled=True, link="thread") as (driver, robot):
             js = await driver.state()
             np.testing.assert_allclose(np.degrees(js.q), [0, 10, 30, 0, 0, 0], atol=1e-9)
             await driver.move_joints(np.radians([0.0, 20.0, 30.0, 0.0, 0.0, 0.0]), 0.1)
@@ -290,7 +294,7 @@ class _Controller:
 def test_egm_moves_joints_that_another_emulator_owns() -> None:
     async def scenario() -> None:
         ctl = _Controller()
-        async with _cell(AttributeArm(ctl)) as (driver, _robot):
+        async with _cell(AttributeArm(ctl), link="thread") as (driver, _robot):
             target = IRB2000.home + np.radians([0.0, 4.0, -3.0, 0.0, 0.0, 0.0])
             await driver.move_joints(target, 0.1)
             np.testing.assert_allclose(ctl.q, target, atol=math.radians(0.05))
