@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import math
 import socket
+import struct
 
 import numpy as np
 import pytest
@@ -134,3 +135,38 @@ def test_the_wrong_kind_of_message_is_refused() -> None:
         encode_sensor(SensorMessage(seqno=1, tm_ms=0, q=np.array([math.nan] * 6)))
     with pytest.raises(EgmCodecError, match="uint32"):
         encode_sensor(SensorMessage(seqno=2**32, tm_ms=0, q=q))
+
+
+def _doubles(values: list[float]) -> bytes:
+    """A proto2 ``repeated double`` (not packed): tag 0x09, then 8 little-endian bytes each."""
+    return b"".join(b"\x09" + struct.pack("<d", v) for v in values)
+
+
+def test_golden_bytes_written_from_the_published_layout() -> None:
+    """egm.proto, by hand: EgmSensor {header 1 {seqno 1, tm 2, mtype 3}, planned 2
+    {joints 1 {joints 1: repeated double}}}; EgmRobot {header 1, feedBack 2 {joints 1},
+    motorState 4 {state 1}}; lengths are one-byte varints at these sizes."""
+    joints = _doubles([0.0, 0.0, 0.0, 0.0, 0.0, 90.0])
+    sensor = (
+        bytes([0x0A, 6, 0x08, 1, 0x10, 2, 0x18, 3])  # header: seqno 1, tm 2, CORRECTION
+        + bytes([0x12, len(joints) + 2, 0x0A, len(joints)])  # planned.joints
+        + joints
+    )
+    assert sensor.hex() == (
+        "0a0608011002180312380a36"
+        + "090000000000000000" * 5
+        + "090000000000805640"  # 90.0 as a little-endian double
+    )
+    q = np.radians([0.0, 0.0, 0.0, 0.0, 0.0, 90.0])
+    assert encode_sensor(SensorMessage(seqno=1, tm_ms=2, q=q)) == sensor
+    fed = _doubles([10.0, -20.0, 30.0, 0.0, 45.0, 180.0])
+    robot = (
+        bytes([0x0A, 6, 0x08, 7, 0x10, 28, 0x18, 2])  # header: seqno 7, tm 28 ms, DATA
+        + bytes([0x12, len(fed) + 2, 0x0A, len(fed)])  # feedBack.joints
+        + fed
+        + bytes([0x22, 2, 0x08, 1])  # motorState: MOTORS_ON
+    )
+    msg = decode_robot(robot)
+    assert (msg.seqno, msg.tm_ms, msg.motors_on) == (7, 28, True)
+    np.testing.assert_allclose(msg.q, np.radians([10.0, -20.0, 30.0, 0.0, 45.0, 180.0]))
+    assert msg.rapid_running is None and msg.mci_state == "undefined"
