@@ -57,16 +57,11 @@ class EgmDriver(RobotDriver):
         config: the ``robot`` section.
         time_origin: the ``time.monotonic()`` value the cell clock reads as 0
             (``JointState.t``; the build's ``WallClock(origin)``).
-        host_filter: accept datagrams only from ``config.host`` (off for a test peer that
-            sends from an address of its own).
     """
 
-    def __init__(
-        self, config: EgmRobotConfig, time_origin: float = 0.0, *, host_filter: bool = True
-    ) -> None:
+    def __init__(self, config: EgmRobotConfig, time_origin: float = 0.0) -> None:
         self.config = config
         self.origin = time_origin
-        self._host_filter = host_filter
         if config.limits_deg is not None:
             lo, hi = config.limits_deg
             self._limits = (np.radians(lo), np.radians(hi))
@@ -107,14 +102,12 @@ class EgmDriver(RobotDriver):
         if self._link is not None:
             return int(self._link.bind[1])
         c = self.config
-        host: str | None = None
-        if self._host_filter:
-            try:
-                host = socket.gethostbyname(c.host)
-            except OSError as exc:
-                raise DriverUnavailable(
-                    f"robot.host {c.host!r} does not resolve: {exc}", host=c.host
-                ) from exc
+        try:
+            host = socket.gethostbyname(c.host)
+        except OSError as exc:
+            raise DriverUnavailable(
+                f"robot.host {c.host!r} does not resolve: {exc}", host=c.host
+            ) from exc
         kind = EgmLinkProcess if c.link == "process" else EgmLink
         link = kind(
             (c.bind_host, c.egm_port),
@@ -143,7 +136,7 @@ class EgmDriver(RobotDriver):
         """
         if self._link is not None:
             return
-        self.listen()
+        await asyncio.to_thread(self.listen)  # the link's process takes a second to start
         link = self._pending
         assert link is not None
         c = self.config
