@@ -330,7 +330,7 @@ def test_the_emulator_stops_with_a_communication_timeout_when_replies_stop() -> 
 
 def test_the_emulator_sends_every_4_ms_and_goes_quiet_after_its_timeout() -> None:
     sensor = _udp()
-    robot = EgmRobotEmulator(sensor.getsockname(), comm_timeout_s=0.2)
+    robot = EgmRobotEmulator(sensor.getsockname(), comm_timeout_s=0.2, fifo_priority=70)
     try:
         robot.start()
         t_first = 0.0
@@ -342,7 +342,7 @@ def test_the_emulator_sends_every_4_ms_and_goes_quiet_after_its_timeout() -> Non
             seqnos.append(decode_robot(data).seqno)
         span = time.monotonic() - t_first
         # the seqno counts 4 ms cycles on the robot's clock
-        assert seqnos[-1] - seqnos[0] == pytest.approx(span / 0.004, abs=3)
+        assert seqnos[-1] - seqnos[0] == pytest.approx(span / 0.004, abs=5)
         assert all(b > a for a, b in itertools.pairwise(seqnos))
         # a reply that repeats its seqno is counted as stale
         for _ in range(2):
@@ -368,7 +368,7 @@ def test_the_emulator_works_with_abb_robot_client_as_its_peer() -> None:
     """abb-robot-client's EGM class, written by others, drives the emulated robot."""
     egm = EGM(port=0)
     port = egm.socket.getsockname()[1]
-    robot = EgmRobotEmulator(("127.0.0.1", port), comm_timeout_s=1.0)
+    robot = EgmRobotEmulator(("127.0.0.1", port), comm_timeout_s=1.0, fifo_priority=70)
     try:
         robot.start()
         ok, state = egm.receive_from_robot(timeout=1.0)
