@@ -1,8 +1,9 @@
 """``cell emulate-abb``: the emulated IRC5 (:mod:`drivers.abb.emulator`) as a program.
 
-With no arguments it listens on 127.0.0.1: motion 11000, state 11002, RWS 8080. Fault
-injection flags set :class:`drivers.abb.emulator.Faults` from the start. It prints one line
-when it listens and runs until interrupted (Ctrl-C or SIGTERM).
+With no arguments it listens on 127.0.0.1: motion 11000, state 11002, RWS 8080, and its EGM
+robot (:mod:`drivers.abb.egm_emulator`) sends EgmRobot every 4 ms to 127.0.0.1:6510, moving
+the same arm. Fault injection flags set :class:`drivers.abb.emulator.Faults` from the start.
+It prints one line when it listens and runs until interrupted (Ctrl-C or SIGTERM).
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ import sys
 from collections.abc import Callable
 
 from drivers.abb.emulator import AbbControllerEmulator, Faults
+
+log = logging.getLogger(__name__)
 
 #: Other parts of the emulated controller (the EGM robot) register here: each is called
 #: with the parsed arguments and the controller, and returns a coroutine that runs beside
@@ -44,6 +47,12 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     f.add_argument("--corrupt-every", type=int, metavar="N", help="corrupt every n-th frame sent")
     f.add_argument("--stall-state", action="store_true", help="never broadcast the state")
     f.add_argument("--power-off", action="store_true", help="start with the drives off")
+    e = p.add_argument_group("EGM")
+    e.add_argument("--egm-sensor", default="127.0.0.1:6510", metavar="HOST:PORT",
+                   help="where the EGM robot sends (driver abb-egm); 'off': none")  # fmt: skip
+    e.add_argument("--egm-restart-s", type=float, default=2.0, metavar="S",
+                   help="after a communication timeout, re-enter EGMRunJoint after S seconds, "
+                   "as a RAPID loop with an error handler does")  # fmt: skip
     p.add_argument("-v", "--verbose", action="store_true", help="log every connection")
     p.set_defaults(func=run)
 
@@ -84,9 +93,20 @@ async def _serve(args: argparse.Namespace) -> int:
         with contextlib.suppress(NotImplementedError):
             loop.add_signal_handler(sig, stop.set)
     others = [asyncio.ensure_future(c(args, emu)) for c in COMPANIONS]  # type: ignore[call-overload]
+    if args.egm_sensor != "off":
+        try:
+            host, _, port = args.egm_sensor.rpartition(":")
+            sensor = (host or "127.0.0.1", int(port))
+        except ValueError:
+            await emu.close()
+            print(f"cell emulate-abb: --egm-sensor {args.egm_sensor!r} is not HOST:PORT",
+                  file=sys.stderr)  # fmt: skip
+            return 2
+        others.append(asyncio.ensure_future(_egm_robot(emu, sensor, args.egm_restart_s)))
     print(
         f"emulated IRC5 on {emu.host}: motion {emu.motion_port}, state {emu.state_port}, "
-        f"RWS {emu.url() if emu.rws_port is not None else 'off'}",
+        f"RWS {emu.url() if emu.rws_port is not None else 'off'}, "
+        f"EGM robot -> {args.egm_sensor}",
         flush=True,
     )
     try:
@@ -96,6 +116,23 @@ async def _serve(args: argparse.Namespace) -> int:
             task.cancel()
         await emu.close()
     return 0
+
+
+async def _egm_robot(emu: AbbControllerEmulator, sensor: tuple[str, int], restart_s: float) -> None:
+    """The EGM robot moving ``emu``'s arm: restarted ``restart_s`` after each timeout."""
+    from drivers.abb.egm_emulator import AttributeArm, EgmRobotEmulator
+
+    robot = EgmRobotEmulator(sensor, AttributeArm(emu, emu.params.max_speed), fifo_priority=70)
+    try:
+        while True:
+            robot.start()
+            while robot.running:
+                await asyncio.sleep(0.1)
+            if robot.error:
+                log.info("EGM robot: %s; re-entering EGMRunJoint in %.1f s", robot.error, restart_s)
+            await asyncio.sleep(restart_s)
+    finally:
+        robot.close()
 
 
 def run(args: argparse.Namespace) -> int:

@@ -16,7 +16,7 @@ from typing import Any, Literal
 
 from cell.config import CellConfig
 from cell.core.errors import ConfigError
-from cell.core.types import Frame
+from cell.core.types import FloatArray, Frame
 from cell.runtime.clock import Clock, VirtualClock, WallClock
 from cell.runtime.tracking import StageResult, build_detector
 from drivers.base import Camera, RobotDriver
@@ -168,14 +168,36 @@ def _build_replay(config: CellConfig) -> CellParts:
 
 
 def _build_abb(config: CellConfig) -> CellParts:
-    """An IRC5 over simple_message; its ``source: sim`` cameras watch a simulated world
-    whose arm mirrors the joints the driver reads back (mirror mode)."""
+    """An IRC5 over simple_message (the open RAPID server)."""
     from drivers.abb.config import AbbRobotConfig
     from drivers.abb.driver import AbbRobot
 
     assert isinstance(config.robot, AbbRobotConfig)
     origin = time.monotonic()
     robot = AbbRobot(config.robot, time_origin=origin)
+    return _real_robot_cell(config, robot, robot.latest_joints, origin)
+
+
+def _build_egm(config: CellConfig) -> CellParts:
+    """An IRC5 streaming joint references over EGM (UDP, 4 ms)."""
+    from drivers.abb.egm_config import EgmRobotConfig
+    from drivers.abb.egm_driver import EgmDriver
+
+    assert isinstance(config.robot, EgmRobotConfig)
+    origin = time.monotonic()
+    robot = EgmDriver(config.robot, time_origin=origin)
+    return _real_robot_cell(config, robot, robot.latest_joints, origin)
+
+
+def _real_robot_cell(
+    config: CellConfig,
+    robot: RobotDriver,
+    joints: Callable[[], FloatArray | None],
+    origin: float,
+) -> CellParts:
+    """A real robot on the wall clock whose 0 is ``origin``; its ``source: sim`` cameras
+    watch a simulated world whose arm mirrors ``joints()``, the joints (rad) the driver
+    read back last (mirror mode); its ``source: opencv`` cameras watch the real cell."""
     cams: dict[str, Camera] = {}
     sim = None
     if config.simulates:
@@ -183,9 +205,7 @@ def _build_abb(config: CellConfig) -> CellParts:
         from drivers.sim.mirror import MirrorCamera
 
         sim = SimCell(config.scene(), seed=config.seed, pacing="virtual")
-        cams = {
-            name: MirrorCamera(sim, name, robot.latest_joints, origin) for name in sim.camera_names
-        }
+        cams = {name: MirrorCamera(sim, name, joints, origin) for name in sim.camera_names}
     real: dict[str, Camera] = {}
     try:
         real = real_cameras(config, origin=origin)
@@ -208,9 +228,17 @@ def _build_abb(config: CellConfig) -> CellParts:
 #: robot.driver -> builder. A camera source other than the robot's own comes with the
 #: drivers that add one (issue #15); the simulated robot brings its simulated cameras, and
 #: a real one may be watched by simulated cameras (mirror mode).
-_BUILDERS: dict[str, Callable[[CellConfig], CellParts]] = {"sim": _build_sim, "abb": _build_abb}
+_BUILDERS: dict[str, Callable[[CellConfig], CellParts]] = {
+    "sim": _build_sim,
+    "abb": _build_abb,
+    "abb-egm": _build_egm,
+}
 #: robot.driver -> the camera sources its builder takes.
-_SOURCES: dict[str, tuple[str, ...]] = {"sim": ("sim", "opencv"), "abb": ("sim", "opencv")}
+_SOURCES: dict[str, tuple[str, ...]] = {
+    "sim": ("sim", "opencv"),
+    "abb": ("sim", "opencv"),
+    "abb-egm": ("sim", "opencv"),
+}
 
 
 def build_cell(config: CellConfig) -> CellParts:

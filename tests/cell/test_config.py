@@ -178,10 +178,8 @@ def test_problems_name_the_key_as_written(raw: dict[str, object], key: str, reas
 @pytest.mark.parametrize(
     ("raw", "key", "sentence"),
     [
-        ({"robot": {"driver": "abb-egm", "host": "10.0.0.2"}}, "robot.driver",
-         "the 'abb-egm' driver is not part of this build yet (issue #13 adds it)"),
         ({"robot": {"driver": "kuka"}}, "robot.driver",
-         "unknown driver 'kuka'; this build has sim, abb (later: abb-egm)"),
+         "unknown driver 'kuka'; this build has sim, abb, abb-egm"),
     ],
 )  # fmt: skip
 def test_kinds_this_build_lacks_are_refused_in_one_sentence(
@@ -242,6 +240,7 @@ def test_loading_imports_no_simulator_and_no_driver(tmp_path: Path, text: str | 
         "drivers",
         "drivers.abb",
         "drivers.abb.config",
+        "drivers.abb.egm_config",
         "drivers.camera",
         "drivers.camera.config",
         "drivers.sim",

@@ -27,6 +27,7 @@ BENCHMARKS: dict[str, str] = {
     "recording": "tools.bench.recording:bench_recording",
     "telemetry": "tools.bench.telemetry:bench_telemetry",
     "abb-sm": "tools.bench.abb_sm:bench_abb_sm",
+    "abb": "tools.bench.abb:bench_abb",
 }
 
 
