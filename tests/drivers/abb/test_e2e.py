@@ -20,8 +20,10 @@ import pytest
 
 from cell.config import parse_config
 from cell.core.errors import LinkLost
+from cell.runtime.build import build_cell
 from drivers.abb.config import AbbRobotConfig
 from drivers.abb.driver import AbbRobot
+from drivers.abb.egm_driver import EgmDriver
 from drivers.abb.emulator import AbbControllerEmulator
 from drivers.sim.model import forward_kinematics
 from tests.api.conftest import Server, error_of, start_server
@@ -204,9 +206,13 @@ def test_cell_emulate_abb_is_a_program_the_driver_talks_to(tmp_path: Path) -> No
         with socket.socket() as s:
             s.bind(("127.0.0.1", 0))
             ports.append(s.getsockname()[1])
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        egm_port = s.getsockname()[1]
     proc = subprocess.Popen(
         [sys.executable, "-m", "tools.cli", "emulate-abb", "--motion-port", str(ports[0]),
-         "--state-port", str(ports[1]), "--rws-port", str(ports[2]), "--max-points", "100"],
+         "--state-port", str(ports[1]), "--rws-port", str(ports[2]), "--max-points", "100",
+         "--egm-sensor", f"127.0.0.1:{egm_port}", "--egm-restart-s", "0.5"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
         env={**os.environ, "PYTHONPATH": str(ROOT)},
     )  # fmt: skip
@@ -224,6 +230,29 @@ def test_cell_emulate_abb_is_a_program_the_driver_talks_to(tmp_path: Path) -> No
                 await robot.move_joints(q + np.radians([2.0, 0, 0, 0, 0, 0]), 0.2)
                 got = (await robot.state()).q
                 np.testing.assert_allclose(got - q, np.radians([2.0, 0, 0, 0, 0, 0]), atol=1e-5)
+                # the program's EGM robot moves the same arm, for a cell built with abb-egm
+                egm_cfg = parse_config(
+                    {"robot": {"driver": "abb-egm", "host": "127.0.0.1", "egm_port": egm_port,
+                               "bind_host": "127.0.0.1", "link": "thread"},
+                     "cameras": [{"name": "left", "source": "sim", "position": (3.2, -0.96, 1.3),
+                                  "look_at": (0.9, 0, 0.8), "resolution": (320, 240)}]}
+                )  # fmt: skip
+                parts = build_cell(egm_cfg)
+                assert isinstance(parts.robot, EgmDriver)
+                await parts.robot.connect()
+                try:
+                    q_egm = (await parts.robot.state()).q
+                    np.testing.assert_allclose(q_egm, got, atol=1e-4)
+                    goal = q_egm + np.radians([0, 0, 0, 0, 0, 3.0])
+                    await parts.robot.move_joints(goal, 0.3)
+                    t_end = time.monotonic() + 5.0
+                    while np.abs((await robot.state()).q - goal).max() > np.radians(0.1):
+                        assert time.monotonic() < t_end, "simple_message never saw EGM's move"
+                        await asyncio.sleep(0.05)
+                finally:
+                    await parts.robot.close()
+                    if parts.sim is not None:
+                        parts.sim.close()
             finally:
                 await robot.close()
 
