@@ -17,13 +17,20 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from api.server import serve
     from cell.config import load_config
     from cell.core.errors import ConfigError
+    from cell.runtime.build import check_buildable
 
     try:
         config = load_config(args.config)
-        return serve(config)
     except ConfigError as err:
         print(f"cell serve: {err.message}", file=sys.stderr)
         return 2
+    try:
+        check_buildable(config)
+    except ConfigError as err:
+        where = args.config or "the built-in cell"
+        print(f"cell serve: {where}: {err.message}", file=sys.stderr)
+        return 2
+    return serve(config)
 
 
 def _cmd_config_check(args: argparse.Namespace) -> int:
@@ -33,11 +40,19 @@ def _cmd_config_check(args: argparse.Namespace) -> int:
 
     from cell.config import load_config
     from cell.core.errors import ConfigError
+    from cell.runtime.build import check_buildable
 
     try:
         config = load_config(args.file)
     except ConfigError as err:
         print(f"cell config check: {err.message}", file=sys.stderr)
+        return 2
+    try:
+        check_buildable(config)
+    except ConfigError as err:
+        print(
+            f"cell config check: {args.file or 'the built-in cell'}: {err.message}", file=sys.stderr
+        )
         return 2
     data = config.model_dump(mode="json")
     if data["api"]["token"] is not None:

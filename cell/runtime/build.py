@@ -54,12 +54,6 @@ def _build_sim(config: CellConfig) -> CellParts:
     pacing: Literal["virtual", "realtime"] = (
         "virtual" if config.time_mode == "virtual" else "realtime"
     )
-    if not any(c.source == "sim" for c in config.cameras):
-        raise ConfigError(
-            "cameras: a simulated robot needs a simulated camera; real cameras watch a real "
-            "robot, or replay a recording (source: replay)",
-            key="cameras",
-        )
     sim = SimCell(config.scene(), seed=config.seed, pacing=pacing)
     clock: Clock = VirtualClock(sim) if pacing == "virtual" else WallClock(sim.wall_origin)
     try:
@@ -95,7 +89,6 @@ def real_cameras(config: CellConfig, *, origin: float) -> dict[str, Camera]:
     ``time.monotonic()`` reading ``origin`` (s).
 
     Raises:
-        ConfigError: an opencv camera beside simulated cameras on virtual time.
         DriverUnavailable: a device that cannot be opened.
     """
     from drivers.camera.config import OpenCVCameraConfig
@@ -103,12 +96,6 @@ def real_cameras(config: CellConfig, *, origin: float) -> dict[str, Camera]:
     entries = [(i, c) for i, c in enumerate(config.cameras) if isinstance(c, OpenCVCameraConfig)]
     if not entries:
         return {}
-    if config.time_mode == "virtual" and any(c.source == "sim" for c in config.cameras):
-        i = entries[0][0]
-        raise ConfigError(
-            f"cameras[{i}].source: an opencv camera runs on the wall clock; set robot.time: wall",
-            key=f"cameras[{i}].source",
-        )
     from drivers.camera.opencv import OpenCVCamera  # imports OpenCV's capture: on demand
 
     out: dict[str, Camera] = {}
@@ -131,12 +118,6 @@ def _build_replay(config: CellConfig) -> CellParts:
 
     entries = [c for c in config.cameras if isinstance(c, ReplayCameraConfig)]
     times = {c.time for c in entries}
-    if len(entries) != len(config.cameras) or len(times) != 1:
-        raise ConfigError(
-            "cameras: a replay plays every camera from recordings, all on one time "
-            "(wall or virtual); do not mix it with live cameras",
-            key="cameras",
-        )
     recordings = {p: Recording(p) for p in {c.path for c in entries}}
     timeline = ReplayTimeline() if times == {"virtual"} else None
     origin = time.monotonic()
@@ -250,19 +231,53 @@ def build_cell(config: CellConfig) -> CellParts:
     Raises:
         ConfigError: the config names a driver or a camera source this build lacks.
     """
+    check_buildable(config)
     if any(c.source == "replay" for c in config.cameras):
         return _build_replay(config)
-    builder = _BUILDERS.get(config.driver)
-    if builder is None:
+    return _BUILDERS[config.driver](config)
+
+
+def check_buildable(config: CellConfig) -> None:
+    """Refuse, before anything opens, a valid config whose parts this build cannot put
+    together (a simulated robot that no simulated camera sees, a replay mixed with live
+    cameras, ...). ``cell serve`` and ``cell config check`` call it first.
+
+    Raises:
+        ConfigError: naming the key.
+    """
+    sources = [c.source for c in config.cameras]
+    if "replay" in sources:
+        if (
+            set(sources) != {"replay"}
+            or len({getattr(c, "time", None) for c in config.cameras}) != 1
+        ):
+            raise ConfigError(
+                "cameras: a replay plays every camera from recordings, all on one time "
+                "(wall or virtual); do not mix it with live cameras",
+                key="cameras",
+            )
+        return
+    if config.driver not in _BUILDERS:
         raise ConfigError(
             f"robot.driver: the {config.driver!r} driver is not part of this build yet",
             key="robot.driver",
         )
-    for i, cam in enumerate(config.cameras):
-        if cam.source not in _SOURCES.get(config.driver, ()):
+    for i, source in enumerate(sources):
+        if source not in _SOURCES.get(config.driver, ()):
             raise ConfigError(
-                f"cameras[{i}].source: a {cam.source!r} camera with a {config.driver!r} "
+                f"cameras[{i}].source: a {source!r} camera with a {config.driver!r} "
                 "robot is not part of this build yet",
                 key=f"cameras[{i}].source",
             )
-    return builder(config)
+    if config.driver == "sim" and "sim" not in sources:
+        raise ConfigError(
+            "cameras: a simulated robot needs a simulated camera; real cameras watch a real "
+            "robot, or replay a recording (source: replay)",
+            key="cameras",
+        )
+    if "opencv" in sources and config.time_mode == "virtual" and "sim" in sources:
+        i = sources.index("opencv")
+        raise ConfigError(
+            f"cameras[{i}].source: an opencv camera runs on the wall clock; set robot.time: wall",
+            key=f"cameras[{i}].source",
+        )

@@ -305,21 +305,24 @@ def _cell(*args: str, env: dict[str, str] | None = None) -> subprocess.Completed
 
 
 @pytest.mark.parametrize(
-    ("text", "key"),
+    ("text", "key", "sentence"),
     [
-        ("robot: {driver: abb-egm, host: 10.0.0.2}\n", "robot.driver"),
+        ("robot: {driver: kuka}\n", "robot.driver", "unknown driver 'kuka'"),
+        # a simulated robot with only a real camera: nothing could see the simulated arm
+        ("cameras: [{name: c, source: opencv, device: 0}]\n", "cameras",
+         "a simulated robot needs a simulated camera"),
     ],
-)
-def test_serve_with_a_driver_not_built_fails_at_start_in_one_line(
-    tmp_path: Path, text: str, key: str
+)  # fmt: skip
+def test_serve_with_a_cell_this_build_cannot_make_fails_at_start_in_one_line(
+    tmp_path: Path, text: str, key: str, sentence: str
 ) -> None:
     path = _write(tmp_path, text)
     out = _cell("serve", "--config", str(path))
     assert out.returncode == 2
     assert out.stdout == ""
     assert out.stderr.count("\n") == 1 and "Traceback" not in out.stderr
-    assert out.stderr.startswith(f"cell serve: {path}: {key}: the ")
-    assert "is not part of this build yet" in out.stderr
+    assert out.stderr.startswith(f"cell serve: {path}: {key}: ")
+    assert sentence in out.stderr
 
 
 def test_config_check_prints_the_resolved_config_that_loads_again(tmp_path: Path) -> None:
