@@ -603,6 +603,11 @@ class SimPlace(BaseModel):
         description="the operator's stand-in: 6 joint angles (deg) that hold a die with its "
         "bottom resting on the pad, or null where unreachable"
     )
+    stack: list[str] = Field(
+        default_factory=list,
+        description="the dice standing in a column on the pad, bottom up (the tower)",
+    )
+    height_m: float = Field(default=0.0, description="the stack's height above the pad (m)")
 
 
 class SimGripper(BaseModel):

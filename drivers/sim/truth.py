@@ -37,7 +37,9 @@ def ground_truth(
     ``marker_px`` {camera: 4×2 exact pinhole projections, px}; ``marker_in_view``
     {camera: bool}; ``dice`` and ``clutter`` {name: {pose 4×4, size_m, color}}, each die
     with ``grasp_joints_deg`` too; ``places`` {name: {pose 4×4 (the pad's top-face centre,
-    yawed as the pad), size_m [x, y], thickness_m, color, grasp_joints_deg}};
+    yawed as the pad), size_m [x, y], thickness_m, color, grasp_joints_deg, stack (the
+    dice standing on it one on another, bottom up: :func:`stack_on`), height_m (the
+    stack's height above the pad)}};
     ``gripper`` {closed, opening_m, holding}; ``cameras`` {name: {K, pose}}.
 
     ``grasp_joints_deg`` is the operator's stand-in (:mod:`drivers.sim.standin`): 6 joint
@@ -72,6 +74,11 @@ def ground_truth(
             "color": colour_name(place.color),
             "grasp_joints_deg": _degrees(standin.place_joints(top[:3, 3], yaw, die)),
         }
+        held = gripper.held.name if gripper.held else None
+        resting = {n: d for n, d in objects["dice"].items() if n != held}
+        stack = stack_on(top, place.size_m, resting)
+        pads[place.name]["stack"] = stack
+        pads[place.name]["height_m"] = sum(float(resting[n]["size_m"]) for n in stack)
     px = {name: c.pinhole.project(dots) for name, c in cameras.items()}
     return {
         "time": t,
@@ -113,3 +120,43 @@ def colour_name(rgb: tuple[float, float, float]) -> str | tuple[float, float, fl
 
 def _degrees(q: FloatArray | None) -> list[float] | None:
     return None if q is None else [math.degrees(float(v)) for v in q]
+
+
+STACK_TOL_M = 0.003
+"""How far (m) a die's bottom may sit from the face below it and still stand on it."""
+
+
+def stack_on(
+    top: FloatArray, pad_size: Sequence[float], dice: dict[str, dict[str, Any]]
+) -> list[str]:
+    """The dice standing in a column on a pad, bottom up: a tower, as the truth sees it.
+
+    The first stands on the pad (upright, its bottom on the pad's top face ``top``, 4×4
+    world, within :data:`STACK_TOL_M`, its centre over the pad of extents ``pad_size``
+    [x, y] m); each next one stands upright on the one below, its bottom on that one's top
+    and its centre over that one's top face. ``dice``: name -> {pose 4×4, size_m}. A die
+    that fell off, or leans, ends the column.
+    """
+    column: list[str] = []
+    inv = np.linalg.inv(top)
+    below_z = float(top[2, 3])
+    below_xy = np.zeros(2)  # the support's centre, in the pad's frame
+    half: tuple[float, float] = (pad_size[0] / 2, pad_size[1] / 2)
+    while True:
+        nxt = None
+        for name, die in dice.items():
+            if name in column or standin.standing_yaw(die["pose"][:3, :3]) is None:
+                continue
+            size = float(die["size_m"])
+            local = inv @ die["pose"][:, 3]
+            off = local[:2] - below_xy
+            on = abs(float(die["pose"][2, 3]) - size / 2 - below_z) < STACK_TOL_M
+            if on and abs(off[0]) <= half[0] and abs(off[1]) <= half[1]:
+                nxt = (name, size, local[:2])
+                break
+        if nxt is None:
+            return column
+        name, size, below_xy = nxt
+        column.append(name)
+        below_z += size
+        half = (size / 2, size / 2)

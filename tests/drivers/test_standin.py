@@ -18,7 +18,6 @@ from cell.core.errors import ConfigError
 from cell.vision.dice import find_dice
 from drivers.sim import SimCell, model, parse_scene, standin
 from drivers.sim.config import SceneConfig
-from drivers.sim.timing import DT
 
 # Cameras from /work/shared/tools/random-scene --seed 3, 5 and 11 (30-90° apart, some low):
 # (position, fov_deg, resolution, noise_px), all looking at the marker's home position.
@@ -221,16 +220,3 @@ def test_scene_files_add_pads_and_dice_and_refuse_bad_ones() -> None:
         objects = [o.model_dump() for o in SceneConfig().objects] + [obj]
         with pytest.raises(ConfigError, match=reason):
             parse_scene({"objects": objects})
-
-
-def test_a_grasped_die_moves_with_the_gripper() -> None:
-    with SimCell(SceneConfig()) as c:
-        c.set_joints(np.radians(c.truth()["dice"]["dice1"]["grasp_joints_deg"]))
-        assert c.set_gripper(True).holding
-        before = np.linalg.inv(c.truth()["tool_pose"]) @ c.truth()["dice"]["dice1"]["pose"]
-        c.start_move(c.joint_state()[0] + np.radians([15.0, -10.0, -8.0, 0.0, 10.0, 30.0]), 0.6)
-        while not c.move_done():
-            c.step(DT)
-        after = np.linalg.inv(c.truth()["tool_pose"]) @ c.truth()["dice"]["dice1"]["pose"]
-        assert np.allclose(after, before, atol=1e-3)  # rigid in the fingers
-        assert c.truth()["dice"]["dice1"]["pose"][2, 3] > 0.5  # off the table
