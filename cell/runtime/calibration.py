@@ -13,7 +13,7 @@ image use it too.
 from __future__ import annotations
 
 import math
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -23,10 +23,16 @@ from cell.config import CalibrationConfig
 from cell.core import arrival, control, jacobian
 from cell.core.errors import JacobianIllConditioned, MarkerNotVisible, NotCalibrated
 from cell.core.safety import SafetyLimits
-from cell.core.types import FloatArray
+from cell.core.types import FloatArray, Image, MarkerDetection
 from cell.runtime.clock import Clock
 from cell.runtime.pipeline import MeasurementStore
 from cell.runtime.store import Store
+from cell.vision.dice import DiceConfig, find_dice
+from cell.vision.elevation import elevation_warnings
+
+#: The cameras' latest images, each with the marker detection in it (or None): what the
+#: cell sees as it stands (camera name -> (BGR image, detection)).
+Views = Mapping[str, tuple[Image, MarkerDetection | None]]
 
 SETTLE_S = 0.25  # after a point-to-point move, before frames count as still (s)
 
@@ -212,6 +218,7 @@ async def calibrate(
     stills: Stills,
     store: Store,
     progress: dict[str, Any],
+    views: Callable[[], Views] | None = None,
 ) -> tuple[CalibrationResult, jacobian.JacobianEstimate]:
     """Make the test movements from where the robot stands and store the estimate.
 
@@ -224,6 +231,8 @@ async def calibrate(
         stills: still-frame collection.
         store: where the calibration is saved (and made active).
         progress: updated with the stop count for ``/status``.
+        views: the cameras' latest images; read at the start pose, where the dice finder
+            looks at the dice to check each camera's elevation (:func:`camera_findings`).
 
     Raises:
         JacobianIllConditioned: the weighted J is rank-deficient or worse than
@@ -240,6 +249,7 @@ async def calibrate(
     )
     stops = plan.stops(q0, limits.safe_lower, limits.safe_upper)
     meter: control.AffinePoseMeter | None = None
+    findings: list[dict[str, Any]] = []
     samples: list[FloatArray] = []
     reached: list[FloatArray] = []
     for i, stop in enumerate(stops):
@@ -251,6 +261,7 @@ async def calibrate(
         if meter is None:
             # The first stop is the start pose: its mean image is the reference image.
             meter = control.AffinePoseMeter(np.mean(frames, axis=0))
+            findings = camera_findings(views()) if views is not None else []
         samples.append(np.stack([meter(f) for f in frames]))
         reached.append((await joints()).copy())
     assert meter is not None
@@ -274,9 +285,20 @@ async def calibrate(
         calibration_id=rec.id,
         condition_number=cond,
         singular_values=diag.singular_values.tolist(),
-        warnings=[w.to_dict() for w in diag.warnings],
+        warnings=[w.to_dict() for w in diag.warnings] + findings,
     )
     return result, estimate
+
+
+def camera_findings(views: Views, dice: DiceConfig | None = None) -> list[dict[str, Any]]:
+    """Warnings about cameras too low or too high for the dice finder, from the dice each
+    camera sees now (:func:`cell.vision.elevation.elevation_warnings`); the marker's
+    own blue plate is excluded with its detection."""
+    seen = {
+        cam: find_dice(image, dice, exclude=[det] if det is not None else [])
+        for cam, (image, det) in views.items()
+    }
+    return elevation_warnings(seen)
 
 
 def sigma_floor(reference: FloatArray, accuracy_px: float) -> FloatArray:

@@ -57,7 +57,7 @@ from cell.core.safety import (
     check_joint_target,
 )
 from cell.core.states import Event, State, StateMachine, Transition, TransitionError
-from cell.core.types import FloatArray, Frame
+from cell.core.types import FloatArray, Frame, Image, MarkerDetection
 from cell.runtime.calibration import (
     ActiveCalibration,
     CalibrationInfo,
@@ -98,6 +98,7 @@ from cell.runtime.servo_loop import (
 from cell.runtime.steps import StepInterpreter, StepsResult, TeachResult, WaitResult, check_steps
 from cell.runtime.store import JobRecord, Store, TargetRecord
 from cell.runtime.telemetry import Telemetry, TelemetrySettings
+from cell.vision.elevation import ELEVATION_CODES
 from drivers.base import Camera, RobotDriver
 
 log = logging.getLogger(__name__)
@@ -198,6 +199,8 @@ class CellRuntime:
         self.halt_latch = HaltLatch()
         self.faults: list[FaultEntry] = []
         self.measurements = MeasurementStore(list(cameras))
+        # each camera's latest image and marker detection (calibration checks the dice in it)
+        self._views: dict[str, tuple[Image, MarkerDetection | None]] = {}
         self.stats = LoopStats(1.0 / config.control.rate_hz)
         self.stages = {
             name: TrackerStage(
@@ -301,6 +304,7 @@ class CellRuntime:
     # --- telemetry --------------------------------------------------------------------------
 
     def _observe(self, frame: Frame, m: Measurement) -> None:
+        self._views[frame.camera] = (frame.image, m.detection)
         self.telemetry.frame(
             frame.camera,
             frame.seq,
@@ -536,9 +540,13 @@ class CellRuntime:
             stills=self.stills,
             store=self.store,
             progress=progress,
+            views=lambda: dict(self._views),
         )
         self.telemetry.singular_values(estimate.diagnostics.singular_values)
         self.events.publish("info", message="calibrated", calibration_id=result.calibration_id)
+        for w in result.warnings:
+            if w["code"] in ELEVATION_CODES:
+                self.events.publish("info", message=w["message"], warning=w["code"], **w["details"])
         return result
 
     def calibration_info(self) -> CalibrationInfo:

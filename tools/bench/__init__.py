@@ -24,6 +24,7 @@ BENCHMARKS: dict[str, str] = {
     "noisy": "tools.bench.noisy:bench_noisy",
     "tracker": "tools.bench.tracker:bench_tracker",
     "api": "tools.bench.api:bench_api",
+    "dice-elevation": "tools.bench.elevation:bench_elevation",
 }
 
 
