@@ -588,6 +588,11 @@ class SimObject(BaseModel):
         description="dice only: the operator's stand-in, 6 joint angles (deg) that grasp "
         "it from above, or null where unreachable",
     )
+    approach_joints_deg: list[float] | None = Field(
+        default=None,
+        description="dice only: the grasp pose 10 cm higher (deg), where the gripper comes "
+        "straight down from; null where unreachable",
+    )
 
 
 class SimPlace(BaseModel):
@@ -602,6 +607,9 @@ class SimPlace(BaseModel):
     grasp_joints_deg: list[float] | None = Field(
         description="the operator's stand-in: 6 joint angles (deg) that hold a die with its "
         "bottom resting on the pad, or null where unreachable"
+    )
+    approach_joints_deg: list[float] | None = Field(
+        default=None, description="the place pose 10 cm higher (deg); null where unreachable"
     )
     stack: list[str] = Field(
         default_factory=list,

@@ -124,23 +124,32 @@ def _cached_ik(key: tuple[float, ...]) -> tuple[float, ...] | None:
     return None if q is None else tuple(float(v) for v in q)
 
 
-def grasp_joints(centre: FloatArray, rotation: FloatArray) -> FloatArray | None:
+APPROACH_M: Final = 0.10
+"""How far above the grasp (or place) pose the approach pose is, m: the gripper comes
+straight down from there."""
+
+
+def grasp_joints(centre: FloatArray, rotation: FloatArray, lift: float = 0.0) -> FloatArray | None:
     """Joint angles (rad) that grasp the die at ``centre`` (m, world) with orientation
-    ``rotation`` (3×3, world) for the default arm; ``None`` where unreachable or the die
-    does not stand on a face. Cached on the pose rounded to 0.1 mm and 0.01°, as a die at
-    rest barely moves between two looks."""
+    ``rotation`` (3×3, world) for the default arm, or stand ``lift`` m straight above that
+    pose; ``None`` where unreachable or the die does not stand on a face. Cached on the
+    pose rounded to 0.1 mm and 0.01°, as a die at rest barely moves between two looks."""
     t = grasp_pose(centre, rotation)
     if t is None:
         return None
+    t[2, 3] += lift
     yaw = math.atan2(float(t[1, 0]), float(t[0, 0]))
     key = (*(round(float(v), 4) for v in t[:3, 3]), round(yaw, 4))
     q = _cached_ik(key)
     return None if q is None else np.array(q)
 
 
-def place_joints(top_centre: FloatArray, place_yaw: float, die_size: float) -> FloatArray | None:
+def place_joints(
+    top_centre: FloatArray, place_yaw: float, die_size: float, lift: float = 0.0
+) -> FloatArray | None:
     """Joint angles (rad) that hold a die of edge ``die_size`` (m) with its bottom resting on
     a pad whose top face is centred at ``top_centre`` (m, world), the die squared to the
-    pad's yaw ``place_yaw`` (rad); ``None`` where unreachable."""
+    pad's yaw ``place_yaw`` (rad), or stand ``lift`` m above that; ``None`` where
+    unreachable."""
     centre = np.asarray(top_centre, dtype=float) + np.array([0.0, 0.0, die_size / 2])
-    return grasp_joints(centre, model.rot_z(place_yaw))
+    return grasp_joints(centre, model.rot_z(place_yaw), lift)

@@ -45,6 +45,7 @@ def ground_truth(
     ``grasp_joints_deg`` is the operator's stand-in (:mod:`drivers.sim.standin`): 6 joint
     angles (deg) that grasp the die, or, for a place, that hold a die (the scene's first
     die's size) with its bottom on the pad; ``None`` where unreachable.
+    ``approach_joints_deg``: the same pose 10 cm higher, where the gripper comes down from.
     """
     m = world.marker_pose()
     # the dots' own surface, which sits DOT_LIFT in front of the plate
@@ -60,7 +61,11 @@ def ground_truth(
         }
         if obj.kind == "dice":
             q_grasp = standin.grasp_joints(body_pose[:3, 3], body_pose[:3, :3])
+            q_above = standin.grasp_joints(
+                body_pose[:3, 3], body_pose[:3, :3], lift=standin.APPROACH_M
+            )
             objects["dice"][obj.name]["grasp_joints_deg"] = _degrees(q_grasp)
+            objects["dice"][obj.name]["approach_joints_deg"] = _degrees(q_above)
     die = next((o.size[0] for o in world.objects.values() if o.kind == "dice"), DEFAULT_DIE_M)
     pads: dict[str, dict[str, Any]] = {}
     for place in places:
@@ -73,6 +78,9 @@ def ground_truth(
             "thickness_m": place.thickness_m,
             "color": colour_name(place.color),
             "grasp_joints_deg": _degrees(standin.place_joints(top[:3, 3], yaw, die)),
+            "approach_joints_deg": _degrees(
+                standin.place_joints(top[:3, 3], yaw, die, lift=standin.APPROACH_M)
+            ),
         }
         held = gripper.held.name if gripper.held else None
         resting = {n: d for n, d in objects["dice"].items() if n != held}

@@ -99,6 +99,11 @@ def test_grasp_joints_grasp_every_die_by_the_grasp_rule(label: str, scene: Scene
             assert c.truth()["gripper"]["holding"] == name
             c.set_gripper(False)
             c.advance_to(c.time + 0.3)
+            # the approach pose: straight above, 10 cm up
+            c.set_joints(np.radians(die["approach_joints_deg"]))
+            above = c.truth()["tool_pose"]
+            assert np.allclose(above[:3, :3], tool[:3, :3], atol=1e-4)
+            assert np.allclose(above[:3, 3] - tool[:3, 3], [0.0, 0.0, 0.10], atol=2e-4)
 
 
 def test_the_place_joints_put_a_held_die_down_on_the_pad() -> None:
