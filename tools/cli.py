@@ -8,9 +8,11 @@ from collections.abc import Sequence
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from tools.demo import run_demo
+    from tools.demo import run_servo_demo, run_tower_demo
 
-    return run_demo(args.config)
+    if args.which == "servo":
+        return run_servo_demo(args.config)
+    return run_tower_demo(args.config, viewer=args.viewer, keep_serving=args.keep_serving)
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
@@ -92,8 +94,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    demo = sub.add_parser("demo", help="run the main job on the simulated cell")
+    demo = sub.add_parser(
+        "demo",
+        help="build the three-dice tower on the simulated cell over the REST API "
+        "(servo: today's servo demo)",
+    )
+    demo.add_argument(
+        "which", nargs="?", choices=["tower", "servo"], default="tower", help="which demo"
+    )
     demo.add_argument("--config", metavar="F", help="cell YAML file (default: built-in cell)")
+    demo.add_argument("--viewer", action="store_true", help="spawn a Rerun viewer")
+    demo.add_argument("--keep-serving", action="store_true", help="keep the API up after the demo")
     demo.set_defaults(func=_cmd_demo)
 
     serve = sub.add_parser("serve", help="run the REST API (uvicorn) for the cell")

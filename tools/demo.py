@@ -1,5 +1,20 @@
 """``cell demo``: the method at work on the simulated cell, driven over the REST API.
 
+``cell demo`` (and ``make demo``) builds the three-dice tower (:func:`run_tower_demo`):
+
+1. Start the API server on the default simulated cell (a throwaway store and token), with
+   telemetry to ``runs/demo-<time>.rrd`` (``--viewer``: to a spawned Rerun viewer instead).
+2. Over HTTP: calibrate; teach ``grasp`` at a die and ``place`` on the pad by jogging to
+   the simulator's stand-in joints (:mod:`tools.tower`), as an operator would with a
+   pendant; then build the tower with one ``POST /jobs {"task": "dice_tower"}``, a
+   progress line naming the step.
+3. Print the calibration's condition number, each move's final residual (px, from the
+   job) and error (mm, deg, from the simulator's truth), the grasps, the tower's height
+   against the expected one and the wall time. Exit 0 only when the tower stands, by the
+   truth. ``--keep-serving`` keeps the API up afterwards.
+
+``cell demo servo`` is the servo demo (:func:`run_servo_demo`):
+
 1. Start the API server on the simulated cell (a throwaway store and token).
 2. Over HTTP: calibrate (test movements → the image Jacobian).
 3. Jog to a pose about 150 mm and 15° from the calibration pose, and teach it.
@@ -14,11 +29,13 @@ precision targets are met.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import secrets
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +45,14 @@ import numpy as np
 from api.app import create_app
 from api.auth import ApiToken
 from api.server import ServerThread
-from cell.config import ApiConfig, CellConfig, StoreConfig, load_config
+from cell.config import (
+    ApiConfig,
+    CellConfig,
+    RerunConfig,
+    StoreConfig,
+    TelemetryConfig,
+    load_config,
+)
 from cell.core.errors import CellError
 from cell.core.types import FloatArray
 
@@ -108,20 +132,24 @@ class _Client:
         return np.asarray(self.call("GET", "/sim/truth")["tool_pose"], dtype=float)
 
 
-def demo_config(path: str | None, workdir: Path) -> CellConfig:
-    """The cell of ``path`` (default: the built-in one), with a throwaway store and token."""
+def demo_config(
+    path: str | None, workdir: Path, telemetry: RerunConfig | None = None
+) -> CellConfig:
+    """The cell of ``path`` (default: the built-in one), with a throwaway store and token,
+    and ``telemetry`` when given."""
     cfg = load_config(path)
     api = cfg.api.model_copy(update={"token_file": str(workdir / "api-token")})
-    return cfg.model_copy(
-        update={
-            "store": StoreConfig(path=str(workdir / "cell.db")),
-            "api": ApiConfig.model_validate(api.model_dump()),
-        }
-    )
+    update: dict[str, Any] = {
+        "store": StoreConfig(path=str(workdir / "cell.db")),
+        "api": ApiConfig.model_validate(api.model_dump()),
+    }
+    if telemetry is not None:
+        update["telemetry"] = TelemetryConfig(rerun=telemetry)
+    return cfg.model_copy(update=update)
 
 
-def run_demo(config_path: str | None = None) -> int:
-    """Run the demo; returns 0 when the precision targets are met, 1 otherwise."""
+def run_servo_demo(config_path: str | None = None) -> int:
+    """Run the servo demo; returns 0 when the precision targets are met, 1 otherwise."""
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="cell-demo-") as tmp:
         try:
@@ -206,3 +234,101 @@ def _run(api: _Client) -> dict[str, float]:
         "position_mm": mm,
         "orientation_deg": deg,
     }
+
+
+# --- the tower demo ---------------------------------------------------------------------
+
+
+def _progress_line() -> Callable[[str, dict[str, Any]], None]:
+    """Prints the job's current step: one line rewritten on a terminal, else a line each."""
+    tty = sys.stdout.isatty()
+    t0 = time.perf_counter()
+
+    def show(step: str, details: dict[str, Any]) -> None:
+        die = details.get("die")
+        text = f"   [{time.perf_counter() - t0:6.1f} s] {step}" + (f" ({die})" if die else "")
+        if tty:
+            print(f"\r{text:<78}", end="", flush=True)
+        else:
+            print(text, flush=True)
+
+    return show
+
+
+def print_tower_report(report: Any, wall_s: float) -> None:
+    """The demo's summary: condition number, moves, grasps, tower height, wall time."""
+    v = report.verdict
+    print("result:")
+    print(f"  calibration condition number  {report.condition_number:.1f}")
+    print("  moves: final residual (px, job) and error from the truth (horizontal mm,")
+    print("         vertical mm, yaw ° modulo 90)")
+    for row in report.moves:
+        move, err = row["move"], row["error"]
+        label = f"{move.get('step', '?')}" + (f" {move['die']}" if move.get("die") else "")
+        figures = (
+            f"{err.xy_mm:6.1f} mm {err.z_mm:+7.1f} mm {err.yaw_deg:5.1f}°  {err.against}"
+            if err is not None
+            else "(no truth at its end)"
+        )
+        print(f"    {label:<24} {float(move.get('residual_px', math.nan)):7.3f} px  {figures}")
+    for g in report.grasps:
+        held = g.get("holding") or "nothing"
+        print(f"  grasp {g.get('die')}: closed {g.get('closed')}, holding {held}")
+    for p in v.placements:
+        print(
+            f"  level {p.level}: {p.die}, {p.offset_mm:.1f} mm and {p.yaw_deg:.1f}° off the "
+            f"{'pad' if p.level == 0 else 'die below'}"
+        )
+    print(
+        f"  tower height   {v.height_m * 1e3:6.1f} mm (expected {v.expected_m * 1e3:.1f} mm, "
+        f"{len(v.stack)} dice: {', '.join(v.stack) or 'none'})"
+    )
+    print(f"  job            {report.run.cell_s:6.1f} s cell time, {report.run.wall_s:.1f} s wall")
+    print(f"  wall time      {wall_s:6.1f} s")
+    print("PASS: the tower stands" if v.stands else "FAIL: the tower does not stand")
+
+
+def run_tower_demo(
+    config_path: str | None = None,
+    *,
+    viewer: bool = False,
+    keep_serving: bool = False,
+    runs_dir: str | Path = "runs",
+    count: int = 3,
+) -> int:
+    """Run the tower demo (see the module docstring); 0 when the tower stands, else 1."""
+    from tools.tower import RestClient, build_tower
+
+    t0 = time.perf_counter()
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    rrd = Path(runs_dir) / f"demo-{stamp}.rrd"
+    # one telemetry sink until #11 allows several: the viewer, or the recording
+    telemetry = RerunConfig(mode="spawn") if viewer else RerunConfig(mode="save", save=str(rrd))
+    with tempfile.TemporaryDirectory(prefix="cell-demo-") as tmp:
+        try:
+            config = demo_config(config_path, Path(tmp), telemetry)
+            token = secrets.token_urlsafe(32)
+            app = create_app(config, token=ApiToken(token, "generated"))
+            with ServerThread(app) as server:
+                print(f"cell demo: the simulated cell, served at {server.url}")
+                print("  telemetry: " + ("a Rerun viewer" if viewer else str(rrd)))
+                api = RestClient(server.url, token)
+                report = build_tower(api, count, on_step=_progress_line())
+                if sys.stdout.isatty():
+                    print()
+                print_tower_report(report, time.perf_counter() - t0)
+                if keep_serving:
+                    _serve_on(server.url, token)
+                api.close()
+        except (CellError, RuntimeError, ValueError, httpx.HTTPError) as exc:
+            print(f"\ncell demo: FAILED: {exc}", file=sys.stderr)
+            return 1
+    return 0 if report.verdict.stands else 1
+
+
+def _serve_on(url: str, token: str) -> None:
+    """--keep-serving: the API stays up until Ctrl-C."""
+    print(f"serving on {url} (token {token}); Ctrl-C to stop")
+    with contextlib.suppress(KeyboardInterrupt):
+        while True:
+            time.sleep(1.0)
