@@ -25,6 +25,7 @@ BENCHMARKS: dict[str, str] = {
     "tracker": "tools.bench.tracker:bench_tracker",
     "api": "tools.bench.api:bench_api",
     "dice-elevation": "tools.bench.elevation:bench_elevation",
+    "tasks": "tools.bench.tasks:bench_tasks",
 }
 
 
