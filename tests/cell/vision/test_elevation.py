@@ -129,9 +129,10 @@ def test_on_rendered_images_only_the_low_camera_is_warned_about() -> None:
 
 def test_calibration_warns_about_a_camera_too_low_for_the_dice(tmp_path: Path) -> None:
     # forward differences, 2 frames a stop and a joint servo without lag: a quick calibration
+    small = {"resolution": [320, 240], "fov_deg": 20.0}  # a quarter of the pixels to draw
     raw = {
         "store": {"path": str(tmp_path / "cell.db")},
-        "cameras": [HIGH_ENOUGH, LOW_CAMERA],
+        "cameras": [{**HIGH_ENOUGH, **small}, {**LOW_CAMERA, **small}],
         "robot": {"driver": "sim", "motion": "instant"},
         "calibration": {"mode": "forward", "frames": 2},
     }
