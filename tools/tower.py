@@ -185,7 +185,8 @@ class _Follower(threading.Thread):
                         yield kind, json.loads(line[5:])
 
     def run(self) -> None:
-        with contextlib.suppress(httpx.HTTPError):
+        # closing the client ends the stream from the main thread: whatever that raises here
+        with contextlib.suppress(Exception):
             for _, data in self._events():
                 if self.job_id is None or data.get("job_id") != self.job_id:
                     continue
@@ -193,12 +194,19 @@ class _Follower(threading.Thread):
                 if not isinstance(step, str):
                     continue
                 details = {k: v for k, v in data.items() if k not in ("job_id", "state", "step")}
-                truth = self.api.truth()
+                truth = self._truth()
                 if self.current is not None:
                     self.steps.append(StepEnd(self.current[0], self.current[1], truth))
                 self.current = (step, details)
                 self.on_step(step, details)
         self.ready.set()
+
+    def _truth(self) -> dict[str, Any]:
+        # its own client: the main thread polls the job meanwhile
+        resp = self._client.get("/sim/truth", timeout=60.0)
+        resp.raise_for_status()
+        out: dict[str, Any] = resp.json()
+        return out
 
     def close(self) -> None:
         self.stop.set()
