@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, model_validator
 
 # --- shared value types ---------------------------------------------------------------------
 
@@ -359,13 +359,25 @@ class Joints(_Response):
 
 
 class TeachRequest(_Request):
-    """Teach-by-showing: the marker image now, per camera, becomes a named target."""
+    """Teach-by-showing: the marker image now, per camera, becomes a named target.
+
+    With ``object: "dice"`` the gripper stands at a grasp pose at one die: the die nearest
+    the gripper (its image from before the fingers hid it) is stored with the marker's
+    image, the relation between the two, which a job applies to any die found.
+    """
 
     model_config = ConfigDict(
-        extra="forbid", strict=True, json_schema_extra={"examples": [{"name": "above_dice1"}]}
+        extra="forbid",
+        strict=True,
+        json_schema_extra={
+            "examples": [{"name": "above_dice1"}, {"name": "grasp", "object": "dice"}]
+        },
     )
 
     name: TargetName
+    object: Literal["dice"] | None = Field(
+        None, description='"dice": taught at a grasp pose at a die (teach-by-showing, §3.2)'
+    )
 
 
 class Target(_Response):
@@ -378,6 +390,11 @@ class Target(_Response):
     affine: list[float] = Field(description="6 algebra coordinates per camera")
     points: list[list[list[float]]] = Field(description="per camera, 4×2 marker points (px)")
     joints_deg: list[float] = Field(description="joints when taught (for the record only)")
+    object: dict[str, Any] | None = Field(
+        None,
+        description="for a target taught at a die: the die's image per camera (top-face "
+        "centre, corners, vertical edge, px); null for a pose",
+    )
 
 
 class TargetList(_Response):
@@ -409,9 +426,47 @@ class GripResult(_Response):
 # --- moves ----------------------------------------------------------------------------------
 
 
+class ViaPoint(_Request):
+    """A pose the move passes through on the way: a taught target or an affine pose, with
+    the share of the move's duration spent reaching it from the pose before."""
+
+    target: TargetName | None = None
+    affine: AffineVector | None = None
+    share: float | None = Field(
+        None,
+        gt=0.0,
+        lt=1.0,
+        allow_inf_nan=False,
+        description="fraction of duration_s for the segment that ends here; omitted, the "
+        "segments without a share split what the others leave equally",
+    )
+
+    @model_validator(mode="after")
+    def _one_pose(self) -> ViaPoint:
+        if (self.target is None) == (self.affine is None):
+            raise ValueError("a via point needs exactly one of target or affine")
+        return self
+
+
 class _MoveOptions(_Request):
     duration_s: Duration = 3.0
     profile: Profile = Field("min_jerk", description="trajectory profile in affine space")
+    via: list[ViaPoint] = Field(
+        default_factory=list,
+        max_length=16,
+        description="poses the trajectory passes through, in order (thesis Fig. 4.15: above "
+        "the die, then straight down); the reference rests at each with min_jerk",
+    )
+
+    @model_validator(mode="after")
+    def _shares_leave_time(self) -> _MoveOptions:
+        given = sum(v.share for v in self.via if v.share is not None)
+        if given >= 1.0:
+            raise ValueError(
+                f"the via points' shares add up to {given:g}; keep their sum below 1, so "
+                "that the move to the goal has time too"
+            )
+        return self
 
 
 class MoveToTarget(_MoveOptions):
@@ -500,6 +555,12 @@ class GripStep(_Request):
     closed: bool
 
 
+class ReleaseStep(_Request):
+    """Open the gripper."""
+
+    step: Literal["release"]
+
+
 def _step_tag(v: Any) -> str | None:
     """Which step model a raw step is, so that an error names only that model's fields."""
     if isinstance(v, BaseModel):
@@ -513,7 +574,7 @@ def _step_tag(v: Any) -> str | None:
         if "affine" in v:
             return "move_affine"
         return "move_relative" if "relative" in v else "move_target"
-    return kind if kind in ("calibrate", "teach", "wait", "grip") else None
+    return kind if kind in ("calibrate", "teach", "wait", "grip", "release") else None
 
 
 Step = Annotated[
@@ -525,11 +586,13 @@ Step = Annotated[
     | Annotated[MoveAffineStep, Tag("move_affine")]
     | Annotated[MoveRelativeStep, Tag("move_relative")]
     | Annotated[WaitStep, Tag("wait")]
-    | Annotated[GripStep, Tag("grip")],
+    | Annotated[GripStep, Tag("grip")]
+    | Annotated[ReleaseStep, Tag("release")],
     Discriminator(
         _step_tag,
         custom_error_type="unknown_step",
-        custom_error_message="each step needs 'step': calibrate, jog, teach, move, wait or grip",
+        custom_error_message="each step needs 'step': calibrate, jog, teach, move, wait, grip "
+        "or release",
     ),
 ]
 
@@ -563,13 +626,40 @@ class TaskJob(_Request):
     """A named task from the task library."""
 
     model_config = ConfigDict(
-        extra="forbid", strict=True, json_schema_extra={"examples": [{"task": "dice_tower"}]}
+        extra="forbid",
+        strict=True,
+        json_schema_extra={
+            "examples": [
+                {
+                    "task": "dice_tower",
+                    "params": {"grasp": "grasp", "place": "place", "count": 3},
+                }
+            ]
+        },
     )
 
     task: str = Field(min_length=1, max_length=64)
+    params: dict[str, Any] = Field(
+        default_factory=dict, description="the task's parameters: see its schema in GET /tasks"
+    )
 
 
 JobRequest = TaskJob | StepsJob
+
+
+class TaskInfo(_Response):
+    """A task that ``POST /jobs {"task": name, "params": {...}}`` runs."""
+
+    name: str
+    summary: str
+    source: str = Field(description="'builtin' (tasks/library) or the sequence file's path")
+    params: dict[str, Any] = Field(description="the parameters' JSON schema")
+
+
+class TaskList(_Response):
+    """The built-in tasks and the users' sequences, by name."""
+
+    tasks: list[TaskInfo]
 
 
 # --- simulation -----------------------------------------------------------------------------

@@ -30,14 +30,14 @@ import contextlib
 import logging
 import math
 import time
-from collections.abc import Awaitable, Callable
-from dataclasses import dataclass, field
+from collections.abc import Awaitable, Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from cell.config import CellConfig
-from cell.core import control, jacobian
+from cell.core import control, jacobian, trajectory
 from cell.core.errors import (
     Busy,
     CellError,
@@ -48,6 +48,8 @@ from cell.core.errors import (
     InvalidState,
     MoveFault,
     NotCalibrated,
+    ObjectNotFound,
+    TargetNeedsObject,
     TargetUnknown,
 )
 from cell.core.jsonable import jsonable
@@ -68,6 +70,7 @@ from cell.runtime.calibration import (
     calibration_info,
 )
 from cell.runtime.clock import Clock, DedicatedWallClock, VirtualClock, WallClock
+from cell.runtime.dice_view import DiceView
 from cell.runtime.events import CellEvent, EventBus
 from cell.runtime.loopstats import LoopStats
 from cell.runtime.pipeline import (
@@ -92,10 +95,19 @@ from cell.runtime.servo_loop import (
     ServoLoop,
     ServoRequest,
     ServoResult,
+    ViaPose,
     check_reachable,
     compose_relative,
 )
-from cell.runtime.steps import StepInterpreter, StepsResult, TeachResult, WaitResult, check_steps
+from cell.runtime.steps import (
+    Step,
+    StepInterpreter,
+    StepsResult,
+    TeachResult,
+    Via,
+    WaitResult,
+    parse_steps,
+)
 from cell.runtime.store import JobRecord, Store, TargetRecord
 from cell.runtime.telemetry import Telemetry, TelemetrySettings
 from cell.vision.elevation import ELEVATION_CODES
@@ -209,6 +221,7 @@ class CellRuntime:
             for name in cameras
         }
         self.stills = Stills(self.measurements, {n: c.rate_hz for n, c in cameras.items()}, clock)
+        self.dice_view = DiceView(list(cameras))
         self._workers: list[CameraWorker] = []
         self._job: _ActiveJob | None = None
         self._motion_lock = asyncio.Lock()
@@ -543,6 +556,7 @@ class CellRuntime:
             views=lambda: dict(self._views),
         )
         self.telemetry.singular_values(estimate.diagnostics.singular_values)
+        await self.look_for_dice()
         self.events.publish("info", message="calibrated", calibration_id=result.calibration_id)
         for w in result.warnings:
             if w["code"] in ELEVATION_CODES:
@@ -575,6 +589,7 @@ class CellRuntime:
             try:
                 await self._move_joints(q)
                 await self.stills.settle()
+                await self.look_for_dice()
                 if self.halt_latch.is_set:  # the halt superseded the move: it returned early
                     raise Halted(
                         f"the jog was halted ({self.halt_latch.reason}); the robot holds",
@@ -594,6 +609,7 @@ class CellRuntime:
         q = await self._jog_target(joints_deg, delta_deg)
         await self._move_joints(q)
         await self.stills.settle()
+        await self.look_for_dice()
         return JointsResult([math.degrees(x) for x in await self._joints()])
 
     async def _jog_target(
@@ -610,24 +626,92 @@ class CellRuntime:
         check_joint_target(self.limits, q, what="the jog target")
         return q
 
-    async def teach(self, name: str) -> TargetRecord:
-        """Store the current marker image, per camera, as the named affine target."""
+    async def teach(self, name: str, obj: str | None = None) -> TargetRecord:
+        """Store the current marker image, per camera, as the named affine target.
+
+        With ``obj="dice"`` the target is taught by showing at a die (thesis §3.2): the
+        operator has put the gripper at its grasp pose at one die; the die nearest the
+        gripper, in its last unoccluded view, is stored with the marker's image, the
+        relation between the two (see :meth:`_teach`).
+        """
         self._active_calibration()
         if self._motion_lock.locked():
             raise Busy("cannot teach while the robot is moving")
-        return await self._teach(name)
+        return await self._teach(name, obj)
 
-    async def teach_now(self, name: str) -> TeachResult:
+    async def teach_now(self, name: str, obj: str | None = None) -> TeachResult:
         """Teach inside a running job (the robot stands still between its steps)."""
-        return TeachResult((await self._teach(name)).name)
+        return TeachResult((await self._teach(name, obj)).name)
 
-    async def _teach(self, name: str) -> TargetRecord:
+    async def look_for_dice(self) -> None:
+        """Find the dice in the newest frame of every camera (the robot stands still)."""
+        images = {}
+        for name, stage in self.stages.items():
+            if stage.last is not None:
+                frame, m = stage.last
+                images[name] = (frame.image, m.detection)
+        if not images:
+            return
+        with contextlib.suppress(Exception):
+            holding = (await self.robot.state()).holding
+            self.dice_view.observe(images, self.clock.now(), holding=holding)
+
+    def _die_at_gripper(self, cameras: list[str], points: FloatArray) -> dict[str, Any]:
+        """The die nearest the gripper, as stored with a target taught at a die: per
+        camera its top-face centre, corners, vertical edge and top-face area (px).
+
+        Nearest: the smallest sum over cameras of the image distance from the die's
+        top-face centre to the marker's lowest dots' midpoint (the fingers hang below).
+
+        Raises:
+            ObjectNotFound: no die is seen in every camera.
+        """
+        best: tuple[float, Any] | None = None
+        for die in self.dice_view.dice():
+            if any(c not in die.views for c in cameras):
+                continue
+            d = 0.0
+            for i, c in enumerate(cameras):
+                low = points[i][np.argsort(points[i][:, 1])[2:]].mean(axis=0)
+                d += float(np.linalg.norm(die.views[c].center - low))
+            if best is None or d < best[0]:
+                best = (d, die)
+        if best is None:
+            raise ObjectNotFound(
+                "no die is seen in every camera: a target taught at a die needs the die's "
+                "image from before the gripper came down on it",
+                object="dice",
+                cameras=cameras,
+            )
+        die = best[1]
+        views = {}
+        for c in cameras:
+            v = die.views[c]
+            if v.edge is None:
+                raise ObjectNotFound(
+                    f"{die.label}'s side is not in view in camera {c}: its image gives no "
+                    "vertical edge",
+                    object="dice",
+                    cameras=[c],
+                )
+            views[c] = {
+                "center": v.center.tolist(),
+                "corners": v.corners.tolist(),
+                "edge": v.edge.tolist(),
+                "top_area_px": v.top_area_px,
+            }
+        return {"kind": "dice", "label": die.label, "color": die.color, "views": views}
+
+    async def _teach(self, name: str, obj: str | None = None) -> TargetRecord:
         """Teach ``name`` from the current images; the caller owns the motion lock or knows
         the robot stands still."""
         cal = self._active_calibration()
         cameras = cal.cameras
+        if obj not in (None, "dice"):
+            raise ConfigError(f"unknown object {obj!r}; known: dice", key="object")
         pts = await self.stills.collect(self.config.calibration.teach_frames, cameras)
         mean = np.stack([np.mean(pts[n], axis=0) for n in cameras])
+        shown = None if obj is None else self._die_at_gripper(cameras, mean)
         affine = control.affine_pose(cal.reference, mean)
         js = await self.robot.state()
         rec = TargetRecord(
@@ -638,6 +722,7 @@ class CellRuntime:
             affine=[float(x) for x in affine],
             points=mean.tolist(),
             joints=[float(x) for x in js.q],
+            object=shown,
         )
         self.store.save_target(rec)
         self.events.publish("info", message=f"taught target {name}")
@@ -653,14 +738,20 @@ class CellRuntime:
         relative: list[float] | None = None,
         duration_s: float = 3.0,
         profile: str = "min_jerk",
+        via: Sequence[Via] = (),
     ) -> JobRecord:
         """Validate a servo move now, then run it as a job; returns the job.
 
-        Raises (before any motion): ``NotCalibrated``, ``TargetUnknown``, ``ConfigError``
-        for a malformed goal, ``UnstableGain`` for gains outside the stability bound.
+        ``via``: poses the trajectory passes through on the way (taught targets or affine
+        poses), each with an optional share of ``duration_s``.
+
+        Raises (before any motion): ``NotCalibrated``, ``TargetUnknown`` (the goal or a
+        via point), ``ConfigError`` for a malformed goal, ``UnstableGain`` for gains
+        outside the stability bound.
         """
         cal = self._active_calibration()
-        goal = self._goal(cal, target, affine, relative)
+        goal = self._goal(cal, target, affine, relative, via)
+        trajectory.split_duration(duration_s, [v.share for v in via])
         ctl = self._controller(cal.estimate, len(cal.cameras))
         if goal.check_reach:
             # Refuse at once when the marker's pose is known; the servo checks again.
@@ -674,16 +765,20 @@ class CellRuntime:
                     else goal.affine
                 )
                 assert aim is not None
-                check_reachable(
-                    cal.reference, cal.estimate, start, aim, self.config.control.converge_px
-                )
-        request = {
+                converge = self.config.control.converge_px
+                check_reachable(cal.reference, cal.estimate, start, aim, converge)
+                for v in goal.via:
+                    if v.check_reach:
+                        check_reachable(cal.reference, cal.estimate, start, v.affine, converge)
+        request: dict[str, Any] = {
             "target": target,
             "affine": affine,
             "relative": relative,
             "duration_s": duration_s,
             "profile": profile,
         }
+        if via:
+            request["via"] = [v.model_dump(exclude_none=True) for v in via]
 
         async def body(job: _ActiveJob) -> ServoResult:
             return await self._servo_to(cal, goal, ctl, duration_s, profile, job.progress)
@@ -699,10 +794,29 @@ class CellRuntime:
         duration_s: float,
         profile: str,
         progress: dict[str, Any],
+        via: Sequence[Via] = (),
     ) -> ServoResult:
-        """A servo move inside a running job (which holds the motion lock)."""
+        """A servo move inside a running job (which holds the motion lock), through the
+        ``via`` poses when given."""
         cal = self._active_calibration()
-        goal = self._goal(cal, target, affine, relative)
+        goal = self._goal(cal, target, affine, relative, via)
+        ctl = self._controller(cal.estimate, len(cal.cameras))
+        return await self._servo_to(cal, goal, ctl, duration_s, profile, progress)
+
+    async def servo_points_now(
+        self, points: FloatArray, *, duration_s: float, profile: str, progress: dict[str, Any]
+    ) -> ServoResult:
+        """A servo move inside a running job to a marker image (k, 4, 2) px given in the
+        calibration's camera order: a goal built from the images (teach-by-showing at an
+        object, eq. 3.8), like a taught target's, so no reach refusal beyond J's range."""
+        cal = self._active_calibration()
+        pts = np.asarray(points, dtype=float)
+        if pts.shape != (len(cal.cameras), 4, 2) or not np.isfinite(pts).all():
+            raise ConfigError(
+                f"a marker image goal needs ({len(cal.cameras)}, 4, 2) finite points",
+                shape=list(pts.shape),
+            )
+        goal = Goal(control.affine_pose(cal.reference, pts), None, pts)
         ctl = self._controller(cal.estimate, len(cal.cameras))
         return await self._servo_to(cal, goal, ctl, duration_s, profile, progress)
 
@@ -728,6 +842,7 @@ class CellRuntime:
         )
         loop = self._servo = self.servo_loop(request)
         result = await self._run_loop(loop)
+        await self.look_for_dice()
         refined = loop.refined_estimate()
         if refined is not None:
             result.refined_calibration_id = self._store_refined(cal, refined)
@@ -751,25 +866,51 @@ class CellRuntime:
         target: str | None,
         affine: list[float] | None,
         relative: list[float] | None,
+        via: Sequence[Via] = (),
     ) -> Goal:
         given = [x for x in (target, affine, relative) if x is not None]
         if len(given) != 1:
             raise ConfigError("give exactly one of target, affine or relative")
-        cameras, ref = cal.cameras, cal.reference
-        k = len(cameras)
+        poses = tuple(self._via_pose(cal, v, i) for i, v in enumerate(via))
         if target is not None:
-            rec = self.store.get_target(target)
-            if rec is None:
-                raise TargetUnknown(f"there is no taught target named {target!r}", name=target)
-            return taught_goal(rec, cal)
-        vec = np.asarray(affine if affine is not None else relative, dtype=float)
+            return replace(self._taught(cal, target), via=poses)
+        vec = self._affine_vector(cal, affine if affine is not None else relative, "goal")
+        if relative is not None:
+            return Goal(None, vec, None, check_reach=True, via=poses)
+        return Goal(vec, None, control.pose_points(cal.reference, vec), True, poses)
+
+    def _taught(self, cal: ActiveCalibration, name: str, what: str = "target") -> Goal:
+        rec = self.store.get_target(name)
+        if rec is None:
+            raise TargetUnknown(f"there is no taught {what} named {name!r}", name=name)
+        if rec.object is not None:
+            raise TargetNeedsObject(
+                f"{what} {name!r} was taught at a {rec.object['kind']}: it is a relation "
+                "between the gripper and a die, not a pose; a job such as pick_place "
+                "finds the die and moves there",
+                name=name,
+                object=rec.object["kind"],
+            )
+        return taught_goal(rec, cal)
+
+    def _affine_vector(
+        self, cal: ActiveCalibration, raw: Sequence[float] | None, what: str
+    ) -> FloatArray:
+        k = len(cal.cameras)
+        vec = np.asarray(raw, dtype=float)
         if vec.shape != (6 * k,) or not np.isfinite(vec).all():
             raise ConfigError(
-                f"an affine goal needs {6 * k} finite numbers (6 per camera, {k} cameras)"
+                f"an affine {what} needs {6 * k} finite numbers (6 per camera, {k} cameras)"
             )
-        if relative is not None:
-            return Goal(None, vec, None, check_reach=True)
-        return Goal(vec, None, control.pose_points(ref, vec), check_reach=True)
+        return vec
+
+    def _via_pose(self, cal: ActiveCalibration, via: Via, i: int) -> ViaPose:
+        """Via point ``i`` as a pose of the active calibration."""
+        if via.target is not None:
+            taught = self._taught(cal, via.target, f"target (via point {i})")
+            assert taught.affine is not None
+            return ViaPose(taught.affine, via.share)
+        return ViaPose(self._affine_vector(cal, via.affine, f"via point ({i})"), via.share, True)
 
     def _controller(
         self,
@@ -846,12 +987,13 @@ class CellRuntime:
 
     # --- steps ------------------------------------------------------------------------------
 
-    def start_steps(self, steps: list[dict[str, Any]]) -> JobRecord:
-        """Run a sequence of steps (calibrate, jog, teach, move, wait, grip) as one job.
+    def start_steps(self, steps: Sequence[Mapping[str, Any] | Step]) -> JobRecord:
+        """Run a sequence of steps (calibrate, jog, teach, move, wait, grip, release) as one
+        job.
 
-        Raises ``ConfigError`` for an empty sequence or an unknown step, before any motion.
+        Raises ``ConfigError`` for an empty sequence or a malformed step, before any motion.
         """
-        check_steps(steps)
+        typed = parse_steps(steps)
 
         async def body(job: _ActiveJob) -> StepsResult:
             def on_step(i: int, of: int, kind: str) -> None:
@@ -860,9 +1002,40 @@ class CellRuntime:
                     "job", job_id=job.record.id, state="running", step=i, of=of, kind=kind
                 )
 
-            return await StepInterpreter(self, on_step).run(steps)
+            return await StepInterpreter(self, on_step).run(typed)
 
-        return self._launch("steps", {"steps": steps}, Event.RUN_TASK, body)
+        request = {"steps": [st.model_dump(mode="json", exclude_none=True) for st in typed]}
+        return self._launch("steps", request, Event.RUN_TASK, body)
+
+    # --- tasks ------------------------------------------------------------------------------
+
+    def start_task(
+        self,
+        name: str,
+        request: dict[str, Any],
+        body: Callable[[Callable[..., None]], Awaitable[Any]],
+    ) -> JobRecord:
+        """Run a named task's ``body(progress)`` as one job (event RUN_TASK).
+
+        ``progress(step, **details)`` names the step the task works on now: the job's
+        progress becomes ``{"step": step, **details}`` (JSON details), and each call
+        publishes a ``job`` event. What ``body`` returns is stored as the job's result
+        (``jsonable``: dataclasses and pydantic models alike). Raises ``Busy`` or
+        ``Halted`` before the job starts; the caller validated ``request`` already.
+        """
+
+        async def run(job: _ActiveJob) -> Any:
+            def progress(step: str, **details: Any) -> None:
+                data = jsonable(details)
+                job.progress.clear()
+                job.progress.update(step=step, **data)
+                self.events.publish(
+                    "job", **{**data, "job_id": job.record.id, "state": "running", "step": step}
+                )
+
+            return await body(progress)
+
+        return self._launch(name, request, Event.RUN_TASK, run)
 
     async def wait_now(self, seconds: float) -> WaitResult:
         """Wait on the cell clock (s): a step of a running job."""
