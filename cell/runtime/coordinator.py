@@ -211,8 +211,6 @@ class CellRuntime:
         self.halt_latch = HaltLatch()
         self.faults: list[FaultEntry] = []
         self.measurements = MeasurementStore(list(cameras))
-        # each camera's latest image and marker detection (calibration checks the dice in it)
-        self._views: dict[str, tuple[Image, MarkerDetection | None]] = {}
         self.stats = LoopStats(1.0 / config.control.rate_hz)
         self.stages = {
             name: TrackerStage(
@@ -317,7 +315,6 @@ class CellRuntime:
     # --- telemetry --------------------------------------------------------------------------
 
     def _observe(self, frame: Frame, m: Measurement) -> None:
-        self._views[frame.camera] = (frame.image, m.detection)
         self.telemetry.frame(
             frame.camera,
             frame.seq,
@@ -553,7 +550,7 @@ class CellRuntime:
             stills=self.stills,
             store=self.store,
             progress=progress,
-            views=lambda: dict(self._views),
+            views=self._latest_views,
         )
         self.telemetry.singular_values(estimate.diagnostics.singular_values)
         await self.look_for_dice()
@@ -642,6 +639,15 @@ class CellRuntime:
     async def teach_now(self, name: str, obj: str | None = None) -> TeachResult:
         """Teach inside a running job (the robot stands still between its steps)."""
         return TeachResult((await self._teach(name, obj)).name)
+
+    def _latest_views(self) -> dict[str, tuple[Image, MarkerDetection | None]]:
+        """Each camera's newest image and the marker's detection in it."""
+        out = {}
+        for name, stage in self.stages.items():
+            if stage.last is not None:
+                frame, m = stage.last
+                out[name] = (frame.image, m.detection)
+        return out
 
     async def look_for_dice(self) -> None:
         """Find the dice in the newest frame of every camera (the robot stands still)."""
