@@ -242,9 +242,11 @@ def _run(api: _Client) -> dict[str, float]:
 def _progress_line() -> Callable[[str, dict[str, Any]], None]:
     """Prints the job's current step: one line rewritten on a terminal, else a line each."""
     tty = sys.stdout.isatty()
-    t0 = time.perf_counter()
+    t0: float | None = None
 
     def show(step: str, details: dict[str, Any]) -> None:
+        nonlocal t0
+        t0 = time.perf_counter() if t0 is None else t0
         die = details.get("die")
         text = f"   [{time.perf_counter() - t0:6.1f} s] {step}" + (f" ({die})" if die else "")
         if tty:
@@ -283,7 +285,13 @@ def print_tower_report(report: Any, wall_s: float) -> None:
         f"  tower height   {v.height_m * 1e3:6.1f} mm (expected {v.expected_m * 1e3:.1f} mm, "
         f"{len(v.stack)} dice: {', '.join(v.stack) or 'none'})"
     )
-    print(f"  job            {report.run.cell_s:6.1f} s cell time, {report.run.wall_s:.1f} s wall")
+    job = report.run.job
+    err = job.get("error") or {}
+    ended = f"{job['state']}" + (f" ({err.get('code')}: {err.get('message')})" if err else "")
+    print(
+        f"  job            {report.run.cell_s:6.1f} s cell time, {report.run.wall_s:.1f} s wall, "
+        f"{ended}"
+    )
     print(f"  wall time      {wall_s:6.1f} s")
     print("PASS: the tower stands" if v.stands else "FAIL: the tower does not stand")
 

@@ -32,6 +32,8 @@ from cell.core.errors import CellError
 from cell.core.types import FloatArray
 
 TASK = "dice_tower"
+STREAM_S = 1.0
+"""How long (s) each ``/events`` stream of the job follower lasts before it resumes."""
 STACK_TOL_M = 0.002
 """How far (m) the tower's height may differ from count × die size for it to stand."""
 
@@ -172,17 +174,22 @@ class _Follower(threading.Thread):
         )
 
     def _events(self) -> Iterator[tuple[str, dict[str, Any]]]:
-        with self._client.stream("GET", "/events", params={"since": self.since}) as resp:
-            self.ready.set()
-            kind = ""
-            for line in resp.iter_lines():
-                if self.stop.is_set():
-                    return
-                if line.startswith("event:"):
-                    kind = line[6:].strip()
-                elif line.startswith("data:") and kind == "job":
-                    with contextlib.suppress(ValueError):
-                        yield kind, json.loads(line[5:])
+        # short streams, resumed after the last event seen: the server ends each by itself,
+        # so none is left open when the server shuts down
+        while not self.stop.is_set():
+            params = {"since": self.since, "timeout_s": STREAM_S}
+            with self._client.stream("GET", "/events", params=params) as resp:
+                self.ready.set()
+                kind = ""
+                for line in resp.iter_lines():
+                    if line.startswith("id:"):
+                        with contextlib.suppress(ValueError):
+                            self.since = max(self.since, int(line[3:].strip()))
+                    elif line.startswith("event:"):
+                        kind = line[6:].strip()
+                    elif line.startswith("data:") and kind == "job":
+                        with contextlib.suppress(ValueError):
+                            yield kind, json.loads(line[5:])
 
     def run(self) -> None:
         # closing the client ends the stream from the main thread: whatever that raises here
@@ -209,7 +216,9 @@ class _Follower(threading.Thread):
         return out
 
     def close(self) -> None:
+        """Stop after the current stream (at most :data:`STREAM_S`) and close the client."""
         self.stop.set()
+        self.join(STREAM_S + 5.0)
         self._client.close()
 
 
@@ -229,7 +238,7 @@ def run_tower_job(
     try:
         body = {"task": TASK, "params": {"grasp": "grasp", "place": "place", "count": count}}
         started = api.call("POST", "/jobs", body)
-        follower.job_id = started["id"]
+        follower.job_id = started["job_id"]
         job = api.wait(started["href"])
         wall = time.perf_counter() - t0
         cell = api.call("GET", "/status")["time_s"]
