@@ -78,7 +78,7 @@ HOVER_EDGES = 2.0  # the hover via point: this many die edges above the grasp
 CORRECT_PX = 0.3  # at the hover, a mismatch above this (px) is corrected before descending
 YAW_JOINT = 5  # J6, the flange joint: turns the tool about its own (vertical) axis
 _SIM_FOV_DEG = 30.0  # a simulated camera's field of view when its config gives none
-MAX_JOINT_STEP_RAD = math.radians(75.0)  # beyond this, J's linear prediction is not trusted
+MAX_JOINT_STEP_RAD = math.radians(50.0)  # beyond this, J's linear prediction is not trusted
 
 
 class MoveReport(BaseModel):
@@ -396,19 +396,22 @@ class Primitives:
         via: Sequence[FloatArray] = (),
         step: str = "move",
         die: str | None = None,
+        project: bool = True,
     ) -> MoveReport:
         """Servo the marker from where it is (``gripper``, or its image now) through the
         ``via`` marker images to ``affinetrans`` (each (k, 4, 2) px), ``time_s`` per
         segment, on the active calibration's J (``j`` is the one it returns).
 
         Each segment is one servo move that settles on its via point before the next.
+        With ``project`` each goal is first made one that a motion reaches
+        (:meth:`reachable`); a short straight shift is one already, and goes as given.
         """
         del gripper  # the runtime measures the start itself
         report = None
         for k, wanted in enumerate([*via, affinetrans]):
             name = step if k == len(via) else f"{step}:via{k}"
             self.progress(name, die=die)
-            goal = await self.reachable(wanted, j)
+            goal = await self.reachable(wanted, j) if project else wanted
             res = await self.rt.servo_points_now(
                 goal, duration_s=time_s, profile="min_jerk", progress={}
             )
@@ -442,7 +445,7 @@ class Primitives:
         """Translate the marker's image by ``delta`` (k, 2) px from where it is now: a
         straight line of the tool (a pure translation moves every attached point alike)."""
         now = await self.find_gripper()
-        await self.move(now, now + delta[:, None, :], time_s, step=step, die=die)
+        await self.move(now, now + delta[:, None, :], time_s, step=step, die=die, project=False)
 
     async def turn(self, angle: float, *, die: str | None) -> None:
         """Turn the tool about its own axis by ``angle`` (rad) with the flange joint."""
@@ -488,36 +491,40 @@ class Primitives:
             ]
         )
 
-    async def align_above(
+    async def align(
         self,
         grasp: TaughtGrasp,
         target: Die,
-        above_edges: float,
+        edges: float,
         time_s: float,
         *,
         step: str,
         die: str,
-        offset_edges: float = 0.0,
-    ) -> FloatArray:
-        """At the hover, measure the target die against the gripper and correct until the
-        held die's top centre is ``above_edges`` (+ ``offset_edges``) edges above the
-        target's top centre; returns the straight-down shift (k, 2) px to ``offset_edges``
-        above it."""
-        for attempt in range(3):
+        tries: int = 3,
+    ) -> float:
+        """Measure the target die against the gripper and move until the held die's top
+        centre lies ``edges`` die edges above the target's top centre (each move a straight
+        shift, at most ``tries``); returns the mismatch left (px, worst camera).
+
+        This is "measure the die against the gripper again": near the die the transfer's
+        perspective error is small, and each correction is short."""
+        worst = math.inf
+        for _ in range(tries + 1):
             dice = await self.find_dice()
             target = next((d for d in dice if d.label == target.label), target)
             marker = await self.find_gripper()
             held = self.held(grasp, marker)
             tops = np.stack([target.views[c].center for c in self.cameras])
             ups = np.stack([_up(edge_of(target, c)) for c in self.cameras])
-            err = tops + (above_edges + offset_edges) * ups - held
-            if float(np.max(np.linalg.norm(err, axis=1))) <= CORRECT_PX or attempt == 2:
+            err = tops + edges * ups - held
+            worst = float(np.max(np.linalg.norm(err, axis=1)))
+            if worst <= CORRECT_PX or tries == 0:
                 break
+            tries -= 1
             await self.move(
-                marker, marker + err[:, None, :], time_s, step=f"{step}:correct", die=die
+                marker, marker + err[:, None, :], time_s, step=step, die=die, project=False
             )
-        down: FloatArray = tops + offset_edges * ups - held
-        return down
+        return worst
 
 
 def focal_px(rt: CellRuntime, camera: str) -> float | None:

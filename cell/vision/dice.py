@@ -145,9 +145,10 @@ def _find_dice(
                 for p in pts
             ):
                 continue
-            top = _top_face(c, raw_val)
-            if top is None:
+            found = _top_face(c, raw_val)
+            if found is None:
                 continue
+            top, edge = found
             top = _order_from_upper_left(top)
             centre = _diagonal_intersection(top)
             out.append(
@@ -156,15 +157,18 @@ def _find_dice(
                     center=centre,
                     corners=top,
                     area_px=float(area),
-                    edge=_vertical_edge(c, top),
+                    edge=edge if edge is not None else _vertical_edge(c, top),
                 )
             )
     out.sort(key=lambda d: float(d.center[0]))
     return out
 
 
-def _top_face(contour: NDArray[Any], val: NDArray[np.uint8]) -> FloatArray | None:
-    """The top face's 4 corners (px) from a die's silhouette, or ``None``."""
+def _top_face(
+    contour: NDArray[Any], val: NDArray[np.uint8]
+) -> tuple[FloatArray, FloatArray | None] | None:
+    """The top face's 4 corners (px) from a die's silhouette, and the image of its vertical
+    edge when the silhouette is a cube's hexagon (else None), or ``None``."""
     pts = contour.reshape(-1, 2).astype(np.float64)
     hull = cv2.convexHull(contour)
     peri = cv2.arcLength(hull, True)
@@ -174,19 +178,19 @@ def _top_face(contour: NDArray[Any], val: NDArray[np.uint8]) -> FloatArray | Non
             if len(approx) == 6:
                 hexagon = _refine_polygon(pts, approx)
                 if _is_cube_hexagon(hexagon):
-                    return _top_from_hexagon(hexagon)
+                    return _top_from_hexagon(hexagon), _hexagon_edge(hexagon)
             break
     quad = hull_to_quad(hull)
     if quad is None:
         return None
     top = _upper_face(contour, val)
     if top is None:
-        return _refine_polygon(pts, quad)  # one uniformly lit face: the top face alone
+        return _refine_polygon(pts, quad), None  # one uniformly lit face: the top face alone
     top_hull = cv2.convexHull(top)
     top_quad = hull_to_quad(top_hull)
     if top_quad is None:
         return None
-    return _refine_polygon(top.reshape(-1, 2).astype(np.float64), top_quad)
+    return _refine_polygon(top.reshape(-1, 2).astype(np.float64), top_quad), None
 
 
 def _vertical_edge(contour: NDArray[Any], top: FloatArray) -> FloatArray | None:
@@ -216,6 +220,17 @@ def _is_cube_hexagon(hexagon: FloatArray) -> bool:
         if not 0.6 < lengths[i] / lengths[i + 3] < 1.0 / 0.6:
             return False
     return True
+
+
+def _hexagon_edge(hexagon: FloatArray) -> FloatArray:
+    """The vertical edge (px, downwards) of a cube's hexagon: the mean of its two sides
+    that run down from the top face's side corners (sub-pixel, from the refined sides)."""
+    y = hexagon[:, 1]
+    i = int(np.argmin(np.roll(y, 1) + y + np.roll(y, -1)))  # the far top corner
+    right = hexagon[(i + 2) % 6] - hexagon[(i + 1) % 6]
+    left = hexagon[(i - 2) % 6] - hexagon[(i - 1) % 6]
+    out: FloatArray = 0.5 * (right + left)
+    return out
 
 
 def _top_from_hexagon(hexagon: FloatArray) -> FloatArray:

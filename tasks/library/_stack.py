@@ -38,7 +38,7 @@ from tasks.primitives import (
 )
 
 _NAME = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
-_RELEASE_CLEARANCE_EDGES = 0.05  # a die is let go this far above the one below (fraction)
+_RELEASE_CLEARANCE_EDGES = 0.1  # a die is let go this far above the one below (fraction)
 
 
 class StackParams(BaseModel):
@@ -124,16 +124,18 @@ async def stack(
         hover = p.determine_affine_transformation(gripper, die, grasp, above_edges=HOVER_EDGES)
         await p.check_reach(hover, f"{label} ({die.color})")
         await p.move(None, hover, params.approach_s, step="approach", die=label)
-        down = await p.align_above(grasp, die, HOVER_EDGES, params.short_s, step="hover", die=label)
+        await p.align(grasp, die, HOVER_EDGES, params.short_s, step="hover", die=label, tries=2)
+        await p.align(grasp, die, 0.0, params.short_s, step="descend", die=label)
+        # The yaw last, at the grasp height (the open fingers clear a die turned by up to
+        # 45°): every servo move runs at the taught yaw, where J was measured.
         yaw = p.die_yaw(die, grasp)
         await p.turn(yaw, die=label)
-        await p.shift(down, params.short_s, step="descend", die=label)
         await p.grip(label)
         runtime.dice_view.forget(label)
-        await p.shift(-down, params.short_s, step="lift", die=label)
         await p.turn(-yaw, die=label)
+        ups = np.stack([-edge_of(die, c) for c in cams])
+        await p.shift(HOVER_EDGES * ups, params.short_s, step="lift", die=label)
         if below is None:
-            ups = -grasp.edge
             await p.move(
                 None,
                 place,
@@ -142,26 +144,31 @@ async def stack(
                 step="to_place",
                 die=label,
             )
-            up = HOVER_EDGES * ups
         else:
             hover = p.determine_affine_transformation(
                 gripper, below, grasp, above_edges=1.0 + HOVER_EDGES
             )
             await p.move(None, hover, params.approach_s, step="to_tower", die=label)
-            down = await p.align_above(
+            await p.align(
                 grasp,
                 below,
-                HOVER_EDGES,
+                1.0 + HOVER_EDGES,
                 params.short_s,
                 step="over_tower",
                 die=label,
-                offset_edges=1.0 + _RELEASE_CLEARANCE_EDGES,
+                tries=2,
             )
-            await p.shift(down, params.short_s, step="put_down", die=label)
-            up = -down
+            await p.align(
+                grasp,
+                below,
+                1.0 + _RELEASE_CLEARANCE_EDGES,
+                params.short_s,
+                step="put_down",
+                die=label,
+            )
         await p.release()
         placed.append(PlacedReport(die=label, level=level))
-        await p.shift(up, params.short_s, step="clear", die=label)
+        await p.shift(HOVER_EDGES * ups, params.short_s, step="clear", die=label)
         if level + 1 < count:
             progress("find_tower")
             tops = _near(await p.find_dice(), at_place, cams, 2.0 + 1.5 * (level + 1))

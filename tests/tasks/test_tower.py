@@ -1,0 +1,203 @@
+"""The dice tower and pick-and-place jobs on the simulated cell, on virtual time.
+
+The tests play the operator: they teach the two poses at the stand-in's joints and judge
+the result from the simulator's truth. The jobs see only the images. One calibration per
+camera set (the default scene's is the session's, ``calibrated_db``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from cell.runtime.coordinator import CellRuntime
+from cell.runtime.store import JobRecord
+from tasks.registry import start_task
+from tests.tasks.towercell import copy_store, home, report, run, teach_two_poses, tower, world
+
+# Dice at other positions and yaws, the pad elsewhere (the default cameras, 45° apart).
+MOVED: dict[str, Any] = {
+    "world": {
+        "objects": [
+            {
+                "name": "a",
+                "kind": "dice",
+                "color": "red",
+                "position": [1.1, -0.2, 0.42],
+                "yaw_deg": 30.0,
+            },
+            {
+                "name": "b",
+                "kind": "dice",
+                "color": "blue",
+                "position": [0.95, 0.35, 0.42],
+                "yaw_deg": -15.0,
+            },
+            {
+                "name": "c",
+                "kind": "dice",
+                "color": "green",
+                "position": [1.2, 0.15, 0.42],
+                "yaw_deg": 40.0,
+            },
+            {"name": "pad", "kind": "place", "position": [0.8, -0.05, 0.40]},
+        ]
+    }
+}
+
+
+def _cameras(half_angle_deg: float, noise_px: float) -> list[dict[str, Any]]:
+    """Two cameras 2 · half_angle apart around the default look-at point."""
+    out = []
+    for name, sign in (("left", -1.0), ("right", 1.0)):
+        out.append(
+            {
+                "name": name,
+                "look_at": [0.9, 0.0, 0.8],
+                "distance": 2.55,
+                "azimuth": sign * half_angle_deg,
+                "elevation": 11.0,
+                "fov_deg": 30.0,
+                "noise_px": noise_px,
+            }
+        )
+    return out
+
+
+WIDE: dict[str, Any] = {"cameras": _cameras(40.0, 0.1)}  # 80° apart
+NOISY: dict[str, Any] = {"cameras": _cameras(17.0, 0.3)}  # 34° apart, 0.3 px noise
+
+
+async def _job(rt: CellRuntime, task: str, params: dict[str, Any]) -> JobRecord:
+    job = start_task(rt, task, params)
+    return await rt.wait_job(job.id)
+
+
+def _taught(db: Path, scene: dict[str, Any] | None, die: str, calibrate: bool) -> Path:
+    async def prepare(rt: CellRuntime) -> None:
+        if calibrate:
+            rec = await rt.wait_job(rt.start_calibration().id)
+            assert rec.state == "succeeded", rec.error
+        await teach_two_poses(rt, die)
+
+    run(prepare, db, scene)
+    return db
+
+
+@pytest.fixture(scope="module")
+def default_taught(calibrated_db: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The session's calibration with the two poses taught at dice1 and the pad."""
+    db = copy_store(calibrated_db, tmp_path_factory.mktemp("tower") / "cell.db")
+    return _taught(db, None, "dice1", calibrate=False)
+
+
+def _build(db: Path, scene: dict[str, Any] | None, count: int) -> dict[str, Any]:
+    async def build(rt: CellRuntime) -> dict[str, Any]:
+        rec = await _job(rt, "dice_tower", {"count": count})
+        return {"job": rec, "truth": world(rt).truth()}
+
+    return dict(run(build, db, scene))
+
+
+def _assert_tower(out: dict[str, Any], count: int) -> None:
+    rec: JobRecord = out["job"]
+    truth = out["truth"]
+    assert rec.state == "succeeded", (rec.error, report(truth))
+    assert rec.result is not None
+    assert rec.result["count"] == count
+    assert [p["level"] for p in rec.result["placed"]] == list(range(count))
+    assert all(g["holding"] == g["die"] for g in rec.result["grasps"])
+    assert all(m["residual_px"] < 1.0 for m in rec.result["moves"]), rec.result["moves"]
+    stack = tower(truth)
+    assert len(stack) == count, f"tower of {len(stack)}: {report(truth)}"
+
+
+def test_tower_stands_on_the_default_scene(default_taught: Path, tmp_path: Path) -> None:
+    db = copy_store(default_taught, tmp_path / "cell.db")
+    _assert_tower(_build(db, None, 3), 3)
+
+
+def test_tower_with_dice_elsewhere_and_turned(calibrated_db: Path, tmp_path: Path) -> None:
+    db = copy_store(calibrated_db, tmp_path / "cell.db")
+    _taught(db, MOVED, "a", calibrate=False)
+    _assert_tower(_build(db, MOVED, 2), 2)
+
+
+@pytest.mark.parametrize("scene", [WIDE, NOISY], ids=["cameras-80deg", "noise-0.3px-34deg"])
+def test_tower_on_other_camera_setups(scene: dict[str, Any], tmp_path: Path) -> None:
+    db = _taught(tmp_path / "cell.db", scene, "dice1", calibrate=True)
+    _assert_tower(_build(db, scene, 2), 2)
+
+
+FAR: dict[str, Any] = {
+    "world": {
+        "table": {"position": [1.1, 0.0], "size_m": [1.2, 1.4]},
+        "objects": [
+            {"name": "dice1", "kind": "dice", "color": "green", "position": [0.9, -0.3, 0.42]},
+            {"name": "far", "kind": "dice", "color": "yellow", "position": [1.55, 0.0, 0.42]},
+            {"name": "pad", "kind": "place", "position": [0.75, 0.0, 0.40]},
+        ],
+    }
+}
+
+
+def test_a_die_out_of_reach_fails_before_any_motion(calibrated_db: Path, tmp_path: Path) -> None:
+    db = copy_store(calibrated_db, tmp_path / "cell.db")
+    _taught(db, FAR, "dice1", calibrate=False)
+
+    async def go(rt: CellRuntime) -> None:
+        assert world(rt).truth()["dice"]["far"]["grasp_joints_deg"] is None
+        q0 = world(rt).truth()["joints"].copy()
+        rec = await _job(rt, "dice_tower", {"count": 2})
+        assert rec.state == "failed"
+        assert rec.error is not None and rec.error["code"] == "TARGET_UNREACHABLE"
+        assert "out of reach" in rec.error["message"]
+        await rt.wait_now(0.5)
+        assert np.allclose(world(rt).truth()["joints"], q0, atol=1e-6)  # held, never moved
+        assert rt.state.value == "idle"
+
+    run(go, db, FAR)
+
+
+def test_too_few_dice_seen_fails_before_any_motion(default_taught: Path, tmp_path: Path) -> None:
+    db = copy_store(default_taught, tmp_path / "cell.db")
+
+    async def go(rt: CellRuntime) -> None:
+        await home(rt)
+        q0 = world(rt).truth()["joints"].copy()
+        rec = await _job(rt, "dice_tower", {"count": 4})
+        assert rec.state == "failed"
+        assert rec.error is not None and rec.error["code"] == "OBJECT_NOT_FOUND"
+        assert "found 3 dice" in rec.error["message"]
+        assert np.allclose(world(rt).truth()["joints"], q0, atol=1e-6)
+
+    run(go, db, None)
+
+
+def test_stop_during_the_job_halts_it_and_keeps_the_die(
+    default_taught: Path, tmp_path: Path
+) -> None:
+    db = copy_store(default_taught, tmp_path / "cell.db")
+
+    async def go(rt: CellRuntime) -> None:
+        job = start_task(rt, "pick_place", {})
+        while rt._job is None or rt._job.progress.get("step") != "lift":
+            await asyncio.sleep(0)
+        await rt.wait_now(0.3)  # lifting, a die in the fingers
+        await rt.halt("stop requested by the test")
+        rec = await rt.wait_job(job.id)
+        assert rec.state in ("cancelled", "failed")
+        assert rec.error is not None and "stop requested by the test" in rec.error["message"]
+        truth = world(rt).truth()
+        assert truth["gripper"]["holding"] == "dice1"
+        q = truth["joints"].copy()
+        await rt.wait_now(1.0)
+        assert np.allclose(world(rt).truth()["joints"], q, atol=math.radians(0.01))
+        assert world(rt).truth()["gripper"]["holding"] == "dice1"
+
+    run(go, db, None)
