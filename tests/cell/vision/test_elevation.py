@@ -153,3 +153,15 @@ def test_calibration_warns_about_a_camera_too_low_for_the_dice(tmp_path: Path) -
     assert [(e.data["warning"], e.data["camera"]) for e in events] == [
         ("CAMERA_ELEVATION_LOW", "low")
     ]
+
+
+def test_the_dice_elevation_bench_measures_the_finder_at_and_below_the_range() -> None:
+    from tools.bench.elevation import measure
+
+    good = measure(20.0, seeds=(1,))
+    assert good["detection_rate"] == 1.0
+    assert good["centre_error_px_median"] < 1.0
+    assert good["estimated_elevation_deg"] == pytest.approx(20.0, abs=4.0)
+    assert good["warned"] == 0.0
+    low = measure(5.0, seeds=(1,))
+    assert low["detection_rate"] < 0.5  # edge-on: the top faces are lost
