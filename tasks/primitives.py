@@ -77,6 +77,7 @@ ProgressFn = Callable[..., None]
 HOVER_EDGES = 2.0  # the hover via point: this many die edges above the grasp
 CORRECT_PX = 0.3  # at the hover, a mismatch above this (px) is corrected before descending
 YAW_JOINT = 5  # J6, the flange joint: turns the tool about its own (vertical) axis
+SIGHT_CORRECTION = False
 _SIM_FOV_DEG = 30.0  # a simulated camera's field of view when its config gives none
 MAX_JOINT_STEP_RAD = math.radians(50.0)  # beyond this, J's linear prediction is not trusted
 
@@ -334,15 +335,16 @@ class Primitives:
         for i, cam in enumerate(self.cameras):
             v = die.views[cam]
             theta, _ = relative_yaw(grasp.corners[i], v.corners)
-            f = focal_px(self.rt, cam)
-            if f is not None and v.edge is not None:
-                w, h = self.rt.cameras[cam].resolution
-                c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
-                a0 = sight_azimuth(
-                    grasp.center[i], f, c, cos_elevation(grasp.corners[i], grasp.edge[i])
-                )
-                a1 = sight_azimuth(v.center, f, c, cos_elevation(v.corners, v.edge))
-                theta += a1 - a0
+            if SIGHT_CORRECTION:
+                f = focal_px(self.rt, cam)
+                if f is not None and v.edge is not None:
+                    w, h = self.rt.cameras[cam].resolution
+                    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+                    a0 = sight_azimuth(
+                        grasp.center[i], f, c, cos_elevation(grasp.corners[i], grasp.edge[i])
+                    )
+                    a1 = sight_azimuth(v.center, f, c, cos_elevation(v.corners, v.edge))
+                    theta += a1 - a0
             num += v.top_area_px * theta
             den += v.top_area_px
         return num / den

@@ -88,7 +88,11 @@ def _near(dice: list[Die], points: np.ndarray, cams: list[str], within: float) -
 
 
 async def stack(
-    runtime: CellRuntime, params: StackParams, progress: ProgressFn, count: int
+    runtime: CellRuntime,
+    params: StackParams,
+    progress: ProgressFn,
+    count: int,
+    first: str | None = None,
 ) -> StackResult:
     """Stack ``count`` dice on the place; see the module docstring."""
     p = Primitives(runtime, progress)
@@ -113,6 +117,14 @@ async def stack(
             found=[d.label for d in free],
             needed=count,
         )
+    if first is not None:
+        if first not in [d.label for d in free]:
+            raise ObjectNotFound(
+                f"no die labelled {first!r} is seen by every camera away from the place",
+                die=first,
+                found=[d.label for d in free],
+            )
+        free.sort(key=lambda d: d.label != first)
     chosen = free[:count]
     for d in chosen:  # before any motion: every die the job takes must be in reach
         hover = p.determine_affine_transformation(gripper, d, grasp, above_edges=HOVER_EDGES)
