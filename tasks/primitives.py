@@ -77,7 +77,8 @@ ProgressFn = Callable[..., None]
 HOVER_EDGES = 2.0  # the hover via point: this many die edges above the grasp
 CORRECT_PX = 0.3  # at the hover, a mismatch above this (px) is corrected before descending
 YAW_JOINT = 5  # J6, the flange joint: turns the tool about its own (vertical) axis
-SIGHT_CORRECTION = False
+SIGHT_CORRECTION = False  # see die_yaw: measured, it made the grasps no better
+_NO_TURN_RAD = math.radians(0.2)  # a smaller turn is not worth a jog
 _SIM_FOV_DEG = 30.0  # a simulated camera's field of view when its config gives none
 MAX_JOINT_STEP_RAD = math.radians(50.0)  # beyond this, J's linear prediction is not trusted
 
@@ -149,7 +150,9 @@ class TaughtGrasp:
             name=name,
             cameras=cams,
             marker=np.stack([pts[rec.cameras.index(c)] for c in cams]),
-            center=np.array([views[c]["center"] for c in cams], dtype=float),
+            center=np.array(
+                [views[c].get("centroid", views[c]["center"]) for c in cams], dtype=float
+            ),
             corners=np.array([views[c]["corners"] for c in cams], dtype=float),
             edge=np.array([views[c]["edge"] for c in cams], dtype=float),
         )
@@ -313,7 +316,7 @@ class Primitives:
                     cameras=[cam],
                 )
             scale = float(np.linalg.norm(v.edge) / np.linalg.norm(grasp.edge[i]))
-            aim = v.center + above_edges * _up(v.edge)
+            aim = v.centroid + above_edges * _up(v.edge)
             out.append(grasp_goal(grasp.marker[i], grasp.center[i], aim, scale))
         del gripper  # the goal is absolute: the servo starts from wherever the gripper is
         return np.stack(out)
@@ -343,7 +346,7 @@ class Primitives:
                     a0 = sight_azimuth(
                         grasp.center[i], f, c, cos_elevation(grasp.corners[i], grasp.edge[i])
                     )
-                    a1 = sight_azimuth(v.center, f, c, cos_elevation(v.corners, v.edge))
+                    a1 = sight_azimuth(v.centroid, f, c, cos_elevation(v.corners, v.edge))
                     theta += a1 - a0
             num += v.top_area_px * theta
             den += v.top_area_px
@@ -451,6 +454,8 @@ class Primitives:
 
     async def turn(self, angle: float, *, die: str | None) -> None:
         """Turn the tool about its own axis by ``angle`` (rad) with the flange joint."""
+        if abs(angle) < _NO_TURN_RAD:
+            return
         self.progress("turn", die=die, angle_deg=math.degrees(angle))
         delta = [0.0] * 6
         delta[YAW_JOINT] = math.degrees(angle)
@@ -516,7 +521,7 @@ class Primitives:
             target = next((d for d in dice if d.label == target.label), target)
             marker = await self.find_gripper()
             held = self.held(grasp, marker)
-            tops = np.stack([target.views[c].center for c in self.cameras])
+            tops = np.stack([target.views[c].centroid for c in self.cameras])
             ups = np.stack([_up(edge_of(target, c)) for c in self.cameras])
             err = tops + edges * ups - held
             worst = float(np.max(np.linalg.norm(err, axis=1)))

@@ -67,6 +67,8 @@ class DiceDetection:
         area_px: area of the die's whole silhouette in pixels².
         edge: the image of the die's vertical edge, from a top-face corner down to the
             bottom corner below it (2, px), or None where the silhouette shows no side.
+        centroid: the silhouette's area centroid (2, px): the image of the die's centre,
+            the centre of symmetry of a cube's silhouette under weak perspective.
     """
 
     color: str
@@ -74,6 +76,7 @@ class DiceDetection:
     corners: FloatArray
     area_px: float
     edge: FloatArray | None = None
+    centroid: FloatArray | None = None
 
 
 @dataclass(frozen=True)

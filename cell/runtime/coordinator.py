@@ -679,6 +679,7 @@ class CellRuntime:
                 )
             views[c] = {
                 "center": v.center.tolist(),
+                "centroid": v.centroid.tolist(),
                 "corners": v.corners.tolist(),
                 "edge": v.edge.tolist(),
                 "top_area_px": v.top_area_px,

@@ -42,6 +42,7 @@ class DieView:
 
     Attributes:
         center: top-face centre (2,) px.
+        centroid: the silhouette's centroid (2,) px, the image of the die's centre.
         corners: top-face corners (4, 2) px, clockwise on screen.
         edge: image of a vertical edge, top corner to bottom corner (2,) px, or None.
         area_px: silhouette area, px².
@@ -51,6 +52,7 @@ class DieView:
     """
 
     center: FloatArray
+    centroid: FloatArray
     corners: FloatArray
     edge: FloatArray | None
     area_px: float
@@ -214,6 +216,7 @@ def _view(d: DiceDetection, t: float) -> DieView:
     top = 0.5 * abs(float(x @ np.roll(y, -1) - y @ np.roll(x, -1)))
     return DieView(
         center=np.asarray(d.center, dtype=float),
+        centroid=np.asarray(d.centroid if d.centroid is not None else d.center, dtype=float),
         corners=q,
         edge=None if d.edge is None else np.asarray(d.edge, dtype=float),
         area_px=float(d.area_px),

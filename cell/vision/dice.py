@@ -158,6 +158,7 @@ def _find_dice(
                     corners=top,
                     area_px=float(area),
                     edge=edge if edge is not None else _vertical_edge(c, top),
+                    centroid=_centroid(c),
                 )
             )
     out.sort(key=lambda d: float(d.center[0]))
@@ -191,6 +192,14 @@ def _top_face(
     if top_quad is None:
         return None
     return _refine_polygon(top.reshape(-1, 2).astype(np.float64), top_quad), None
+
+
+def _centroid(contour: NDArray[Any]) -> FloatArray | None:
+    """The silhouette's area centroid (px), or None for a degenerate contour."""
+    m = cv2.moments(contour)
+    if m["m00"] <= 0:
+        return None
+    return np.array([m["m10"] / m["m00"], m["m01"] / m["m00"]])
 
 
 def _vertical_edge(contour: NDArray[Any], top: FloatArray) -> FloatArray | None:

@@ -79,7 +79,7 @@ def _near(dice: list[Die], points: np.ndarray, cams: list[str], within: float) -
         if any(c not in d.views or d.views[c].edge is None for c in cams):
             continue
         rel = [
-            float(np.linalg.norm(d.views[c].center - points[i]) / np.linalg.norm(edge_of(d, c)))
+            float(np.linalg.norm(d.views[c].centroid - points[i]) / np.linalg.norm(edge_of(d, c)))
             for i, c in enumerate(cams)
         ]
         if max(rel) < within:
@@ -190,5 +190,5 @@ async def stack(
                     die=label,
                 )
             # the tower's top: of the dice at the place, the one highest in the images
-            below = min(tops, key=lambda d: sum(float(d.views[c].center[1]) for c in cams))
+            below = min(tops, key=lambda d: sum(float(d.views[c].centroid[1]) for c in cams))
     return StackResult(moves=p.moves, grasps=p.grasps, placed=placed, count=len(placed))
