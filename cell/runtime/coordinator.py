@@ -63,7 +63,7 @@ from cell.core.safety import (
     check_joint_target,
 )
 from cell.core.states import Event, State, StateMachine, Transition, TransitionError
-from cell.core.types import FloatArray, Frame
+from cell.core.types import FloatArray, Frame, Image, MarkerDetection
 from cell.runtime.calibration import (
     ActiveCalibration,
     CalibrationInfo,
@@ -115,6 +115,7 @@ from cell.runtime.steps import (
 )
 from cell.runtime.store import JobRecord, Store, TargetRecord
 from cell.runtime.telemetry import Telemetry, TelemetryScene, TelemetrySettings, next_step
+from cell.vision.elevation import ELEVATION_CODES
 from drivers.base import Camera, RobotDriver
 
 log = logging.getLogger(__name__)
@@ -646,10 +647,14 @@ class CellRuntime:
             stills=self.stills,
             store=self.store,
             progress=progress,
+            views=self._latest_views,
         )
         self.telemetry.calibration(estimate.diagnostics)
         await self.look_for_dice()
         self.events.publish("info", message="calibrated", calibration_id=result.calibration_id)
+        for w in result.warnings:
+            if w["code"] in ELEVATION_CODES:
+                self.events.publish("info", message=w["message"], warning=w["code"], **w["details"])
         return result
 
     def calibration_info(self) -> CalibrationInfo:
@@ -732,6 +737,15 @@ class CellRuntime:
         """Teach inside a running job (the robot stands still between its steps)."""
         return TeachResult((await self._teach(name, obj)).name)
 
+    def _latest_views(self) -> dict[str, tuple[Image, MarkerDetection | None]]:
+        """Each camera's newest image and the marker's detection in it."""
+        out = {}
+        for name, stage in self.stages.items():
+            if stage.last is not None:
+                frame, m = stage.last
+                out[name] = (frame.image, m.detection)
+        return out
+
     async def look_for_dice(self) -> None:
         """Find the dice in the newest frame of every camera (the robot stands still)."""
         images = {}
@@ -785,6 +799,7 @@ class CellRuntime:
                 )
             views[c] = {
                 "center": v.center.tolist(),
+                "centroid": v.centroid.tolist(),
                 "corners": v.corners.tolist(),
                 "edge": v.edge.tolist(),
                 "top_area_px": v.top_area_px,

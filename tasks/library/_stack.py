@@ -38,7 +38,7 @@ from tasks.primitives import (
 )
 
 _NAME = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
-_RELEASE_CLEARANCE_EDGES = 0.05  # a die is let go this far above the one below (fraction)
+_RELEASE_CLEARANCE_EDGES = 0.1  # a die is let go this far above the one below (fraction)
 
 
 class StackParams(BaseModel):
@@ -79,7 +79,7 @@ def _near(dice: list[Die], points: np.ndarray, cams: list[str], within: float) -
         if any(c not in d.views or d.views[c].edge is None for c in cams):
             continue
         rel = [
-            float(np.linalg.norm(d.views[c].center - points[i]) / np.linalg.norm(edge_of(d, c)))
+            float(np.linalg.norm(d.views[c].centroid - points[i]) / np.linalg.norm(edge_of(d, c)))
             for i, c in enumerate(cams)
         ]
         if max(rel) < within:
@@ -88,7 +88,11 @@ def _near(dice: list[Die], points: np.ndarray, cams: list[str], within: float) -
 
 
 async def stack(
-    runtime: CellRuntime, params: StackParams, progress: ProgressFn, count: int
+    runtime: CellRuntime,
+    params: StackParams,
+    progress: ProgressFn,
+    count: int,
+    first: str | None = None,
 ) -> StackResult:
     """Stack ``count`` dice on the place; see the module docstring."""
     p = Primitives(runtime, progress)
@@ -113,6 +117,14 @@ async def stack(
             found=[d.label for d in free],
             needed=count,
         )
+    if first is not None:
+        if first not in [d.label for d in free]:
+            raise ObjectNotFound(
+                f"no die labelled {first!r} is seen by every camera away from the place",
+                die=first,
+                found=[d.label for d in free],
+            )
+        free.sort(key=lambda d: d.label != first)
     chosen = free[:count]
     for d in chosen:  # before any motion: every die the job takes must be in reach
         hover = p.determine_affine_transformation(gripper, d, grasp, above_edges=HOVER_EDGES)
@@ -124,16 +136,18 @@ async def stack(
         hover = p.determine_affine_transformation(gripper, die, grasp, above_edges=HOVER_EDGES)
         await p.check_reach(hover, f"{label} ({die.color})")
         await p.move(None, hover, params.approach_s, step="approach", die=label)
-        down = await p.align_above(grasp, die, HOVER_EDGES, params.short_s, step="hover", die=label)
+        await p.align(grasp, die, HOVER_EDGES, params.short_s, step="hover", die=label, tries=2)
+        await p.align(grasp, die, 0.0, params.short_s, step="descend", die=label)
+        # The yaw last, at the grasp height (the open fingers clear a die turned by up to
+        # 45°): every servo move runs at the taught yaw, where J was measured.
         yaw = p.die_yaw(die, grasp)
         await p.turn(yaw, die=label)
-        await p.shift(down, params.short_s, step="descend", die=label)
         await p.grip(label)
         runtime.dice_view.forget(label)
-        await p.shift(-down, params.short_s, step="lift", die=label)
         await p.turn(-yaw, die=label)
+        ups = np.stack([-edge_of(die, c) for c in cams])
+        await p.shift(HOVER_EDGES * ups, params.short_s, step="lift", die=label)
         if below is None:
-            ups = -grasp.edge
             await p.move(
                 None,
                 place,
@@ -142,26 +156,31 @@ async def stack(
                 step="to_place",
                 die=label,
             )
-            up = HOVER_EDGES * ups
         else:
             hover = p.determine_affine_transformation(
                 gripper, below, grasp, above_edges=1.0 + HOVER_EDGES
             )
             await p.move(None, hover, params.approach_s, step="to_tower", die=label)
-            down = await p.align_above(
+            await p.align(
                 grasp,
                 below,
-                HOVER_EDGES,
+                1.0 + HOVER_EDGES,
                 params.short_s,
                 step="over_tower",
                 die=label,
-                offset_edges=1.0 + _RELEASE_CLEARANCE_EDGES,
+                tries=2,
             )
-            await p.shift(down, params.short_s, step="put_down", die=label)
-            up = -down
+            await p.align(
+                grasp,
+                below,
+                1.0 + _RELEASE_CLEARANCE_EDGES,
+                params.short_s,
+                step="put_down",
+                die=label,
+            )
         await p.release()
         placed.append(PlacedReport(die=label, level=level))
-        await p.shift(up, params.short_s, step="clear", die=label)
+        await p.shift(HOVER_EDGES * ups, params.short_s, step="clear", die=label)
         if level + 1 < count:
             progress("find_tower")
             tops = _near(await p.find_dice(), at_place, cams, 2.0 + 1.5 * (level + 1))
@@ -171,5 +190,5 @@ async def stack(
                     die=label,
                 )
             # the tower's top: of the dice at the place, the one highest in the images
-            below = min(tops, key=lambda d: sum(float(d.views[c].center[1]) for c in cams))
+            below = min(tops, key=lambda d: sum(float(d.views[c].centroid[1]) for c in cams))
     return StackResult(moves=p.moves, grasps=p.grasps, placed=placed, count=len(placed))

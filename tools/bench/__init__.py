@@ -28,6 +28,8 @@ BENCHMARKS: dict[str, str] = {
     "telemetry": "tools.bench.telemetry:bench_telemetry",
     "abb-sm": "tools.bench.abb_sm:bench_abb_sm",
     "abb": "tools.bench.abb:bench_abb",
+    "dice-elevation": "tools.bench.elevation:bench_elevation",
+    "tasks": "tools.bench.tasks:bench_tasks",
 }
 
 
