@@ -3,7 +3,7 @@
 ``cell demo`` (and ``make demo``) builds the three-dice tower (:func:`run_tower_demo`):
 
 1. Start the API server on the default simulated cell (a throwaway store and token), with
-   telemetry to ``runs/demo-<time>.rrd`` (``--viewer``: to a spawned Rerun viewer instead).
+   telemetry to ``runs/demo-<time>.rrd`` (``--viewer``: to a spawned Rerun viewer as well).
 2. Over HTTP: calibrate; teach ``grasp`` at a die and ``place`` on the pad by jogging to
    the simulator's stand-in joints (:mod:`tools.tower`), as an operator would with a
    pendant; then build the tower with one ``POST /jobs {"task": "dice_tower"}``, a
@@ -310,8 +310,8 @@ def run_tower_demo(
     t0 = time.perf_counter()
     stamp = time.strftime("%Y%m%d-%H%M%S")
     rrd = Path(runs_dir) / f"demo-{stamp}.rrd"
-    # one telemetry sink until #11 allows several: the viewer, or the recording
-    telemetry = RerunConfig(mode="spawn") if viewer else RerunConfig(mode="save", save=str(rrd))
+    # the recording always; --viewer adds a spawned viewer beside it
+    telemetry = RerunConfig(spawn=viewer, save=str(rrd))
     with tempfile.TemporaryDirectory(prefix="cell-demo-") as tmp:
         try:
             config = demo_config(config_path, Path(tmp), telemetry)
@@ -319,7 +319,7 @@ def run_tower_demo(
             app = create_app(config, token=ApiToken(token, "generated"))
             with ServerThread(app) as server:
                 print(f"cell demo: the simulated cell, served at {server.url}")
-                print("  telemetry: " + ("a Rerun viewer" if viewer else str(rrd)))
+                print(f"  telemetry: {rrd}" + (" and a Rerun viewer" if viewer else ""))
                 api = RestClient(server.url, token)
                 report = build_tower(api, count, on_step=_progress_line())
                 if sys.stdout.isatty():
