@@ -78,6 +78,12 @@ HOVER_EDGES = 2.0  # the hover via point: this many die edges above the grasp
 CORRECT_PX = 0.3  # at the hover, a mismatch above this (px) is corrected before descending
 YAW_JOINT = 5  # J6, the flange joint: turns the tool about its own (vertical) axis
 SIGHT_CORRECTION = False  # see die_yaw: measured, it made the grasps no better
+# Off: the servo keeps the marker's look (as taught), which turns and tilts the tool with
+# the line of sight (12° at a die 0.6 m from the taught one). On (experimental, one run
+# only): moves keep the tool's orientation in the world (translation_step) and the tool is
+# turned by the sight line's turn (Primitives.sight_turn); that run grasped the far die
+# 3.6 mm off and 2.3° from square, but the suite's tests were not rerun on it.
+HOLD_WORLD_ORIENTATION = False
 _NO_TURN_RAD = math.radians(0.2)  # a smaller turn is not worth a jog
 _SIM_FOV_DEG = 30.0  # a simulated camera's field of view when its config gives none
 MAX_JOINT_STEP_RAD = math.radians(50.0)  # beyond this, J's linear prediction is not trusted
@@ -245,6 +251,24 @@ def cos_elevation(corners: FloatArray, edge: FloatArray) -> float:
     return max(0.05, min(1.0, float(np.linalg.norm(edge)) / max(side, 1e-9)))
 
 
+def translation_step(jac: FloatArray, delta: FloatArray) -> FloatArray:
+    """The joint step (6,) rad that makes the marker's image translation and dilation of
+    ``delta`` (6k algebra coordinates) as nearly as it can while its image rotation and
+    shears do not change: under weak perspective a pure translation of the tool changes
+    only those, so the tool keeps its orientation in the world (J's null space of the
+    shape rows), instead of keeping its look from a line of sight that has turned."""
+    k = jac.shape[0] // 6
+    shape = [6 * c + r for c in range(k) for r in (2, 4, 5)]
+    place = [6 * c + r for c in range(k) for r in (0, 1, 3)]
+    _, _, vt = np.linalg.svd(jac[shape])
+    # the 3 joint directions that change the shape least: the tool's translations (the 3
+    # others turn it); with perspective in J they change it a little, not exactly nil
+    null = vt[3:].T
+    coef, *_ = np.linalg.lstsq(jac[place] @ null, delta[place], rcond=None)
+    out: FloatArray = null @ coef
+    return out
+
+
 def _up(die_edge: FloatArray) -> FloatArray:
     """The image of one die edge upwards (2,) px from its vertical edge (drawn downwards)."""
     out: FloatArray = -np.asarray(die_edge, dtype=float)
@@ -352,6 +376,27 @@ class Primitives:
             den += v.top_area_px
         return num / den
 
+    def sight_turn(self, die: Die, grasp: TaughtGrasp) -> float:
+        """The flange-joint turn (rad) by which the line of sight to ``die`` is turned from
+        the one to the taught die (perspective, :func:`sight_azimuth`), averaged over the
+        cameras: turned by it, the tool is seen from the same side as when it was taught,
+        so the taught image relation between the marker and the held die holds again."""
+        num = den = 0.0
+        for i, cam in enumerate(self.cameras):
+            v = die.views[cam]
+            f = focal_px(self.rt, cam)
+            if f is None or v.edge is None:
+                continue
+            w, h = self.rt.cameras[cam].resolution
+            c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+            a0 = sight_azimuth(
+                grasp.center[i], f, c, cos_elevation(grasp.corners[i], grasp.edge[i])
+            )
+            a1 = sight_azimuth(v.centroid, f, c, cos_elevation(v.corners, v.edge))
+            num += v.top_area_px * (a1 - a0)
+            den += v.top_area_px
+        return num / den if den else 0.0
+
     async def check_reach(self, goal: FloatArray, what: str) -> None:
         """Refuse a goal before any motion towards it when the cell's own measurements say
         it is out of reach: the marker would leave a camera's image, or the joint motion
@@ -443,14 +488,19 @@ class Primitives:
         est = j or cal.estimate
         now = control.affine_pose(cal.reference, await self.find_gripper())
         aim = control.affine_pose(cal.reference, wanted)
-        dq = est.pinv @ (aim - now)  # J's weighted least squares over all modes
+        if HOLD_WORLD_ORIENTATION:
+            dq = translation_step(est.jacobian, aim - now)
+        else:
+            dq = est.pinv @ (aim - now)  # J's weighted least squares over all modes
         return control.pose_points(cal.reference, now + est.jacobian @ dq)
 
     async def shift(self, delta: FloatArray, time_s: float, *, step: str, die: str | None) -> None:
         """Translate the marker's image by ``delta`` (k, 2) px from where it is now: a
         straight line of the tool (a pure translation moves every attached point alike)."""
         now = await self.find_gripper()
-        await self.move(now, now + delta[:, None, :], time_s, step=step, die=die, project=False)
+        await self.move(
+            now, now + delta[:, None, :], time_s, step=step, die=die, project=HOLD_WORLD_ORIENTATION
+        )
 
     async def turn(self, angle: float, *, die: str | None) -> None:
         """Turn the tool about its own axis by ``angle`` (rad) with the flange joint."""
@@ -529,7 +579,12 @@ class Primitives:
                 break
             tries -= 1
             await self.move(
-                marker, marker + err[:, None, :], time_s, step=step, die=die, project=False
+                marker,
+                marker + err[:, None, :],
+                time_s,
+                step=step,
+                die=die,
+                project=HOLD_WORLD_ORIENTATION,
             )
         return worst
 

@@ -27,6 +27,7 @@ from cell.core.errors import NotCalibrated, ObjectNotFound, TargetUnknown
 from cell.runtime.coordinator import CellRuntime, taught_goal
 from cell.runtime.dice_view import Die
 from tasks.primitives import (
+    HOLD_WORLD_ORIENTATION,
     HOVER_EDGES,
     GraspReport,
     MoveReport,
@@ -136,6 +137,8 @@ async def stack(
         hover = p.determine_affine_transformation(gripper, die, grasp, above_edges=HOVER_EDGES)
         await p.check_reach(hover, f"{label} ({die.color})")
         await p.move(None, hover, params.approach_s, step="approach", die=label)
+        sight = p.sight_turn(die, grasp) if HOLD_WORLD_ORIENTATION else 0.0
+        await p.turn(sight, die=label)
         await p.align(grasp, die, HOVER_EDGES, params.short_s, step="hover", die=label, tries=2)
         await p.align(grasp, die, 0.0, params.short_s, step="descend", die=label)
         # The yaw last, at the grasp height (the open fingers clear a die turned by up to
@@ -144,7 +147,7 @@ async def stack(
         await p.turn(yaw, die=label)
         await p.grip(label)
         runtime.dice_view.forget(label)
-        await p.turn(-yaw, die=label)
+        await p.turn(-yaw - sight, die=label)
         ups = np.stack([-edge_of(die, c) for c in cams])
         await p.shift(HOVER_EDGES * ups, params.short_s, step="lift", die=label)
         if below is None:

@@ -151,6 +151,7 @@ def test_stop_during_the_job_halts_it_and_keeps_the_die(
         assert rec is not None and rec.object is not None
         job = start_task(rt, "pick_place", {"die": rec.object["label"]})
         while rt._job is None or rt._job.progress.get("step") != "lift":
+            assert rt._job is None or not rt._job.task.done(), rt.store.get_job(job.id)
             await asyncio.sleep(0)
         await rt.wait_now(0.3)  # lifting, a die in the fingers
         await rt.halt("stop requested by the test")
