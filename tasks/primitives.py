@@ -84,6 +84,20 @@ SIGHT_CORRECTION = False  # see die_yaw: measured, it made the grasps no better
 # turned by the sight line's turn (Primitives.sight_turn); that run grasped the far die
 # 3.6 mm off and 2.3° from square, but the suite's tests were not rerun on it.
 HOLD_WORLD_ORIENTATION = False
+# Joint directions (6, 3) that translate the tool without turning it, for an arm of the
+# IRB2000's family (J1 vertical; J2, J3 and J5 about parallel horizontal axes; J6 along the
+# tool) with the tool pointing down and J4 at 0: the tilt is q2 + q3 + q5 and the turn about
+# the vertical q1 − q6, so (dq1 = dq6), (dq2 = −dq5) and (dq3 = −dq5) keep both. Only the
+# axes' parallelism, no length: the cell stays uncalibrated, and J (measured) says how each
+# direction moves the images. Moves along them hold the tool's world orientation exactly,
+# however rough J is far from where it was measured; the servo instead holds the marker's
+# taught look, which turns and tilts the tool with the line of sight.
+HOLD_DIRECTIONS: FloatArray = np.array(
+    [[1, 0, 0, 0, 0, 1], [0, 1, 0, 0, -1, 0], [0, 0, 1, 0, -1, 0]], dtype=float
+).T
+DEBUG = False
+HOLD_TOL_PX = 0.3  # an orientation-holding alignment stops within this (px, worst camera)
+HOLD_MAX_STEP_RAD = math.radians(20.0)  # a longer first-order step is cut to this
 _NO_TURN_RAD = math.radians(0.2)  # a smaller turn is not worth a jog
 _SIM_FOV_DEG = 30.0  # a simulated camera's field of view when its config gives none
 MAX_JOINT_STEP_RAD = math.radians(50.0)  # beyond this, J's linear prediction is not trusted
@@ -269,6 +283,44 @@ def translation_step(jac: FloatArray, delta: FloatArray) -> FloatArray:
     return out
 
 
+def marker_basis(layout: FloatArray, marker: FloatArray) -> FloatArray:
+    """The images (2, 3) px per layout unit of the marker's three axes, for one camera:
+    x (right) and y (down) in the plate, from the affine fit of the dot ``layout`` (4, 2) to
+    the dots' image ``marker`` (4, 2), and z = x × y, the plate's normal (into it).
+
+    Weak perspective: the 2×3 image of a frame's unit axes is s times two orthonormal rows
+    of a rotation, so the third column follows from the first two, up to the sign that
+    tells a plate seen from above from one seen from below; the cameras look down on the
+    table, so the plate's downward axis points away from them (the camera's z component of
+    layout y is positive). The normal is the part of the die's offset from the marker that
+    the dots' affine map does not carry when the line of sight turns (the grasp was off by
+    ~10 mm at a die 0.6 m from the taught one)."""
+    ref = layout - layout.mean(axis=0)
+    sol, *_ = np.linalg.lstsq(ref, marker - marker.mean(axis=0), rcond=None)
+    lin = sol.T  # image = lin @ layout (centred)
+    p, q = lin[0], lin[1]
+    pp, qq, pq = float(p @ p), float(q @ q), float(p @ q)
+    det = float(np.linalg.det(lin))
+    t = 0.5 * (pp + qq + math.sqrt(max((pp + qq) ** 2 - 4.0 * det * det, 0.0)))
+    c1 = math.sqrt(max(t - pp, 0.0))
+    c2 = -pq / c1 if c1 > 1e-9 * math.sqrt(t) else math.sqrt(max(t - qq, 0.0))
+    if c1 * lin[1, 0] - lin[0, 0] * c2 < 0:
+        c1, c2 = -c1, -c2
+    out: FloatArray = np.column_stack([lin, [c1, c2]])
+    return out
+
+
+def tool_offset(layout: FloatArray, marker: FloatArray, center: FloatArray) -> FloatArray:
+    """The held die's centre relative to the marker's centroid (3,), in the marker's axes
+    (:func:`marker_basis`, layout units), common to every camera: the least-squares fit of
+    the taught images, marker (k, 4, 2) and the die's centre (k, 2)."""
+    a = np.concatenate([marker_basis(layout, m) for m in marker])
+    b = np.concatenate([center[i] - marker[i].mean(axis=0) for i in range(len(marker))])
+    coef, *_ = np.linalg.lstsq(a, b, rcond=None)
+    out: FloatArray = coef
+    return out
+
+
 def _up(die_edge: FloatArray) -> FloatArray:
     """The image of one die edge upwards (2,) px from its vertical edge (drawn downwards)."""
     out: FloatArray = -np.asarray(die_edge, dtype=float)
@@ -345,7 +397,7 @@ class Primitives:
         del gripper  # the goal is absolute: the servo starts from wherever the gripper is
         return np.stack(out)
 
-    def die_yaw(self, die: Die, grasp: TaughtGrasp) -> float:
+    def die_yaw(self, die: Die, grasp: TaughtGrasp, *, sight: bool = SIGHT_CORRECTION) -> float:
         """The flange-joint turn (rad) that squares the gripper to ``die`` as it was to the
         taught die: the die's yaw relative to the taught die's, modulo 90°.
 
@@ -362,7 +414,7 @@ class Primitives:
         for i, cam in enumerate(self.cameras):
             v = die.views[cam]
             theta, _ = relative_yaw(grasp.corners[i], v.corners)
-            if SIGHT_CORRECTION:
+            if sight:
                 f = focal_px(self.rt, cam)
                 if f is not None and v.edge is not None:
                     w, h = self.rt.cameras[cam].resolution
@@ -539,8 +591,15 @@ class Primitives:
 
     # --- composite: approach a die and grasp it ----------------------------------------
 
-    def held(self, grasp: TaughtGrasp, marker: FloatArray) -> FloatArray:
-        """Where the held die's top centre appears now (k, 2) px."""
+    def held(self, grasp: TaughtGrasp, marker: FloatArray, seen: bool = False) -> FloatArray:
+        """Where the held die's centre appears now (k, 2) px. With ``seen``, the taught
+        3-D offset from the marker (:func:`tool_offset`) is seen along today's lines of
+        sight (:func:`marker_basis`); without, the taught image offset is carried by the
+        marker's affine map (right for short moves only: it misses the plate's normal)."""
+        if seen:
+            layout = np.asarray(self.rt.config.tracker.marker.dots, dtype=float)
+            coef = tool_offset(layout, grasp.marker, grasp.center)
+            return np.stack([m.mean(axis=0) + marker_basis(layout, m) @ coef for m in marker])
         return np.stack(
             [
                 held_point(grasp.marker[i], grasp.center[i], marker[i])
@@ -586,6 +645,83 @@ class Primitives:
                 die=die,
                 project=HOLD_WORLD_ORIENTATION,
             )
+        return worst
+
+    def above(self, target: Die, edges: float) -> Callable[[list[Die]], FloatArray]:
+        """The aim (k, 2) px ``edges`` die edges above ``target``'s centre, from the dice
+        found (the target by its label, its last view when it is not among them)."""
+
+        def aim(dice: list[Die]) -> FloatArray:
+            d = target
+            tops = np.stack([d.views[c].centroid for c in self.cameras])
+            ups = np.stack([_up(edge_of(d, c)) for c in self.cameras])
+            out: FloatArray = tops + edges * ups
+            return out
+
+        return aim
+
+    def held_jacobian(
+        self, grasp: TaughtGrasp, marker: FloatArray, seen: bool = True
+    ) -> FloatArray:
+        """How the held die's top centre moves in the images (2k, 3) px/rad along the
+        orientation-holding joint directions (:data:`HOLD_DIRECTIONS`), from J: each
+        direction's predicted marker motion, carried to the held point."""
+        cal = self.rt._active_calibration()
+        now = control.affine_pose(cal.reference, marker)
+        base = self.held(grasp, marker, seen).reshape(-1)
+        eps = 1e-3
+        cols = []
+        for n in HOLD_DIRECTIONS.T:
+            moved = control.pose_points(cal.reference, now + eps * (cal.estimate.jacobian @ n))
+            cols.append((self.held(grasp, moved, seen).reshape(-1) - base) / eps)
+        return np.stack(cols, axis=1)
+
+    async def hold_align(
+        self,
+        grasp: TaughtGrasp,
+        aim: Callable[[list[Die]], FloatArray],
+        *,
+        step: str,
+        die: str | None,
+        tries: int = 4,
+        tol_px: float = HOLD_TOL_PX,
+        seen: bool = True,
+    ) -> float:
+        """Bring the held die's top centre onto ``aim(dice)`` (k, 2) px, re-measured before
+        each step, by joint moves along :data:`HOLD_DIRECTIONS`: a translation of the tool
+        that keeps its world orientation (vertical, at the taught yaw). Each step is J's
+        least-squares solution for the mismatch (4 equations with two cameras, 3 unknowns),
+        cut to :data:`HOLD_MAX_STEP_RAD`; at most ``tries`` steps. Returns the mismatch left
+        (px, worst camera), also recorded as the move's residual."""
+        self.progress(step, die=die)
+        t0 = self.rt.clock.now()
+        worst = math.inf
+        for k in range(tries + 1):
+            dice = await self.find_dice() if k else self.rt.dice_view.dice()
+            marker = await self.find_gripper()
+            err = aim(dice) - self.held(grasp, marker, seen)
+            worst = float(np.max(np.linalg.norm(err, axis=1)))
+            if DEBUG:
+                print("    it", k, np.round(err, 2).tolist())
+            if worst <= tol_px or k == tries:
+                break
+            coef, *_ = np.linalg.lstsq(
+                self.held_jacobian(grasp, marker, seen), err.reshape(-1), rcond=None
+            )
+            dq = HOLD_DIRECTIONS @ coef
+            big = float(np.max(np.abs(dq)))
+            if big > HOLD_MAX_STEP_RAD:
+                dq *= HOLD_MAX_STEP_RAD / big
+            await self.rt.jog_now(None, [math.degrees(x) for x in dq])
+        self.moves.append(
+            MoveReport(
+                step=step,
+                die=die,
+                residual_px=worst,
+                duration_s=self.rt.clock.now() - t0,
+                state="succeeded",
+            )
+        )
         return worst
 
 

@@ -20,6 +20,8 @@ Before any motion, every die the job will take is found and checked for reach
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -27,7 +29,6 @@ from cell.core.errors import NotCalibrated, ObjectNotFound, TargetUnknown
 from cell.runtime.coordinator import CellRuntime, taught_goal
 from cell.runtime.dice_view import Die
 from tasks.primitives import (
-    HOLD_WORLD_ORIENTATION,
     HOVER_EDGES,
     GraspReport,
     MoveReport,
@@ -88,6 +89,15 @@ def _near(dice: list[Die], points: np.ndarray, cams: list[str], within: float) -
     return [d for _, d in sorted(out, key=lambda x: x[0])]
 
 
+def _fixed(points: np.ndarray) -> Callable[[list[Die]], np.ndarray]:
+    """An aim that does not depend on the dice: ``points`` (k, 2) px."""
+
+    def aim(_dice: list[Die]) -> np.ndarray:
+        return points
+
+    return aim
+
+
 async def stack(
     runtime: CellRuntime,
     params: StackParams,
@@ -131,26 +141,30 @@ async def stack(
         hover = p.determine_affine_transformation(gripper, d, grasp, above_edges=HOVER_EDGES)
         await p.check_reach(hover, f"{d.label} ({d.color})")
     placed: list[PlacedReport] = []
-    below: Die | None = None
+    top: np.ndarray | None = None  # (k, 2) px: where the tower's top die was let go
     for level, die in enumerate(chosen):
         label = die.label
         hover = p.determine_affine_transformation(gripper, die, grasp, above_edges=HOVER_EDGES)
         await p.check_reach(hover, f"{label} ({die.color})")
-        await p.move(None, hover, params.approach_s, step="approach", die=label)
-        sight = p.sight_turn(die, grasp) if HOLD_WORLD_ORIENTATION else 0.0
-        await p.turn(sight, die=label)
-        await p.align(grasp, die, HOVER_EDGES, params.short_s, step="hover", die=label, tries=2)
-        await p.align(grasp, die, 0.0, params.short_s, step="descend", die=label)
+        # Every move near a die holds the tool's world orientation (vertical, at the taught
+        # yaw): see HOLD_DIRECTIONS. Approach high, hover, measure again, descend.
+        await p.hold_align(
+            grasp, p.above(die, 2 * HOVER_EDGES), step="approach", die=label, tries=6
+        )
+        await p.hold_align(grasp, p.above(die, HOVER_EDGES), step="hover", die=label)
+        await p.hold_align(grasp, p.above(die, 0.0), step="descend", die=label)
         # The yaw last, at the grasp height (the open fingers clear a die turned by up to
-        # 45°): every servo move runs at the taught yaw, where J was measured.
-        yaw = p.die_yaw(die, grasp)
+        # 45°): the die's image yaw, corrected by the line of sight's turn, since the tool
+        # kept its world orientation.
+        yaw = p.die_yaw(die, grasp, sight=True)
         await p.turn(yaw, die=label)
         await p.grip(label)
         runtime.dice_view.forget(label)
-        await p.turn(-yaw - sight, die=label)
+        await p.turn(-yaw, die=label)
         ups = np.stack([-edge_of(die, c) for c in cams])
-        await p.shift(HOVER_EDGES * ups, params.short_s, step="lift", die=label)
-        if below is None:
+        lifted = p.held(grasp, await p.find_gripper(), seen=True) + HOVER_EDGES * ups
+        await p.hold_align(grasp, _fixed(lifted), step="lift", die=label, tries=2)
+        if top is None:
             await p.move(
                 None,
                 place,
@@ -160,30 +174,22 @@ async def stack(
                 die=label,
             )
         else:
-            hover = p.determine_affine_transformation(
-                gripper, below, grasp, above_edges=1.0 + HOVER_EDGES
+            # onto the die below: where it was let go, one edge (and a clearance) higher;
+            # the die's own image there is partly hidden by the gripper above it
+            await p.hold_align(
+                grasp, _fixed(top + (1.0 + HOVER_EDGES) * ups), step="to_tower", die=label, tries=6
             )
-            await p.move(None, hover, params.approach_s, step="to_tower", die=label)
-            await p.align(
+            await p.hold_align(
                 grasp,
-                below,
-                1.0 + HOVER_EDGES,
-                params.short_s,
-                step="over_tower",
-                die=label,
-                tries=2,
-            )
-            await p.align(
-                grasp,
-                below,
-                1.0 + _RELEASE_CLEARANCE_EDGES,
-                params.short_s,
+                _fixed(top + (1.0 + _RELEASE_CLEARANCE_EDGES) * ups),
                 step="put_down",
                 die=label,
             )
+        top = p.held(grasp, await p.find_gripper(), seen=True)
         await p.release()
         placed.append(PlacedReport(die=label, level=level))
-        await p.shift(HOVER_EDGES * ups, params.short_s, step="clear", die=label)
+        cleared = top + HOVER_EDGES * ups
+        await p.hold_align(grasp, _fixed(cleared), step="clear", die=label, tries=2)
         if level + 1 < count:
             progress("find_tower")
             tops = _near(await p.find_dice(), at_place, cams, 2.0 + 1.5 * (level + 1))
@@ -192,6 +198,4 @@ async def stack(
                     f"the die just placed ({label}) is not found on the place",
                     die=label,
                 )
-            # the tower's top: of the dice at the place, the one highest in the images
-            below = min(tops, key=lambda d: sum(float(d.views[c].centroid[1]) for c in cams))
     return StackResult(moves=p.moves, grasps=p.grasps, placed=placed, count=len(placed))
