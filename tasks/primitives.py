@@ -22,19 +22,27 @@ under weak perspective. It does not hold for the die's *rotation*: the die's top
 horizontal and the marker vertical, so a yaw of the die turns its top-face image but
 foreshortens the marker's. So:
 
-1. translation: the goal puts the point the held die's top centre would take, A(c₀) with
-   A the affine map M_g → M of the marker's image, onto the die's top centre c (plus a
-   hover height of vertical edges): :func:`grasp_goal`, :func:`held_point`;
-2. rotation: the die's yaw relative to the taught die, modulo 90°, in its own plane, from
+1. translation, by moves that keep the tool's orientation in the world: the servo holds
+   the marker's taught *look*, and a die 0.6 m from the taught one is seen along a line of
+   sight turned ~12°, so the tool would turn and tilt with it (grasps 8-12 mm off). Near a
+   die the job moves along :data:`HOLD_DIRECTIONS` instead, the joint directions that
+   translate the tool without turning it (from which axes of the arm are parallel, no
+   length), with J giving how each moves the images (:meth:`Primitives.hold_align`);
+2. where the held die is: the taught die's centre is a 3-D offset from the marker, fixed
+   in the tool. The marker's affine map carries its parts in the plate but not the part
+   along the plate's normal, whose image turns with the line of sight. Under weak
+   perspective the image of the plate's normal follows from those of its two axes (rows of
+   a rotation): :func:`marker_basis`; the offset is fitted once, common to the cameras, at
+   the teaching (:func:`tool_offset`), and seen from today's lines of sight after;
+3. the aim: the die's centre (its silhouette's centroid), raised by its vertical edges for
+   the hover via points (Fig. 4.15): approach high, hover, measure again, descend;
+4. rotation: the die's yaw relative to the taught die, modulo 90°, in its own plane, from
    the 2×2 linear part of the map between the two top-face images (a conjugate of a planar
    rotation, trace 2·cosθ; of the 4 cyclic corner correspondences the one with the
-   smallest |θ|): :func:`relative_yaw`. It is applied through the joint that turns the
-   tool about its vertical axis, the flange joint (J6), which leaves the tool centre point
-   in place, so the translation found before still holds after it;
-3. the hover above the die is a via point: there the die is measured against the gripper
-   again (the gripper is near it, so the transfer's perspective error is small), the
-   straight-down vector to the grasp taken, the yaw applied, and the gripper descends
-   (Fig. 4.15).
+   smallest |θ|): :func:`relative_yaw`, plus the turn of the line of sight between the two
+   dice (:func:`sight_azimuth`: the tool kept its world orientation, so the image angle
+   alone is off by that turn). It is applied through the flange joint (J6) at the grasp
+   height, which leaves the tool centre point in place.
 
 Units: pixels, radians, seconds. Camera order: the active calibration's.
 """
@@ -69,21 +77,15 @@ __all__ = [
     "TaughtGrasp",
     "grasp_goal",
     "held_point",
+    "marker_basis",
     "relative_yaw",
+    "tool_offset",
 ]
 
 ProgressFn = Callable[..., None]
 
 HOVER_EDGES = 2.0  # the hover via point: this many die edges above the grasp
-CORRECT_PX = 0.3  # at the hover, a mismatch above this (px) is corrected before descending
 YAW_JOINT = 5  # J6, the flange joint: turns the tool about its own (vertical) axis
-SIGHT_CORRECTION = False  # see die_yaw: measured, it made the grasps no better
-# Off: the servo keeps the marker's look (as taught), which turns and tilts the tool with
-# the line of sight (12° at a die 0.6 m from the taught one). On (experimental, one run
-# only): moves keep the tool's orientation in the world (translation_step) and the tool is
-# turned by the sight line's turn (Primitives.sight_turn); that run grasped the far die
-# 3.6 mm off and 2.3° from square, but the suite's tests were not rerun on it.
-HOLD_WORLD_ORIENTATION = False
 # Joint directions (6, 3) that translate the tool without turning it, for an arm of the
 # IRB2000's family (J1 vertical; J2, J3 and J5 about parallel horizontal axes; J6 along the
 # tool) with the tool pointing down and J4 at 0: the tilt is q2 + q3 + q5 and the turn about
@@ -95,7 +97,6 @@ HOLD_WORLD_ORIENTATION = False
 HOLD_DIRECTIONS: FloatArray = np.array(
     [[1, 0, 0, 0, 0, 1], [0, 1, 0, 0, -1, 0], [0, 0, 1, 0, -1, 0]], dtype=float
 ).T
-DEBUG = False
 HOLD_TOL_PX = 0.3  # an orientation-holding alignment stops within this (px, worst camera)
 HOLD_MAX_STEP_RAD = math.radians(20.0)  # a longer first-order step is cut to this
 _NO_TURN_RAD = math.radians(0.2)  # a smaller turn is not worth a jog
@@ -265,24 +266,6 @@ def cos_elevation(corners: FloatArray, edge: FloatArray) -> float:
     return max(0.05, min(1.0, float(np.linalg.norm(edge)) / max(side, 1e-9)))
 
 
-def translation_step(jac: FloatArray, delta: FloatArray) -> FloatArray:
-    """The joint step (6,) rad that makes the marker's image translation and dilation of
-    ``delta`` (6k algebra coordinates) as nearly as it can while its image rotation and
-    shears do not change: under weak perspective a pure translation of the tool changes
-    only those, so the tool keeps its orientation in the world (J's null space of the
-    shape rows), instead of keeping its look from a line of sight that has turned."""
-    k = jac.shape[0] // 6
-    shape = [6 * c + r for c in range(k) for r in (2, 4, 5)]
-    place = [6 * c + r for c in range(k) for r in (0, 1, 3)]
-    _, _, vt = np.linalg.svd(jac[shape])
-    # the 3 joint directions that change the shape least: the tool's translations (the 3
-    # others turn it); with perspective in J they change it a little, not exactly nil
-    null = vt[3:].T
-    coef, *_ = np.linalg.lstsq(jac[place] @ null, delta[place], rcond=None)
-    out: FloatArray = null @ coef
-    return out
-
-
 def marker_basis(layout: FloatArray, marker: FloatArray) -> FloatArray:
     """The images (2, 3) px per layout unit of the marker's three axes, for one camera:
     x (right) and y (down) in the plate, from the affine fit of the dot ``layout`` (4, 2) to
@@ -397,7 +380,7 @@ class Primitives:
         del gripper  # the goal is absolute: the servo starts from wherever the gripper is
         return np.stack(out)
 
-    def die_yaw(self, die: Die, grasp: TaughtGrasp, *, sight: bool = SIGHT_CORRECTION) -> float:
+    def die_yaw(self, die: Die, grasp: TaughtGrasp, *, sight: bool = True) -> float:
         """The flange-joint turn (rad) that squares the gripper to ``die`` as it was to the
         taught die: the die's yaw relative to the taught die's, modulo 90°.
 
@@ -427,27 +410,6 @@ class Primitives:
             num += v.top_area_px * theta
             den += v.top_area_px
         return num / den
-
-    def sight_turn(self, die: Die, grasp: TaughtGrasp) -> float:
-        """The flange-joint turn (rad) by which the line of sight to ``die`` is turned from
-        the one to the taught die (perspective, :func:`sight_azimuth`), averaged over the
-        cameras: turned by it, the tool is seen from the same side as when it was taught,
-        so the taught image relation between the marker and the held die holds again."""
-        num = den = 0.0
-        for i, cam in enumerate(self.cameras):
-            v = die.views[cam]
-            f = focal_px(self.rt, cam)
-            if f is None or v.edge is None:
-                continue
-            w, h = self.rt.cameras[cam].resolution
-            c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
-            a0 = sight_azimuth(
-                grasp.center[i], f, c, cos_elevation(grasp.corners[i], grasp.edge[i])
-            )
-            a1 = sight_azimuth(v.centroid, f, c, cos_elevation(v.corners, v.edge))
-            num += v.top_area_px * (a1 - a0)
-            den += v.top_area_px
-        return num / den if den else 0.0
 
     async def check_reach(self, goal: FloatArray, what: str) -> None:
         """Refuse a goal before any motion towards it when the cell's own measurements say
@@ -540,19 +502,14 @@ class Primitives:
         est = j or cal.estimate
         now = control.affine_pose(cal.reference, await self.find_gripper())
         aim = control.affine_pose(cal.reference, wanted)
-        if HOLD_WORLD_ORIENTATION:
-            dq = translation_step(est.jacobian, aim - now)
-        else:
-            dq = est.pinv @ (aim - now)  # J's weighted least squares over all modes
+        dq = est.pinv @ (aim - now)  # J's weighted least squares over all modes
         return control.pose_points(cal.reference, now + est.jacobian @ dq)
 
     async def shift(self, delta: FloatArray, time_s: float, *, step: str, die: str | None) -> None:
         """Translate the marker's image by ``delta`` (k, 2) px from where it is now: a
         straight line of the tool (a pure translation moves every attached point alike)."""
         now = await self.find_gripper()
-        await self.move(
-            now, now + delta[:, None, :], time_s, step=step, die=die, project=HOLD_WORLD_ORIENTATION
-        )
+        await self.move(now, now + delta[:, None, :], time_s, step=step, die=die, project=False)
 
     async def turn(self, angle: float, *, die: str | None) -> None:
         """Turn the tool about its own axis by ``angle`` (rad) with the flange joint."""
@@ -606,46 +563,6 @@ class Primitives:
                 for i in range(len(self.cameras))
             ]
         )
-
-    async def align(
-        self,
-        grasp: TaughtGrasp,
-        target: Die,
-        edges: float,
-        time_s: float,
-        *,
-        step: str,
-        die: str,
-        tries: int = 3,
-    ) -> float:
-        """Measure the target die against the gripper and move until the held die's top
-        centre lies ``edges`` die edges above the target's top centre (each move a straight
-        shift, at most ``tries``); returns the mismatch left (px, worst camera).
-
-        This is "measure the die against the gripper again": near the die the transfer's
-        perspective error is small, and each correction is short."""
-        worst = math.inf
-        for _ in range(tries + 1):
-            dice = await self.find_dice()
-            target = next((d for d in dice if d.label == target.label), target)
-            marker = await self.find_gripper()
-            held = self.held(grasp, marker)
-            tops = np.stack([target.views[c].centroid for c in self.cameras])
-            ups = np.stack([_up(edge_of(target, c)) for c in self.cameras])
-            err = tops + edges * ups - held
-            worst = float(np.max(np.linalg.norm(err, axis=1)))
-            if worst <= CORRECT_PX or tries == 0:
-                break
-            tries -= 1
-            await self.move(
-                marker,
-                marker + err[:, None, :],
-                time_s,
-                step=step,
-                die=die,
-                project=HOLD_WORLD_ORIENTATION,
-            )
-        return worst
 
     def above(self, target: Die, edges: float) -> Callable[[list[Die]], FloatArray]:
         """The aim (k, 2) px ``edges`` die edges above ``target``'s centre, from the dice
@@ -701,8 +618,6 @@ class Primitives:
             marker = await self.find_gripper()
             err = aim(dice) - self.held(grasp, marker, seen)
             worst = float(np.max(np.linalg.norm(err, axis=1)))
-            if DEBUG:
-                print("    it", k, np.round(err, 2).tolist())
             if worst <= tol_px or k == tries:
                 break
             coef, *_ = np.linalg.lstsq(

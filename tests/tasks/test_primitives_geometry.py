@@ -9,7 +9,14 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tasks.primitives import cos_elevation, grasp_goal, held_point, relative_yaw
+from tasks.primitives import (
+    cos_elevation,
+    grasp_goal,
+    held_point,
+    marker_basis,
+    relative_yaw,
+    tool_offset,
+)
 
 _SQUARE = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) * 0.02  # m
 
@@ -86,3 +93,56 @@ def test_cos_elevation_from_a_cube_image() -> None:
         top = _top_face(p, 0.2, np.zeros(2))
         edge = p @ np.array([0.0, 0.0, -0.04])
         assert abs(cos_elevation(top, edge) - math.cos(el)) < 1e-9
+
+
+_LAYOUT = np.array([[-44.0, -25.5], [44.0, -25.5], [31.0, 25.5], [-31.0, 25.5]])  # mm
+
+
+def _plate(yaw: float) -> np.ndarray:
+    """World axes (3×3, columns, m per layout mm) of a vertical plate turned by ``yaw``:
+    layout x horizontal, layout y down, and their cross product, the plate's normal."""
+    x = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    y = np.array([0.0, 0.0, -1.0])
+    return 1e-3 * np.column_stack([x, y, np.cross(x, y)])
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    elevation=st.floats(math.radians(20), math.radians(80)),
+    azimuth=st.floats(math.radians(-70), math.radians(70)),
+    yaw=st.floats(-0.5, 0.5),
+)
+def test_marker_basis_completes_the_plates_normal_under_weak_perspective(
+    elevation: float, azimuth: float, yaw: float
+) -> None:
+    p = _camera(elevation, azimuth, 900.0 / 2.5)
+    axes = p @ _plate(yaw)  # px per layout unit of the three axes
+    dots = _LAYOUT @ axes[:, :2].T + np.array([300.0, 200.0])
+    assert np.allclose(marker_basis(_LAYOUT, dots), axes, atol=1e-6)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    turn=st.floats(math.radians(-15), math.radians(15)),
+    offset=st.tuples(*[st.floats(-150.0, 150.0)] * 3),
+)
+def test_the_taught_offset_is_seen_along_turned_lines_of_sight(
+    turn: float, offset: tuple[float, float, float]
+) -> None:
+    # Taught with two cameras 90° apart; seen again when both lines of sight have turned
+    # (the tool elsewhere): the marker's affine map alone misses the normal's part.
+    frame = _plate(0.0)
+    v = frame @ np.array(offset)  # the die's centre from the marker's centroid, m
+
+    def views(turned: float) -> tuple[np.ndarray, np.ndarray]:
+        cams = [_camera(math.radians(35), a + turned, 360.0) for a in (-0.8, 0.8)]
+        marker = np.stack([(_LAYOUT @ frame[:, :2].T) @ c.T for c in cams])
+        centre = np.stack([c @ v for c in cams])
+        return marker, centre
+
+    marker0, centre0 = views(0.0)
+    coef = tool_offset(_LAYOUT, marker0, centre0)
+    marker, centre = views(turn)
+    for i in range(2):
+        seen = marker[i].mean(axis=0) + marker_basis(_LAYOUT, marker[i]) @ coef
+        assert np.allclose(seen, centre[i], atol=1e-6)

@@ -60,10 +60,13 @@ def _assert_tower(out: dict[str, Any], count: int) -> None:
     assert rec.result["count"] == count
     assert [p["level"] for p in rec.result["placed"]] == list(range(count))
     assert all(g["holding"] == g["die"] for g in rec.result["grasps"])
-    # Goals built from the images are reachable only to first order: a move settles near,
-    # not on, its goal; the grasp and the tower are judged from the truth below.
-    worst = max(m["residual_px"] for m in rec.result["moves"])
-    assert worst < 3.0, [(m["step"], round(m["residual_px"], 2)) for m in rec.result["moves"]]
+    # The grasp and the tower are judged from the truth below. The moves onto a point (the
+    # die to grasp, the place, the die below) settle on it; the hover points above a die
+    # are raised by its vertical edges, measured a little short and not alike in the two
+    # cameras, so no motion meets them exactly: a move settles within a few px of them.
+    moves = [(m["step"], round(m["residual_px"], 2)) for m in rec.result["moves"]]
+    assert max(r for s, r in moves if s in ("descend", "put_down", "to_place")) < 1.5, moves
+    assert max(r for _, r in moves) < 6.0, moves
     stack = tower(truth)
     assert len(stack) == count, f"tower of {len(stack)}: {report(truth)}"
 
@@ -83,14 +86,6 @@ def test_pick_place_puts_the_taught_die_on_the_pad(default_taught: Path, tmp_pat
     assert tower(out["truth"])[0][0] == "dice1"
 
 
-_FAR_GRASPS = pytest.mark.xfail(
-    strict=True,
-    reason="dice 0.3-0.6 m from the taught die are grasped 8-12 mm off, beyond the gripper's "
-    "5 mm (the taught marker-to-die relation does not carry over that far: perspective)",
-)
-
-
-@_FAR_GRASPS
 def test_tower_stands_on_the_default_scene(default_taught: Path, tmp_path: Path) -> None:
     db = copy_store(default_taught, tmp_path / "cell.db")
     _assert_tower(_build(db, None, 3), 3)
