@@ -52,6 +52,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel
@@ -97,7 +98,7 @@ YAW_JOINT = 5  # J6, the flange joint: turns the tool about its own (vertical) a
 HOLD_DIRECTIONS: FloatArray = np.array(
     [[1, 0, 0, 0, 0, 1], [0, 1, 0, 0, -1, 0], [0, 0, 1, 0, -1, 0]], dtype=float
 ).T
-HOLD_TOL_PX = 0.3  # an orientation-holding alignment stops within this (px, worst camera)
+HOLD_TOL_PX = 0.25  # an orientation-holding alignment stops within this (px, worst camera)
 HOLD_MAX_STEP_RAD = math.radians(20.0)  # a longer first-order step is cut to this
 _NO_TURN_RAD = math.radians(0.2)  # a smaller turn is not worth a jog
 _SIM_FOV_DEG = 30.0  # a simulated camera's field of view when its config gives none
@@ -564,15 +565,31 @@ class Primitives:
             ]
         )
 
-    def above(self, target: Die, edges: float) -> Callable[[list[Die]], FloatArray]:
-        """The aim (k, 2) px ``edges`` die edges above ``target``'s centre, from the dice
-        found (the target by its label, its last view when it is not among them)."""
+    async def up(self, die: Die) -> FloatArray:
+        """The image (k, 2) px of one of ``die``'s edges straight up, alike in every camera:
+        the marker's downward axis (:func:`marker_basis`; the plate is vertical), scaled to
+        the die's vertical edges averaged over the cameras. Each camera's edge alone is
+        measured a little short, and not alike, so raised points built from them would be
+        seen at different heights by the two cameras, a goal no motion meets."""
+        layout = np.asarray(self.rt.config.tracker.marker.dots, dtype=float)
+        marker = await self.find_gripper()
+        down = np.stack([marker_basis(layout, m)[:, 1] for m in marker])
+        ratio = np.mean(
+            [
+                np.linalg.norm(edge_of(die, c)) / np.linalg.norm(down[i])
+                for i, c in enumerate(self.cameras)
+            ]
+        )
+        out: FloatArray = -float(ratio) * down
+        return out
+
+    async def above(self, target: Die, edges: float) -> Callable[[list[Die]], FloatArray]:
+        """The aim (k, 2) px ``edges`` die edges (:meth:`up`) above ``target``'s centre,
+        from its view before the approach (the fingers hide part of it near the grasp)."""
+        tops = np.stack([target.views[c].centroid for c in self.cameras])
+        out: FloatArray = tops + edges * await self.up(target)
 
         def aim(dice: list[Die]) -> FloatArray:
-            d = target
-            tops = np.stack([d.views[c].centroid for c in self.cameras])
-            ups = np.stack([_up(edge_of(d, c)) for c in self.cameras])
-            out: FloatArray = tops + edges * ups
             return out
 
         return aim
@@ -600,7 +617,7 @@ class Primitives:
         *,
         step: str,
         die: str | None,
-        tries: int = 4,
+        tries: int = 6,
         tol_px: float = HOLD_TOL_PX,
         seen: bool = True,
     ) -> float:
@@ -608,26 +625,34 @@ class Primitives:
         each step, by joint moves along :data:`HOLD_DIRECTIONS`: a translation of the tool
         that keeps its world orientation (vertical, at the taught yaw). Each step is J's
         least-squares solution for the mismatch (4 equations with two cameras, 3 unknowns),
-        cut to :data:`HOLD_MAX_STEP_RAD`; at most ``tries`` steps. Returns the mismatch left
-        (px, worst camera), also recorded as the move's residual."""
+        cut to :data:`HOLD_MAX_STEP_RAD`, J's image gain refined by Broyden's update after
+        each step (J was measured at the calibration pose); at most ``tries`` steps.
+        Returns the mismatch left (px, worst camera), also recorded as the move's residual."""
         self.progress(step, die=die)
         t0 = self.rt.clock.now()
         worst = math.inf
+        gain: FloatArray | None = None
+        last: tuple[Any, Any] | None = None  # (held, coefficients) of the step
         for k in range(tries + 1):
             dice = await self.find_dice() if k else self.rt.dice_view.dice()
             marker = await self.find_gripper()
-            err = aim(dice) - self.held(grasp, marker, seen)
-            worst = float(np.max(np.linalg.norm(err, axis=1)))
+            held = self.held(grasp, marker, seen).reshape(-1)
+            if gain is None:
+                gain = self.held_jacobian(grasp, marker, seen)
+            elif last is not None:
+                # Broyden's update from the motion just seen: J was measured elsewhere
+                dy, dc = held - last[0], last[1]
+                gain = gain + np.outer(dy - gain @ dc, dc) / float(dc @ dc)
+            err = aim(dice).reshape(-1) - held
+            worst = float(np.max(np.linalg.norm(err.reshape(-1, 2), axis=1)))
             if worst <= tol_px or k == tries:
                 break
-            coef, *_ = np.linalg.lstsq(
-                self.held_jacobian(grasp, marker, seen), err.reshape(-1), rcond=None
-            )
-            dq = HOLD_DIRECTIONS @ coef
-            big = float(np.max(np.abs(dq)))
+            coef, *_ = np.linalg.lstsq(gain, err, rcond=None)
+            big = float(np.max(np.abs(HOLD_DIRECTIONS @ coef)))
             if big > HOLD_MAX_STEP_RAD:
-                dq *= HOLD_MAX_STEP_RAD / big
-            await self.rt.jog_now(None, [math.degrees(x) for x in dq])
+                coef = coef * (HOLD_MAX_STEP_RAD / big)
+            last = (held, np.asarray(coef, dtype=float))
+            await self.rt.jog_now(None, [math.degrees(x) for x in HOLD_DIRECTIONS @ coef])
         self.moves.append(
             MoveReport(
                 step=step,

@@ -149,10 +149,10 @@ async def stack(
         # Every move near a die holds the tool's world orientation (vertical, at the taught
         # yaw): see HOLD_DIRECTIONS. Approach high, hover, measure again, descend.
         await p.hold_align(
-            grasp, p.above(die, 2 * HOVER_EDGES), step="approach", die=label, tries=6
+            grasp, await p.above(die, 2 * HOVER_EDGES), step="approach", die=label, tries=6
         )
-        await p.hold_align(grasp, p.above(die, HOVER_EDGES), step="hover", die=label)
-        await p.hold_align(grasp, p.above(die, 0.0), step="descend", die=label)
+        await p.hold_align(grasp, await p.above(die, HOVER_EDGES), step="hover", die=label)
+        await p.hold_align(grasp, await p.above(die, 0.0), step="descend", die=label)
         # The yaw last, at the grasp height (the open fingers clear a die turned by up to
         # 45°): the die's image yaw, corrected by the line of sight's turn, since the tool
         # kept its world orientation.
@@ -161,7 +161,7 @@ async def stack(
         await p.grip(label)
         runtime.dice_view.forget(label)
         await p.turn(-yaw, die=label)
-        ups = np.stack([-edge_of(die, c) for c in cams])
+        ups = await p.up(die)
         lifted = p.held(grasp, await p.find_gripper(), seen=True) + HOVER_EDGES * ups
         await p.hold_align(grasp, _fixed(lifted), step="lift", die=label, tries=2)
         if top is None:

@@ -60,12 +60,11 @@ def _assert_tower(out: dict[str, Any], count: int) -> None:
     assert rec.result["count"] == count
     assert [p["level"] for p in rec.result["placed"]] == list(range(count))
     assert all(g["holding"] == g["die"] for g in rec.result["grasps"])
-    # The grasp and the tower are judged from the truth below. The moves onto a point (the
-    # die to grasp, the place, the die below) settle on it; the hover points above a die
-    # are raised by its vertical edges, measured a little short and not alike in the two
-    # cameras, so no motion meets them exactly: a move settles within a few px of them.
+    # The grasp and the tower are judged from the truth below. The moves onto a die to
+    # grasp, and onto the place, settle on it; the others (raised points, short lifts) are
+    # cut off after a few steps, within a few px.
     moves = [(m["step"], round(m["residual_px"], 2)) for m in rec.result["moves"]]
-    assert max(r for s, r in moves if s in ("descend", "put_down", "to_place")) < 1.5, moves
+    assert max(r for s, r in moves if s in ("descend", "to_place")) < 1.5, moves
     assert max(r for _, r in moves) < 6.0, moves
     stack = tower(truth)
     assert len(stack) == count, f"tower of {len(stack)}: {report(truth)}"
