@@ -4,15 +4,17 @@ The operator teaches two poses: ``grasp`` at one die (``{"object": "dice"}``) an
 (an absolute pose, holding nothing, at the height where a held die rests on the pad).
 Everything else comes from the images (thesis §3.2, §4.4, Fig. 4.15 and 4.17): for each die
 
-    approach   servo to the hover via point, HOVER_EDGES die edges above it (eq. 3.8's
-               translation and scale; the reach is checked first)
-    hover      measure the die against the gripper again, correct, take the way down
-    turn       the die's yaw (mod 90°) through the flange joint
-    descend    straight down; grip; lift straight up; turn back
-    to_place   level 0: the taught place (hover, then down);
-               level n: the die below, found in the images, one edge higher (hover,
-               measure again, down)
-    release    open, lift straight up, find the die just placed: the next one's base.
+    approach   high above the die, then hover HOVER_EDGES die edges above it, then descend
+               onto it: each an alignment of the held die's image point with the die's
+               (re-measured after every step), by moves that keep the tool's world
+               orientation (Primitives.hold_align; the reach is checked first)
+    turn       the die's yaw (mod 90°, corrected for the line of sight) by the flange joint
+    grip       then turn back and lift straight up
+    to_place   level 0: the taught place (hover, then down, on the servo);
+               level n: where the die below was let go, one edge higher (hover, then down
+               to a small clearance): the die below is partly hidden from the cameras by
+               the gripper above it, and a released die falls straight
+    release    open, lift straight up, check that the die just placed is seen there.
 
 Before any motion, every die the job will take is found and checked for reach
 (``OBJECT_NOT_FOUND``, ``TARGET_UNREACHABLE``).
