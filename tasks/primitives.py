@@ -412,10 +412,19 @@ class Primitives:
             den += v.top_area_px
         return num / den
 
-    async def check_reach(self, goal: FloatArray, what: str) -> None:
+    async def check_reach(
+        self,
+        goal: FloatArray,
+        what: str,
+        *,
+        held_at: tuple[TaughtGrasp, FloatArray] | None = None,
+    ) -> None:
         """Refuse a goal before any motion towards it when the cell's own measurements say
         it is out of reach: the marker would leave a camera's image, or the joint motion
         J predicts (q + J⁺·ΔA) exceeds the joint limits or the range J can be trusted in.
+        With ``held_at`` (the grasp, and where the held die's centre is to be seen, (k, 2)
+        px), the motion predicted is the orientation-holding one that gets it there
+        (:meth:`hold_align`'s first step, uncut).
 
         Raises:
             TargetUnreachable: naming ``what`` and why.
@@ -433,6 +442,12 @@ class Primitives:
         start = control.affine_pose(cal.reference, await self.find_gripper())
         aim = control.affine_pose(cal.reference, goal)
         dq = cal.estimate.pinv @ (aim - start)  # J's first-order prediction
+        if held_at is not None:
+            grasp, point = held_at
+            marker = await self.find_gripper()
+            err = (point - self.held(grasp, marker, True)).reshape(-1)
+            coef, *_ = np.linalg.lstsq(self.held_jacobian(grasp, marker), err, rcond=None)
+            dq = HOLD_DIRECTIONS @ coef
         q = (await rt.robot.state()).q
         worst = float(np.max(np.abs(dq)))
         if worst > MAX_JOINT_STEP_RAD:

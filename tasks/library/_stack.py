@@ -141,13 +141,17 @@ async def stack(
     chosen = free[:count]
     for d in chosen:  # before any motion: every die the job takes must be in reach
         hover = p.determine_affine_transformation(gripper, d, grasp, above_edges=HOVER_EDGES)
-        await p.check_reach(hover, f"{d.label} ({d.color})")
+        await p.check_reach(
+            hover, f"{d.label} ({d.color})", held_at=(grasp, (await p.above(d, HOVER_EDGES))([]))
+        )
     placed: list[PlacedReport] = []
     top: np.ndarray | None = None  # (k, 2) px: where the tower's top die was let go
     for level, die in enumerate(chosen):
         label = die.label
         hover = p.determine_affine_transformation(gripper, die, grasp, above_edges=HOVER_EDGES)
-        await p.check_reach(hover, f"{label} ({die.color})")
+        await p.check_reach(
+            hover, f"{label} ({die.color})", held_at=(grasp, (await p.above(die, HOVER_EDGES))([]))
+        )
         # Every move near a die holds the tool's world orientation (vertical, at the taught
         # yaw): see HOLD_DIRECTIONS. Approach high, hover, measure again, descend.
         await p.hold_align(
