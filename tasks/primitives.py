@@ -22,19 +22,27 @@ under weak perspective. It does not hold for the die's *rotation*: the die's top
 horizontal and the marker vertical, so a yaw of the die turns its top-face image but
 foreshortens the marker's. So:
 
-1. translation: the goal puts the point the held die's top centre would take, A(c₀) with
-   A the affine map M_g → M of the marker's image, onto the die's top centre c (plus a
-   hover height of vertical edges): :func:`grasp_goal`, :func:`held_point`;
-2. rotation: the die's yaw relative to the taught die, modulo 90°, in its own plane, from
+1. translation, by moves that keep the tool's orientation in the world: the servo holds
+   the marker's taught *look*, and a die 0.6 m from the taught one is seen along a line of
+   sight turned ~12°, so the tool would turn and tilt with it (grasps 8-12 mm off). Near a
+   die the job moves along :data:`HOLD_DIRECTIONS` instead, the joint directions that
+   translate the tool without turning it (from which axes of the arm are parallel, no
+   length), with J giving how each moves the images (:meth:`Primitives.hold_align`);
+2. where the held die is: the taught die's centre is a 3-D offset from the marker, fixed
+   in the tool. The marker's affine map carries its parts in the plate but not the part
+   along the plate's normal, whose image turns with the line of sight. Under weak
+   perspective the image of the plate's normal follows from those of its two axes (rows of
+   a rotation): :func:`marker_basis`; the offset is fitted once, common to the cameras, at
+   the teaching (:func:`tool_offset`), and seen from today's lines of sight after;
+3. the aim: the die's centre (its silhouette's centroid), raised by its vertical edges for
+   the hover via points (Fig. 4.15): approach high, hover, measure again, descend;
+4. rotation: the die's yaw relative to the taught die, modulo 90°, in its own plane, from
    the 2×2 linear part of the map between the two top-face images (a conjugate of a planar
    rotation, trace 2·cosθ; of the 4 cyclic corner correspondences the one with the
-   smallest |θ|): :func:`relative_yaw`. It is applied through the joint that turns the
-   tool about its vertical axis, the flange joint (J6), which leaves the tool centre point
-   in place, so the translation found before still holds after it;
-3. the hover above the die is a via point: there the die is measured against the gripper
-   again (the gripper is near it, so the transfer's perspective error is small), the
-   straight-down vector to the grasp taken, the yaw applied, and the gripper descends
-   (Fig. 4.15).
+   smallest |θ|): :func:`relative_yaw`, plus the turn of the line of sight between the two
+   dice (:func:`sight_azimuth`: the tool kept its world orientation, so the image angle
+   alone is off by that turn). It is applied through the flange joint (J6) at the grasp
+   height, which leaves the tool centre point in place.
 
 Units: pixels, radians, seconds. Camera order: the active calibration's.
 """
@@ -44,6 +52,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel
@@ -69,21 +78,28 @@ __all__ = [
     "TaughtGrasp",
     "grasp_goal",
     "held_point",
+    "marker_basis",
     "relative_yaw",
+    "tool_offset",
 ]
 
 ProgressFn = Callable[..., None]
 
 HOVER_EDGES = 2.0  # the hover via point: this many die edges above the grasp
-CORRECT_PX = 0.3  # at the hover, a mismatch above this (px) is corrected before descending
 YAW_JOINT = 5  # J6, the flange joint: turns the tool about its own (vertical) axis
-SIGHT_CORRECTION = False  # see die_yaw: measured, it made the grasps no better
-# Off: the servo keeps the marker's look (as taught), which turns and tilts the tool with
-# the line of sight (12° at a die 0.6 m from the taught one). On (experimental, one run
-# only): moves keep the tool's orientation in the world (translation_step) and the tool is
-# turned by the sight line's turn (Primitives.sight_turn); that run grasped the far die
-# 3.6 mm off and 2.3° from square, but the suite's tests were not rerun on it.
-HOLD_WORLD_ORIENTATION = False
+# Joint directions (6, 3) that translate the tool without turning it, for an arm of the
+# IRB2000's family (J1 vertical; J2, J3 and J5 about parallel horizontal axes; J6 along the
+# tool) with the tool pointing down and J4 at 0: the tilt is q2 + q3 + q5 and the turn about
+# the vertical q1 − q6, so (dq1 = dq6), (dq2 = −dq5) and (dq3 = −dq5) keep both. Only the
+# axes' parallelism, no length: the cell stays uncalibrated, and J (measured) says how each
+# direction moves the images. Moves along them hold the tool's world orientation exactly,
+# however rough J is far from where it was measured; the servo instead holds the marker's
+# taught look, which turns and tilts the tool with the line of sight.
+HOLD_DIRECTIONS: FloatArray = np.array(
+    [[1, 0, 0, 0, 0, 1], [0, 1, 0, 0, -1, 0], [0, 0, 1, 0, -1, 0]], dtype=float
+).T
+HOLD_TOL_PX = 0.25  # an orientation-holding alignment stops within this (px, worst camera)
+HOLD_MAX_STEP_RAD = math.radians(20.0)  # a longer first-order step is cut to this
 _NO_TURN_RAD = math.radians(0.2)  # a smaller turn is not worth a jog
 _SIM_FOV_DEG = 30.0  # a simulated camera's field of view when its config gives none
 MAX_JOINT_STEP_RAD = math.radians(50.0)  # beyond this, J's linear prediction is not trusted
@@ -251,21 +267,41 @@ def cos_elevation(corners: FloatArray, edge: FloatArray) -> float:
     return max(0.05, min(1.0, float(np.linalg.norm(edge)) / max(side, 1e-9)))
 
 
-def translation_step(jac: FloatArray, delta: FloatArray) -> FloatArray:
-    """The joint step (6,) rad that makes the marker's image translation and dilation of
-    ``delta`` (6k algebra coordinates) as nearly as it can while its image rotation and
-    shears do not change: under weak perspective a pure translation of the tool changes
-    only those, so the tool keeps its orientation in the world (J's null space of the
-    shape rows), instead of keeping its look from a line of sight that has turned."""
-    k = jac.shape[0] // 6
-    shape = [6 * c + r for c in range(k) for r in (2, 4, 5)]
-    place = [6 * c + r for c in range(k) for r in (0, 1, 3)]
-    _, _, vt = np.linalg.svd(jac[shape])
-    # the 3 joint directions that change the shape least: the tool's translations (the 3
-    # others turn it); with perspective in J they change it a little, not exactly nil
-    null = vt[3:].T
-    coef, *_ = np.linalg.lstsq(jac[place] @ null, delta[place], rcond=None)
-    out: FloatArray = null @ coef
+def marker_basis(layout: FloatArray, marker: FloatArray) -> FloatArray:
+    """The images (2, 3) px per layout unit of the marker's three axes, for one camera:
+    x (right) and y (down) in the plate, from the affine fit of the dot ``layout`` (4, 2) to
+    the dots' image ``marker`` (4, 2), and z = x × y, the plate's normal (into it).
+
+    Weak perspective: the 2×3 image of a frame's unit axes is s times two orthonormal rows
+    of a rotation, so the third column follows from the first two, up to the sign that
+    tells a plate seen from above from one seen from below; the cameras look down on the
+    table, so the plate's downward axis points away from them (the camera's z component of
+    layout y is positive). The normal is the part of the die's offset from the marker that
+    the dots' affine map does not carry when the line of sight turns (the grasp was off by
+    ~10 mm at a die 0.6 m from the taught one)."""
+    ref = layout - layout.mean(axis=0)
+    sol, *_ = np.linalg.lstsq(ref, marker - marker.mean(axis=0), rcond=None)
+    lin = sol.T  # image = lin @ layout (centred)
+    p, q = lin[0], lin[1]
+    pp, qq, pq = float(p @ p), float(q @ q), float(p @ q)
+    det = float(np.linalg.det(lin))
+    t = 0.5 * (pp + qq + math.sqrt(max((pp + qq) ** 2 - 4.0 * det * det, 0.0)))
+    c1 = math.sqrt(max(t - pp, 0.0))
+    c2 = -pq / c1 if c1 > 1e-9 * math.sqrt(t) else math.sqrt(max(t - qq, 0.0))
+    if c1 * lin[1, 0] - lin[0, 0] * c2 < 0:
+        c1, c2 = -c1, -c2
+    out: FloatArray = np.column_stack([lin, [c1, c2]])
+    return out
+
+
+def tool_offset(layout: FloatArray, marker: FloatArray, center: FloatArray) -> FloatArray:
+    """The held die's centre relative to the marker's centroid (3,), in the marker's axes
+    (:func:`marker_basis`, layout units), common to every camera: the least-squares fit of
+    the taught images, marker (k, 4, 2) and the die's centre (k, 2)."""
+    a = np.concatenate([marker_basis(layout, m) for m in marker])
+    b = np.concatenate([center[i] - marker[i].mean(axis=0) for i in range(len(marker))])
+    coef, *_ = np.linalg.lstsq(a, b, rcond=None)
+    out: FloatArray = coef
     return out
 
 
@@ -345,7 +381,7 @@ class Primitives:
         del gripper  # the goal is absolute: the servo starts from wherever the gripper is
         return np.stack(out)
 
-    def die_yaw(self, die: Die, grasp: TaughtGrasp) -> float:
+    def die_yaw(self, die: Die, grasp: TaughtGrasp, *, sight: bool = True) -> float:
         """The flange-joint turn (rad) that squares the gripper to ``die`` as it was to the
         taught die: the die's yaw relative to the taught die's, modulo 90°.
 
@@ -362,7 +398,7 @@ class Primitives:
         for i, cam in enumerate(self.cameras):
             v = die.views[cam]
             theta, _ = relative_yaw(grasp.corners[i], v.corners)
-            if SIGHT_CORRECTION:
+            if sight:
                 f = focal_px(self.rt, cam)
                 if f is not None and v.edge is not None:
                     w, h = self.rt.cameras[cam].resolution
@@ -376,31 +412,19 @@ class Primitives:
             den += v.top_area_px
         return num / den
 
-    def sight_turn(self, die: Die, grasp: TaughtGrasp) -> float:
-        """The flange-joint turn (rad) by which the line of sight to ``die`` is turned from
-        the one to the taught die (perspective, :func:`sight_azimuth`), averaged over the
-        cameras: turned by it, the tool is seen from the same side as when it was taught,
-        so the taught image relation between the marker and the held die holds again."""
-        num = den = 0.0
-        for i, cam in enumerate(self.cameras):
-            v = die.views[cam]
-            f = focal_px(self.rt, cam)
-            if f is None or v.edge is None:
-                continue
-            w, h = self.rt.cameras[cam].resolution
-            c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
-            a0 = sight_azimuth(
-                grasp.center[i], f, c, cos_elevation(grasp.corners[i], grasp.edge[i])
-            )
-            a1 = sight_azimuth(v.centroid, f, c, cos_elevation(v.corners, v.edge))
-            num += v.top_area_px * (a1 - a0)
-            den += v.top_area_px
-        return num / den if den else 0.0
-
-    async def check_reach(self, goal: FloatArray, what: str) -> None:
+    async def check_reach(
+        self,
+        goal: FloatArray,
+        what: str,
+        *,
+        held_at: tuple[TaughtGrasp, FloatArray] | None = None,
+    ) -> None:
         """Refuse a goal before any motion towards it when the cell's own measurements say
         it is out of reach: the marker would leave a camera's image, or the joint motion
         J predicts (q + J⁺·ΔA) exceeds the joint limits or the range J can be trusted in.
+        With ``held_at`` (the grasp, and where the held die's centre is to be seen, (k, 2)
+        px), the motion predicted is the orientation-holding one that gets it there
+        (:meth:`hold_align`'s first step, uncut).
 
         Raises:
             TargetUnreachable: naming ``what`` and why.
@@ -418,6 +442,12 @@ class Primitives:
         start = control.affine_pose(cal.reference, await self.find_gripper())
         aim = control.affine_pose(cal.reference, goal)
         dq = cal.estimate.pinv @ (aim - start)  # J's first-order prediction
+        if held_at is not None:
+            grasp, point = held_at
+            marker = await self.find_gripper()
+            err = (point - self.held(grasp, marker, True)).reshape(-1)
+            coef, *_ = np.linalg.lstsq(self.held_jacobian(grasp, marker), err, rcond=None)
+            dq = HOLD_DIRECTIONS @ coef
         q = (await rt.robot.state()).q
         worst = float(np.max(np.abs(dq)))
         if worst > MAX_JOINT_STEP_RAD:
@@ -488,19 +518,14 @@ class Primitives:
         est = j or cal.estimate
         now = control.affine_pose(cal.reference, await self.find_gripper())
         aim = control.affine_pose(cal.reference, wanted)
-        if HOLD_WORLD_ORIENTATION:
-            dq = translation_step(est.jacobian, aim - now)
-        else:
-            dq = est.pinv @ (aim - now)  # J's weighted least squares over all modes
+        dq = est.pinv @ (aim - now)  # J's weighted least squares over all modes
         return control.pose_points(cal.reference, now + est.jacobian @ dq)
 
     async def shift(self, delta: FloatArray, time_s: float, *, step: str, die: str | None) -> None:
         """Translate the marker's image by ``delta`` (k, 2) px from where it is now: a
         straight line of the tool (a pure translation moves every attached point alike)."""
         now = await self.find_gripper()
-        await self.move(
-            now, now + delta[:, None, :], time_s, step=step, die=die, project=HOLD_WORLD_ORIENTATION
-        )
+        await self.move(now, now + delta[:, None, :], time_s, step=step, die=die, project=False)
 
     async def turn(self, angle: float, *, die: str | None) -> None:
         """Turn the tool about its own axis by ``angle`` (rad) with the flange joint."""
@@ -539,8 +564,15 @@ class Primitives:
 
     # --- composite: approach a die and grasp it ----------------------------------------
 
-    def held(self, grasp: TaughtGrasp, marker: FloatArray) -> FloatArray:
-        """Where the held die's top centre appears now (k, 2) px."""
+    def held(self, grasp: TaughtGrasp, marker: FloatArray, seen: bool = False) -> FloatArray:
+        """Where the held die's centre appears now (k, 2) px. With ``seen``, the taught
+        3-D offset from the marker (:func:`tool_offset`) is seen along today's lines of
+        sight (:func:`marker_basis`); without, the taught image offset is carried by the
+        marker's affine map (right for short moves only: it misses the plate's normal)."""
+        if seen:
+            layout = np.asarray(self.rt.config.tracker.marker.dots, dtype=float)
+            coef = tool_offset(layout, grasp.marker, grasp.center)
+            return np.stack([m.mean(axis=0) + marker_basis(layout, m) @ coef for m in marker])
         return np.stack(
             [
                 held_point(grasp.marker[i], grasp.center[i], marker[i])
@@ -548,44 +580,103 @@ class Primitives:
             ]
         )
 
-    async def align(
+    async def up(self, die: Die) -> FloatArray:
+        """The image (k, 2) px of one of ``die``'s edges straight up, alike in every camera:
+        the marker's downward axis (:func:`marker_basis`; the plate is vertical), scaled to
+        the die's vertical edges averaged over the cameras. Each camera's edge alone is
+        measured a little short, and not alike, so raised points built from them would be
+        seen at different heights by the two cameras, a goal no motion meets."""
+        layout = np.asarray(self.rt.config.tracker.marker.dots, dtype=float)
+        marker = await self.find_gripper()
+        down = np.stack([marker_basis(layout, m)[:, 1] for m in marker])
+        ratio = np.mean(
+            [
+                np.linalg.norm(edge_of(die, c)) / np.linalg.norm(down[i])
+                for i, c in enumerate(self.cameras)
+            ]
+        )
+        out: FloatArray = -float(ratio) * down
+        return out
+
+    async def above(self, target: Die, edges: float) -> Callable[[list[Die]], FloatArray]:
+        """The aim (k, 2) px ``edges`` die edges (:meth:`up`) above ``target``'s centre,
+        from its view before the approach (the fingers hide part of it near the grasp)."""
+        tops = np.stack([target.views[c].centroid for c in self.cameras])
+        out: FloatArray = tops + edges * await self.up(target)
+
+        def aim(dice: list[Die]) -> FloatArray:
+            return out
+
+        return aim
+
+    def held_jacobian(
+        self, grasp: TaughtGrasp, marker: FloatArray, seen: bool = True
+    ) -> FloatArray:
+        """How the held die's top centre moves in the images (2k, 3) px/rad along the
+        orientation-holding joint directions (:data:`HOLD_DIRECTIONS`), from J: each
+        direction's predicted marker motion, carried to the held point."""
+        cal = self.rt._active_calibration()
+        now = control.affine_pose(cal.reference, marker)
+        base = self.held(grasp, marker, seen).reshape(-1)
+        eps = 1e-3
+        cols = []
+        for n in HOLD_DIRECTIONS.T:
+            moved = control.pose_points(cal.reference, now + eps * (cal.estimate.jacobian @ n))
+            cols.append((self.held(grasp, moved, seen).reshape(-1) - base) / eps)
+        return np.stack(cols, axis=1)
+
+    async def hold_align(
         self,
         grasp: TaughtGrasp,
-        target: Die,
-        edges: float,
-        time_s: float,
+        aim: Callable[[list[Die]], FloatArray],
         *,
         step: str,
-        die: str,
-        tries: int = 3,
+        die: str | None,
+        tries: int = 6,
+        tol_px: float = HOLD_TOL_PX,
+        seen: bool = True,
     ) -> float:
-        """Measure the target die against the gripper and move until the held die's top
-        centre lies ``edges`` die edges above the target's top centre (each move a straight
-        shift, at most ``tries``); returns the mismatch left (px, worst camera).
-
-        This is "measure the die against the gripper again": near the die the transfer's
-        perspective error is small, and each correction is short."""
+        """Bring the held die's top centre onto ``aim(dice)`` (k, 2) px, re-measured before
+        each step, by joint moves along :data:`HOLD_DIRECTIONS`: a translation of the tool
+        that keeps its world orientation (vertical, at the taught yaw). Each step is J's
+        least-squares solution for the mismatch (4 equations with two cameras, 3 unknowns),
+        cut to :data:`HOLD_MAX_STEP_RAD`, J's image gain refined by Broyden's update after
+        each step (J was measured at the calibration pose); at most ``tries`` steps.
+        Returns the mismatch left (px, worst camera), also recorded as the move's residual."""
+        self.progress(step, die=die)
+        t0 = self.rt.clock.now()
         worst = math.inf
-        for _ in range(tries + 1):
-            dice = await self.find_dice()
-            target = next((d for d in dice if d.label == target.label), target)
+        gain: FloatArray | None = None
+        last: tuple[Any, Any] | None = None  # (held, coefficients) of the step
+        for k in range(tries + 1):
+            dice = await self.find_dice() if k else self.rt.dice_view.dice()
             marker = await self.find_gripper()
-            held = self.held(grasp, marker)
-            tops = np.stack([target.views[c].centroid for c in self.cameras])
-            ups = np.stack([_up(edge_of(target, c)) for c in self.cameras])
-            err = tops + edges * ups - held
-            worst = float(np.max(np.linalg.norm(err, axis=1)))
-            if worst <= CORRECT_PX or tries == 0:
+            held = self.held(grasp, marker, seen).reshape(-1)
+            if gain is None:
+                gain = self.held_jacobian(grasp, marker, seen)
+            elif last is not None:
+                # Broyden's update from the motion just seen: J was measured elsewhere
+                dy, dc = held - last[0], last[1]
+                gain = gain + np.outer(dy - gain @ dc, dc) / float(dc @ dc)
+            err = aim(dice).reshape(-1) - held
+            worst = float(np.max(np.linalg.norm(err.reshape(-1, 2), axis=1)))
+            if worst <= tol_px or k == tries:
                 break
-            tries -= 1
-            await self.move(
-                marker,
-                marker + err[:, None, :],
-                time_s,
+            coef, *_ = np.linalg.lstsq(gain, err, rcond=None)
+            big = float(np.max(np.abs(HOLD_DIRECTIONS @ coef)))
+            if big > HOLD_MAX_STEP_RAD:
+                coef = coef * (HOLD_MAX_STEP_RAD / big)
+            last = (held, np.asarray(coef, dtype=float))
+            await self.rt.jog_now(None, [math.degrees(x) for x in HOLD_DIRECTIONS @ coef])
+        self.moves.append(
+            MoveReport(
                 step=step,
                 die=die,
-                project=HOLD_WORLD_ORIENTATION,
+                residual_px=worst,
+                duration_s=self.rt.clock.now() - t0,
+                state="succeeded",
             )
+        )
         return worst
 
 
