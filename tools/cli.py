@@ -139,11 +139,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser(
         "demo",
-        help="on the simulated cell over the REST API: servo (default) calibrates, teaches "
-        "and servos back; tower stacks three dice (issue #12: it does not stand yet)",
+        help="on the simulated cell over the REST API: tower (default) stacks three dice; "
+        "servo calibrates, teaches and servos back",
     )
     demo.add_argument(
-        "which", nargs="?", choices=["servo", "tower"], default="servo", help="which demo"
+        "which", nargs="?", choices=["tower", "servo"], default="tower", help="which demo"
     )
     demo.add_argument("--config", metavar="F", help="cell YAML file (default: built-in cell)")
     demo.add_argument("--viewer", action="store_true", help="spawn a Rerun viewer")

@@ -70,9 +70,9 @@ def test_an_empty_gripper_is_measured_against_the_die_nearest_it() -> None:
 def test_the_command_line_has_the_tower_and_the_servo_demos() -> None:
     parser = build_parser()
     args = parser.parse_args(["demo"])
-    assert (args.which, args.viewer, args.keep_serving) == ("servo", False, False)
-    args = parser.parse_args(["demo", "tower", "--config", "x.yaml"])
-    assert (args.which, args.config) == ("tower", "x.yaml")
+    assert (args.which, args.viewer, args.keep_serving) == ("tower", False, False)
+    args = parser.parse_args(["demo", "servo", "--config", "x.yaml"])
+    assert (args.which, args.config) == ("servo", "x.yaml")
     args = parser.parse_args(["demo", "--viewer", "--keep-serving"])
     assert args.viewer and args.keep_serving
     with pytest.raises(SystemExit):
