@@ -101,7 +101,6 @@ HOLD_DIRECTIONS: FloatArray = np.array(
 HOLD_TOL_PX = 0.25  # an orientation-holding alignment stops within this (px, worst camera)
 HOLD_MAX_STEP_RAD = math.radians(20.0)  # a longer first-order step is cut to this
 _NO_TURN_RAD = math.radians(0.2)  # a smaller turn is not worth a jog
-_SIM_FOV_DEG = 30.0  # a simulated camera's field of view when its config gives none
 MAX_JOINT_STEP_RAD = math.radians(50.0)  # beyond this, J's linear prediction is not trusted
 
 
@@ -681,20 +680,14 @@ class Primitives:
 
 
 def focal_px(rt: CellRuntime, camera: str) -> float | None:
-    """The camera's focal length (px) from its configured model (``focal_px``, or
-    ``fov_deg`` over the image height): a datasheet figure, not a hand-eye calibration;
-    None when the config gives neither."""
+    """The camera's focal length (px) from its configured model, where the camera's entry
+    has one (a simulated camera's ``focal_px`` or ``fov_deg``): a datasheet figure, not a
+    hand-eye calibration; None otherwise (the yaw then goes without the line-of-sight
+    correction)."""
     for cfg in rt.config.cameras:
-        if cfg.name != camera:
-            continue
-        f = getattr(cfg, "focal_px", None)
-        if f:
-            return float(f)
-        res = getattr(cfg, "resolution", None)
-        if res is None or not hasattr(cfg, "fov_deg"):
-            return None
-        fov = float(cfg.fov_deg or _SIM_FOV_DEG)
-        return float(res[1]) / 2.0 / math.tan(math.radians(fov) / 2.0)
+        if cfg.name == camera:
+            focal = getattr(cfg, "focal_length_px", None)
+            return float(focal()) if callable(focal) else None
     return None
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -15,24 +16,31 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return run_tower_demo(args.config, viewer=args.viewer, keep_serving=args.keep_serving)
 
 
-def _cmd_serve(args: argparse.Namespace) -> int:
-    from api.server import serve
+def _load_cell(path: str | None, command: str) -> Any:
+    """The config at ``path`` (None: the built-in cell), checked that this build can put
+    its parts together; None after printing the one-line problem as ``command``."""
     from cell.config import load_config
     from cell.core.errors import ConfigError
     from cell.runtime.build import check_buildable
 
     try:
-        config = load_config(args.config)
+        config = load_config(path)
     except ConfigError as err:
-        print(f"cell serve: {err.message}", file=sys.stderr)
-        return 2
+        print(f"{command}: {err.message}", file=sys.stderr)
+        return None
     try:
         check_buildable(config)
     except ConfigError as err:
-        where = args.config or "the built-in cell"
-        print(f"cell serve: {where}: {err.message}", file=sys.stderr)
-        return 2
-    return serve(config)
+        print(f"{command}: {path or 'the built-in cell'}: {err.message}", file=sys.stderr)
+        return None
+    return config
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from api.server import serve
+
+    config = _load_cell(args.config, "cell serve")
+    return 2 if config is None else serve(config)
 
 
 def _cmd_config_check(args: argparse.Namespace) -> int:
@@ -40,21 +48,8 @@ def _cmd_config_check(args: argparse.Namespace) -> int:
 
     import yaml
 
-    from cell.config import load_config
-    from cell.core.errors import ConfigError
-    from cell.runtime.build import check_buildable
-
-    try:
-        config = load_config(args.file)
-    except ConfigError as err:
-        print(f"cell config check: {err.message}", file=sys.stderr)
-        return 2
-    try:
-        check_buildable(config)
-    except ConfigError as err:
-        print(
-            f"cell config check: {args.file or 'the built-in cell'}: {err.message}", file=sys.stderr
-        )
+    config = _load_cell(args.file, "cell config check")
+    if config is None:
         return 2
     data = config.model_dump(mode="json")
     if data["api"]["token"] is not None:

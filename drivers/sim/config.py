@@ -48,6 +48,10 @@ CELL_ONLY_KEYS: Final = frozenset(
     {"control", "calibration", "safety", "tracker", "api", "telemetry", "store"}
 )
 
+DEFAULT_FOV_DEG: Final = 30.0
+"""A simulated camera's vertical field of view when its entry gives neither it nor a focal
+length (deg)."""
+
 COLOURS: Final[dict[str, tuple[float, float, float]]] = {
     "red": (0.85, 0.08, 0.08),
     "green": (0.10, 0.65, 0.20),
@@ -192,10 +196,17 @@ class CameraConfig(Section):
         pos = orbit_position(np.array(self.target()), self.distance, self.azimuth, self.elevation)
         return (float(pos[0]), float(pos[1]), float(pos[2]))
 
+    def focal_length_px(self) -> float:
+        """The focal length (px): ``focal_px``, or from ``fov_deg`` (default 30°) over the
+        image height."""
+        return self.focal_px or PinholeCamera.focal_from_fov(
+            self.fov_deg or DEFAULT_FOV_DEG, self.resolution[1]
+        )
+
     def pinhole(self) -> PinholeCamera:
         """The ideal pinhole camera this entry describes."""
         w, h = self.resolution
-        f = self.focal_px or PinholeCamera.focal_from_fov(self.fov_deg or 30.0, h)
+        f = self.focal_length_px()
         pose = look_at_pose(np.array(self.eye()), np.array(self.target()))
         return PinholeCamera(w, h, f, (w - 1) / 2.0, (h - 1) / 2.0, pose)
 
@@ -261,7 +272,7 @@ class TableConfig(Section):
 def _default_cameras() -> list[CameraConfig]:
     common: dict[str, Any] = {
         "look_at": (0.9, 0.0, 0.8),
-        "fov_deg": 30.0,
+        "fov_deg": DEFAULT_FOV_DEG,
         "resolution": (640, 480),
         "rate_hz": 30.0,
     }
