@@ -57,9 +57,18 @@ def test_a_replayed_cell_refuses_motion_with_a_clear_code(
 
 
 def test_a_replayed_cell_tracks_and_its_ending_recording_is_a_camera_fault(srv: Server) -> None:
+    def settled(st: dict[str, object]) -> bool:
+        # both recordings ended, and each one's last frame has left the tracker (the end
+        # of one camera is reported while the other's last frame may still be in flight)
+        cams = st["cameras"]
+        assert isinstance(cams, dict)
+        return bool(st["faults"]) and all(
+            c["frames"] + c["dropped_frames"] == FRAMES and c["fault"] for c in cams.values()
+        )
+
     deadline = time.monotonic() + 10.0
     status = srv.get("/status").json()
-    while not status["faults"] and time.monotonic() < deadline:
+    while not settled(status) and time.monotonic() < deadline:
         time.sleep(0.1)
         status = srv.get("/status").json()
     for name in ("left", "right"):
