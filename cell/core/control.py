@@ -178,20 +178,36 @@ class AffinePoseMeter:
         refc = ref - self._centres[:, None, :]
         scatter = np.einsum("kni,knj->kij", refc, refc)
         self._gain = np.einsum("kni,kij->knj", refc, np.linalg.inv(scatter))
-        self._mats = np.zeros((self.k, 3, 3))
-        self._mats[:, 2, 2] = 1.0
+        # The hot path works on plain floats: per camera the gain's rows (g_n0, g_n1) and
+        # the reference centroid, and 1/N for the current centroid.
+        self._plain = [
+            (g.tolist(), float(c[0]), float(c[1]))
+            for g, c in zip(self._gain, self._centres, strict=True)
+        ]
+        self._inv_n = 1.0 / ref.shape[1]
 
     def __call__(self, points: ArrayLike) -> FloatArray:
         """The stacked affine pose (6k,) of ``points`` (k, N, 2) against the reference."""
         pts = np.asarray(points, dtype=np.float64)
         if pts.shape != self.reference.shape:
             raise AffineError(f"expected points of shape {self.reference.shape}, got {pts.shape}")
-        if not np.isfinite(pts).all():
-            raise AffineError("the marker points contain NaN or infinite values")
-        mats = self._mats.copy()
-        mats[:, :2, :2] = np.matmul(pts.transpose(0, 2, 1), self._gain)
-        mats[:, :2, 2] = pts.mean(axis=1) - self._centres
-        return np.concatenate([lie.log(m) for m in mats])
+        out: list[float] = []
+        inv_n = self._inv_n
+        for cam, (gain, cx, cy) in zip(pts.tolist(), self._plain, strict=True):
+            # M = Qᵀ·gain (2×2) and the centroid shift, summed by hand: numpy's per-call
+            # overhead would be most of the cost for 4 dots.
+            m00 = m01 = m10 = m11 = sx = sy = 0.0
+            for (x, y), (g0, g1) in zip(cam, gain, strict=True):
+                m00 += x * g0
+                m01 += x * g1
+                m10 += y * g0
+                m11 += y * g1
+                sx += x
+                sy += y
+            if not math.isfinite(m00 + m01 + m10 + m11 + sx + sy):
+                raise AffineError("the marker points contain NaN or infinite values")
+            out.extend(lie.log_parts(m00, m01, m10, m11, sx * inv_n - cx, sy * inv_n - cy))
+        return np.array(out, dtype=np.float64)
 
 
 def pose_points(reference_points: ArrayLike, pose: ArrayLike) -> FloatArray:

@@ -27,7 +27,6 @@ Errors::
 
 from __future__ import annotations
 
-import cmath
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -43,11 +42,13 @@ __all__ = [
     "between",
     "compose",
     "exp",
+    "exp_parts",
     "fit",
     "hat",
     "interpolate",
     "inverse",
     "log",
+    "log_parts",
     "stack_between",
     "stack_compose",
     "stack_exp",
@@ -75,15 +76,20 @@ GENERATORS: FloatArray = np.array(
 )
 GENERATORS.setflags(write=False)
 
-# Below this |δ| (δ = N², N the traceless part of the linear block) the closed forms lose
-# digits to cancellation, so a power series in δ takes over.
-_SERIES_DELTA = 1e-2
-_SERIES_TERMS = 7
 # A point set whose RMS spread across its best-fit line is below this fraction of its
 # spread along it is treated as collinear: the fitted shear/scale would be noise.
 _COLLINEAR_RATIO = 1e-3
 _LAST_ROW_TOL = 1e-9
-_INV_FACT = tuple(1.0 / math.factorial(n) for n in range(2 * _SERIES_TERMS + 2))
+# Below this |δ| (δ = N², N the traceless part of the linear block) the divided difference
+# in the translation block's closed form loses digits to cancellation, so a power series
+# in δ takes over (see _phi_coeffs).
+_PHI_SERIES_DELTA = 1e-4
+_PHI_MOMENTS = 8
+# g_7's series coefficients 1/(k!·(8 + k)), highest first, cut at 6, 9, 13 and 19 terms.
+_G7_HORNER = tuple(
+    tuple(1.0 / (math.factorial(k) * (8 + k)) for k in range(n - 1, -1, -1)) for n in (6, 9, 13, 19)
+)
+_INV_FACT = tuple(1.0 / math.factorial(n) for n in range(_PHI_MOMENTS))
 
 
 class AffineError(ValueError):
@@ -129,21 +135,34 @@ def vee(x: ArrayLike) -> FloatArray:
 
 def exp(v: ArrayLike) -> FloatArray:
     """The exponential map (eq. 3.7): algebra coordinates (6,) to a 3×3 affine matrix."""
-    t1, t2, r, s, h, g = _as_vec6(v)
+    m00, m01, tx, m10, m11, ty = exp_parts(*_as_vec6(v))
+    return np.array([[m00, m01, tx], [m10, m11, ty], [0.0, 0.0, 1.0]], dtype=np.float64)
+
+
+def exp_parts(
+    t1: float, t2: float, r: float, s: float, h: float, g: float
+) -> tuple[float, float, float, float, float, float]:
+    """:func:`exp` on plain floats, unchecked: the top two rows ``(a, b, tx, c, d, ty)``.
+
+    For the control loop's hot path (the trajectory's samples), where the coordinates are
+    known finite and numpy's per-call overhead would be most of the cost.
+    """
     # Linear block L = s·I + N, with N traceless and N² = δ·I.
     n01, n10 = g - r, g + r
     delta = h * h + n01 * n10
     e = math.exp(s)
     c, k = _cosh_sinhc(delta)
-    m00 = e * (c + k * h)
-    m01 = e * k * n01
-    m10 = e * k * n10
-    m11 = e * (c - k * h)
+    ek = e * k
     # Translation block: V·t with V = ∫₀¹ e^{uL} du = c0·I + c1·N.
     c0, c1 = _phi_coeffs(s, delta)
-    tx = (c0 + c1 * h) * t1 + c1 * n01 * t2
-    ty = c1 * n10 * t1 + (c0 - c1 * h) * t2
-    return np.array([[m00, m01, tx], [m10, m11, ty], [0.0, 0.0, 1.0]], dtype=np.float64)
+    return (
+        e * c + ek * h,
+        ek * n01,
+        (c0 + c1 * h) * t1 + c1 * n01 * t2,
+        ek * n10,
+        e * c - ek * h,
+        c1 * n10 * t1 + (c0 - c1 * h) * t2,
+    )
 
 
 def log(a: ArrayLike) -> FloatArray:
@@ -155,11 +174,19 @@ def log(a: ArrayLike) -> FloatArray:
             eigenvalue of its linear part on the negative real axis, e.g. a 180° turn).
     """
     m = _as_affine(a)
-    a00, a01, a10, a11 = float(m[0, 0]), float(m[0, 1]), float(m[1, 0]), float(m[1, 1])
-    return _log_parts(a00, a01, a10, a11, float(m[0, 2]), float(m[1, 2]))
+    (a00, a01, t0), (a10, a11, t1) = m[:2].tolist()
+    return np.array(log_parts(a00, a01, a10, a11, t0, t1), dtype=np.float64)
 
 
-def _log_parts(a00: float, a01: float, a10: float, a11: float, t0: float, t1: float) -> FloatArray:
+def log_parts(
+    a00: float, a01: float, a10: float, a11: float, t0: float, t1: float
+) -> tuple[float, float, float, float, float, float]:
+    """:func:`log` on the top two rows of the matrix as plain floats, ``[[a00, a01, t0],
+    [a10, a11, t1]]``: the algebra coordinates (6) as a tuple.
+
+    The hot path's form (:class:`cell.core.control.AffinePoseMeter`, the trajectory's
+    samples); the last row is taken to be [0, 0, 1]. Raises ``AffineError`` as :func:`log`.
+    """
     det = a00 * a11 - a01 * a10
     scale = max(abs(a00), abs(a01), abs(a10), abs(a11))
     if not math.isfinite(det) or scale == 0.0 or abs(det) <= 1e-12 * scale * scale:
@@ -191,28 +218,22 @@ def _log_parts(a00: float, a01: float, a10: float, a11: float, t0: float, t1: fl
     vdet = v00 * v11 - v01 * v10
     tau0 = (v11 * t0 - v01 * t1) / vdet
     tau1 = (v00 * t1 - v10 * t0) / vdet
-    return np.array([tau0, tau1, r, s, h, g], dtype=np.float64)
+    return tau0, tau1, r, s, h, g
 
 
 def _log_beta(m: float, disc: float, det: float) -> float:
     """β with log M = ½ ln(det) I + β K, where M = m·I + K, K² = disc·I."""
-    if m > 0.0 and abs(disc) < _SERIES_DELTA * m * m:
-        # atanh(x)/x = Σ x^{2k}/(2k+1) in y = x² = disc/m², real for either sign of disc.
-        y = disc / (m * m)
-        acc, p = 0.0, 1.0
-        for k in range(_SERIES_TERMS):
-            acc += p / (2 * k + 1)
-            p *= y
-        return acc / m
+    # atanh and atan2 are accurate for small arguments, so atanh(x)/x and atan2(ω, m)/ω
+    # need no series near the identity.
     if disc > 0.0:
         root = math.sqrt(disc)
-        lo = m - root
-        if m <= 0.0 or lo <= 0.0:
+        if m <= 0.0 or m - root <= 0.0:
             raise AffineError(
                 "the affine matrix has no real principal logarithm: its linear part has a "
                 "negative eigenvalue (the marker image is flipped through a half turn)"
             )
-        return 0.5 * (math.log(m + root) - math.log(lo)) / root
+        # ½·ln((m + √disc)/(m − √disc))/√disc
+        return math.atanh(root / m) / root
     if disc < 0.0:
         omega = math.sqrt(-disc)
         return math.atan2(omega, m) / omega
@@ -226,19 +247,18 @@ def _log_beta(m: float, disc: float, det: float) -> float:
 
 
 def _cosh_sinhc(delta: float) -> tuple[float, float]:
-    """(cosh √δ, sinh √δ / √δ), continued analytically to δ < 0 (cos, sinc)."""
-    if abs(delta) < _SERIES_DELTA:
-        c, k, p = 0.0, 0.0, 1.0
-        for n in range(_SERIES_TERMS):
-            c += p * _INV_FACT[2 * n]
-            k += p * _INV_FACT[2 * n + 1]
-            p *= delta
-        return c, k
+    """(cosh √δ, sinh √δ / √δ), continued analytically to δ < 0 (cos, sinc).
+
+    cosh, sinh, cos and sin are accurate to the last bit for small arguments too, so the
+    ratios need no series.
+    """
     if delta > 0.0:
         root = math.sqrt(delta)
         return math.cosh(root), math.sinh(root) / root
-    root = math.sqrt(-delta)
-    return math.cos(root), math.sin(root) / root
+    if delta < 0.0:
+        root = math.sqrt(-delta)
+        return math.cos(root), math.sin(root) / root
+    return 1.0, 1.0
 
 
 def _g_moments(a: float, count: int) -> list[float]:
@@ -265,27 +285,62 @@ def _g_moments(a: float, count: int) -> list[float]:
     return out
 
 
-def _phi(z: complex) -> complex:
-    """φ(z) = (e^z − 1)/z, with φ(0) = 1."""
-    if abs(z) < 1e-3:
-        return 1.0 + z * (0.5 + z * (1.0 / 6.0 + z * (1.0 / 24.0 + z / 120.0)))
-    return (cmath.exp(z) - 1.0) / z
-
-
 def _phi_coeffs(a: float, delta: float) -> tuple[float, float]:
-    """(c0, c1) with ∫₀¹ e^{u(aI+N)} du = c0·I + c1·N, where N² = δ·I."""
-    if abs(delta) < _SERIES_DELTA:
-        # cosh(us) and sinh(us)/s expanded in δ = s², integrated against e^{au}.
-        g = _g_moments(a, 2 * _SERIES_TERMS)
-        c0, c1, p = 0.0, 0.0, 1.0
-        for n in range(_SERIES_TERMS):
-            c0 += p * g[2 * n] * _INV_FACT[2 * n]
-            c1 += p * g[2 * n + 1] * _INV_FACT[2 * n + 1]
-            p *= delta
-        return c0, c1
-    root = cmath.sqrt(delta)
-    fp, fm = _phi(a + root), _phi(a - root)
-    return (0.5 * (fp + fm)).real, ((fp - fm) / (2.0 * root)).real
+    """(c0, c1) with ∫₀¹ e^{u(aI+N)} du = c0·I + c1·N, where N² = δ·I.
+
+    With λ± = a ± √δ the eigenvalues of aI + N and φ(z) = (e^z − 1)/z, c0 is the mean of
+    φ(λ±) and c1 their divided difference. The closed forms below use expm1 and the
+    half-angle form of e^{iω} − 1, so φ itself never cancels; what is left is the divided
+    difference, whose relative error is about ε/|λ±| — below 1e-14 outside the series
+    region |δ| < 1e-4, where a 4-term series in δ takes over.
+    """
+    if delta >= _PHI_SERIES_DELTA:
+        root = math.sqrt(delta)
+        fp, fm = _phi_real(a + root), _phi_real(a - root)
+        return 0.5 * (fp + fm), (fp - fm) / (2.0 * root)
+    if delta <= -_PHI_SERIES_DELTA:
+        # φ(a ± iω) are conjugates: c0 = Re φ(a + iω), c1 = Im φ(a + iω)/ω.
+        w = math.sqrt(-delta)
+        cw, sw, sh = math.cos(w), math.sin(w), math.sin(0.5 * w)
+        re = math.expm1(a) * cw - 2.0 * sh * sh  # Re(e^{a+iω} − 1), without cancellation
+        im = math.exp(a) * sw
+        den = a * a - delta  # |a + iω|²
+        return (re * a + im * w) / den, (im * a - re * w) / (den * w)
+    # cosh(u√δ) and sinh(u√δ)/√δ expanded in δ, integrated against e^{au}: the next
+    # terms are below δ⁴/8! < 3e-21 relative.
+    g = _g_moments8(a)
+    c0 = g[0] + delta * (g[2] * 0.5 + delta * (g[4] * _INV_FACT[4] + delta * g[6] * _INV_FACT[6]))
+    c1 = g[1] + delta * (
+        g[3] * _INV_FACT[3] + delta * (g[5] * _INV_FACT[5] + delta * g[7] * _INV_FACT[7])
+    )
+    return c0, c1
+
+
+def _g_moments8(a: float) -> list[float]:
+    """g_0(a) … g_7(a), g_n(a) = ∫₀¹ uⁿ e^{au} du: :func:`_g_moments` for the series of
+    :func:`_phi_coeffs`, with the top moment's series in Horner form, unrolled."""
+    x = abs(a)
+    if not x < 1.0:
+        return _g_moments(a, _PHI_MOMENTS)
+    # g_7(a) = Σ_k a^k / (k!·(8 + k)); enough terms that the first one left out is < 1e-18.
+    coefs = _G7_HORNER[0 if x < 1e-3 else 1 if x < 0.03 else 2 if x < 0.25 else 3]
+    g7 = 0.0
+    for coef in coefs:
+        g7 = g7 * a + coef
+    ea = math.exp(a)
+    # The downward recurrence g_{n−1} = (e^a − a·g_n)/n, stable for |a| < 1.
+    g6 = (ea - a * g7) / 7.0
+    g5 = (ea - a * g6) / 6.0
+    g4 = (ea - a * g5) / 5.0
+    g3 = (ea - a * g4) / 4.0
+    g2 = (ea - a * g3) / 3.0
+    g1 = (ea - a * g2) / 2.0
+    return [ea - a * g1, g1, g2, g3, g4, g5, g6, g7]
+
+
+def _phi_real(x: float) -> float:
+    """φ(x) = (e^x − 1)/x for real x, with φ(0) = 1 (expm1 keeps it exact near 0)."""
+    return 1.0 if x == 0.0 else math.expm1(x) / x
 
 
 def fit(src: ArrayLike, dst: ArrayLike) -> AffineFit:

@@ -56,6 +56,8 @@ def check_joint_target(limits: SafetyLimits, q: FloatArray, what: str = "the tar
     if q.shape != (6,) or not np.isfinite(q).all():
         raise LimitViolation(f"{what} must be 6 finite joint values", joints=q.tolist())
     lo, hi = limits.safe_lower, limits.safe_upper
+    if ((q >= lo) & (q <= hi)).all():
+        return  # the usual case, checked in one pass (this runs every control tick)
     for i in range(6):
         if not lo[i] <= q[i] <= hi[i]:
             raise LimitViolation(
@@ -101,9 +103,11 @@ def limit_command(
     """
     v = (np.asarray(q_cmd, dtype=np.float64) - q_now) / h
     dv_max = limits.max_accel * h
-    v_lim = np.clip(v, v_prev - dv_max, v_prev + dv_max)
-    v_lim = np.clip(v_lim, -limits.max_speed, limits.max_speed)
-    limited = bool(np.any(np.abs(v_lim - v) > 1e-12))
+    # np.minimum/np.maximum: the same clamp as np.clip at a fraction of its call overhead
+    # (this runs every control tick).
+    v_lim = np.minimum(np.maximum(v, v_prev - dv_max), v_prev + dv_max)
+    v_lim = np.minimum(np.maximum(v_lim, -limits.max_speed), limits.max_speed)
+    limited = bool((np.abs(v_lim - v) > 1e-12).any())
     q = q_now + v_lim * h
     check_joint_target(limits, q, what="the controller's next set-point")
     return CommandCheck(q=q, velocity=v_lim, limited=limited)

@@ -90,12 +90,22 @@ def split_duration(total_s: float, shares: Sequence[float | None]) -> list[float
     return [total_s * f for f in fractions]
 
 
+_Six = tuple[float, float, float, float, float, float]
+
+
 @dataclass(frozen=True)
 class _Segment:
     t0: float
     duration: float
     starts: tuple[FloatArray, ...]  # per camera, the 3×3 start matrix
     directions: tuple[FloatArray, ...]  # per camera, ξ (6,)
+    # The same as plain floats for sample(): per camera (ξ, the start's top two rows).
+    plain: tuple[tuple[_Six, _Six], ...]
+
+
+def _six(v: list[float]) -> _Six:
+    a, b, c, d, e, f = v
+    return a, b, c, d, e, f
 
 
 class AffineTrajectory:
@@ -164,7 +174,11 @@ class AffineTrajectory:
                     ) from exc
                 starts.append(a)
                 dirs.append(xi)
-            self._segments.append(_Segment(t, float(durs[j]), tuple(starts), tuple(dirs)))
+            plain = tuple(
+                (_six(xi.tolist()), _six(a[:2].ravel().tolist()))
+                for a, xi in zip(starts, dirs, strict=True)
+            )
+            self._segments.append(_Segment(t, float(durs[j]), tuple(starts), tuple(dirs), plain))
             t += float(durs[j])
         self._t_starts = [s.t0 for s in self._segments]
         self.duration = t
@@ -238,18 +252,33 @@ class AffineTrajectory:
         return j, profile_value(self.profile, (t - seg.t0) / seg.duration)
 
     def sample(self, t: float) -> FloatArray:
-        """A_ref(t), a stacked pose (6k,); t is clamped to [0, T]."""
+        """A_ref(t), a stacked pose (6k,); t is clamped to [0, T].
+
+        Per camera one closed-form exp, one product and one closed-form log, on plain
+        floats: the control loop samples the reference twice a tick.
+        """
         j, s = self.progress(t)
         if s <= 0.0:
             return np.array(self.points[j], dtype=np.float64)
         if s >= 1.0:
             return np.array(self.points[j + 1], dtype=np.float64)
-        seg = self._segments[j]
-        out = np.empty(6 * self.k)
-        for c in range(self.k):
-            m = lie.compose(lie.exp(s * seg.directions[c]), seg.starts[c])
-            out[6 * c : 6 * c + 6] = lie.log(m)
-        return out
+        out: list[float] = []
+        for (x0, x1, x2, x3, x4, x5), (b00, b01, b02, b10, b11, b12) in self._segments[j].plain:
+            # exp(s·ξ)·X₀, then its log.
+            a00, a01, a02, a10, a11, a12 = lie.exp_parts(
+                s * x0, s * x1, s * x2, s * x3, s * x4, s * x5
+            )
+            out.extend(
+                lie.log_parts(
+                    a00 * b00 + a01 * b10,
+                    a00 * b01 + a01 * b11,
+                    a10 * b00 + a11 * b10,
+                    a10 * b01 + a11 * b11,
+                    a00 * b02 + a01 * b12 + a02,
+                    a10 * b02 + a11 * b12 + a12,
+                )
+            )
+        return np.array(out, dtype=np.float64)
 
     def times(self, h: float) -> FloatArray:
         """The control ticks 0, h, 2h, … up to the first tick at or past the end (s)."""

@@ -687,6 +687,8 @@ def _marker_lost(m: Measurement | None) -> bool:
 
 
 def _rows(v: FloatArray, active: list[int]) -> FloatArray:
+    if 6 * len(active) == v.size:
+        return v  # every camera in use (the indices are distinct): nothing to pick
     return np.concatenate([v[6 * i : 6 * i + 6] for i in active])
 
 

@@ -19,7 +19,7 @@ import numpy as np
 BENCHMARKS: dict[str, str] = {
     "lie": "tools.bench:bench_lie",
     "sim": "tools.sim:bench_sim",
-    "control": "tools.bench:bench_control",
+    "control": "tools.bench.control:bench_control",
     "runtime": "tools.bench.runtime:bench_runtime",
     "noisy": "tools.bench.noisy:bench_noisy",
     "tracker": "tools.bench.tracker:bench_tracker",
@@ -48,24 +48,33 @@ def run(name: str) -> int:
     return 0
 
 
-def time_calls(fn: Callable[[], object], repeats: int = 7, min_time_s: float = 0.2) -> float:
-    """Median seconds per call of ``fn``, over ``repeats`` batches of at least ``min_time_s``."""
+def time_calls(
+    fn: Callable[[], object],
+    repeats: int = 7,
+    min_time_s: float = 0.2,
+    clock: Callable[[], float] = time.perf_counter,
+) -> float:
+    """Median seconds per call of ``fn``, over ``repeats`` batches of at least ``min_time_s``.
+
+    ``clock`` is wall time by default; ``time.process_time`` gives the CPU time this
+    process spent, which a machine busy with other work inflates far less.
+    """
     fn()
     number = 1
     while True:
-        t0 = time.perf_counter()
+        t0 = clock()
         for _ in range(number):
             fn()
-        dt = time.perf_counter() - t0
+        dt = clock() - t0
         if dt >= min_time_s / repeats:
             break
         number *= 2
     samples = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         for _ in range(number):
             fn()
-        samples.append((time.perf_counter() - t0) / number)
+        samples.append((clock() - t0) / number)
     return statistics.median(samples)
 
 

@@ -93,6 +93,33 @@ def test_exp_log_near_series_switch(scale: float) -> None:
         assert close(lie.log(lie.exp(v)), v, 1e-10)
 
 
+@st.composite
+def near_switch(draw: st.DrawFn) -> np.ndarray:
+    """Algebra vectors whose δ = shear² + shear45² − rotation² lies around the closed
+    forms' series switch (|δ| = 1e-4), with dilations up to and past |s| = 1."""
+    t = [draw(pixels), draw(pixels)]
+    size = draw(st.floats(min_value=1e-4, max_value=3e-2))
+    r, h, g = (size * draw(st.floats(min_value=-1.0, max_value=1.0)) for _ in range(3))
+    s = draw(st.sampled_from([0.0, 1e-4, -0.02, 0.2, -0.6, 0.999, 1.3]))
+    return np.array([*t, r, s, h, g])
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.one_of(algebra(), near_switch()))
+def test_closed_form_exp_and_log_agree_with_scipy(v: np.ndarray) -> None:
+    # exp_parts/log_parts are the hot path's forms of exp/log: the same closed forms on
+    # plain floats, checked here against scipy's general expm and logm.
+    a = np.vstack([np.reshape(lie.exp_parts(*v.tolist()), (2, 3)), [0.0, 0.0, 1.0]])
+    assert close(a, scipy.linalg.expm(lie.hat(v)), 1e-12)
+    (a00, a01, t0), (a10, a11, t1) = a[:2].tolist()
+    back = np.array(lie.log_parts(a00, a01, a10, a11, t0, t1))
+    assert close(back, v, 1e-10)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        reference = np.real(scipy.linalg.logm(a))
+    assert close(lie.hat(back), reference)
+
+
 def test_pure_modes_are_the_thesis_maps() -> None:
     a = 0.3
     assert np.allclose(
@@ -276,11 +303,13 @@ def test_public_names_are_locked() -> None:
             "between",
             "compose",
             "exp",
+            "exp_parts",
             "fit",
             "hat",
             "interpolate",
             "inverse",
             "log",
+            "log_parts",
             "stack_between",
             "stack_compose",
             "stack_exp",

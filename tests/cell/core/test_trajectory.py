@@ -88,6 +88,22 @@ def test_each_camera_moves_along_one_geodesic_monotonically(
         assert s1 <= s2 + 1e-15
 
 
+@settings(max_examples=60, deadline=None)
+@given(poses(), poses(), profiles, unit)
+def test_sample_is_the_matrix_geodesic(
+    a: np.ndarray, b: np.ndarray, profile: str, u: float
+) -> None:
+    # sample() works on plain floats for speed; it must be log(exp(s·ξ)·X₀) per camera.
+    traj = AffineTrajectory.line(a, b, 2.0, profile)  # type: ignore[arg-type]
+    s = profile_value(profile, u)  # type: ignore[arg-type]
+    got = traj.sample(2.0 * u)
+    for c in range(0, 12, 6):
+        start = lie.exp(a[c : c + 6])
+        xi = lie.between(start, lie.exp(b[c : c + 6]))
+        want = lie.log(lie.compose(lie.exp(s * xi), start))
+        assert np.allclose(got[c : c + 6], want, rtol=1e-12, atol=1e-12)
+
+
 def test_via_point_above_then_straight_down() -> None:
     rng = np.random.default_rng(2)
     start, target = rng.normal(size=12) * 0.1, rng.normal(size=12) * 0.1
