@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 
@@ -106,7 +107,8 @@ def _cmd_task_check(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from tools import bench
 
-    return bench.run(args.name)
+    quick = True if args.quick else (False if args.full else None)
+    return bench.run(args.name, quick=quick, json_path=args.json)
 
 
 def _cmd_sim_snapshot(args: argparse.Namespace) -> int:
@@ -180,8 +182,28 @@ def build_parser() -> argparse.ArgumentParser:
 
     camera_commands.add_commands(sub)
 
-    bench = sub.add_parser("bench", help="run a benchmark and print its figures")
-    bench.add_argument("name", choices=[*BENCHMARKS, "all"], help="which benchmark")
+    bench = sub.add_parser(
+        "bench",
+        help="run the benchmarks and print their figures",
+        description="With no name: every benchmark, each in its quick mode. A name (or "
+        "all) runs at full length unless --quick is given.",
+    )
+    bench.add_argument(
+        "name",
+        nargs="?",
+        choices=[*BENCHMARKS, "all"],
+        help="which benchmark (default: every one, quick)",
+    )
+    mode = bench.add_mutually_exclusive_group()
+    mode.add_argument("--quick", action="store_true", help="the quick mode of each benchmark")
+    mode.add_argument("--full", action="store_true", help="full length, also with no name")
+    bench.add_argument(
+        "--json",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="write every figure and the machine as JSON",
+    )
     bench.set_defaults(func=_cmd_bench)
 
     sim = sub.add_parser("sim", help="the simulated cell")

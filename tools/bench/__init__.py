@@ -1,24 +1,38 @@
-"""Benchmarks behind ``cell bench NAME``: each prints its figures, none asserts on time.
+"""Benchmarks behind ``cell bench [NAME]``: each prints its figures, none asserts on time.
 
 A benchmark is registered as ``"name": "module:function"`` so that importing this module
-stays cheap; the function takes no arguments, prints a human-readable report and returns
-a dict of its figures.
+stays cheap; the function prints a human-readable report and returns a dict of its
+figures. One that takes a ``quick`` keyword has a quick mode (fewer poses, scenes or
+seconds), which ``cell bench`` with no name uses for every benchmark.
+
+``cell bench --json FILE`` writes one JSON document: the machine (:func:`machine`), and
+per benchmark its figures, its wall time and any error that stopped it.
 """
 
 from __future__ import annotations
 
+import datetime
 import importlib
+import importlib.metadata
+import inspect
+import json
 import math
+import os
+import platform
 import statistics
+import subprocess
+import sys
 import time
-from collections.abc import Callable
+import traceback
+from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 BENCHMARKS: dict[str, str] = {
     "lie": "tools.bench:bench_lie",
-    "sim": "tools.sim:bench_sim",
+    "sim": "tools.bench.render:bench_sim",
     "control": "tools.bench.control:bench_control",
     "runtime": "tools.bench.runtime:bench_runtime",
     "noisy": "tools.bench.noisy:bench_noisy",
@@ -32,20 +46,184 @@ BENCHMARKS: dict[str, str] = {
     "tasks": "tools.bench.tasks:bench_tasks",
 }
 
+# The libraries whose versions the figures depend on (distribution names).
+LIBRARIES: tuple[str, ...] = (
+    "numpy",
+    "scipy",
+    "opencv-python-headless",
+    "opencv-python",
+    "pybullet",
+    "fastapi",
+    "uvicorn",
+    "httpx",
+    "pydantic",
+    "rerun-sdk",
+    "abb-robot-client",
+    "protobuf",
+)
 
-def run(name: str) -> int:
-    """Run one benchmark, or every one for ``all``; returns a process exit code."""
-    names = list(BENCHMARKS) if name == "all" else [name]
-    for n in names:
-        if n not in BENCHMARKS:
-            known = ", ".join(sorted(BENCHMARKS))
-            print(f"unknown benchmark {n!r}; known: {known}, all")
-            return 2
-        module, func = BENCHMARKS[n].split(":")
-        fn: Callable[[], dict[str, Any]] = getattr(importlib.import_module(module), func)
-        print(f"== bench {n}")
-        fn()
-    return 0
+
+def benchmark(name: str) -> Callable[..., dict[str, Any]]:
+    """The function registered under ``name`` (imported on demand)."""
+    module, func = BENCHMARKS[name].split(":")
+    fn: Callable[..., dict[str, Any]] = getattr(importlib.import_module(module), func)
+    return fn
+
+
+def has_quick_mode(fn: Callable[..., object]) -> bool:
+    """Whether a benchmark function takes the ``quick`` keyword."""
+    return "quick" in inspect.signature(fn).parameters
+
+
+def machine() -> dict[str, Any]:
+    """What the figures were measured on: CPU, cores, memory, OS, Python, library versions,
+    the git commit of the code, and the date (UTC)."""
+    libs: dict[str, str | None] = {}
+    for lib in LIBRARIES:
+        try:
+            libs[lib] = importlib.metadata.version(lib)
+        except importlib.metadata.PackageNotFoundError:
+            continue
+    try:
+        import cv2
+
+        libs["opencv (cv2)"] = cv2.__version__
+    except ImportError:  # pragma: no cover - a dependency of the package
+        pass
+    return {
+        "cpu_model": _cpu_model(),
+        "cpu_cores_logical": os.cpu_count(),
+        "cpu_cores_usable": len(os.sched_getaffinity(0))
+        if hasattr(os, "sched_getaffinity")
+        else None,
+        "load_average_1m": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        "memory_gib": _memory_gib(),
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "python": platform.python_version(),
+        "python_implementation": platform.python_implementation(),
+        "libraries": libs,
+        "git_commit": _git("rev-parse", "HEAD"),
+        "git_dirty": None if (st := _git("status", "--porcelain")) is None else bool(st),
+        "date_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+    }
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8").splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _memory_gib() -> float | None:
+    try:
+        for line in Path("/proc/meminfo").read_text(encoding="utf-8").splitlines():
+            if line.startswith("MemTotal:"):
+                return round(int(line.split()[1]) / 2**20, 1)
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def _git(*args: str) -> str | None:
+    """``git ARGS`` in the source tree, stripped; None without git or outside a checkout."""
+    try:
+        out = subprocess.run(
+            ["git", *args],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip()
+
+
+def _jsonable(x: Any) -> Any:
+    """Figures as plain JSON: numpy scalars and arrays to numbers and lists, NaN and
+    infinity to None (JSON has neither), tuples to lists, other objects to their text."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, np.generic):
+        return _jsonable(x.item())
+    if isinstance(x, bool) or x is None or isinstance(x, str | int):
+        return x
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    return str(x)
+
+
+def run_all(names: Sequence[str], *, quick: bool, json_path: Path | None = None) -> dict[str, Any]:
+    """Run ``names`` in order, each in its quick mode when ``quick``; the report.
+
+    A benchmark that raises is recorded with its error and the others still run. With
+    ``json_path`` the report is written there as one JSON document (NaN as null).
+    """
+    report: dict[str, Any] = {
+        "machine": machine(),
+        "quick": quick,
+        "benchmarks": {},
+    }
+    t_all = time.perf_counter()
+    for name in names:
+        fn = benchmark(name)
+        mode = quick and has_quick_mode(fn)
+        print(f"== bench {name}" + (" (quick)" if mode else ""), flush=True)
+        t0 = time.perf_counter()
+        entry: dict[str, Any] = {"quick": mode}
+        try:
+            entry["figures"] = fn(quick=True) if mode else fn()
+        except Exception as exc:  # one benchmark's failure is a figure, not the end
+            entry["error"] = f"{type(exc).__name__}: {exc}"
+            entry["traceback"] = traceback.format_exc(limit=8)
+            print(f"bench {name} failed: {entry['error']}", flush=True)
+        entry["wall_s"] = time.perf_counter() - t0
+        print(f"-- bench {name}: {entry['wall_s']:.1f} s", flush=True)
+        report["benchmarks"][name] = entry
+    report["wall_s"] = time.perf_counter() - t_all
+    failed = [n for n, e in report["benchmarks"].items() if "error" in e]
+    print(
+        f"== {len(names)} benchmark(s) in {report['wall_s']:.0f} s"
+        + (f"; failed: {', '.join(failed)}" if failed else "")
+    )
+    if json_path is not None:
+        doc = json.dumps(_jsonable(report), indent=2, ensure_ascii=False, allow_nan=False)
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(doc + "\n", encoding="utf-8")
+        print(f"wrote {json_path}")
+    return report
+
+
+def run(
+    name: str | None = None, *, quick: bool | None = None, json_path: Path | None = None
+) -> int:
+    """``cell bench [NAME]``: one benchmark, ``all`` of them, or, with no name, all of them
+    in quick mode; returns a process exit code (1 when a benchmark failed).
+
+    ``quick`` overrides the mode (None: quick only when no name is given).
+    """
+    if name is None:
+        names, mode = list(BENCHMARKS), True if quick is None else quick
+    elif name == "all":
+        names, mode = list(BENCHMARKS), bool(quick)
+    elif name in BENCHMARKS:
+        names, mode = [name], bool(quick)
+    else:
+        known = ", ".join(sorted(BENCHMARKS))
+        print(f"unknown benchmark {name!r}; known: {known}, all", file=sys.stderr)
+        return 2
+    report = run_all(names, quick=mode, json_path=json_path)
+    return 1 if any("error" in e for e in report["benchmarks"].values()) else 0
 
 
 def time_calls(
@@ -78,83 +256,35 @@ def time_calls(
     return statistics.median(samples)
 
 
-def bench_lie() -> dict[str, Any]:
-    """µs per call of ``fit`` + ``log`` on 4 marker points (target ≤ 30 µs)."""
+def bench_lie(quick: bool = False) -> dict[str, Any]:
+    """µs per call of ``fit`` + ``log`` on 4 marker points (target ≤ 30 µs), beside one
+    bare 3×3 numpy product (numpy's per-call floor on this machine)."""
     from cell.core import lie
 
+    min_time = 0.05 if quick else 0.2
     src = np.array([[-60.0, -30.0], [60.0, -30.0], [40.0, 30.0], [-40.0, 30.0]])
     a = lie.exp([12.0, -7.0, math.radians(15.0), 0.1, 0.03, -0.02])
     dst = src @ a[:2, :2].T + a[:2, 2]
-    fit_log = time_calls(lambda: lie.log(lie.fit(src, dst).matrix))
-    fit_only = time_calls(lambda: lie.fit(src, dst))
-    exp_only = time_calls(lambda: lie.exp([1.0, 2.0, 0.1, 0.05, 0.02, 0.01]))
+    v = [1.0, 2.0, 0.1, 0.05, 0.02, 0.01]
+    fit_log = time_calls(lambda: lie.log(lie.fit(src, dst).matrix), min_time_s=min_time)
+    fit_only = time_calls(lambda: lie.fit(src, dst), min_time_s=min_time)
+    exp_only = time_calls(lambda: lie.exp(v), min_time_s=min_time)
+    exp_plain = time_calls(lambda: lie.exp_parts(*v), min_time_s=min_time)
+    bare = time_calls(lambda: a @ a, min_time_s=min_time)
     figures = {
         "fit_log_us": fit_log * 1e6,
         "fit_us": fit_only * 1e6,
         "exp_us": exp_only * 1e6,
+        "exp_parts_us": exp_plain * 1e6,
+        "baseline_matmul_3x3_us": bare * 1e6,
+        "ratio_fit_log": fit_log / bare,
     }
-    print(f"fit + log, 4 points : {figures['fit_log_us']:7.2f} µs/call   (target ≤ 30 µs)")
+    print(
+        f"fit + log, 4 points : {figures['fit_log_us']:7.2f} µs/call   (target ≤ 30 µs)"
+        f"   {figures['ratio_fit_log']:.1f}× the baseline"
+    )
     print(f"fit only            : {figures['fit_us']:7.2f} µs/call")
     print(f"exp                 : {figures['exp_us']:7.2f} µs/call")
-    return figures
-
-
-def bench_control() -> dict[str, Any]:
-    """µs per control tick for k = 2 cameras: affine_pose (fit + log) + step (target ≤ 100 µs).
-
-    The tick is measured twice: with :func:`cell.core.control.affine_pose` (lie.fit + lie.log
-    per camera) and with :class:`cell.core.control.AffinePoseMeter` (same numbers, the fixed
-    reference's half of the fit precomputed). The Jacobian is a fixed, well-conditioned
-    12×6 matrix: the tick's cost does not depend on its values. Trajectory sampling and the
-    Broyden-refined step are timed separately; the runtime samples the reference twice a tick.
-    """
-    from cell.core.control import (
-        AffinePoseMeter,
-        BroydenConfig,
-        ControlConfig,
-        Controller,
-        affine_pose,
-    )
-    from cell.core.jacobian import JacobianEstimate
-    from cell.core.trajectory import AffineTrajectory
-
-    rng = np.random.default_rng(0)
-    square = np.array([[-60.0, -30.0], [60.0, -30.0], [40.0, 30.0], [-40.0, 30.0]])
-    ref = np.stack([square + np.array([300.0, 220.0]), square * 0.9 + np.array([340.0, 240.0])])
-    pts = ref + rng.normal(scale=0.5, size=ref.shape) + np.array([3.0, -2.0])
-    jac = rng.normal(size=(12, 6)) * np.tile([300.0, 300.0, 0.5, 0.5, 0.3, 0.3], 2)[:, None]
-    sigma = np.tile([0.05, 0.05, 0.002, 0.002, 0.002, 0.002], 2)
-    est = JacobianEstimate(jacobian=jac, sigma=sigma)
-    vmax = (1.0,) * 6
-    ctl = Controller(ControlConfig(h=0.02, p=4.0, i=0.5, max_joint_speed=vmax), est)
-    meter = AffinePoseMeter(ref)
-    a_now = affine_pose(ref, pts)
-    traj = AffineTrajectory.line(np.zeros(12), a_now + 1.0, 5.0)
-    r0, r1 = traj.sample(1.0), traj.sample(1.02)
-    state = ctl.step(ctl.initial_state(), a_now, r0, r1)[1]
-    group_ctl = Controller(ControlConfig(h=0.02, p=4.0, max_joint_speed=vmax, error="group"), est)
-    broyden = BroydenConfig(enabled=True, min_step_rad=1e-9)
-    b_ctl = Controller(ControlConfig(h=0.02, p=4.0, max_joint_speed=vmax, broyden=broyden), est)
-    b_state = b_ctl.step(b_ctl.initial_state(), a_now, r0, r1, q=np.zeros(6))[1]
-    q_moved = np.full(6, 1e-3)
-
-    figures = {
-        "tick_us": time_calls(lambda: ctl.step(state, affine_pose(ref, pts), r0, r1)) * 1e6,
-        "tick_meter_us": time_calls(lambda: ctl.step(state, meter(pts), r0, r1)) * 1e6,
-        "affine_pose_us": time_calls(lambda: affine_pose(ref, pts)) * 1e6,
-        "meter_us": time_calls(lambda: meter(pts)) * 1e6,
-        "step_us": time_calls(lambda: ctl.step(state, a_now, r0, r1)) * 1e6,
-        "step_group_error_us": time_calls(lambda: group_ctl.step(state, a_now, r0, r1)) * 1e6,
-        "step_broyden_update_us": time_calls(lambda: b_ctl.step(b_state, a_now, r0, r1, q=q_moved))
-        * 1e6,
-        "trajectory_sample_us": time_calls(lambda: traj.sample(1.234)) * 1e6,
-    }
-    print(f"tick, k=2, affine_pose + step    : {figures['tick_us']:7.2f} µs   (target ≤ 100 µs)")
-    print(f"tick, k=2, AffinePoseMeter + step: {figures['tick_meter_us']:7.2f} µs")
-    print(f"  affine_pose, k=2               : {figures['affine_pose_us']:7.2f} µs")
-    print(f"  AffinePoseMeter, k=2           : {figures['meter_us']:7.2f} µs")
-    print(f"  step (vector error, PI)        : {figures['step_us']:7.2f} µs")
-    print(f"  step (group error)             : {figures['step_group_error_us']:7.2f} µs")
-    print(f"  step with a Broyden update     : {figures['step_broyden_update_us']:7.2f} µs")
-    print(f"trajectory sample, k=2           : {figures['trajectory_sample_us']:7.2f} µs")
+    print(f"exp on plain floats : {figures['exp_parts_us']:7.2f} µs/call (the hot path's)")
+    print(f"baseline: 3×3 a @ a : {figures['baseline_matmul_3x3_us']:7.2f} µs/call")
     return figures

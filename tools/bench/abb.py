@@ -235,15 +235,24 @@ def _loaded_run(duration_s: float, link: Literal["process", "thread"]) -> dict[s
 
 
 def bench_abb(
-    duration_s: float = DURATION_S, baseline_s: float = BASELINE_S, loaded_s: float = BASELINE_S
+    duration_s: float = DURATION_S,
+    baseline_s: float = BASELINE_S,
+    loaded_s: float = BASELINE_S,
+    *,
+    quick: bool = False,
 ) -> dict[str, Any]:
     """The EGM loop at 250 Hz for ``duration_s``: missed cycles, reply latency p50/p99.
+
+    ``quick``: at most 5 s of loop, 3 s of baseline and 3 s per loaded run.
 
     Then the baseline (a bare UDP echo) for ``baseline_s``, and the loop twice more for
     ``loaded_s`` each (0: skip them) with a CPU-bound Python thread in the cell's process:
     with the link in its own process (the default), and in a thread of the cell's
     process, which shows what the GIL would cost it.
     """
+    if quick:
+        duration_s, baseline_s = min(duration_s, 5.0), min(baseline_s, 3.0)
+        loaded_s = min(loaded_s, 3.0)
     robot, side = asyncio.run(_egm_run(duration_s))
     base = _echo_run(baseline_s)
     kinds: tuple[Literal["process", "thread"], ...] = ("process", "thread")
@@ -296,6 +305,10 @@ def bench_abb(
     )
     print(f"  missed cycles               : {base['missed']} of {base['cycles']}")
     print(f"  round trip p50 / p99        : {b50:7.1f} / {b99:7.1f} µs (max {bmax:.0f} µs)")
+    if b50 > 0.0 and b99 > 0.0:
+        figures["reply_p50_ratio_to_echo"] = p50 / b50
+        figures["reply_p99_ratio_to_echo"] = p99 / b99
+        print(f"  EGM reply / bare echo       : p50 {p50 / b50:.1f}×, p99 {p99 / b99:.1f}×")
     if robot["error"]:
         print(f"  robot: {robot['error']}")
     for kind, run in loaded.items():

@@ -102,8 +102,13 @@ def _wait(c: httpx.Client, href: str, limit_s: float) -> dict[str, Any]:
     raise RuntimeError(f"{href} did not finish within {limit_s:g} s")
 
 
-def bench_api() -> dict[str, Any]:
-    """/status p50/p99 under 100 req/s during a move; loop p99 period error with and without."""
+def bench_api(quick: bool = False) -> dict[str, Any]:
+    """/status p50/p99 under 100 req/s during a move; loop p99 period error with and without.
+
+    The move without load is the loaded move's baseline (their p99 ratio is printed).
+    ``quick``: 5 s moves instead of 15 s.
+    """
+    move_s = 5.0 if quick else MOVE_S
     from api.app import create_app
     from api.auth import ApiToken
     from api.server import ServerThread
@@ -180,7 +185,7 @@ def bench_api() -> dict[str, Any]:
                         assert proc.stdout is not None
                         if proc.stdout.readline().strip() != "ready":
                             raise RuntimeError("the load generator did not start")
-                    body = {"target": target, "duration_s": MOVE_S}
+                    body = {"target": target, "duration_s": move_s}
                     r = c.post("/move", json=body)
                     r.raise_for_status()
                     job = _wait(c, r.json()["href"], 120)
@@ -241,6 +246,15 @@ def bench_api() -> dict[str, Any]:
         f"({figures['loop_ticks_loaded']} ticks, {figures['loop_overruns_loaded']} overruns)"
     )
     print(f"loop p99 worsening under load: {worse:+.3f} ms   (target < 0.5 ms)")
+    quiet_p99 = figures["loop_p99_period_error_ms_quiet"]
+    if quiet_p99 > 0.0:
+        figures["loop_p99_ratio_loaded_to_quiet"] = (
+            figures["loop_p99_period_error_ms_loaded"] / quiet_p99
+        )
+        print(
+            f"  baseline: the move without load; p99 with load "
+            f"{figures['loop_p99_ratio_loaded_to_quiet']:.2f}× it"
+        )
     return figures
 
 

@@ -119,10 +119,14 @@ def measure(elevation_deg: float, seeds: tuple[int, ...] = YAW_SEEDS) -> dict[st
     }
 
 
-def bench_elevation() -> dict[str, Any]:
-    """Print the dice finder's detection rate and centre error per camera elevation."""
+def bench_elevation(quick: bool = False) -> dict[str, Any]:
+    """Print the dice finder's detection rate and centre error per camera elevation.
+
+    ``quick``: 5°, 15° and 45° only (unless ``CELL_BENCH_ELEVATIONS`` says otherwise).
+    """
     env = os.environ.get("CELL_BENCH_ELEVATIONS")
-    elevations = tuple(float(v) for v in env.split(",")) if env else ELEVATIONS_DEG
+    default = (5.0, 15.0, 45.0) if quick else ELEVATIONS_DEG
+    elevations = tuple(float(v) for v in env.split(",")) if env else default
     print(
         f"{'camera el':>9} {'at dice':>7} {'found':>6} {'centre err px':>15} "
         f"{'estimated el (range)':>22} {'coherent':>8} {'warned':>6}"

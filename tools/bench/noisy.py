@@ -252,16 +252,24 @@ def _sweep_line(settle: float, prep: dict[str, Any], runs: list[dict[str, Any]])
     )
 
 
-def bench_noisy() -> dict[str, Any]:
-    """Print each noisy scene's move, and precision against settle time on the 30° scene."""
+def bench_noisy(quick: bool = False) -> dict[str, Any]:
+    """Print each noisy scene's move, and precision against settle time on the 30° scene.
+
+    ``quick``: the 30° scene only, its settle sweep at 3 s only (unless
+    ``CELL_BENCH_SETTLE`` says otherwise).
+    """
     figures: dict[str, Any] = {}
-    sweep = [float(x) for x in os.environ.get("CELL_BENCH_SETTLE", "1,3,6,10").split(",")]
+    default_sweep = "3" if quick else "1,3,6,10"
+    sweep = [float(x) for x in os.environ.get("CELL_BENCH_SETTLE", default_sweep).split(",")]
     print(
         "servo on noisy scenes, virtual time: calibrate, teach ~120 mm/13° away, servo back "
         f"({MOVE_S:g} s trajectory)"
     )
     with tempfile.TemporaryDirectory() as tmp:
-        for scene in sorted(SCENES.glob("*.yaml")):
+        picked = sorted(SCENES.glob("*.yaml"))
+        if quick:
+            picked = [s for s in picked if s.stem.startswith("noisy_30deg")][:1] or picked[:1]
+        for scene in picked:
             db = Path(tmp) / f"{scene.stem}.db"
             prep = asyncio.run(prepare(scene, db))
             if "error" in prep:

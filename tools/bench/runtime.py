@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from cell.config import parse_config
+from cell.runtime.clock import WallClock
 from cell.runtime.coordinator import CellRuntime, build_runtime
 from drivers.sim.config import load_scene
 
@@ -186,9 +187,42 @@ def _fmt(x: Any, unit: str = "", digits: int = 3) -> str:
     return "n/a" if x is None else f"{x:.{digits}g}{unit}"
 
 
-def bench_runtime() -> dict[str, Any]:
-    """Print the issue #6 figures: real-time pacing at 100 and 250 Hz, servo precision."""
-    seconds = float(os.environ.get("CELL_BENCH_SECONDS", "60"))
+def bare_sleep_loop(rate_hz: float, seconds: float) -> dict[str, float]:
+    """The baseline of the real-time runs: a bare ``time.sleep`` loop on absolute deadlines
+    of the cell's wall clock, at ``rate_hz`` for ``seconds``, doing nothing else.
+
+    Returns its period p50/p99/max and period error p99 (ms), as the loop statistics
+    report them for the servo loop.
+    """
+    clock = WallClock()
+    h = 1.0 / rate_hz
+    n = max(2, int(seconds * rate_hz))
+    starts = np.empty(n)
+    deadline = clock.now()
+    for i in range(n):
+        deadline += h
+        delay = deadline - clock.now()
+        if delay > 0.0:
+            time.sleep(delay)
+        starts[i] = clock.now()
+    p = np.diff(starts) * 1e3
+    err = np.abs(p - h * 1e3)
+    return {
+        "period_p50_ms": float(np.percentile(p, 50)),
+        "period_p99_ms": float(np.percentile(p, 99)),
+        "period_max_ms": float(p.max()),
+        "period_error_p99_ms": float(np.percentile(err, 99)),
+    }
+
+
+def bench_runtime(quick: bool = False) -> dict[str, Any]:
+    """Print the issue #6 figures: real-time pacing at 100 and 250 Hz, servo precision.
+
+    Each real-time run is printed beside a bare ``time.sleep`` loop at its rate on the same
+    clock (:func:`bare_sleep_loop`). ``quick``: 5 s runs (unless ``CELL_BENCH_SECONDS``
+    says otherwise), 640×480 only, no single-camera precision runs.
+    """
+    seconds = float(os.environ.get("CELL_BENCH_SECONDS", "5" if quick else "60"))
     figures: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
         stereo_db = Path(tmp) / "stereo.db"
@@ -205,7 +239,7 @@ def bench_runtime() -> dict[str, Any]:
         )
         if "error" in stereo:
             print(f"  stopped: {stereo['error']}")
-        for az in (22.5, 11.0):
+        for az in () if quick else (22.5, 11.0):
             res = asyncio.run(precision_run(Path(tmp) / f"mono{az}.db", _single_camera(az)))
             figures[f"mono_{az}"] = res
             line = (
@@ -225,7 +259,17 @@ def bench_runtime() -> dict[str, Any]:
             print(line)
         if "error" in stereo:
             return figures
-        resolutions = os.environ.get("CELL_BENCH_RESOLUTIONS", "640x480,320x240").split(",")
+        default_res = "640x480" if quick else "640x480,320x240"
+        resolutions = os.environ.get("CELL_BENCH_RESOLUTIONS", default_res).split(",")
+        for rate in (100.0, 250.0):
+            bare = bare_sleep_loop(rate, min(seconds, 10.0))
+            figures[f"baseline_sleep_loop_{int(rate)}"] = bare
+            print(
+                f"baseline: bare time.sleep loop, {rate:g} Hz, wall clock, "
+                f"{min(seconds, 10.0):g} s: period error p99 "
+                f"{bare['period_error_p99_ms']:.3f} ms, period p50 {bare['period_p50_ms']:.3f} ms, "
+                f"max {bare['period_max_ms']:.3f} ms"
+            )
         for size in resolutions:
             w, h = (int(v) for v in size.strip().lower().split("x"))
             db, cams = stereo_db, None
@@ -239,6 +283,13 @@ def bench_runtime() -> dict[str, Any]:
                 res = asyncio.run(realtime_run(db, rate, seconds, cams))
                 figures[f"realtime_{int(rate)}" + ("" if cams is None else f"_{w}x{h}")] = res
                 _print_realtime(rate, w, h, seconds, res)
+                base = figures[f"baseline_sleep_loop_{int(rate)}"]["period_error_p99_ms"]
+                if res.get("period_error_p99_ms") is not None and base > 0.0:
+                    res["period_error_p99_ratio_to_sleep_loop"] = res["period_error_p99_ms"] / base
+                    print(
+                        f"  period error p99 {res['period_error_p99_ratio_to_sleep_loop']:.2f}× "
+                        f"the bare sleep loop's ({base:.3f} ms)"
+                    )
     return figures
 
 

@@ -77,11 +77,17 @@ def run_scene(scene: Path | None, workdir: Path, count: int = 3) -> dict[str, An
     }
 
 
-def bench_tasks() -> dict[str, Any]:
-    """Print, per scene, success, placement errors (mm), job time (cell and wall)."""
+def bench_tasks(quick: bool = False) -> dict[str, Any]:
+    """Print, per scene, success, placement errors (mm), job time (cell and wall).
+
+    ``quick``: the default scene only (unless ``CELL_BENCH_TOWER_SCENES`` names others).
+    """
     print(f"{'scene':<18} {'tower':<6} {'placements (mm, from the die below)':<38} job cell / wall")
     rows: dict[str, Any] = {}
-    for label, path in scenes():
+    picked = scenes()
+    if quick and not os.environ.get("CELL_BENCH_TOWER_SCENES"):
+        picked = picked[:1]
+    for label, path in picked:
         with tempfile.TemporaryDirectory(prefix="cell-bench-tasks-") as tmp:
             r = run_scene(path, Path(tmp))
         rows[label] = r

@@ -134,9 +134,13 @@ def _mean(runs: list[dict[str, Any]], key: str) -> float | None:
     return float(np.mean(vals)) if vals else None
 
 
-def bench_telemetry() -> dict[str, Any]:
-    """Print the tick's overhead with telemetry on against off (target ≤ 5 % at 100 Hz)."""
-    seconds = float(os.environ.get("CELL_BENCH_SECONDS", "10"))
+def bench_telemetry(quick: bool = False) -> dict[str, Any]:
+    """Print the tick's overhead with telemetry on against off (target ≤ 5 % at 100 Hz).
+
+    The runs with telemetry off are the baseline. ``quick``: 3 s runs (unless
+    ``CELL_BENCH_SECONDS`` says otherwise).
+    """
+    seconds = float(os.environ.get("CELL_BENCH_SECONDS", "3" if quick else "10"))
     figures: dict[str, Any] = {"producer_us": _producer_us()}
     with tempfile.TemporaryDirectory() as tmp:
         db = Path(tmp) / "cell.db"

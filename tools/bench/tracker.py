@@ -324,7 +324,9 @@ def _median_ms(fn: Any, repeats: int = 7) -> float:
 def speed(resolution: tuple[int, int], n_frames: int = 40, *, seed: int = 0) -> dict[str, float]:
     """Median ms per frame (one OpenCV thread) on rendered frames at ``resolution``:
     ``full_ms`` for a full-frame search, ``roi_ms`` for ROI tracking, ``lost_ms`` for a
-    frame without the marker (the cost of a full search that finds nothing)."""
+    frame without the marker (the cost of a full search that finds nothing), and the
+    baseline ``bare_ms``: one bare ``cv2.inRange`` + ``cv2.findContours`` pass over the
+    same frames (a fixed blue range in BGR), the least a colour-blob tracker does."""
     from drivers.sim import SimCell
 
     frames: list[Image] = []
@@ -339,10 +341,11 @@ def speed(resolution: tuple[int, int], n_frames: int = 40, *, seed: int = 0) -> 
         q[5] += math.pi
         cell.set_joints(q)
         away.extend(cell.render(c) for c in cell.camera_names)
-    full, roi, lost = [], [], []
+    full, roi, lost, bare = [], [], [], []
     tracker = MarkerTracker()
     with _one_thread():
         for img in frames[:n_frames]:
+            bare.append(_median_ms(lambda img=img: _bare_pass(img)))
 
             def full_search(img: Image = img) -> None:
                 tracker.reset()
@@ -357,19 +360,35 @@ def speed(resolution: tuple[int, int], n_frames: int = 40, *, seed: int = 0) -> 
         "full_ms": statistics.median(full),
         "roi_ms": statistics.median(roi),
         "lost_ms": statistics.median(lost),
+        "bare_ms": statistics.median(bare),
     }
 
 
-def bench_tracker() -> dict[str, Any]:
+_BLUE_LO = np.array([100, 0, 0], dtype=np.uint8)
+_BLUE_HI = np.array([255, 90, 90], dtype=np.uint8)
+
+
+def _bare_pass(img: Image) -> int:
+    """One ``cv2.inRange`` + ``cv2.findContours`` pass: the tracker's baseline."""
+    mask = cv2.inRange(img, _BLUE_LO, _BLUE_HI)
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    return len(contours)
+
+
+def bench_tracker(quick: bool = False) -> dict[str, Any]:
     """Accuracy (≥ 200 poses × 2 cameras), false detections (≥ 100 images) and speed at
-    640×480 and 320×240 against the simulated cell; prints the figures and the targets."""
+    640×480 and 320×240 against the simulated cell; prints the figures and the targets.
+    Speed is printed beside a bare ``cv2.inRange`` + ``cv2.findContours`` pass on the same
+    frames. ``quick``: 20 poses, 10 images, a coarser J4 sweep and 8 frames per speed."""
     figures: dict[str, Any] = {}
     t0 = time.perf_counter()
-    clean = accuracy(scene_with(noise_px=0.0), 200, seed=1)
-    noisy = accuracy(scene_with(noise_px=0.5), 200, seed=2)
-    images, false = false_detections(100, seed=3)
-    sweep, turned = rotation_sweep()
-    speeds = {res: speed(res) for res in ((640, 480), (320, 240))}
+    n_poses, n_images = (20, 10) if quick else (200, 100)
+    clean = accuracy(scene_with(noise_px=0.0), n_poses, seed=1)
+    noisy = accuracy(scene_with(noise_px=0.5), n_poses, seed=2)
+    images, false = false_detections(n_images, seed=3)
+    sweep, turned = rotation_sweep(tuple(range(-80, 81, 20))) if quick else rotation_sweep()
+    n_frames = 8 if quick else 40
+    speeds = {res: speed(res, n_frames) for res in ((640, 480), (320, 240))}
     for name, acc in (("clean", clean), ("noise_0.5", noisy)):
         figures[f"{name}_frames"] = acc.frames
         figures[f"{name}_rate"] = acc.rate
@@ -400,6 +419,11 @@ def bench_tracker() -> dict[str, Any]:
         target = "≤ 1.5" if w == 640 else "≤ 0.5"
         print(f"{w}×{h}    : full frame {s['full_ms']:.3f} ms, ROI {s['roi_ms']:.3f} ms,"
               f" lost {s['lost_ms']:.3f} ms per frame, one thread  ({target} ms)")  # fmt: skip
+        figures[f"full_ratio_{w}x{h}"] = s["full_ms"] / s["bare_ms"]
+        figures[f"roi_ratio_{w}x{h}"] = s["roi_ms"] / s["bare_ms"]
+        print(f"             baseline: bare inRange + findContours {s['bare_ms']:.3f} ms;"
+              f" full frame {s['full_ms'] / s['bare_ms']:.1f}×, ROI"
+              f" {s['roi_ms'] / s['bare_ms']:.1f}× it")  # fmt: skip
     for f in (clean.failures + noisy.failures)[:5]:
         print(f"missed     : {f}")
     print(f"(bench took {time.perf_counter() - t0:.0f} s)")
