@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from cell.config import parse_config
+from cell.core.errors import CellError
 from cell.runtime.clock import WallClock
 from cell.runtime.coordinator import CellRuntime, build_runtime
 from drivers.sim.config import load_scene
@@ -280,8 +281,14 @@ def bench_runtime(quick: bool = False) -> dict[str, Any]:
                     print(f"  {w}×{h}: calibration failed: {cal['error']}")
                     continue
             for rate in (100.0, 250.0):
-                res = asyncio.run(realtime_run(db, rate, seconds, cams))
-                figures[f"realtime_{int(rate)}" + ("" if cams is None else f"_{w}x{h}")] = res
+                key = f"realtime_{int(rate)}" + ("" if cams is None else f"_{w}x{h}")
+                try:
+                    res = asyncio.run(realtime_run(db, rate, seconds, cams))
+                except CellError as exc:  # a starved machine: record it, keep the rest
+                    figures[key] = {"error": {"code": exc.code, "message": exc.message}}
+                    print(f"real-time pacing, {rate:g} Hz, {w}×{h}: {exc.code}: {exc.message}")
+                    continue
+                figures[key] = res
                 _print_realtime(rate, w, h, seconds, res)
                 base = figures[f"baseline_sleep_loop_{int(rate)}"]["period_error_p99_ms"]
                 if res.get("period_error_p99_ms") is not None and base > 0.0:
