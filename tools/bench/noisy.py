@@ -255,12 +255,13 @@ def _sweep_line(settle: float, prep: dict[str, Any], runs: list[dict[str, Any]])
 def bench_noisy(quick: bool = False) -> dict[str, Any]:
     """Print each noisy scene's move, and precision against settle time on the 30° scene.
 
-    ``quick``: the 30° scene only, its settle sweep at 3 s only (unless
-    ``CELL_BENCH_SETTLE`` says otherwise).
+    ``quick``: the 30° scene only, without the settle sweep (unless ``CELL_BENCH_SETTLE``
+    names settle times).
     """
     figures: dict[str, Any] = {}
-    default_sweep = "3" if quick else "1,3,6,10"
-    sweep = [float(x) for x in os.environ.get("CELL_BENCH_SETTLE", default_sweep).split(",")]
+    default_sweep = "" if quick else "1,3,6,10"
+    env = os.environ.get("CELL_BENCH_SETTLE", default_sweep)
+    sweep = [float(x) for x in env.split(",") if x.strip()]
     print(
         "servo on noisy scenes, virtual time: calibrate, teach ~120 mm/13° away, servo back "
         f"({MOVE_S:g} s trajectory)"
@@ -280,7 +281,7 @@ def bench_noisy(quick: bool = False) -> dict[str, Any]:
             res = asyncio.run(move(scene, copy, prep["taught"]))
             figures[scene.stem] = {**res, "one_frame": prep["one_frame"]}
             print(_line(scene.stem, prep, res))
-            if scene.stem.startswith("noisy_30deg"):
+            if sweep and scene.stem.startswith("noisy_30deg"):
                 print(
                     f"  {scene.stem}, precision against control.settle_s "
                     f"(noise seeds {', '.join(map(str, SWEEP_SEEDS))}; RMS over them):"
