@@ -291,8 +291,8 @@ def _phi_coeffs(a: float, delta: float) -> tuple[float, float]:
     With λ± = a ± √δ the eigenvalues of aI + N and φ(z) = (e^z − 1)/z, c0 is the mean of
     φ(λ±) and c1 their divided difference. The closed forms below use expm1 and the
     half-angle form of e^{iω} − 1, so φ itself never cancels; what is left is the divided
-    difference, whose relative error is about ε/|λ±| — below 1e-14 outside the series
-    region |δ| < 1e-4, where a 4-term series in δ takes over.
+    difference, whose relative error is about ε/√|δ| (ε over the eigenvalue gap): below
+    1e-14 outside |δ| < 1e-4, where a 4-term series in δ takes over.
     """
     if delta >= _PHI_SERIES_DELTA:
         root = math.sqrt(delta)
