@@ -32,7 +32,7 @@ import numpy as np
 
 BENCHMARKS: dict[str, str] = {
     "lie": "tools.bench:bench_lie",
-    "sim": "tools.bench.render:bench_sim",
+    "sim": "tools.sim:bench_sim",
     "control": "tools.bench.control:bench_control",
     "runtime": "tools.bench.runtime:bench_runtime",
     "noisy": "tools.bench.noisy:bench_noisy",
