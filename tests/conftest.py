@@ -12,10 +12,16 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import settings
 
 from cell.runtime.coordinator import CellRuntime
 from tests.cell.runtime.simcell import run, truth
 from tools.bench.runtime import TEACH_DELTA_DEG
+
+# Speed is measured by benchmarks, not by hypothesis's per-example deadline, which flakes
+# on a shared 2-core machine.
+settings.register_profile("cell", deadline=None)
+settings.load_profile("cell")
 
 
 @pytest.fixture(scope="session")
