@@ -159,6 +159,11 @@ class ControlConfig(Section):
         BroydenConfig(), description="online Jacobian refinement; true: on, with the defaults"
     )
     degrade: bool = Field(False, description="carry on with the remaining cameras when one is lost")
+    delay_compensation: bool = Field(
+        True,
+        description="act on each camera's pose moved forward by J·Δq, the joint motion since "
+        "its frame's exposure (cell.core.delay); no effect while the robot stands still",
+    )
     realtime_priority: bool = Field(
         True,
         description="wall time only: run the loop in its own thread, at SCHED_FIFO if allowed",

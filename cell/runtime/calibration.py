@@ -64,6 +64,9 @@ class Stills:
         """
         await self.settle()
         last = {c: self.measurements.newest_seq(c) for c in cameras}
+        # Exposed after the settle, not only delivered after it: a camera with a delivery
+        # delay still has frames of the motion in flight.
+        still_from = self.clock.now()
         rate = min(self.rates_hz[c] for c in cameras)
         limit = self.clock.now() + 3.0 * n / rate + 1.0
         got: dict[str, list[FloatArray]] = {c: [] for c in cameras}
@@ -73,7 +76,7 @@ class Stills:
             for c in cameras:
                 for m in self.measurements.since(c, last[c]):
                     last[c] = max(last[c], m.seq)
-                    if m.raw is not None:
+                    if m.raw is not None and m.t_capture >= still_from:
                         got[c].append(m.raw)
             if all(len(v) >= n for v in got.values()):
                 return {c: v[:n] for c, v in got.items()}

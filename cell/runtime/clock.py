@@ -89,7 +89,8 @@ class VirtualClock(Clock):
     """Virtual time: the simulated cell's clock, advanced only by ``sleep_until``.
 
     ``add_periodic(period, callback)`` registers work (a camera capture) that runs at each
-    multiple of ``period``; ``sleep_until`` steps the world to each due time, runs the
+    multiple of ``period``, ``call_at(t, callback)`` work that runs once at ``t`` (a delayed
+    frame's delivery); ``sleep_until`` steps the world to each due time, runs the
     callbacks, and then steps it to the deadline.
     """
 
@@ -97,7 +98,8 @@ class VirtualClock(Clock):
 
     def __init__(self, world: SimulatedWorld) -> None:
         self._world = world
-        self._due: list[tuple[float, int, float, Callable[[float], None]]] = []
+        # (due, order, period or None for once, callback)
+        self._due: list[tuple[float, int, float | None, Callable[[float], None]]] = []
         self._count = 0
 
     def now(self) -> float:
@@ -108,9 +110,20 @@ class VirtualClock(Clock):
         self._count += 1
         heapq.heappush(self._due, (self.now(), self._count, period, callback))
 
+    def call_at(self, t: float, callback: Callable[[float], None]) -> None:
+        """Run ``callback(t)`` once, when the clock reaches ``t`` (s); at the next sleep if
+        the world has moved past it meanwhile (a driver's own point-to-point move)."""
+        self._count += 1
+        heapq.heappush(self._due, (t, self._count, None, callback))
+
     async def sleep_until(self, t: float) -> None:
         while self._due and self._due[0][0] <= t:
             due, n, period, cb = heapq.heappop(self._due)
+            if period is None:
+                if due > self._world.time:
+                    self._world.advance_to(due)
+                cb(due)
+                continue
             if due + period <= self._world.time:
                 # The world moved on without us (a driver's own point-to-point move):
                 # skip the missed captures rather than render a burst of stale frames.

@@ -283,7 +283,7 @@ class CellRuntime:
             vclock = self.clock
             for name, cam in self.cameras.items():
                 stage = self.stages[name]
-                vclock.add_periodic(1.0 / cam.rate_hz, _virtual_capture(cam, stage))
+                vclock.add_periodic(1.0 / cam.rate_hz, _virtual_capture(cam, stage, vclock))
             # One frame from every camera, so the status shows the marker at once.
             await vclock.sleep(1e-6)
         else:
@@ -1202,10 +1202,12 @@ def taught_goal(rec: TargetRecord, cal: ActiveCalibration) -> Goal:
     return Goal(control.affine_pose(cal.reference, points), None, points)
 
 
-def _virtual_capture(cam: Camera, stage: TrackerStage) -> Callable[[float], None]:
+def _virtual_capture(
+    cam: Camera, stage: TrackerStage, vclock: VirtualClock
+) -> Callable[[float], None]:
     failing: list[str] = []  # the error being reported, logged once (not every period)
 
-    def capture(_t: float) -> None:
+    def capture(t: float) -> None:
         try:
             frame = cam.capture()
         except Exception as exc:  # a lost camera shows up as a stale measurement
@@ -1214,6 +1216,16 @@ def _virtual_capture(cam: Camera, stage: TrackerStage) -> Callable[[float], None
                 failing[:] = [str(exc)]
             return
         failing.clear()
-        stage.process(frame)
+        arrival = frame.t_arrival
+        if arrival is not None and arrival > t:
+            # a camera with a delivery delay (delay_ms): the frame reaches the host later
+            vclock.call_at(arrival, functools.partial(_deliver, stage, frame))
+        else:
+            stage.process(frame, arrival)
 
     return capture
+
+
+def _deliver(stage: TrackerStage, frame: Frame, t_arrival: float) -> None:
+    """A delayed frame reaches the host at ``t_arrival`` (s, virtual time): track it."""
+    stage.process(frame, t_arrival)

@@ -1,4 +1,12 @@
-"""Statistics of a fixed-rate loop: period percentiles, lateness, overruns, stage times."""
+"""Statistics of a fixed-rate loop: period percentiles, lateness, overruns, stage times,
+and the two latencies of a frame to the command that used it.
+
+Which latency counts: the targets (median ≤ 5 ms, p99 ≤ 15 ms) apply to a frame's arrival
+at the host → the command (stage ``arrival_to_command``): what the controller adds. The
+time from the frame's exposure (``exposure_to_command``) also holds the camera's own
+delivery delay (readout and transfer; for a simulated camera its render and ``delay_ms``)
+and is reported beside it.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +15,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+# The latency stages the report gives p50 and p99 of: the one the targets apply to first.
+LATENCY_STAGES = ("arrival_to_command", "exposure_to_command")
 
 
 class _Ring:
@@ -93,7 +104,8 @@ class LoopStats:
             self._last_start = None
 
     def report(self) -> dict[str, Any]:
-        """Period p50/p99/max, period error p99, lateness and stage medians, in ms."""
+        """Period p50/p99/max, period error p99, lateness, stage medians, and p50/p99 of
+        each latency (``arrival_to_command_p50_ms``, ...), in ms."""
         with self._lock:
             periods = self._periods.values()
             late = self._lateness.values()
@@ -116,5 +128,9 @@ class LoopStats:
         if late.size:
             l50, l99 = np.percentile(late * 1e3, [50, 99])
             out.update(lateness_p50_ms=float(l50), lateness_p99_ms=float(l99))
+        for name in LATENCY_STAGES:
+            if name in stages:
+                l50, l99 = np.percentile(stages[name] * 1e3, [50, 99])
+                out[f"{name}_p50_ms"], out[f"{name}_p99_ms"] = float(l50), float(l99)
         out["stages_p50_ms"] = {k: float(np.median(v) * 1e3) for k, v in stages.items()}
         return out

@@ -29,7 +29,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 
 from cell.config import ControlConfig, SafetyConfig
-from cell.core import arrival, control, jacobian, lie, trajectory
+from cell.core import arrival, control, delay, jacobian, lie, trajectory
 from cell.core.errors import (
     CellError,
     Diverged,
@@ -49,6 +49,7 @@ from cell.core.safety import (
 )
 from cell.core.types import FloatArray
 from cell.runtime.clock import Clock
+from cell.runtime.joint_history import JointHistory
 from cell.runtime.loopstats import LoopStats
 from cell.runtime.pipeline import Measurement, MeasurementStore
 from cell.runtime.telemetry import Telemetry
@@ -216,6 +217,7 @@ class _Tick:
     measured: FloatArray | None = None  # A (6·k_active)
     ref_now: FloatArray | None = None  # A_ref(t)
     joints: FloatArray | None = None  # the robot's joint reading (rad), for refinement
+    predicted: FloatArray | None = None  # Â (6·k_active): A moved to the tick (delay comp.)
 
 
 class ServoLoop:
@@ -262,6 +264,10 @@ class ServoLoop:
         self.goal_points = np.zeros((0, 4, 2))
         self._ref_now: tuple[FloatArray | None, list[int]] = (None, [])
         self.t0 = 0.0
+        # Delay compensation (cell.core.delay): the joints since the oldest frame a tick
+        # may still use (stale_ms), read once per tick.
+        self.compensate = c.delay_compensation
+        self.history = JointHistory(int(c.stale_ms / 1e3 / self.h) + 8)
 
     @property
     def cameras(self) -> list[str]:
@@ -302,8 +308,10 @@ class ServoLoop:
                 w0 = time.perf_counter()
                 if not self.measure(tick):
                     continue  # degraded: the next tick runs on fewer cameras
-                if self.refining:
+                if self.refining or self.compensate:
                     await self.read_joints(tick)
+                if self.compensate:
+                    self.predict(tick)
                 w1 = time.perf_counter()
                 dq = self.step(tick)
                 w2 = time.perf_counter()
@@ -378,7 +386,9 @@ class ServoLoop:
             [start, *(v.affine for v in goal.via), goal.affine], durations, profile=req.profile
         )
         self.goal_points = goal.points
-        self.q_cmd = (await self.ctx.robot.state()).q.copy()
+        js = await self.ctx.robot.state()
+        self.q_cmd = js.q.copy()
+        self.history.append(js.t, js.q)  # where the frames exposed before the move saw it
         t0 = self.ctx.clock.now()
         if not self.ctx.clock.virtual:
             # Ticks on the grid k·h of the cell clock, the grid triggered cameras aim at.
@@ -456,26 +466,41 @@ class ServoLoop:
         """Read the robot's joints into ``tick``: the secant of the online refinement is
         taken over the motion that happened (after limit_command and the robot's own
         tracking), not over the controller's unlimited dq."""
-        tick.joints = (await self.ctx.robot.state()).q.copy()
+        js = await self.ctx.robot.state()
+        tick.joints = js.q.copy()
+        self.history.append(js.t, tick.joints)
+
+    def predict(self, tick: _Tick) -> None:
+        """Delay compensation: ``tick.predicted``, the measured pose moved by J·Δq, Δq each
+        camera's joint motion since its frame's exposure (:func:`cell.core.delay.predict_pose`).
+        """
+        assert tick.measured is not None and tick.joints is not None
+        cams = self.req.cameras
+        dq = np.empty((len(self.active), 6))
+        for j, i in enumerate(self.active):
+            m = tick.seen[cams[i]]
+            assert m is not None
+            dq[j] = tick.joints - self.history.at(m.t_capture)
+        b = self.state.broyden
+        jac = self.law.estimate.jacobian if b is None else b.jacobian
+        tick.predicted = delay.predict_pose(tick.measured, jac, dq)
 
     def step(self, tick: _Tick) -> FloatArray:
         """One pure controller step on the tick's affine pose: the joint increment dq (rad)."""
         assert self.traj is not None and tick.measured is not None
         law = self.law
+        # the law acts on the pose predicted for now where delay compensation is on
+        a = tick.measured if tick.predicted is None else tick.predicted
         tick.ref_now = _rows(self.traj.sample(tick.t), self.active)
         ref_next = _rows(self.traj.sample(law.feed_forward_time(tick.t)), self.active)
         if tick.t < self.traj.duration:
-            dq, self.state, _info = law.step(
-                self.state, tick.measured, tick.ref_now, ref_next, q=tick.joints
-            )
+            dq, self.state, _info = law.step(self.state, a, tick.ref_now, ref_next, q=tick.joints)
             return dq
         # Settling: the settle law, its gain falling as k/(1 + k·t) so that the arm holds
         # the mean of every frame since the trajectory ended, not the last few frames'
         # noise (cell.core.arrival.averaging_gain).
         self._add_to_window(tick)
-        dq, self.state, _info = self.fine.step(
-            self.state, tick.measured, tick.ref_now, ref_next, q=tick.joints
-        )
+        dq, self.state, _info = self.fine.step(self.state, a, tick.ref_now, ref_next, q=tick.joints)
         k = self.fine.config.p
         if self.settle_start is None:
             self.settle_start = tick.t
@@ -600,14 +625,14 @@ class ServoLoop:
         for name, m in tick.seen.items():
             if m is not None and m.seq != self._last_seq[name]:
                 self._last_seq[name] = m.seq
-                stats.stage("capture_to_command", t_cmd - m.t_capture)
+                stats.stage("exposure_to_command", t_cmd - m.t_capture)
                 # where that latency goes: camera (exposure to host), tracker, loop
                 t_rx = m.t_capture if m.t_received is None else m.t_received
                 stats.stage("frame_delivery", t_rx - m.t_capture)
                 stats.stage("tracking", m.t_done - t_rx)
                 stats.stage("measurement_wait", t_cmd - m.t_done)
-                # the same latency counted from the frame's arrival, as a camera that
-                # stamps frames on arrival (OpenCV capture) would report it
+                # the latency that counts (the targets): from the frame's arrival at the
+                # host, as a camera that stamps frames on arrival (OpenCV) reports it
                 stats.stage("arrival_to_command", t_cmd - t_rx)
 
     def _report(self, tick: _Tick, tracking: float) -> None:

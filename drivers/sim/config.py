@@ -139,6 +139,9 @@ class CameraConfig(Section):
     Intrinsics: ``fov_deg`` (vertical) or ``focal_px``; the principal point is the image
     centre. ``noise_px`` is the standard deviation (px) of each marker dot's image
     position, drawn anew per frame and per dot; ``brightness`` scales the image.
+    ``delay_ms`` is the camera's delivery delay: a frame exposed at ``t_capture`` reaches
+    the host at ``t_capture + delay_ms`` (as USB and GigE cameras deliver), or when its
+    render finishes if that is later (real-time pacing); on virtual time exactly then.
     """
 
     name: str = Field(pattern=r"^[A-Za-z0-9_\-]{1,32}$")
@@ -157,6 +160,7 @@ class CameraConfig(Section):
     noise_px: float = Field(default=0.0, ge=0.0, le=10.0)
     brightness: float = Field(default=1.0, gt=0.0, le=4.0)
     antialias: int = Field(default=3, ge=1, le=4)
+    delay_ms: float = Field(default=0.0, ge=0.0, le=1000.0)
 
     @model_validator(mode="after")
     def _check(self) -> CameraConfig:

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Literal, Protocol
 from cell.core.errors import DriverUnavailable
 from cell.core.types import FloatArray, Frame, Image, JointState
 from drivers.base import Camera, DriverCapabilities, GripperResult, RobotDriver
+from drivers.sim.delivery import DeliveryLine
 from drivers.sim.timing import DT, PHYSICS_HZ
 
 if TYPE_CHECKING:
@@ -186,6 +187,14 @@ class SimCamera(Camera):
     wall clock), brings the cell up to the wall clock, then has the camera's render worker
     process draw a snapshot of that moment; ``t_capture`` is the snapshot's time. In
     realtime pacing the camera also takes a software trigger: ``capture_at(t)``.
+
+    Every frame carries its arrival at the host, ``t_arrival``: ``delay_ms`` (the scene's
+    camera key) after its exposure; in realtime pacing not before its render finished (the
+    render is this camera's delivery delay, not the controller's). On virtual time
+    ``capture`` still returns at once and the runtime's clock delivers the frame at
+    ``t_arrival``; in realtime pacing ``capture`` returns it then (:class:`DeliveryLine`).
+    A triggered frame (``capture_at``) also returns at its arrival, so the next exposure
+    comes after it: a delay beyond a frame period lowers a triggered camera's rate.
     """
 
     def __init__(self, cell: SimWorld, name: str) -> None:
@@ -197,6 +206,11 @@ class SimCamera(Camera):
         self._seq = 0
         self._next_due: float | None = None
         self._closed = False
+        self.delay_s = float(cfg.delay_ms) / 1e3
+        self._line = DeliveryLine(self.delay_s, self._cell_now)
+
+    def _cell_now(self) -> float:
+        return time.monotonic() - self._cell.wall_origin
 
     @property
     def triggerable(self) -> bool:  # type: ignore[override]
@@ -212,7 +226,7 @@ class SimCamera(Camera):
         if delay > 0:
             time.sleep(delay)
         self._cell.sync_wall_clock()
-        return self._take()
+        return self._line.wait_for(self._line.stamp(self._take()))
 
     def _check(self) -> None:
         if self._closed:
@@ -221,22 +235,33 @@ class SimCamera(Camera):
 
     def _take(self) -> Frame:
         image, t = self._cell.capture(self.name)
-        frame = Frame(camera=self.name, seq=self._seq, t_capture=t, image=image)
+        # arrival on virtual time; realtime pacing restamps it after the render
+        frame = Frame(
+            camera=self.name, seq=self._seq, t_capture=t, image=image, t_arrival=t + self.delay_s
+        )
         self._seq += 1
         return frame
 
+    def _expose_next(self) -> Frame:
+        """Realtime pacing: wait for the next frame time (``rate_hz``), render that moment."""
+        now = time.monotonic()
+        if self._next_due is None:
+            self._next_due = now
+        if self._next_due > now:
+            time.sleep(self._next_due - now)
+        # a late frame does not cause a burst of catch-up frames
+        self._next_due = max(self._next_due + 1.0 / self.rate_hz, time.monotonic())
+        self._cell.sync_wall_clock()
+        return self._take()
+
+    def _next_exposure(self) -> float:
+        due = time.monotonic() if self._next_due is None else self._next_due
+        return due - self._cell.wall_origin
+
     def capture(self) -> Frame:
         self._check()
-        cell = self._cell
-        if cell.pacing == "realtime":
-            now = time.monotonic()
-            if self._next_due is None:
-                self._next_due = now
-            if self._next_due > now:
-                time.sleep(self._next_due - now)
-            # a late frame does not cause a burst of catch-up frames
-            self._next_due = max(self._next_due + 1.0 / self.rate_hz, time.monotonic())
-            cell.sync_wall_clock()
+        if self._cell.pacing == "realtime":
+            return self._line.pull(self._expose_next, self._next_exposure)
         return self._take()
 
     def close(self) -> None:

@@ -26,8 +26,11 @@ from drivers.sim.config import load_scene
 TEACH_DELTA_DEG = (5.0, -3.0, 4.0, 10.0, 8.0, 8.0)
 # The real-time runs' slow move: a small offset, so the servo runs for the whole run.
 REALTIME_DELTA_DEG = (1.0, -0.5, 0.5, 1.0, 1.0, 1.0)
-# Where capture-to-command latency goes: camera (exposure to host), tracker, loop.
+# Where exposure-to-command latency goes: camera (exposure to host), tracker, loop.
 _LATENCY_PARTS = ("frame_delivery", "tracking", "measurement_wait", "arrival_to_command")
+# The latency targets (issue #16) apply to frame arrival at the host -> command.
+LATENCY_TARGET_P50_MS = 5.0
+LATENCY_TARGET_P99_MS = 15.0
 
 
 def tool_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
@@ -156,7 +159,8 @@ async def realtime_run(
         loop = st.loop
         dropped = sum(c.dropped_frames for c in st.cameras.values())
         frames = sum(c.frames for c in st.cameras.values())
-        lat = rt.stats.samples("capture_to_command")
+        lat = rt.stats.samples("arrival_to_command")  # the latency that counts
+        exp = rt.stats.samples("exposure_to_command")  # reported beside it
 
         def ms(stage: str, q: float) -> float | None:
             x = rt.stats.samples(stage)
@@ -175,6 +179,8 @@ async def realtime_run(
             "overruns": loop["overruns"],
             "latency_p50_ms": float(np.percentile(lat, 50)) * 1e3 if lat.size else None,
             "latency_p99_ms": float(np.percentile(lat, 99)) * 1e3 if lat.size else None,
+            "exposure_to_command_p50_ms": float(np.percentile(exp, 50)) * 1e3 if exp.size else None,
+            "exposure_to_command_p99_ms": float(np.percentile(exp, 99)) * 1e3 if exp.size else None,
             "frames": frames,
             "dropped_frames": dropped,
         }
@@ -248,8 +254,11 @@ def _print_realtime(rate: float, w: int, h: int, seconds: float, res: dict[str, 
         f"{seconds:g} s: period error p99 {_fmt(res['period_error_p99_ms'], ' ms')} "
         f"(target ≤ 1), period p50 {_fmt(res['period_p50_ms'], ' ms')}, max "
         f"{_fmt(res['period_max_ms'], ' ms')}, overruns {res['overruns']}, "
-        f"capture-to-command p50 {_fmt(res['latency_p50_ms'], ' ms')} (≤ 5), p99 "
-        f"{_fmt(res['latency_p99_ms'], ' ms')} (≤ 15), frames {res['frames']}, "
+        f"arrival-to-command p50 {_fmt(res['latency_p50_ms'], ' ms')} "
+        f"(≤ {LATENCY_TARGET_P50_MS:g}), p99 {_fmt(res['latency_p99_ms'], ' ms')} "
+        f"(≤ {LATENCY_TARGET_P99_MS:g}); exposure-to-command p50/p99 "
+        f"{_fmt(res['exposure_to_command_p50_ms'])}/"
+        f"{_fmt(res['exposure_to_command_p99_ms'], ' ms')}; frames {res['frames']}, "
         f"dropped {res['dropped_frames']}, job {res['state']}"
         + (f" ({res['error']['code']}: {res['error']['message']})" if res.get("error") else "")
     )

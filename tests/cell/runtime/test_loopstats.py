@@ -50,3 +50,18 @@ def test_restart_forgets_the_gap_between_two_moves() -> None:
     r = stats.report()
     assert r["period_max_ms"] == pytest.approx(10.0)
     assert np.isclose(r["period_p99_ms"], 10.0)
+
+
+def test_the_report_gives_both_latencies_arrival_first() -> None:
+    stats = LoopStats(0.01)
+    for i in range(100):
+        render = 0.020 + 0.0001 * i  # the camera's delivery: exposure to arrival
+        own = 0.002 if i < 99 else 0.012  # the controller's share: arrival to command
+        stats.stage("arrival_to_command", own)
+        stats.stage("exposure_to_command", render + own)
+    r = stats.report()
+    assert r["arrival_to_command_p50_ms"] == pytest.approx(2.0)
+    assert 2.0 < r["arrival_to_command_p99_ms"] <= 12.0
+    assert r["exposure_to_command_p50_ms"] == pytest.approx(2.0 + 20.0 + 0.1 * 49.5)
+    assert r["exposure_to_command_p99_ms"] > r["arrival_to_command_p99_ms"] + 20.0
+    assert "arrival_to_command_p50_ms" not in LoopStats(0.01).report()
