@@ -460,6 +460,22 @@ class CellConfig(Section):
         unique_names([c.name for c in v], "camera")
         return v
 
+    @model_validator(mode="after")
+    def _delay_within_stale(self) -> CellConfig:
+        # A frame is stale from its exposure: a delivery delay plus a frame period at or
+        # past control.stale_ms would make every frame stale on arrival.
+        for i, c in enumerate(self.cameras):
+            if isinstance(c, SimCameraConfig) and c.delay_ms > 0:
+                age_ms = c.delay_ms + 1e3 / c.rate_hz
+                if age_ms >= self.control.stale_ms:
+                    raise ValueError(
+                        f"cameras[{i}].delay_ms: {c.delay_ms:g} ms of delivery delay plus a "
+                        f"frame period ({1e3 / c.rate_hz:.0f} ms) reach control.stale_ms "
+                        f"({self.control.stale_ms:g} ms), which counts from exposure: every "
+                        "frame would be stale; raise control.stale_ms"
+                    )
+        return self
+
     @property
     def simulates(self) -> bool:
         """Whether any part of the cell is simulated (so the world is read)."""

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from cell.config import parse_config
+from cell.core.errors import ConfigError
 from cell.core.types import Frame
 from cell.runtime.clock import VirtualClock
 from cell.runtime.coordinator import CellRuntime
@@ -115,3 +116,11 @@ def test_the_delivery_line_keeps_exposing_while_frames_are_in_flight() -> None:
     # them 35 ms apart); 50 % slack for a busy machine
     spacing = np.diff([f.t_capture for f, _ in frames])
     assert float(np.median(spacing)) < 0.02
+
+
+def test_a_delay_that_makes_every_frame_stale_is_refused_naming_the_keys() -> None:
+    cams = _cameras({c.name: 0.0 for c in load_scene(None).cameras})
+    cams[1]["delay_ms"] = 120.0
+    with pytest.raises(ConfigError, match=r"cameras\[1\]\.delay_ms.*control\.stale_ms"):
+        parse_config({"cameras": cams})
+    assert parse_config({"cameras": cams, "control": {"stale_ms": 200}}).cameras[1].delay_ms == 120
