@@ -140,6 +140,14 @@ class LoopStatsOut(BaseModel):
     period_error_p99_ms: float | None = None
     lateness_p50_ms: float | None = None
     lateness_p99_ms: float | None = None
+    arrival_to_command_p50_ms: float | None = Field(
+        None, description="a frame's arrival at the host to the command using it: the target"
+    )
+    arrival_to_command_p99_ms: float | None = None
+    exposure_to_command_p50_ms: float | None = Field(
+        None, description="the same from the frame's exposure (camera delivery included)"
+    )
+    exposure_to_command_p99_ms: float | None = None
     stages_p50_ms: dict[str, float | None] = Field(default_factory=dict)
 
 

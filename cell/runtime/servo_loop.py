@@ -473,6 +473,10 @@ class ServoLoop:
     def predict(self, tick: _Tick) -> None:
         """Delay compensation: ``tick.predicted``, the measured pose moved by J·Δq, Δq each
         camera's joint motion since its frame's exposure (:func:`cell.core.delay.predict_pose`).
+
+        J is the law's (the refined one while refinement is on): the secant then pairs the
+        predicted pose with the joints read at the tick, which the true J satisfies, rather
+        than a frame of the past with the joints of now.
         """
         assert tick.measured is not None and tick.joints is not None
         cams = self.req.cameras
