@@ -14,14 +14,15 @@ def test_the_quick_delay_experiment_writes_its_table_and_plots(tmp_path: Path) -
     res = run(Context(out_dir=tmp_path, quick=True))
     assert res.key == "delay" and res.agrees is None
     assert len(res.rows) == 2 and all(len(r) == len(res.columns) for r in res.rows)
-    assert [r[1] for r in res.rows] == [0, 3]  # frames of delay
+    assert [(r[0], r[2]) for r in res.rows] == [("geometry", 0), ("geometry", 3)]
     for name in res.figures:
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    runs = json.loads(json.dumps(jsonable(res.data)))["runs"]
-    assert {(r["delay_frames"], r["compensated"]) for r in runs} == {
+    runs = json.loads(json.dumps(jsonable(res.data)))
+    assert {(r["delay_frames"], r["compensated"]) for r in runs["runs"]} == {
         (0, False),
         (0, True),
         (3, False),
         (3, True),
     }
-    assert all(len(r["errors_px"]) == 150 for r in runs)  # every tick of the 3 s ramp
+    assert all(len(r["errors_px"]) == 150 for r in runs["runs"])  # every tick of the ramp
+    assert runs["runtime_runs"] == []  # the end-to-end rows are the full run's

@@ -19,21 +19,34 @@ uncompensated loop beyond its linear stability bound (hGP = 0.3 against 2·sin(�
 for a five-tick delay; the delay-free bound, which the cell checks, is 2): it oscillates,
 bounded only by the joint speed clamp. The peak error over the ramp is reported beside the
 RMS.
+
+The full run (not ``--quick``) also runs the product end to end: the runtime and the
+rendered simulated cell on virtual time (320×240 stereo cameras with ``delay_ms`` set to
+n frame periods, ``control.delay_compensation`` on and off, the default gains), teaching a
+pose 150 mm / 15° away by showing and servoing back along the same 3 s ramp; the error is
+the simulator's exact marker image (``truth()["marker_px"]``) against the servo's reference
+trajectory at every instant the event loop sees during the ramp.
 """
 
 from __future__ import annotations
 
+import asyncio
 import math
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from cell.config import parse_config
 from cell.core.control import ControlConfig, Controller, affine_pose, pose_points
 from cell.core.delay import predict_pose
+from cell.core.errors import NotCalibrated
 from cell.core.jacobian import CalibrationPlan, JacobianEstimate, estimate_from_stops
 from cell.core.trajectory import AffineTrajectory
 from cell.core.types import FloatArray
+from cell.runtime.coordinator import build_runtime
 from cell.runtime.joint_history import JointHistory
 from drivers.sim import model
 from drivers.sim.config import load_scene
@@ -146,6 +159,67 @@ def ramp_run(
     return {"errors": errors, "diverged": False}
 
 
+# The runtime's end-to-end ramp: the benchmark's taught offset, 320x240 cameras for speed.
+RUNTIME_RESOLUTION = (320, 240)
+
+
+def _runtime_cameras(delay_ms: float) -> list[dict[str, Any]]:
+    out = []
+    for cam in load_scene(None).cameras:
+        raw = cam.model_dump(exclude_none=True)
+        raw.update(resolution=list(RUNTIME_RESOLUTION), delay_ms=delay_ms)
+        out.append(raw)
+    return out
+
+
+async def runtime_ramp(db: Path, delay_frames: int, compensate: bool) -> dict[str, Any]:
+    """The ramp on the runtime + rendered simulated cell (virtual time); calibrates into
+    ``db`` first when it holds no calibration. Returns the true tracking errors (px)."""
+    raw = {
+        "store": {"path": str(db)},
+        "cameras": _runtime_cameras(delay_frames * 1e3 / CAMERA_HZ),
+        "calibration": {"teach_frames": 30},
+        "control": {"stale_ms": 300.0, "delay_compensation": compensate, "settle_s": 0.5},
+    }
+    cell = build_runtime(parse_config(raw))
+    rt, world = cell.runtime, cell.world
+    assert world is not None  # the simulated cell
+    await rt.start()
+    try:
+        try:
+            rt.calibration_info()
+        except NotCalibrated:
+            rec = await rt.wait_job(rt.start_calibration().id)
+            if rec.state != "succeeded":
+                return {"errors": [], "diverged": True, "error": rec.error}
+        await rt.jog(delta_deg=list(MOVE_DEG))
+        await rt.teach("delay-experiment")
+        await rt.jog(delta_deg=[-x for x in MOVE_DEG])
+        job = rt.start_move(target="delay-experiment", duration_s=RAMP_S, profile="ramp")
+        errors: list[float] = []
+        last: float | None = None
+        while True:
+            servo = rt._servo  # the running move's loop: its reference trajectory
+            if servo is not None and servo.traj is not None and servo.ticks > 0:
+                t = world.time - servo.t0
+                if t > servo.traj.duration:
+                    break
+                if t != last:
+                    last = t
+                    truth = world.truth()
+                    ref = pose_points(servo.req.reference, servo.traj.sample(t))
+                    px = np.stack([truth["marker_px"][c] for c in servo.req.cameras])
+                    errors.append(float(np.sqrt(np.mean(np.sum((px - ref) ** 2, axis=-1)))))
+            if rt._job is None or rt._job.task.done():
+                rec = await rt.wait_job(job.id)
+                return {"errors": errors, "diverged": True, "error": rec.error}
+            await asyncio.sleep(0)
+        await rt.cancel_job(job.id)  # the ramp is what is measured, not the settle
+        return {"errors": errors, "diverged": False}
+    finally:
+        await rt.close()
+
+
 def _rms(errors: list[float]) -> float:
     return float(np.sqrt(np.mean(np.square(errors))))
 
@@ -172,6 +246,7 @@ def run(ctx: Context) -> ExperimentResult:
         return None if r["diverged"] else float(max(r["errors"]))
 
     columns = [
+        "plant",
         "P (1/s)",
         "delay (frames)",
         "delay (ms)",
@@ -188,6 +263,7 @@ def run(ctx: Context) -> ExperimentResult:
             ratio = None if plain is None or fixed is None else round(plain / fixed, 2)
             rows.append(
                 [
+                    "geometry",
                     p,
                     d,
                     round(d * 1e3 / CAMERA_HZ, 1),
@@ -196,6 +272,30 @@ def run(ctx: Context) -> ExperimentResult:
                     ratio,
                     _round(peak(p, d, False)),
                     _round(peak(p, d, True)),
+                ]
+            )
+    runtime: dict[tuple[int, bool], dict[str, Any]] = {}
+    if not ctx.quick:
+        points_rt = [(d, c) for d in delays for c in (False, True)]
+        with tempfile.TemporaryDirectory() as tmp:
+            db = Path(tmp) / "delay.db"
+            for d, comp in ctx.sweep(points_rt, "delay: runtime + rendered sim ramps"):
+                runtime[(d, comp)] = asyncio.run(runtime_ramp(db, d, comp))
+        for d in delays:
+            r0, r1 = runtime[(d, False)], runtime[(d, True)]
+            plain = None if r0["diverged"] else _rms(r0["errors"])
+            fixed = None if r1["diverged"] else _rms(r1["errors"])
+            rows.append(
+                [
+                    "runtime",
+                    GAINS[0],
+                    d,
+                    round(d * 1e3 / CAMERA_HZ, 1),
+                    _round(plain),
+                    _round(fixed),
+                    None if plain is None or fixed is None else round(plain / fixed, 2),
+                    _round(None if r0["diverged"] else max(r0["errors"])),
+                    _round(None if r1["diverged"] else max(r1["errors"])),
                 ]
             )
     figures = _plots(ctx, runs, gains, delays)
@@ -216,6 +316,13 @@ def run(ctx: Context) -> ExperimentResult:
             f"{_fmt(cell(p1, dmax, True))} px (peak {_fmt(peak(p1, dmax, True))} px) "
             "compensated."
         )
+    if runtime:
+        r0, r1 = runtime[(dmax, False)], runtime[(dmax, True)]
+        summary += (
+            f" End to end (runtime + rendered sim, {dmax} frames of delay_ms): "
+            f"{_fmt(None if r1['diverged'] else _rms(r1['errors']))} px compensated against "
+            f"{_fmt(None if r0['diverged'] else _rms(r0['errors']))} px uncompensated."
+        )
     return ExperimentResult(
         key="delay",
         title="Camera delay and its compensation",
@@ -234,7 +341,10 @@ def run(ctx: Context) -> ExperimentResult:
             "frames delivered 0–3 frame periods after exposure, a robot with the sim's 30 ms "
             f"servo lag; J calibrated on that plant; a {RAMP_S:g} s ramp of the tool by "
             "150 mm and 15°. Error: noise-free marker image against the reference image at "
-            "the same instant, RMS over the ramp's ticks"
+            "the same instant, RMS over the ramp's ticks. Rows 'runtime' (full run only): "
+            "the runtime and the rendered simulated cell on virtual time, 320×240 cameras "
+            "with delay_ms, control.delay_compensation on/off, error from the simulator's "
+            "truth against the servo's reference"
         ),
         columns=columns,
         rows=rows,
@@ -253,6 +363,17 @@ def run(ctx: Context) -> ExperimentResult:
                     "errors_px": r["errors"],
                 }
                 for (p, d, comp), r in runs.items()
+            ],
+            "runtime_runs": [
+                {
+                    "delay_frames": d,
+                    "compensated": comp,
+                    "diverged": r["diverged"],
+                    "error": r.get("error"),
+                    "rms_px": None if r["diverged"] else _rms(r["errors"]),
+                    "errors_px": r["errors"],
+                }
+                for (d, comp), r in runtime.items()
             ],
         },
         notes=(
