@@ -120,7 +120,7 @@ def predict_pose(measured: ArrayLike, jacobian: ArrayLike, dq: ArrayLike) -> Flo
         raise ConfigError(
             f"dq must be (6,) or ({k}, 6) for {k} camera(s), got {list(d.shape)}", key="dq"
         )
-    # One 6×6 block per camera: einsum over (camera, row, joint).
-    moved = np.einsum("crj,cj->cr", jac.reshape(k, 6, N_JOINTS), d).reshape(n)
+    # One 6×6 block per camera, as a batched product (k, 6, 6) @ (k, 6, 1).
+    moved = np.matmul(jac.reshape(k, 6, N_JOINTS), d[:, :, None]).reshape(n)
     out: FloatArray = a + moved
     return out

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from cell.core.delay import joints_at
 from cell.core.types import N_JOINTS, FloatArray
 
 
@@ -43,18 +42,29 @@ class JointHistory:
         self._n += 1
 
     def at(self, t: float) -> FloatArray:
-        """The joints (6,) rad at ``t``: interpolated between readings, held outside them.
+        """The joints (6,) rad at ``t``: interpolated between readings, held outside them
+        (:func:`cell.core.delay.joints_at` over the readings held).
+
+        A frame is a few ticks old, so the search walks back from the newest reading: a
+        handful of scalar reads, no array built (this runs per camera per tick).
 
         Raises:
             ValueError: before the first reading.
         """
-        if not self._n:
+        n = len(self)
+        if not n:
             raise ValueError("the joint history is empty")
         size = self._t.size
-        if self._n <= size:
-            return joints_at(self._t[: self._n], self._q[: self._n], t)
-        i = self._n % size
-        # Oldest first without copying the whole ring: the wrap point splits it in two.
-        if t >= self._t[0] and i > 0 and t <= self._t[i - 1]:
-            return joints_at(self._t[:i], self._q[:i], t)
-        return joints_at(np.roll(self._t, -i), np.roll(self._q, -i, axis=0), t)
+        i = (self._n - 1) % size  # the newest
+        if t >= self._t[i]:
+            newest: FloatArray = self._q[i].copy()
+            return newest
+        for _ in range(n - 1):
+            j, i = i, (i - 1) % size
+            ti = float(self._t[i])
+            if ti <= t:
+                w = (t - ti) / (float(self._t[j]) - ti)
+                out: FloatArray = self._q[i] + w * (self._q[j] - self._q[i])
+                return out
+        oldest: FloatArray = self._q[i].copy()  # before the history: the robot held
+        return oldest
