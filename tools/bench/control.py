@@ -2,11 +2,12 @@
 
 The tick is timed on a real :class:`cell.runtime.servo_loop.ServoLoop` over two cameras,
 stage by stage as its ``run`` calls them: the tick's start (halt latch, loop statistics),
-``measure`` (the newest measurement per camera, the affine pose), ``step`` (both
+``measure`` (the newest measurement per camera, the affine pose), ``predict`` (the delay
+compensation, on a joint history as the loop keeps it), ``step`` (both
 trajectory samples, A_ref(t) and A_ref(t + h + Δt), and the controller's law) and the
 command's limiter (:func:`cell.core.safety.limit_command`). Only the driver's
-``robot.stream`` is left out: that is the robot link's cost (``cell bench abb``). The
-watchdogs' stage is timed beside it, as the rest of the tick.
+``robot.state`` and ``robot.stream`` are left out: that is the robot link's cost
+(``cell bench abb``). The watchdogs' stage is timed beside it, as the rest of the tick.
 
 The baseline is the least a tick can do in numpy: e = A_ref − A, one 6×12 product with a
 precomputed gain·pseudo-inverse, and a clip, on the same arrays; the ratio says how far
@@ -133,10 +134,18 @@ def build_loop() -> tuple[ServoLoop, Callable[[], FloatArray]]:
     loop.q_cmd = np.radians([0.0, 10.0, 10.0, 0.0, 30.0, 0.0])
     loop.t0 = t0
 
+    # The joints' history as the loop keeps it, for the delay compensation's Δq.
+    q_now = loop.q_cmd.copy()
+    for k in range(20):
+        loop.history.append(t0 + 1.0 + 0.02 * k, q_now - np.radians(0.01) * (19 - k))
+
     def tick() -> FloatArray:
         deadline = loop.t0 + 1.234
         t = loop._tick_start(deadline)
         loop.measure(t)
+        if loop.compensate:  # the joints' read itself is the driver's, like its stream
+            t.joints = q_now
+            loop.predict(t)
         dq = loop.step(t)
         limit_command(limits, loop.q_cmd, loop.q_cmd + dq, loop.v_prev, h)
         return dq
@@ -191,6 +200,9 @@ def bench_control(quick: bool = False) -> dict[str, Any]:
     f["ratio_cpu"] = f["tick_cpu_us"] / f["baseline_bare_numpy_tick_cpu_us"]
     f["measure_us"] = tc(lambda: loop.measure(probe))
     f["affine_pose_meter_us"] = tc(lambda: meter(points))
+    probe.joints = loop.q_cmd.copy()
+    f["delay_compensation"] = loop.compensate
+    f["predict_us"] = tc(lambda: loop.predict(probe))
     f["trajectory_sample_us"] = tc(lambda: traj.sample(1.234))
     f["law_step_us"] = tc(lambda: law.step(state, measured, r0, r1))
     f["limit_command_us"] = tc(lambda: limit_command(limits, q, q + dq, loop.v_prev, h))
@@ -208,6 +220,7 @@ def bench_control(quick: bool = False) -> dict[str, Any]:
     )
     print(f"  measure (AffinePoseMeter, k=2)      : {f['measure_us']:7.2f} µs")
     print(f"    the meter alone                   : {f['affine_pose_meter_us']:7.2f} µs")
+    print(f"  delay compensation (predict, k=2)   : {f['predict_us']:7.2f} µs")
     print(f"  trajectory sample, k=2 (×2 a tick)  : {f['trajectory_sample_us']:7.2f} µs")
     print(f"  law step (vector error, PI)         : {f['law_step_us']:7.2f} µs")
     print(f"  limit_command                       : {f['limit_command_us']:7.2f} µs")
