@@ -180,6 +180,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     camera_commands.add_commands(sub)
 
+    from tools.experiments.runner import add_command as add_experiments
+
+    add_experiments(sub)
+
     bench = sub.add_parser("bench", help="run a benchmark and print its figures")
     bench.add_argument("name", choices=[*BENCHMARKS, "all"], help="which benchmark")
     bench.set_defaults(func=_cmd_bench)

@@ -68,7 +68,7 @@ class ExperimentResult:
     agrees: bool | None
     method: str  # what ran: "runtime + simulated cell, virtual time" or "core, synthetic plant"
     columns: list[str] = field(default_factory=list)
-    rows: list[list[Scalar]] = field(default_factory=list)
+    rows: list[list[Any]] = field(default_factory=list)  # each cell a Scalar
     figures: list[str] = field(default_factory=list)
     data: dict[str, Any] = field(default_factory=dict)
     notes: str = ""
