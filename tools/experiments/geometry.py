@@ -42,7 +42,6 @@ GOALS: dict[str, tuple[float, float]] = {
     "left": (-0.6, 0.0),
     "right": (0.6, 0.0),
     "up": (0.0, 0.6),
-    "down": (0.0, -0.35),
 }
 
 
@@ -342,8 +341,8 @@ def stereo_angle(ctx: Context) -> ExperimentResult:
         measured_summary=summary + ". Mean error per mode against the angle: see the "
         "figure and results.json.",
         agrees=agrees,
-        method=METHOD + "; goals at ±60% of the half field of view left/right, 60% up, "
-        "35% down, and near the centre",
+        method=METHOD + "; goals at ±60% of the half field of view left and right, 60% up, "
+        "and near the centre",
         columns=[
             "distance (m)",
             "angle (deg)",
