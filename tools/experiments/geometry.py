@@ -33,8 +33,9 @@ LOOK_AT = [0.9, 0.0, 0.79]  # the marker's centre at home
 RESOLUTION = [320, 240]
 FOV_DEG = 20.0
 METHOD = (
-    "runtime (CellRuntime) + simulated cell on virtual time: rendering at 320×240, "
-    "the marker tracker, calibration by test movements, teach-by-showing, servo"
+    "runtime (CellRuntime) + simulated cell on virtual time: rendering at 320×240 and "
+    "30 Hz (--quick: 160×120, 10 Hz), the marker tracker, calibration by test movements, "
+    "teach-by-showing, servo"
 )
 # Goals as fractions (horizontal, vertical) of the half field of view, image right / up.
 GOALS: dict[str, tuple[float, float]] = {
@@ -134,6 +135,11 @@ async def _setup_runs(
         return cal, runs
     finally:
         await cell.close()
+
+
+def _translation_error(mode_mean: list[float]) -> float:
+    """Mean of the two cameras' tx and ty errors (px)."""
+    return float(np.mean([mode_mean[i] for i in (0, 1, 6, 7)]))
 
 
 def _not_taught(code: str) -> cellrun.MoveOutcome:
@@ -299,7 +305,7 @@ def stereo_angle(ctx: Context) -> ExperimentResult:
                 ", ".join(unstable) or "-",
                 _num(centre[0]["tool_mm"]) if centre else None,
                 _num(max(outer)) if outer and all(map(math.isfinite, outer)) else None,
-                _num(float(np.mean(mode_mean[0:2] + mode_mean[6:8])), 3) if mode_mean else None,
+                _num(_translation_error(mode_mean), 3) if mode_mean else None,
             ]
         )
 
@@ -330,6 +336,18 @@ def stereo_angle(ctx: Context) -> ExperimentResult:
             f"at {d:g} m {len(moves) - len(bad)}/{len(moves)} moves stable"
             + (f" (not: {', '.join(bad)})" if bad else "")
         )
+    for d in distances:
+        trans = [
+            (e["angle_deg"], _translation_error(e["mode_mean_error"]))
+            for e in data
+            if e["distance_m"] == d and len(e["mode_mean_error"]) == 12
+        ]
+        if len(trans) >= 2:
+            (a0, e0), (a1, e1) = trans[0], trans[-1]
+            parts.append(
+                f"mean translation-mode error at {d:g} m {e0:.3g} px at {a0:g}°, "
+                f"{e1:.3g} px at {a1:g}°"
+            )
     summary = "; ".join(parts)
     return ExperimentResult(
         key="stereo_angle",
@@ -338,8 +356,7 @@ def stereo_angle(ctx: Context) -> ExperimentResult:
         thesis_claim="Stable over the whole field of view at 3 m for angles of 15°-90° "
         "between the cameras; at 4 m unstable in the outer field of view (J calibrated at "
         "its centre). The mean error per mode falls as the angle grows.",
-        measured_summary=summary + ". Mean error per mode against the angle: see the "
-        "figure and results.json.",
+        measured_summary=summary + ".",
         agrees=agrees,
         method=METHOD + "; goals at ±60% of the half field of view left and right, 60% up, "
         "and near the centre",

@@ -346,6 +346,7 @@ def weighting(ctx: Context) -> ExperimentResult:
         "noise-weighted J⁺_W, G = I": ("noise", (1.0,) * 6),
     }
     out: dict[str, list[dict[str, float]]] = {v: [] for v in variants}
+    keys = ("jitter_mm", "jitter_deg", "position_error_mm", "orientation_error_deg")
     for s in ctx.sweep(seeds, "weighting: seeds"):
         plant, ref, est0 = _setup(ctx.seed + s, noise_px=0.3)
         q_goal = _goal(plant, s, 8.0)
@@ -364,6 +365,10 @@ def weighting(ctx: Context) -> ExperimentResult:
                 ticks,
             )
             hold = run.q[run.t > RAMP_S + 1.0]
+            if run.failed or len(hold) < 2:
+                # the marker left a view: count it as the worst case
+                out[name].append({"seed": s, "failed": True, **dict.fromkeys(keys, math.inf)})
+                continue
             pos = np.array([1e3 * forward_kinematics(q)[:3, 3] for q in hold])
             ang = np.array([tool_angle_deg(q, q_goal) for q in hold])
             out[name].append(
@@ -374,14 +379,22 @@ def weighting(ctx: Context) -> ExperimentResult:
                     "position_error_mm": float(np.linalg.norm(pos.mean(0) - 1e3 * t_goal[:3, 3])),
                     "orientation_error_deg": float(np.mean(ang)),
                     "ramp_tracking_px": _ramp_tracking_px(run, ref),
+                    "failed": False,
                 }
             )
-    keys = ("jitter_mm", "jitter_deg", "position_error_mm", "orientation_error_deg")
     med = {
         v: {k: float(np.median([r[k] for r in rs])) if rs else math.nan for k in keys}
         for v, rs in out.items()
     }
-    rows = [[v, *(round(med[v][k], 3) for k in keys), len(out[v])] for v in variants]
+    rows = [
+        [
+            v,
+            *(round(med[v][k], 3) for k in keys),
+            sum(bool(r["failed"]) for r in out[v]),
+            len(out[v]),
+        ]
+        for v in variants
+    ]
     plain, hand, ours = (med[v] for v in variants)
     agrees = hand["jitter_mm"] < plain["jitter_mm"]
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
@@ -415,6 +428,7 @@ def weighting(ctx: Context) -> ExperimentResult:
             "jitter (deg)",
             "position error (mm)",
             "orientation error (deg)",
+            "marker lost",
             "moves",
         ],
         rows=rows,
