@@ -186,6 +186,7 @@ def single_camera_angle(ctx: Context) -> ExperimentResult:
         entry = {
             "angle_deg": angle,
             "calibration_error": (cal.get("error") or {}).get("code"),
+            "calibration_message": (cal.get("error") or {}).get("message"),
             "condition_number": cal.get("condition_number"),
             "warnings": [w["code"] for w in cal.get("warnings", [])],
             "stable": stable,
@@ -287,6 +288,7 @@ def stereo_angle(ctx: Context) -> ExperimentResult:
             "distance_m": d,
             "angle_deg": a,
             "calibration_error": (cal.get("error") or {}).get("code"),
+            "calibration_message": (cal.get("error") or {}).get("message"),
             "condition_number": cal.get("condition_number"),
             "warnings": [w["code"] for w in cal.get("warnings", [])],
             "goals": per_goal,
