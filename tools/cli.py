@@ -182,6 +182,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     camera_commands.add_commands(sub)
 
+    from tools.experiments.runner import add_command as add_experiments
+
+    add_experiments(sub)
+
     bench = sub.add_parser(
         "bench",
         help="run the benchmarks and print their figures",
