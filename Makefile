@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: test demo lint bench lock clean
+.PHONY: test demo lint audit bench lock clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -22,6 +22,11 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
+
+# pip-audit of the installed dependencies: exit 1 on a known vulnerability, 3 when its
+# database cannot be reached (AUDIT_FLAGS=--allow-unreachable: say so and pass; CI does).
+audit: $(STAMP)
+	$(BIN)/python .ci/audit.py $(AUDIT_FLAGS)
 
 bench: $(STAMP)
 	$(BIN)/cell bench all

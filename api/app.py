@@ -16,7 +16,7 @@ from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from api.auth import ApiToken, resolve_token
+from api.auth import ApiToken, AuthGate, FailureLimiter, resolve_token
 from api.errors import ERROR_CODES, error_response, install_error_handlers
 from api.routes import build_router
 from cell.config import CellConfig
@@ -45,8 +45,8 @@ def create_app(
             limit and CORS.
         runtime_factory: builds the runtime (and, for a simulated cell, its world) at
             start-up; default :func:`~cell.runtime.coordinator.build_runtime`.
-        token: the bearer token; default from ``resolve_token(config)`` (which generates,
-            stores and prints one when none is configured).
+        token: the bearer token; default from ``resolve_token(config)`` (which generates
+            and stores one when none is configured).
     """
     factory = runtime_factory or build_runtime
     api_token = token or resolve_token(config)
@@ -81,9 +81,17 @@ def create_app(
     # the users' sequence files are checked now: a bad one stops the server, with its path
     app.state.tasks = catalogue(config.tasks.dirs)
     install_error_handlers(app)
-    app.include_router(build_router(with_sim=config.driver == "sim"))
+    app.include_router(build_router(with_sim=simulated_only(config)))
     _use_error_body_in_openapi(app)
+    # Added innermost first: CORS (preflights carry no token), then the token, then the
+    # body limit, so an anonymous client gets 401 before its body is read.
     app.add_middleware(BodyLimit, max_bytes=config.api.max_body_bytes)
+    app.state.auth_limiter = FailureLimiter(
+        config.api.auth_max_failures, config.api.auth_failure_window_s
+    )
+    app.add_middleware(
+        AuthGate, token=api_token, limiter=app.state.auth_limiter, public=public_paths(app)
+    )
     if config.api.cors_origins:
         app.add_middleware(
             CORSMiddleware,
@@ -92,6 +100,18 @@ def create_app(
             allow_headers=["Authorization", "Content-Type", "Last-Event-ID"],
         )
     return app
+
+
+def simulated_only(config: CellConfig) -> bool:
+    """Whether every device of the cell is simulated: only then are the ``/sim/...``
+    endpoints served (a real robot, or a real or replayed camera, has no ground truth)."""
+    return config.driver == "sim" and all(c.source == "sim" for c in config.cameras)
+
+
+def public_paths(app: FastAPI) -> set[str]:
+    """The paths served without a token: the health probe and the documentation."""
+    docs = (app.openapi_url, app.docs_url, app.redoc_url, app.swagger_ui_oauth2_redirect_url)
+    return {"/health", *(p for p in docs if p)}
 
 
 def _use_error_body_in_openapi(app: FastAPI) -> None:
@@ -213,7 +233,9 @@ The cell controller's REST API, for a cell PLC or an MES: visual servoing of a 6
 with uncalibrated cameras, on the Lie group of 2-D affine maps.
 
 **Auth.** Every endpoint except `/health` and the documentation needs
-`Authorization: Bearer <token>`.
+`Authorization: Bearer <token>`, checked before the body is read. A client (by its address)
+that fails `api.auth_max_failures` times within `api.auth_failure_window_s` seconds gets 429
+`RATE_LIMITED` with `Retry-After` on every such endpoint until the oldest failure ages out.
 
 **Jobs.** `POST /calibrate`, `POST /move` and `POST /jobs` answer 202 with `{{job_id, href}}`;
 poll `href`, or cancel with `POST /jobs/{{id}}/cancel`. One motion job runs at a time; a

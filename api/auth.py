@@ -3,26 +3,40 @@
 The token is, in this order: ``CELL_API_TOKEN`` (``load_config`` puts it into ``api.token``,
 and it is read here too for configs built in code), ``api.token`` from the config file, the
 token file ``api.token_file`` from an earlier start, or a new random token that is written to
-the token file with mode 0600 and printed once.
+the token file with mode 0600. The token itself is never printed or logged: only where it is
+(:func:`describe_token`).
+
+:class:`AuthGate` is the ASGI middleware that checks every request but the public ones (the
+health probe and the documentation) before anything else, the body-size limit included, and
+refuses a client that keeps failing with 429 (:class:`FailureLimiter`). The routes check the
+token once more (:func:`check_request`), so a route is protected even without the gate.
 """
 
 from __future__ import annotations
 
 import hmac
+import logging
+import math
 import os
 import secrets
 import stat
-import sys
+import time
+from collections import OrderedDict, deque
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
 from fastapi import Request
 from fastapi.security import HTTPBearer
+from starlette.datastructures import Headers
+from starlette.types import ASGIApp, Receive, Scope, Send
 
-from api.errors import ApiError
+from api.errors import ApiError, error_response
 from cell.config import CellConfig
 from cell.core.errors import ConfigError
+
+log = logging.getLogger(__name__)
 
 MIN_TOKEN_LENGTH = 16
 
@@ -54,9 +68,9 @@ class ApiToken:
 def resolve_token(config: CellConfig, env: dict[str, str] | None = None) -> ApiToken:
     """Find the API token, generating and storing one when none is set.
 
-    A generated token is printed once to stderr; later starts read it from the token file,
-    so clients keep working across restarts. A token file readable by group or others is
-    not trusted: a new token replaces it.
+    A generated token is written to the token file (mode 0600) and never printed; later
+    starts read it from there, so clients keep working across restarts. A token file
+    readable by group or others is not trusted: a new token replaces it.
     """
     env = dict(os.environ) if env is None else env
     from_env = env.get("CELL_API_TOKEN")
@@ -75,12 +89,19 @@ def resolve_token(config: CellConfig, env: dict[str, str] | None = None) -> ApiT
         return ApiToken(existing, "file", path)
     token = secrets.token_urlsafe(32)
     _write_token_file(path, token)
-    print(
-        f"cell api: generated an API token (stored in {path}, mode 0600):\n  {token}",
-        file=sys.stderr,
-        flush=True,
-    )
     return ApiToken(token, "generated", path)
+
+
+def describe_token(token: ApiToken) -> str:
+    """Where the token is, for the start-up line; never the token itself."""
+    if token.source == "env":
+        return "the API token is CELL_API_TOKEN's"
+    if token.source == "config":
+        return "the API token is api.token of the config"
+    where = Path(token.path or "").resolve()
+    if token.source == "generated":
+        return f"generated an API token into {where} (mode 0600)"
+    return f"the API token is in {where}"
 
 
 def _read_token_file(path: Path) -> str | None:
@@ -120,7 +141,15 @@ def check_request(request: Request, token: ApiToken) -> None:
     Raises:
         ApiError: ``UNAUTHORIZED`` (401) with a ``WWW-Authenticate`` challenge.
     """
-    header = request.headers.get("authorization")
+    check_header(request.headers.get("authorization"), token)
+
+
+def check_header(header: str | None, token: ApiToken) -> None:
+    """Refuse an ``Authorization`` header value that is not ``Bearer <the token>``.
+
+    Raises:
+        ApiError: ``UNAUTHORIZED`` (401) with a ``WWW-Authenticate`` challenge.
+    """
     if not header:
         raise ApiError(
             "UNAUTHORIZED",
@@ -140,3 +169,125 @@ def check_request(request: Request, token: ApiToken) -> None:
             "the bearer token is not valid",
             headers={"WWW-Authenticate": 'Bearer realm="cell", error="invalid_token"'},
         )
+
+
+class FailureLimiter:
+    """Failed authentications per client in a sliding window of ``window_s`` seconds.
+
+    A client with ``max_failures`` failures in the window is locked out until the oldest
+    of them is ``window_s`` old: then :meth:`retry_after` is the wait (s, rounded up), else
+    0. The table holds at most ``max_clients`` clients; the longest quiet one goes first.
+
+    Args:
+        max_failures: failures allowed in the window (``api.auth_max_failures``).
+        window_s: the window (s, ``api.auth_failure_window_s``).
+        clock: monotonic seconds; ``time.monotonic`` by default.
+    """
+
+    def __init__(
+        self,
+        max_failures: int,
+        window_s: float,
+        clock: Callable[[], float] = time.monotonic,
+        max_clients: int = 4096,
+    ) -> None:
+        self.max_failures = max_failures
+        self.window_s = window_s
+        self._clock = clock
+        self._max_clients = max_clients
+        self._failures: OrderedDict[str, deque[float]] = OrderedDict()
+        self.refused = 0  # requests answered 429
+
+    def _recent(self, client: str, now: float) -> deque[float] | None:
+        times = self._failures.get(client)
+        if times is None:
+            return None
+        while times and times[0] <= now - self.window_s:
+            times.popleft()
+        if not times:
+            del self._failures[client]
+            return None
+        return times
+
+    def retry_after(self, client: str) -> int:
+        """Seconds until ``client`` may try again (0: it may now)."""
+        now = self._clock()
+        times = self._recent(client, now)
+        if times is None or len(times) < self.max_failures:
+            return 0
+        return max(1, math.ceil(times[-self.max_failures] + self.window_s - now))
+
+    def failed(self, client: str) -> None:
+        """Count a failed authentication of ``client``."""
+        now = self._clock()
+        times = self._recent(client, now)
+        if times is None:
+            times = self._failures[client] = deque(maxlen=self.max_failures)
+            while len(self._failures) > self._max_clients:
+                self._failures.popitem(last=False)
+        self._failures.move_to_end(client)
+        times.append(now)
+
+
+class AuthGate:
+    """ASGI middleware: the bearer token on every request except ``public`` paths, checked
+    before the body is read, and per-client lockout after repeated failures.
+
+    It stands outside the body-size limit, so an anonymous client gets 401 whatever it
+    sends, never 413; and outside routing, so a route added later is protected whether or
+    not it checks the token itself. A locked-out client gets 429 ``RATE_LIMITED`` with
+    ``Retry-After`` on every protected path, the right token or not (so the lockout cannot
+    be used to test guesses); ``public`` paths still answer it.
+    """
+
+    def __init__(
+        self,
+        app: ASGIApp,
+        token: ApiToken,
+        limiter: FailureLimiter,
+        public: Collection[str],
+    ) -> None:
+        self.app = app
+        self.token = token
+        self.limiter = limiter
+        self.public = frozenset(public)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["path"] in self.public:
+            await self.app(scope, receive, send)
+            return
+        client = _client(scope)
+        wait = self.limiter.retry_after(client)
+        if wait:
+            self.limiter.refused += 1
+            # 429 is not in ERROR_CODES yet: the README's error table must list it first.
+            response = error_response(
+                "RATE_LIMITED",
+                f"too many failed authentications from {client}: try again in {wait} s",
+                {
+                    "retry_after_s": wait,
+                    "max_failures": self.limiter.max_failures,
+                    "window_s": self.limiter.window_s,
+                },
+                status=429,
+                headers={"Retry-After": str(wait)},
+            )
+            await response(scope, receive, send)
+            return
+        try:
+            check_header(Headers(scope=scope).get("authorization"), self.token)
+        except ApiError as exc:
+            self.limiter.failed(client)
+            log.warning("refused a request from %s to %s: %s", client, scope["path"], exc.message)
+            response = error_response(exc.api_code, exc.message, exc.details, headers=exc.headers)
+            await response(scope, receive, send)
+            return
+        await self.app(scope, receive, send)
+
+
+def _client(scope: Mapping[str, object]) -> str:
+    """The client's address (the TCP peer: behind a proxy, the proxy)."""
+    peer = scope.get("client")
+    if isinstance(peer, tuple | list) and peer:
+        return str(peer[0])
+    return "unknown"

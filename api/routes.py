@@ -199,7 +199,7 @@ def _invalid(location: str, reason: str) -> None:
 
 
 def build_router(*, with_sim: bool) -> APIRouter:
-    """Every route; ``/sim/truth`` only when the robot is simulated."""
+    """Every route; ``/sim/truth`` only when the whole cell is simulated."""
     router = APIRouter()
     p = APIRouter(
         route_class=ProtectedRoute,

@@ -14,6 +14,7 @@ import uvicorn
 from fastapi import FastAPI
 
 from api.app import create_app
+from api.auth import describe_token
 from cell.config import CellConfig
 from cell.core.errors import ConfigError
 
@@ -65,6 +66,7 @@ def serve(config: CellConfig) -> int:
     app = create_app(config)
     sock = bind(config.api.host, config.api.port)
     print(f"cell api: listening on {_url(sock)} (docs at {_url(sock)}/docs)", flush=True)
+    print(f"cell api: {describe_token(app.state.token)}", file=sys.stderr, flush=True)
     server = uvicorn.Server(_uvicorn_config(app, "info"))
     server.run(sockets=[sock])
     return 0 if server.started else 1

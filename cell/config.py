@@ -266,6 +266,10 @@ class ApiConfig(Section):
     token_file: str = "var/api-token"
     max_body_bytes: int = Field(65536, ge=1024)
     cors_origins: list[str] = Field(default_factory=list)
+    # Failed authentications a client (its IP address) may make within the window before
+    # every request it sends is refused with 429 until the oldest failure ages out.
+    auth_max_failures: int = Field(10, ge=1)
+    auth_failure_window_s: float = Field(60.0, gt=0.0, le=86400.0)
 
 
 class RerunServe(Section):

@@ -4,13 +4,18 @@ from __future__ import annotations
 
 import os
 import stat
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import httpx
 import pytest
+from fastapi.routing import APIRoute
+from starlette.routing import BaseRoute
 
-from api.auth import ApiToken, resolve_token
+from api.app import public_paths
+from api.auth import ApiToken, describe_token, resolve_token
+from api.routes import ProtectedRoute
+from cell.config import ApiConfig, load_config
 from cell.core.errors import ConfigError
 from tests.api.conftest import AUTH, TOKEN, Server, cell_config, error_of
 
@@ -39,9 +44,33 @@ CONTRACT = {
 }
 
 
+# The refusal tests fail hundreds of times from one address: no lockout for them here.
+NO_LOCKOUT = {"auth_max_failures": 100_000}
+
+
 @pytest.fixture(scope="module")
 def srv(server_factory: Callable[..., Server]) -> Server:
-    return server_factory()
+    return server_factory(api=NO_LOCKOUT)
+
+
+def routes_of(routes: Iterable[BaseRoute]) -> list[BaseRoute]:
+    """Every route the app serves, those of included routers too (FastAPI keeps an included
+    router as one entry that holds the router it was given)."""
+    out: list[BaseRoute] = []
+    for route in routes:
+        inner = getattr(route, "original_router", None)
+        out.extend(routes_of(inner.routes) if inner is not None else [route])
+    return out
+
+
+def _served(srv: Server) -> list[tuple[str, str]]:
+    """Every (method, path) the app routes, documented or not, HEAD and OPTIONS aside."""
+    out = []
+    for route in routes_of(srv.thread.app.routes):
+        for method in sorted(getattr(route, "methods", None) or ()):
+            if method not in ("HEAD", "OPTIONS"):
+                out.append((method, str(getattr(route, "path", ""))))
+    return sorted(out)
 
 
 def _operations(srv: Server) -> dict[tuple[str, str], dict[str, object]]:
@@ -78,8 +107,11 @@ def test_every_route_but_health_is_protected_in_the_openapi_document(srv: Server
 def test_every_protected_route_refuses_a_missing_or_wrong_token(
     srv: Server, headers: dict[str, str]
 ) -> None:
-    for method, path in sorted(_operations(srv)):
-        if path == "/health":
+    # The app's own routes, not a list kept here: a route added without auth fails this.
+    served = _served(srv)
+    assert set(_operations(srv)) <= set(served)
+    for method, path in served:
+        if path in public_paths(srv.thread.app):
             continue
         url = path.replace("{name}", "some_target").replace("{job_id}", "0123456789ab")
         # A well-formed body too: auth is checked before the body is even parsed.
@@ -92,6 +124,31 @@ def test_every_protected_route_refuses_a_missing_or_wrong_token(
     assert srv.get("/jobs").json() == {"jobs": []}
     status = srv.get("/status").json()
     assert status["state"] == "idle" and not status["halted"]
+
+
+def test_every_route_but_health_and_the_docs_checks_the_token_itself(srv: Server) -> None:
+    """Behind the gate, each API route checks the token once more (defence in depth)."""
+    unchecked = {
+        route.path
+        for route in routes_of(srv.thread.app.routes)
+        if isinstance(route, APIRoute) and not isinstance(route, ProtectedRoute)
+    }
+    assert unchecked == {"/health"}
+    assert public_paths(srv.thread.app) == {
+        "/health",
+        "/openapi.json",
+        "/docs",
+        "/docs/oauth2-redirect",
+        "/redoc",
+    }
+
+
+def test_an_unknown_path_is_refused_before_it_is_looked_up(srv: Server) -> None:
+    """No token, no map of the API: an anonymous client cannot tell what exists."""
+    for path in ("/no/such/path", "/targets/x/y", "/sim/nothing"):
+        resp = srv.client.get(path)
+        assert resp.status_code == 401, (path, resp.text)
+    assert srv.get("/no/such/path").status_code == 404
 
 
 def test_health_and_docs_need_no_token(srv: Server) -> None:
@@ -122,10 +179,21 @@ def test_cors_only_for_configured_origins(server_factory: Callable[..., Server])
     assert ok.headers["access-control-allow-origin"] == "http://panel.local"
     other = srv.client.get("/health", headers={"Origin": "http://evil.example"})
     assert "access-control-allow-origin" not in other.headers
+    # A preflight carries no token (browsers never send one): it is answered, and the
+    # request it announces still needs the token.
+    pre = srv.client.options(
+        "/status",
+        headers={"Origin": "http://panel.local", "Access-Control-Request-Method": "GET"},
+    )
+    assert pre.status_code == 200
+    assert pre.headers["access-control-allow-origin"] == "http://panel.local"
+    assert srv.client.get("/status", headers={"Origin": "http://panel.local"}).status_code == 401
 
 
 def test_the_default_bind_is_localhost(tmp_path: Path) -> None:
     assert cell_config(tmp_path).api.host == "127.0.0.1"
+    assert load_config(None, env={}).api.host == "127.0.0.1"
+    assert ApiConfig().host == "127.0.0.1"
 
 
 # --- where the token comes from -----------------------------------------------------------
@@ -148,7 +216,7 @@ def test_token_from_the_config(tmp_path: Path) -> None:
     assert (tok.value, tok.source) == ("c" * 20, "config")
 
 
-def test_a_generated_token_is_stored_0600_printed_once_and_reused(
+def test_a_generated_token_is_stored_0600_never_printed_and_reused(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     cfg = cell_config(tmp_path / "sub")
@@ -157,10 +225,13 @@ def test_a_generated_token_is_stored_0600_printed_once_and_reused(
     assert first.source == "generated" and len(first.value) >= 32
     assert stat.S_IMODE(path.stat().st_mode) == 0o600
     assert path.read_text().strip() == first.value
-    assert first.value in capsys.readouterr().err
     again = resolve_token(cfg, env={})
     assert (again.value, again.source) == (first.value, "file")
-    assert first.value not in capsys.readouterr().err  # printed once only
+    out = capsys.readouterr()
+    assert first.value not in out.out + out.err
+    said = describe_token(first)
+    assert str(path.resolve()) in said and "0600" in said and first.value not in said
+    assert str(path.resolve()) in describe_token(again)
 
 
 def test_a_token_file_others_can_read_is_replaced(tmp_path: Path) -> None:

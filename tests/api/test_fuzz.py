@@ -30,7 +30,8 @@ MIN_CASES = 500
 
 @pytest.fixture(scope="module")
 def srv(server_factory: Callable[..., Server]) -> Server:
-    return server_factory()
+    # schemathesis checks that auth is not ignored: hundreds of anonymous requests
+    return server_factory(api={"auth_max_failures": 100_000})
 
 
 def _short_stream(query: dict[str, Any] | None) -> dict[str, Any]:

@@ -84,7 +84,8 @@ def test_serve_generates_a_token_and_a_killed_job_is_failed_on_restart(tmp_path:
         proc.send_signal(signal.SIGKILL)
         proc.wait(30)
         _, err = proc.communicate()
-        assert token in err and err.count(token) == 1, "the generated token is printed once"
+        assert token not in err, "the generated token is never printed"
+        assert f"generated an API token into {token_file}" in err, "only where it is"
     finally:
         if proc.poll() is None:
             proc.kill()
