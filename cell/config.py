@@ -93,6 +93,8 @@ def _kind(
     section: str, tag: str, value: Any, built: Mapping[str, Any], planned: Mapping[str, str]
 ) -> None:
     """Refuse a ``driver`` / ``source`` this build lacks, in one sentence naming the key."""
+    if not isinstance(value, str):
+        raise ValueError(f"{section}.{tag}: must be a name, got {value!r}")
     if value in built:
         return
     noun = "driver" if tag == "driver" else "camera source"
@@ -569,6 +571,10 @@ def load_config(path: str | Path | None = None, env: Mapping[str, str] | None = 
             text = Path(path).read_text(encoding="utf-8")
         except OSError as exc:
             raise ConfigError(f"cannot read config file {where}: {exc.strerror}") from exc
+        except UnicodeDecodeError as exc:
+            raise ConfigError(
+                f"config file {where} is not UTF-8 text (byte {exc.start} cannot be read)"
+            ) from None
         try:
             loaded = yaml.safe_load(text)
         except yaml.YAMLError as exc:

@@ -192,8 +192,12 @@ def load_sequence(path: str | Path) -> tuple[SequenceFile, list[Step]]:
         raw = yaml.safe_load(p.read_text(encoding="utf-8"))
     except OSError as exc:
         raise ConfigError(f"sequence {p}: cannot read it ({exc.strerror})", path=str(p)) from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"sequence {p}: not UTF-8 text (byte {exc.start} cannot be read)", path=str(p)
+        ) from None
     except yaml.YAMLError as exc:
-        raise ConfigError(f"sequence {p}: not valid YAML ({exc})", path=str(p)) from None
+        raise ConfigError(f"sequence {p}: not valid YAML{_yaml_where(exc)}", path=str(p)) from None
     try:
         seq = SequenceFile.model_validate(raw)
     except pydantic.ValidationError as exc:
@@ -209,6 +213,15 @@ def load_sequence(path: str | Path) -> tuple[SequenceFile, list[Step]]:
     except ConfigError as exc:
         raise ConfigError(f"sequence {p}: {exc.message}", path=str(p), **exc.details) from None
     return seq, steps
+
+
+def _yaml_where(exc: yaml.YAMLError) -> str:
+    """Where and why the YAML parser stopped, in one line (its own message spans three)."""
+    mark = getattr(exc, "problem_mark", None)
+    problem = getattr(exc, "problem", None) or getattr(exc, "context", None)
+    at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+    why = f": {' '.join(str(problem).split())}" if problem else ""
+    return at + why
 
 
 def shown_steps(seq: SequenceFile, steps: Sequence[Step]) -> list[dict[str, Any]]:
