@@ -278,7 +278,14 @@ class AuthGate:
             check_header(Headers(scope=scope).get("authorization"), self.token)
         except ApiError as exc:
             self.limiter.failed(client)
-            log.warning("refused a request from %s to %s: %s", client, scope["path"], exc.message)
+            log.info("refused a request from %s to %s: %s", client, scope["path"], exc.message)
+            if self.limiter.retry_after(client):
+                log.warning(
+                    "%s failed authentication %d times within %g s: locked out",
+                    client,
+                    self.limiter.max_failures,
+                    self.limiter.window_s,
+                )
             response = error_response(exc.api_code, exc.message, exc.details, headers=exc.headers)
             await response(scope, receive, send)
             return

@@ -123,6 +123,10 @@ class CameraStatus(_Response):
         description="frames dropped by the one-slot mailbox or lost by the camera itself"
     )
     fault: str | None = Field(None, description="why the camera delivers no frames now, or null")
+    bad_frames: int = Field(
+        0, description="frames refused before tracking: wrong shape, dtype or size"
+    )
+    bad_frame: str | None = Field(None, description="why the last of them was refused, or null")
 
 
 class LoopStatsOut(BaseModel):

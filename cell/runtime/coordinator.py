@@ -231,9 +231,14 @@ class CellRuntime:
         self.stats = LoopStats(1.0 / config.control.rate_hz)
         self.stages = {
             name: TrackerStage(
-                name, detectors[name], self.measurements, clock.now, observer=self._observe
+                name,
+                detectors[name],
+                self.measurements,
+                clock.now,
+                observer=self._observe,
+                resolution=getattr(cam, "resolution", None),
             )
-            for name in cameras
+            for name, cam in cameras.items()
         }
         self.stills = Stills(self.measurements, {n: c.rate_hz for n, c in cameras.items()}, clock)
         self.dice_view = DiceView(list(cameras))
@@ -447,6 +452,8 @@ class CellRuntime:
                 tracker_errors=stage.errors,
                 dropped_frames=dropped.get(name, 0) + self.cameras[name].dropped_frames,
                 fault=camera_faults.get(name),
+                bad_frames=stage.bad_frames,
+                bad_frame=stage.last_bad_frame,
             )
         cal = self.store.active_calibration()
         job = None

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cell.core.types import FloatArray, Frame, MarkerDetection
+from cell.vision.image import ImageError, check_image
 
 log = logging.getLogger(__name__)
 
@@ -117,6 +118,11 @@ class TrackerStage:
     ``detect_and_filter(frame)`` returns (detection, filtered points, rejected). It must
     not raise; any exception is logged, counted and treated as "not found" so a bad frame
     never kills a camera thread.
+
+    A frame that is not an H×W×3 BGR uint8 image of the camera's ``resolution`` (width,
+    height in px) never reaches the tracker: it is counted in ``bad_frames``, its reason
+    kept in ``last_bad_frame`` (logged when it changes), and it measures "not found", so the
+    staleness check holds the robot as for a lost marker.
     """
 
     def __init__(
@@ -126,8 +132,12 @@ class TrackerStage:
         store: MeasurementStore,
         now: Callable[[], float],
         observer: Callable[[Frame, Measurement], None] | None = None,
+        resolution: tuple[int, int] | None = None,
     ) -> None:
         self.camera = camera
+        self.resolution = None if resolution is None else (int(resolution[0]), int(resolution[1]))
+        self.bad_frames = 0
+        self.last_bad_frame: str | None = None
         self._observer = observer
         self._detect = detect_and_filter
         self._store = store
@@ -146,12 +156,16 @@ class TrackerStage:
         the capture time (a virtual camera delivers instantly).
         """
         t0 = time.perf_counter()
-        try:
-            detection, points, rejected = self._detect(frame)
-        except Exception:  # a tracker bug must not stop the camera
-            self.errors += 1
-            log.exception("tracker failed on %s frame %d", self.camera, frame.seq)
+        problem = self._refuse(frame)
+        if problem is not None:
             detection, points, rejected = None, None, False
+        else:
+            try:
+                detection, points, rejected = self._detect(frame)
+            except Exception:  # a tracker bug must not stop the camera
+                self.errors += 1
+                log.exception("tracker failed on %s frame %d", self.camera, frame.seq)
+                detection, points, rejected = None, None, False
         m = Measurement(
             camera=self.camera,
             seq=frame.seq,
@@ -173,6 +187,28 @@ class TrackerStage:
         self.processed += 1
         self.busy_s += time.perf_counter() - t0
         return m
+
+    def _refuse(self, frame: Frame) -> str | None:
+        """Why ``frame`` cannot be tracked (counted and logged), or None."""
+        try:
+            image = check_image(frame.image)
+            problem = None
+            if self.resolution is not None:
+                h, w = image.shape[:2]
+                if (w, h) != self.resolution:
+                    problem = (
+                        f"the image is {w}×{h} px, the camera's resolution is "
+                        f"{self.resolution[0]}×{self.resolution[1]} px"
+                    )
+        except ImageError as exc:
+            problem = str(exc)
+        if problem is None:
+            return None
+        self.bad_frames += 1
+        if problem != self.last_bad_frame:  # once per kind of problem, not every frame
+            log.warning("camera %s: frame %d not tracked: %s", self.camera, frame.seq, problem)
+        self.last_bad_frame = problem
+        return problem
 
 
 @dataclass(frozen=True)

@@ -55,6 +55,9 @@ class CameraStatus:
         dropped_frames: frames dropped by the one-slot mailbox (wall time only), plus
             those the camera itself lost (``Camera.dropped_frames``).
         fault: why the camera delivers no frames now (wall time), or None.
+        bad_frames: frames refused before tracking: not an H×W×3 BGR uint8 image of the
+            camera's resolution.
+        bad_frame: why the last of them was refused, or None.
     """
 
     marker_visible: bool
@@ -63,6 +66,8 @@ class CameraStatus:
     tracker_errors: int
     dropped_frames: int = 0
     fault: str | None = None
+    bad_frames: int = 0
+    bad_frame: str | None = None
 
 
 @dataclass(frozen=True)

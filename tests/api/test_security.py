@@ -174,7 +174,7 @@ def test_cell_serve_logs_where_the_token_is_never_the_token(tmp_path: Path) -> N
     config.write_text(
         yaml.safe_dump(
             {
-                "api": {"port": 0, "token_file": str(token_file)},
+                "api": {"port": 0, "token_file": str(token_file), "auth_max_failures": 3},
                 "store": {"path": str(tmp_path / "cell.db")},
             }
         )
@@ -212,10 +212,11 @@ def test_cell_serve_logs_where_the_token_is_never_the_token(tmp_path: Path) -> N
         auth = {"Authorization": f"Bearer {token}"}
         # Requests that succeed, fail, and fail with the token in the wrong place.
         assert httpx.get(url + "/status", headers=auth).status_code == 200
+        assert httpx.post(url + "/jog", json={"x": token}, headers=auth).status_code == 422
         assert httpx.get(url + "/status", headers=WRONG).status_code == 401
         assert httpx.get(url + "/status", headers={"Authorization": token}).status_code == 401
         assert httpx.get(url + "/status", params={"token": token}).status_code == 401
-        assert httpx.post(url + "/jog", json={"x": token}, headers=auth).status_code == 422
+        assert httpx.get(url + "/status", headers=auth).status_code == 429  # locked out
     finally:
         proc.send_signal(signal.SIGINT)
         try:
@@ -226,4 +227,4 @@ def test_cell_serve_logs_where_the_token_is_never_the_token(tmp_path: Path) -> N
     logs = first + out + err
     assert token not in logs, "the token reached the logs"
     assert f"generated an API token into {token_file} (mode 0600)" in err
-    assert "refused a request from 127.0.0.1 to /status" in err  # failures are logged
+    assert "127.0.0.1 failed authentication 3 times within 60 s: locked out" in err
