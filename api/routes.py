@@ -102,6 +102,15 @@ def _errors(*codes: str) -> dict[int | str, dict[str, Any]]:
 _AUTH = ("UNAUTHORIZED",)
 _BODY = ("UNAUTHORIZED", "VALIDATION_ERROR", "PAYLOAD_TOO_LARGE", "UNSUPPORTED_MEDIA_TYPE")
 _MOTION = ("BUSY", "HALTED", "DRIVER_UNAVAILABLE", "CONFIG_ERROR")
+# api.auth.AuthGate's answer to a client locked out after failed authentications.
+_RATE_LIMITED: dict[int | str, dict[str, Any]] = {
+    429: {
+        "model": s.ErrorBody,
+        "description": "error: RATE_LIMITED (too many failed authentications from this "
+        "client; `Retry-After` says when to try again)",
+        "headers": {"Retry-After": {"description": "seconds", "schema": {"type": "integer"}}},
+    }
+}
 _ACCEPTED: dict[int | str, dict[str, Any]] = {
     202: {
         "description": "the job was started; poll `href`",
@@ -204,7 +213,7 @@ def build_router(*, with_sim: bool) -> APIRouter:
     p = APIRouter(
         route_class=ProtectedRoute,
         dependencies=[Security(bearer_scheme)],
-        responses=_errors(*_AUTH),
+        responses={**_errors(*_AUTH), **_RATE_LIMITED},
     )
 
     @router.get(

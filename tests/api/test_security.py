@@ -84,6 +84,12 @@ def test_failed_authentication_is_rate_limited_per_client(limited: Server) -> No
         assert operator.get(limited.url + "/status", headers=AUTH).status_code == 200
         assert operator.get(limited.url + "/status", headers=WRONG).status_code == 401
     assert limited.thread.app.state.auth_limiter.refused == 3
+    # Documented on every protected operation, with its header.
+    doc = limited.client.get("/openapi.json").json()
+    for path, item in doc["paths"].items():
+        for method, op in item.items():
+            if path != "/health":
+                assert "Retry-After" in op["responses"]["429"]["headers"], (method, path)
 
 
 # --- authentication before the body limit -------------------------------------------------
