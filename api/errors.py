@@ -38,6 +38,10 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
     "NOT_FOUND": (404, "no such path, or no job with that id"),
     "METHOD_NOT_ALLOWED": (405, "the path exists but not with that method (`Allow` says which)"),
     "PAYLOAD_TOO_LARGE": (413, "the request body is over `api.max_body_bytes`"),
+    "RATE_LIMITED": (
+        429,
+        "too many failed authentications from this client: wait `Retry-After` seconds",
+    ),
     "UNSUPPORTED_MEDIA_TYPE": (415, "the request body is not sent as `application/json`"),
     "TARGET_UNKNOWN": (404, "no taught target of that name"),
     "TASK_UNKNOWN": (404, "no task of that name in the task library"),
