@@ -123,6 +123,9 @@ class CameraStatus(_Response):
         description="frames dropped by the one-slot mailbox or lost by the camera itself"
     )
     fault: str | None = Field(None, description="why the camera delivers no frames now, or null")
+    tracker_error: str | None = Field(
+        None, description="the tracker's last exception, until it tracks a frame again, or null"
+    )
 
 
 class LoopStatsOut(BaseModel):

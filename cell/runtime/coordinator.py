@@ -447,6 +447,7 @@ class CellRuntime:
                 tracker_errors=stage.errors,
                 dropped_frames=dropped.get(name, 0) + self.cameras[name].dropped_frames,
                 fault=camera_faults.get(name),
+                tracker_error=stage.last_error,
             )
         cal = self.store.active_calibration()
         job = None

@@ -115,8 +115,10 @@ class TrackerStage:
     """Runs one camera's tracker and filter on a frame and records the measurement.
 
     ``detect_and_filter(frame)`` returns (detection, filtered points, rejected). It must
-    not raise; any exception is logged, counted and treated as "not found" so a bad frame
-    never kills a camera thread.
+    not raise; any exception is counted (``errors``), kept in ``last_error`` until a frame
+    is tracked again, and treated as "not found", so a bad frame never kills a camera
+    thread. The first failure of a run is logged with its traceback, the others are only
+    counted (a tracker failing on every frame would otherwise log 30 tracebacks a second).
     """
 
     def __init__(
@@ -133,6 +135,7 @@ class TrackerStage:
         self._store = store
         self._now = now
         self.errors = 0
+        self.last_error: str | None = None  # the tracker's exception, until it tracks again
         self.processed = 0
         self.busy_s = 0.0
         # The newest frame and its measurement, for looking at what else is in view (the
@@ -148,10 +151,21 @@ class TrackerStage:
         t0 = time.perf_counter()
         try:
             detection, points, rejected = self._detect(frame)
-        except Exception:  # a tracker bug must not stop the camera
+        except Exception as exc:  # a tracker bug must not stop the camera
             self.errors += 1
-            log.exception("tracker failed on %s frame %d", self.camera, frame.seq)
+            if self.last_error is None:
+                log.exception(
+                    "tracker failed on %s frame %d (counted in /status; later failures are "
+                    "not logged until it tracks again)",
+                    self.camera,
+                    frame.seq,
+                )
+            self.last_error = f"{type(exc).__name__}: {exc}"
             detection, points, rejected = None, None, False
+        else:
+            if self.last_error is not None:
+                log.warning("tracker on %s works again after %d errors", self.camera, self.errors)
+                self.last_error = None
         m = Measurement(
             camera=self.camera,
             seq=frame.seq,

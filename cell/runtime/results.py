@@ -55,6 +55,8 @@ class CameraStatus:
         dropped_frames: frames dropped by the one-slot mailbox (wall time only), plus
             those the camera itself lost (``Camera.dropped_frames``).
         fault: why the camera delivers no frames now (wall time), or None.
+        tracker_error: the tracker's last exception on this camera, until it tracks a
+            frame again; None when it works.
     """
 
     marker_visible: bool
@@ -63,6 +65,7 @@ class CameraStatus:
     tracker_errors: int
     dropped_frames: int = 0
     fault: str | None = None
+    tracker_error: str | None = None
 
 
 @dataclass(frozen=True)

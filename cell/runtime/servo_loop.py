@@ -19,6 +19,7 @@ touches the state machine, the store or a job.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import math
 import time
@@ -323,7 +324,10 @@ class ServoLoop:
                     if settled is not None:
                         self.residual = settled
                         break
-        except CellError:
+        except (CellError, asyncio.CancelledError):
+            # Cancelled (a /stop, a job cancel) the loop holds the robot itself too: on its
+            # own thread a set-point it was sending may reach the robot after the canceller's
+            # stop, and the loop's stop must be the last word.
             await self._hold()
             raise
         await self._hold()
@@ -506,10 +510,21 @@ class ServoLoop:
     async def command(self, dq: FloatArray) -> float:
         """Limit the set-point q_cmd + dq and stream it; returns the cell time it was sent.
 
-        Raises ``LimitViolation`` for a set-point beyond the limits less the margin.
+        Raises ``LimitViolation`` for a set-point beyond the limits less the margin, and
+        ``Halted`` when the halt latch is set before or while the set-point is sent.
         """
         cmd = limit_command(self.ctx.limits, self.q_cmd, self.q_cmd + dq, self.v_prev, self.h)
+        halt = self.ctx.halt
+        if halt.is_set:  # a /stop since the tick's halt check: send nothing
+            raise Halted(f"halted: {halt.reason}")
         await self.ctx.robot.stream(cmd.q)
+        if halt.is_set:
+            # The /stop came while the set-point was on its way (another thread, or an
+            # await inside the driver): its robot.stop() may have gone first and the
+            # set-point would override it for a tick. halt() latches before it stops the
+            # robot, so stopping again here leaves a stop as the robot's last command.
+            await self._hold()
+            raise Halted(f"halted: {halt.reason}")
         t_cmd = self.ctx.clock.now()
         self.q_cmd, self.v_prev = cmd.q, cmd.velocity
         return t_cmd
