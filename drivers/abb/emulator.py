@@ -93,6 +93,7 @@ class EmulatorStats:
     """What the emulator has done (the tests read it)."""
 
     trajectories: int = 0  # trajectories started (END received)
+    points_received: int = 0  # JOINT_TRAJ_PT messages read, STOP included
     points_executed: int = 0  # MoveAbsJ moves finished
     stops: int = 0
     refused: int = 0  # frames or trajectories not taken
@@ -379,6 +380,7 @@ class AbbControllerEmulator:
             await self._send(writer, sm.encode_reply(sm.MsgType.JOINT_TRAJ_PT, code))
 
     def _on_point(self, pt: sm.JointTrajPt, buffer: list[sm.JointTrajPt]) -> bool:
+        self.stats.points_received += 1
         seq = pt.seq
         if seq == sm.SpecialSeq.STOP:
             buffer.clear()
