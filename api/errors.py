@@ -67,6 +67,10 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
     "CONFIG_ERROR": (503, "the server's config cannot serve this: the message names the key"),
     "UNSTABLE_GAIN": (503, "the configured gains are outside the stability bound"),
     "DRIVER_UNAVAILABLE": (503, "the robot or a camera cannot be reached"),
+    "STORE_UNAVAILABLE": (
+        503,
+        "the database cannot be written (locked, disk full, read-only): nothing was written",
+    ),
     "INTERNAL": (500, "a bug: the message says what failed"),
 }
 

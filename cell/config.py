@@ -359,6 +359,13 @@ class StoreConfig(Section):
     """``store``: the SQLite database."""
 
     path: str = "var/cell.db"
+    busy_timeout_s: float = Field(
+        5.0,
+        gt=0,
+        le=60,
+        description="how long a write waits for another program's lock on the database "
+        "before it fails STORE_UNAVAILABLE",
+    )
 
 
 class TasksConfig(Section):

@@ -140,6 +140,13 @@ class TaskUnknown(CellError):
     code = "TASK_UNKNOWN"
 
 
+class StoreUnavailable(CellError):
+    """The cell's database cannot be written (or read) now: locked by another program, the
+    disk full, read-only. Nothing was written; the message says what to do."""
+
+    code = "STORE_UNAVAILABLE"
+
+
 class InvalidState(CellError):
     """The cell's state machine does not allow what was asked, in its present state."""
 

@@ -53,6 +53,7 @@ from cell.core.errors import (
     NotCalibrated,
     ObjectNotFound,
     RequestInvalid,
+    StoreUnavailable,
     TargetNeedsObject,
     TargetUnknown,
 )
@@ -173,7 +174,7 @@ def build_runtime(config: CellConfig, *, store: Store | None = None) -> BuiltCel
         robot=parts.robot,
         cameras=parts.cameras,
         clock=parts.clock,
-        store=store or Store(config.store.path),
+        store=store or Store(config.store.path, busy_timeout_s=config.store.busy_timeout_s),
         detectors=parts.detectors,
         release=None if world is None else world.close,
         telemetry_scene=TelemetryScene(
@@ -539,7 +540,7 @@ class CellRuntime:
                         # halted between the request and the job's start: it never moves
                         raise asyncio.CancelledError
                     self.machine.apply(event, f"{kind} job {record.id}")
-                    self.store.update_job(record.id, "running")
+                    self.store.update_job(record.id, "running")  # unrecorded: it never moves
                     self.events.publish("job", job_id=record.id, kind=kind, state="running")
                     result = await body(active)
             except asyncio.CancelledError:
@@ -550,7 +551,7 @@ class CellRuntime:
             except (CellError, TransitionError) as exc:
                 err = exc if isinstance(exc, CellError) else InvalidState(str(exc))
                 await self._hold()
-                self.store.update_job(
+                self._record_job(
                     record.id,
                     "failed",
                     error={
@@ -570,14 +571,14 @@ class CellRuntime:
             except Exception as exc:  # a bug: fail the job loudly, hold the robot
                 log.exception("job %s crashed", record.id)
                 await self._hold()
-                self.store.update_job(
+                self._record_job(
                     record.id,
                     "failed",
                     error={"code": "INTERNAL", "message": f"internal error: {exc}", "details": {}},
                 )
                 self._fault(CellError(f"internal error in {kind} job: {exc}"))
                 return
-            self.store.update_job(record.id, "succeeded", result=jsonable(result))
+            self._record_job(record.id, "succeeded", result=jsonable(result))
             self.events.publish("job", job_id=record.id, state="succeeded")
             self._done()
 
@@ -591,9 +592,23 @@ class CellRuntime:
         holder["job"] = self._job = _ActiveJob(record, task)
         return record
 
+    def _record_job(self, job_id: str, state: str, **outcome: Any) -> None:
+        """Record how a job ended. A database that cannot be written then (locked, disk
+        full) is a fault entry in ``/status``, not a crash of the job's task: the cell
+        still holds and leaves the job's state; the record keeps its last state, and a
+        job left ``running`` is marked failed (``INTERRUPTED``) at the next start."""
+        try:
+            self.store.update_job(job_id, state, **outcome)
+        except StoreUnavailable as exc:
+            log.error("job %s ended %s but could not be recorded: %s", job_id, state, exc)
+            entry = FaultEntry(exc.code, exc.message, time.time())
+            self.faults.append(entry)
+            del self.faults[:-50]
+            self.events.publish("fault", code=entry.code, message=entry.message, t=entry.t)
+
     def _record_cancelled(self, record: JobRecord) -> None:
         reason = self.halt_latch.reason or "cancelled by the operator"
-        self.store.update_job(
+        self._record_job(
             record.id,
             "cancelled",
             error={"code": "CANCELLED", "message": reason, "details": {}},

@@ -7,6 +7,7 @@ The store is used from one thread at a time per connection; the runtime owns one
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sqlite3
 import threading
@@ -18,7 +19,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from cell.core.errors import StoreUnavailable
+
 SCHEMA_VERSION = 1
+
+#: How long a write waits for another program's lock on the database (s), by default.
+BUSY_TIMEOUT_S = 5.0
+
+# SQLite's primary result codes (the low byte of an extended one) that say why a write failed.
+_SQLITE_BUSY, _SQLITE_LOCKED, _SQLITE_READONLY, _SQLITE_IOERR, _SQLITE_FULL = 5, 6, 8, 10, 13
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -131,14 +140,23 @@ class JobRecord:
 
 
 class Store:
-    """The cell's SQLite database. Open with a path, or ``":memory:"`` for a throwaway."""
+    """The cell's SQLite database. Open with a path, or ``":memory:"`` for a throwaway.
 
-    def __init__(self, path: str | Path) -> None:
+    A read or write that SQLite cannot do (another program holds the lock beyond
+    ``busy_timeout_s`` seconds, the disk is full or read-only, a write fails) raises
+    ``StoreUnavailable`` with a sentence saying what to do; the transaction is rolled back,
+    so nothing is half-written and what was stored before stays as it was.
+    """
+
+    def __init__(self, path: str | Path, *, busy_timeout_s: float = BUSY_TIMEOUT_S) -> None:
         self.path = str(path)
+        self.busy_timeout_s = busy_timeout_s
         if self.path != ":memory:":
             Path(self.path).parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
-        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+        self._db = sqlite3.connect(
+            self.path, timeout=busy_timeout_s, check_same_thread=False, isolation_level=None
+        )
         self._db.row_factory = sqlite3.Row
         self._db.execute("PRAGMA journal_mode=WAL")
         # FULL: a committed row reaches the disk before the call returns (kill -9 safe).
@@ -159,17 +177,60 @@ class Store:
     @contextmanager
     def _tx(self) -> Iterator[sqlite3.Connection]:
         with self._lock:
-            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                self._db.execute("BEGIN IMMEDIATE")
+            except sqlite3.OperationalError as exc:
+                raise self._unavailable(exc) from exc
             try:
                 yield self._db
-            except BaseException:
-                self._db.execute("ROLLBACK")
+                self._db.execute("COMMIT")
+            except BaseException as exc:
+                # SQLite may have rolled back itself (an I/O error does): a failing ROLLBACK
+                # must not hide the error that made it necessary.
+                with contextlib.suppress(sqlite3.Error):
+                    self._db.execute("ROLLBACK")
+                if isinstance(exc, sqlite3.OperationalError):
+                    raise self._unavailable(exc) from exc
                 raise
-            self._db.execute("COMMIT")
 
     def _query(self, sql: str, args: tuple[Any, ...] = ()) -> list[sqlite3.Row]:
         with self._lock:
-            return list(self._db.execute(sql, args).fetchall())
+            try:
+                return list(self._db.execute(sql, args).fetchall())
+            except sqlite3.OperationalError as exc:
+                raise self._unavailable(exc) from exc
+
+    def _unavailable(self, exc: sqlite3.OperationalError) -> StoreUnavailable:
+        """The operator's sentence for what SQLite refused."""
+        code = (getattr(exc, "sqlite_errorcode", None) or 0) & 0xFF
+        where = f"the cell's database {self.path}"
+        if code in (_SQLITE_BUSY, _SQLITE_LOCKED):
+            what = (
+                f"{where} is locked by another program (waited {self.busy_timeout_s:g} s); "
+                "nothing was written. Close whatever holds it open for writing (an sqlite3 "
+                "shell, a backup, a second cell serve on the same store.path) and retry"
+            )
+        elif code == _SQLITE_FULL:
+            what = (
+                f"the disk holding {where} is full; nothing was written. Free space on it "
+                "(or move store.path to a disk with room) and retry"
+            )
+        elif code == _SQLITE_IOERR:
+            what = (
+                f"writing {where} failed ({exc}): the disk is full, a file-size limit was "
+                "reached or the disk is failing; nothing was written. Free space or check "
+                "the disk, then retry"
+            )
+        elif code == _SQLITE_READONLY:
+            what = (
+                f"{where} is read-only; nothing was written. Make the file and its folder "
+                "writable for the user that runs the cell, then restart it"
+            )
+        else:
+            what = f"{where} failed: {exc}; nothing was written. Check the file and its disk"
+        return StoreUnavailable(
+            what, path=self.path, sqlite_error=getattr(exc, "sqlite_errorname", str(exc))
+        )
 
     # --- calibrations ----------------------------------------------------------------------
 

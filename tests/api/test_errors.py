@@ -52,7 +52,13 @@ def test_every_cell_error_code_has_a_status() -> None:
 
 def test_only_the_servers_side_is_5xx() -> None:
     five = {code for code, (status, _) in ERROR_CODES.items() if status >= 500}
-    assert five == {"DRIVER_UNAVAILABLE", "CONFIG_ERROR", "UNSTABLE_GAIN", "INTERNAL"}
+    assert five == {
+        "DRIVER_UNAVAILABLE",
+        "STORE_UNAVAILABLE",
+        "CONFIG_ERROR",
+        "UNSTABLE_GAIN",
+        "INTERNAL",
+    }
     assert status_for("CONFIG_ERROR") == 503
 
 
