@@ -24,7 +24,7 @@ _SEQUENCE = {
     "name": "visit",
     "summary": "Servo slowly to a taught target.",
     "params": {"goal": {"type": "target", "description": "where to go"}},
-    "steps": [{"step": "move", "target": "${goal}", "duration_s": 30.0}],
+    "steps": [{"step": "move", "target": "${goal}", "duration_s": 6.0}],
 }
 
 
@@ -96,8 +96,8 @@ def test_a_kill_9_mid_task_fails_the_job_and_keeps_calibration_and_targets(
         while True:  # in the middle of the move: the arm is on its way
             st = httpx.get(url + "/status", headers=auth).json()
             moved = max(abs(a - b) for a, b in zip(st["joints_deg"], start, strict=True))
-            job = st["job"]
-            if st["state"] == "running_task" and job["progress"]["step"] == "move" and moved > 0.2:
+            moving = st["state"] == "running_task" and st["job"]["progress"]["step"] == "move"
+            if moving and moved > 0.05:
                 break
             assert time.monotonic() < end, f"the task did not start moving: {st['job']}"
             time.sleep(0.05)
