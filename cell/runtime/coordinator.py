@@ -540,7 +540,7 @@ class CellRuntime:
                         # halted between the request and the job's start: it never moves
                         raise asyncio.CancelledError
                     self.machine.apply(event, f"{kind} job {record.id}")
-                    self.store.update_job(record.id, "running")  # unrecorded: it never moves
+                    self.store.update_job(record.id, "running")  # unrecordable: never moves
                     self.events.publish("job", job_id=record.id, kind=kind, state="running")
                     result = await body(active)
             except asyncio.CancelledError:
@@ -594,9 +594,9 @@ class CellRuntime:
 
     def _record_job(self, job_id: str, state: str, **outcome: Any) -> None:
         """Record how a job ended. A database that cannot be written then (locked, disk
-        full) is a fault entry in ``/status``, not a crash of the job's task: the cell
-        still holds and leaves the job's state; the record keeps its last state, and a
-        job left ``running`` is marked failed (``INTERRUPTED``) at the next start."""
+        full) is a fault entry in ``/status``, not a crash of the job's task: the robot
+        holds already and the state machine moves on as usual. The record keeps its last
+        state; one left ``running`` is marked failed (``INTERRUPTED``) at the next start."""
         try:
             self.store.update_job(job_id, state, **outcome)
         except StoreUnavailable as exc:
