@@ -127,6 +127,9 @@ class CameraStatus(_Response):
         0, description="frames refused before tracking: wrong shape, dtype or size"
     )
     bad_frame: str | None = Field(None, description="why the last of them was refused, or null")
+    tracker_error: str | None = Field(
+        None, description="the tracker's last exception, until it tracks a frame again, or null"
+    )
 
 
 class LoopStatsOut(BaseModel):

@@ -58,6 +58,8 @@ class CameraStatus:
         bad_frames: frames refused before tracking: not an H×W×3 BGR uint8 image of the
             camera's resolution.
         bad_frame: why the last of them was refused, or None.
+        tracker_error: the tracker's last exception on this camera, until it tracks a
+            frame again; None when it works.
     """
 
     marker_visible: bool
@@ -68,6 +70,7 @@ class CameraStatus:
     fault: str | None = None
     bad_frames: int = 0
     bad_frame: str | None = None
+    tracker_error: str | None = None
 
 
 @dataclass(frozen=True)
