@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: test demo lint bench lock clean
+.PHONY: test demo lint bench lock clean image image-test
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -22,6 +22,16 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
+	$(BIN)/hadolint Dockerfile
+
+# The service image, built offline from a debootstrap base and a host wheelhouse (root; the
+# first run installs docker.io and debootstrap and takes minutes, later runs reuse both).
+image:
+	PYTHON=$(PYTHON) docker/build-image.sh
+
+# Run the image: /health, the non-root user, a calibration across a restart, cell demo.
+image-test:
+	docker/image-test.sh
 
 bench: $(STAMP)
 	$(BIN)/cell bench all

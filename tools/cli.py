@@ -104,8 +104,12 @@ def _cmd_task_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
+    import os
+
     from tools import bench
 
+    if args.minutes is not None:
+        os.environ["CELL_BENCH_SOAK_MINUTES"] = str(args.minutes)
     return bench.run(args.name)
 
 
@@ -182,6 +186,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser("bench", help="run a benchmark and print its figures")
     bench.add_argument("name", choices=[*BENCHMARKS, "all"], help="which benchmark")
+    bench.add_argument(
+        "--minutes", type=float, metavar="M", help="soak: length of the measured part (30)"
+    )
     bench.set_defaults(func=_cmd_bench)
 
     sim = sub.add_parser("sim", help="the simulated cell")

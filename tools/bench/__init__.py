@@ -30,12 +30,15 @@ BENCHMARKS: dict[str, str] = {
     "abb": "tools.bench.abb:bench_abb",
     "dice-elevation": "tools.bench.elevation:bench_elevation",
     "tasks": "tools.bench.tasks:bench_tasks",
+    "soak": "tools.bench.soak:bench_soak",
 }
+#: Run only by name, not by ``all``: the soak lasts 30 minutes by default.
+LONG: frozenset[str] = frozenset({"soak"})
 
 
 def run(name: str) -> int:
     """Run one benchmark, or every one for ``all``; returns a process exit code."""
-    names = list(BENCHMARKS) if name == "all" else [name]
+    names = [n for n in BENCHMARKS if n not in LONG] if name == "all" else [name]
     for n in names:
         if n not in BENCHMARKS:
             known = ", ".join(sorted(BENCHMARKS))
