@@ -17,16 +17,22 @@ ENV PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1 PYTHONDONTWRITEBYTECODE=1
 RUN python3 -m venv /opt/venv
 WORKDIR /src
 COPY docker/wheels/ /tmp/wheels/
-COPY pyproject.toml constraints.txt README.md ./
+# the dependencies first, in a layer of their own: a change to the sources alone reinstalls
+# only the project; every version comes from the lock file (-c constraints.txt)
+COPY pyproject.toml constraints.txt ./
+RUN python3 -c "import tomllib; print(*tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies'], sep='\n')" >requirements.txt \
+    && /opt/venv/bin/pip install --quiet ${PIP_INDEX} --find-links /tmp/wheels \
+        -c constraints.txt -r requirements.txt
+COPY README.md ./
 COPY cell ./cell
 COPY drivers ./drivers
 COPY api ./api
 COPY tasks ./tasks
 # the console script `cell` is tools.cli:main
 COPY tools ./tools
-# every version comes from the lock file (-c constraints.txt)
-RUN /opt/venv/bin/pip install --quiet ${PIP_INDEX} --find-links /tmp/wheels \
+RUN /opt/venv/bin/pip install --quiet ${PIP_INDEX} --find-links /tmp/wheels --no-deps \
         -c constraints.txt . \
+    && /opt/venv/bin/pip check \
     && /opt/venv/bin/cell --help >/dev/null
 
 # ---- runtime: the venv and a non-root user ----------------------------------------------

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # `make image-test`: run the service image built by `make image` and check, over HTTP:
 #
-#   1. the server process runs as the image's non-root user (uid 10001, `cell`);
+#   1. the server process runs as the image's non-root user (uid 10001, `cell`), with a
+#      config file mounted read-only as a volume (its control.rate_hz shows in /status);
 #   2. /health answers without a token, /status refuses a request without one (401) and
 #      answers with it, and Docker's HEALTHCHECK reports the container healthy;
 #   3. a calibration job's result survives a container restart on the store volume;
@@ -24,9 +25,11 @@ fail() {
     docker logs --tail 40 "$NAME" >&2 2>&1 || true
     exit 1
 }
+CONFIG=$(mktemp -d "/tmp/$RUN_ID.XXXXXX")
 cleanup() {
     docker rm -f "$NAME" >/dev/null 2>&1 || true
     docker volume rm "$VOLUME" >/dev/null 2>&1 || true
+    rm -rf "$CONFIG"
 }
 trap cleanup EXIT
 
@@ -49,10 +52,15 @@ wait_health() {
     fail "/health did not answer within 60 s"
 }
 
+# the operator's config, mounted read-only; readable by the container's user
+printf 'control:\n  rate_hz: 100\n' >"$CONFIG/cell.yaml"
+chmod 755 "$CONFIG" && chmod 644 "$CONFIG/cell.yaml"
+
 start_container() {
     # published on loopback only: the image listens on 0.0.0.0 inside its own network
     docker run -d --name "$NAME" -e CELL_API_TOKEN="$TOKEN" \
-        -v "$VOLUME:/srv/cell/var" -p 127.0.0.1::8000 "$IMAGE" >/dev/null
+        -v "$VOLUME:/srv/cell/var" -v "$CONFIG/cell.yaml:/etc/cell/cell.yaml:ro" \
+        -p 127.0.0.1::8000 "$IMAGE" serve --config /etc/cell/cell.yaml >/dev/null
     PORT=$(docker port "$NAME" 8000/tcp | head -1 | sed 's/.*://')
     wait_health
 }
@@ -69,6 +77,9 @@ log "the server (pid 1) runs as uid $uid ($user)"
 [[ $(code /status) == 401 ]] || fail "/status without a token did not answer 401"
 [[ $(code /status "${auth[@]}") == 200 ]] || fail "/status with the token did not answer 200"
 log "/status: 401 without the token, 200 with it"
+rate=$(api /status "${auth[@]}" | python3 -c 'import json, sys; print(json.load(sys.stdin)["loop"]["rate_hz"])')
+[[ $rate == 100.0 ]] || fail "the mounted config's control.rate_hz is not in force: $rate"
+log "the mounted /etc/cell/cell.yaml is in force (loop rate_hz $rate)"
 
 for _ in $(seq 60); do
     health=$(docker inspect -f '{{.State.Health.Status}}' "$NAME")
@@ -107,7 +118,7 @@ docker rm -f "$NAME" >/dev/null
 
 log "cell demo inside the image"
 t_demo=$(date +%s)
-docker run --rm --name "$NAME" "$IMAGE" demo >"/tmp/$RUN_ID-demo.log" 2>&1 \
+docker run --rm --no-healthcheck --name "$NAME" "$IMAGE" demo >"/tmp/$RUN_ID-demo.log" 2>&1 \
     || { tail -30 "/tmp/$RUN_ID-demo.log" >&2; fail "cell demo failed in the image"; }
 tail -8 "/tmp/$RUN_ID-demo.log"
 rm -f "/tmp/$RUN_ID-demo.log"
