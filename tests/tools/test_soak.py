@@ -1,9 +1,11 @@
 """A short soak (tools/bench/soak.py): repeated servo jobs on virtual time leak nothing.
 
 The cell is the simulated one with smaller, slower cameras (320×240 at 15 Hz) and short
-settles, so that a calibration and a dozen jobs fit in the suite's budget; the runtime,
-the loop, the store and the tracker are the real ones. ``cell bench soak --minutes 30``
-runs the long version on the default cell.
+settles, so that a calibration and four jobs (one of warm-up) fit in the suite's budget
+(about 25 s on a loaded 2-core machine); the runtime, the loop, the store and the tracker
+are the real ones. So short a run shows no slow leak: it checks that the measurement and
+its bounds hold. ``cell bench soak --minutes 30`` runs the long version on the default
+cell, with the Python heap traced as well.
 """
 
 from __future__ import annotations
@@ -17,10 +19,10 @@ from tools.bench.soak import FIXED_TABLES, SoakReport, soak
 
 SMALL_CELL: dict[str, Any] = {
     "cameras": [dict(c, rate_hz=15.0) for c in stereo_cameras(320, 240)],
-    "calibration": {"frames": 1, "teach_frames": 5, "mode": "forward"},
+    "calibration": {"frames": 1, "teach_frames": 3, "mode": "forward"},
     "control": {"settle_s": 0.5},
 }
-JOBS = 5
+JOBS = 3
 
 
 def test_repeated_servo_jobs_keep_memory_ticks_and_store_flat(tmp_path: Path) -> None:
@@ -29,7 +31,7 @@ def test_repeated_servo_jobs_keep_memory_ticks_and_store_flat(tmp_path: Path) ->
         soak(
             tmp_path,
             jobs=JOBS,
-            warmup_jobs=2,
+            warmup_jobs=1,
             move_s=0.3,
             overrides=SMALL_CELL,
             trace=False,  # tracemalloc doubles the run; the long soak traces
