@@ -98,6 +98,8 @@ fi
 
 # --- 4. the image -------------------------------------------------------------------------
 log "docker build -> $IMAGE (FROM $BASE_IMAGE)"
+# The classic builder: Debian's docker.io ships no buildx plugin, which a newer docker CLI
+# needs for BuildKit; the Dockerfile builds the same under both.
 DOCKER_BUILDKIT=0 docker build --quiet \
     --build-arg BASE="$BASE_IMAGE" \
     --build-arg PIP_INDEX=--no-index \
