@@ -105,8 +105,12 @@ def _cmd_task_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
+    import os
+
     from tools import bench
 
+    if args.minutes is not None:
+        os.environ["CELL_BENCH_SOAK_MINUTES"] = str(args.minutes)
     quick = True if args.quick else (False if args.full else None)
     return bench.run(args.name, quick=quick, json_path=args.json)
 
@@ -207,6 +211,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="FILE",
         help="write every figure and the machine as JSON",
+    )
+    bench.add_argument(
+        "--minutes", type=float, metavar="M", help="soak: length of the measured part (30)"
     )
     bench.set_defaults(func=_cmd_bench)
 

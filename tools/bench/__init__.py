@@ -44,7 +44,11 @@ BENCHMARKS: dict[str, str] = {
     "abb": "tools.bench.abb:bench_abb",
     "dice-elevation": "tools.bench.elevation:bench_elevation",
     "tasks": "tools.bench.tasks:bench_tasks",
+    "soak": "tools.bench.soak:bench_soak",
 }
+#: Left out of ``all`` (the soak lasts 30 minutes by default); run by name, or in its
+#: quick mode (one minute) by ``cell bench`` with no name.
+LONG: frozenset[str] = frozenset({"soak"})
 
 # The libraries whose versions the figures depend on (distribution names).
 LIBRARIES: tuple[str, ...] = (
@@ -215,7 +219,7 @@ def run(
     if name is None:
         names, mode = list(BENCHMARKS), True if quick is None else quick
     elif name == "all":
-        names, mode = list(BENCHMARKS), bool(quick)
+        names, mode = [n for n in BENCHMARKS if n not in LONG], bool(quick)
     elif name in BENCHMARKS:
         names, mode = [name], bool(quick)
     else:
