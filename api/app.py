@@ -19,6 +19,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from api.auth import ApiToken, resolve_token
 from api.errors import ERROR_CODES, error_response, install_error_handlers
 from api.routes import build_router
+from api.truth import TruthLog
 from cell.config import CellConfig
 from cell.runtime.coordinator import BuiltCell, build_runtime
 from tasks.sequence import catalogue
@@ -62,9 +63,15 @@ def create_app(
             raise
         app.state.runtime = runtime
         app.state.truth = built.truth
+        untap: Callable[[], None] = lambda: None  # noqa: E731
+        if built.truth is not None:
+            # the truth at each job event, for /sim/truth?event= (api/truth.py)
+            app.state.truth_log = TruthLog(built.truth)
+            untap = runtime.events.tap(app.state.truth_log.on_event)
         try:
             yield
         finally:
+            untap()
             await runtime.close()
 
     app = FastAPI(
@@ -77,6 +84,7 @@ def create_app(
     app.state.config = config
     app.state.startup_error = None
     app.state.truth = None
+    app.state.truth_log = None
     app.state.token = api_token
     # the users' sequence files are checked now: a bad one stops the server, with its path
     app.state.tasks = catalogue(config.tasks.dirs)

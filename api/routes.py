@@ -508,13 +508,36 @@ def build_router(*, with_sim: bool) -> APIRouter:
             "/sim/truth",
             tags=["sim"],
             summary="Ground truth of the simulated cell: tool, marker and dice poses",
-            responses=_errors("DRIVER_UNAVAILABLE"),
+            responses=_errors("DRIVER_UNAVAILABLE", "NOT_FOUND"),
         )
-        async def truth(request: Request) -> s.SimTruth:
+        async def truth(
+            request: Request,
+            event: Annotated[
+                int | None,
+                Query(
+                    ge=1,
+                    description="the truth as it stood when this job event (its SSE id) was "
+                    "published: for a step event, the previous step's end",
+                ),
+            ] = None,
+        ) -> s.SimTruth:
             truth = request.app.state.truth
             if truth is None:
                 raise DriverUnavailable("ground truth exists only on the simulated cell")
-            raw = jsonable(truth())
+            if event is None:
+                raw = jsonable(truth())
+            else:
+                snap = request.app.state.truth_log.at(event)
+                if snap is None:
+                    oldest = request.app.state.truth_log.oldest()
+                    raise ApiError(
+                        "NOT_FOUND",
+                        f"no truth snapshot for event {event}: snapshots are taken at job "
+                        "events only, and the oldest are forgotten",
+                        event=event,
+                        oldest=oldest,
+                    )
+                raw = snap
             raw["joints_deg"] = [math.degrees(x) for x in raw.pop("joints")]
             return s.SimTruth.model_validate(raw)
 

@@ -263,9 +263,7 @@ def print_tower_report(report: Any, wall_s: float) -> None:
     print("result:")
     print(f"  calibration condition number  {report.condition_number:.1f}")
     print("  moves: final residual (px, job) and error from the truth (horizontal mm,")
-    print("         vertical mm, yaw ° modulo 90), the truth read when the demo saw the next")
-    print("         step begin: the job may be further on by then, so a row can show a")
-    print("         later pose (the grasps, levels and height below are from the end)")
+    print("         vertical mm, yaw ° modulo 90), from the truth at each move's end")
     for row in report.moves:
         move, err = row["move"], row["error"]
         label = f"{move.get('step', '?')}" + (f" {move['die']}" if move.get("die") else "")

@@ -8,10 +8,11 @@ Shared by ``cell demo`` (:mod:`tools.demo`) and ``cell bench tasks``
 ``POST /jobs {"task": "dice_tower", ...}``, the ``/events`` stream for the job's progress,
 and ``/sim/truth`` for the errors in mm and degrees and for the tower's height.
 
-Errors against the truth, per move (read when the move's step ends, while the arm rests
-for the grip or release that follows): with the gripper empty, the TCP against the die
-nearest it (its centre, and its yaw modulo 90°); holding a die, that die against where it
-should stand (the top of the stack on the pad, centred and squared to the die below).
+Errors against the truth, per move, at the move's end (the server's snapshot, taken as
+the job announced its next step: ``/sim/truth?event=ID``): with the gripper empty, the TCP
+against the die nearest it (its centre, and its yaw modulo 90°); holding a die, that die
+against where it should stand (the top of the stack on the pad, centred and squared to the
+die below).
 """
 
 from __future__ import annotations
@@ -80,6 +81,14 @@ class RestClient:
         out: dict[str, Any] = self.call("GET", "/sim/truth")
         return out
 
+    def truth_at(self, event: int | None) -> dict[str, Any]:
+        """``GET /sim/truth?event=ID``: the truth as it stood when that job event was
+        published; the truth now for None."""
+        if event is None:
+            return self.truth()
+        out: dict[str, Any] = self.call("GET", f"/sim/truth?event={event}")
+        return out
+
     def close(self) -> None:
         """Close the connection pool."""
         self.http.close()
@@ -136,7 +145,7 @@ def teach_by_stand_in(api: RestClient, say: Callable[[str], None] = print) -> Ta
 
 @dataclass
 class StepEnd:
-    """A step of the job that ended, and the truth read as the next one began."""
+    """A step of the job that ended, and the truth at its end."""
 
     step: str
     details: dict[str, Any]
@@ -154,8 +163,9 @@ class JobRun:
 
 
 class _Follower(threading.Thread):
-    """Reads ``/events`` and, at each new step of the job, the truth (the previous step's
-    end); calls ``on_step(step, details)`` for the progress line."""
+    """Reads ``/events``: each new step of the job (with the event's id, whose truth
+    snapshot is the previous step's end) and the job's last event (the last step's end);
+    calls ``on_step(step, details)`` for the progress line."""
 
     def __init__(
         self, api: RestClient, since: int, on_step: Callable[[str, dict[str, Any]], None]
@@ -165,55 +175,51 @@ class _Follower(threading.Thread):
         self.since = since
         self.on_step = on_step
         self.job_id: str | None = None
-        self.steps: list[StepEnd] = []
-        self.current: tuple[str, dict[str, Any]] | None = None
+        #: (step, details, id of the event that announced it), in order
+        self.begun: list[tuple[str, dict[str, Any], int]] = []
+        #: the id of the job's event that said it ended
+        self.ended: int | None = None
         self.stop = threading.Event()
         self.ready = threading.Event()
         self._client = httpx.Client(
             base_url=api.url, headers={"Authorization": f"Bearer {api.token}"}, timeout=None
         )
 
-    def _events(self) -> Iterator[tuple[str, dict[str, Any]]]:
+    def _events(self) -> Iterator[tuple[int, dict[str, Any]]]:
         # short streams, resumed after the last event seen: the server ends each by itself,
         # so none is left open when the server shuts down
         while not self.stop.is_set():
             params = {"since": self.since, "timeout_s": STREAM_S}
             with self._client.stream("GET", "/events", params=params) as resp:
                 self.ready.set()
-                kind = ""
+                kind, ev_id = "", 0
                 for line in resp.iter_lines():
                     if line.startswith("id:"):
                         with contextlib.suppress(ValueError):
-                            self.since = max(self.since, int(line[3:].strip()))
+                            ev_id = int(line[3:].strip())
+                            self.since = max(self.since, ev_id)
                     elif line.startswith("event:"):
                         kind = line[6:].strip()
                     elif line.startswith("data:") and kind == "job":
                         with contextlib.suppress(ValueError):
-                            yield kind, json.loads(line[5:])
+                            yield ev_id, json.loads(line[5:])
 
     def run(self) -> None:
         # closing the client ends the stream from the main thread: whatever that raises here
         with contextlib.suppress(Exception):
-            for _, data in self._events():
+            for ev_id, data in self._events():
                 if self.job_id is None or data.get("job_id") != self.job_id:
+                    continue
+                if data.get("state") in ("succeeded", "failed", "cancelled"):
+                    self.ended = ev_id
                     continue
                 step = data.get("step")
                 if not isinstance(step, str):
                     continue
                 details = {k: v for k, v in data.items() if k not in ("job_id", "state", "step")}
-                truth = self._truth()
-                if self.current is not None:
-                    self.steps.append(StepEnd(self.current[0], self.current[1], truth))
-                self.current = (step, details)
+                self.begun.append((step, details, ev_id))
                 self.on_step(step, details)
         self.ready.set()
-
-    def _truth(self) -> dict[str, Any]:
-        # its own client: the main thread polls the job meanwhile
-        resp = self._client.get("/sim/truth", timeout=60.0)
-        resp.raise_for_status()
-        out: dict[str, Any] = resp.json()
-        return out
 
     def close(self) -> None:
         """Stop after the current stream (at most :data:`STREAM_S`) and close the client."""
@@ -222,13 +228,30 @@ class _Follower(threading.Thread):
         self._client.close()
 
 
+def step_ends(
+    begun: list[tuple[str, dict[str, Any], int]],
+    ended: int | None,
+    truth_at: Callable[[int | None], dict[str, Any]],
+) -> list[StepEnd]:
+    """Each step with the truth at its end: the snapshot of the event that announced the
+    next step, and for the last step that of the job's end event (``truth_at(None)``, the
+    truth now, where the stream missed it)."""
+    out = []
+    for i, (step, details, _) in enumerate(begun):
+        end = begun[i + 1][2] if i + 1 < len(begun) else ended
+        out.append(StepEnd(step, details, truth_at(end)))
+    return out
+
+
 def run_tower_job(
     api: RestClient,
     count: int = 3,
     on_step: Callable[[str, dict[str, Any]], None] | None = None,
 ) -> JobRun:
     """``POST /jobs {"task": "dice_tower", "params": {"grasp", "place", "count"}}`` and
-    follow it to its end; the last step's end is the final truth."""
+    follow it to its end. Each step's truth is the simulator's snapshot at the step's end
+    (``/sim/truth?event=ID``, taken by the server as the job announced the next step), so a
+    row never shows a later pose."""
     since = _last_event_id(api)
     follower = _Follower(api, since, on_step or (lambda step, details: None))
     follower.start()
@@ -242,13 +265,12 @@ def run_tower_job(
         job = api.wait(started["href"])
         wall = time.perf_counter() - t0
         cell = api.call("GET", "/status")["time_s"]
-        time.sleep(0.2)  # the last events reach the follower
+        deadline = time.monotonic() + 5.0
+        while follower.ended is None and time.monotonic() < deadline:
+            time.sleep(0.05)  # the job's last event reaches the follower
     finally:
         follower.close()
-    final = api.truth()
-    steps = list(follower.steps)
-    if follower.current is not None:
-        steps.append(StepEnd(follower.current[0], follower.current[1], final))
+    steps = step_ends(follower.begun, follower.ended, api.truth_at)
     cell_s = (cell - t_cell) if cell is not None and t_cell is not None else math.nan
     return JobRun(job, steps, cell_s=cell_s, wall_s=wall)
 

@@ -52,6 +52,17 @@ class EventBus:
     _subs: list[_Subscriber] = field(default_factory=list)
     _recent: list[CellEvent] = field(default_factory=list)
     _loop: asyncio.AbstractEventLoop | None = None
+    _taps: list[Callable[[CellEvent], None]] = field(default_factory=list)
+
+    def tap(self, fn: Callable[[CellEvent], None]) -> Callable[[], None]:
+        """Call ``fn(event)`` inside every :meth:`publish`, in the publisher's thread, before
+        the event reaches any subscriber; returns the function that removes the tap.
+
+        For what must see the cell exactly as it stands when the event happens (the API's
+        truth snapshots); ``fn`` must be quick and must not raise.
+        """
+        self._taps.append(fn)
+        return lambda: self._taps.remove(fn)
 
     def publish(self, type_: str, **data: Any) -> CellEvent:
         """Send an event to every subscriber without waiting; safe from any thread."""
@@ -60,6 +71,8 @@ class EventBus:
         del self._recent[: -self.backlog]
         if self.listener is not None:
             self.listener(ev)
+        for fn in list(self._taps):
+            fn(ev)
         loop = self._loop
         if loop is not None and _running_loop() is not loop:
             loop.call_soon_threadsafe(self._deliver, ev)

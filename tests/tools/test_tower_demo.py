@@ -11,7 +11,7 @@ import pytest
 from drivers.sim import SimCell, standin
 from drivers.sim.config import SceneConfig
 from tools.cli import build_parser
-from tools.tower import judge_tower, move_error, support
+from tools.tower import judge_tower, move_error, step_ends, support
 
 
 def _stack(c: SimCell, dice: list[str], offsets_m: list[float]) -> None:
@@ -77,3 +77,22 @@ def test_the_command_line_has_the_tower_and_the_servo_demos() -> None:
     assert args.viewer and args.keep_serving
     with pytest.raises(SystemExit):
         parser.parse_args(["demo", "tower2"])
+
+
+def test_each_step_gets_the_snapshot_of_the_next_steps_event_and_the_last_the_jobs_end() -> None:
+    begun = [("approach", {"die": "dice1"}, 11), ("grasp", {}, 14), ("lift", {}, 20)]
+    asked: list[int | None] = []
+
+    def truth_at(event: int | None) -> dict[str, object]:
+        asked.append(event)
+        return {"at": event}
+
+    ends = step_ends(begun, 23, truth_at)
+    assert [(e.step, e.truth["at"]) for e in ends] == [
+        ("approach", 14),
+        ("grasp", 20),
+        ("lift", 23),
+    ]
+    assert ends[0].details == {"die": "dice1"}
+    # the stream missed the job's end: the last step reads the truth now
+    assert step_ends(begun[:1], None, truth_at)[0].truth == {"at": None}
