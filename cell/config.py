@@ -183,6 +183,14 @@ class CalibrationConfig(Section):
         description="still frames averaged when a target is taught: its precision, like "
         "the settle's, improves as 1/sqrt(frames)",
     )
+    teach_noise_px: float | None = Field(
+        0.1,
+        gt=0,
+        le=5,
+        description="the dot noise (px) that teach_frames is sized for: a camera that "
+        "calibrated noisier teaches teach_frames·(σ/teach_noise_px)² frames (at most 10 s "
+        "of frames), so its taught target is as precise; null: always teach_frames",
+    )
     max_condition: float = Field(
         1e4, gt=1, description="a weighted Jacobian worse than this is refused"
     )

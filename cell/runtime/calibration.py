@@ -35,6 +35,9 @@ from cell.vision.elevation import elevation_warnings
 Views = Mapping[str, tuple[Image, MarkerDetection | None]]
 
 SETTLE_S = 0.25  # after a point-to-point move, before frames count as still (s)
+# A noisier camera teaches longer, up to this many seconds of its frames: /teach answers
+# when the frames are in, and clients wait for it (try-move: 30 s).
+TEACH_S_MAX = 10.0
 
 
 class Stills:
@@ -309,3 +312,23 @@ def sigma_floor(reference: FloatArray, accuracy_px: float) -> FloatArray:
     weight in J⁺_W (:func:`cell.core.arrival.systematic_floor`).
     """
     return arrival.systematic_floor(reference, accuracy_px)
+
+
+def teach_frame_count(cfg: CalibrationConfig, sigma: FloatArray, rate_hz: float) -> int:
+    """How many still frames a teach averages, for the calibrated mode noise ``sigma`` (6k)
+    and the slowest camera's frame rate ``rate_hz``.
+
+    ``cfg.teach_frames`` is sized for dots of ``cfg.teach_noise_px``; the noisiest camera's
+    dot noise σ (:func:`cell.core.arrival.dot_noise_px`) asks for ``teach_frames·(σ/
+    teach_noise_px)²`` frames, so that the taught dots' standard error, σ/√frames, stays
+    what it is at that noise; never fewer than ``teach_frames``, and no more than
+    :data:`TEACH_S_MAX` of frames beyond it. Why: the taught target's error adds to the
+    settle's at the goal (variance σ₁²·(1/N_teach + 1/N_settle)) and, unlike the settle's,
+    no waiting removes it later. ``teach_noise_px`` None: always ``teach_frames``.
+    """
+    n = cfg.teach_frames
+    if cfg.teach_noise_px is None:
+        return n
+    noise = float(np.max(arrival.dot_noise_px(sigma)))
+    want = math.ceil(n * max(1.0, (noise / cfg.teach_noise_px) ** 2) - 1e-9)
+    return int(max(n, min(want, math.floor(TEACH_S_MAX * rate_hz))))

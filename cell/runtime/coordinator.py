@@ -72,6 +72,7 @@ from cell.runtime.calibration import (
     active_calibration,
     calibrate,
     calibration_info,
+    teach_frame_count,
 )
 from cell.runtime.clock import Clock, DedicatedWallClock, VirtualClock, WallClock
 from cell.runtime.dice_view import DiceView
@@ -813,7 +814,9 @@ class CellRuntime:
         cameras = cal.cameras
         if obj not in (None, "dice"):
             raise ConfigError(f"unknown object {obj!r}; known: dice", key="object")
-        pts = await self.stills.collect(self.config.calibration.teach_frames, cameras)
+        rate = min(self.stills.rates_hz[c] for c in cameras)
+        frames = teach_frame_count(self.config.calibration, cal.estimate.sigma, rate)
+        pts = await self.stills.collect(frames, cameras)
         mean = np.stack([np.mean(pts[n], axis=0) for n in cameras])
         shown = None if obj is None else self._die_at_gripper(cameras, mean)
         affine = control.affine_pose(cal.reference, mean)

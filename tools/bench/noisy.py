@@ -14,7 +14,8 @@ orientation then to ``F·Cov(q)·Fᵀ`` (F the rotation rows of the arm's Jacobi
 simulator). Away from the calibration pose J_est is wrong, and the servo's fixed point
 moves by ``M·n = (J⁺_W·J)⁻¹·J⁺_W·n`` for image noise n (J the true Jacobian there, from
 the simulator's exact projection): one frame's figure is ``√tr(F·M·diag(σ²)·Mᵀ·Fᵀ)``.
-N frames divide the variance by N: the taught target averages ``teach_frames``, the
+N frames divide the variance by N: the taught target averages ``teach_frames`` (more on
+a noisier camera, :func:`~cell.runtime.calibration.teach_frame_count`), the
 settle about ``rate·settle_s`` per camera, so the expected RMS error is
 ``σ₁·√(1/N_teach + 1/(rate·settle_s))`` with σ₁ one frame's. Each line splits it
 (:func:`budget`): the teach's and the settle's share, and the part J_est's error adds over
@@ -40,6 +41,7 @@ from scipy.spatial.transform import Rotation
 
 from cell.config import parse_config
 from cell.core import arrival, control, jacobian
+from cell.runtime.calibration import teach_frame_count
 from cell.runtime.coordinator import CellRuntime, build_runtime
 from tools.bench.runtime import tool_error
 
@@ -150,7 +152,7 @@ async def prepare(scene: Path, db: Path) -> dict[str, Any]:
             "one_frame_est_deg": one["est_deg"],
             "one_frame": one,
             "rate_hz": rate,
-            "teach_frames": rt.config.calibration.teach_frames,
+            "teach_frames": teach_frame_count(rt.config.calibration, est.sigma, rate),
             "condition_number": (cal.result or {}).get("condition_number"),
         }
     finally:

@@ -14,8 +14,16 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from cell.config import CalibrationConfig
 from cell.core.errors import NotCalibrated
-from cell.runtime.calibration import Stills, active_calibration, calibration_info, sigma_floor
+from cell.runtime.calibration import (
+    TEACH_S_MAX,
+    Stills,
+    active_calibration,
+    calibration_info,
+    sigma_floor,
+    teach_frame_count,
+)
 from cell.runtime.clock import Clock
 from cell.runtime.pipeline import Measurement, MeasurementStore
 from cell.runtime.store import Store
@@ -101,3 +109,41 @@ def test_stills_collects_more_frames_than_the_history_each_once(per_sleep: int) 
     assert seqs == sorted(set(seqs))  # each frame once, oldest first, none skipped...
     assert all(s % 2 == 0 for s in seqs)  # ...and only frames that saw the marker
     assert np.all(np.diff(seqs) == 2)
+
+
+def _mode_sigma(dot_px: list[float]) -> np.ndarray:
+    """Mode noise (6k) of cameras whose dots flicker by ``dot_px``: translations σ/2."""
+    return np.concatenate([[d / 2, d / 2, 0.01, 0.01, 0.01, 0.01] for d in dot_px])
+
+
+@given(
+    frames=st.integers(1, 400),
+    noise=st.lists(st.floats(0.01, 1.0), min_size=1, max_size=3),
+    rate=st.floats(5.0, 120.0),
+)
+def test_a_noisier_camera_teaches_longer_so_the_taught_dots_stay_as_precise(
+    frames: int, noise: list[float], rate: float
+) -> None:
+    cfg = CalibrationConfig(teach_frames=frames, teach_noise_px=0.1)
+    n = teach_frame_count(cfg, _mode_sigma(noise), rate)
+    worst = max(noise)
+    assert n >= frames  # never fewer than asked for
+    if worst <= 0.1:
+        assert n == frames  # the default scene's noise: unchanged
+    elif n < TEACH_S_MAX * rate - 1:
+        # the fewest frames whose taught dots are as precise as teach_frames at 0.1 px
+        assert worst / np.sqrt(n) <= 0.1 / np.sqrt(frames) * (1 + 1e-9)
+        assert n == frames or worst / np.sqrt(n - 1) > 0.1 / np.sqrt(frames)
+    else:
+        assert n == max(frames, int(TEACH_S_MAX * rate))  # the longest a teach waits
+    assert (
+        teach_frame_count(cfg.model_copy(update={"teach_noise_px": None}), _mode_sigma(noise), rate)
+        == frames
+    )
+
+
+def test_teach_frames_for_the_default_and_noisier_cameras_within_ten_seconds() -> None:
+    cfg = CalibrationConfig()  # 150 frames sized for 0.1 px
+    assert teach_frame_count(cfg, _mode_sigma([0.1, 0.1]), 30.0) == 150
+    assert teach_frame_count(cfg, _mode_sigma([0.1, 0.15]), 40.0) == 338
+    assert teach_frame_count(cfg, _mode_sigma([0.2, 0.2]), 30.0) == 300  # 600 > 10 s at 30 Hz
