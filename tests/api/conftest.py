@@ -33,6 +33,15 @@ def cell_config(tmp: Path, **sections: Any) -> CellConfig:
     return parse_config(raw)
 
 
+def small_cell_config(tmp: Path, **sections: Any) -> CellConfig:
+    """:func:`cell_config` with the built-in cell's two cameras at 320×240: a quarter of the
+    rendering, for tests where the image's resolution does not matter."""
+    base = cell_config(tmp, **sections)
+    raw = base.model_dump(mode="json", exclude_unset=True)
+    raw["cameras"] = [{**c.model_dump(mode="json"), "resolution": [320, 240]} for c in base.cameras]
+    return parse_config(raw)
+
+
 @dataclass
 class Server:
     """A running API server and a client for it."""

@@ -23,6 +23,7 @@ from api.errors import (
     status_for,
 )
 from tests.api.conftest import AUTH, Server, error_of
+from tests.tasks.towercell import copy_store
 
 
 @pytest.fixture(scope="module")
@@ -329,12 +330,15 @@ def test_the_readme_lists_every_code_with_its_status() -> None:
 
 def test_a_misconfigured_server_answers_5xx_and_a_bad_request_still_4xx(
     server_factory: Callable[..., Server],
+    calibrated_db: Path,
+    tmp_path: Path,
 ) -> None:
     """control.gains.g with 18 entries passes the file's check (6 per camera) but not this
-    two-camera cell: the server's fault, 503. A goal of the wrong length stays the client's."""
-    bad = server_factory(control={"gains": {"g": [1.0] * 18}})
-    job = bad.post("/calibrate").json()
-    assert bad.wait_job(job["job_id"])["state"] == "succeeded"
+    two-camera cell: the server's fault, 503. A goal of the wrong length stays the client's.
+    The cell is calibrated with the session's store (G plays no part in calibrating)."""
+    copy_store(calibrated_db, tmp_path / "cell.db")
+    bad = server_factory(tmp_path, control={"gains": {"g": [1.0] * 18}})
+    assert bad.get("/calibration").status_code == 200
     resp = bad.post("/move", json={"relative": [1.0, 0, 0, 0, 0, 0] * 2})
     assert resp.status_code == 503, resp.text
     err = error_of(resp)

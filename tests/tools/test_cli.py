@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from cell.config import parse_config
-from tests.api.conftest import TOKEN, Server, cell_config, start_server
+from tests.api.conftest import TOKEN, Server, small_cell_config, start_server
 from tools.local import DEFAULT_TOKEN_FILE
 
 
@@ -40,8 +40,10 @@ def test_unknown_command_is_refused() -> None:
 
 @pytest.fixture(scope="module")
 def srv(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
-    """A real API server (uvicorn in a thread) on the simulated cell, on virtual time."""
-    server = start_server(cell_config(tmp_path_factory.mktemp("cli")))
+    """A real API server (uvicorn in a thread) on the simulated cell, on virtual time: its
+    cameras at 320×240 and a short teach, as the commands' precision is not under test."""
+    config = small_cell_config(tmp_path_factory.mktemp("cli"), calibration={"teach_frames": 30})
+    server = start_server(config)
     yield server
     server.client.close()
     server.thread.stop()
