@@ -152,11 +152,18 @@ def test_a_goal_no_joint_motion_reaches_is_refused_before_motion(
     assert srv.get("/status").json()["state"] == "idle"
 
 
-def test_cancel_stops_the_motion(srv: Server, calibrated: dict[str, Any]) -> None:
+@pytest.fixture(scope="module")
+def far(srv: Server, calibrated: dict[str, Any]) -> str:
+    """A target taught ``TEACH_DELTA`` away, the arm back where it was: one teach (5 s of
+    frames) for the cancel and the delete tests, which need a target but not its precision."""
     assert srv.post("/jog", json={"delta_deg": TEACH_DELTA}).status_code == 200
     assert srv.post("/teach", json={"name": "far"}).status_code == 200
     assert srv.post("/jog", json={"delta_deg": [-x for x in TEACH_DELTA]}).status_code == 200
-    resp = srv.post("/move", json={"target": "far", "duration_s": 20.0})
+    return "far"
+
+
+def test_cancel_stops_the_motion(srv: Server, far: str) -> None:
+    resp = srv.post("/move", json={"target": far, "duration_s": 20.0})
     assert resp.status_code == 202, resp.text
     job_id = resp.json()["job_id"]
     time.sleep(0.3)
@@ -180,10 +187,11 @@ def test_jobs_are_listed_newest_first(srv: Server, calibrated: dict[str, Any]) -
     assert len(srv.get("/jobs", params={"limit": 1}).json()["jobs"]) == 1
 
 
-def test_delete_a_target(srv: Server, calibrated: dict[str, Any]) -> None:
-    assert srv.post("/teach", json={"name": "scratch"}).status_code == 200
-    assert srv.delete("/targets/scratch").json() == {"deleted": "scratch"}
-    assert srv.get("/targets/scratch").status_code == 404
+def test_delete_a_target(srv: Server, far: str) -> None:
+    assert srv.get(f"/targets/{far}").status_code == 200
+    assert srv.delete(f"/targets/{far}").json() == {"deleted": far}
+    assert srv.get(f"/targets/{far}").status_code == 404
+    assert far not in [t["name"] for t in srv.get("/targets").json()["targets"]]
 
 
 def test_history_targets_and_calibration_survive_a_restart(

@@ -14,19 +14,10 @@ import pytest
 from api.app import RuntimeFactory, create_app
 from api.auth import ApiToken
 from api.server import ServerThread
-from cell.config import CellConfig, parse_config
+from cell.config import CellConfig
 from cell.runtime.coordinator import BuiltCell, CellRuntime, build_runtime
-from tests.api.conftest import AUTH, TOKEN, cell_config, error_of
+from tests.api.conftest import AUTH, TOKEN, cell_config, error_of, small_cell_config
 from tests.api.test_events import parse_sse
-
-
-def small_cell(tmp: Path) -> CellConfig:
-    """The built-in cell with its two cameras at 320×240 (a quarter of the rendering)."""
-    raw = cell_config(tmp).model_dump(mode="json", exclude_unset=True)
-    raw["cameras"] = [
-        {**c.model_dump(mode="json"), "resolution": [320, 240]} for c in cell_config(tmp).cameras
-    ]
-    return parse_config(raw)
 
 
 def _get_truth(config: CellConfig, factory: RuntimeFactory | None = None) -> httpx.Response:
@@ -75,7 +66,7 @@ def test_sim_truth_at_a_job_event_is_the_previous_steps_end(tmp_path: Path) -> N
         {"step": "wait", "seconds": 0.5},
         {"step": "jog", "joints_deg": b},
     ]
-    config = small_cell(tmp_path)
+    config = small_cell_config(tmp_path)
     app = create_app(config, token=ApiToken(TOKEN, "config"))
     with ServerThread(app) as srv, httpx.Client(base_url=srv.url, timeout=120.0) as client:
         job = client.post("/jobs", json={"steps": steps}, headers=AUTH).json()
