@@ -24,6 +24,8 @@
           │                                           without one
           ├── ObjectNotFound            OBJECT_NOT_FOUND   vision found no (or too few) dice
           ├── TaskUnknown               TASK_UNKNOWN       no task of that name in the library
+          ├── StoreUnavailable          STORE_UNAVAILABLE  the database cannot be written
+          │                                           (locked, disk full, read-only)
           ├── InvalidState              INVALID_STATE      the state machine refused the event
           │    └── MeasurementOnly      INVALID_STATE      a replayed cell never moves
           │                                                (details: reason MEASUREMENT_ONLY)
