@@ -27,13 +27,17 @@ foreshortens the marker's. So:
    sight turned ~12°, so the tool would turn and tilt with it (grasps 8-12 mm off). Near a
    die the job moves along :data:`HOLD_DIRECTIONS` instead, the joint directions that
    translate the tool without turning it (from which axes of the arm are parallel, no
-   length), with J giving how each moves the images (:meth:`Primitives.hold_align`);
-2. where the held die is: the taught die's centre is a 3-D offset from the marker, fixed
-   in the tool. The marker's affine map carries its parts in the plate but not the part
-   along the plate's normal, whose image turns with the line of sight. Under weak
-   perspective the image of the plate's normal follows from those of its two axes (rows of
-   a rotation): :func:`marker_basis`; the offset is fitted once, common to the cameras, at
-   the teaching (:func:`tool_offset`), and seen from today's lines of sight after;
+   length), with J giving how each moves the images (:meth:`Primitives.hold_align`). The
+   job first takes the taught grasp's orientation by servoing back to the taught look;
+2. where the held die is: with the orientation kept, the die's centre is the marker's
+   centre plus an offset fixed in each camera's frame, so its image follows from the
+   marker's centre and scale alone, with the parallax of a point ~6 cm behind the marker:
+   it moves ~2 % less in the image (:func:`translated_point`; weak perspective missed it
+   by 2 px, 7 mm, at a die 0.45 m from the taught one). The ratio κ of that depth to the
+   marker's is measured at the teaching from the marker's weak-perspective frame
+   (:func:`depth_ratios`) in each camera turned to the marker's line of sight
+   (:func:`sight_homography`), with the camera's focal length (:func:`focal_px`, a prior):
+   :func:`carried_point`;
 3. the aim: the die's centre (its silhouette's centroid), raised by its vertical edges for
    the hover via points (Fig. 4.15): approach high, hover, measure again, descend;
 4. rotation: the die's yaw relative to the taught die, modulo 90°, in its own plane, from
@@ -76,11 +80,17 @@ __all__ = [
     "PlacedReport",
     "Primitives",
     "TaughtGrasp",
+    "apply_homography",
+    "carried_point",
+    "depth_ratios",
     "grasp_goal",
     "held_point",
     "marker_basis",
+    "marker_scale",
     "relative_yaw",
+    "sight_homography",
     "tool_offset",
+    "translated_point",
 ]
 
 ProgressFn = Callable[..., None]
@@ -98,6 +108,7 @@ YAW_JOINT = 5  # J6, the flange joint: turns the tool about its own (vertical) a
 HOLD_DIRECTIONS: FloatArray = np.array(
     [[1, 0, 0, 0, 0, 1], [0, 1, 0, 0, -1, 0], [0, 0, 1, 0, -1, 0]], dtype=float
 ).T
+STILL_FRAMES = 5  # an alignment measures the marker as the mean of this many frames
 HOLD_TOL_PX = 0.25  # an orientation-holding alignment stops within this (px, worst camera)
 HOLD_MAX_STEP_RAD = math.radians(20.0)  # a longer first-order step is cut to this
 _NO_TURN_RAD = math.radians(0.2)  # a smaller turn is not worth a jog
@@ -304,6 +315,139 @@ def tool_offset(layout: FloatArray, marker: FloatArray, center: FloatArray) -> F
     return out
 
 
+def marker_scale(layout: FloatArray, marker: FloatArray) -> float:
+    """The marker image's scale (px per layout unit): the larger singular value of the 2×2
+    linear part of the affine fit of the dot ``layout`` (4, 2) to their image ``marker``
+    (4, 2). Under weak perspective it is f/Z (Z the marker's depth in layout units) for any
+    orientation of the plate: the direction along its axis of turn is not foreshortened."""
+    ref = layout - layout.mean(axis=0)
+    sol, *_ = np.linalg.lstsq(ref, marker - marker.mean(axis=0), rcond=None)
+    return float(np.linalg.svd(sol, compute_uv=False)[0])
+
+
+def depth_ratios(
+    layout: FloatArray,
+    marker: FloatArray,
+    point: FloatArray,
+    focal_px: Sequence[float | None],
+) -> FloatArray:
+    """κ = o_z / Z per camera (k,): how far along each camera's axis a point rigidly
+    attached to the tool lies behind the marker's centroid, over the marker's depth, from
+    the marker's images ``marker`` (k, 4, 2) px and the point's ``point`` (k, 2) px (two
+    cameras or more) and the cameras' focal lengths (px); zeros (weak perspective) where
+    a focal length is missing.
+
+    The point's offset from the marker, in the plate's axes and common to the cameras, is
+    :func:`tool_offset`; each camera's axis in the plate's axes is the cross product of the
+    two rows of its weak-perspective basis (:func:`marker_basis`, a rotation's rows times
+    the scale), and Z = f / s (:func:`marker_scale`), in layout units, which cancel. Under
+    perspective this is within ~15 % (rms) of the true ratio; a 4-dot homography, exact
+    without noise, is far worse with the dots' 0.05 px of noise."""
+    k = len(marker)
+    if any(not f for f in focal_px) or k < 2:
+        return np.zeros(k)
+    offset = tool_offset(layout, marker, point)
+    out = []
+    for m, f in zip(marker, focal_px, strict=True):
+        basis = marker_basis(layout, m)
+        axis = np.cross(basis[0] / np.linalg.norm(basis[0]), basis[1] / np.linalg.norm(basis[1]))
+        out.append(float(axis @ offset) * marker_scale(layout, m) / float(f))  # type: ignore[arg-type]
+    return np.array(out)
+
+
+def sight_homography(about: FloatArray, focal_px: float, centre: FloatArray) -> FloatArray:
+    """The image homography (3×3) of a pinhole camera turned about its centre so that the
+    line of sight through ``about`` (2,) px becomes its optical axis (focal length and
+    principal point ``centre`` (2,) px kept): K·R·K⁻¹.
+
+    In the turned camera the marker is seen on its axis, where weak perspective holds
+    best: seen 5° off the axis, the plate's affine image puts the camera's axis 5° off in
+    the plate's frame too, and κ (:func:`depth_ratios`) 15 % off."""
+    v = np.array([(about[0] - centre[0]) / focal_px, (about[1] - centre[1]) / focal_px, 1.0])
+    v /= np.linalg.norm(v)
+    axis = np.cross(v, [0.0, 0.0, 1.0])
+    sin, cos = float(np.linalg.norm(axis)), float(v[2])
+    rot = np.eye(3)
+    if sin > 1e-12:
+        k = axis / sin
+        kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+        rot = rot + sin * kx + (1.0 - cos) * kx @ kx
+    intr = np.array([[focal_px, 0.0, centre[0]], [0.0, focal_px, centre[1]], [0.0, 0.0, 1.0]])
+    out: FloatArray = intr @ rot @ np.linalg.inv(intr)
+    return out
+
+
+def apply_homography(h: FloatArray, points: FloatArray) -> FloatArray:
+    """Points (..., 2) px mapped by the homography ``h`` (3×3)."""
+    pts = np.asarray(points, dtype=float)
+    flat = pts.reshape(-1, 2)
+    q = np.column_stack([flat, np.ones(len(flat))]) @ h.T
+    out: FloatArray = (q[:, :2] / q[:, 2:]).reshape(pts.shape)
+    return out
+
+
+def translated_point(
+    layout: FloatArray,
+    marker0: FloatArray,
+    point0: FloatArray,
+    kappa0: float,
+    marker: FloatArray,
+) -> FloatArray:
+    """Where a point rigidly attached to the tool appears (2,) px after the tool has
+    translated (its orientation kept) so that the marker's image went from ``marker0`` to
+    ``marker`` (4, 2) px; ``point0`` (2,) is where it appeared with ``marker0``, and
+    ``kappa0`` its :func:`depth_ratios` there.
+
+    Perspective, exactly for the marker's centre: in the camera's frame the point is the
+    marker's centre plus a constant offset o (the orientation is kept), so with u the
+    image of the centre, ρ = Z₀/Z its scale against the first image and image coordinates
+    about any origin, u_p − u = ρ·[(1 + κ₀)(u_p0 − u₀) − κ₀(u − u₀)] / (1 + κ₀ρ). The
+    principal point cancels. The term in κ₀ is the parallax between the marker and the
+    point behind it: a point 6 cm behind a marker at 2.8 m moves 2 % less in the image,
+    2 px when the marker moves 100 px (7 mm at the die). Weak perspective (κ₀ = 0) misses
+    it."""
+    u0 = marker0.mean(axis=0)
+    u = marker.mean(axis=0)
+    rho = marker_scale(layout, marker) / marker_scale(layout, marker0)
+    d = rho * ((1.0 + kappa0) * (point0 - u0) - kappa0 * (u - u0)) / (1.0 + kappa0 * rho)
+    out: FloatArray = u + d
+    return out
+
+
+def carried_point(
+    layout: FloatArray,
+    marker0: FloatArray,
+    point0: FloatArray,
+    focal_px: Sequence[float | None],
+    centre: FloatArray,
+    marker: FloatArray,
+) -> FloatArray:
+    """Where a point rigidly attached to the tool appears now (k, 2) px, per camera, after
+    a translation of the tool (its orientation kept) that took the marker's image from
+    ``marker0`` to ``marker`` (k, 4, 2) px; ``point0`` (k, 2) is where it appeared with
+    ``marker0``; the cameras' focal lengths (px) and principal points ``centre`` (k, 2).
+
+    Per camera, in the camera turned to the marker's line of sight at ``marker0``
+    (:func:`sight_homography`): the point carried with the parallax (:func:`translated_point`),
+    its κ from the images at ``marker0`` (:func:`depth_ratios`). Without a focal length
+    the image is not turned and κ = 0: weak perspective."""
+    k = len(marker0)
+    hs = [
+        sight_homography(marker0[i].mean(axis=0), float(f), centre[i]) if f else np.eye(3)
+        for i, f in enumerate(focal_px)
+    ]
+    m0 = np.stack([apply_homography(hs[i], marker0[i]) for i in range(k)])
+    p0 = np.stack([apply_homography(hs[i], point0[i]) for i in range(k)])
+    kappa = depth_ratios(layout, m0, p0, focal_px)
+    out = []
+    for i in range(k):
+        p = translated_point(
+            layout, m0[i], p0[i], float(kappa[i]), apply_homography(hs[i], marker[i])
+        )
+        out.append(apply_homography(np.asarray(np.linalg.inv(hs[i]), dtype=float), p))
+    return np.stack(out)
+
+
 def _up(die_edge: FloatArray) -> FloatArray:
     """The image of one die edge upwards (2,) px from its vertical edge (drawn downwards)."""
     out: FloatArray = -np.asarray(die_edge, dtype=float)
@@ -327,6 +471,7 @@ class Primitives:
         self.moves: list[MoveReport] = []
         self.grasps: list[GraspReport] = []
         self.cameras = rt._active_calibration().cameras
+        self.layout: FloatArray = np.asarray(rt.config.tracker.marker.dots, dtype=float)
 
     # 10 J = do_testmovements
     async def do_testmovements(self, *, fresh: bool = False) -> jacobian.JacobianEstimate:
@@ -338,9 +483,16 @@ class Primitives:
         return self.rt._active_calibration().estimate
 
     # 20 object = vision_find_gripper
-    async def find_gripper(self) -> FloatArray:
-        """The marker's image now (k, 4, 2) px, in the calibration's camera order."""
-        return await self.rt.stills.fresh_points(self.cameras)
+    async def find_gripper(self, frames: int = 1) -> FloatArray:
+        """The marker's image now (k, 4, 2) px, in the calibration's camera order: the
+        newest filtered points, or with ``frames`` > 1 the mean of that many new raw
+        detections (the robot stands still): the held die's point is extrapolated ~50 px
+        from the marker by the marker's scale, so the dots' 0.2 px noise becomes 0.2 px
+        there, 2.5 mm along the line between two cameras 30° apart."""
+        if frames <= 1:
+            return await self.rt.stills.fresh_points(self.cameras)
+        got = await self.rt.stills.collect(frames, self.cameras)
+        return np.stack([np.mean(got[c], axis=0) for c in self.cameras])
 
     # 30 dice = vision_find_dice
     async def find_dice(self) -> list[Die]:
@@ -444,7 +596,7 @@ class Primitives:
         if held_at is not None:
             grasp, point = held_at
             marker = await self.find_gripper()
-            err = (point - self.held(grasp, marker, True)).reshape(-1)
+            err = (point - self.held(grasp, marker)).reshape(-1)
             coef, *_ = np.linalg.lstsq(self.held_jacobian(grasp, marker), err, rcond=None)
             dq = HOLD_DIRECTIONS @ coef
         q = (await rt.robot.state()).q
@@ -563,21 +715,19 @@ class Primitives:
 
     # --- composite: approach a die and grasp it ----------------------------------------
 
-    def held(self, grasp: TaughtGrasp, marker: FloatArray, seen: bool = False) -> FloatArray:
-        """Where the held die's centre appears now (k, 2) px. With ``seen``, the taught
-        3-D offset from the marker (:func:`tool_offset`) is seen along today's lines of
-        sight (:func:`marker_basis`); without, the taught image offset is carried by the
-        marker's affine map (right for short moves only: it misses the plate's normal)."""
-        if seen:
-            layout = np.asarray(self.rt.config.tracker.marker.dots, dtype=float)
-            coef = tool_offset(layout, grasp.marker, grasp.center)
-            return np.stack([m.mean(axis=0) + marker_basis(layout, m) @ coef for m in marker])
-        return np.stack(
+    def held(self, grasp: TaughtGrasp, marker: FloatArray) -> FloatArray:
+        """Where the held die's centre appears now (k, 2) px, for the marker's image
+        ``marker`` (k, 4, 2) px, while the tool keeps the taught grasp's orientation in the
+        world (every move near a die does, :meth:`hold_align`): :func:`carried_point`, with
+        each camera's focal length (:func:`focal_px`) and the image's centre."""
+        focal = [focal_px(self.rt, cam) for cam in self.cameras]
+        centre = np.array(
             [
-                held_point(grasp.marker[i], grasp.center[i], marker[i])
-                for i in range(len(self.cameras))
+                [(w - 1) / 2.0, (h - 1) / 2.0]
+                for w, h in (self.rt.cameras[c].resolution for c in self.cameras)
             ]
         )
+        return carried_point(self.layout, grasp.marker, grasp.center, focal, centre, marker)
 
     async def up(self, die: Die) -> FloatArray:
         """The image (k, 2) px of one of ``die``'s edges straight up, alike in every camera:
@@ -585,15 +735,13 @@ class Primitives:
         the die's vertical edges averaged over the cameras. Each camera's edge alone is
         measured a little short, and not alike, so raised points built from them would be
         seen at different heights by the two cameras, a goal no motion meets."""
-        layout = np.asarray(self.rt.config.tracker.marker.dots, dtype=float)
-        marker = await self.find_gripper()
-        down = np.stack([marker_basis(layout, m)[:, 1] for m in marker])
-        ratio = np.mean(
-            [
-                np.linalg.norm(edge_of(die, c)) / np.linalg.norm(down[i])
-                for i, c in enumerate(self.cameras)
-            ]
-        )
+        return self.up_from(await self.find_gripper(), [edge_of(die, c) for c in self.cameras])
+
+    def up_from(self, marker: FloatArray, edges: Sequence[FloatArray]) -> FloatArray:
+        """:meth:`up` for the marker's image ``marker`` (k, 4, 2) and a die's vertical
+        edges ``edges`` (k × (2,)) px."""
+        down = np.stack([marker_basis(self.layout, m)[:, 1] for m in marker])
+        ratio = np.mean([np.linalg.norm(e) / np.linalg.norm(down[i]) for i, e in enumerate(edges)])
         out: FloatArray = -float(ratio) * down
         return out
 
@@ -608,20 +756,18 @@ class Primitives:
 
         return aim
 
-    def held_jacobian(
-        self, grasp: TaughtGrasp, marker: FloatArray, seen: bool = True
-    ) -> FloatArray:
+    def held_jacobian(self, grasp: TaughtGrasp, marker: FloatArray) -> FloatArray:
         """How the held die's top centre moves in the images (2k, 3) px/rad along the
         orientation-holding joint directions (:data:`HOLD_DIRECTIONS`), from J: each
         direction's predicted marker motion, carried to the held point."""
         cal = self.rt._active_calibration()
         now = control.affine_pose(cal.reference, marker)
-        base = self.held(grasp, marker, seen).reshape(-1)
+        base = self.held(grasp, marker).reshape(-1)
         eps = 1e-3
         cols = []
         for n in HOLD_DIRECTIONS.T:
             moved = control.pose_points(cal.reference, now + eps * (cal.estimate.jacobian @ n))
-            cols.append((self.held(grasp, moved, seen).reshape(-1) - base) / eps)
+            cols.append((self.held(grasp, moved).reshape(-1) - base) / eps)
         return np.stack(cols, axis=1)
 
     async def hold_align(
@@ -633,7 +779,6 @@ class Primitives:
         die: str | None,
         tries: int = 6,
         tol_px: float = HOLD_TOL_PX,
-        seen: bool = True,
     ) -> float:
         """Bring the held die's top centre onto ``aim(dice)`` (k, 2) px, re-measured before
         each step, by joint moves along :data:`HOLD_DIRECTIONS`: a translation of the tool
@@ -649,10 +794,10 @@ class Primitives:
         last: tuple[Any, Any] | None = None  # (held, coefficients) of the step
         for k in range(tries + 1):
             dice = await self.find_dice() if k else self.rt.dice_view.dice()
-            marker = await self.find_gripper()
-            held = self.held(grasp, marker, seen).reshape(-1)
+            marker = await self.find_gripper(STILL_FRAMES)
+            held = self.held(grasp, marker).reshape(-1)
             if gain is None:
-                gain = self.held_jacobian(grasp, marker, seen)
+                gain = self.held_jacobian(grasp, marker)
             elif last is not None:
                 # Broyden's update from the motion just seen: J was measured elsewhere
                 dy, dc = held - last[0], last[1]

@@ -140,7 +140,11 @@ class DiceView:
             if best is not None:
                 used.add(best)
                 d = found[best]
-                if d.area_px >= _PARTLY_HIDDEN * tr.view.area_px:
+                # in the gripper's region even a view a little smaller is partly hidden
+                # (a finger in front of the die shifted the taught centroid by 0.7 px,
+                # 3 mm): there only a view at least as large replaces the track's
+                hidden = region is not None and _inside(region, d.center)
+                if d.area_px >= (1.0 if hidden else _PARTLY_HIDDEN) * tr.view.area_px:
                     tr.view = _view(d, t)
                 out.append(tr)  # partly hidden: keep the last unoccluded view
             elif region is not None and _inside(region, tr.view.center):

@@ -9,8 +9,11 @@ The rules (issue #12, item 5):
 - the gripper vertical (tool z pointing straight down), its TCP at the die's centre, or
   at a held die's centre over the pad;
 - the fingers across two opposite faces of the die: of the die's four symmetric yaws
-  (one per 90°) the one nearest the gripper's yaw at home, so the marker keeps facing the
-  cameras as it does at home;
+  (one per 90°) those that leave the marker facing every camera (its plate's normal
+  within :data:`MARKER_FACING_DEG` of the direction to each), and of those the one
+  nearest the gripper's yaw at home; ``None`` where none does (cameras 90° apart and a
+  die turned 40°: each of its grasps turns the marker 85° or more from one camera, which
+  then sees the plate edge-on; no operator could teach there);
 - the inverse-kinematics solution on the arm's usual branch (wrist not flipped, J5 on the
   side of home) nearest the home joints;
 - ``None`` where that pose is out of reach within the joint limits, or where a die does not
@@ -22,6 +25,7 @@ Pure numpy over :mod:`drivers.sim.model`; no pybullet.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from functools import lru_cache
 from typing import Final
 
@@ -29,6 +33,10 @@ import numpy as np
 
 from cell.core.types import FloatArray
 from drivers.sim import model
+
+MARKER_FACING_DEG: Final = 80.0
+"""How far (deg) the marker's normal may turn from the direction to a camera for a grasp
+of the stand-in's: beyond, the tracker sees the plate too obliquely."""
 
 UPRIGHT_TOL_DEG: Final = 8.0
 """How far (deg) a die's nearest-to-vertical axis may lean for a vertical grasp: the
@@ -105,16 +113,54 @@ def ik_nearest_home(
     return min(found, key=lambda q: float(np.linalg.norm(q - home)))
 
 
+def facing_yaw(
+    yaw: float,
+    centre: FloatArray,
+    eyes: Sequence[FloatArray] = (),
+    params: model.ArmParameters = model.IRB2000,
+) -> float | None:
+    """Of ``yaw + k·90°`` (rad), the gripper's yaw for a grasp at ``centre`` (m): the one
+    nearest the yaw at home among those whose marker normal (the tool's x axis) lies within
+    :data:`MARKER_FACING_DEG` of the direction to every camera at ``eyes`` (m, world);
+    ``None`` when none does. Without cameras, the one nearest home."""
+    home = home_yaw(params)
+    best = nearest_symmetric_yaw(yaw, home)
+    if not eyes:
+        return best
+    limit = math.cos(math.radians(MARKER_FACING_DEG))
+    fits = []
+    for k in range(4):
+        cand = best + k * math.pi / 2
+        normal = np.array([math.cos(cand), math.sin(cand), 0.0])
+        if all(
+            float(normal @ (np.asarray(e, dtype=float) - centre))
+            >= limit * float(np.linalg.norm(np.asarray(e, dtype=float) - centre))
+            for e in eyes
+        ):
+            fits.append(cand)
+    if not fits:
+        return None
+    return min(fits, key=lambda c: abs(math.remainder(c - home, 2 * math.pi)))
+
+
 def grasp_pose(
-    centre: FloatArray, rotation: FloatArray, params: model.ArmParameters = model.IRB2000
+    centre: FloatArray,
+    rotation: FloatArray,
+    params: model.ArmParameters = model.IRB2000,
+    eyes: Sequence[FloatArray] = (),
 ) -> FloatArray | None:
     """The TCP pose (4×4, world) that grasps a die at ``centre`` (m) with orientation
-    ``rotation`` (3×3, world), by the module's rules; ``None`` when it does not stand on
-    a face."""
+    ``rotation`` (3×3, world), by the module's rules, for cameras at ``eyes`` (m, world);
+    ``None`` when it does not stand on a face or the marker would face away from a camera
+    (:func:`facing_yaw`)."""
     yaw = standing_yaw(rotation)
     if yaw is None:
         return None
-    return tool_down(np.asarray(centre, dtype=float), nearest_symmetric_yaw(yaw, home_yaw(params)))
+    centre = np.asarray(centre, dtype=float)
+    facing = facing_yaw(yaw, centre, eyes, params)
+    if facing is None:
+        return None
+    return tool_down(centre, facing)
 
 
 @lru_cache(maxsize=512)
@@ -129,12 +175,19 @@ APPROACH_M: Final = 0.10
 straight down from there."""
 
 
-def grasp_joints(centre: FloatArray, rotation: FloatArray, lift: float = 0.0) -> FloatArray | None:
+def grasp_joints(
+    centre: FloatArray,
+    rotation: FloatArray,
+    lift: float = 0.0,
+    eyes: Sequence[FloatArray] = (),
+) -> FloatArray | None:
     """Joint angles (rad) that grasp the die at ``centre`` (m, world) with orientation
     ``rotation`` (3×3, world) for the default arm, or stand ``lift`` m straight above that
-    pose; ``None`` where unreachable or the die does not stand on a face. Cached on the
-    pose rounded to 0.1 mm and 0.01°, as a die at rest barely moves between two looks."""
-    t = grasp_pose(centre, rotation)
+    pose, with the marker facing the cameras at ``eyes`` (m, world); ``None`` where
+    unreachable, the die does not stand on a face, or the marker would face away from a
+    camera. Cached on the pose rounded to 0.1 mm and 0.01°, as a die at rest barely moves
+    between two looks."""
+    t = grasp_pose(centre, rotation, eyes=eyes)
     if t is None:
         return None
     t[2, 3] += lift
@@ -145,11 +198,15 @@ def grasp_joints(centre: FloatArray, rotation: FloatArray, lift: float = 0.0) ->
 
 
 def place_joints(
-    top_centre: FloatArray, place_yaw: float, die_size: float, lift: float = 0.0
+    top_centre: FloatArray,
+    place_yaw: float,
+    die_size: float,
+    lift: float = 0.0,
+    eyes: Sequence[FloatArray] = (),
 ) -> FloatArray | None:
     """Joint angles (rad) that hold a die of edge ``die_size`` (m) with its bottom resting on
     a pad whose top face is centred at ``top_centre`` (m, world), the die squared to the
     pad's yaw ``place_yaw`` (rad), or stand ``lift`` m above that; ``None`` where
     unreachable."""
     centre = np.asarray(top_centre, dtype=float) + np.array([0.0, 0.0, die_size / 2])
-    return grasp_joints(centre, model.rot_z(place_yaw), lift)
+    return grasp_joints(centre, model.rot_z(place_yaw), lift, eyes)

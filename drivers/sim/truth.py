@@ -48,6 +48,7 @@ def ground_truth(
     ``approach_joints_deg``: the same pose 10 cm higher, where the gripper comes down from.
     """
     m = world.marker_pose()
+    eyes = [c.pinhole.pose[:3, 3] for c in cameras.values()]  # the stand-in's marker rule
     # the dots' own surface, which sits DOT_LIFT in front of the plate
     uv = world.marker.dots_uv
     dots = np.column_stack([uv, np.full(4, DOT_LIFT)]) @ m[:3, :3].T + m[:3, 3]
@@ -60,9 +61,9 @@ def ground_truth(
             "color": colour_name(obj.color),
         }
         if obj.kind == "dice":
-            q_grasp = standin.grasp_joints(body_pose[:3, 3], body_pose[:3, :3])
+            q_grasp = standin.grasp_joints(body_pose[:3, 3], body_pose[:3, :3], eyes=eyes)
             q_above = standin.grasp_joints(
-                body_pose[:3, 3], body_pose[:3, :3], lift=standin.APPROACH_M
+                body_pose[:3, 3], body_pose[:3, :3], lift=standin.APPROACH_M, eyes=eyes
             )
             objects["dice"][obj.name]["grasp_joints_deg"] = _degrees(q_grasp)
             objects["dice"][obj.name]["approach_joints_deg"] = _degrees(q_above)
@@ -77,9 +78,9 @@ def ground_truth(
             "size_m": list(place.size_m),
             "thickness_m": place.thickness_m,
             "color": colour_name(place.color),
-            "grasp_joints_deg": _degrees(standin.place_joints(top[:3, 3], yaw, die)),
+            "grasp_joints_deg": _degrees(standin.place_joints(top[:3, 3], yaw, die, eyes=eyes)),
             "approach_joints_deg": _degrees(
-                standin.place_joints(top[:3, 3], yaw, die, lift=standin.APPROACH_M)
+                standin.place_joints(top[:3, 3], yaw, die, lift=standin.APPROACH_M, eyes=eyes)
             ),
         }
         held = gripper.held.name if gripper.held else None

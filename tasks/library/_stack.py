@@ -4,6 +4,12 @@ The operator teaches two poses: ``grasp`` at one die (``{"object": "dice"}``) an
 (an absolute pose, holding nothing, at the height where a held die rests on the pad).
 Everything else comes from the images (thesis §3.2, §4.4, Fig. 4.15 and 4.17): for each die
 
+    to_taught  back to the taught grasp's look, from straight above (a servo move): there
+               the tool has the taught grasp's orientation exactly, whatever it had (home's,
+               the place's); every move after keeps it, as the held die's image point
+               (Primitives.held) assumes
+    find_tower (level n > 0) the die placed last, seen whole while the gripper is away
+    lift_off   straight up from the taught spot (skipped when the die to take lies there)
     approach   high above the die, then hover HOVER_EDGES die edges above it, then descend
                onto it: each an alignment of the held die's image point with the die's
                (re-measured after every step), by moves that keep the tool's world
@@ -11,10 +17,9 @@ Everything else comes from the images (thesis §3.2, §4.4, Fig. 4.15 and 4.17):
     turn       the die's yaw (mod 90°, corrected for the line of sight) by the flange joint
     grip       then turn back and lift straight up
     to_place   level 0: the taught place (hover, then down, on the servo);
-               level n: where the die below was let go, one edge higher (hover, then down
-               to a small clearance): the die below is partly hidden from the cameras by
-               the gripper above it, and a released die falls straight
-    release    open, lift straight up, check that the die just placed is seen there.
+               level n: one edge (and a clearance) above the centre of the die below, as
+               found at find_tower (hover, then down)
+    release    open, lift straight up.
 
 Before any motion, every die the job will take is found and checked for reach
 (``OBJECT_NOT_FOUND``, ``TARGET_UNREACHABLE``).
@@ -91,6 +96,35 @@ def _near(dice: list[Die], points: np.ndarray, cams: list[str], within: float) -
     return [d for _, d in sorted(out, key=lambda x: x[0])]
 
 
+def _at(die: Die, grasp: TaughtGrasp, cams: list[str]) -> bool:
+    """Whether ``die`` lies where the taught die lay: its centre within a quarter of its
+    edge of the taught die's centre in every camera (the gripper is over it at the
+    taught pose)."""
+    return all(
+        float(np.linalg.norm(die.views[c].centroid - grasp.center[i]))
+        < 0.25 * float(np.linalg.norm(grasp.edge[i]))
+        for i, c in enumerate(cams)
+    )
+
+
+def _tower_top(
+    dice: list[Die], at_place: np.ndarray, cams: list[str], carried: Die, level: int
+) -> Die:
+    """The die placed last on the tower of ``level`` dice: the one of the carried die's
+    colour nearest the place.
+
+    Raises:
+        ObjectNotFound: it is not seen on the place.
+    """
+    near = [d for d in _near(dice, at_place, cams, 2.0 + 1.5 * level) if d.color == carried.color]
+    if not near:
+        raise ObjectNotFound(
+            f"the die just placed ({carried.label}, {carried.color}) is not found on the place",
+            die=carried.label,
+        )
+    return near[0]
+
+
 def _fixed(points: np.ndarray) -> Callable[[list[Die]], np.ndarray]:
     """An aim that does not depend on the dice: ``points`` (k, 2) px."""
 
@@ -145,19 +179,44 @@ async def stack(
             hover, f"{d.label} ({d.color})", held_at=(grasp, (await p.above(d, HOVER_EDGES))([]))
         )
     placed: list[PlacedReport] = []
-    top: np.ndarray | None = None  # (k, 2) px: where the tower's top die was let go
+    taught_up = p.up_from(grasp.marker, list(grasp.edge))
+    carried: Die | None = None  # the die placed last
     for level, die in enumerate(chosen):
         label = die.label
         hover = p.determine_affine_transformation(gripper, die, grasp, above_edges=HOVER_EDGES)
         await p.check_reach(
             hover, f"{label} ({die.color})", held_at=(grasp, (await p.above(die, HOVER_EDGES))([]))
         )
-        # Every move near a die holds the tool's world orientation (vertical, at the taught
-        # yaw): see HOLD_DIRECTIONS. Approach high, hover, measure again, descend.
-        await p.hold_align(
-            grasp, await p.above(die, 2 * HOVER_EDGES), step="approach", die=label, tries=6
+        # The taught grasp's orientation first: back to its look, from straight above. The
+        # servo holds the look, which at the taught pose is the taught orientation exactly;
+        # every move after holds it (HOLD_DIRECTIONS), as Primitives.held assumes.
+        await p.move(
+            None,
+            grasp.marker,
+            params.approach_s,
+            via=[grasp.marker + 2 * HOVER_EDGES * taught_up[:, None, :]],
+            step="to_taught",
+            die=label,
         )
-        await p.hold_align(grasp, await p.above(die, HOVER_EDGES), step="hover", die=label)
+        below: tuple[np.ndarray, np.ndarray] | None = None  # the tower's top (put_down aims)
+        if carried is not None:
+            # the tower, seen whole while the gripper is away from it
+            progress("find_tower")
+            top = _tower_top(await p.find_dice(), at_place, cams, carried, level)
+            ups = await p.up(top)
+            centre = np.stack([top.views[c].centroid for c in cams])
+            below = (
+                centre + (1.0 + HOVER_EDGES) * ups,
+                centre + (1.0 + _RELEASE_CLEARANCE_EDGES) * ups,
+            )
+        if not _at(die, grasp, cams):
+            lifted = p.held(grasp, await p.find_gripper()) + 2 * HOVER_EDGES * taught_up
+            await p.hold_align(grasp, _fixed(lifted), step="lift_off", die=label, tries=2)
+            # approach high, hover, measure again, descend
+            await p.hold_align(
+                grasp, await p.above(die, 2 * HOVER_EDGES), step="approach", die=label, tries=6
+            )
+            await p.hold_align(grasp, await p.above(die, HOVER_EDGES), step="hover", die=label)
         await p.hold_align(grasp, await p.above(die, 0.0), step="descend", die=label)
         # The yaw last, at the grasp height (the open fingers clear a die turned by up to
         # 45°): the die's image yaw, corrected by the line of sight's turn, since the tool
@@ -168,9 +227,9 @@ async def stack(
         runtime.dice_view.forget(label)
         await p.turn(-yaw, die=label)
         ups = await p.up(die)
-        lifted = p.held(grasp, await p.find_gripper(), seen=True) + HOVER_EDGES * ups
+        lifted = p.held(grasp, await p.find_gripper()) + HOVER_EDGES * ups
         await p.hold_align(grasp, _fixed(lifted), step="lift", die=label, tries=2)
-        if top is None:
+        if below is None:
             await p.move(
                 None,
                 place,
@@ -180,28 +239,13 @@ async def stack(
                 die=label,
             )
         else:
-            # onto the die below: where it was let go, one edge (and a clearance) higher;
-            # the die's own image there is partly hidden by the gripper above it
-            await p.hold_align(
-                grasp, _fixed(top + (1.0 + HOVER_EDGES) * ups), step="to_tower", die=label, tries=6
-            )
-            await p.hold_align(
-                grasp,
-                _fixed(top + (1.0 + _RELEASE_CLEARANCE_EDGES) * ups),
-                step="put_down",
-                die=label,
-            )
-        top = p.held(grasp, await p.find_gripper(), seen=True)
+            # onto the die below, one edge (and a clearance) above its centre
+            await p.hold_align(grasp, _fixed(below[0]), step="to_tower", die=label, tries=6)
+            await p.hold_align(grasp, _fixed(below[1]), step="put_down", die=label)
         await p.release()
         placed.append(PlacedReport(die=label, level=level))
-        cleared = top + HOVER_EDGES * ups
+        carried = die
+        # straight up, relative to where the gripper is (whatever its orientation)
+        cleared = p.held(grasp, await p.find_gripper()) + HOVER_EDGES * ups
         await p.hold_align(grasp, _fixed(cleared), step="clear", die=label, tries=2)
-        if level + 1 < count:
-            progress("find_tower")
-            tops = _near(await p.find_dice(), at_place, cams, 2.0 + 1.5 * (level + 1))
-            if not tops:
-                raise ObjectNotFound(
-                    f"the die just placed ({label}) is not found on the place",
-                    die=label,
-                )
     return StackResult(moves=p.moves, grasps=p.grasps, placed=placed, count=len(placed))

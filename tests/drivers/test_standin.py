@@ -156,6 +156,23 @@ def test_nearest_symmetric_yaw_keeps_within_45_degrees() -> None:
         assert math.remainder(got - float(yaw), math.pi / 2) == pytest.approx(0.0, abs=1e-9)
 
 
+def test_the_marker_faces_every_camera_or_there_is_no_grasp() -> None:
+    # Cameras 90° apart (±45° about +x, where the marker faces at home): a die turned 40°
+    # has no grasp of its four that keeps the marker within 80° of both (each leaves it
+    # 85° or more from one); turned 20°, its nearest-home grasp does.
+    centre = np.array([1.0, 0.0, 0.42])
+    eyes = [centre + 2.8 * np.array([math.cos(a), math.sin(a), 0.27]) for a in (-0.785, 0.785)]
+    assert standin.facing_yaw(math.radians(40), centre, eyes) is None
+    assert standin.grasp_joints(centre, model.rot_z(math.radians(40)), eyes=eyes) is None
+    assert standin.grasp_joints(centre, model.rot_z(math.radians(40))) is not None
+    got = standin.facing_yaw(math.radians(20), centre, eyes)
+    assert got == pytest.approx(standin.nearest_symmetric_yaw(math.radians(20), 0.0))
+    # cameras 30° apart on one side (+15°, +45°): of a die turned −40° the grasp at +50°,
+    # further from home, is the one the cameras see
+    side = [centre + 2.8 * np.array([math.cos(a), math.sin(a), 0.27]) for a in (0.26, 0.785)]
+    assert standin.facing_yaw(math.radians(-40), centre, side) == pytest.approx(math.radians(50))
+
+
 # --- the pad --------------------------------------------------------------------------
 
 

@@ -4,16 +4,21 @@ die's point carried by the marker's image, the transferred goal."""
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from drivers.sim.optics import PinholeCamera, look_at_pose
 from tasks.primitives import (
+    carried_point,
     cos_elevation,
     grasp_goal,
     held_point,
     marker_basis,
+    marker_scale,
     relative_yaw,
     tool_offset,
 )
@@ -146,3 +151,90 @@ def test_the_taught_offset_is_seen_along_turned_lines_of_sight(
     for i in range(2):
         seen = marker[i].mean(axis=0) + marker_basis(_LAYOUT, marker[i]) @ coef
         assert np.allclose(seen, centre[i], atol=1e-6)
+
+
+_F = 900.0  # px: a 30° field of view over 480 rows
+
+
+def _pinhole(azimuth: float, elevation: float, distance: float) -> PinholeCamera:
+    """A 640×480 pinhole camera aimed at the marker's home position (m, rad)."""
+    target = np.array([0.9, 0.0, 0.8])
+    eye = target + distance * np.array(
+        [
+            math.cos(elevation) * math.cos(azimuth),
+            math.cos(elevation) * math.sin(azimuth),
+            math.sin(elevation),
+        ]
+    )
+    return PinholeCamera(640, 480, _F, 319.5, 239.5, look_at_pose(eye, target))
+
+
+def _tool(yaw: float, at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The marker's dots (4, 3) and the held die's centre (3,), m, for a tool pointing
+    down at ``at`` turned by ``yaw``: the plate 35 mm in front of the tool's axis and its
+    centre 110 mm above the die's, as on the simulated arm."""
+    normal = np.array([math.cos(yaw), math.sin(yaw), 0.0])  # towards the cameras
+    across = np.array([-math.sin(yaw), math.cos(yaw), 0.0])  # layout x, the viewer's right
+    down = np.array([0.0, 0.0, -1.0])  # layout y
+    centre = at + 0.035 * normal + np.array([0.0, 0.0, 0.11])
+    return centre + 1e-3 * _LAYOUT @ np.stack([across, down]), at
+
+
+_CENTRE = np.array([319.5, 239.5])
+
+
+def _taught(cams: list[PinholeCamera], dots: np.ndarray, die: np.ndarray) -> tuple[Any, ...]:
+    """Per camera the taught marker image (k, 4, 2) and die centre (k, 2), px."""
+    marker0 = np.stack([c.project(dots) for c in cams])
+    p0 = np.stack([c.project(die[None])[0] for c in cams])
+    return marker0, p0
+
+
+def _carried(marker0: Any, p0: Any, marker: Any, focal: float | None) -> np.ndarray:
+    k = len(marker0)
+    return carried_point(_LAYOUT, marker0, p0, [focal] * k, np.stack([_CENTRE] * k), marker)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    azimuth=st.floats(math.radians(-45), math.radians(0)),
+    apart=st.floats(math.radians(30), math.radians(90)),
+    elevation=st.floats(math.radians(10), math.radians(35)),
+    yaw=st.floats(math.radians(-40), math.radians(40)),
+    move=st.tuples(st.floats(-0.3, 0.3), st.floats(-0.45, 0.45), st.floats(-0.05, 0.2)),
+)
+def test_a_translated_tool_carries_the_held_point_with_its_parallax(
+    azimuth: float,
+    apart: float,
+    elevation: float,
+    yaw: float,
+    move: tuple[float, float, float],
+) -> None:
+    # Real pinhole cameras 30-90° apart: the tool translated anywhere over the table, its
+    # orientation kept. The point carried with the parallax (κ from the taught images and
+    # the focal length) lands within 0.5 px of the die's true image (0.1 px rms); weak
+    # perspective misses it by up to the ~2 % of the marker's motion that theory predicts.
+    cams = [_pinhole(azimuth, elevation, 2.8), _pinhole(azimuth + apart, elevation, 3.0)]
+    dots0, die0 = _tool(yaw, np.array([1.0, 0.1, 0.42]))
+    marker0, p0 = _taught(cams, dots0, die0)
+    d = np.array(move)
+    marker = np.stack([c.project(dots0 + d) for c in cams])
+    want = np.stack([c.project((die0 + d)[None])[0] for c in cams])
+    got, weak = _carried(marker0, p0, marker, _F), _carried(marker0, p0, marker, None)
+    shift = np.linalg.norm(marker.mean(axis=1) - marker0.mean(axis=1), axis=1)
+    assert (np.linalg.norm(got - want, axis=1) < 0.5).all()
+    assert (np.linalg.norm(weak - want, axis=1) < 0.03 * shift + 0.1).all()
+
+
+def test_weak_perspective_misses_a_far_die_by_millimetres() -> None:
+    # The cause of the 7 mm grasps: 0.45 m from the taught die, weak perspective puts the
+    # held point ~2 px (6 mm at the die) off; the parallax term brings it within 0.4 px.
+    cams = [_pinhole(math.radians(a), math.radians(15), 2.8) for a in (-15, 15)]
+    dots0, die0 = _tool(0.0, np.array([1.0, -0.2, 0.42]))
+    marker0, p0 = _taught(cams, dots0, die0)
+    d = np.array([0.1, 0.45, 0.0])
+    marker = np.stack([c.project(dots0 + d) for c in cams])
+    want = np.stack([c.project((die0 + d)[None])[0] for c in cams])
+    assert np.linalg.norm(_carried(marker0, p0, marker, None) - want, axis=1).max() > 1.5
+    assert np.linalg.norm(_carried(marker0, p0, marker, _F) - want, axis=1).max() < 0.4
+    assert marker_scale(_LAYOUT, marker0[0]) == pytest.approx(_F / 2.8e3, rel=0.1)
