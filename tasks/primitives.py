@@ -83,6 +83,7 @@ __all__ = [
     "apply_homography",
     "carried_point",
     "depth_ratios",
+    "face_yaw",
     "grasp_goal",
     "held_point",
     "marker_basis",
@@ -252,6 +253,35 @@ def relative_yaw(corners0: FloatArray, corners: FloatArray) -> tuple[float, floa
         res = float(np.sqrt(np.mean(np.sum((corners0 @ m[:2, :2].T + m[:2, 2] - dst) ** 2, 1))))
         if abs(theta) < abs(best[0]):
             best = (theta, res)
+    return best
+
+
+def face_yaw(corners: FloatArray) -> float:
+    """The yaw (rad, modulo 90°, in [−45°, 45°)) of a horizontal square seen by a camera
+    without roll, from its image ``corners`` (4, 2) px: counter-clockwise from above,
+    from the image's right towards the camera's line of sight.
+
+    Weak perspective: a corner at angle φ on the square's circumcircle of radius r is seen
+    at (r·cos φ, −r·σ·sin φ) from the centre, σ the sine of the camera's elevation; the
+    corners lie at φ = ψ + 45° + k·90°. For each ψ (0.25° steps) r and r·σ are linear
+    least squares; the best fit is kept. The horizontal positions, which the elevation
+    does not foreshorten, carry the yaw: a 4 cm top face seen 15° from the horizontal is
+    13 px wide and 3 px tall, so a free 2×2 map of it (:func:`relative_yaw`) was 10° off."""
+    d = np.asarray(corners, dtype=float) - np.mean(corners, axis=0)
+    psi = np.radians(np.arange(-45.0, 45.0, 0.25))[:, None]  # (n, 1)
+    best, best_err = 0.0, math.inf
+    for shift in range(4):  # the corners in either order, from any one: the 8 labellings
+        for sense in (1, -1):
+            k = (shift + sense * np.arange(4)) % 4
+            phi = psi + math.pi / 4 + (math.pi / 2) * k  # (n, 4)
+            c, sn = np.cos(phi), -np.sin(phi)
+            r = (c @ d[:, 0]) / np.sum(c * c, axis=1)
+            rs = (sn @ d[:, 1]) / np.sum(sn * sn, axis=1)
+            err = np.sum((d[:, 0] - r[:, None] * c) ** 2 + (d[:, 1] - rs[:, None] * sn) ** 2, 1)
+            err = np.where((r > 0) & (rs >= 0), err, np.inf)
+            i = int(np.argmin(err))
+            if float(err[i]) < best_err:
+                best, best_err = float(psi[i, 0]), float(err[i])
     return best
 
 
@@ -548,7 +578,8 @@ class Primitives:
         num = den = 0.0
         for i, cam in enumerate(self.cameras):
             v = die.views[cam]
-            theta, _ = relative_yaw(grasp.corners[i], v.corners)
+            # the image angle (negative for a counter-clockwise turn seen from above)
+            theta = -math.remainder(face_yaw(v.corners) - face_yaw(grasp.corners[i]), math.pi / 2)
             if sight:
                 f = focal_px(self.rt, cam)
                 if f is not None and v.edge is not None:

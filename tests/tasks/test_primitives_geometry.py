@@ -15,6 +15,7 @@ from drivers.sim.optics import PinholeCamera, look_at_pose
 from tasks.primitives import (
     carried_point,
     cos_elevation,
+    face_yaw,
     grasp_goal,
     held_point,
     marker_basis,
@@ -238,3 +239,40 @@ def test_weak_perspective_misses_a_far_die_by_millimetres() -> None:
     assert np.linalg.norm(_carried(marker0, p0, marker, None) - want, axis=1).max() > 1.5
     assert np.linalg.norm(_carried(marker0, p0, marker, _F) - want, axis=1).max() < 0.4
     assert marker_scale(_LAYOUT, marker0[0]) == pytest.approx(_F / 2.8e3, rel=0.1)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.floats(math.radians(10), math.radians(40)),
+    st.floats(-1.0, 1.0),
+    st.floats(-0.78, 0.78),
+    st.integers(0, 3),
+    st.booleans(),
+)
+def test_face_yaw_reads_the_turn_from_the_unforeshortened_widths(
+    elevation: float, azimuth: float, yaw: float, shift: int, flip: bool
+) -> None:
+    p = _camera(elevation, azimuth, 330.0)  # a 4 cm die at ~2.7 m: 13 px wide
+    q = np.roll(_top_face(p, yaw, np.array([320.0, 240.0])), shift, axis=0)
+    q0 = _top_face(p, 0.0, np.array([300.0, 250.0]))
+    if flip:
+        q = q[::-1]
+    got = -math.remainder(face_yaw(q) - face_yaw(q0), math.pi / 2)  # the image angle
+    want = math.remainder(yaw, math.pi / 2)
+    # a camera above the table sees a counter-clockwise turn as a negative image angle
+    assert abs(math.remainder(-got - want, math.pi / 2)) < math.radians(0.5)
+
+
+def test_face_yaw_of_a_noisy_low_view_beats_the_free_map() -> None:
+    rng = np.random.default_rng(4)
+    p = _camera(math.radians(15), 0.2, 330.0)  # 13 px wide, 3 px tall
+    free, fitted = [], []
+    for _ in range(200):
+        turn = float(rng.uniform(-0.7, 0.7))
+        q0 = _top_face(p, 0.0, np.zeros(2)) + rng.normal(0, 0.15, (4, 2))
+        q1 = _top_face(p, turn, np.zeros(2)) + rng.normal(0, 0.15, (4, 2))
+        free.append(abs(math.remainder(-relative_yaw(q0, q1)[0] - turn, math.pi / 2)))
+        mine = -math.remainder(face_yaw(q1) - face_yaw(q0), math.pi / 2)
+        fitted.append(abs(math.remainder(-mine - turn, math.pi / 2)))
+    assert np.percentile(fitted, 90) < math.radians(4.0)
+    assert np.percentile(fitted, 90) < np.percentile(free, 90)

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import yaml
 
 from cell.runtime.coordinator import CellRuntime
 from cell.runtime.store import JobRecord
@@ -90,6 +91,38 @@ def test_tower_stands_on_the_default_scene(default_taught: Path, tmp_path: Path)
     _assert_tower(_build(db, None, 3), 3)
 
 
+# Scenes of `cell bench tasks` (tools/bench/scenes/tower): dice at other positions and
+# yaws, cameras 30-90° apart, noise 0.1-0.3 px. One runs in the suite (each takes its own
+# calibration); `cell bench tasks` builds the tower on all of them.
+BENCH_SCENES = Path(__file__).parents[2] / "tools" / "bench" / "scenes" / "tower"
+SUITE_SCENES = ["c_90deg_0p1px"]
+
+
+def _scene(name: str) -> dict[str, Any]:
+    raw: dict[str, Any] = yaml.safe_load((BENCH_SCENES / f"{name}.yaml").read_text("utf-8"))
+    return {"cameras": raw["cameras"], "world": {"objects": raw["objects"]}}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", SUITE_SCENES)
+def test_tower_stands_on_another_scene(name: str, tmp_path: Path) -> None:
+    scene = _scene(name)
+    db = tmp_path / "cell.db"
+
+    async def go(rt: CellRuntime) -> dict[str, Any]:
+        rec = await rt.wait_job(rt.start_calibration().id)
+        assert rec.state == "succeeded", rec.error
+        truth = world(rt).truth()
+        taught = sorted(n for n, d in truth["dice"].items() if d["grasp_joints_deg"])[0]
+        await teach_two_poses(rt, taught)
+        # two dice: the first goes onto the taught place, the second onto a die found
+        # in the images; `cell bench tasks` stacks three
+        job = await _job(rt, "dice_tower", {"count": 2})
+        return {"job": job, "truth": world(rt).truth()}
+
+    _assert_tower(run(go, db, scene), 2)
+
+
 FAR: dict[str, Any] = {
     "world": {
         "table": {"position": [1.1, 0.0], "size_m": [1.2, 1.4]},
@@ -118,6 +151,51 @@ def test_a_die_out_of_reach_fails_before_any_motion(calibrated_db: Path, tmp_pat
         assert rt.state.value == "idle"
 
     run(go, db, FAR)
+
+
+# A blue die behind a grey box, as both cameras (at +x, low) see it: no camera sees it.
+HIDDEN: dict[str, Any] = {
+    "world": {
+        "objects": [
+            {"name": "dice1", "kind": "dice", "color": "green", "position": [0.9, -0.3, 0.42]},
+            {"name": "dice3", "kind": "dice", "color": "orange", "position": [1.1, 0.1, 0.42]},
+            {"name": "hidden", "kind": "dice", "color": "blue", "position": [0.72, 0.45, 0.42]},
+            {
+                "name": "box",
+                "kind": "clutter",
+                "color": "grey",
+                "size_m": [0.06, 0.3, 0.16],
+                "position": [0.86, 0.42, 0.48],
+            },
+            {"name": "pad", "kind": "place", "position": [1.2, -0.12, 0.40]},
+        ]
+    }
+}
+
+
+def test_a_die_no_camera_sees_fails_before_any_motion(default_taught: Path, tmp_path: Path) -> None:
+    db = copy_store(default_taught, tmp_path / "cell.db")
+
+    async def go(rt: CellRuntime) -> None:
+        await home(rt)
+        truth = world(rt).truth()
+        assert truth["dice"]["hidden"]["grasp_joints_deg"] is not None  # in reach
+        assert not [d for d in await _seen(rt) if d.color == "blue"]  # but seen by no camera
+        q0 = truth["joints"].copy()
+        rec = await _job(rt, "dice_tower", {"count": 3})
+        assert rec.state == "failed"
+        assert rec.error is not None and rec.error["code"] == "OBJECT_NOT_FOUND"
+        assert "found 2 dice" in rec.error["message"]
+        await rt.wait_now(0.5)
+        assert np.allclose(world(rt).truth()["joints"], q0, atol=1e-6)  # held, never moved
+        assert rt.state.value == "idle"
+
+    run(go, db, HIDDEN)
+
+
+async def _seen(rt: CellRuntime) -> list[Any]:
+    await rt.look_for_dice()
+    return list(rt.dice_view.dice())
 
 
 def test_too_few_dice_seen_fails_before_any_motion(default_taught: Path, tmp_path: Path) -> None:
