@@ -116,13 +116,26 @@ def _tower_top(
     Raises:
         ObjectNotFound: it is not seen on the place.
     """
-    near = [d for d in _near(dice, at_place, cams, 2.0 + 1.5 * level) if d.color == carried.color]
+    # a die standing on another may show no vertical edge of its own: the carried die's
+    # edge (on the table) is the scale
+    near = []
+    for d in dice:
+        if d.color != carried.color or any(c not in d.views for c in cams):
+            continue
+        rel = [
+            float(np.linalg.norm(d.views[c].centroid - at_place[i]))
+            / float(np.linalg.norm(edge_of(carried, c)))
+            for i, c in enumerate(cams)
+        ]
+        if max(rel) < 2.0 + 1.5 * level:
+            near.append((sum(rel), d))
+    near.sort(key=lambda x: x[0])
     if not near:
         raise ObjectNotFound(
             f"the die just placed ({carried.label}, {carried.color}) is not found on the place",
             die=carried.label,
         )
-    return near[0]
+    return near[0][1]
 
 
 def _fixed(points: np.ndarray) -> Callable[[list[Die]], np.ndarray]:
@@ -181,6 +194,7 @@ async def stack(
     placed: list[PlacedReport] = []
     taught_up = p.up_from(grasp.marker, list(grasp.edge))
     carried: Die | None = None  # the die placed last
+    released: np.ndarray | None = None  # (k, 2) px: where its centre was let go
     for level, die in enumerate(chosen):
         label = die.label
         hover = p.determine_affine_transformation(gripper, die, grasp, above_edges=HOVER_EDGES)
@@ -198,24 +212,41 @@ async def stack(
             step="to_taught",
             die=label,
         )
-        below: tuple[np.ndarray, np.ndarray] | None = None  # the tower's top (put_down aims)
-        if carried is not None:
-            # the tower, seen whole while the gripper is away from it
+        below: np.ndarray | None = None  # (k, 2) px: the centre of the tower's top die
+
+        async def find_tower(
+            last: bool,
+            below: np.ndarray | None,
+            carried: Die | None,
+            released: np.ndarray | None,
+            level: int = level,
+        ) -> np.ndarray | None:
+            # the tower's top die, seen by every camera while the gripper is away from it;
+            # the arm can hide it from a camera at one pose: looked for again at the next,
+            # and at the last, where the held die's centre was let go (Primitives.held)
+            if carried is None or below is not None:
+                return below
             progress("find_tower")
-            top = _tower_top(await p.find_dice(), at_place, cams, carried, level)
-            ups = await p.up(top)
-            centre = np.stack([top.views[c].centroid for c in cams])
-            below = (
-                centre + (1.0 + HOVER_EDGES) * ups,
-                centre + (1.0 + _RELEASE_CLEARANCE_EDGES) * ups,
-            )
+            try:
+                top = _tower_top(await p.find_dice(), at_place, cams, carried, level)
+            except ObjectNotFound:
+                if last and released is not None:
+                    return released
+                if last:
+                    raise
+                return None
+            return np.stack([top.views[c].centroid for c in cams])
+
+        below = await find_tower(False, below, carried, released)
         if not _at(die, grasp, cams):
             lifted = p.held(grasp, await p.find_gripper()) + 2 * HOVER_EDGES * taught_up
             await p.hold_align(grasp, _fixed(lifted), step="lift_off", die=label, tries=2)
+            below = await find_tower(False, below, carried, released)
             # approach high, hover, measure again, descend
             await p.hold_align(
                 grasp, await p.above(die, 2 * HOVER_EDGES), step="approach", die=label, tries=6
             )
+            below = await find_tower(False, below, carried, released)
             await p.hold_align(grasp, await p.above(die, HOVER_EDGES), step="hover", die=label)
         await p.hold_align(grasp, await p.above(die, 0.0), step="descend", die=label)
         # The yaw last, at the grasp height (the open fingers clear a die turned by up to
@@ -229,6 +260,7 @@ async def stack(
         ups = await p.up(die)
         lifted = p.held(grasp, await p.find_gripper()) + HOVER_EDGES * ups
         await p.hold_align(grasp, _fixed(lifted), step="lift", die=label, tries=2)
+        below = await find_tower(True, below, carried, released)
         if below is None:
             await p.move(
                 None,
@@ -239,9 +271,24 @@ async def stack(
                 die=label,
             )
         else:
-            # onto the die below, one edge (and a clearance) above its centre
-            await p.hold_align(grasp, _fixed(below[0]), step="to_tower", die=label, tries=6)
-            await p.hold_align(grasp, _fixed(below[1]), step="put_down", die=label)
+            # onto the die below, one edge (and a clearance) above its centre; the edge
+            # measured on the held die where it lay on the table, as for the taught place
+            # (one on the pad is measured shorter: a die put down that low pushed the one
+            # below off the pad)
+            await p.hold_align(
+                grasp,
+                _fixed(below + (1.0 + HOVER_EDGES) * ups),
+                step="to_tower",
+                die=label,
+                tries=6,
+            )
+            await p.hold_align(
+                grasp,
+                _fixed(below + (1.0 + _RELEASE_CLEARANCE_EDGES) * ups),
+                step="put_down",
+                die=label,
+            )
+        released = p.held(grasp, await p.find_gripper())
         await p.release()
         placed.append(PlacedReport(die=label, level=level))
         carried = die

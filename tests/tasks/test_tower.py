@@ -95,7 +95,7 @@ def test_tower_stands_on_the_default_scene(default_taught: Path, tmp_path: Path)
 # yaws, cameras 30-90° apart, noise 0.1-0.3 px. One runs in the suite (each takes its own
 # calibration); `cell bench tasks` builds the tower on all of them.
 BENCH_SCENES = Path(__file__).parents[2] / "tools" / "bench" / "scenes" / "tower"
-SUITE_SCENES = ["c_90deg_0p1px"]
+SUITE_SCENES = ["a_30deg_0p2px"]
 
 
 def _scene(name: str) -> dict[str, Any]:
