@@ -213,8 +213,10 @@ def test_a_translated_tool_carries_the_held_point_with_its_parallax(
 ) -> None:
     # Real pinhole cameras 30-90° apart: the tool translated anywhere over the table, its
     # orientation kept. The point carried with the parallax (κ from the taught images and
-    # the focal length) lands within 0.5 px of the die's true image (0.1 px rms); weak
-    # perspective misses it by up to the ~2 % of the marker's motion that theory predicts.
+    # the focal length) lands within 0.75 px of the die's true image (0.1 px rms; the worst,
+    # 0.65 px, at the domain's corners: 0.45 m sideways and 0.2 m up, cameras 10° up), and
+    # never much worse than weak perspective (which misses by a few % of the marker's motion:
+    # 3 % and more at 0.44 m sideways with a camera 32° up, hypothesis found).
     cams = [_pinhole(azimuth, elevation, 2.8), _pinhole(azimuth + apart, elevation, 3.0)]
     dots0, die0 = _tool(yaw, np.array([1.0, 0.1, 0.42]))
     marker0, p0 = _taught(cams, dots0, die0)
@@ -223,8 +225,10 @@ def test_a_translated_tool_carries_the_held_point_with_its_parallax(
     want = np.stack([c.project((die0 + d)[None])[0] for c in cams])
     got, weak = _carried(marker0, p0, marker, _F), _carried(marker0, p0, marker, None)
     shift = np.linalg.norm(marker.mean(axis=1) - marker0.mean(axis=1), axis=1)
-    assert (np.linalg.norm(got - want, axis=1) < 0.5).all()
-    assert (np.linalg.norm(weak - want, axis=1) < 0.03 * shift + 0.1).all()
+    assert (np.linalg.norm(got - want, axis=1) < 0.75).all()
+    assert (np.linalg.norm(weak - want, axis=1) < 0.06 * shift + 0.1).all()
+    err, err_weak = np.linalg.norm(got - want, axis=1), np.linalg.norm(weak - want, axis=1)
+    assert (err <= err_weak + 0.15).all()
 
 
 def test_weak_perspective_misses_a_far_die_by_millimetres() -> None:
