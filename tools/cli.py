@@ -110,6 +110,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from tools import bench
 
     if args.minutes is not None:
+        # only the soak has a length; elsewhere the flag would silently do nothing
+        if args.name != "soak" or not args.minutes > 0:
+            print("cell bench: --minutes M (M > 0) is for `cell bench soak` only", file=sys.stderr)
+            return 2
         os.environ["CELL_BENCH_SOAK_MINUTES"] = str(args.minutes)
     quick = True if args.quick else (False if args.full else None)
     return bench.run(args.name, quick=quick, json_path=args.json)

@@ -111,3 +111,17 @@ def test_cell_bench_writes_the_json_from_the_command_line(tmp_path: Path) -> Non
     assert "fit + log, 4 points" in proc.stdout and f"wrote {out}" in proc.stdout
     doc = json.loads(out.read_text(encoding="utf-8"))
     assert list(doc["benchmarks"]) == ["lie"] and doc["machine"]["python"]
+
+
+@pytest.mark.parametrize("argv", [["lie", "--minutes", "5"], ["soak", "--minutes", "0"]])
+def test_minutes_is_refused_where_it_would_do_nothing(argv: list[str]) -> None:
+    # --minutes sets only the soak's length: elsewhere (or M <= 0) it is refused, not ignored
+    proc = subprocess.run(
+        [sys.executable, "-m", "tools.cli", "bench", *argv],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2
+    assert "--minutes M (M > 0) is for `cell bench soak` only" in proc.stderr
+    assert "== bench" not in proc.stdout
