@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 from cell.core.types import FloatArray, Frame, JointState
 
@@ -111,13 +111,25 @@ class RobotDriver(abc.ABC):
         """Close or open the gripper and report the outcome."""
 
 
+class ExposureSchedule(Protocol):
+    """When a triggered camera is to expose next (s, cell clock): the runtime's plan."""
+
+    def peek(self) -> float:
+        """The next exposure planned; the same time until it is taken."""
+        ...
+
+    def take(self) -> float:
+        """The next exposure, taken now: a later ``peek`` plans the one after it."""
+        ...
+
+
 class Camera(abc.ABC):
     """A camera that delivers BGR uint8 frames.
 
     ``capture`` blocks until the next frame is there; the runtime calls it from a capture
     thread of its own and hands frames on through a one-slot mailbox. A camera that takes
     a software trigger sets ``triggerable`` and implements ``capture_at``: the runtime
-    then times each exposure to the control loop's ticks.
+    then times each exposure to the control loop's ticks (``capture_triggered``).
     """
 
     name: str
@@ -135,6 +147,16 @@ class Camera(abc.ABC):
         Only for a ``triggerable`` camera; the others raise ``NotImplementedError``.
         """
         raise NotImplementedError(f"camera {self.name!r} cannot be triggered")
+
+    def capture_triggered(self, schedule: ExposureSchedule) -> Frame:
+        """The next frame to reach the host, exposing at the times ``schedule`` plans.
+
+        Only for a ``triggerable`` camera. This default exposes one frame at a time
+        (``capture_at(schedule.take())``); a camera whose frames arrive a delivery delay
+        after their exposure overrides it to expose the next ones meanwhile, as a
+        triggered USB or GigE camera does, so a delay beyond a frame period keeps its rate.
+        """
+        return self.capture_at(schedule.take())
 
     @property
     def dropped_frames(self) -> int:

@@ -309,7 +309,7 @@ class CellRuntime:
                     self.stages[name],
                     now=self.clock.now,
                     trigger=trigger,
-                    capture_at=cam.capture_at if trigger is not None else None,
+                    capture_triggered=cam.capture_triggered if trigger is not None else None,
                     on_fault=functools.partial(self._camera_fault_from_thread, loop, name),
                 )
                 worker.start()
@@ -434,6 +434,12 @@ class CellRuntime:
         """Enter ``link_lost`` when the robot's link is down (a network driver reports it)."""
         if not self.robot.link_up and self.state not in (State.LINK_LOST, State.HALTED):
             self._fault(LinkLost("the link to the robot controller is down"))
+
+    def capture_leads(self) -> dict[str, float]:
+        """Each tick-aligned camera's exposure lead now (s): how long before a control tick
+        its frames are exposed (:class:`~cell.runtime.pipeline.TickAlignedTrigger`). Empty
+        on virtual time and with ``control.align_capture`` off."""
+        return {w.camera: w.trigger.lead_s for w in self._workers if w.trigger is not None}
 
     async def status(self) -> CellStatus:
         """State, joints, per-camera marker visibility and age, loop stats, job, faults."""

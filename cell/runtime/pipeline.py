@@ -12,8 +12,10 @@ scheduler.
 
 A camera that can be triggered (``Camera.triggerable``) is not left free-running on wall
 time: :class:`TickAlignedTrigger` exposes each frame just early enough that it is tracked
-right before a control tick, so the loop uses it within a fraction of a millisecond
-instead of waiting up to a whole period for the next tick.
+right before a control tick (its exposure-to-tracked time, delivery delay included, is
+learnt from the recent frames), so the loop uses most frames within a millisecond or so
+instead of waiting half a period on average for the next tick. The camera goes on
+exposing at the trigger's times while frames are in flight (``capture_triggered``).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import numpy as np
 
 from cell.core.types import FloatArray, Frame, MarkerDetection
 from cell.vision.image import ImageError, check_image
+from drivers.base import ExposureSchedule
 
 log = logging.getLogger(__name__)
 
@@ -268,6 +271,43 @@ class Mailbox:
             self._cond.notify_all()
 
 
+def best_lead(delays: FloatArray, tick_s: float, margin_s: float = 0.0005) -> float:
+    """The exposure lead (s) that gets frames tracked soonest before a tick, on average.
+
+    A frame exposed ``lead`` before a tick of the grid ``k * tick_s`` and tracked ``d``
+    later waits for the first tick at least ``margin_s`` after it: ``margin_s +
+    (lead - margin_s - d) mod tick_s``. Only the lead's phase on the grid matters, and a
+    frame that misses one tick waits for the next, not for "its own". Over the observed
+    exposure-to-tracked times ``delays`` (s) this picks the phase with the least mean
+    wait, among those that put one observed frame exactly ``margin_s`` before a tick (the
+    mean only falls at those).
+
+    Delays that vary by a fraction of a period get a lead just beyond nearly all of them;
+    the mean then trades a frame that misses its tick (a period more) against a longer
+    wait for all, so a spread of a few milliseconds at 100 Hz leaves the slowest tenth or
+    so a tick later and the bulk just before its tick. A high quantile of the delays as
+    the lead would instead put the bulk at an arbitrary point of the period once the
+    slowest frames are a period behind the others, and a lead capped at a frame period
+    would lose the phase of a delay longer than that. Delays spread over more than a
+    period leave every phase about equally good.
+
+    Returns the lead of that phase closest above the median delay (the frame's
+    exposure-to-measurement allowance; every lead of one phase times frames alike).
+
+    Raises ``ValueError`` for no delays or a non-positive period.
+    """
+    d = np.asarray(delays, dtype=float)
+    if d.size == 0 or tick_s <= 0:
+        raise ValueError("best_lead needs delays and a positive tick period")
+    phase = np.sort(np.mod(d, tick_s))
+    # With e = lead − margin_s a candidate phase, the mean over frames of (e − p) mod h
+    # is e − mean(p) + h·P(p > e), p the delays' phases.
+    later = 1.0 - np.searchsorted(phase, phase, side="right") / phase.size
+    mean_wait = phase - phase.mean() + tick_s * later
+    best = float(np.mod(phase[int(np.argmin(mean_wait))] + margin_s, tick_s))
+    return best + tick_s * math.ceil((float(np.median(d)) - best) / tick_s - 1e-9)
+
+
 class TickAlignedTrigger:
     """When to expose a triggered camera so that its frame is ready just before a tick.
 
@@ -275,10 +315,11 @@ class TickAlignedTrigger:
     are nominally ``1 / rate_hz`` apart, from ``phase_s``; frame n is assigned the first
     tick at least ``lead`` after its nominal time, and is exposed ``lead`` before that
     tick. ``lead`` is the time from exposure to a tracked measurement (render or readout,
-    plus tracking): a high quantile of the recent ones plus a margin, so that nearly every
-    frame makes its tick. The frame period then alternates between neighbouring multiples
-    of the tick (30 and 40 ms for 30 Hz at 100 Hz) while averaging exactly ``rate_hz``;
-    a camera faster than the loop gets at most one frame per tick.
+    the delivery delay, then tracking), chosen from the recent frames' times so that a
+    frame waits least for a tick on average (:func:`best_lead`): just beyond nearly all
+    of them when they vary by a fraction of a period. The frame period then alternates between
+    neighbouring multiples of the tick (30 and 40 ms for 30 Hz at 100 Hz) while averaging
+    exactly ``rate_hz``; a camera faster than the loop gets at most one frame per tick.
 
     Pure arithmetic on the times it is given; the capture thread does the waiting.
 
@@ -287,9 +328,8 @@ class TickAlignedTrigger:
         tick_s: the control loop's period (s).
         phase_s: the nominal time of frame 0 (s, cell clock); stagger cameras with it.
         lead_s: the initial exposure-to-measurement time (s), until frames are observed.
-        quantile: which quantile of the observed times sets the lead (0–1).
-        margin_s: added to that quantile (s).
-        window: how many recent frames the quantile is taken over.
+        margin_s: how long before its tick a frame is meant to be tracked (s).
+        window: how many recent frames the lead is chosen from.
     """
 
     def __init__(
@@ -298,7 +338,6 @@ class TickAlignedTrigger:
         tick_s: float,
         phase_s: float = 0.0,
         lead_s: float = 0.02,
-        quantile: float = 0.99,
         margin_s: float = 0.0005,
         window: int = 200,
     ) -> None:
@@ -307,7 +346,6 @@ class TickAlignedTrigger:
         self.frame_s = 1.0 / rate_hz
         self.tick_s = tick_s
         self.phase_s = phase_s
-        self.quantile = quantile
         self.margin_s = margin_s
         self._lead = lead_s
         self._observed: collections.deque[float] = collections.deque(maxlen=window)
@@ -316,11 +354,11 @@ class TickAlignedTrigger:
 
     @property
     def lead_s(self) -> float:
-        """Exposure-to-measurement allowance (s) now used; never beyond one frame period."""
+        """Exposure-to-measurement allowance (s) now used (:func:`best_lead` of the recent
+        frames, once 10 are observed)."""
         with self._lock:
             seen = np.array(self._observed) if len(self._observed) >= 10 else None
-        lead = self._lead if seen is None else float(np.quantile(seen, self.quantile))
-        return min(lead + (0.0 if seen is None else self.margin_s), self.frame_s)
+        return self._lead if seen is None else best_lead(seen, self.tick_s, self.margin_s)
 
     def observe(self, seconds: float) -> None:
         """Record one frame's time from exposure to tracked measurement (s)."""
@@ -346,11 +384,43 @@ class TickAlignedTrigger:
             n += 1
 
 
+class TriggerSchedule:
+    """A :class:`TickAlignedTrigger`'s exposures as a camera's ``ExposureSchedule``: the
+    next one is planned when first asked for and holds until the camera takes it.
+
+    Args:
+        trigger: the trigger that plans each exposure.
+        now: the cell clock (s).
+    """
+
+    def __init__(self, trigger: TickAlignedTrigger, now: Callable[[], float]) -> None:
+        self._trigger = trigger
+        self._now = now
+        self._next: float | None = None
+
+    def peek(self) -> float:
+        """The next exposure (s, cell clock), planned at the first call after a take."""
+        if self._next is None:
+            self._next = self._trigger.next_exposure(self._now())
+        return self._next
+
+    def take(self) -> float:
+        """The next exposure, taken: the following one is planned afresh."""
+        t = self.peek()
+        self._next = None
+        return t
+
+    def reset(self) -> None:
+        """Forget the planned exposure (the camera failed: plan from the time it is back)."""
+        self._next = None
+
+
 class CameraWorker:
     """Wall time: a capture thread and a tracker thread for one camera.
 
-    With a ``trigger`` the capture thread exposes the camera at the trigger's times
-    (``capture_at``); without one it takes whatever ``capture`` delivers. A frame's
+    With a ``trigger`` the capture thread has the camera expose at the trigger's times
+    (``capture_triggered``), while earlier frames may still be on their way to the host;
+    without one it takes whatever ``capture`` delivers. A frame's
     arrival is the camera's own ``Frame.t_arrival`` where it gives one, else the moment
     ``capture`` returned. ``on_fault(message)`` is called from the capture thread when
     ``capture`` starts failing (the message) and when frames flow again (None).
@@ -363,15 +433,16 @@ class CameraWorker:
         *,
         now: Callable[[], float] | None = None,
         trigger: TickAlignedTrigger | None = None,
-        capture_at: Callable[[float], Frame] | None = None,
+        capture_triggered: Callable[[ExposureSchedule], Frame] | None = None,
         on_fault: Callable[[str | None], None] | None = None,
     ) -> None:
-        if trigger is not None and (capture_at is None or now is None):
-            raise ValueError("a triggered camera needs capture_at and now")
+        if trigger is not None and (capture_triggered is None or now is None):
+            raise ValueError("a triggered camera needs capture_triggered and now")
         self._capture = capture
-        self._capture_at = capture_at
+        self._capture_triggered = capture_triggered
         self._now = now or time.monotonic
         self.trigger = trigger
+        self._schedule = None if trigger is None else TriggerSchedule(trigger, self._now)
         self._stage = stage
         self.camera = stage.camera
         self.mailbox = Mailbox()
@@ -401,11 +472,13 @@ class CameraWorker:
     def _capture_loop(self) -> None:
         while not self._stop.is_set():
             try:
-                if self.trigger is not None and self._capture_at is not None:
-                    frame = self._capture_at(self.trigger.next_exposure(self._now()))
+                if self._schedule is not None and self._capture_triggered is not None:
+                    frame = self._capture_triggered(self._schedule)
                 else:
                     frame = self._capture()
             except Exception as exc:  # the camera is gone; staleness raises the fault
+                if self._schedule is not None:
+                    self._schedule.reset()
                 self.capture_errors += 1
                 if str(exc) != self.last_error:
                     self._notify(str(exc))

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Literal, Protocol
 
 from cell.core.errors import DriverUnavailable
 from cell.core.types import FloatArray, Frame, Image, JointState
-from drivers.base import Camera, DriverCapabilities, GripperResult, RobotDriver
+from drivers.base import Camera, DriverCapabilities, ExposureSchedule, GripperResult, RobotDriver
 from drivers.sim.delivery import DeliveryLine
 from drivers.sim.timing import DT, PHYSICS_HZ
 
@@ -193,8 +193,10 @@ class SimCamera(Camera):
     render is this camera's delivery delay, not the controller's). On virtual time
     ``capture`` still returns at once and the runtime's clock delivers the frame at
     ``t_arrival``; in realtime pacing ``capture`` returns it then (:class:`DeliveryLine`).
-    A triggered frame (``capture_at``) also returns at its arrival, so the next exposure
-    comes after it: a delay beyond a frame period lowers a triggered camera's rate.
+    A triggered frame also returns at its arrival: ``capture_at`` exposes one frame and
+    waits for it, ``capture_triggered`` (what the runtime uses) goes on exposing at the
+    schedule's times while frames are in flight, so a delay beyond a frame period keeps
+    the camera's rate.
     """
 
     def __init__(self, cell: SimWorld, name: str) -> None:
@@ -218,15 +220,30 @@ class SimCamera(Camera):
         return self._cell.pacing == "realtime"
 
     def capture_at(self, t: float) -> Frame:
-        """Realtime pacing: wait until ``t`` (s, cell clock), then take that moment's frame."""
+        """Realtime pacing: wait until ``t`` (s, cell clock), take that moment's frame, and
+        return it at its arrival."""
+        self._check_triggerable()
+        return self._line.wait_for(self._line.stamp(self._expose_at(t)))
+
+    def capture_triggered(self, schedule: ExposureSchedule) -> Frame:
+        """Realtime pacing: the next frame to arrive, exposing at the schedule's times
+        every frame due before it arrives (several in flight when ``delay_ms`` is longer
+        than the schedule's spacing)."""
+        self._check_triggerable()
+        return self._line.pull(lambda: self._expose_at(schedule.take()), schedule.peek)
+
+    def _check_triggerable(self) -> None:
         if not self.triggerable:
             raise NotImplementedError("a simulated camera on virtual time is not triggered")
         self._check()
+
+    def _expose_at(self, t: float) -> Frame:
+        """Wait until ``t`` (s, cell clock; at once if past), then render that moment."""
         delay = t - (time.monotonic() - self._cell.wall_origin)
         if delay > 0:
             time.sleep(delay)
         self._cell.sync_wall_clock()
-        return self._line.wait_for(self._line.stamp(self._take()))
+        return self._take()
 
     def _check(self) -> None:
         if self._closed:

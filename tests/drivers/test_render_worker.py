@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import math
 import os
 import signal
@@ -130,6 +131,33 @@ def test_a_triggered_frame_is_exposed_at_the_time_asked() -> None:
         assert frame.seq == first.seq + 1
         assert frame.t_capture >= due  # never before the trigger
         assert frame.image.shape == (120, 160, 3)
+
+
+def test_a_triggered_camera_exposes_the_next_frames_while_one_is_in_flight() -> None:
+    """delay_ms 300 beyond a 33 ms trigger spacing: each frame after the first is exposed
+    before the one ahead of it reaches the host (a camera that waited for each frame
+    would expose the next only after it), is handed out no earlier than its arrival, and
+    frames come in order."""
+    from cell.runtime.pipeline import TickAlignedTrigger, TriggerSchedule
+
+    scene = parse_scene({"cameras": [_camera("left", -0.96, [160, 120], delay_ms=300)]})
+    with SimCell(scene, pacing="realtime") as c:
+        cam = c.cameras["left"]
+
+        def now() -> float:
+            return time.monotonic() - c.wall_origin
+
+        schedule = TriggerSchedule(TickAlignedTrigger(30.0, 0.01), now)
+        got = []
+        for _ in range(4):
+            frame = cam.capture_triggered(schedule)
+            got.append((frame, now()))
+        for frame, handed in got:
+            assert frame.t_arrival is not None and handed >= frame.t_arrival
+            assert frame.t_arrival >= frame.t_capture + 0.3 - 1e-9
+        assert [f.seq for f, _ in got] == [0, 1, 2, 3]
+        for (a, _), (b, _) in itertools.pairwise(got):
+            assert a.t_arrival is not None and b.t_capture < a.t_arrival
 
 
 def test_a_killed_worker_makes_capture_raise_driver_unavailable() -> None:
@@ -312,6 +340,7 @@ def test_the_wall_time_runtime_sees_a_dead_worker_and_close_stops_them_all(
         await rt.start()
         # simulated cameras take a trigger: their exposures are timed to the loop's ticks
         assert all(w.trigger is not None for w in rt._workers)
+        assert set(rt.capture_leads()) == {"left", "right"}  # the bench prints them
         procs = dict(sim.render_workers)
         os.kill(procs["left"].pid, signal.SIGKILL)
         left = next(w for w in rt._workers if w.camera == "left")

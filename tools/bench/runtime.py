@@ -161,6 +161,7 @@ async def realtime_run(
         loop = st.loop
         dropped = sum(c.dropped_frames for c in st.cameras.values())
         frames = sum(c.frames for c in st.cameras.values())
+        leads = rt.capture_leads()  # the tick-aligned exposures' leads, as they ended
         lat = rt.stats.samples("arrival_to_command")  # the latency that counts
         exp = rt.stats.samples("exposure_to_command")  # reported beside it
 
@@ -185,6 +186,7 @@ async def realtime_run(
             "exposure_to_command_p99_ms": float(np.percentile(exp, 99)) * 1e3 if exp.size else None,
             "frames": frames,
             "dropped_frames": dropped,
+            "capture_lead_ms": {k: v * 1e3 for k, v in leads.items()},
         }
     finally:
         await rt.close()
@@ -324,7 +326,9 @@ def _print_realtime(rate: float, w: int, h: int, seconds: float, res: dict[str, 
         f"{k.replace('_', ' ')} {_fmt(res[f'{k}_p50_ms'])}/{_fmt(res[f'{k}_p99_ms'], ' ms')}"
         for k in _LATENCY_PARTS
     )
+    leads = ", ".join(f"{k} {v:.2f} ms" for k, v in res.get("capture_lead_ms", {}).items())
     print(
         f"  latency p50/p99 by part: {parts}; loop thread: {res['loop_thread']}; "
+        f"exposure lead before a tick: {leads or 'none (cameras free-running)'}; "
         f"final residual {_fmt(res['residual_px'], ' px')}"
     )

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
+import numpy as np
 import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from cell.runtime.pipeline import TickAlignedTrigger
+from cell.runtime.pipeline import TickAlignedTrigger, best_lead
 
 rates = st.sampled_from([10.0, 15.0, 25.0, 30.0, 60.0])
 ticks = st.sampled_from([1 / 250, 1 / 200, 1 / 100, 1 / 50, 1 / 10])
@@ -63,17 +65,17 @@ def test_a_stall_skips_frames_instead_of_catching_up() -> None:
 
 
 def test_the_lead_follows_the_observed_processing_times() -> None:
-    trig = TickAlignedTrigger(30.0, 0.01, lead_s=0.02, quantile=0.9, margin_s=0.001)
+    trig = TickAlignedTrigger(30.0, 0.01, lead_s=0.02, margin_s=0.001)
     assert trig.lead_s == pytest.approx(0.02)  # too few frames seen yet
     for i in range(100):
-        trig.observe(0.004 + 0.00001 * i)  # 4.00 … 4.99 ms
-    assert trig.lead_s == pytest.approx(0.004 + 0.00001 * 89.1 + 0.001, abs=2e-5)
+        trig.observe(0.004 + 0.00001 * i)  # 4.00 … 4.99 ms, less than a period apart
+    assert trig.lead_s == pytest.approx(0.00499 + 0.001)  # just beyond every one of them
     trig.observe(float("nan"))
     trig.observe(-1.0)  # nonsense is ignored
-    assert trig.lead_s == pytest.approx(0.004 + 0.00001 * 89.1 + 0.001, abs=2e-5)
+    assert trig.lead_s == pytest.approx(0.00499 + 0.001)
     for _ in range(300):
-        trig.observe(1.0)  # slower than a frame period: the lead is capped
-    assert trig.lead_s == pytest.approx(1 / 30)
+        trig.observe(0.0372)  # longer than a frame period: the lead keeps its phase
+    assert trig.lead_s == pytest.approx(0.0372 + 0.001)
 
 
 def test_frames_are_ready_just_before_their_tick() -> None:
@@ -93,3 +95,91 @@ def test_bad_rates_are_refused() -> None:
         TickAlignedTrigger(0.0, 0.01)
     with pytest.raises(ValueError):
         TickAlignedTrigger(30.0, -0.01)
+
+
+# --- the lead's choice, and where frames land on the tick grid (a model on virtual time) ---
+
+
+def _mean_wait(delays: np.ndarray, lead: float, tick: float, margin: float) -> float:
+    """Mean of each frame's wait from tracked to the first tick at least ``margin`` after
+    it, for frames exposed ``lead`` before a tick: brute force (a frame within 1e-12 s of
+    the edge counts as on time: rounding)."""
+    return float(np.mean(np.mod(lead - margin - delays + 1e-12, tick) + margin))
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    ticks,
+    st.lists(st.floats(0.0005, 0.06), min_size=1, max_size=80),
+    st.floats(0.0, 0.001),
+)
+def test_best_lead_minimises_the_mean_wait(tick: float, delays: list[float], margin: float) -> None:
+    d = np.array(delays)
+    lead = best_lead(d, tick, margin)
+    # no lead on a fine grid of the period, nor one putting any frame just on time, does
+    # better
+    leads = np.concatenate([np.linspace(0.0, tick, 401), d + margin])
+    best = min(_mean_wait(d, float(f), tick, margin) for f in leads)
+    assert _mean_wait(d, lead, tick, margin) <= best + 1e-9
+    # the lead reads as an exposure-to-measurement time: the phase's value above the median
+    assert float(np.median(d)) - 1e-9 <= lead < float(np.median(d)) + tick + 1e-9
+
+
+def test_best_lead_refuses_no_delays() -> None:
+    with pytest.raises(ValueError):
+        best_lead(np.array([]), 0.01)
+
+
+def _land(tick: float, delay: Callable[[int], float], frames: int = 400) -> np.ndarray:
+    """A 30 Hz triggered camera on virtual time: frame i, exposed when the trigger says,
+    reaches the host and is tracked ``delay(i)`` s later (render, delivery delay,
+    tracking); the capture thread asks for the next exposure once the frame is in. Returns
+    each frame's wait (s) from tracked to the first control tick after it, after 200
+    frames of warm-up (the trigger has seen a window of them)."""
+    trig = TickAlignedTrigger(30.0, tick)
+    now, waits = 0.0, []
+    for i in range(frames):
+        t = trig.next_exposure(now)
+        done = t + delay(i)
+        trig.observe(done - t)
+        waits.append(math.ceil(done / tick - 1e-9) * tick - done)
+        now = done
+    return np.array(waits[200:])
+
+
+def _render(i: int) -> float:
+    return 0.007 + 0.0003 * math.sin(i)  # a 320×240 render and tracking, 6.7 to 7.3 ms
+
+
+def _slow_frames(i: int) -> float:
+    return _render(i) if i % 20 else 0.010 + 0.001 * (i // 20 % 5)
+
+
+@pytest.mark.parametrize("tick", [1 / 100, 1 / 250])
+@pytest.mark.parametrize(
+    ("label", "delay", "median_ms", "p99_ms"),
+    [
+        ("render", _render, 1.2, 1.2),
+        # delay_ms 30 beyond a 7 ms render: longer than the 33 ms frame period
+        ("delivery delay", lambda i: 0.030 + _render(i), 1.2, 1.2),
+        # one frame in 20 rendered slowly (a busy machine), 10 to 14 ms
+        ("slow frames", _slow_frames, 1.2, None),
+        # 640×480: 23 to 25 ms, one frame in 33 at 36 ms
+        ("640x480", lambda i: 0.024 + 0.001 * math.sin(i) if i % 33 else 0.036, 2.0, None),
+    ],
+)
+def test_triggered_frames_are_tracked_just_before_a_tick(
+    tick: float,
+    label: str,
+    delay: Callable[[int], float],
+    median_ms: float,
+    p99_ms: float | None,
+) -> None:
+    """The alignment control.align_capture asks for: a triggered camera's frames reach the
+    host and are tracked within a millisecond or so before the next control tick, not at
+    a random point of the period (a median wait of half a period), whether the delivery
+    takes less or more than a frame period and when a few frames come late."""
+    waits = _land(tick, delay) * 1e3
+    assert float(np.median(waits)) <= min(median_ms, tick * 1e3 / 2), label
+    if p99_ms is not None:
+        assert float(np.percentile(waits, 99)) <= p99_ms, label
