@@ -20,8 +20,8 @@ def srv(
 ) -> Server:
     tmp = tmp_path_factory.mktemp("teach-dice")
     copy_store(calibrated_db, tmp / "cell.db")
-    # a short teach: what is stored is under test, not the taught pose's precision
-    return server_factory(tmp, calibration={"teach_frames": 20})
+    # a short teach and settle: what is stored is under test, not the pose's precision
+    return server_factory(tmp, calibration={"teach_frames": 20}, control={"settle_s": 1.0})
 
 
 def test_teach_at_a_die_stores_its_image_and_move_to_it_is_refused(srv: Server) -> None:

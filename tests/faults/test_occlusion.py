@@ -15,7 +15,7 @@ import pytest
 from cell.core.errors import Halted
 from cell.core.states import State
 from cell.runtime.coordinator import CellRuntime
-from tests.cell.runtime.simcell import run, truth, wait_ticks, world
+from tests.cell.runtime.simcell import SMALL_CAMERAS, run, truth, wait_ticks, world
 
 _DURATION_S = 1.0
 
@@ -34,7 +34,7 @@ async def _hide(rt: CellRuntime, phase: str) -> str:
     return job.id
 
 
-def test_hold_policy_holds_and_faults_until_a_reset(db: Path) -> None:
+def test_hold_policy_holds_and_faults_until_a_reset(small_db: Path) -> None:
     async def scenario(rt: CellRuntime) -> None:
         for phase in ("trajectory", "settling"):  # one cell: a reset between the two
             job_id = await _hide(rt, phase)
@@ -54,10 +54,10 @@ def test_hold_policy_holds_and_faults_until_a_reset(db: Path) -> None:
             await rt.reset()
             assert rt.state is State.IDLE
 
-    run(scenario, db)
+    run(scenario, small_db, SMALL_CAMERAS)
 
 
-def test_continue_policy_carries_on_with_the_other_camera(db: Path) -> None:
+def test_continue_policy_carries_on_with_the_other_camera(small_db: Path) -> None:
     """While settling (the settle average starts afresh on one camera); the trajectory
     phase, and either camera, are in tests/cell/runtime/test_servo_loop.py."""
 
@@ -71,6 +71,6 @@ def test_continue_policy_carries_on_with_the_other_camera(db: Path) -> None:
         assert "right" in dropped[0]["message"]
         return rec.result or {}
 
-    result = run(scenario, db, degrade=True, settle_s=1.0)
+    result = run(scenario, small_db, SMALL_CAMERAS, degrade=True, settle_s=1.0)
     assert result["cameras"] == ["left"]
     assert result["residual_px"] < 0.3  # one camera: see tests/cell/runtime/test_servo_loop.py

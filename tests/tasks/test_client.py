@@ -13,7 +13,7 @@ from types import ModuleType
 import pytest
 
 from tasks.client import Cell, CellApiError
-from tests.api.conftest import TOKEN, Server, cell_config, start_server
+from tests.api.conftest import TOKEN, Server, small_cell_config, start_server
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -27,12 +27,13 @@ def _example() -> ModuleType:
 
 
 @pytest.fixture(scope="module")
-def server(calibrated_db: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+def server(small_calibrated_db: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     """A calibrated cell (target 'a' taught) with the example sequences listed."""
     tmp = tmp_path_factory.mktemp("client")
-    shutil.copy(calibrated_db, tmp / "cell.db")
-    # shorter settles and teaches than the defaults keep the test quick (virtual time)
-    config = cell_config(
+    shutil.copy(small_calibrated_db, tmp / "cell.db")
+    # shorter settles and teaches than the defaults, and the cameras at 320×240 (the
+    # client's calls are under test, not the precision), keep the test quick
+    config = small_cell_config(
         tmp,
         tasks={"dirs": [str(ROOT / "examples/sequences")]},
         control={"settle_s": 1.0},

@@ -18,7 +18,7 @@ from tasks.registry import (
     parse_params,
     start_task,
 )
-from tests.cell.runtime.simcell import run
+from tests.cell.runtime.simcell import SMALL_CAMERAS, run
 from tests.public_names import assert_public_names
 
 SAMPLE = library_tasks("tests.tasks.sample_library")
@@ -56,7 +56,7 @@ def test_the_check_runs_at_submission_before_any_job(tmp_path: Path) -> None:
     run(scenario, tmp_path / "cell.db")
 
 
-def test_a_task_runs_as_one_job_with_named_progress_and_a_json_result(db: Path) -> None:
+def test_a_task_runs_as_one_job_with_named_progress_and_a_json_result(small_db: Path) -> None:
     async def scenario(rt: CellRuntime) -> dict[str, Any]:
         params = {"delta_deg": [2.0, 0.0, 0.0, 0.0, 0.0, 2.0], "name": "b"}
         job = start_task(rt, "show_and_return", params, SAMPLE)
@@ -67,7 +67,9 @@ def test_a_task_runs_as_one_job_with_named_progress_and_a_json_result(db: Path) 
         events = [e.data for e in rt.events.recent() if e.type == "job"]
         return {"result": rec.result, "events": events}
 
-    out = run(scenario, db, settle_s=1.0)  # a shorter settle than the default: quicker
+    out = run(
+        scenario, small_db, SMALL_CAMERAS, settle_s=1.0
+    )  # a shorter settle than the default: quicker
     assert out["result"]["taught"] == "b" and out["result"]["residual_px"] < 0.5
     steps = [e["step"] for e in out["events"] if "step" in e]
     assert steps == ["jog_away", "teach", "jog_back", "move"]

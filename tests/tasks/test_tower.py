@@ -137,7 +137,8 @@ FAR: dict[str, Any] = {
 
 def test_a_die_out_of_reach_fails_before_any_motion(calibrated_db: Path, tmp_path: Path) -> None:
     db = copy_store(calibrated_db, tmp_path / "cell.db")
-    _taught(db, FAR, "dice1", calibrate=False)
+    # a short teach: the job fails before any motion, the poses' precision plays no part
+    _taught(db, {**FAR, "calibration": {"teach_frames": 20}}, "dice1", calibrate=False)
 
     async def go(rt: CellRuntime) -> None:
         assert world(rt).truth()["dice"]["far"]["grasp_joints_deg"] is None

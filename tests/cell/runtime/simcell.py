@@ -13,10 +13,21 @@ import numpy as np
 from cell.config import CellConfig, parse_config
 from cell.runtime.coordinator import CellRuntime, build_runtime
 
+# The built-in cell's two cameras at 320×240 (same placement and field of view): a third of
+# the rendering, for tests whose assertions do not depend on the image's resolution. A store
+# calibrated with them (the ``small_db`` fixture) is used with them.
+SMALL_CAMERAS: list[dict[str, Any]] = [
+    {**c.model_dump(mode="json", exclude_none=True), "resolution": [320, 240]}
+    for c in parse_config({}).cameras
+]
 
-def config(db: Path, **control: Any) -> CellConfig:
-    """The built-in simulated cell with its store at ``db`` and ``control`` overrides."""
+
+def config(db: Path, cameras: list[dict[str, Any]] | None = None, **control: Any) -> CellConfig:
+    """The built-in simulated cell with its store at ``db``, ``cameras`` in place of the
+    built-in ones when given, and ``control`` overrides."""
     raw: dict[str, Any] = {"store": {"path": str(db)}}
+    if cameras is not None:
+        raw["cameras"] = cameras
     if control:
         raw["control"] = control
     return parse_config(raw)
@@ -36,14 +47,20 @@ def truth(rt: CellRuntime) -> dict[str, Any]:
     return out
 
 
-def run(coro_fn: Callable[[CellRuntime], Awaitable[Any]], db: Path, **control: Any) -> Any:
-    """Start the simulated cell on ``db``, run ``coro_fn`` on it, and close it.
+def run(
+    coro_fn: Callable[[CellRuntime], Awaitable[Any]],
+    db: Path,
+    cameras: list[dict[str, Any]] | None = None,
+    **control: Any,
+) -> Any:
+    """Start the simulated cell on ``db`` (with ``cameras``, see :func:`config`), run
+    ``coro_fn`` on it, and close it.
 
     The runtime never holds the simulator; :func:`truth` and :func:`world` reach it.
     """
 
     async def main() -> Any:
-        cell = build_runtime(config(db, **control))
+        cell = build_runtime(config(db, cameras, **control))
         rt = cell.runtime
         _WORLDS[rt] = cell.world
         await rt.start()

@@ -12,7 +12,7 @@ import numpy as np
 from cell.core import control, jacobian
 from cell.runtime.coordinator import CellRuntime
 from cell.runtime.servo_loop import Goal, ServoRequest
-from tests.cell.runtime.simcell import run
+from tests.cell.runtime.simcell import SMALL_CAMERAS, run
 
 
 class RecordingController(control.Controller):
@@ -28,7 +28,7 @@ class RecordingController(control.Controller):
         return dq, new, info
 
 
-def test_the_secant_is_taken_over_the_joint_motion_that_happened(db: Path) -> None:
+def test_the_secant_is_taken_over_the_joint_motion_that_happened(small_db: Path) -> None:
     async def scenario(rt: CellRuntime) -> tuple[RecordingController, float]:
         cal = rt.store.active_calibration()
         assert cal is not None
@@ -52,7 +52,7 @@ def test_the_secant_is_taken_over_the_joint_motion_that_happened(db: Path) -> No
         await rt.servo_loop(req).run()
         return law, float(rt.limits.max_accel[0])
 
-    law, accel = run(scenario, db, broyden=True)
+    law, accel = run(scenario, small_db, SMALL_CAMERAS, broyden=True)
     h = 1.0 / 50.0
     assert law.calls, "the law was never stepped"
     qs = [q for q, _ in law.calls]
@@ -69,7 +69,7 @@ def test_the_secant_is_taken_over_the_joint_motion_that_happened(db: Path) -> No
 
 
 def test_a_refining_move_stores_the_refined_jacobian_as_the_active_calibration(
-    db: Path,
+    small_db: Path,
 ) -> None:
     async def scenario(rt: CellRuntime) -> None:
         before = rt.store.active_calibration()
@@ -92,4 +92,4 @@ def test_a_refining_move_stores_the_refined_jacobian_as_the_active_calibration(
         back = await rt.wait_job(rt.start_move(target="a", duration_s=1.0).id)
         assert back.state == "succeeded", back.error
 
-    run(scenario, db, broyden=True)
+    run(scenario, small_db, SMALL_CAMERAS, broyden=True)

@@ -2,7 +2,9 @@
 
 One calibration is made per test session and its database is copied for each test, since
 the test movements take ~20 s of simulated time. Assertions are on behaviour and on the
-precision figures from the simulator's ground truth, never on wall-clock time.
+precision figures from the simulator's ground truth, never on wall-clock time. The tests
+of behaviour alone (refusals, halts, faults, the state machine) run on the cameras at
+320×240 (``small_db``, ``SMALL_CAMERAS``); those of precision on the built-in 640×480.
 """
 
 from __future__ import annotations
@@ -19,7 +21,14 @@ from cell.core.errors import Busy, Halted, LimitViolation, NotCalibrated, Target
 from cell.core.states import State
 from cell.runtime.coordinator import CellRuntime
 from cell.runtime.store import Store
-from tests.cell.runtime.simcell import run, target_pose, truth, wait_ticks, world
+from tests.cell.runtime.simcell import (
+    SMALL_CAMERAS,
+    run,
+    target_pose,
+    truth,
+    wait_ticks,
+    world,
+)
 from tools.bench.runtime import tool_error
 
 
@@ -56,13 +65,13 @@ def test_move_converges_to_taught_target(db: Path, calibrated_db: Path) -> None:
     _assert_on_target(result, pose, calibrated_db)
 
 
-def test_restart_keeps_calibration_targets_and_jobs(db: Path) -> None:
+def test_restart_keeps_calibration_targets_and_jobs(small_db: Path) -> None:
     async def first(rt: CellRuntime) -> str:
         job = rt.start_move(target="a", duration_s=2.0)
         await rt.wait_job(job.id)
         return job.id
 
-    job_id = run(first, db)
+    job_id = run(first, small_db, SMALL_CAMERAS)
 
     async def second(rt: CellRuntime) -> None:
         assert rt.store.get_target("a") is not None
@@ -71,25 +80,25 @@ def test_restart_keeps_calibration_targets_and_jobs(db: Path) -> None:
         info = rt.calibration_info()
         assert info.rank == 6
 
-    run(second, db)
+    run(second, small_db, SMALL_CAMERAS)
 
 
-def test_jog_beyond_limits_is_refused_before_motion(db: Path) -> None:
+def test_jog_beyond_limits_is_refused_before_motion(small_db: Path) -> None:
     async def jog(rt: CellRuntime) -> None:
         before = truth(rt)["joints"].copy()
         with pytest.raises(LimitViolation, match="J3"):
             await rt.jog(delta_deg=[0, 0, 70, 0, 0, 0])
         assert np.allclose(truth(rt)["joints"], before)
 
-    run(jog, db)
+    run(jog, small_db, SMALL_CAMERAS)
 
 
-def test_unknown_target_and_uncalibrated(db: Path, tmp_path: Path) -> None:
+def test_unknown_target_and_uncalibrated(small_db: Path, tmp_path: Path) -> None:
     async def unknown(rt: CellRuntime) -> None:
         with pytest.raises(TargetUnknown, match="no taught target named 'nope'"):
             rt.start_move(target="nope")
 
-    run(unknown, db)
+    run(unknown, small_db, SMALL_CAMERAS)
 
     async def uncalibrated(rt: CellRuntime) -> None:
         with pytest.raises(NotCalibrated):
@@ -97,10 +106,10 @@ def test_unknown_target_and_uncalibrated(db: Path, tmp_path: Path) -> None:
         with pytest.raises(NotCalibrated):
             await rt.teach("b")
 
-    run(uncalibrated, tmp_path / "empty.db")
+    run(uncalibrated, tmp_path / "empty.db", SMALL_CAMERAS)
 
 
-def test_second_motion_job_is_busy(db: Path) -> None:
+def test_second_motion_job_is_busy(small_db: Path) -> None:
     async def busy(rt: CellRuntime) -> None:
         job = rt.start_move(target="a", duration_s=2.0)
         with pytest.raises(Busy):
@@ -109,10 +118,10 @@ def test_second_motion_job_is_busy(db: Path) -> None:
             rt.start_move(target="a")
         await rt.wait_job(job.id)
 
-    run(busy, db)
+    run(busy, small_db, SMALL_CAMERAS)
 
 
-def test_halt_stops_within_a_tick_and_latches(db: Path) -> None:
+def test_halt_stops_within_a_tick_and_latches(small_db: Path) -> None:
     async def halt(rt: CellRuntime) -> None:
         h = 1.0 / rt.config.control.rate_hz
         job = rt.start_move(target="a", duration_s=3.0)
@@ -149,10 +158,10 @@ def test_halt_stops_within_a_tick_and_latches(db: Path) -> None:
         await rt.reset()
         assert rt.state is State.IDLE
 
-    run(halt, db)
+    run(halt, small_db, SMALL_CAMERAS)
 
 
-def test_lost_marker_holds_and_faults(db: Path) -> None:
+def test_lost_marker_holds_and_faults(small_db: Path) -> None:
     async def lost(rt: CellRuntime) -> None:
         job = rt.start_move(target="a", duration_s=3.0)
         await wait_ticks(rt, 20)
@@ -167,10 +176,10 @@ def test_lost_marker_holds_and_faults(db: Path) -> None:
         await rt.clock.sleep(0.5)
         assert np.allclose(truth(rt)["joints"], q1, atol=1e-6)
 
-    run(lost, db)
+    run(lost, small_db, SMALL_CAMERAS)
 
 
-def test_stale_camera_holds_and_faults(db: Path) -> None:
+def test_stale_camera_holds_and_faults(small_db: Path) -> None:
     async def stale(rt: CellRuntime) -> None:
         job = rt.start_move(target="a", duration_s=3.0)
         await wait_ticks(rt, 20)
@@ -181,7 +190,7 @@ def test_stale_camera_holds_and_faults(db: Path) -> None:
         assert "within 150 ms" in rec.error["message"]
         assert rt.state is State.FAULT
 
-    run(stale, db)
+    run(stale, small_db, SMALL_CAMERAS)
 
 
 def test_degraded_mode_carries_on_with_one_camera(db: Path, calibrated_db: Path) -> None:
@@ -198,9 +207,9 @@ def test_degraded_mode_carries_on_with_one_camera(db: Path, calibrated_db: Path)
     assert result["residual_px"] < 0.2
 
 
-def test_wrong_jacobian_diverges_and_is_aborted(db: Path) -> None:
+def test_wrong_jacobian_diverges_and_is_aborted(small_db: Path) -> None:
     # Corrupt the stored Jacobian: flip its sign, so every correction pushes the wrong way.
-    store = Store(db)
+    store = Store(small_db)
     cal = store.active_calibration()
     assert cal is not None
     data = cal.estimate
@@ -215,7 +224,7 @@ def test_wrong_jacobian_diverges_and_is_aborted(db: Path) -> None:
         assert rec.error is not None and rec.error["code"] in ("DIVERGED", "LIMIT_VIOLATION")
         assert rt.state is State.FAULT
 
-    run(diverge, db)
+    run(diverge, small_db, SMALL_CAMERAS)
 
 
 def test_a_goal_off_the_jacobians_range_is_refused_before_any_motion(db: Path) -> None:
@@ -236,7 +245,7 @@ def test_a_goal_off_the_jacobians_range_is_refused_before_any_motion(db: Path) -
     run(scenario, db)
 
 
-def test_a_job_cancelled_before_it_starts_ends_cancelled(db: Path) -> None:
+def test_a_job_cancelled_before_it_starts_ends_cancelled(small_db: Path) -> None:
     async def scenario(rt: CellRuntime) -> None:
         job = rt.start_move(target="a", duration_s=2.0)
         rec = await rt.cancel_job(job.id)  # before the job's task has run at all
@@ -247,10 +256,10 @@ def test_a_job_cancelled_before_it_starts_ends_cancelled(db: Path) -> None:
         again = await rt.wait_job(rt.start_move(target="a", duration_s=1.0).id)
         assert again.state == "succeeded", again.error
 
-    run(scenario, db)
+    run(scenario, small_db, SMALL_CAMERAS)
 
 
-def test_a_job_halted_before_it_starts_ends_cancelled_with_the_halt(db: Path) -> None:
+def test_a_job_halted_before_it_starts_ends_cancelled_with_the_halt(small_db: Path) -> None:
     async def scenario(rt: CellRuntime) -> None:
         q0 = truth(rt)["joints"].copy()
         job = rt.start_move(target="a", duration_s=2.0)
@@ -261,10 +270,10 @@ def test_a_job_halted_before_it_starts_ends_cancelled_with_the_halt(db: Path) ->
         assert rt.state is State.HALTED
         assert np.allclose(truth(rt)["joints"], q0, atol=1e-9)
 
-    run(scenario, db)
+    run(scenario, small_db, SMALL_CAMERAS)
 
 
-def test_a_job_that_waits_for_a_jog_and_is_halted_ends_cancelled(db: Path) -> None:
+def test_a_job_that_waits_for_a_jog_and_is_halted_ends_cancelled(small_db: Path) -> None:
     async def scenario(rt: CellRuntime) -> None:
         jog = asyncio.create_task(rt.jog(delta_deg=[10.0, 0, 0, 0, 0, 0]))
         while rt.state is not State.JOGGING:
@@ -278,10 +287,10 @@ def test_a_job_that_waits_for_a_jog_and_is_halted_ends_cancelled(db: Path) -> No
         with pytest.raises(Halted):
             await rt.jog(delta_deg=[1.0, 0, 0, 0, 0, 0])
 
-    run(scenario, db)
+    run(scenario, small_db, SMALL_CAMERAS)
 
 
-def test_a_jog_is_a_motion_of_the_state_machine(db: Path) -> None:
+def test_a_jog_is_a_motion_of_the_state_machine(small_db: Path) -> None:
     async def scenario(rt: CellRuntime) -> None:
         seen: list[State] = []
         jog = asyncio.create_task(rt.jog(delta_deg=[3.0, 0, 0, 0, 0, 0]))
@@ -295,7 +304,7 @@ def test_a_jog_is_a_motion_of_the_state_machine(db: Path) -> None:
         assert rt.state is State.IDLE
         assert res.joints_deg == pytest.approx(list(np.degrees(truth(rt)["joints"])), abs=1e-6)
 
-    run(scenario, db)
+    run(scenario, small_db, SMALL_CAMERAS)
 
 
 def test_a_taught_target_survives_a_recalibration_elsewhere(db: Path, calibrated_db: Path) -> None:

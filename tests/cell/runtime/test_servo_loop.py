@@ -19,7 +19,7 @@ from cell.core.arrival import SettleWindow, pose_covariance, systematic_floor
 from cell.core.errors import MoveFault, MoveTimeout
 from cell.runtime.coordinator import CellRuntime
 from cell.runtime.servo_loop import Goal, ServoLoop, ServoRequest, ServoResult
-from tests.cell.runtime.simcell import config, run, wait_ticks, world
+from tests.cell.runtime.simcell import SMALL_CAMERAS, config, run, wait_ticks, world
 
 
 async def _request(rt: CellRuntime, goal: Goal, duration_s: float = 1.0) -> ServoRequest:
@@ -108,7 +108,7 @@ def test_arrival_is_decided_from_the_calibrated_noise(db: Path) -> None:
     run(scenario, db)
 
 
-def test_a_move_that_cannot_settle_fails_move_timeout_and_faults(db: Path) -> None:
+def test_a_move_that_cannot_settle_fails_move_timeout_and_faults(small_db: Path) -> None:
     from cell.core.states import State
 
     async def scenario(rt: CellRuntime) -> None:
@@ -121,7 +121,7 @@ def test_a_move_that_cannot_settle_fails_move_timeout_and_faults(db: Path) -> No
         assert rt.state is State.FAULT
         assert rt.faults[-1].code == "MOVE_TIMEOUT"
 
-    run(scenario, db, converge_px=1e-9, timeout_s=0.5)
+    run(scenario, small_db, SMALL_CAMERAS, converge_px=1e-9, timeout_s=0.5)
 
 
 async def _lose(rt: CellRuntime, camera: str, phase: str, duration_s: float) -> dict[str, Any]:
@@ -142,29 +142,31 @@ async def _lose(rt: CellRuntime, camera: str, phase: str, duration_s: float) -> 
 
 @pytest.mark.parametrize("phase", ["trajectory", "settling"])
 @pytest.mark.parametrize("camera", ["left", "right"])
-def test_degraded_mode_carries_on_without_any_one_camera(db: Path, camera: str, phase: str) -> None:
+def test_degraded_mode_carries_on_without_any_one_camera(
+    small_db: Path, camera: str, phase: str
+) -> None:
     async def scenario(rt: CellRuntime) -> dict[str, Any]:
         return await _lose(rt, camera, phase, 2.0)
 
-    result = run(scenario, db, degrade=True)
+    result = run(scenario, small_db, SMALL_CAMERAS, degrade=True)
     assert result["cameras"] == [c for c in ("left", "right") if c != camera]
     # One camera left: arrival accepts what its 4 dots cannot tell from the goal, up to about
     # 4 standard errors of the tracker's 0.05 px accuracy floor (χ², 6 modes, 99 %).
     assert result["residual_px"] < 0.3
 
 
-def test_degraded_mode_keeps_a_per_camera_gain_matrix(db: Path) -> None:
+def test_degraded_mode_keeps_a_per_camera_gain_matrix(small_db: Path) -> None:
     g = [1.0, 1.0, 0.8, 0.8, 0.8, 0.8, 0.9, 0.9, 0.7, 0.7, 0.7, 0.7]
 
     async def scenario(rt: CellRuntime) -> dict[str, Any]:
         return await _lose(rt, "left", "trajectory", 2.0)
 
-    result = run(scenario, db, degrade=True, gains={"g": g})
+    result = run(scenario, small_db, SMALL_CAMERAS, degrade=True, gains={"g": g})
     assert result["cameras"] == ["right"]
     assert result["residual_px"] < 0.3  # one camera: as above
 
 
-def test_a_lost_camera_without_degraded_mode_faults_naming_it(db: Path) -> None:
+def test_a_lost_camera_without_degraded_mode_faults_naming_it(small_db: Path) -> None:
     from cell.core.states import State
 
     async def scenario(rt: CellRuntime) -> None:
@@ -177,7 +179,7 @@ def test_a_lost_camera_without_degraded_mode_faults_naming_it(db: Path) -> None:
         assert rec.error["details"]["cameras"] == ["left"]
         assert rt.state is State.FAULT
 
-    run(scenario, db)
+    run(scenario, small_db, SMALL_CAMERAS)
 
 
 def test_a_user_bound_on_the_residual_still_applies(db: Path) -> None:
