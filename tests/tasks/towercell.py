@@ -19,6 +19,14 @@ from drivers.sim import model
 
 # Moves settle on 1 s of still frames (the default is 3 s): the tower has ~20 moves.
 CONTROL: dict[str, Any] = {"settle_s": 1.0, "timeout_s": 20.0}
+# Where a scene gives no cameras: the built-in ones at 15 Hz (30 Hz built in). The same
+# images, half as many per second of the tower's ~20 moves (rendering is most of these
+# tests' time); the checks are on the truth and on px residuals, not on the frame rate.
+# `make demo` builds the tower at 30 Hz.
+DEFAULT_CAMERAS_15HZ: list[dict[str, Any]] = [
+    {**c.model_dump(mode="json", exclude_none=True), "rate_hz": 15.0}
+    for c in parse_config({}).cameras
+]
 
 _WORLDS: weakref.WeakKeyDictionary[CellRuntime, Any] = weakref.WeakKeyDictionary()
 
@@ -41,12 +49,13 @@ def world(rt: CellRuntime) -> Any:
 def run(
     coro_fn: Callable[[CellRuntime], Awaitable[Any]], db: Path, scene: dict[str, Any] | None
 ) -> Any:
-    """Start the simulated cell of ``scene`` (cameras/world overrides) on ``db``, run
-    ``coro_fn`` on it, close it."""
+    """Start the simulated cell of ``scene`` (cameras/world overrides; without cameras,
+    ``DEFAULT_CAMERAS_15HZ``) on ``db``, run ``coro_fn`` on it, close it."""
 
     async def main() -> Any:
         raw: dict[str, Any] = {"store": {"path": str(db)}, "control": dict(CONTROL)}
         raw.update(scene or {})
+        raw.setdefault("cameras", DEFAULT_CAMERAS_15HZ)
         cell = build_runtime(parse_config(raw))
         rt = cell.runtime
         _WORLDS[rt] = cell.world
