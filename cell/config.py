@@ -153,6 +153,16 @@ class ControlConfig(Section):
         description="still frames of the last settle_s are averaged to settle on the goal; "
         "precision improves as 1/sqrt(settle_s)",
     )
+    settle_sd_deg: float | None = Field(
+        0.12,
+        gt=0,
+        description="settle on past settle_s until the averaged frames read every joint to "
+        "this standard deviation (deg, from the calibration's J and noise): cameras that "
+        "see the tool poorly settle longer; null: settle_s only",
+    )
+    settle_max_s: float = Field(
+        15.0, gt=0, description="the longest settle_sd_deg extends a settle (s)"
+    )
     settle_gain: float = Field(
         0.3, gt=0, le=1, description="gain factor after the trajectory ends (noise averaging)"
     )

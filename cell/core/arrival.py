@@ -53,11 +53,14 @@ __all__ = [
     "chi2_quantile",
     "dot_noise_px",
     "pose_covariance",
+    "precision_frames",
     "systematic_floor",
 ]
 
 FloatArray = NDArray[np.float64]
 N_JOINTS = 6
+# The settle's averaging gain falls as AVERAGING_STRENGTH/t (averaging_gain: why 2).
+AVERAGING_STRENGTH = 2.0
 
 
 def chi2_quantile(p: float, dof: int) -> float:
@@ -114,24 +117,51 @@ def pose_covariance(jacobian: ArrayLike, sigma: ArrayLike, frames: float = 1.0) 
     return np.asarray(np.linalg.pinv(b.T @ b) / max(frames, 1e-12), dtype=np.float64)
 
 
-def averaging_gain(settled_s: float, gain_per_s: float) -> float:
-    """Scale (0, 1] for the settle law's gain ``settled_s`` after the trajectory ended.
+def precision_frames(jacobian: ArrayLike, sigma: ArrayLike, sd_rad: float) -> float:
+    """Frames of every camera whose average reads each joint to ``sd_rad`` (rad).
 
-    ``1 / (1 + k·t)`` for a law of gain k (1/s): a first-order loop with the gain
-    ``k / (1 + k·t)`` holds, at time t, the mean of every frame since the trajectory ended
-    (Robbins–Monro stochastic approximation), so its pixel noise falls as 1/√t instead of
-    levelling off at a constant gain's √(k·T_frame/2) of one frame's. An offset left at the
-    trajectory's end decays as 1/(1 + k·t). No model is involved: the loop's own response,
-    not J, moves each frame's reading to where the arm is now.
+    One frame reads joint i to ``√Cov(q)ᵢᵢ`` (:func:`pose_covariance`), N averaged frames
+    to that over √N, so N = max_i Cov(q)ᵢᵢ / sd². The settle holds the mean of every frame
+    since the trajectory ended (:func:`averaging_gain`), so this many frames after it the
+    arm stands that precisely on the goal its frames read; the taught target's own error,
+    an average of its frames, adds to it.
 
     Raises:
-        ConfigError: for a negative time or a non-positive gain.
+        ConfigError: for a non-positive ``sd_rad``.
+    """
+    if not (math.isfinite(sd_rad) and sd_rad > 0.0):
+        raise ConfigError("the settle precision must be > 0", key="control.settle_sd_deg")
+    return float(np.max(np.diag(pose_covariance(jacobian, sigma)))) / sd_rad**2
+
+
+def averaging_gain(
+    settled_s: float, gain_per_s: float, strength: float = AVERAGING_STRENGTH
+) -> float:
+    """Scale (0, 1] for the settle law's gain ``settled_s`` after the trajectory ended.
+
+    ``a / (a + k·t)`` for a law of gain k (1/s) and ``strength`` a: the loop's gain
+    ``a·k / (a + k·t)`` falls as a/t, a stochastic approximation (Robbins–Monro) whose
+    pixel noise falls as 1/√t instead of levelling off at a constant gain's √(k·T_frame/2)
+    of one frame's. With a = 1 a loop whose response is exact holds the mean of every frame
+    since the trajectory ended; but J_est is not exact away from its calibration pose, and a
+    mode the loop corrects at λ times the rate (λ an eigenvalue of J⁺_W·J) forgets the
+    trajectory's end offset only as (1 + k·t)^(−a·λ), and slower than its noise averages
+    (1/√t) where a·λ < ½. On cameras 30° apart at 3.5 m, λ reads 0.64 at a goal 13° from
+    the calibration pose: with a = 1 the tool sat 1.2 mm off after 11 s. a = 2 keeps a·λ
+    above 1 down to λ = ½ and costs an exact mode a²/(2a − 1) = 4/3 of the variance (15 %
+    in standard deviation) (:data:`AVERAGING_STRENGTH`). No model is involved: the loop's
+    own response, not J, moves each frame's reading to where the arm is now.
+
+    Raises:
+        ConfigError: for a negative time or a non-positive gain or strength.
     """
     if not (math.isfinite(settled_s) and settled_s >= 0.0):
         raise ConfigError("the settle time must be ≥ 0 s", key="settled_s")
     if not (math.isfinite(gain_per_s) and gain_per_s > 0.0):
         raise ConfigError("the settle gain must be > 0 per s", key="gain_per_s")
-    return 1.0 / (1.0 + gain_per_s * settled_s)
+    if not (math.isfinite(strength) and strength > 0.0):
+        raise ConfigError("the averaging strength must be > 0", key="strength")
+    return strength / (strength + gain_per_s * settled_s)
 
 
 @dataclass(frozen=True)
@@ -288,12 +318,18 @@ class ArrivalCriterion:
         converge_px: optional user bound on the mean dot displacement over settle_s (px); None
             leaves arrival to the noise.
         min_frames: fewest frames per camera before any verdict.
+        precision_frames: frames per camera since the trajectory ended before arrival
+            (:func:`precision_frames`): past ``settle_s``, the settle goes on until the
+            average reads the joints that precisely, or ``max_s`` has passed.
+        max_s: the longest ``precision_frames`` keeps a settle going (s).
     """
 
     settle_s: float
     confidence: float = 0.99
     converge_px: float | None = None
     min_frames: int = 3
+    precision_frames: float = 0.0
+    max_s: float = math.inf
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.settle_s) and self.settle_s >= 0.0):
@@ -302,6 +338,10 @@ class ArrivalCriterion:
             raise ConfigError("control.converge_px must be > 0 px", key="control.converge_px")
         if self.min_frames < 1:
             raise ConfigError("min_frames must be ≥ 1", key="min_frames")
+        if not (self.precision_frames >= 0.0 and self.max_s > 0.0):
+            raise ConfigError(
+                "precision_frames must be ≥ 0 and max_s > 0 s", key="control.settle_max_s"
+            )
         chi2_quantile(self.confidence, N_JOINTS)  # checks the confidence
 
     @property
@@ -310,7 +350,12 @@ class ArrivalCriterion:
         return chi2_quantile(self.confidence, N_JOINTS)
 
     def decide(
-        self, settled_s: float, window: SettleWindow, q: ArrayLike, residual_px: float
+        self,
+        settled_s: float,
+        window: SettleWindow,
+        q: ArrayLike,
+        residual_px: float,
+        averaged: int | None = None,
     ) -> ArrivalVerdict:
         """Check arrival ``settled_s`` seconds after the trajectory ended.
 
@@ -319,6 +364,8 @@ class ArrivalCriterion:
             window: the settle window, up to date.
             q: the current joint set-point (rad).
             residual_px: the mean dot displacement from the goal over settle_s, RMS (px).
+            averaged: the fewest frames of any camera since the trajectory ended (what the
+                settle has averaged); None: the window's.
         """
         frames = int(window.counts.min()) if window.k else 0
         stat = window.statistic(q) if frames >= self.min_frames else math.inf
@@ -326,8 +373,14 @@ class ArrivalCriterion:
         noise = window.noise_px()
         sd = float(window.correction_sd().max())
         reason = ""
+        seen = frames if averaged is None else averaged
         if settled_s < self.settle_s:
             reason = f"settling for {settled_s:.2f} of {self.settle_s:g} s"
+        elif seen < self.precision_frames and settled_s < self.max_s:
+            reason = (
+                f"averaging {seen} of {math.ceil(self.precision_frames)} frames for the "
+                "settle's precision"
+            )
         elif frames < self.min_frames:
             reason = f"only {frames} frames in the settle window"
         elif not stat <= bound:

@@ -38,6 +38,9 @@ SETTLE_S = 0.25  # after a point-to-point move, before frames count as still (s)
 # A noisier camera teaches longer, up to this many seconds of its frames: /teach answers
 # when the frames are in, and clients wait for it (try-move: 30 s).
 TEACH_S_MAX = 10.0
+# The wrist (J4–J6, indices): its test steps grow with the noise (calibration_steps_deg).
+WRIST_JOINTS = (3, 4, 5)
+WRIST_STEP_SCALE_MAX = 3.0
 
 
 class Stills:
@@ -247,30 +250,34 @@ async def calibrate(
     """
     q0 = (await joints()).copy()
     steps = cfg.step_deg if isinstance(cfg.step_deg, list) else [cfg.step_deg] * 6
+    start_frames = max(cfg.frames, 10)
+    progress.update(stop=1, of=1 + 6 * (2 if cfg.mode == "central" else 1))
+    # The start pose first: its mean image is the reference image, and its frames' noise
+    # sizes the wrist's test steps (calibration_steps_deg).
+    pts = await stills.collect(start_frames, cameras)
+    start = [np.stack([pts[n][f] for n in cameras]) for f in range(start_frames)]
+    meter = control.AffinePoseMeter(np.mean(start, axis=0))
+    findings = camera_findings(views()) if views is not None else []
+    start_modes = np.stack([meter(f) for f in start])
+    noise = float(np.max(arrival.dot_noise_px(np.maximum(start_modes.std(axis=0), 1e-9))))
     plan = jacobian.CalibrationPlan(
-        steps_deg=tuple(float(x) for x in steps),
+        steps_deg=calibration_steps_deg(
+            cfg, steps, noise, q0, limits.safe_lower, limits.safe_upper
+        ),
         central=cfg.mode == "central",
         frames=cfg.frames,
-        start_frames=max(cfg.frames, 10),
+        start_frames=start_frames,
     )
     stops = plan.stops(q0, limits.safe_lower, limits.safe_upper)
-    meter: control.AffinePoseMeter | None = None
-    findings: list[dict[str, Any]] = []
-    samples: list[FloatArray] = []
-    reached: list[FloatArray] = []
-    for i, stop in enumerate(stops):
+    samples: list[FloatArray] = [start_modes]
+    reached: list[FloatArray] = [(await joints()).copy()]
+    for i, stop in enumerate(stops[1:], start=1):
         progress.update(stop=i + 1, of=len(stops))
-        if i > 0:
-            await move_joints(stop.q)
+        await move_joints(stop.q)
         pts = await stills.collect(stop.frames, cameras)
         frames = [np.stack([pts[n][f] for n in cameras]) for f in range(stop.frames)]
-        if meter is None:
-            # The first stop is the start pose: its mean image is the reference image.
-            meter = control.AffinePoseMeter(np.mean(frames, axis=0))
-            findings = camera_findings(views()) if views is not None else []
         samples.append(np.stack([meter(f) for f in frames]))
         reached.append((await joints()).copy())
-    assert meter is not None
     estimate = jacobian.estimate_from_stops(
         stops, samples, reached, sigma_floor=sigma_floor(meter.reference, cfg.accuracy_px)
     )
@@ -315,6 +322,38 @@ def sigma_floor(reference: FloatArray, accuracy_px: float) -> FloatArray:
     weight in J⁺_W (:func:`cell.core.arrival.systematic_floor`).
     """
     return arrival.systematic_floor(reference, accuracy_px)
+
+
+def calibration_steps_deg(
+    cfg: CalibrationConfig,
+    steps_deg: list[float],
+    noise_px: float,
+    q0: FloatArray,
+    lower: FloatArray,
+    upper: FloatArray,
+) -> tuple[float, ...]:
+    """The test step per joint (deg): ``steps_deg``, the wrist's larger on noisier cameras.
+
+    The wrist joints (:data:`WRIST_JOINTS`) turn the marker about itself and move its small
+    image least, so their Jacobian columns read the noise worst: on cameras 30° apart at
+    3.5 m with 0.3 px, 3° steps leave those columns 7, 11 and 22 % wrong (the arm's joints
+    under 1 %), and that error more than doubled the noise a frame adds to the tool at a
+    goal 13° away (11.4 mm against 5.6 mm with the true J). A column's error falls as
+    σ/step, so a wrist step grows with the dot noise ``noise_px`` over
+    ``cfg.teach_noise_px`` (what the settings are sized for), at most
+    :data:`WRIST_STEP_SCALE_MAX` times, and only as far as the limits ``lower``/``upper``
+    (rad) leave room around ``q0``; never smaller than configured. With
+    ``teach_noise_px`` None, the configured steps.
+    """
+    out = [float(s) for s in steps_deg]
+    if cfg.teach_noise_px is None or not math.isfinite(noise_px):
+        return tuple(out)
+    scale = min(WRIST_STEP_SCALE_MAX, max(1.0, noise_px / cfg.teach_noise_px))
+    for j in WRIST_JOINTS:
+        room = math.degrees(min(q0[j] - lower[j], upper[j] - q0[j]))
+        want = abs(out[j]) * scale
+        out[j] = math.copysign(max(abs(out[j]), min(want, room)), out[j])
+    return tuple(out)
 
 
 def teach_frame_count(cfg: CalibrationConfig, sigma: FloatArray, rate_hz: float) -> int:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -255,6 +256,7 @@ class ServoLoop:
         self.settle_start: float | None = None
         self.verdict: arrival.ArrivalVerdict | None = None
         self._settle_seq: dict[str, int] = {}
+        self.averaged = np.zeros(len(cams), dtype=np.int64)  # frames per camera since settling
         self.ticks = 0
         self.residual = math.inf
         self.q_cmd = np.zeros(6)
@@ -526,6 +528,17 @@ class ServoLoop:
             self.settle = arrival.SettleWindow(
                 est.jacobian, est.sigma, max(self.ctx.control.settle_s, self.h), floor
             )
+            self.averaged = np.zeros(len(self.active), dtype=np.int64)
+            # Cameras that read the joints poorly settle longer, up to settle_max_s.
+            sd = self.ctx.control.settle_sd_deg
+            need = (
+                0.0
+                if sd is None
+                else arrival.precision_frames(est.jacobian, est.sigma, math.radians(sd))
+            )
+            self.criterion = dataclasses.replace(
+                self.criterion, precision_frames=need, max_s=self.ctx.control.settle_max_s
+            )
         goal = tick.ref_now  # the trajectory has ended: A_ref(t) is the goal
         cams = self.req.cameras
         for j, i in enumerate(self.active):
@@ -535,6 +548,7 @@ class ServoLoop:
             self._settle_seq[cams[i]] = m.seq
             e = goal[6 * j : 6 * j + 6] - tick.measured[6 * j : 6 * j + 6]
             self.settle.add(j, m.t_capture, e, self.q_cmd)
+            self.averaged[j] += 1
 
     async def command(self, dq: FloatArray) -> float:
         """Limit the set-point q_cmd + dq and stream it; returns the cell time it was sent.
@@ -604,7 +618,9 @@ class ServoLoop:
             return None
         settled_px = self._settled_px()
         since = t - (self.duration if self.settle_start is None else self.settle_start)
-        verdict = self.criterion.decide(since, self.settle, self.q_cmd, settled_px)
+        verdict = self.criterion.decide(
+            since, self.settle, self.q_cmd, settled_px, int(self.averaged.min())
+        )
         self.verdict = verdict
         if verdict.arrived:
             return settled_px

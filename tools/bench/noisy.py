@@ -16,7 +16,9 @@ moves by ``M·n = (J⁺_W·J)⁻¹·J⁺_W·n`` for image noise n (J the true Ja
 the simulator's exact projection): one frame's figure is ``√tr(F·M·diag(σ²)·Mᵀ·Fᵀ)``.
 N frames divide the variance by N: the taught target averages ``teach_frames`` (more on
 a noisier camera, :func:`~cell.runtime.calibration.teach_frame_count`), the
-settle about ``rate·settle_s`` per camera, so the expected RMS error is
+settle about ``rate·settle_s`` per camera (longer where ``control.settle_sd_deg`` asks
+for more frames: the budget uses the settle time the move took), so the expected RMS
+error is
 ``σ₁·√(1/N_teach + 1/(rate·settle_s))`` with σ₁ one frame's. Each line splits it
 (:func:`budget`): the teach's and the settle's share, and the part J_est's error adds over
 the Cramér–Rao figure (the weighted least squares on the true J at the goal), in degrees
@@ -233,7 +235,7 @@ def _line(name: str, prep: dict[str, Any], res: dict[str, Any]) -> str:
         + f", tool {res['tool_mm']:.2f} mm / {res['tool_deg']:.3f}° (< 1 mm, < 0.2°), settled "
         + ("n/a" if settle is None else f"{settle:.2f} s")
         + "; "
-        + _budget_text(prep, res["settle_setting_s"])
+        + _budget_text(prep, res["settle_s"] or res["settle_setting_s"])
     )
 
 
@@ -293,7 +295,16 @@ def bench_noisy(quick: bool = False) -> dict[str, Any]:
                     for seed in SWEEP_SEEDS:
                         shutil.copy(db, copy)
                         runs.append(
-                            asyncio.run(move(scene, copy, prep["taught"], seed, settle_s=settle))
+                            asyncio.run(
+                                move(
+                                    scene,
+                                    copy,
+                                    prep["taught"],
+                                    seed,
+                                    settle_s=settle,
+                                    settle_sd_deg=None,  # settle_s alone sets the time
+                                )
+                            )
                         )
                     figures[f"{scene.stem}_settle_{settle:g}"] = runs
                     print(_sweep_line(settle, prep, runs))

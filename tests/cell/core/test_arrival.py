@@ -16,6 +16,7 @@ from cell.core.arrival import (
     chi2_quantile,
     dot_noise_px,
     pose_covariance,
+    precision_frames,
     systematic_floor,
 )
 from cell.core.errors import ConfigError
@@ -123,17 +124,65 @@ def test_correction_sd_falls_as_one_over_root_n() -> None:
     )
 
 
-@given(t=st.floats(0.0, 100.0), k=st.floats(0.1, 20.0))
-def test_the_averaging_gain_falls_from_one_as_one_over_time(t: float, k: float) -> None:
-    g = averaging_gain(t, k)
+@given(t=st.floats(0.0, 100.0), k=st.floats(0.1, 20.0), a=st.floats(0.5, 4.0))
+def test_the_averaging_gain_falls_from_one_as_strength_over_time(
+    t: float, k: float, a: float
+) -> None:
+    g = averaging_gain(t, k, a)
     assert 0.0 < g <= 1.0
-    assert g == pytest.approx(1.0 / (1.0 + k * t))
-    assert averaging_gain(0.0, k) == 1.0
+    assert g == pytest.approx(a / (a + k * t))
+    assert averaging_gain(0.0, k, a) == 1.0
+    assert averaging_gain(t, k) == pytest.approx(2.0 / (2.0 + k * t))  # the default, 2
+
+
+def test_a_slow_mode_forgets_the_trajectory_offset_on_the_stronger_averaging() -> None:
+    # J_est is off away from its calibration pose: the loop corrects a mode at λ = 0.5 of
+    # its rate. On gain k/(1 + k·t) an offset of 2.4 mm-like size (a third of one frame's
+    # noise) then decays only as (1 + k·t)^-λ, slower than the noise averages; on
+    # 2k/(2 + k·t) it is gone, and the exact mode (λ = 1) loses little.
+    rng = np.random.default_rng(11)
+    h, k, seconds, runs = 1.0 / 30.0, 1.2, 10.0, 300
+    n = round(seconds / h)
+    rms: dict[tuple[float, float], float] = {}
+    for lam in (0.5, 1.0):
+        noise = rng.normal(size=(runs, n))
+        for a in (1.0, 2.0):
+            x = np.full(runs, 0.32)
+            for i in range(n):
+                x -= h * lam * k * averaging_gain(i * h, k, a) * (x + noise[:, i])
+            rms[lam, a] = float(np.sqrt(np.mean(x**2)) * math.sqrt(n))  # over σ/√N
+    assert rms[0.5, 1.0] > 1.4
+    assert rms[0.5, 2.0] < 0.85 * rms[0.5, 1.0]
+    assert rms[1.0, 2.0] < 1.2 * rms[1.0, 1.0]
+
+
+def test_precision_frames_read_every_joint_to_the_asked_deviation() -> None:
+    j = _jacobian(3)
+    sd = np.sqrt(np.diag(pose_covariance(j, SIGMA)))  # one frame's, per joint (rad)
+    n = precision_frames(j, SIGMA, 0.1 * float(sd.max()))
+    assert n == pytest.approx(100.0)
+    # twice the noise, four times the frames
+    assert precision_frames(j, 2 * SIGMA, 0.1 * float(sd.max())) == pytest.approx(400.0)
+    with pytest.raises(ConfigError):
+        precision_frames(j, SIGMA, 0.0)
+
+
+def test_the_criterion_settles_past_settle_s_until_the_average_is_precise() -> None:
+    win, _ = _still(5, 60, np.zeros(6))
+    crit = ArrivalCriterion(settle_s=2.0, precision_frames=150.0, max_s=6.0)
+    short = crit.decide(3.0, win, np.zeros(6), residual_px=0.01, averaged=90)
+    assert not short.arrived and "averaging 90 of 150 frames" in short.reason
+    assert crit.decide(5.0, win, np.zeros(6), residual_px=0.01, averaged=150).arrived
+    # a camera set that never gets there stops at max_s
+    assert crit.decide(6.0, win, np.zeros(6), residual_px=0.01, averaged=100).arrived
+    with pytest.raises(ConfigError):
+        ArrivalCriterion(settle_s=1.0, max_s=0.0)
 
 
 def test_a_loop_on_the_averaging_gain_holds_the_mean_of_its_frames() -> None:
     # A first-order loop x ← x − h·k(t)·(x + noise) on 30 Hz frames: at a constant gain
-    # its error levels off at √(k·h/2)·σ; on the averaging gain it keeps falling as σ/√N.
+    # its error levels off at √(k·h/2)·σ; on the averaging gain of strength 1 it keeps
+    # falling as σ/√N.
     rng = np.random.default_rng(4)
     h, k, sigma, seconds = 1.0 / 30.0, 1.2, 1.0, 6.0
     n = round(seconds / h)
@@ -143,7 +192,7 @@ def test_a_loop_on_the_averaging_gain_holds_the_mean_of_its_frames() -> None:
         for kind in finals:
             x = 0.0
             for i in range(n):
-                g = k if kind == "constant" else k * averaging_gain(i * h, k)
+                g = k if kind == "constant" else k * averaging_gain(i * h, k, 1.0)
                 x -= h * g * (x + noise[i])
             finals[kind].append(x)
     rms = {kind: float(np.sqrt(np.mean(np.square(v)))) for kind, v in finals.items()}
@@ -203,6 +252,8 @@ def test_the_window_refuses_bad_inputs() -> None:
         averaging_gain(-1.0, 1.0)
     with pytest.raises(ConfigError):
         averaging_gain(1.0, 0.0)
+    with pytest.raises(ConfigError):
+        averaging_gain(1.0, 1.0, 0.0)
 
 
 def test_the_tracker_floor_bounds_the_standard_error() -> None:

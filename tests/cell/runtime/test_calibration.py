@@ -18,9 +18,12 @@ from cell.config import CalibrationConfig
 from cell.core.errors import NotCalibrated
 from cell.runtime.calibration import (
     TEACH_S_MAX,
+    WRIST_JOINTS,
+    WRIST_STEP_SCALE_MAX,
     Stills,
     active_calibration,
     calibration_info,
+    calibration_steps_deg,
     sigma_floor,
     teach_frame_count,
 )
@@ -147,3 +150,30 @@ def test_teach_frames_for_the_default_and_noisier_cameras_within_ten_seconds() -
     assert teach_frame_count(cfg, _mode_sigma([0.1, 0.1]), 30.0) == 150
     assert teach_frame_count(cfg, _mode_sigma([0.1, 0.15]), 40.0) == 338
     assert teach_frame_count(cfg, _mode_sigma([0.2, 0.2]), 30.0) == 300  # 600 > 10 s at 30 Hz
+
+
+@given(noise=st.floats(0.0, 2.0), step=st.floats(0.5, 5.0))
+def test_the_wrist_steps_grow_with_the_noise_within_the_limits(noise: float, step: float) -> None:
+    cfg = CalibrationConfig(teach_noise_px=0.1)
+    q0 = np.zeros(6)
+    lo, hi = np.full(6, -np.radians(90.0)), np.full(6, np.radians(90.0))
+    out = calibration_steps_deg(cfg, [step] * 6, noise, q0, lo, hi)
+    scale = min(WRIST_STEP_SCALE_MAX, max(1.0, noise / 0.1))
+    for j in range(6):
+        want = step * scale if j in WRIST_JOINTS else step  # the arm's joints as configured
+        assert out[j] == pytest.approx(want)
+    # never past the limits, never below the configured step
+    tight = np.full(6, np.radians(4.0))
+    near = calibration_steps_deg(cfg, [step] * 6, noise, q0, -tight, tight)
+    assert all(step <= s <= max(step, 4.0 + 1e-9) for s in near)
+    assert calibration_steps_deg(
+        cfg.model_copy(update={"teach_noise_px": None}), [step] * 6, noise, q0, lo, hi
+    ) == tuple([step] * 6)
+
+
+def test_the_default_scene_calibrates_with_the_configured_steps() -> None:
+    cfg = CalibrationConfig()
+    lim = np.full(6, np.radians(170.0))
+    assert calibration_steps_deg(cfg, [3.0] * 6, 0.1, np.zeros(6), -lim, lim) == (3.0,) * 6
+    noisy = calibration_steps_deg(cfg, [3.0] * 6, 0.3, np.zeros(6), -lim, lim)
+    assert noisy == pytest.approx((3.0,) * 3 + (9.0,) * 3)
