@@ -38,6 +38,7 @@ SETTLE_S = 0.25  # after a point-to-point move, before frames count as still (s)
 # A noisier camera teaches longer, up to this many seconds of its frames: /teach answers
 # when the frames are in, and clients wait for it (try-move: 30 s).
 TEACH_S_MAX = 10.0
+TEACH_MIN_FRAMES = 10  # what a teach takes at the least, where frames come slower than that
 # The wrist (J4–J6, indices): its test steps grow with the noise (calibration_steps_deg).
 WRIST_JOINTS = (3, 4, 5)
 WRIST_STEP_SCALE_MAX = 3.0
@@ -61,12 +62,23 @@ class Stills:
         """Let a point-to-point move's last vibration die out."""
         await self.clock.sleep(SETTLE_S)
 
-    async def collect(self, n: int, cameras: list[str]) -> dict[str, list[FloatArray]]:
+    async def collect(
+        self,
+        n: int,
+        cameras: list[str],
+        *,
+        at_least: int | None = None,
+        within_s: float | None = None,
+    ) -> dict[str, list[FloatArray]]:
         """Wait for ``n`` new raw marker detections (4, 2) px from each camera.
 
+        With ``within_s``, no longer than that once every camera has ``at_least`` frames:
+        then as many as the slowest camera has delivered (cameras slower than their rate,
+        a loaded renderer, would otherwise keep a teach past a client's timeout).
+
         Raises:
-            MarkerNotVisible: a camera did not deliver ``n`` within three frame periods
-                each, plus a second.
+            MarkerNotVisible: a camera did not deliver ``n`` (or ``at_least``) within three
+                frame periods each, plus a second.
         """
         await self.settle()
         last = {c: self.measurements.newest_seq(c) for c in cameras}
@@ -74,7 +86,14 @@ class Stills:
         # delay still has frames of the motion in flight.
         still_from = self.clock.now()
         rate = min(self.rates_hz[c] for c in cameras)
-        limit = self.clock.now() + 3.0 * n / rate + 1.0
+        least = n if at_least is None else min(n, at_least)
+        limit = self.clock.now() + 3.0 * least / rate + 1.0
+        enough_at = None
+        if within_s is not None:
+            enough_at = self.clock.now() + within_s
+            limit = max(limit, enough_at)
+        else:
+            limit = self.clock.now() + 3.0 * n / rate + 1.0
         got: dict[str, list[FloatArray]] = {c: [] for c in cameras}
         while True:
             # Gathered as they come, each frame (seq) once: the store keeps only a short
@@ -86,8 +105,11 @@ class Stills:
                         got[c].append(m.raw)
             if all(len(v) >= n for v in got.values()):
                 return {c: v[:n] for c, v in got.items()}
+            have = min(len(v) for v in got.values())
+            if enough_at is not None and have >= least and self.clock.now() >= enough_at:
+                return {c: v[:have] for c, v in got.items()}
             if self.clock.now() > limit:
-                missing = [c for c, v in got.items() if len(v) < n]
+                missing = [c for c, v in got.items() if len(v) < least]
                 raise MarkerNotVisible(
                     f"the marker is not visible in camera(s) {', '.join(missing)}",
                     cameras=missing,

@@ -66,6 +66,8 @@ from cell.core.safety import (
 from cell.core.states import Event, State, StateMachine, Transition, TransitionError
 from cell.core.types import FloatArray, Frame, Image, MarkerDetection
 from cell.runtime.calibration import (
+    TEACH_MIN_FRAMES,
+    TEACH_S_MAX,
     ActiveCalibration,
     CalibrationInfo,
     CalibrationResult,
@@ -839,7 +841,11 @@ class CellRuntime:
             raise ConfigError(f"unknown object {obj!r}; known: dice", key="object")
         rate = min(self.stills.rates_hz[c] for c in cameras)
         frames = teach_frame_count(self.config.calibration, cal.estimate.sigma, rate)
-        pts = await self.stills.collect(frames, cameras)
+        # The frames the noise asks for, but an answer within TEACH_S_MAX (clients wait
+        # 30 s): a loaded renderer delivers below its rate, and then fewer frames count.
+        pts = await self.stills.collect(
+            frames, cameras, at_least=TEACH_MIN_FRAMES, within_s=TEACH_S_MAX
+        )
         mean = np.stack([np.mean(pts[n], axis=0) for n in cameras])
         shown = None if obj is None else self._die_at_gripper(cameras, mean)
         affine = control.affine_pose(cal.reference, mean)

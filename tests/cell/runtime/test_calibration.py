@@ -177,3 +177,16 @@ def test_the_default_scene_calibrates_with_the_configured_steps() -> None:
     assert calibration_steps_deg(cfg, [3.0] * 6, 0.1, np.zeros(6), -lim, lim) == (3.0,) * 6
     noisy = calibration_steps_deg(cfg, [3.0] * 6, 0.3, np.zeros(6), -lim, lim)
     assert noisy == pytest.approx((3.0,) * 3 + (9.0,) * 3)
+
+
+def test_stills_within_a_time_answer_with_the_frames_that_came() -> None:
+    # A teach asks for more frames than a slow camera delivers in TEACH_S_MAX: it answers
+    # then with what came (each frame once), not after its client gave up.
+    store = MeasurementStore(["a"], history=4)
+    clock = _FrameClock(store, 1)  # 30 marker frames a second
+    stills = Stills(store, {"a": 30.0}, clock)
+    got = asyncio.run(stills.collect(1000, ["a"], at_least=10, within_s=4.0))["a"]
+    seqs = [int(p[0, 0]) for p in got]
+    assert 10 <= len(seqs) < 1000 and clock.t < 4.0 + 0.25 + 0.1  # settle + within_s
+    assert len(seqs) >= 115  # all that came in the 4 s, not the first 10
+    assert seqs == sorted(set(seqs))
