@@ -600,13 +600,17 @@ class Primitives:
         what: str,
         *,
         held_at: tuple[TaughtGrasp, FloatArray] | None = None,
+        start: FloatArray | None = None,
     ) -> None:
         """Refuse a goal before any motion towards it when the cell's own measurements say
         it is out of reach: the marker would leave a camera's image, or the joint motion
         J predicts (q + J⁺·ΔA) exceeds the joint limits or the range J can be trusted in.
         With ``held_at`` (the grasp, and where the held die's centre is to be seen, (k, 2)
         px), the motion predicted is the orientation-holding one that gets it there
-        (:meth:`hold_align`'s first step, uncut).
+        (:meth:`hold_align`'s first step, uncut). ``start``: the marker's image (k, 4, 2)
+        px the motion starts from, the joints there predicted by J from where the robot
+        stands; default, where it is now. A job's approach starts at the taught grasp: from
+        above the tower, 0.7 m from the die, J predicted a 53° motion on scene c.
 
         Raises:
             TargetUnreachable: naming ``what`` and why.
@@ -621,16 +625,21 @@ class Primitives:
                     camera=cam,
                 )
         cal = rt._active_calibration()
-        start = control.affine_pose(cal.reference, await self.find_gripper())
+        now = await self.find_gripper()
+        marker = now if start is None else start
+        q = (await rt.robot.state()).q
+        if start is not None:  # where J puts the joints at the start
+            q = q + cal.estimate.pinv @ (
+                control.affine_pose(cal.reference, start) - control.affine_pose(cal.reference, now)
+            )
         aim = control.affine_pose(cal.reference, goal)
-        dq = cal.estimate.pinv @ (aim - start)  # J's first-order prediction
+        # J's first-order prediction
+        dq = cal.estimate.pinv @ (aim - control.affine_pose(cal.reference, marker))
         if held_at is not None:
             grasp, point = held_at
-            marker = await self.find_gripper()
             err = (point - self.held(grasp, marker)).reshape(-1)
             coef, *_ = np.linalg.lstsq(self.held_jacobian(grasp, marker), err, rcond=None)
             dq = HOLD_DIRECTIONS @ coef
-        q = (await rt.robot.state()).q
         worst = float(np.max(np.abs(dq)))
         if worst > MAX_JOINT_STEP_RAD:
             raise TargetUnreachable(
@@ -658,22 +667,24 @@ class Primitives:
         via: Sequence[FloatArray] = (),
         step: str = "move",
         die: str | None = None,
-        project: bool = True,
     ) -> MoveReport:
         """Servo the marker from where it is (``gripper``, or its image now) through the
         ``via`` marker images to ``affinetrans`` (each (k, 4, 2) px), ``time_s`` per
         segment, on the active calibration's J (``j`` is the one it returns).
 
         Each segment is one servo move that settles on its via point before the next.
-        With ``project`` each goal is first made one that a motion reaches
-        (:meth:`reachable`); a short straight shift is one already, and goes as given.
-        """
-        del gripper  # the runtime measures the start itself
+        Every goal goes as given, so each must be the image of a pose: a taught image, or
+        one raised from a taught image by a straight lift (:meth:`up_from`), a translation
+        of the tool, which moves every dot alike. The servo settles only on a goal that a
+        motion reaches. Projected onto J's range from where the move starts (A_now +
+        J·J⁺·ΔA), a goal is not one: on scene c (cameras 90° apart) the taught grasp,
+        projected from home, moved 7 px down in one camera and 6 px up in the other, and
+        the move above the place, projected from the die, timed out 7.1 px off."""
+        del gripper, j  # the runtime measures the start itself, and servos on its own J
         report = None
-        for k, wanted in enumerate([*via, affinetrans]):
+        for k, goal in enumerate([*via, affinetrans]):
             name = step if k == len(via) else f"{step}:via{k}"
             self.progress(name, die=die)
-            goal = await self.reachable(wanted, j) if project else wanted
             res = await self.rt.servo_points_now(
                 goal, duration_s=time_s, profile="min_jerk", progress={}
             )
@@ -688,26 +699,11 @@ class Primitives:
         assert report is not None
         return report
 
-    async def reachable(
-        self, wanted: FloatArray, j: jacobian.JacobianEstimate | None = None
-    ) -> FloatArray:
-        """The part of a goal image (k, 4, 2) px that a joint motion makes, to first order:
-        A_now + J·J⁺·(A_wanted − A_now). A goal built from the images (a die's translation
-        and scale carried to the marker) is not exactly the image of any pose (perspective
-        changes the marker's foreshortening with the line of sight); the servo would never
-        settle on what no motion reaches."""
-        cal = self.rt._active_calibration()
-        est = j or cal.estimate
-        now = control.affine_pose(cal.reference, await self.find_gripper())
-        aim = control.affine_pose(cal.reference, wanted)
-        dq = est.pinv @ (aim - now)  # J's weighted least squares over all modes
-        return control.pose_points(cal.reference, now + est.jacobian @ dq)
-
     async def shift(self, delta: FloatArray, time_s: float, *, step: str, die: str | None) -> None:
         """Translate the marker's image by ``delta`` (k, 2) px from where it is now: a
         straight line of the tool (a pure translation moves every attached point alike)."""
         now = await self.find_gripper()
-        await self.move(now, now + delta[:, None, :], time_s, step=step, die=die, project=False)
+        await self.move(now, now + delta[:, None, :], time_s, step=step, die=die)
 
     async def turn(self, angle: float, *, die: str | None) -> None:
         """Turn the tool about its own axis by ``angle`` (rad) with the flange joint."""
@@ -768,11 +764,22 @@ class Primitives:
         seen at different heights by the two cameras, a goal no motion meets."""
         return self.up_from(await self.find_gripper(), [edge_of(die, c) for c in self.cameras])
 
-    def up_from(self, marker: FloatArray, edges: Sequence[FloatArray]) -> FloatArray:
+    def up_from(
+        self,
+        marker: FloatArray,
+        edges: Sequence[FloatArray],
+        to: FloatArray | None = None,
+    ) -> FloatArray:
         """:meth:`up` for the marker's image ``marker`` (k, 4, 2) and a die's vertical
-        edges ``edges`` (k × (2,)) px."""
+        edges ``edges`` (k × (2,)) px, seen together; drawn at the marker's image ``to``
+        (k, 4, 2) px when given: the die's size in marker units, from where it was seen,
+        along the marker's downward axis there. A die's edge drawn as measured elsewhere
+        has the wrong length, and not alike in the cameras: a place 0.3 m from the die
+        nearer one camera 90° from the other, a via point above it no motion meets."""
         down = np.stack([marker_basis(self.layout, m)[:, 1] for m in marker])
         ratio = np.mean([np.linalg.norm(e) / np.linalg.norm(down[i]) for i, e in enumerate(edges)])
+        if to is not None:
+            down = np.stack([marker_basis(self.layout, m)[:, 1] for m in to])
         out: FloatArray = -float(ratio) * down
         return out
 

@@ -189,7 +189,10 @@ async def stack(
     for d in chosen:  # before any motion: every die the job takes must be in reach
         hover = p.determine_affine_transformation(gripper, d, grasp, above_edges=HOVER_EDGES)
         await p.check_reach(
-            hover, f"{d.label} ({d.color})", held_at=(grasp, (await p.above(d, HOVER_EDGES))([]))
+            hover,
+            f"{d.label} ({d.color})",
+            held_at=(grasp, (await p.above(d, HOVER_EDGES))([])),
+            start=grasp.marker,
         )
     placed: list[PlacedReport] = []
     taught_up = p.up_from(grasp.marker, list(grasp.edge))
@@ -199,7 +202,10 @@ async def stack(
         label = die.label
         hover = p.determine_affine_transformation(gripper, die, grasp, above_edges=HOVER_EDGES)
         await p.check_reach(
-            hover, f"{label} ({die.color})", held_at=(grasp, (await p.above(die, HOVER_EDGES))([]))
+            hover,
+            f"{label} ({die.color})",
+            held_at=(grasp, (await p.above(die, HOVER_EDGES))([])),
+            start=grasp.marker,
         )
         # The taught grasp's orientation first: back to its look, from straight above. The
         # servo holds the look, which at the taught pose is the taught orientation exactly;
@@ -257,8 +263,10 @@ async def stack(
         await p.grip(label)
         runtime.dice_view.forget(label)
         await p.turn(-yaw, die=label)
-        ups = await p.up(die)
-        lifted = p.held(grasp, await p.find_gripper()) + HOVER_EDGES * ups
+        here = await p.find_gripper()
+        edges = [edge_of(die, c) for c in cams]
+        ups = p.up_from(here, edges)
+        lifted = p.held(grasp, here) + HOVER_EDGES * ups
         await p.hold_align(grasp, _fixed(lifted), step="lift", die=label, tries=2)
         below = await find_tower(True, below, carried, released)
         if below is None:
@@ -266,7 +274,7 @@ async def stack(
                 None,
                 place,
                 params.approach_s,
-                via=[place + HOVER_EDGES * ups[:, None, :]],
+                via=[place + HOVER_EDGES * p.up_from(here, edges, to=place)[:, None, :]],
                 step="to_place",
                 die=label,
             )
