@@ -136,6 +136,11 @@ class Camera(abc.ABC):
         """
         raise NotImplementedError(f"camera {self.name!r} cannot be triggered")
 
+    def prepare(self) -> None:  # noqa: B027 - optional hook, most cameras need nothing
+        """Virtual time: a ``capture`` of this moment follows, after those of the other
+        cameras due now; a camera that draws its frames elsewhere (a simulated one with
+        render workers) may start now, so that they draw side by side. Most need nothing."""
+
     @property
     def dropped_frames(self) -> int:
         """Frames the camera itself lost before ``capture`` returned them (a real device's

@@ -114,6 +114,9 @@ HOLD_TOL_PX = 0.25  # an orientation-holding alignment stops within this (px, wo
 HOLD_MAX_STEP_RAD = math.radians(20.0)  # a longer first-order step is cut to this
 _NO_TURN_RAD = math.radians(0.2)  # a smaller turn is not worth a jog
 MAX_JOINT_STEP_RAD = math.radians(50.0)  # beyond this, J's linear prediction is not trusted
+# A via point's settle (s), against control.settle_s at the goal: the segment after it
+# starts from wherever the servo stands, so it needs no precision of its own.
+VIA_SETTLE_S = 0.5
 
 
 class MoveReport(BaseModel):
@@ -664,7 +667,8 @@ class Primitives:
         ``via`` marker images to ``affinetrans`` (each (k, 4, 2) px), ``time_s`` per
         segment, on the active calibration's J (``j`` is the one it returns).
 
-        Each segment is one servo move that settles on its via point before the next.
+        Each segment is one servo move that settles on its via point before the next, for
+        :data:`VIA_SETTLE_S` (the goal for ``control.settle_s``).
         With ``project`` each goal is first made one that a motion reaches
         (:meth:`reachable`); a short straight shift is one already, and goes as given.
         """
@@ -675,7 +679,11 @@ class Primitives:
             self.progress(name, die=die)
             goal = await self.reachable(wanted, j) if project else wanted
             res = await self.rt.servo_points_now(
-                goal, duration_s=time_s, profile="min_jerk", progress={}
+                goal,
+                duration_s=time_s,
+                profile="min_jerk",
+                progress={},
+                settle_s=VIA_SETTLE_S if k < len(via) else None,
             )
             report = MoveReport(
                 step=name,

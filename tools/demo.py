@@ -55,6 +55,7 @@ from cell.config import (
 )
 from cell.core.errors import CellError
 from cell.core.types import FloatArray
+from drivers.sim.config import RobotConfig as SimRobotConfig
 
 TARGET_RESIDUAL_PX = 0.2
 TARGET_POSITION_MM = 1.0
@@ -136,13 +137,16 @@ def demo_config(
     path: str | None, workdir: Path, telemetry: RerunConfig | None = None
 ) -> CellConfig:
     """The cell of ``path`` (default: the built-in one), with a throwaway store and token,
-    and ``telemetry`` when given."""
+    and ``telemetry`` when given. A simulated robot on virtual time renders its cameras
+    side by side in worker processes (``robot.render_workers``): the same images, sooner."""
     cfg = load_config(path)
     api = cfg.api.model_copy(update={"token_file": str(workdir / "api-token")})
     update: dict[str, Any] = {
         "store": StoreConfig(path=str(workdir / "cell.db")),
         "api": ApiConfig.model_validate(api.model_dump()),
     }
+    if isinstance(cfg.robot, SimRobotConfig) and cfg.time_mode == "virtual":
+        update["robot"] = cfg.robot.model_copy(update={"render_workers": True})
     if telemetry is not None:
         update["telemetry"] = TelemetryConfig(rerun=telemetry)
     return cfg.model_copy(update=update)

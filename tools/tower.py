@@ -60,17 +60,28 @@ class RestClient:
             raise CellError(f"{method} {path}: {err.get('code')}: {err.get('message')}")
         return resp.json()
 
-    def wait(self, href: str, poll_s: float = 0.05) -> dict[str, Any]:
-        """Poll a job until it has ended; its record."""
+    def wait(
+        self, href: str, poll_s: float = 0.05, ended: threading.Event | None = None
+    ) -> dict[str, Any]:
+        """Poll a job until it has ended; its record. With ``ended`` (set when the job's end
+        event arrives), asked again as soon as it is set, else every ``poll_s``: each
+        request costs the cell's own thread a millisecond or two, which a long job's 20
+        polls a second made seconds."""
         while True:
             job: dict[str, Any] = self.call("GET", href)
             if job["state"] in ("succeeded", "failed", "cancelled"):
                 return job
-            time.sleep(poll_s)
+            if ended is not None:
+                ended.wait(poll_s)
+            else:
+                time.sleep(poll_s)
 
-    def job(self, method: str, path: str, json_body: Any = None) -> dict[str, Any]:
-        """Start a job, wait for it, and raise ``CellError`` unless it succeeded."""
-        job = self.wait(self.call(method, path, json_body)["href"])
+    def job(
+        self, method: str, path: str, json_body: Any = None, poll_s: float = 0.05
+    ) -> dict[str, Any]:
+        """Start a job, wait for it (polled every ``poll_s``), and raise ``CellError``
+        unless it succeeded."""
+        job = self.wait(self.call(method, path, json_body)["href"], poll_s)
         if job["state"] != "succeeded":
             err = job.get("error") or {}
             raise CellError(f"{path} job {job['state']}: {err.get('code')}: {err.get('message')}")
@@ -179,6 +190,8 @@ class _Follower(threading.Thread):
         self.begun: list[tuple[str, dict[str, Any], int]] = []
         #: the id of the job's event that said it ended
         self.ended: int | None = None
+        #: set when that event arrives (or the follower stops)
+        self.finished = threading.Event()
         self.stop = threading.Event()
         self.ready = threading.Event()
         self._client = httpx.Client(
@@ -212,6 +225,7 @@ class _Follower(threading.Thread):
                     continue
                 if data.get("state") in ("succeeded", "failed", "cancelled"):
                     self.ended = ev_id
+                    self.finished.set()
                     continue
                 step = data.get("step")
                 if not isinstance(step, str):
@@ -220,6 +234,7 @@ class _Follower(threading.Thread):
                 self.begun.append((step, details, ev_id))
                 self.on_step(step, details)
         self.ready.set()
+        self.finished.set()
 
     def close(self) -> None:
         """Stop after the current stream (at most :data:`STREAM_S`) and close the client."""
@@ -262,7 +277,8 @@ def run_tower_job(
         body = {"task": TASK, "params": {"grasp": "grasp", "place": "place", "count": count}}
         started = api.call("POST", "/jobs", body)
         follower.job_id = started["job_id"]
-        job = api.wait(started["href"])
+        # asked once a second, and at once when the job's end event comes
+        job = api.wait(started["href"], poll_s=1.0, ended=follower.finished)
         wall = time.perf_counter() - t0
         cell = api.call("GET", "/status")["time_s"]
         deadline = time.monotonic() + 5.0
@@ -456,7 +472,7 @@ def build_tower(
 ) -> TowerReport:
     """Calibrate, teach through the stand-in, build the tower with one job, judge it."""
     t = time.perf_counter()
-    cal = api.job("POST", "/calibrate")["result"]
+    cal = api.job("POST", "/calibrate", poll_s=0.2)["result"]
     say(
         f"1. calibrated: condition number {cal['condition_number']:.1f} "
         f"({time.perf_counter() - t:.1f} s)"

@@ -54,7 +54,8 @@ def _build_sim(config: CellConfig) -> CellParts:
     pacing: Literal["virtual", "realtime"] = (
         "virtual" if config.time_mode == "virtual" else "realtime"
     )
-    sim = SimCell(config.scene(), seed=config.seed, pacing=pacing)
+    scene = config.scene()
+    sim = SimCell(scene, seed=config.seed, pacing=pacing, render_workers=scene.robot.render_workers)
     clock: Clock = VirtualClock(sim) if pacing == "virtual" else WallClock(sim.wall_origin)
     try:
         real = real_cameras(config, origin=sim.wall_origin)

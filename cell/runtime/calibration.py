@@ -47,16 +47,39 @@ class Stills:
         measurements: the pipeline's measurements.
         rates_hz: camera name -> frame rate (Hz), to bound the wait.
         clock: the cell clock.
+        joints: reads the robot's joint position (rad); with it, a settle right after
+            another (the joints read exactly as they did at its end) is not waited again.
     """
 
-    def __init__(self, measurements: MeasurementStore, rates_hz: dict[str, float], clock: Clock):
+    def __init__(
+        self,
+        measurements: MeasurementStore,
+        rates_hz: dict[str, float],
+        clock: Clock,
+        joints: Callable[[], Awaitable[FloatArray]] | None = None,
+    ):
         self.measurements = measurements
         self.rates_hz = rates_hz
         self.clock = clock
+        self._joints = joints
+        self._settled_q: FloatArray | None = None  # the joints at the end of the last settle
 
     async def settle(self) -> None:
-        """Let a point-to-point move's last vibration die out."""
+        """Let a point-to-point move's last vibration die out, and the pipeline take the
+        frames after it (on virtual time a driver's move shows none: the tracker's filter
+        restarts after the jump): :data:`SETTLE_S`. Not again when the joints read exactly
+        what they read at the end of the last settle: nothing has moved since (a jog's
+        settle, then a collect at once); a real arm's encoders, which flicker, settle
+        each time."""
+        if (
+            self._joints is not None
+            and self._settled_q is not None
+            and np.array_equal(await self._joints(), self._settled_q)
+        ):
+            return
         await self.clock.sleep(SETTLE_S)
+        if self._joints is not None:
+            self._settled_q = np.array(await self._joints(), dtype=float)
 
     async def collect(self, n: int, cameras: list[str]) -> dict[str, list[FloatArray]]:
         """Wait for ``n`` new raw marker detections (4, 2) px from each camera.

@@ -91,7 +91,10 @@ class VirtualClock(Clock):
     ``add_periodic(period, callback)`` registers work (a camera capture) that runs at each
     multiple of ``period``, ``call_at(t, callback)`` work that runs once at ``t`` (a delayed
     frame's delivery); ``sleep_until`` steps the world to each due time, runs the
-    callbacks, and then steps it to the deadline.
+    callbacks, and then steps it to the deadline. Periodic work due at one moment (the
+    cameras of one rate) runs together: first each one's ``prepare`` (a camera that renders
+    in a process of its own starts its frame), then each callback in order, so that those
+    frames render side by side.
     """
 
     virtual = True
@@ -100,14 +103,24 @@ class VirtualClock(Clock):
         self._world = world
         # (due, order, period or None for once, callback)
         self._due: list[tuple[float, int, float | None, Callable[[float], None]]] = []
+        self._prepare: dict[int, Callable[[float], None]] = {}  # order -> its prepare
         self._count = 0
 
     def now(self) -> float:
         return self._world.time
 
-    def add_periodic(self, period: float, callback: Callable[[float], None]) -> None:
-        """Run ``callback(t)`` at every ``t`` that is a multiple of ``period`` (s) from now."""
+    def add_periodic(
+        self,
+        period: float,
+        callback: Callable[[float], None],
+        prepare: Callable[[float], None] | None = None,
+    ) -> None:
+        """Run ``callback(t)`` at every ``t`` that is a multiple of ``period`` (s) from now;
+        where other periodic work is due at the same ``t``, ``prepare(t)`` runs before any
+        of their callbacks."""
         self._count += 1
+        if prepare is not None:
+            self._prepare[self._count] = prepare
         heapq.heappush(self._due, (self.now(), self._count, period, callback))
 
     def call_at(self, t: float, callback: Callable[[float], None]) -> None:
@@ -130,12 +143,25 @@ class VirtualClock(Clock):
                 skipped = max(1, int((self._world.time - due) / period))
                 heapq.heappush(self._due, (due + skipped * period, n, period, cb))
                 continue
+            batch = [(n, period, cb)]
+            while self._due and self._due[0][0] == due:
+                _, n2, period2, cb2 = self._due[0]
+                if period2 is None or due + period2 <= self._world.time:
+                    break  # a one-off, or one to skip: the next pass takes it
+                heapq.heappop(self._due)
+                batch.append((n2, period2, cb2))
             if due > self._world.time:
                 self._world.advance_to(due)
-            cb(due)
-            heapq.heappush(self._due, (due + period, n, period, cb))
-            # Yield after each frame, so that a long sleep (a wait step) does not freeze
-            # the API: a /status or a /stop is served between frames.
+            if len(batch) > 1:
+                for n2, _, _ in batch:
+                    prepare = self._prepare.get(n2)
+                    if prepare is not None:
+                        prepare(due)
+            for n2, period2, cb2 in batch:
+                cb2(due)
+                heapq.heappush(self._due, (due + period2, n2, period2, cb2))
+            # Yield after each moment's frames, so that a long sleep (a wait step) does not
+            # freeze the API: a /status or a /stop is served between frames.
             await asyncio.sleep(0)
         if t > self._world.time:
             self._world.advance_to(t)

@@ -242,8 +242,12 @@ class CellRuntime:
             )
             for name, cam in cameras.items()
         }
-        self.stills = Stills(self.measurements, {n: c.rate_hz for n, c in cameras.items()}, clock)
+        self.stills = Stills(
+            self.measurements, {n: c.rate_hz for n, c in cameras.items()}, clock, self._joints
+        )
         self.dice_view = DiceView(list(cameras))
+        # (camera, frame seq) pairs and the holding flag the dice were last looked for in
+        self._dice_looked_at: tuple[Any, ...] | None = None
         self._workers: list[CameraWorker] = []
         self._job: _ActiveJob | None = None
         self._motion_lock = asyncio.Lock()
@@ -290,7 +294,11 @@ class CellRuntime:
             vclock = self.clock
             for name, cam in self.cameras.items():
                 stage = self.stages[name]
-                vclock.add_periodic(1.0 / cam.rate_hz, _virtual_capture(cam, stage, vclock))
+                vclock.add_periodic(
+                    1.0 / cam.rate_hz,
+                    _virtual_capture(cam, stage, vclock),
+                    _virtual_prepare(cam),
+                )
             # One frame from every camera, so the status shows the marker at once.
             await vclock.sleep(1e-6)
         else:
@@ -771,17 +779,24 @@ class CellRuntime:
         return out
 
     async def look_for_dice(self) -> None:
-        """Find the dice in the newest frame of every camera (the robot stands still)."""
+        """Find the dice in the newest frame of every camera (the robot stands still); the
+        frames looked at last time again (nothing new came in) are not looked at twice."""
         images = {}
+        seen = []
         for name, stage in self.stages.items():
             if stage.last is not None:
                 frame, m = stage.last
                 images[name] = (frame.image, m.detection)
+                seen.append((name, frame.seq))
         if not images:
             return
         with contextlib.suppress(Exception):
             holding = (await self.robot.state()).holding
+            key = (tuple(seen), holding)
+            if key == self._dice_looked_at:
+                return
             self.dice_view.observe(images, self.clock.now(), holding=holding)
+            self._dice_looked_at = key
 
     def _die_at_gripper(self, cameras: list[str], points: FloatArray) -> dict[str, Any]:
         """The die nearest the gripper, as stored with a target taught at a die: per
@@ -937,11 +952,18 @@ class CellRuntime:
         return await self._servo_to(cal, goal, ctl, duration_s, profile, progress)
 
     async def servo_points_now(
-        self, points: FloatArray, *, duration_s: float, profile: str, progress: dict[str, Any]
+        self,
+        points: FloatArray,
+        *,
+        duration_s: float,
+        profile: str,
+        progress: dict[str, Any],
+        settle_s: float | None = None,
     ) -> ServoResult:
         """A servo move inside a running job to a marker image (k, 4, 2) px given in the
         calibration's camera order: a goal built from the images (teach-by-showing at an
-        object, eq. 3.8), like a taught target's, so no reach refusal beyond J's range."""
+        object, eq. 3.8), like a taught target's, so no reach refusal beyond J's range.
+        ``settle_s``: the move's own ``control.settle_s`` (a via point's), None the config's."""
         cal = self._active_calibration()
         pts = np.asarray(points, dtype=float)
         if pts.shape != (len(cal.cameras), 4, 2) or not np.isfinite(pts).all():
@@ -951,7 +973,7 @@ class CellRuntime:
             )
         goal = Goal(control.affine_pose(cal.reference, pts), None, pts)
         ctl = self._controller(cal.estimate, len(cal.cameras))
-        return await self._servo_to(cal, goal, ctl, duration_s, profile, progress)
+        return await self._servo_to(cal, goal, ctl, duration_s, profile, progress, settle_s)
 
     async def _servo_to(
         self,
@@ -961,6 +983,7 @@ class CellRuntime:
         duration_s: float,
         profile: str,
         progress: dict[str, Any],
+        settle_s: float | None = None,
     ) -> ServoResult:
         request = ServoRequest(
             cameras=cal.cameras,
@@ -972,6 +995,7 @@ class CellRuntime:
             duration_s=duration_s,
             profile="ramp" if profile == "ramp" else "min_jerk",
             progress=progress,
+            settle_s=settle_s,
         )
         loop = self._servo = self.servo_loop(request)
         result = await self._run_loop(loop)
@@ -1250,6 +1274,18 @@ def _virtual_capture(
             stage.process(frame, arrival)
 
     return capture
+
+
+def _virtual_prepare(cam: Camera) -> Callable[[float], None]:
+    """The camera's ``prepare`` ahead of a capture due with others (it may render them side
+    by side); a failure shows up in the capture that follows."""
+
+    def prepare(t: float) -> None:
+        del t
+        with contextlib.suppress(Exception):
+            cam.prepare()
+
+    return prepare
 
 
 def _deliver(stage: TrackerStage, frame: Frame, t_arrival: float) -> None:

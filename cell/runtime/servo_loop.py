@@ -137,6 +137,8 @@ class ServoRequest:
         profile: the trajectory's time profile.
         progress: a dict the loop keeps up to date for ``/status`` (t, residual_px,
             tracking_px, ticks).
+        settle_s: this move's ``control.settle_s`` (s), where it needs less precision
+            than the cell's (a job's via point); None: the config's.
     """
 
     cameras: list[str]
@@ -148,6 +150,7 @@ class ServoRequest:
     duration_s: float = 3.0
     profile: Profile = "min_jerk"
     progress: dict[str, Any] = field(default_factory=dict)
+    settle_s: float | None = None
 
 
 @dataclass
@@ -249,7 +252,8 @@ class ServoLoop:
         )
         self.overrun = OverrunWatchdog(ctx.safety.overrun_ticks)
         # Arrival from the noise calibration measured (cell.core.arrival).
-        self.criterion = arrival.ArrivalCriterion(settle_s=c.settle_s, converge_px=c.converge_px)
+        self.settle_s = c.settle_s if request.settle_s is None else request.settle_s
+        self.criterion = arrival.ArrivalCriterion(settle_s=self.settle_s, converge_px=c.converge_px)
         self.settle: arrival.SettleWindow | None = None
         # when the settle law took over (cell time from t0, s); restarts with a new camera set
         self.settle_start: float | None = None
@@ -524,7 +528,7 @@ class ServoLoop:
             # of a hundredth of a pixel as significant).
             floor = arrival.systematic_floor(self.req.reference[self.active], self.ctx.accuracy_px)
             self.settle = arrival.SettleWindow(
-                est.jacobian, est.sigma, max(self.ctx.control.settle_s, self.h), floor
+                est.jacobian, est.sigma, max(self.settle_s, self.h), floor
             )
         goal = tick.ref_now  # the trajectory has ended: A_ref(t) is the goal
         cams = self.req.cameras

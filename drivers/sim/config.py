@@ -110,11 +110,18 @@ class RobotConfig(Section):
         time: ``virtual`` (the cell steps in lockstep with the controller, as fast as the
             CPU allows) or ``wall`` (the simulation follows the wall clock).
         seed: seed of the simulation's random draws (camera noise).
+        render_workers: on virtual time, render each camera in a process of its own, the
+            cameras due at one moment side by side (wall time always does): the same
+            images, faster on several cores for a long run (``cell demo``), ~1–2 s to start.
     """
 
     driver: Literal["sim"] = "sim"
     time: Literal["virtual", "wall"] = "virtual"
     seed: int = Field(default=0, ge=0, strict=True, description="seed of the camera noise")
+    render_workers: bool = Field(
+        default=False,
+        description="virtual time: render each camera in a worker process, side by side",
+    )
     motion: Literal["dynamic", "instant"] = "dynamic"
     time_constant_s: float = Field(default=0.03, ge=0.0, le=1.0)
     max_accel_deg_s2: (

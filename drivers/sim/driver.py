@@ -65,6 +65,7 @@ class SimWorld(Protocol):
     def gripper_result(self) -> GripperResult: ...
     def camera_config(self, name: str) -> CameraConfig: ...
     def capture(self, camera_name: str) -> tuple[Image, float]: ...
+    def prepare(self, camera_name: str) -> None: ...
     def close_camera(self, camera_name: str) -> None: ...
 
 
@@ -257,6 +258,12 @@ class SimCamera(Camera):
     def _next_exposure(self) -> float:
         due = time.monotonic() if self._next_due is None else self._next_due
         return due - self._cell.wall_origin
+
+    def prepare(self) -> None:
+        """Virtual time with render workers: the worker starts this moment's frame now
+        (``SimCell.prepare``); ``capture`` collects it."""
+        if not self._closed and self._cell.pacing == "virtual":
+            self._cell.prepare(self.name)
 
     def capture(self) -> Frame:
         self._check()

@@ -1,9 +1,13 @@
-"""Realtime pacing: each simulated camera renders in a process of its own.
+"""Realtime pacing: each simulated camera renders in a process of its own (on virtual time
+too with ``robot.render_workers``).
 
 A real camera is a separate device; a simulated one must not steal the controller's
 interpreter either. pybullet's TinyRenderer holds the GIL for the whole frame (about 21 ms
 at 640×480 with the marker's supersampled patch), so rendering in the main process stalls
-the control loop behind every frame.
+the control loop behind every frame. On virtual time the frames due at one moment are
+:meth:`RenderWorker.submit`-ted together and then collected, so the cameras draw side by
+side (``SimCell.prepare``): about half the wall time of drawing them one after another,
+with two cameras on two cores, for the same images.
 
 :class:`RenderWorker` starts one process per camera, ``python -m
 drivers.sim.render_main`` (:mod:`drivers.sim.render_main`): a main module of its own,
@@ -93,6 +97,7 @@ class RenderWorker:
         self.shape = (h, w, 3)
         self._lock = threading.Lock()
         self._dead: str | None = None  # why the worker cannot render any more
+        self._pending = False  # a frame was submitted and not yet collected
         if not hasattr(os, "memfd_create"):
             raise DriverUnavailable(
                 f"simulated camera {camera!r}: realtime pacing renders in worker processes "
@@ -166,17 +171,49 @@ class RenderWorker:
         the worker has died, hangs or fails.
         """
         with self._lock:
-            if self._dead is not None or self._conn is None:
-                raise DriverUnavailable(self._dead or "closed", camera=self.camera)
-            try:
-                self._conn.send_bytes(snapshot)
-            except OSError:
-                self._fail(self._death())
-            reply = self._receive(FRAME_TIMEOUT_S, "to render a frame")
-            if reply[:1] != OK:
-                self._fail(f"failed to render: {reply[1:].decode(errors='replace')}")
-            out: Image = self._image.copy()  # the next frame overwrites the shared buffer
-            return out
+            self._submit(snapshot)
+            return self._collect()
+
+    def submit(self, snapshot: bytes) -> None:
+        """Start rendering ``snapshot`` and return at once; :meth:`collect` takes the frame.
+
+        A frame still pending is collected (and dropped) first. Raises
+        ``DriverUnavailable`` when the worker has died."""
+        with self._lock:
+            if self._pending:
+                self._collect()
+            self._submit(snapshot)
+
+    def collect(self) -> Image:
+        """The frame :meth:`submit` started: H×W×3 BGR uint8, blocking without the GIL until
+        it is ready. Raises ``DriverUnavailable`` as :meth:`render` does, and
+        ``RuntimeError`` when no frame was submitted."""
+        with self._lock:
+            if not self._pending:
+                raise RuntimeError(f"camera {self.camera!r}: no frame was submitted")
+            return self._collect()
+
+    @property
+    def pending(self) -> bool:
+        """Whether a submitted frame has not been collected yet."""
+        return self._pending
+
+    def _submit(self, snapshot: bytes) -> None:
+        if self._dead is not None or self._conn is None:
+            raise DriverUnavailable(self._dead or "closed", camera=self.camera)
+        try:
+            self._conn.send_bytes(snapshot)
+        except OSError:
+            self._fail(self._death())
+        self._pending = True
+
+    def _collect(self) -> Image:
+        self._pending = False  # whatever comes back, or fails, ends this frame
+        reply = self._receive(FRAME_TIMEOUT_S, "to render a frame")
+        if reply[:1] != OK:
+            self._fail(f"failed to render: {reply[1:].decode(errors='replace')}")
+        out: Image = self._image.copy()  # the next frame overwrites the shared buffer
+        return out
 
     def _receive(self, timeout: float, what: str) -> bytes:
         """The worker's next reply; a dead or hung worker becomes ``DriverUnavailable``."""

@@ -61,6 +61,10 @@ class SimCell:
         pacing: ``virtual`` (the clock moves only when asked) or ``realtime`` (the clock
             follows the wall clock; cameras pace to their ``rate_hz`` and render in
             worker processes).
+        render_workers: on virtual time, render each camera in a worker process of its
+            own too (realtime pacing always does), so that the cameras due at one moment
+            render side by side (:meth:`prepare`): the same images, in about half the wall
+            time with two cameras on two cores, for ~1–2 s of start-up.
     """
 
     def __init__(
@@ -69,6 +73,7 @@ class SimCell:
         *,
         seed: int = 0,
         pacing: Literal["virtual", "realtime"] = "virtual",
+        render_workers: bool = False,
     ) -> None:
         if pacing not in ("virtual", "realtime"):
             raise ConfigError(
@@ -84,6 +89,8 @@ class SimCell:
         self._closed = False
         self._time = 0.0
         self._renderers: dict[str, RenderWorker] = {}
+        # virtual time with workers: camera -> the snapshot its worker is rendering now
+        self._prepared: dict[str, bytes] = {}
         cid = p.connect(p.DIRECT)
         if cid < 0:
             raise DriverUnavailable("the pybullet simulator could not be started")
@@ -99,7 +106,7 @@ class SimCell:
             self.physics.settle(PHYSICS_HZ // 4)
             self.robot = SimRobot(self)
             self.cameras = {name: SimCamera(self, name) for name in self.renderer.cameras}
-            if pacing == "realtime":
+            if pacing == "realtime" or render_workers:
                 self._start_renderers()
         except BaseException:
             self._stop_renderers()
@@ -115,10 +122,11 @@ class SimCell:
         *,
         seed: int = 0,
         pacing: Literal["virtual", "realtime"] = "virtual",
+        render_workers: bool = False,
     ) -> SimCell:
         """A cell from a YAML scene file, a ``SceneConfig``, or ``None`` for the default."""
         scene = path_or_none if isinstance(path_or_none, SceneConfig) else load_scene(path_or_none)
-        return cls(scene, seed=seed, pacing=pacing)
+        return cls(scene, seed=seed, pacing=pacing, render_workers=render_workers)
 
     def _start_renderers(self) -> None:
         """Realtime pacing: one render worker process per camera, started side by side."""
@@ -171,7 +179,8 @@ class SimCell:
 
     @property
     def render_workers(self) -> Mapping[str, RenderWorker]:
-        """Realtime pacing: each camera's render worker (empty on virtual time)."""
+        """Each camera's render worker: realtime pacing, or virtual time with
+        ``render_workers`` (else empty)."""
         return dict(self._renderers)
 
     def camera_model(self, name: str) -> PinholeCamera:
@@ -347,6 +356,7 @@ class SimCell:
         with self._lock:
             self.check_open()
             t = self._time
+            prepared = self._prepared.pop(camera_name, None)
             if cam.covered:
                 w, h = cam.config.resolution
                 return np.zeros((int(h), int(w), 3), np.uint8), t
@@ -357,8 +367,29 @@ class SimCell:
                 drawn = self.renderer.draw_moving(cam)
         if worker is not None:
             # outside the lock: the worker draws while physics and the control loop go on
+            if prepared is not None and worker.pending:
+                image = worker.collect()
+                if prepared == snapshot:
+                    return image, t
+                # the world changed since prepare (a teleport): that frame is not this one
             return worker.render(snapshot), t
         return compose(cam, drawn), t
+
+    def prepare(self, camera_name: str) -> None:
+        """A frame of ``camera_name`` is to be captured at this moment: on virtual time with
+        render workers, its worker starts drawing it now, so that the cameras due together
+        draw side by side; :meth:`capture` then collects it. Otherwise nothing."""
+        worker = self._renderers.get(camera_name)
+        if self.pacing != "virtual" or worker is None:
+            return
+        with self._lock:
+            self.check_open()
+            if self.renderer.camera(camera_name).covered:
+                return
+            self.physics.present(self._time)
+            snapshot = self.renderer.snapshot()
+            self._prepared[camera_name] = snapshot
+        worker.submit(snapshot)
 
     def close_camera(self, camera_name: str) -> None:
         """A camera is closed: stop its render worker (realtime pacing), if it has one."""

@@ -1,4 +1,5 @@
-"""Realtime pacing renders in worker processes: same images, clean failure, no leaks."""
+"""Realtime pacing renders in worker processes (virtual time may too): same images, clean
+failure, no leaks."""
 
 from __future__ import annotations
 
@@ -102,6 +103,39 @@ def test_worker_images_are_identical_to_in_process_renders() -> None:
             c.set_covered("right", True)
         same("with a covered lens")
         assert not remote.render("right").any()
+
+
+def test_virtual_time_with_workers_renders_the_same_frames_side_by_side() -> None:
+    # robot.render_workers: each moment's cameras are prepared (their workers start), then
+    # captured; the frames are those of an in-process cell, noise included
+    scene = parse_scene(
+        {
+            "cameras": [
+                _camera("left", -0.96, [320, 240], noise_px=0.3),
+                _camera("right", 0.96, [320, 240]),
+            ]
+        }
+    )
+    with SimCell(scene) as local, SimCell(scene, render_workers=True) as both:
+        assert set(both.render_workers) == {"left", "right"} and not local.render_workers
+        rng = np.random.default_rng(5)
+        for k in range(6):
+            q = local.home_q + rng.normal(0.0, 0.05, 6)
+            for c in (local, both):
+                c.command(q)
+                c.advance_to(c.time + 0.1)
+            if k % 2:  # and without a prepare: rendered on demand
+                for name in ("left", "right"):
+                    both.prepare(name)
+            for name in ("left", "right"):
+                a, b = local.capture(name), both.capture(name)
+                assert b[1] == a[1] and np.array_equal(a[0], b[0]), f"{name} differs at {k}"
+        # a frame prepared before the world changed is not the one captured after
+        both.prepare("right")
+        for c in (local, both):
+            c.set_joints(c.home_q)
+        assert np.array_equal(local.capture("right")[0], both.capture("right")[0])
+        assert not both.render_workers["right"].pending
 
 
 def test_worker_frames_carry_the_snapshot_time() -> None:

@@ -50,6 +50,7 @@ def run_scene(scene: Path | None, workdir: Path, count: int = 3) -> dict[str, An
     raw["store"] = {"path": str(workdir / "cell.db")}
     raw["api"] = {"token_file": str(workdir / "api-token")}
     raw.setdefault("robot", {})["time"] = "virtual"
+    raw["robot"].setdefault("render_workers", True)  # as cell demo: the same images, sooner
     config = parse_config(raw)
     token = secrets.token_urlsafe(24)
     t0 = time.perf_counter()

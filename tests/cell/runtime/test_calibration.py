@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 from cell.config import CalibrationConfig
 from cell.core.errors import NotCalibrated
 from cell.runtime.calibration import (
+    SETTLE_S,
     TEACH_S_MAX,
     Stills,
     active_calibration,
@@ -109,6 +110,34 @@ def test_stills_collects_more_frames_than_the_history_each_once(per_sleep: int) 
     assert seqs == sorted(set(seqs))  # each frame once, oldest first, none skipped...
     assert all(s % 2 == 0 for s in seqs)  # ...and only frames that saw the marker
     assert np.all(np.diff(seqs) == 2)
+
+
+def test_a_settle_right_after_another_is_not_waited_again_until_the_joints_move() -> None:
+    store = MeasurementStore(["a"], history=4)
+    clock = _FrameClock(store, 1)
+    q = np.zeros(6)
+
+    async def joints() -> np.ndarray:
+        return q.copy()
+
+    stills = Stills(store, {"a": 30.0}, clock, joints)
+
+    async def settled_for() -> float:
+        t0 = clock.now()
+        await stills.settle()
+        return clock.now() - t0
+
+    assert asyncio.run(settled_for()) == pytest.approx(SETTLE_S)  # the first waits
+    assert asyncio.run(settled_for()) == 0.0  # nothing moved since: not again
+    q[2] = 1e-12  # the least motion
+    assert asyncio.run(settled_for()) == pytest.approx(SETTLE_S)
+    assert asyncio.run(settled_for()) == 0.0
+    # without the joints every settle waits
+    blind = Stills(store, {"a": 30.0}, clock)
+    t0 = clock.now()
+    asyncio.run(blind.settle())
+    asyncio.run(blind.settle())
+    assert clock.now() - t0 == pytest.approx(2 * SETTLE_S)
 
 
 def _mode_sigma(dot_px: list[float]) -> np.ndarray:
