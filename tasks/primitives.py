@@ -114,6 +114,9 @@ HOLD_TOL_PX = 0.25  # an orientation-holding alignment stops within this (px, wo
 HOLD_MAX_STEP_RAD = math.radians(20.0)  # a longer first-order step is cut to this
 _NO_TURN_RAD = math.radians(0.2)  # a smaller turn is not worth a jog
 MAX_JOINT_STEP_RAD = math.radians(50.0)  # beyond this, J's linear prediction is not trusted
+# A via point's settle (s), against control.settle_s at the goal: the segment after it
+# starts from wherever the servo stands, so it needs no precision of its own.
+VIA_SETTLE_S = 0.5
 
 
 class MoveReport(BaseModel):
@@ -672,7 +675,8 @@ class Primitives:
         ``via`` marker images to ``affinetrans`` (each (k, 4, 2) px), ``time_s`` per
         segment, on the active calibration's J (``j`` is the one it returns).
 
-        Each segment is one servo move that settles on its via point before the next.
+        Each segment is one servo move that settles on its via point before the next, for
+        :data:`VIA_SETTLE_S` (the goal for ``control.settle_s``).
         Every goal goes as given, so each must be the image of a pose: a taught image, or
         one raised from a taught image by a straight lift (:meth:`up_from`), a translation
         of the tool, which moves every dot alike. The servo settles only on a goal that a
@@ -686,7 +690,11 @@ class Primitives:
             name = step if k == len(via) else f"{step}:via{k}"
             self.progress(name, die=die)
             res = await self.rt.servo_points_now(
-                goal, duration_s=time_s, profile="min_jerk", progress={}
+                goal,
+                duration_s=time_s,
+                profile="min_jerk",
+                progress={},
+                settle_s=VIA_SETTLE_S if k < len(via) else None,
             )
             report = MoveReport(
                 step=name,

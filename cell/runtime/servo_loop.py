@@ -138,6 +138,8 @@ class ServoRequest:
         profile: the trajectory's time profile.
         progress: a dict the loop keeps up to date for ``/status`` (t, residual_px,
             tracking_px, ticks).
+        settle_s: this move's ``control.settle_s`` (s), where it needs less precision
+            than the cell's (a job's via point); None: the config's.
     """
 
     cameras: list[str]
@@ -149,6 +151,7 @@ class ServoRequest:
     duration_s: float = 3.0
     profile: Profile = "min_jerk"
     progress: dict[str, Any] = field(default_factory=dict)
+    settle_s: float | None = None
 
 
 @dataclass
@@ -250,7 +253,8 @@ class ServoLoop:
         )
         self.overrun = OverrunWatchdog(ctx.safety.overrun_ticks)
         # Arrival from the noise calibration measured (cell.core.arrival).
-        self.criterion = arrival.ArrivalCriterion(settle_s=c.settle_s, converge_px=c.converge_px)
+        self.settle_s = c.settle_s if request.settle_s is None else request.settle_s
+        self.criterion = arrival.ArrivalCriterion(settle_s=self.settle_s, converge_px=c.converge_px)
         self.settle: arrival.SettleWindow | None = None
         # when the settle law took over (cell time from t0, s); restarts with a new camera set
         self.settle_start: float | None = None
@@ -526,11 +530,12 @@ class ServoLoop:
             # of a hundredth of a pixel as significant).
             floor = arrival.systematic_floor(self.req.reference[self.active], self.ctx.accuracy_px)
             self.settle = arrival.SettleWindow(
-                est.jacobian, est.sigma, max(self.ctx.control.settle_s, self.h), floor
+                est.jacobian, est.sigma, max(self.settle_s, self.h), floor
             )
             self.averaged = np.zeros(len(self.active), dtype=np.int64)
-            # Cameras that read the joints poorly settle longer, up to settle_max_s.
-            sd = self.ctx.control.settle_sd_deg
+            # Cameras that read the joints poorly settle longer, up to settle_max_s; a
+            # move with a settle of its own (a via point) needs no precision of its own.
+            sd = self.ctx.control.settle_sd_deg if self.req.settle_s is None else None
             need = (
                 0.0
                 if sd is None
