@@ -3,7 +3,11 @@
 Figures are printed, never asserted. Environment knobs:
 ``CELL_BENCH_SECONDS`` (default 60) sets the length of each real-time run;
 ``CELL_BENCH_RESOLUTIONS`` (default ``640x480,320x240``) the camera
-resolutions of the real-time runs (each other than the default's is calibrated first).
+resolutions of the real-time runs (each other than the default's is calibrated first);
+``CELL_BENCH_DELAY_MS`` (default 0) gives the real-time runs' simulated cameras a steady
+delivery delay (``delay_ms``), as a triggered GigE camera has: a frame then arrives at
+exposure + that delay whenever its render is done by then, instead of when the render,
+whose time varies, ends.
 """
 
 from __future__ import annotations
@@ -279,6 +283,7 @@ def bench_runtime(quick: bool = False) -> dict[str, Any]:
                 f"{bare['period_error_p99_ms']:.3f} ms, period p50 {bare['period_p50_ms']:.3f} ms, "
                 f"max {bare['period_max_ms']:.3f} ms"
             )
+        delay_ms = float(os.environ.get("CELL_BENCH_DELAY_MS", "0"))
         for size in resolutions:
             w, h = (int(v) for v in size.strip().lower().split("x"))
             db, cams = stereo_db, None
@@ -288,6 +293,9 @@ def bench_runtime(quick: bool = False) -> dict[str, Any]:
                 if "error" in cal:
                     print(f"  {w}×{h}: calibration failed: {cal['error']}")
                     continue
+            if delay_ms > 0:  # the same cameras, calibrated without it: delay is not geometry
+                cams = [{**c, "delay_ms": delay_ms} for c in (cams or stereo_cameras(w, h))]
+                print(f"  {w}×{h}: the cameras deliver each frame {delay_ms:g} ms after exposure")
             for rate in (100.0, 250.0):
                 key = f"realtime_{int(rate)}" + ("" if cams is None else f"_{w}x{h}")
                 try:

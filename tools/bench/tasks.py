@@ -1,7 +1,7 @@
 """``cell bench tasks``: the dice tower on virtual time, on the default scene and others.
 
 The scenes: the default one, and each file under ``tools/bench/scenes/tower`` (dice at
-other positions and yaws, cameras 30°, 60° and 90° apart, noise 0.1 to 0.3 px). For each,
+other positions and yaws, cameras 30°, 60°, 75° and 90° apart, noise 0.1 to 0.3 px). For each,
 a fresh cell is served on 127.0.0.1 and driven over REST as ``cell demo`` drives it
 (:func:`tools.tower.build_tower`): calibrate, teach through the stand-in, one
 ``POST /jobs {"task": "dice_tower"}``. Printed per scene: success (the tower stands, by
