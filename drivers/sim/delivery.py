@@ -2,11 +2,15 @@
 
 A USB or GigE camera hands a frame to the host some time after its exposure (readout and
 transfer), while it already exposes the next ones. :class:`DeliveryLine` does that for a
-free-running simulated camera on the wall clock: frames are exposed at the camera's rate and
-each is handed out at ``t_capture + delay`` (or when its render finished, if later: the
-render is the simulated camera's own readout), several in flight when the delay is longer
-than a frame period. On virtual time there is no line: the frame carries its arrival time
-and the runtime's virtual clock delivers it then.
+simulated camera on the wall clock: frames are exposed at the camera's times and each is
+handed out at ``t_capture + delay`` (or when its render finished, if later: the render is
+the simulated camera's own readout), several in flight when the delay is longer than a
+frame period. A render runs in the camera's worker process while the line waits, so a
+frame in flight is handed out at its arrival even while the next one is being drawn (a
+line that waited for each render before handing out the frame ahead of it made that
+frame up to a render late: 15 ms at 640×480 with a 45 ms delay). On virtual time there is
+no line: the frame carries its arrival time and the runtime's virtual clock delivers it
+then.
 """
 
 from __future__ import annotations
@@ -15,8 +19,46 @@ import collections
 import dataclasses
 import time
 from collections.abc import Callable
+from typing import Protocol
 
 from cell.core.types import Frame
+
+
+class Sensor(Protocol):
+    """A camera's exposures as the line drives them: one frame is drawn at a time."""
+
+    def begin(self) -> None:
+        """Wait for the next frame's time, expose it and start drawing it; returns at once
+        after that."""
+
+    def ready(self, timeout: float) -> bool:
+        """Whether the frame begun is drawn within ``timeout`` (s)."""
+
+    def end(self) -> Frame:
+        """The frame begun (waiting for its render if need be), with its exposure time."""
+
+
+class BlockingSensor:
+    """A :class:`Sensor` for a camera that draws each frame in the caller's thread
+    (``expose()`` waits for the frame time and renders): no frame is handed out while one
+    is drawn, so a frame in flight may go out up to a render late."""
+
+    def __init__(self, expose: Callable[[], Frame]) -> None:
+        self._expose = expose
+        self._frame: Frame | None = None
+
+    def begin(self) -> None:
+        self._frame = self._expose()
+
+    def ready(self, timeout: float) -> bool:
+        del timeout
+        return True
+
+    def end(self) -> Frame:
+        frame, self._frame = self._frame, None
+        if frame is None:
+            raise RuntimeError("no exposure was begun")
+        return frame
 
 
 class DeliveryLine:
@@ -25,12 +67,20 @@ class DeliveryLine:
     Args:
         delay_s: exposure to arrival (s).
         now: the cell clock's current time (s), the clock of ``Frame.t_capture``.
+        sleep: waits that many seconds (``time.sleep``; a test's clock may pass its own).
     """
 
-    def __init__(self, delay_s: float, now: Callable[[], float]) -> None:
+    def __init__(
+        self,
+        delay_s: float,
+        now: Callable[[], float],
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
         self.delay_s = delay_s
         self._now = now
+        self._sleep = sleep
         self._pending: collections.deque[Frame] = collections.deque()
+        self._drawing = False  # a frame was begun and not yet ended
 
     def stamp(self, frame: Frame) -> Frame:
         """``frame`` with its arrival: ``delay_s`` after its exposure, or now if later."""
@@ -43,17 +93,29 @@ class DeliveryLine:
         assert frame.t_arrival is not None
         wait = frame.t_arrival - self._now()
         if wait > 0:
-            time.sleep(wait)
+            self._sleep(wait)
         return frame
 
-    def pull(self, expose: Callable[[], Frame], next_exposure: Callable[[], float]) -> Frame:
-        """The next frame to arrive: exposes (``expose()``, which waits for its own frame
-        time and renders) every frame due before the oldest one in flight arrives, then
-        waits for that one. ``next_exposure()`` is the cell time of the next exposure. A
-        frame that has arrived already goes out at once (a render slower than the frame
-        period does not queue a second render before it)."""
-        while True:
-            head = self._pending[0].t_arrival if self._pending else None
-            if head is not None and head <= max(next_exposure(), self._now()):
-                return self.wait_for(self._pending.popleft())
-            self._pending.append(self.stamp(expose()))
+    def pull(self, sensor: Sensor, next_exposure: Callable[[], float]) -> Frame:
+        """The next frame to arrive. Every frame due (``next_exposure()``, the cell time of
+        the next exposure) before the oldest one in flight arrives is begun, and drawn
+        while that one waits; the oldest goes out at its arrival, whether or not a render
+        is under way. A frame that has arrived already goes out at once (a render slower
+        than the frame period does not queue a second render before it)."""
+        try:
+            while True:
+                head = self._pending[0].t_arrival if self._pending else None
+                if not self._drawing:
+                    if head is not None and head <= max(next_exposure(), self._now()):
+                        return self.wait_for(self._pending.popleft())
+                    sensor.begin()
+                    self._drawing = True
+                    continue
+                if head is not None and not sensor.ready(head - self._now()):
+                    return self.wait_for(self._pending.popleft())
+                frame = sensor.end()
+                self._drawing = False
+                self._pending.append(self.stamp(frame))
+        except BaseException:
+            self._drawing = False  # a failed camera begins afresh
+            raise

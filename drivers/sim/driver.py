@@ -66,6 +66,9 @@ class SimWorld(Protocol):
     def camera_config(self, name: str) -> CameraConfig: ...
     def capture(self, camera_name: str) -> tuple[Image, float]: ...
     def prepare(self, camera_name: str) -> None: ...
+    def begin_capture(self, camera_name: str) -> None: ...
+    def capture_ready(self, camera_name: str, timeout: float) -> bool: ...
+    def end_capture(self, camera_name: str) -> tuple[Image, float]: ...
     def close_camera(self, camera_name: str) -> None: ...
 
 
@@ -231,7 +234,7 @@ class SimCamera(Camera):
         every frame due before it arrives (several in flight when ``delay_ms`` is longer
         than the schedule's spacing)."""
         self._check_triggerable()
-        return self._line.pull(lambda: self._expose_at(schedule.take()), schedule.peek)
+        return self._line.pull(_SimSensor(self, lambda: schedule.take()), schedule.peek)
 
     def _check_triggerable(self) -> None:
         if not self.triggerable:
@@ -260,17 +263,31 @@ class SimCamera(Camera):
         self._seq += 1
         return frame
 
-    def _expose_next(self) -> Frame:
-        """Realtime pacing: wait for the next frame time (``rate_hz``), render that moment."""
+    def _next_due_time(self) -> float:
+        """Realtime pacing, free-running: the next frame time (s, cell clock) at
+        ``rate_hz``, taken (a late frame does not cause a burst of catch-up frames)."""
         now = time.monotonic()
         if self._next_due is None:
             self._next_due = now
-        if self._next_due > now:
-            time.sleep(self._next_due - now)
-        # a late frame does not cause a burst of catch-up frames
-        self._next_due = max(self._next_due + 1.0 / self.rate_hz, time.monotonic())
+        due = self._next_due
+        self._next_due = max(due + 1.0 / self.rate_hz, now)
+        return due - self._cell.wall_origin
+
+    def _begin_at(self, t: float) -> None:
+        """Realtime pacing: wait until ``t`` (s, cell clock; at once if past), expose that
+        moment and start its render."""
+        delay = t - (time.monotonic() - self._cell.wall_origin)
+        if delay > 0:
+            time.sleep(delay)
         self._cell.sync_wall_clock()
-        return self._take()
+        self._cell.begin_capture(self.name)
+
+    def _end(self) -> Frame:
+        """The frame :meth:`_begin_at` started (``t_arrival`` is the line's to stamp)."""
+        image, t = self._cell.end_capture(self.name)
+        frame = Frame(camera=self.name, seq=self._seq, t_capture=t, image=image)
+        self._seq += 1
+        return frame
 
     def _next_exposure(self) -> float:
         due = time.monotonic() if self._next_due is None else self._next_due
@@ -285,10 +302,28 @@ class SimCamera(Camera):
     def capture(self) -> Frame:
         self._check()
         if self._cell.pacing == "realtime":
-            return self._line.pull(self._expose_next, self._next_exposure)
+            return self._line.pull(_SimSensor(self, self._next_due_time), self._next_exposure)
         return self._take()
 
     def close(self) -> None:
         """Stop capturing; in realtime pacing this also stops the camera's render worker."""
         self._closed = True
         self._cell.close_camera(self.name)
+
+
+class _SimSensor:
+    """A simulated camera's exposures for its :class:`DeliveryLine`: each begins at the
+    time ``due()`` gives (s, cell clock) and is drawn by the camera's render worker."""
+
+    def __init__(self, camera: SimCamera, due: Callable[[], float]) -> None:
+        self._camera = camera
+        self._due = due
+
+    def begin(self) -> None:
+        self._camera._begin_at(self._due())
+
+    def ready(self, timeout: float) -> bool:
+        return self._camera._cell.capture_ready(self._camera.name, timeout)
+
+    def end(self) -> Frame:
+        return self._camera._end()

@@ -17,7 +17,7 @@ import numpy as np
 from cell.core.errors import DriverUnavailable
 from cell.core.types import FloatArray, Frame
 from drivers.base import Camera
-from drivers.sim.delivery import DeliveryLine
+from drivers.sim.delivery import BlockingSensor, DeliveryLine
 from drivers.sim.world import SimCell
 
 
@@ -50,13 +50,14 @@ class MirrorCamera(Camera):
         self._seq = 0
         self._closed = False
         self._line = DeliveryLine(float(cfg.delay_ms) / 1e3, lambda: time.monotonic() - origin)
+        self._sensor = BlockingSensor(self._expose_next)  # the world renders in this thread
 
     def capture(self) -> Frame:
         """The next frame at ``rate_hz``: the world with the arm where the robot is now,
         handed over ``delay_ms`` after its exposure (or after its render, if later)."""
         if self._closed:
             raise DriverUnavailable(f"camera {self.name!r} has been closed")
-        return self._line.pull(self._expose_next, self._next_exposure)
+        return self._line.pull(self._sensor, self._next_exposure)
 
     def _next_exposure(self) -> float:
         due = time.monotonic() if self._next_due is None else self._next_due

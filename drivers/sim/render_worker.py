@@ -193,6 +193,19 @@ class RenderWorker:
                 raise RuntimeError(f"camera {self.camera!r}: no frame was submitted")
             return self._collect()
 
+    def ready(self, timeout: float) -> bool:
+        """Whether the submitted frame is ready within ``timeout`` (s), waiting without the
+        GIL; :meth:`collect` then takes it at once. False when none is pending. Raises
+        ``DriverUnavailable`` when the worker has died."""
+        with self._lock:
+            if not self._pending or self._conn is None:
+                return False
+            try:
+                return bool(self._conn.poll(max(0.0, timeout)))
+            except (EOFError, OSError):
+                self._fail(self._death())
+            return False  # pragma: no cover - _fail raises
+
     @property
     def pending(self) -> bool:
         """Whether a submitted frame has not been collected yet."""

@@ -91,6 +91,9 @@ class SimCell:
         self._renderers: dict[str, RenderWorker] = {}
         # virtual time with workers: camera -> the snapshot its worker is rendering now
         self._prepared: dict[str, bytes] = {}
+        # realtime pacing: camera -> (exposure time, the covered lens's image or None while
+        # its worker draws it), from begin_capture to end_capture
+        self._exposed: dict[str, tuple[float, Image | None]] = {}
         cid = p.connect(p.DIRECT)
         if cid < 0:
             raise DriverUnavailable("the pybullet simulator could not be started")
@@ -374,6 +377,50 @@ class SimCell:
                 # the world changed since prepare (a teleport): that frame is not this one
             return worker.render(snapshot), t
         return compose(cam, drawn), t
+
+    def begin_capture(self, camera_name: str) -> None:
+        """Realtime pacing: expose ``camera_name`` now and have its render worker draw the
+        frame while the caller goes on; :meth:`end_capture` takes it. A camera with a frame
+        in flight is read out first (that frame is dropped).
+
+        Raises ``DriverUnavailable`` once the cell or the camera's worker is gone."""
+        worker = self._renderers.get(camera_name)
+        if worker is None:
+            raise DriverUnavailable(
+                f"camera {camera_name!r} has no render worker", camera=camera_name
+            )
+        cam = self.renderer.camera(camera_name)
+        with self._lock:
+            self.check_open()
+            t = self._time
+            if cam.covered:
+                w, h = cam.config.resolution
+                self._exposed[camera_name] = (t, np.zeros((int(h), int(w), 3), np.uint8))
+                return
+            self.physics.present(t)
+            snapshot = self.renderer.snapshot()
+            self._exposed[camera_name] = (t, None)
+        worker.submit(snapshot)
+
+    def capture_ready(self, camera_name: str, timeout: float) -> bool:
+        """Whether the frame :meth:`begin_capture` started is drawn within ``timeout`` (s)."""
+        exposed = self._exposed.get(camera_name)
+        if exposed is None:
+            return False
+        if exposed[1] is not None:
+            return True
+        return self._renderers[camera_name].ready(timeout)
+
+    def end_capture(self, camera_name: str) -> tuple[Image, float]:
+        """The frame :meth:`begin_capture` started and its exposure time (s, cell clock),
+        waiting for its render if need be. Raises ``RuntimeError`` when none was begun."""
+        exposed = self._exposed.pop(camera_name, None)
+        if exposed is None:
+            raise RuntimeError(f"camera {camera_name!r}: no exposure was begun")
+        t, image = exposed
+        if image is not None:
+            return image, t
+        return self._renderers[camera_name].collect(), t
 
     def prepare(self, camera_name: str) -> None:
         """A frame of ``camera_name`` is to be captured at this moment: on virtual time with

@@ -4,7 +4,6 @@ real-time delivery line, and the virtual clock's one-shot delivery."""
 from __future__ import annotations
 
 import asyncio
-import time
 from pathlib import Path
 from typing import Any
 
@@ -84,38 +83,77 @@ def test_a_frame_due_later_is_delivered_once_at_its_time() -> None:
     assert got == [(0.25, 0.25)]
 
 
-def test_the_delivery_line_keeps_exposing_while_frames_are_in_flight() -> None:
-    """Real-time pacing: 100 Hz exposures, 35 ms delivery, so 3 to 4 frames in flight."""
-    t0 = time.monotonic()
+class _FakeTime:
+    """A clock that moves only when slept on: the line's waits, exactly."""
 
-    def now() -> float:
-        return time.monotonic() - t0
+    def __init__(self) -> None:
+        self.t = 0.0
 
-    line = DeliveryLine(0.035, now)
-    n = [0]
-    due = [0.0]
+    def now(self) -> float:
+        return self.t
 
-    def expose() -> Frame:
-        wait = due[0] - now()
-        if wait > 0:
-            time.sleep(wait)
-        frame = Frame("cam", n[0], now(), np.zeros((2, 2, 3), np.uint8))
-        n[0] += 1
-        due[0] += 0.01
+    def sleep(self, s: float) -> None:
+        self.t += max(0.0, s)
+
+
+class _FakeSensor:
+    """Exposures every ``period`` s, each drawn in ``render`` s by a worker of its own."""
+
+    def __init__(self, clock: _FakeTime, period: float, render: float) -> None:
+        self.clock, self.period, self.render = clock, period, render
+        self.due = 0.0
+        self.n = 0
+        self.drawn_at: float | None = None
+        self.exposed: list[float] = []
+
+    def begin(self) -> None:
+        self.clock.sleep(self.due - self.clock.now())
+        self.exposed.append(self.clock.now())
+        self.drawn_at = self.clock.now() + self.render
+        self.due += self.period
+
+    def ready(self, timeout: float) -> bool:
+        assert self.drawn_at is not None
+        if self.drawn_at <= self.clock.now() + timeout:
+            self.clock.sleep(self.drawn_at - self.clock.now())
+            return True
+        self.clock.sleep(timeout)
+        return False
+
+    def end(self) -> Frame:
+        assert self.drawn_at is not None
+        self.clock.sleep(self.drawn_at - self.clock.now())
+        self.drawn_at = None
+        frame = Frame("cam", self.n, self.exposed[-1], np.zeros((2, 2, 3), np.uint8))
+        self.n += 1
         return frame
 
+
+@pytest.mark.parametrize(
+    ("period", "render", "delay"),
+    [(0.01, 0.004, 0.035), (1 / 30, 0.027, 0.045), (1 / 30, 0.02, 0.3), (0.05, 0.01, 0.0)],
+)
+def test_the_delivery_line_hands_each_frame_out_at_its_arrival_while_the_next_ones_render(
+    period: float, render: float, delay: float
+) -> None:
+    """Real-time pacing with several frames in flight (the delay beyond the frame period)
+    and a render of a good part of a period: each frame goes out exactly at exposure +
+    delay, also while the next frame is being drawn (a line that finished each render
+    before handing out the frame ahead made 640×480 frames with a 45 ms delay 12 ms
+    late), and exposures keep their spacing (a line that waited out each delay would space
+    them by the delay)."""
+    clock = _FakeTime()
+    line = DeliveryLine(delay, clock.now, clock.sleep)
+    sensor = _FakeSensor(clock, period, render)
     frames = []
-    for _ in range(6):
-        f = line.pull(expose, lambda: due[0])
-        frames.append((f, now()))
+    for _ in range(12):
+        f = line.pull(sensor, lambda: sensor.due)
+        frames.append((f, clock.now()))
     for f, handed in frames:
-        assert f.t_arrival == pytest.approx(f.t_capture + 0.035)
-        assert handed >= f.t_arrival - 1e-6
-    assert [f.seq for f, _ in frames] == list(range(6))
-    # exposures kept their 10 ms spacing (a line that waited out each delay would space
-    # them 35 ms apart); 50 % slack for a busy machine
-    spacing = np.diff([f.t_capture for f, _ in frames])
-    assert float(np.median(spacing)) < 0.02
+        assert f.t_arrival == pytest.approx(f.t_capture + max(delay, render))
+        assert handed == pytest.approx(f.t_arrival)
+    assert [f.seq for f, _ in frames] == list(range(12))
+    assert np.diff(sensor.exposed) == pytest.approx(np.full(len(sensor.exposed) - 1, period))
 
 
 def test_a_delay_that_makes_every_frame_stale_is_refused_naming_the_keys() -> None:
