@@ -216,14 +216,16 @@ def test_a_killed_worker_makes_capture_raise_driver_unavailable() -> None:
         assert right.capture().image.shape == (120, 160, 3)  # the other camera carries on
 
 
-def _memfds() -> set[str]:
-    """The memfd names this process holds open (Linux)."""
+def _memfds() -> set[int]:
+    """The render workers' memfds this process holds open (Linux): their descriptors, so
+    that a cell still open elsewhere in the process, with cameras of the same names, does
+    not hide this test's."""
     out = set()
     for fd in os.listdir("/proc/self/fd"):
         with contextlib.suppress(OSError):
             target = os.readlink(f"/proc/self/fd/{fd}")
             if target.startswith("/memfd:sim-render-"):
-                out.add(target)
+                out.add(int(fd))
     return out
 
 
@@ -250,7 +252,7 @@ def test_close_stops_the_workers_and_frees_their_memory() -> None:
     c.close()
     for w in workers.values():
         assert w.exitcode == 0 and not w.alive  # stopped, not killed
-    assert _memfds() - before == set()  # the buffers are let go of
+    assert _memfds() & held == set()  # the buffers are let go of
     with pytest.raises(DriverUnavailable):
         c.render("right")
     c.close()  # twice is fine
