@@ -216,16 +216,16 @@ def test_a_killed_worker_makes_capture_raise_driver_unavailable() -> None:
         assert right.capture().image.shape == (120, 160, 3)  # the other camera carries on
 
 
-def _memfds() -> set[int]:
-    """The render workers' memfds this process holds open (Linux): their descriptors, so
-    that a cell still open elsewhere in the process, with cameras of the same names, does
-    not hide this test's."""
-    out = set()
+def _memfds() -> dict[int, str]:
+    """The render workers' memfds this process holds open (Linux), by descriptor (the
+    mmap holds a second one): so that a cell still open elsewhere in the process, with
+    cameras of the same names, does not hide this test's."""
+    out = {}
     for fd in os.listdir("/proc/self/fd"):
         with contextlib.suppress(OSError):
             target = os.readlink(f"/proc/self/fd/{fd}")
             if target.startswith("/memfd:sim-render-"):
-                out.add(int(fd))
+                out[int(fd)] = target
     return out
 
 
@@ -242,8 +242,13 @@ def test_close_stops_the_workers_and_frees_their_memory() -> None:
     c = SimCell(scene, pacing="realtime")
     workers = c.render_workers
     assert all(w.alive for w in workers.values())
-    held = _memfds() - before
-    assert len(held) == 2  # one shared image buffer per camera
+    now = _memfds()
+    held = {fd: name for fd, name in now.items() if before.get(fd) != name}
+    # one shared image buffer per camera
+    assert {n.split()[0] for n in held.values()} == {
+        "/memfd:sim-render-left",
+        "/memfd:sim-render-right",
+    }
     c.cameras["left"].close()  # a camera's close stops its own worker only
     assert workers["left"].exitcode == 0 and not workers["left"].alive
     assert workers["right"].alive
@@ -252,7 +257,8 @@ def test_close_stops_the_workers_and_frees_their_memory() -> None:
     c.close()
     for w in workers.values():
         assert w.exitcode == 0 and not w.alive  # stopped, not killed
-    assert _memfds() & held == set()  # the buffers are let go of
+    after = _memfds()
+    assert [fd for fd in held if after.get(fd) == held[fd]] == []  # the buffers are let go of
     with pytest.raises(DriverUnavailable):
         c.render("right")
     c.close()  # twice is fine
