@@ -41,6 +41,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from cell.core.errors import ConfigError
 from cell.core.jsonable import jsonable
+from cell.core.schema import key_part
 from cell.runtime.coordinator import CellRuntime
 from cell.runtime.steps import (
     TARGET_NAME,
@@ -202,7 +203,7 @@ def load_sequence(path: str | Path) -> tuple[SequenceFile, list[Step]]:
         seq = SequenceFile.model_validate(raw)
     except pydantic.ValidationError as exc:
         err = exc.errors()[0]
-        key = ".".join(str(x) for x in err["loc"]) or "(the file)"
+        key = ".".join(key_part(x) for x in err["loc"]) or "(the file)"
         raise ConfigError(f"sequence {p}: {key}: {err['msg']}", path=str(p), key=key) from None
     _check_defaults(seq, p)
     probes = {

@@ -57,6 +57,13 @@ def _is_tag(model: type[BaseModel], value: str) -> bool:
     return False
 
 
+def key_part(part: int | str) -> str:
+    """One part of an error's key as a message shows it: a name that is not plain printable
+    text (a YAML key of newlines, say) as its Python repr, so the message stays one line."""
+    text = str(part)
+    return text if text and text.isprintable() and text.strip() == text else repr(text)
+
+
 def _walk(loc: tuple[int | str, ...], root: type[BaseModel]) -> tuple[str, Any]:
     """The dotted key of ``loc`` without union tags, and the annotation its last part has."""
     key = ""
@@ -78,7 +85,7 @@ def _walk(loc: tuple[int | str, ...], root: type[BaseModel]) -> tuple[str, Any]:
         if tagged is not None and len(models) > 1:
             current = tagged  # a union tag: not part of the key the operator wrote
             continue
-        key += ("." if key else "") + part
+        key += ("." if key else "") + key_part(part)
         current = None
     return key, current
 

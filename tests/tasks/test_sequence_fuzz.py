@@ -8,6 +8,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -87,3 +88,17 @@ def test_any_parameters_are_refused_with_task_params_invalid(params: dict[str, A
         parse_params(spec, params)
     except TaskParamsInvalid as exc:
         assert exc.message.startswith("task 'every_kind': parameter ")
+
+
+def test_a_key_of_newlines_is_named_on_one_line() -> None:
+    """Hypothesis found it: an unknown key written as a YAML string of newlines put the
+    newlines into the message; the key now shows as its repr."""
+    doc = {**EXAMPLE}
+    doc["\n\n  "] = None
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "seq.yaml"
+        path.write_text(yaml.safe_dump(doc))
+        with pytest.raises(ConfigError) as info:
+            load_sequence(path)
+    assert "\n" not in info.value.message
+    assert "'\\n\\n  '" in info.value.message
