@@ -41,7 +41,7 @@ def _calibrated(db: Path, cameras: list[dict[str, Any]] | None) -> Path:
         await rt.jog(delta_deg=[-x for x in TEACH_DELTA_DEG])
         return {"pose": seen["tool_pose"].tolist(), "result": rec.result}
 
-    out = run(calibrate, db, cameras)
+    out = run(calibrate, db, cameras, render_workers=True)
     (db.parent / "target_pose.npy").write_bytes(np.asarray(out["pose"]).tobytes())
     return db
 

@@ -56,6 +56,8 @@ def run(
         raw: dict[str, Any] = {"store": {"path": str(db)}, "control": dict(CONTROL)}
         raw.update(scene or {})
         raw.setdefault("cameras", DEFAULT_CAMERAS_15HZ)
+        # the cameras render side by side in worker processes: the same images, sooner
+        raw.setdefault("robot", {"render_workers": True})
         cell = build_runtime(parse_config(raw))
         rt = cell.runtime
         _WORLDS[rt] = cell.world

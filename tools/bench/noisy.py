@@ -56,9 +56,12 @@ SWEEP_SEEDS = (1, 2, 3)  # noise seeds of the settle-time sweep
 
 def scene_config(path: Path, db: Path, seed: int | None = None, **control: Any) -> dict[str, Any]:
     """The scene file as a config mapping, with its store at ``db``, the simulation's noise
-    ``seed`` and control overrides."""
+    ``seed``, control overrides, and render workers (``robot.render_workers``) unless the
+    file says otherwise."""
     raw: dict[str, Any] = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
     raw["store"] = {"path": str(db)}
+    # cameras render side by side in worker processes: the same images, sooner
+    raw["robot"] = {"render_workers": True, **(raw.get("robot") or {})}
     if seed is not None:
         raw["robot"] = {**raw.get("robot", {}), "seed": seed}
     if control:

@@ -22,10 +22,19 @@ SMALL_CAMERAS: list[dict[str, Any]] = [
 ]
 
 
-def config(db: Path, cameras: list[dict[str, Any]] | None = None, **control: Any) -> CellConfig:
+def config(
+    db: Path,
+    cameras: list[dict[str, Any]] | None = None,
+    *,
+    render_workers: bool = False,
+    **control: Any,
+) -> CellConfig:
     """The built-in simulated cell with its store at ``db``, ``cameras`` in place of the
-    built-in ones when given, and ``control`` overrides."""
+    built-in ones when given, ``control`` overrides, and ``robot.render_workers`` (the
+    cameras drawn side by side in worker processes: worth their start-up on a long run)."""
     raw: dict[str, Any] = {"store": {"path": str(db)}}
+    if render_workers:
+        raw["robot"] = {"render_workers": True}
     if cameras is not None:
         raw["cameras"] = cameras
     if control:
@@ -51,16 +60,18 @@ def run(
     coro_fn: Callable[[CellRuntime], Awaitable[Any]],
     db: Path,
     cameras: list[dict[str, Any]] | None = None,
+    *,
+    render_workers: bool = False,
     **control: Any,
 ) -> Any:
-    """Start the simulated cell on ``db`` (with ``cameras``, see :func:`config`), run
-    ``coro_fn`` on it, and close it.
+    """Start the simulated cell on ``db`` (with ``cameras`` and ``render_workers``, see
+    :func:`config`), run ``coro_fn`` on it, and close it.
 
     The runtime never holds the simulator; :func:`truth` and :func:`world` reach it.
     """
 
     async def main() -> Any:
-        cell = build_runtime(config(db, cameras, **control))
+        cell = build_runtime(config(db, cameras, render_workers=render_workers, **control))
         rt = cell.runtime
         _WORLDS[rt] = cell.world
         await rt.start()
