@@ -109,14 +109,12 @@ class Stills:
         # delay still has frames of the motion in flight.
         still_from = self.clock.now()
         rate = min(self.rates_hz[c] for c in cameras)
-        least = n if at_least is None else min(n, at_least)
+        # at_least counts only with within_s: without it every camera owes n frames
+        least = n if within_s is None or at_least is None else min(n, at_least)
         limit = self.clock.now() + 3.0 * least / rate + 1.0
-        enough_at = None
-        if within_s is not None:
-            enough_at = self.clock.now() + within_s
+        enough_at = None if within_s is None else self.clock.now() + within_s
+        if enough_at is not None:
             limit = max(limit, enough_at)
-        else:
-            limit = self.clock.now() + 3.0 * n / rate + 1.0
         got: dict[str, list[FloatArray]] = {c: [] for c in cameras}
         while True:
             # Gathered as they come, each frame (seq) once: the store keeps only a short
