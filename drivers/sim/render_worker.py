@@ -167,10 +167,13 @@ class RenderWorker:
     def render(self, snapshot: bytes) -> Image:
         """Render the camera for ``snapshot`` (from ``Renderer.snapshot``): H×W×3 BGR uint8.
 
-        Blocks without the GIL until the frame is ready. Raises ``DriverUnavailable`` when
-        the worker has died, hangs or fails.
+        Blocks without the GIL until the frame is ready. A frame still pending from
+        :meth:`submit` is collected (and dropped) first, so its reply is not taken for this
+        one's. Raises ``DriverUnavailable`` when the worker has died, hangs or fails.
         """
         with self._lock:
+            if self._pending:
+                self._collect()
             self._submit(snapshot)
             return self._collect()
 

@@ -398,3 +398,20 @@ def test_the_wall_time_runtime_sees_a_dead_worker_and_close_stops_them_all(
         assert procs["right"].exitcode == 0
 
     asyncio.run(scenario())
+
+
+def test_a_render_after_an_uncollected_submit_returns_its_own_frame() -> None:
+    """A frame submitted and never collected (a triggered capture given up) does not
+    answer the next blocking render: that render shows its own snapshot."""
+    scene = parse_scene({"cameras": [_camera("left", -0.96, [160, 120])]})
+    with SimCell(scene, pacing="realtime") as c:
+        worker = c.render_workers["left"]
+        home = c.renderer.snapshot()
+        moved = np.frombuffer(home, dtype=np.float64).copy()
+        moved[0] += 0.5  # J1 turned: the arm is drawn elsewhere
+        expected = worker.render(moved.tobytes())
+        worker.submit(home)
+        assert worker.pending
+        got = worker.render(moved.tobytes())
+        assert not worker.pending
+        np.testing.assert_array_equal(got, expected)
