@@ -75,7 +75,7 @@ def _full_frame_render(cell: SimCell, name: str) -> Image:
 
 def _frame_split_ms(cell: SimCell, poses: int = 10, repeats: int = 5) -> dict[str, float]:
     """Median per-frame render times (ms) over jogged poses and both cameras: the marker
-    patch, the whole frame (decals, moving layer, patch, composition), the moving layer
+    dot patches, the whole frame (decals, moving layer, patches, composition), the moving layer
     as the difference, and the whole frame drawn the reference way (moving layer over
     the full image)."""
     rng = np.random.default_rng(1)
@@ -86,7 +86,7 @@ def _frame_split_ms(cell: SimCell, poses: int = 10, repeats: int = 5) -> dict[st
         for name in cell.camera_names:
             cam = cell.renderer.camera(name)
             full = partial(_full_frame_render, cell, name)
-            times["patch"].append(_ms(partial(cell.renderer.marker_patch, cam), repeats))
+            times["patch"].append(_ms(partial(cell.renderer.dot_patches, cam), repeats))
             times["total"].append(_ms(partial(cell.renderer.render, name), repeats))
             times["full_frame"].append(_ms(full, repeats))
     out = {k: statistics.median(v) for k, v in times.items()}
@@ -120,7 +120,7 @@ def bench_sim() -> dict[str, Any]:
     steps = figures["physics_steps_per_s"]
     print(f"renders/s at 320×240 : {r1:7.1f}   (target ≥ 60)")
     print(f"renders/s at 640×480 : {r2:7.1f}   (target ≥ 20)")
-    print("per frame, ms (median) : moving layer  marker patch   total   full-frame reference")
+    print("per frame, ms (median) : moving layer   dot patches   total   full-frame reference")
     for res in ("320x240", "640x480"):
         print(
             f"  {res:20s} : {figures[f'moving_ms_{res}']:12.2f}  "

@@ -4,7 +4,7 @@ Each camera's static layer (room, table, pedestal) is drawn once, when the world
 (:func:`build_scene`), then hidden from the renderer. A frame draws only the moving bodies
 (arm, marker decals, dice), and only inside the image window their bounding boxes project
 to, then lays them over the static layer pixel by pixel by depth: the same picture as
-drawing everything, at a fraction of the cost. The marker's neighbourhood is supersampled
+drawing everything, at a fraction of the cost. Each marker dot's neighbourhood is supersampled
 (``antialias``) because a real sensor integrates light over each pixel's area.
 
 The :class:`Renderer` is not locked: its world (:class:`~drivers.sim.world.SimCell`)
@@ -64,15 +64,15 @@ class MovingLayer:
 
     ``bgr`` and ``depth`` cover the window whose top-left pixel is (``x0``, ``y0``) in
     the full image (possibly the whole image, possibly empty); outside it nothing moving
-    is in view, so the static layer shows. ``patch`` is the supersampled marker
-    neighbourhood (x0, y0, image) or None.
+    is in view, so the static layer shows. ``patches`` are the supersampled dot
+    neighbourhoods, each (x0, y0, image).
     """
 
     x0: int
     y0: int
     bgr: Image
     depth: npt.NDArray[np.float32]
-    patch: tuple[int, int, Image] | None
+    patches: list[tuple[int, int, Image]]
 
 
 def tiny_render(
@@ -197,25 +197,25 @@ class Renderer:
 
     def draw_moving(self, cam: CameraState, *, full_frame: bool = False) -> MovingLayer:
         """Decals placed for ``cam``, then the moving bodies drawn as the world stands,
-        plus the supersampled marker neighbourhood when ``antialias`` > 1.
+        plus the supersampled dot neighbourhoods when ``antialias`` > 1.
 
         The moving bodies are drawn only inside the image window their bounding boxes
         project to (:meth:`moving_window`): the TinyRenderer pays for every pixel of its
         image, drawn or not (about 19 ns), besides every shaded fragment (about 170 ns).
         ``full_frame`` draws the whole image instead, the reference the window is checked
-        against (tests/drivers). (Leaving out the marker patch's pixels, which the patch
-        replaces, saved no time: each extra TinyRenderer call costs about 0.08 ms.)
+        against (tests/drivers). (Leaving out the dot patches' pixels, which the patches
+        replace, saved no time: each extra TinyRenderer call costs about 0.08 ms.)
         """
         self.sync_marker(cam)
         w, h = (int(v) for v in cam.config.resolution)
-        patch = self.marker_patch(cam) if cam.config.antialias > 1 else None
+        patches = self.dot_patches(cam) if cam.config.antialias > 1 else []
         win = (0, 0, w, h) if full_frame else self.moving_window(cam)
         if win is None:
             empty = np.zeros((0, 0, 3), np.uint8)
-            return MovingLayer(0, 0, empty, np.zeros((0, 0), np.float32), patch)
+            return MovingLayer(0, 0, empty, np.zeros((0, 0), np.float32), patches)
         x0, y0, x1, y1 = win
         bgr, depth = self._window_render(cam, x0, y0, x1, y1)
-        return MovingLayer(x0, y0, bgr, depth, patch)
+        return MovingLayer(x0, y0, bgr, depth, patches)
 
     def _window_render(
         self, cam: CameraState, x0: int, y0: int, x1: int, y1: int
@@ -270,28 +270,49 @@ class Renderer:
             return None
         return x0, y0, x1, y1
 
-    def marker_patch(self, cam: CameraState) -> tuple[int, int, Image] | None:
-        """The marker's neighbourhood rendered at ``antialias``² samples per pixel.
+    def dot_windows(self, cam: CameraState) -> list[tuple[int, int, int, int]]:
+        """Each marker dot's image window (x0, y0, x1, y1), px, end-exclusive, as placed for
+        ``cam``: the projection of a cube around the dot, 2 px wider each way. Empty when
+        a dot reaches behind the near plane; a dot outside the image or too large to
+        supersample (over 40000 px) gets no window."""
+        pin, w = cam.pinhole, self.bodies
+        r = w.marker.dot_radius + DOT_LIFT
+        out = []
+        for body in w.marker.dots:
+            c = np.asarray(p.getBasePositionAndOrientation(body, physicsClientId=w.cid)[0])
+            pc = pin.to_camera(c + r * (2.0 * _BOX_CORNERS - 1.0))
+            if (pc[:, 2] <= pin.near).any():
+                return []
+            uv = pin.focal_px * pc[:, :2] / pc[:, 2:] + np.array([pin.cx, pin.cy])
+            x0 = max(int(np.floor(uv[:, 0].min())) - 2, 0)
+            y0 = max(int(np.floor(uv[:, 1].min())) - 2, 0)
+            x1 = min(int(np.ceil(uv[:, 0].max())) + 3, pin.width)
+            y1 = min(int(np.ceil(uv[:, 1].max())) + 3, pin.height)
+            if x1 - x0 >= 2 and y1 - y0 >= 2 and (x1 - x0) * (y1 - y0) <= 40000:
+                out.append((x0, y0, x1, y1))
+        return out
+
+    def dot_patches(self, cam: CameraState) -> list[tuple[int, int, Image]]:
+        """Each marker dot's neighbourhood rendered at ``antialias``² samples per pixel.
 
         A real sensor integrates light over each pixel's area; the TinyRenderer samples
         pixel centres, so a dot of a few pixels would have a centroid that jumps as it
-        crosses the pixel grid. Only a window around the marker is supersampled (it is
-        where sub-pixel detail matters, and it is small), then area-averaged down.
+        crosses the pixel grid. The dot centres are the tracker's only sub-pixel
+        measurement, so only each dot's window (:meth:`dot_windows`) is supersampled, then
+        area-averaged down; what lies around a dot inside the trapezoid is flat blue,
+        the same at any sampling. (The marker's whole square cost 3× more at 640×480: the
+        TinyRenderer scans every triangle of the wrist behind the plate in it.)
         """
+        return [
+            (x0, y0, self._supersampled(cam, x0, y0, x1, y1))
+            for x0, y0, x1, y1 in self.dot_windows(cam)
+        ]
+
+    def _supersampled(self, cam: CameraState, x0: int, y0: int, x1: int, y1: int) -> Image:
+        """Pixels [x0, x1) × [y0, y1) drawn at ``antialias``² samples each, over the
+        static layer by depth, then area-averaged to one sample per pixel."""
         s = int(cam.config.antialias)
         pin = cam.pinhole
-        m = self.bodies.marker_pose()
-        square = np.column_stack([self.bodies.marker.dots_uv * 1.9, np.zeros(4)])
-        corners = square @ m[:3, :3].T + m[:3, 3]
-        if (pin.to_camera(corners)[:, 2] <= pin.near).any():
-            return None
-        uv = pin.project(corners)
-        x0 = max(int(np.floor(uv[:, 0].min())) - 2, 0)
-        y0 = max(int(np.floor(uv[:, 1].min())) - 2, 0)
-        x1 = min(int(np.ceil(uv[:, 0].max())) + 3, pin.width)
-        y1 = min(int(np.ceil(uv[:, 1].max())) + 3, pin.height)
-        if x1 - x0 < 2 or y1 - y0 < 2 or (x1 - x0) * (y1 - y0) > 40000:
-            return None
         w, h = (x1 - x0) * s, (y1 - y0) * s
         # Sub-pixel j of the window covers full-image x0 − ½ + (j + ½)/s (pixel centres).
         sub = PinholeCamera(
@@ -309,7 +330,7 @@ class Renderer:
         back_d = cv2.resize(cam.static_depth[y0:y1, x0:x1], (w, h), interpolation=cv2.INTER_NEAREST)
         cv2.copyTo(moving, (d < back_d).view(np.uint8), back)
         small = cv2.resize(back, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
-        return x0, y0, small.astype(np.uint8, copy=False)
+        return small.astype(np.uint8, copy=False)
 
     def render(self, name: str, out: Image | None = None) -> Image:
         """Camera ``name``'s image of the world as it stands (H×W×3 BGR uint8), into
@@ -359,7 +380,7 @@ class Renderer:
 
 def compose(cam: CameraState, drawn: MovingLayer, out: Image | None = None) -> Image:
     """The final image: the moving bodies over the static layer where nearer, the
-    supersampled marker patch, then the brightness.
+    supersampled dot patches, then the brightness.
 
     Writes into ``out`` (H×W×3 uint8) when given, else into a new array; returns it.
     """
@@ -372,8 +393,7 @@ def compose(cam: CameraState, drawn: MovingLayer, out: Image | None = None) -> I
         y0, x0 = drawn.y0, drawn.x0
         nearer = (drawn.depth < cam.static_depth[y0 : y0 + h, x0 : x0 + w]).view(np.uint8)
         cv2.copyTo(drawn.bgr, nearer, out[y0 : y0 + h, x0 : x0 + w])  # in place: a view
-    if drawn.patch is not None:
-        px, py, img = drawn.patch
+    for px, py, img in drawn.patches:
         out[py : py + img.shape[0], px : px + img.shape[1]] = img
     if cam.config.brightness != 1.0:
         cv2.convertScaleAbs(out, dst=out, alpha=cam.config.brightness)

@@ -31,7 +31,8 @@ from drivers.sim import (
     parse_scene,
 )
 from drivers.sim.gripper import CUBE_ROTATIONS, squareness_deg
-from drivers.sim.rendering import compose
+from drivers.sim.optics import PinholeCamera
+from drivers.sim.rendering import compose, tiny_render
 from drivers.sim.timing import DT
 
 LEFT = {"name": "left", "position": [3.2, -0.96, 1.3], "look_at": [0.9, 0.0, 0.8], "fov_deg": 30}
@@ -245,6 +246,70 @@ def test_windowed_render_equals_full_frame_at_640x480_with_noise_and_near_camera
         for k in range(4):
             q = c.home_q + (rng.normal(0.0, 0.3, 6) if k else 0.0)
             _check_windowed_render_equals_full_frame(c, q)
+
+
+def _supersampled_reference(c: SimCell, name: str) -> np.ndarray:
+    """Camera ``name``'s image with the whole frame drawn at ``antialias``² samples per
+    pixel and area-averaged: what the dot patches stand in for around each dot."""
+    cam = c.renderer.camera(name)
+    s = int(cam.config.antialias)
+    pin = cam.pinhole
+    sub = PinholeCamera(
+        pin.width * s,
+        pin.height * s,
+        pin.focal_px * s,
+        s * (pin.cx + 0.5) - 0.5,
+        s * (pin.cy + 0.5) - 0.5,
+        pin.pose,
+        pin.near,
+        pin.far,
+    )
+    big, depth = tiny_render(
+        c.renderer.bodies.cid, sub.width, sub.height, cam.view, sub.projection_matrix()
+    )
+    size = (sub.width, sub.height)
+    back = cv2.resize(cam.static_bgr, size, interpolation=cv2.INTER_NEAREST)
+    back_d = cv2.resize(cam.static_depth, size, interpolation=cv2.INTER_NEAREST)
+    back[depth < back_d] = big[depth < back_d]
+    return cv2.resize(back, (pin.width, pin.height), interpolation=cv2.INTER_AREA)
+
+
+def test_dot_patches_show_what_a_supersampled_frame_shows_around_each_dot() -> None:
+    """Only the dots' neighbourhoods are supersampled: there the image is the whole frame
+    supersampled (up to a sample that the off-axis windows round to the other side of an
+    edge), and the dots' weighted centroids agree with it to 0.01 px."""
+    with SimCell(parse_scene({"cameras": [LEFT, {**RIGHT, "noise_px": 0.3}]})) as c:
+        rng = np.random.default_rng(5)
+        for k in range(3):
+            c.set_joints(
+                np.clip(c.home_q + (rng.normal(0.0, 0.1, 6) if k else 0.0), *c.joint_limits)
+            )
+            for name in c.camera_names:
+                cam = c.renderer.camera(name)
+                state = cam.rng.bit_generator.state  # the same dot jitter for both draws
+                fast = c.renderer.render(name)
+                cam.rng.bit_generator.state = state
+                c.renderer.sync_marker(cam)
+                ref = _supersampled_reference(c, name)
+                windows = c.renderer.dot_windows(cam)
+                assert len(windows) == 4
+                for x0, y0, x1, y1 in windows:
+                    a = fast[y0:y1, x0:x1].astype(int)
+                    b = ref[y0:y1, x0:x1].astype(int)
+                    differ = (a != b).any(axis=2)
+                    assert differ.mean() <= 0.05, f"{name}: {int(differ.sum())} pixels differ"
+                    # one sample of s² flipped moves a pixel by at most 1/s² of the contrast
+                    assert np.abs(a - b).max() <= 255 // int(cam.config.antialias) ** 2 + 1
+                    ca, cb = _red_centroid(a), _red_centroid(b)
+                    assert np.linalg.norm(ca - cb) < 0.01, f"{name}: centroid {ca} vs {cb}"
+
+
+def _red_centroid(img: np.ndarray) -> np.ndarray:
+    """The centroid (x, y; px in the window) of an image weighted by its redness R − B."""
+    red = np.clip(img[:, :, 2] - img[:, :, 0], 0, None).astype(float)
+    ys, xs = np.mgrid[0 : img.shape[0], 0 : img.shape[1]]
+    out: np.ndarray = np.array([(red * xs).sum(), (red * ys).sum()]) / red.sum()
+    return out
 
 
 def test_camera_pose_by_orbit_matches_position_and_focal_matches_fov() -> None:
@@ -778,7 +843,7 @@ def test_bench_sim_is_registered_and_prints_figures(capsys: pytest.CaptureFixtur
     assert set(figures) == rates | split
     assert all(v > 0 for v in figures.values())
     out = capsys.readouterr().out
-    assert "renders/s at 640×480" in out and "marker patch" in out
+    assert "renders/s at 640×480" in out and "dot patches" in out
 
 
 def test_a_scene_round_trips_through_a_plain_dict() -> None:
