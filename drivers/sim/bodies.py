@@ -149,12 +149,16 @@ def _static_box(
 
 
 def build_static(cid: int, table: TableConfig, places: list[PlaceConfig]) -> StaticLayer:
-    """The floor, the wall, the robot's pedestal, the table with its legs and the pads."""
+    """The floor, the wall, the robot's pedestal and base housing, the table with its legs
+    and the pads."""
     layer = StaticLayer()
     _static_box(cid, layer, (6.0, 6.0, 0.05), (0.0, 0.0, -0.05), _FLOOR_RGBA)
     _static_box(cid, layer, (0.05, 6.0, 2.0), (-2.0, 0.0, 2.0), _WALL_RGBA, collide=False)
     # the robot's pedestal never moves: it belongs to the static layer
     _static_box(cid, layer, (0.30, 0.30, 0.10), (0.0, 0.0, 0.10), model.DARK_GREY, collide=False)
+    size, centre = model.BASE_HOUSING
+    half = (size[0] / 2, size[1] / 2, size[2] / 2)
+    _static_box(cid, layer, half, centre, model.ABB_ORANGE, collide=False)
     (cx, cy), (sx, sy), h = table.position, table.size_m, table.height_m
     rgba = (*table.color, 1.0)
     thick = 0.04

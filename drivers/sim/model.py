@@ -384,6 +384,11 @@ def _joint(
     )
 
 
+# The robot's base housing under the turning shoulder: size and centre (m, base frame, the
+# world's at the origin). It does not turn with axis 1, so the static layer draws it.
+BASE_HOUSING: Final = ((0.44, 0.44, 0.45), (0.0, 0.0, 0.425))
+
+
 def urdf(params: ArmParameters = IRB2000) -> str:
     """The URDF of arm, gripper and marker plate, generated from ``params``.
 
@@ -401,14 +406,10 @@ def urdf(params: ArmParameters = IRB2000) -> str:
         '<?xml version="1.0"?><robot name="irb2000_class">',
         # Boxes only: the TinyRenderer's cost grows with each triangle's screen bounding
         # box, and pybullet's tessellated cylinders are many long slivers.
-        # the pedestal is drawn by the cell's static layer; the base link is bare
+        # The pedestal and the base housing (BASE_HOUSING), which axis 1 does not turn,
+        # are drawn by the cell's static layer; the base link is bare.
         _link("base", 200.0, ""),
-        _link(
-            "link1",
-            150.0,
-            _box((0.44, 0.44, 0.45), (0, 0, 0.425), o)
-            + _box((0.30, 0.50, 0.26), (0, 0, p.j2_height - 0.05), o),
-        ),
+        _link("link1", 150.0, _box((0.30, 0.50, 0.26), (0, 0, p.j2_height - 0.05), o)),
         _link(
             "link2",
             60.0,
