@@ -149,6 +149,10 @@ class CameraConfig(Section):
     ``delay_ms`` is the camera's delivery delay: a frame exposed at ``t_capture`` reaches
     the host at ``t_capture + delay_ms`` (as USB and GigE cameras deliver), or when its
     render finishes if that is later (real-time pacing); on virtual time exactly then.
+    ``delivery`` (real-time pacing): ``steady``, a constant latency as a triggered camera
+    has, at least ``delay_ms`` and at least the camera's recent renders' 95th percentile
+    (:class:`~drivers.sim.delivery.DeliveryLine`); ``rendered``, each frame as soon as
+    drawn (after ``delay_ms``), so its arrival varies with its render time.
     """
 
     name: str = Field(pattern=r"^[A-Za-z0-9_\-]{1,32}$")
@@ -168,6 +172,7 @@ class CameraConfig(Section):
     brightness: float = Field(default=1.0, gt=0.0, le=4.0)
     antialias: int = Field(default=3, ge=1, le=4)
     delay_ms: float = Field(default=0.0, ge=0.0, le=1000.0)
+    delivery: Literal["steady", "rendered"] = "steady"
 
     @model_validator(mode="after")
     def _check(self) -> CameraConfig:

@@ -11,6 +11,14 @@ line that waited for each render before handing out the frame ahead of it made t
 frame up to a render late: 15 ms at 640×480 with a 45 ms delay). On virtual time there is
 no line: the frame carries its arrival time and the runtime's virtual clock delivers it
 then.
+
+A triggered GigE camera's latency from exposure to host is nearly constant; a render's
+time is not (640×480 frames of two cameras took 19.5 ms to arrive at the median and
+33.8 ms at p99 in ``cell bench runtime`` on the 2-core machine). With ``steady`` the line
+stands for such a camera: a frame arrives at exposure + the larger of ``delay_s`` and the
+95th percentile of its recent frames' exposure-to-drawn times
+(:attr:`DeliveryLine.latency_s`), so that a loop can time its exposures to its ticks; a
+frame drawn later than that arrives when drawn.
 """
 
 from __future__ import annotations
@@ -20,6 +28,8 @@ import dataclasses
 import time
 from collections.abc import Callable
 from typing import Protocol
+
+import numpy as np
 
 from cell.core.types import Frame
 
@@ -65,9 +75,11 @@ class DeliveryLine:
     """Frames in flight from exposure to the host, oldest first.
 
     Args:
-        delay_s: exposure to arrival (s).
+        delay_s: exposure to arrival (s), at least.
         now: the cell clock's current time (s), the clock of ``Frame.t_capture``.
         sleep: waits that many seconds (``time.sleep``; a test's clock may pass its own).
+        steady: a constant latency, learnt from the renders (see the module docstring).
+        window: how many recent frames ``steady`` learns from.
     """
 
     def __init__(
@@ -75,18 +87,33 @@ class DeliveryLine:
         delay_s: float,
         now: Callable[[], float],
         sleep: Callable[[float], None] = time.sleep,
+        *,
+        steady: bool = False,
+        window: int = 90,
     ) -> None:
         self.delay_s = delay_s
+        self.steady = steady
         self._now = now
         self._sleep = sleep
         self._pending: collections.deque[Frame] = collections.deque()
         self._drawing = False  # a frame was begun and not yet ended
+        self._drawn_after: collections.deque[float] = collections.deque(maxlen=window)
+
+    @property
+    def latency_s(self) -> float:
+        """Exposure to arrival (s) of a frame drawn by then: ``delay_s``, or with ``steady``
+        the larger of it and the 95th percentile of the recent exposure-to-drawn times."""
+        if not self.steady or not self._drawn_after:
+            return self.delay_s
+        return max(self.delay_s, float(np.quantile(self._drawn_after, 0.95)))
 
     def stamp(self, frame: Frame) -> Frame:
-        """``frame`` with its arrival: ``delay_s`` after its exposure, or now if later."""
-        return dataclasses.replace(
-            frame, t_arrival=max(frame.t_capture + self.delay_s, self._now())
-        )
+        """``frame``, drawn now, with its arrival: :attr:`latency_s` after its exposure, or
+        now if later."""
+        now = self._now()
+        if self.steady:
+            self._drawn_after.append(now - frame.t_capture)
+        return dataclasses.replace(frame, t_arrival=max(frame.t_capture + self.latency_s, now))
 
     def wait_for(self, frame: Frame) -> Frame:
         """Block until ``frame``'s arrival time, then return it."""

@@ -194,7 +194,8 @@ class SimCamera(Camera):
 
     Every frame carries its arrival at the host, ``t_arrival``: ``delay_ms`` (the scene's
     camera key) after its exposure; in realtime pacing not before its render finished (the
-    render is this camera's delivery delay, not the controller's). On virtual time
+    render is this camera's delivery delay, not the controller's), and with ``delivery:
+    steady`` (the default) not before the 95th percentile of its recent renders. On virtual time
     ``capture`` still returns at once and the runtime's clock delivers the frame at
     ``t_arrival``; in realtime pacing ``capture`` returns it then (:class:`DeliveryLine`).
     A triggered frame also returns at its arrival: ``capture_at`` exposes one frame and
@@ -213,7 +214,7 @@ class SimCamera(Camera):
         self._next_due: float | None = None
         self._closed = False
         self.delay_s = float(cfg.delay_ms) / 1e3
-        self._line = DeliveryLine(self.delay_s, self._cell_now)
+        self._line = DeliveryLine(self.delay_s, self._cell_now, steady=cfg.delivery == "steady")
 
     def _cell_now(self) -> float:
         return time.monotonic() - self._cell.wall_origin

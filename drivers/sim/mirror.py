@@ -49,7 +49,11 @@ class MirrorCamera(Camera):
         self._next_due: float | None = None
         self._seq = 0
         self._closed = False
-        self._line = DeliveryLine(float(cfg.delay_ms) / 1e3, lambda: time.monotonic() - origin)
+        self._line = DeliveryLine(
+            float(cfg.delay_ms) / 1e3,
+            lambda: time.monotonic() - origin,
+            steady=cfg.delivery == "steady",
+        )
         self._sensor = BlockingSensor(self._expose_next)  # the world renders in this thread
 
     def capture(self) -> Frame:

@@ -125,3 +125,20 @@ def test_minutes_is_refused_where_it_would_do_nothing(argv: list[str]) -> None:
     assert proc.returncode == 2
     assert "--minutes M (M > 0) is for `cell bench soak` only" in proc.stderr
     assert "== bench" not in proc.stdout
+
+
+def test_a_bench_knob_that_is_not_a_number_is_named_with_its_value(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("CELL_BENCH_SECONDS", "15s")
+    with pytest.raises(bench.BenchSettingError, match=r"CELL_BENCH_SECONDS='15s'.*one number"):
+        bench.env_number("CELL_BENCH_SECONDS", 5.0)
+    monkeypatch.setenv("CELL_BENCH_SETTLE", "1, 3,nan")
+    with pytest.raises(bench.BenchSettingError, match=r"CELL_BENCH_SETTLE='1, 3,nan': 'nan'"):
+        bench.env_numbers("CELL_BENCH_SETTLE", "")
+    monkeypatch.setenv("CELL_BENCH_SETTLE", "1, 3,6")
+    assert bench.env_numbers("CELL_BENCH_SETTLE", "") == [1.0, 3.0, 6.0]
+    monkeypatch.setenv("CELL_BENCH_SECONDS", " ")
+    assert bench.env_number("CELL_BENCH_SECONDS", 5.0) == 5.0
+    monkeypatch.delenv("CELL_BENCH_SETTLE")
+    assert bench.env_numbers("CELL_BENCH_SETTLE", "") == []

@@ -67,6 +67,39 @@ LIBRARIES: tuple[str, ...] = (
 )
 
 
+class BenchSettingError(ValueError):
+    """An environment knob of a benchmark (``CELL_BENCH_*``) that does not parse."""
+
+
+def _number(name: str, raw: str, part: str, hint: str) -> float:
+    try:
+        x = float(part)
+    except ValueError:
+        x = math.nan
+    if not math.isfinite(x):
+        raise BenchSettingError(f"{name}={raw!r}: {part!r} is not a number ({hint})")
+    return x
+
+
+def env_numbers(name: str, default: str) -> list[float]:
+    """The comma-separated numbers of environment variable ``name`` (``default`` when unset;
+    none when empty).
+
+    Raises :class:`BenchSettingError` naming the variable and the value for anything that
+    is not a finite number.
+    """
+    raw = os.environ.get(name, default)
+    hint = "give numbers separated by commas"
+    return [_number(name, raw, p.strip(), hint) for p in raw.split(",") if p.strip()]
+
+
+def env_number(name: str, default: float) -> float:
+    """The number in environment variable ``name`` (``default`` when unset or empty);
+    raises :class:`BenchSettingError` naming it for anything else."""
+    raw = os.environ.get(name, "").strip()
+    return _number(name, raw, raw, "give one number") if raw else default
+
+
 def benchmark(name: str) -> Callable[..., dict[str, Any]]:
     """The function registered under ``name`` (imported on demand)."""
     module, func = BENCHMARKS[name].split(":")

@@ -16,7 +16,6 @@ comma-separated) overrides the sweep.
 from __future__ import annotations
 
 import math
-import os
 from typing import Any
 
 import numpy as np
@@ -24,6 +23,7 @@ import numpy as np
 from cell.vision.dice import find_dice
 from cell.vision.elevation import camera_elevation, elevation_warnings
 from drivers.sim import SimCell, parse_scene
+from tools.bench import env_numbers
 
 ELEVATIONS_DEG = (3.0, 5.0, 7.0, 10.0, 15.0, 20.0, 30.0, 45.0, 60.0, 75.0)
 AZIMUTHS_DEG = (-25.0, 0.0, 25.0)
@@ -124,9 +124,8 @@ def bench_elevation(quick: bool = False) -> dict[str, Any]:
 
     ``quick``: 5°, 15° and 45° only (unless ``CELL_BENCH_ELEVATIONS`` says otherwise).
     """
-    env = os.environ.get("CELL_BENCH_ELEVATIONS")
     default = (5.0, 15.0, 45.0) if quick else ELEVATIONS_DEG
-    elevations = tuple(float(v) for v in env.split(",")) if env else default
+    elevations = tuple(env_numbers("CELL_BENCH_ELEVATIONS", "")) or default
     print(
         f"{'camera el':>9} {'at dice':>7} {'found':>6} {'centre err px':>15} "
         f"{'estimated el (range)':>22} {'coherent':>8} {'warned':>6}"

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -45,6 +44,7 @@ from cell.config import parse_config
 from cell.core import arrival, control, jacobian
 from cell.runtime.calibration import teach_frame_count
 from cell.runtime.coordinator import CellRuntime, build_runtime
+from tools.bench import env_numbers
 from tools.bench.runtime import tool_error
 
 SCENES = Path(__file__).with_name("scenes")
@@ -267,8 +267,7 @@ def bench_noisy(quick: bool = False) -> dict[str, Any]:
     """
     figures: dict[str, Any] = {}
     default_sweep = "" if quick else "1,3,6,10"
-    env = os.environ.get("CELL_BENCH_SETTLE", default_sweep)
-    sweep = [float(x) for x in env.split(",") if x.strip()]
+    sweep = env_numbers("CELL_BENCH_SETTLE", default_sweep)
     print(
         "servo on noisy scenes, virtual time: calibrate, teach ~120 mm/13° away, servo back "
         f"({MOVE_S:g} s trajectory)"

@@ -4,10 +4,12 @@ Figures are printed, never asserted. Environment knobs:
 ``CELL_BENCH_SECONDS`` (default 60) sets the length of each real-time run;
 ``CELL_BENCH_RESOLUTIONS`` (default ``640x480,320x240``) the camera
 resolutions of the real-time runs (each other than the default's is calibrated first);
-``CELL_BENCH_DELAY_MS`` (default 0) gives the real-time runs' simulated cameras a steady
-delivery delay (``delay_ms``), as a triggered GigE camera has: a frame then arrives at
-exposure + that delay whenever its render is done by then, instead of when the render,
-whose time varies, ends.
+``CELL_BENCH_DELAY_MS`` (default 0) gives the real-time runs' simulated cameras a
+delivery delay (``delay_ms``): a frame arrives at exposure + that delay at the soonest;
+``CELL_BENCH_DELIVERY`` (``steady``, the scene's default, or ``rendered``) their
+``delivery``: with ``steady`` a frame drawn in time arrives at a constant latency, as a
+triggered GigE camera's does (at least ``delay_ms`` and the 95th percentile of the recent
+renders), with ``rendered`` as soon as it is drawn, so its arrival varies with the render.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from cell.core.errors import CellError
 from cell.runtime.clock import WallClock
 from cell.runtime.coordinator import CellRuntime, build_runtime
 from drivers.sim.config import load_scene
+from tools.bench import BenchSettingError, env_number
 
 # Joint offsets (deg) from home that move the tool 150 mm and 15.1°.
 TEACH_DELTA_DEG = (5.0, -3.0, 4.0, 10.0, 8.0, 8.0)
@@ -235,7 +238,7 @@ def bench_runtime(quick: bool = False) -> dict[str, Any]:
     clock (:func:`bare_sleep_loop`). ``quick``: 5 s runs (unless ``CELL_BENCH_SECONDS``
     says otherwise), 640×480 only, no single-camera precision runs.
     """
-    seconds = float(os.environ.get("CELL_BENCH_SECONDS", "5" if quick else "60"))
+    seconds = env_number("CELL_BENCH_SECONDS", 5.0 if quick else 60.0)
     figures: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
         stereo_db = Path(tmp) / "stereo.db"
@@ -283,7 +286,11 @@ def bench_runtime(quick: bool = False) -> dict[str, Any]:
                 f"{bare['period_error_p99_ms']:.3f} ms, period p50 {bare['period_p50_ms']:.3f} ms, "
                 f"max {bare['period_max_ms']:.3f} ms"
             )
-        delay_ms = float(os.environ.get("CELL_BENCH_DELAY_MS", "0"))
+        delay_ms = env_number("CELL_BENCH_DELAY_MS", 0.0)
+        delivery = os.environ.get("CELL_BENCH_DELIVERY", "").strip()
+        if delivery not in ("", "steady", "rendered"):
+            raise BenchSettingError(f"CELL_BENCH_DELIVERY={delivery!r}: give steady or rendered")
+        print(f"simulated cameras' delivery: {delivery or 'steady'} (CELL_BENCH_DELIVERY)")
         for size in resolutions:
             w, h = (int(v) for v in size.strip().lower().split("x"))
             db, cams = stereo_db, None
@@ -293,9 +300,12 @@ def bench_runtime(quick: bool = False) -> dict[str, Any]:
                 if "error" in cal:
                     print(f"  {w}×{h}: calibration failed: {cal['error']}")
                     continue
-            if delay_ms > 0:  # the same cameras, calibrated without it: delay is not geometry
+            # the same cameras, calibrated without these: delivery is not geometry
+            if delay_ms > 0:
                 cams = [{**c, "delay_ms": delay_ms} for c in (cams or stereo_cameras(w, h))]
                 print(f"  {w}×{h}: the cameras deliver each frame {delay_ms:g} ms after exposure")
+            if delivery:
+                cams = [{**c, "delivery": delivery} for c in (cams or stereo_cameras(w, h))]
             for rate in (100.0, 250.0):
                 key = f"realtime_{int(rate)}" + ("" if cams is None else f"_{w}x{h}")
                 try:

@@ -32,6 +32,7 @@ from typing import Any
 
 from cell.config import parse_config
 from cell.runtime.coordinator import CellRuntime
+from tools.bench import env_number
 
 #: The two taught poses: home, and these joint offsets (deg) from it.
 OFFSET_DEG = (1.0, -0.5, 0.5, 1.0, 1.0, 1.0)
@@ -306,7 +307,7 @@ def print_report(r: SoakReport) -> None:
 def bench_soak(quick: bool = False) -> dict[str, Any]:
     """Servo jobs for ``CELL_BENCH_SOAK_MINUTES`` (default 30; 1 when ``quick``) of wall
     time after the warm-up, on the default cell (on virtual time)."""
-    minutes = float(os.environ.get("CELL_BENCH_SOAK_MINUTES", "1" if quick else "30"))
+    minutes = env_number("CELL_BENCH_SOAK_MINUTES", 1.0 if quick else 30.0)
     print(f"soak: {minutes:g} min of servo jobs on the default simulated cell, virtual time")
     with tempfile.TemporaryDirectory(prefix="cell-soak-") as tmp:
         report = asyncio.run(soak(Path(tmp), seconds=minutes * 60.0))

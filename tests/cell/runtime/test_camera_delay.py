@@ -99,8 +99,9 @@ class _FakeTime:
 class _FakeSensor:
     """Exposures every ``period`` s, each drawn in ``render`` s by a worker of its own."""
 
-    def __init__(self, clock: _FakeTime, period: float, render: float) -> None:
-        self.clock, self.period, self.render = clock, period, render
+    def __init__(self, clock: _FakeTime, period: float, render: float | list[float]) -> None:
+        self.clock, self.period = clock, period
+        self.renders = render if isinstance(render, list) else [render]
         self.due = 0.0
         self.n = 0
         self.drawn_at: float | None = None
@@ -109,8 +110,11 @@ class _FakeSensor:
     def begin(self) -> None:
         self.clock.sleep(self.due - self.clock.now())
         self.exposed.append(self.clock.now())
-        self.drawn_at = self.clock.now() + self.render
+        self.drawn_at = self.clock.now() + self.renders[self.n % len(self.renders)]
         self.due += self.period
+
+    def next_due(self) -> float:
+        return self.due
 
     def ready(self, timeout: float) -> bool:
         assert self.drawn_at is not None
@@ -154,6 +158,30 @@ def test_the_delivery_line_hands_each_frame_out_at_its_arrival_while_the_next_on
         assert handed == pytest.approx(f.t_arrival)
     assert [f.seq for f, _ in frames] == list(range(12))
     assert np.diff(sensor.exposed) == pytest.approx(np.full(len(sensor.exposed) - 1, period))
+
+
+def test_a_steady_line_delivers_at_a_constant_latency_and_a_late_render_when_drawn() -> None:
+    """Renders of 18–24 ms and one of 40 ms in 20: a steady line hands nearly every frame
+    out at the same latency, the 95th percentile of its renders, and the slow one when it
+    is drawn; a line without ``steady`` hands each out as drawn."""
+    renders = [0.018, 0.020, 0.022, 0.024, 0.019, 0.021, 0.023, 0.018, 0.020, 0.022] * 2
+    renders[13] = 0.040
+    lags = {}
+    for steady in (False, True):
+        clock = _FakeTime()
+        line = DeliveryLine(0.0, clock.now, clock.sleep, steady=steady, window=20)
+        sensor = _FakeSensor(clock, 1 / 30, renders)
+        frames = [line.pull(sensor, sensor.next_due) for _ in range(60)]
+        lag = np.array([f.t_arrival - f.t_capture for f in frames if f.t_arrival is not None])
+        lags[steady] = lag[20:]  # once the window holds 20 frames
+    drawn = np.array(renders * 2)
+    assert lags[False] == pytest.approx(drawn)
+    steady_lag = lags[True]
+    latency = float(np.quantile(renders, 0.95))
+    slow = drawn > latency
+    assert steady_lag[~slow] == pytest.approx(np.full((~slow).sum(), latency))
+    assert steady_lag[slow] == pytest.approx(drawn[slow])
+    assert slow.sum() == 2
 
 
 def test_a_delay_that_makes_every_frame_stale_is_refused_naming_the_keys() -> None:
