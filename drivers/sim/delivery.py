@@ -15,10 +15,13 @@ then.
 A triggered GigE camera's latency from exposure to host is nearly constant; a render's
 time is not (640×480 frames of two cameras took 19.5 ms to arrive at the median and
 33.8 ms at p99 in ``cell bench runtime`` on the 2-core machine). With ``steady`` the line
-stands for such a camera: a frame arrives at exposure + the larger of ``delay_s`` and the
-95th percentile of its recent frames' exposure-to-drawn times
-(:attr:`DeliveryLine.latency_s`), so that a loop can time its exposures to its ticks; a
-frame drawn later than that arrives when drawn.
+stands for such a camera: a frame arrives at exposure + a latency held constant
+(:attr:`DeliveryLine.latency_s`), so that a loop can time its exposures to its ticks, and
+a frame drawn later than that arrives when drawn. The latency is learnt from the renders
+as a ratchet: the 95th percentile of the first ``window`` frames, raised to the recent
+95th percentile when more than a tenth of the recent frames come later, lowered only
+when ten windows in a row were all drawn 3 ms sooner (a latency that followed a moving
+percentile instead moved by 12 ms within 15 s, and the exposures' phase with it).
 """
 
 from __future__ import annotations
@@ -89,7 +92,7 @@ class DeliveryLine:
         sleep: Callable[[float], None] = time.sleep,
         *,
         steady: bool = False,
-        window: int = 90,
+        window: int = 60,
     ) -> None:
         self.delay_s = delay_s
         self.steady = steady
@@ -97,22 +100,38 @@ class DeliveryLine:
         self._sleep = sleep
         self._pending: collections.deque[Frame] = collections.deque()
         self._drawing = False  # a frame was begun and not yet ended
-        self._drawn_after: collections.deque[float] = collections.deque(maxlen=window)
+        self._recent: collections.deque[float] = collections.deque(maxlen=window)
+        self._sooner: collections.deque[float] = collections.deque(maxlen=10 * window)
+        self._held: float | None = None  # the learnt latency (s)
 
     @property
     def latency_s(self) -> float:
         """Exposure to arrival (s) of a frame drawn by then: ``delay_s``, or with ``steady``
-        the larger of it and the 95th percentile of the recent exposure-to-drawn times."""
-        if not self.steady or not self._drawn_after:
+        the larger of it and the latency learnt from the renders (once a window is seen)."""
+        if not self.steady or self._held is None:
             return self.delay_s
-        return max(self.delay_s, float(np.quantile(self._drawn_after, 0.95)))
+        return max(self.delay_s, self._held)
+
+    def _learn(self, drawn_after: float) -> None:
+        """Ratchet the held latency on one more frame's exposure-to-drawn time (s)."""
+        self._recent.append(drawn_after)
+        self._sooner.append(drawn_after)
+        if len(self._recent) < (self._recent.maxlen or 1):
+            return
+        recent = np.array(self._recent)
+        if self._held is None or float(np.mean(recent > self._held)) > 0.1:
+            self._held = float(np.quantile(recent, 0.95))
+            self._sooner.clear()
+        elif len(self._sooner) == self._sooner.maxlen and max(self._sooner) < self._held - 0.003:
+            self._held = float(np.quantile(np.array(self._sooner), 0.95))
+            self._sooner.clear()
 
     def stamp(self, frame: Frame) -> Frame:
         """``frame``, drawn now, with its arrival: :attr:`latency_s` after its exposure, or
         now if later."""
         now = self._now()
         if self.steady:
-            self._drawn_after.append(now - frame.t_capture)
+            self._learn(now - frame.t_capture)
         return dataclasses.replace(frame, t_arrival=max(frame.t_capture + self.latency_s, now))
 
     def wait_for(self, frame: Frame) -> Frame:

@@ -160,28 +160,45 @@ def test_the_delivery_line_hands_each_frame_out_at_its_arrival_while_the_next_on
     assert np.diff(sensor.exposed) == pytest.approx(np.full(len(sensor.exposed) - 1, period))
 
 
+def _lags(renders: list[float], steady: bool, frames: int, window: int = 20) -> np.ndarray:
+    """Exposure to arrival (s) of ``frames`` frames through a line at 30 Hz whose renders
+    take ``renders`` in turn."""
+    clock = _FakeTime()
+    line = DeliveryLine(0.0, clock.now, clock.sleep, steady=steady, window=window)
+    sensor = _FakeSensor(clock, 1 / 30, renders)
+    out = []
+    for _ in range(frames):
+        f = line.pull(sensor, sensor.next_due)
+        assert f.t_arrival is not None
+        out.append(f.t_arrival - f.t_capture)
+    return np.array(out)
+
+
 def test_a_steady_line_delivers_at_a_constant_latency_and_a_late_render_when_drawn() -> None:
-    """Renders of 18–24 ms and one of 40 ms in 20: a steady line hands nearly every frame
-    out at the same latency, the 95th percentile of its renders, and the slow one when it
-    is drawn; a line without ``steady`` hands each out as drawn."""
+    """Renders of 18–24 ms and one of 40 ms in 20: once it has seen a window of them, a
+    steady line hands every frame out at one latency, the 95th percentile of that window,
+    and the slow one when it is drawn; a line without ``steady`` hands each out as drawn."""
     renders = [0.018, 0.020, 0.022, 0.024, 0.019, 0.021, 0.023, 0.018, 0.020, 0.022] * 2
     renders[13] = 0.040
-    lags = {}
-    for steady in (False, True):
-        clock = _FakeTime()
-        line = DeliveryLine(0.0, clock.now, clock.sleep, steady=steady, window=20)
-        sensor = _FakeSensor(clock, 1 / 30, renders)
-        frames = [line.pull(sensor, sensor.next_due) for _ in range(60)]
-        lag = np.array([f.t_arrival - f.t_capture for f in frames if f.t_arrival is not None])
-        lags[steady] = lag[20:]  # once the window holds 20 frames
-    drawn = np.array(renders * 2)
-    assert lags[False] == pytest.approx(drawn)
-    steady_lag = lags[True]
+    drawn = np.array(renders * 4)
+    assert _lags(renders, False, 80) == pytest.approx(drawn)
+    lag = _lags(renders, True, 80)[20:]
     latency = float(np.quantile(renders, 0.95))
-    slow = drawn > latency
-    assert steady_lag[~slow] == pytest.approx(np.full((~slow).sum(), latency))
-    assert steady_lag[slow] == pytest.approx(drawn[slow])
-    assert slow.sum() == 2
+    slow = drawn[20:] > latency
+    assert lag[~slow] == pytest.approx(np.full((~slow).sum(), latency))
+    assert lag[slow] == pytest.approx(drawn[20:][slow])
+    assert slow.sum() == 3
+
+
+def test_a_steady_latency_rises_with_slower_renders_and_falls_only_after_ten_windows() -> None:
+    """Renders that slow from 20 to 30 ms raise the latency within a window; renders that
+    speed up again lower it only after ten windows drawn 3 ms sooner throughout."""
+    fast, slow = [0.020, 0.021, 0.019, 0.020], [0.030, 0.031, 0.029, 0.030]
+    lag = _lags(fast * 10 + slow * 10 + fast * 70, True, 360)
+    assert lag[25:40] == pytest.approx(np.full(15, np.quantile(fast * 5, 0.95)))
+    assert lag[60:80] == pytest.approx(np.full(20, np.quantile(slow * 5, 0.95)))
+    assert lag[80:279] == pytest.approx(np.full(199, np.quantile(slow * 5, 0.95)))
+    assert lag[-40:] == pytest.approx(np.full(40, np.quantile(fast * 5, 0.95)))
 
 
 def test_a_delay_that_makes_every_frame_stale_is_refused_naming_the_keys() -> None:
