@@ -339,7 +339,7 @@ class TickAlignedTrigger:
         phase_s: float = 0.0,
         lead_s: float = 0.02,
         margin_s: float = 0.0005,
-        window: int = 200,
+        window: int = 60,
     ) -> None:
         if rate_hz <= 0 or tick_s <= 0:
             raise ValueError("rate_hz and tick_s must be positive")

@@ -150,9 +150,9 @@ class CameraConfig(Section):
     the host at ``t_capture + delay_ms`` (as USB and GigE cameras deliver), or when its
     render finishes if that is later (real-time pacing); on virtual time exactly then.
     ``delivery`` (real-time pacing): ``steady``, a constant latency as a triggered camera
-    has, at least ``delay_ms`` and at least the camera's recent renders' 95th percentile
-    (:class:`~drivers.sim.delivery.DeliveryLine`); ``rendered``, each frame as soon as
-    drawn (after ``delay_ms``), so its arrival varies with its render time.
+    has, at least ``delay_ms`` and long enough for 98 % of the camera's renders (learnt as
+    a ratchet, :class:`~drivers.sim.delivery.DeliveryLine`); ``rendered``, each frame as
+    soon as drawn (after ``delay_ms``), so its arrival varies with its render time.
     """
 
     name: str = Field(pattern=r"^[A-Za-z0-9_\-]{1,32}$")

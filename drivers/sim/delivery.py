@@ -18,10 +18,11 @@ time is not (640×480 frames of two cameras took 19.5 ms to arrive at the median
 stands for such a camera: a frame arrives at exposure + a latency held constant
 (:attr:`DeliveryLine.latency_s`), so that a loop can time its exposures to its ticks, and
 a frame drawn later than that arrives when drawn. The latency is learnt from the renders
-as a ratchet: the 95th percentile of the first ``window`` frames, raised to the recent
-95th percentile when more than a tenth of the recent frames come later, lowered only
-when ten windows in a row were all drawn 3 ms sooner (a latency that followed a moving
-percentile instead moved by 12 ms within 15 s, and the exposures' phase with it).
+as a ratchet: the 98th percentile (``STEADY_QUANTILE``) of the first ``window`` frames,
+raised to the recent ones' when more than a tenth of them come later, lowered only when
+ten windows in a row were all drawn 3 ms sooner. A latency that followed a moving
+percentile instead moved by 12 ms within 15 s, and the exposures' phase with it, and each
+raise shifts the phase that the loop's exposure lead has to learn again.
 """
 
 from __future__ import annotations
@@ -30,11 +31,14 @@ import collections
 import dataclasses
 import time
 from collections.abc import Callable
-from typing import Protocol
+from typing import Final, Protocol
 
 import numpy as np
 
 from cell.core.types import Frame
+
+# The share of renders a steady line's latency is meant to hold (the rest arrive late).
+STEADY_QUANTILE: Final = 0.98
 
 
 class Sensor(Protocol):
@@ -120,10 +124,10 @@ class DeliveryLine:
             return
         recent = np.array(self._recent)
         if self._held is None or float(np.mean(recent > self._held)) > 0.1:
-            self._held = float(np.quantile(recent, 0.95))
+            self._held = float(np.quantile(recent, STEADY_QUANTILE))
             self._sooner.clear()
         elif len(self._sooner) == self._sooner.maxlen and max(self._sooner) < self._held - 0.003:
-            self._held = float(np.quantile(np.array(self._sooner), 0.95))
+            self._held = float(np.quantile(np.array(self._sooner), STEADY_QUANTILE))
             self._sooner.clear()
 
     def stamp(self, frame: Frame) -> Frame:

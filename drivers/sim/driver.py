@@ -195,7 +195,7 @@ class SimCamera(Camera):
     Every frame carries its arrival at the host, ``t_arrival``: ``delay_ms`` (the scene's
     camera key) after its exposure; in realtime pacing not before its render finished (the
     render is this camera's delivery delay, not the controller's), and with ``delivery:
-    steady`` (the default) not before the 95th percentile of its recent renders. On virtual time
+    steady`` (the default) at a latency that 98 % of its renders fit in. On virtual time
     ``capture`` still returns at once and the runtime's clock delivers the frame at
     ``t_arrival``; in realtime pacing ``capture`` returns it then (:class:`DeliveryLine`).
     A triggered frame also returns at its arrival: ``capture_at`` exposes one frame and

@@ -13,11 +13,13 @@ from __future__ import annotations
 
 import contextlib
 import mmap
+import os
 import signal
 import sys
 import traceback
 from collections.abc import Sequence
 from multiprocessing.connection import Connection
+from typing import Final
 
 import numpy as np
 import pybullet as p
@@ -27,10 +29,18 @@ from drivers.sim import model
 from drivers.sim.render_worker import ERROR, OK, READY, STOP, WorkerSpec
 from drivers.sim.rendering import build_scene
 
+# A real camera's readout costs the host no CPU, so the simulated one yields to the
+# controller: on 2 cores two 640×480 renders otherwise preempt its tracker (tracking p99
+# 10 ms at 100 Hz, for a 1 ms tracker).
+RENDER_NICE: Final = 10
+
 
 def serve(conn: Connection, image_fd: int) -> None:
-    """Build the world the controller describes, then render one frame per snapshot."""
+    """Build the world the controller describes, then render one frame per snapshot,
+    at ``RENDER_NICE`` below the controller's priority."""
     cid = -1
+    with contextlib.suppress(OSError):
+        os.nice(RENDER_NICE)
     try:
         spec = conn.recv()
         if not isinstance(spec, WorkerSpec):

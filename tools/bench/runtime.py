@@ -8,7 +8,7 @@ resolutions of the real-time runs (each other than the default's is calibrated f
 delivery delay (``delay_ms``): a frame arrives at exposure + that delay at the soonest;
 ``CELL_BENCH_DELIVERY`` (``steady``, the scene's default, or ``rendered``) their
 ``delivery``: with ``steady`` a frame drawn in time arrives at a constant latency, as a
-triggered GigE camera's does (at least ``delay_ms`` and the 95th percentile of the recent
+triggered GigE camera's does (at least ``delay_ms``, and long enough for 98 % of the
 renders), with ``rendered`` as soon as it is drawn, so its arrival varies with the render.
 """
 

@@ -16,7 +16,7 @@ from cell.core.types import Frame
 from cell.runtime.clock import VirtualClock
 from cell.runtime.coordinator import CellRuntime
 from drivers.sim.config import load_scene
-from drivers.sim.delivery import DeliveryLine
+from drivers.sim.delivery import STEADY_QUANTILE, DeliveryLine
 
 
 def _cameras(delays_ms: dict[str, float]) -> list[dict[str, Any]]:
@@ -176,14 +176,14 @@ def _lags(renders: list[float], steady: bool, frames: int, window: int = 20) -> 
 
 def test_a_steady_line_delivers_at_a_constant_latency_and_a_late_render_when_drawn() -> None:
     """Renders of 18–24 ms and one of 40 ms in 20: once it has seen a window of them, a
-    steady line hands every frame out at one latency, the 95th percentile of that window,
+    steady line hands every frame out at one latency, the 98th percentile of that window,
     and the slow one when it is drawn; a line without ``steady`` hands each out as drawn."""
     renders = [0.018, 0.020, 0.022, 0.024, 0.019, 0.021, 0.023, 0.018, 0.020, 0.022] * 2
     renders[13] = 0.040
     drawn = np.array(renders * 4)
     assert _lags(renders, False, 80) == pytest.approx(drawn)
     lag = _lags(renders, True, 80)[20:]
-    latency = float(np.quantile(renders, 0.95))
+    latency = float(np.quantile(renders, STEADY_QUANTILE))
     slow = drawn[20:] > latency
     assert lag[~slow] == pytest.approx(np.full((~slow).sum(), latency))
     assert lag[slow] == pytest.approx(drawn[20:][slow])
@@ -195,10 +195,10 @@ def test_a_steady_latency_rises_with_slower_renders_and_falls_only_after_ten_win
     speed up again lower it only after ten windows drawn 3 ms sooner throughout."""
     fast, slow = [0.020, 0.021, 0.019, 0.020], [0.030, 0.031, 0.029, 0.030]
     lag = _lags(fast * 10 + slow * 10 + fast * 70, True, 360)
-    assert lag[25:40] == pytest.approx(np.full(15, np.quantile(fast * 5, 0.95)))
-    assert lag[60:80] == pytest.approx(np.full(20, np.quantile(slow * 5, 0.95)))
-    assert lag[80:279] == pytest.approx(np.full(199, np.quantile(slow * 5, 0.95)))
-    assert lag[-40:] == pytest.approx(np.full(40, np.quantile(fast * 5, 0.95)))
+    assert lag[25:40] == pytest.approx(np.full(15, np.quantile(fast * 5, STEADY_QUANTILE)))
+    assert lag[60:80] == pytest.approx(np.full(20, np.quantile(slow * 5, STEADY_QUANTILE)))
+    assert lag[80:279] == pytest.approx(np.full(199, np.quantile(slow * 5, STEADY_QUANTILE)))
+    assert lag[-40:] == pytest.approx(np.full(40, np.quantile(fast * 5, STEADY_QUANTILE)))
 
 
 def test_a_delay_that_makes_every_frame_stale_is_refused_naming_the_keys() -> None:
