@@ -61,7 +61,7 @@ def test_move_converges_to_taught_target(db: Path, calibrated_db: Path) -> None:
         assert rt.state is State.IDLE
         return rec.result or {}, truth(rt)["tool_pose"]
 
-    result, pose = run(move, db)
+    result, pose = run(move, db, render_workers=True)
     _assert_on_target(result, pose, calibrated_db)
 
 
@@ -324,7 +324,7 @@ def test_a_taught_target_survives_a_recalibration_elsewhere(db: Path, calibrated
         assert rec.state == "succeeded", rec.error
         return rec.result or {}, truth(rt)["tool_pose"]
 
-    result, pose = run(scenario, db)
+    result, pose = run(scenario, db, render_workers=True)
     _assert_on_target(result, pose, calibrated_db)
 
 

@@ -51,7 +51,7 @@ def test_a_move_to_where_the_marker_is_settles_after_the_window(db: Path) -> Non
         q1 = (await rt.robot.state()).q.copy()
         return res, dict(req.progress), float(np.max(np.abs(q1 - q0)))
 
-    res, progress, moved = run(scenario, db)
+    res, progress, moved = run(scenario, db, render_workers=True)
     h = 1.0 / 50.0
     settle_ticks = round(config(db).control.settle_s / h)
     # The window opens at the trajectory's end and must span settle_s before arrival.

@@ -114,7 +114,8 @@ def test_a_steps_job_passes_through_its_via_point_and_reports_each_steps_result(
         assert rec.state == "succeeded", rec.error
         return {"result": rec.result, "seen": seen, "b": rt.store.get_target("b")}
 
-    out = run(scenario, db, settle_s=1.0)  # a shorter settle than the default: quicker
+    # a shorter settle than the default, and the cameras rendered side by side: quicker
+    out = run(scenario, db, render_workers=True, settle_s=1.0)
     steps = out["result"]["steps"]
     assert len(steps) == 6
     assert steps[0]["joints_deg"][5] == pytest.approx(-5.0, abs=0.05)
