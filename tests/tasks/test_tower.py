@@ -1,8 +1,9 @@
 """The dice tower and pick-and-place jobs on the simulated cell, on virtual time.
 
 The tests play the operator: they teach the two poses at the stand-in's joints and judge
-the result from the simulator's truth. The jobs see only the images. One calibration per
-camera set (the default scene's is the session's, ``calibrated_db``).
+the result from the simulator's truth. The jobs see only the images. The default scene's
+calibration is the session's (``calibrated_db``); the other scenes, each calibrated on its
+own, are in test_tower_scenes.py.
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-import yaml
 
 from cell.runtime.coordinator import CellRuntime
 from cell.runtime.store import JobRecord
@@ -89,39 +89,6 @@ def test_pick_place_puts_the_taught_die_on_the_pad(default_taught: Path, tmp_pat
 def test_tower_stands_on_the_default_scene(default_taught: Path, tmp_path: Path) -> None:
     db = copy_store(default_taught, tmp_path / "cell.db")
     _assert_tower(_build(db, None, 3), 3)
-
-
-# Scenes of `cell bench tasks` (tools/bench/scenes/tower): dice at other positions and
-# yaws, cameras 30-90° apart, noise 0.1-0.3 px. One runs in the suite, the cameras closest
-# (a, 30°), with its own calibration; `cell bench tasks` builds the tower on all of them.
-# b (60°) and c (90°) are left out to keep the suite short (each about 2 minutes here).
-BENCH_SCENES = Path(__file__).parents[2] / "tools" / "bench" / "scenes" / "tower"
-SUITE_SCENES = ["a_30deg_0p2px"]
-
-
-def _scene(name: str) -> dict[str, Any]:
-    raw: dict[str, Any] = yaml.safe_load((BENCH_SCENES / f"{name}.yaml").read_text("utf-8"))
-    return {"cameras": raw["cameras"], "world": {"objects": raw["objects"]}}
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("name", SUITE_SCENES)
-def test_tower_stands_on_another_scene(name: str, tmp_path: Path) -> None:
-    scene = _scene(name)
-    db = tmp_path / "cell.db"
-
-    async def go(rt: CellRuntime) -> dict[str, Any]:
-        rec = await rt.wait_job(rt.start_calibration().id)
-        assert rec.state == "succeeded", rec.error
-        truth = world(rt).truth()
-        taught = sorted(n for n, d in truth["dice"].items() if d["grasp_joints_deg"])[0]
-        await teach_two_poses(rt, taught)
-        # two dice: the first goes onto the taught place, the second onto a die found
-        # in the images; `cell bench tasks` stacks three
-        job = await _job(rt, "dice_tower", {"count": 2})
-        return {"job": job, "truth": world(rt).truth()}
-
-    _assert_tower(run(go, db, scene), 2)
 
 
 FAR: dict[str, Any] = {
