@@ -4,11 +4,18 @@ One calibration per test session: the test movements take ~20 s of simulated tim
 runtime, task and API tests share one calibrated store and each copies it. The tests whose
 assertions do not depend on the image's resolution share a second one, made with the
 cameras at 320×240 (``small_db``: a third of the rendering, which is most of a test's time).
+
+``make test`` runs the suite in two passes, the tests marked ``serial`` (those that depend
+on the wall clock) on their own after the others on two processes (pytest-xdist); both
+passes and both processes share each calibration (``CELL_TEST_SHARED``, :func:`_shared`).
 """
 
 from __future__ import annotations
 
+import fcntl
+import os
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -46,17 +53,42 @@ def _calibrated(db: Path, cameras: list[dict[str, Any]] | None) -> Path:
     return db
 
 
+def _shared(
+    tmp_path_factory: pytest.TempPathFactory, name: str, make: Callable[[Path], Path]
+) -> Path:
+    """``make(dir / name / "cell.db")``, made once for all the processes of this run: under
+    ``CELL_TEST_SHARED`` when set (``make test``'s two passes), else beside the pytest-xdist
+    workers' own temporary directories, else in this session's. The first process to ask
+    makes it under a lock; the others wait for it and use what it made. The tests use
+    copies (``db``, ``small_db``, ``copy_store``), never the store itself."""
+    if os.environ.get("CELL_TEST_SHARED"):
+        root = Path(os.environ["CELL_TEST_SHARED"])
+    elif os.environ.get("PYTEST_XDIST_WORKER"):
+        root = tmp_path_factory.getbasetemp().parent
+    else:
+        root = tmp_path_factory.getbasetemp()
+    where = root / name
+    with open(root / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (where / "done").exists():
+            shutil.rmtree(where, ignore_errors=True)  # an earlier try that failed
+            where.mkdir(parents=True)
+            make(where / "cell.db")
+            (where / "done").touch()
+    return where / "cell.db"
+
+
 @pytest.fixture(scope="session")
 def calibrated_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A store holding one calibration at home and a taught target 'a'."""
-    return _calibrated(tmp_path_factory.mktemp("cal") / "cell.db", None)
+    return _shared(tmp_path_factory, "cal", lambda db: _calibrated(db, None))
 
 
 @pytest.fixture(scope="session")
 def small_calibrated_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """:func:`calibrated_db` with the cameras at 320×240 (``simcell.SMALL_CAMERAS``): run
     its copies with those cameras."""
-    return _calibrated(tmp_path_factory.mktemp("cal-small") / "cell.db", SMALL_CAMERAS)
+    return _shared(tmp_path_factory, "cal-small", lambda db: _calibrated(db, SMALL_CAMERAS))
 
 
 @pytest.fixture
