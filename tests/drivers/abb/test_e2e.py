@@ -102,6 +102,7 @@ def srv(emulator: EmulatorThread, tmp_path_factory: pytest.TempPathFactory) -> I
                 "mode": "forward",
                 "frames": 2,
                 "teach_frames": 5,
+                "teach_noise_px": None,  # five frames, not up to 10 s of them at 8 Hz
                 "accuracy_px": 0.2,  # the tracker on a quarter of the pixels
             },
             "store": {"path": str(tmp / "cell.db")},
