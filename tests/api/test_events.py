@@ -41,7 +41,15 @@ def parse_sse(text: str) -> list[dict[str, Any]]:
     return events
 
 
-def _listen(srv: Server, seconds: float, out: list[str], ready: threading.Event) -> None:
+def _listen(
+    srv: Server,
+    seconds: float,
+    out: list[str],
+    ready: threading.Event,
+    until: Callable[[list[dict[str, Any]]], bool] = lambda _: False,
+) -> None:
+    """Read the stream into ``out`` until it ends after ``seconds`` or, sooner, the events
+    read so far satisfy ``until``."""
     with srv.client.stream("GET", "/events", params={"timeout_s": seconds}, headers=AUTH) as resp:
         assert resp.status_code == 200
         assert resp.headers["content-type"].startswith("text/event-stream")
@@ -49,12 +57,28 @@ def _listen(srv: Server, seconds: float, out: list[str], ready: threading.Event)
             if chunk.startswith("retry:"):
                 ready.set()
             out.append(chunk)
+            whole = "".join(out).rpartition("\n\n")[0]  # the events read to their end
+            if until(parse_sse(whole)):
+                return
+
+
+def _job_over_and_idle(events: list[dict[str, Any]]) -> bool:
+    """A job has ended and the cell has gone back to idle from running it."""
+    return any(
+        e["event"] == "job" and e["data"].get("state") == "succeeded" for e in events
+    ) and any(
+        e["event"] == "state"
+        and (e["data"]["source"], e["data"]["target"]) == ("running_task", "idle")
+        for e in events
+    )
 
 
 def test_state_changes_and_job_progress_arrive_as_events(srv: Server) -> None:
     chunks: list[str] = []
     ready = threading.Event()
-    t = threading.Thread(target=_listen, args=(srv, 8.0, chunks, ready))
+    # the stream is read until the job below has ended and the cell is idle again (at most
+    # 8 s: the server ends it then)
+    t = threading.Thread(target=_listen, args=(srv, 8.0, chunks, ready, _job_over_and_idle))
     t.start()
     assert ready.wait(10)
     assert srv.post("/stop", json={"reason": "events test"}).status_code == 200
