@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -762,12 +763,21 @@ def test_cli_snapshot_writes_one_png_per_camera(tmp_path: Path) -> None:
     assert out.returncode == 2 and "looks away from the robot" in out.stderr
 
 
-def test_bench_sim_is_registered_and_prints_figures(capsys: pytest.CaptureFixture[str]) -> None:
+def test_bench_sim_is_registered_and_prints_figures(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     from tools.bench import BENCHMARKS
 
     assert BENCHMARKS["sim"] == "tools.sim:bench_sim"
     from tools import sim as tools
 
+    # the figures, each from fewer renders than the benchmark's (its numbers are not checked)
+    monkeypatch.setattr(
+        tools, "_renders_per_s", partial(tools._renders_per_s, batches=1, per_batch=10)
+    )
+    monkeypatch.setattr(
+        tools, "_frame_split_ms", partial(tools._frame_split_ms, poses=3, repeats=2)
+    )
     figures = tools.bench_sim()
     split = {
         f"{k}_ms_{res}"
