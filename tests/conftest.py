@@ -24,7 +24,7 @@ import pytest
 from hypothesis import settings
 
 from cell.runtime.coordinator import CellRuntime
-from tests.cell.runtime.simcell import SMALL_CAMERAS, run, truth
+from tests.cell.runtime.simcell import RENDER_WORKERS, SMALL_CAMERAS, run, truth
 from tools.bench.runtime import TEACH_DELTA_DEG
 
 # Speed is measured by benchmarks, not by hypothesis's per-example deadline, which flakes
@@ -48,7 +48,7 @@ def _calibrated(db: Path, cameras: list[dict[str, Any]] | None) -> Path:
         await rt.jog(delta_deg=[-x for x in TEACH_DELTA_DEG])
         return {"pose": seen["tool_pose"].tolist(), "result": rec.result}
 
-    out = run(calibrate, db, cameras, render_workers=True)
+    out = run(calibrate, db, cameras, render_workers=RENDER_WORKERS)
     (db.parent / "target_pose.npy").write_bytes(np.asarray(out["pose"]).tobytes())
     return db
 

@@ -16,6 +16,7 @@ import numpy as np
 from cell.config import parse_config
 from cell.runtime.coordinator import CellRuntime, build_runtime
 from drivers.sim import model
+from tests.cell.runtime.simcell import RENDER_WORKERS
 
 # Moves settle on 1 s of still frames (the default is 3 s): the tower has ~20 moves.
 CONTROL: dict[str, Any] = {"settle_s": 1.0, "timeout_s": 20.0}
@@ -57,7 +58,8 @@ def run(
         raw.update(scene or {})
         raw.setdefault("cameras", DEFAULT_CAMERAS_15HZ)
         # the cameras render side by side in worker processes: the same images, sooner
-        raw.setdefault("robot", {"render_workers": True})
+        # (where a core is free for them: simcell.RENDER_WORKERS)
+        raw.setdefault("robot", {"render_workers": RENDER_WORKERS})
         cell = build_runtime(parse_config(raw))
         rt = cell.runtime
         _WORLDS[rt] = cell.world

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import os
 import weakref
 from collections.abc import Awaitable, Callable
 from pathlib import Path
@@ -41,6 +42,14 @@ def config(
         raw["control"] = control
     return parse_config(raw)
 
+
+# Whether the long runs render their cameras side by side in worker processes
+# (``robot.render_workers``): only where a core is free for them, not in a pytest-xdist
+# worker (``make test``), which already shares the two cores with another. There they
+# would gain nothing, and a frame waiting behind four busy processes, and whatever else
+# loads the machine, comes closer to the worker's hang timeout (10 s: a calibration failed
+# so once, MARKER_NOT_VISIBLE). Rendered in the test's process, the images are the same.
+RENDER_WORKERS: bool = "PYTEST_XDIST_WORKER" not in os.environ
 
 _WORLDS: weakref.WeakKeyDictionary[CellRuntime, Any] = weakref.WeakKeyDictionary()
 

@@ -22,6 +22,7 @@ from cell.core.states import State
 from cell.runtime.coordinator import CellRuntime
 from cell.runtime.store import Store
 from tests.cell.runtime.simcell import (
+    RENDER_WORKERS,
     SMALL_CAMERAS,
     run,
     target_pose,
@@ -61,7 +62,7 @@ def test_move_converges_to_taught_target(db: Path, calibrated_db: Path) -> None:
         assert rt.state is State.IDLE
         return rec.result or {}, truth(rt)["tool_pose"]
 
-    result, pose = run(move, db, render_workers=True)
+    result, pose = run(move, db, render_workers=RENDER_WORKERS)
     _assert_on_target(result, pose, calibrated_db)
 
 
@@ -324,7 +325,7 @@ def test_a_taught_target_survives_a_recalibration_elsewhere(db: Path, calibrated
         assert rec.state == "succeeded", rec.error
         return rec.result or {}, truth(rt)["tool_pose"]
 
-    result, pose = run(scenario, db, render_workers=True)
+    result, pose = run(scenario, db, render_workers=RENDER_WORKERS)
     _assert_on_target(result, pose, calibrated_db)
 
 

@@ -12,18 +12,34 @@ import asyncio
 import shutil
 from pathlib import Path
 
+import yaml
+
+from tests.cell.runtime.simcell import RENDER_WORKERS
 from tools.bench.noisy import SCENES, move, predicted_deg, prepare
 
 SCENE = SCENES / "noisy_60deg_2p8m.yaml"
 
 
+def _scene(tmp: Path) -> Path:
+    """The scene; with its cameras rendered in this process where simcell.RENDER_WORKERS
+    says no core is free for worker processes (the bench renders them side by side)."""
+    if RENDER_WORKERS:
+        return SCENE
+    raw = yaml.safe_load(SCENE.read_text(encoding="utf-8"))
+    raw["robot"] = {**raw.get("robot", {}), "render_workers": False}
+    path = tmp / SCENE.name
+    path.write_text(yaml.safe_dump(raw), encoding="utf-8")
+    return path
+
+
 def test_a_move_on_a_noisy_scene_succeeds_on_the_taught_pose(tmp_path: Path) -> None:
+    scene = _scene(tmp_path)
     db = tmp_path / "cell.db"
-    prep = asyncio.run(prepare(SCENE, db))
+    prep = asyncio.run(prepare(scene, db))
     assert "error" not in prep, prep
     copy = tmp_path / "move.db"
     shutil.copy(db, copy)
-    res = asyncio.run(move(SCENE, copy, prep["taught"]))
+    res = asyncio.run(move(scene, copy, prep["taught"]))
     assert res["state"] == "succeeded", res
     assert res["settle_s"] is not None and res["settle_s"] < 2.0 * res["settle_setting_s"]
     assert res["tool_mm"] < 1.0

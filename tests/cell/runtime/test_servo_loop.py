@@ -19,7 +19,14 @@ from cell.core.arrival import SettleWindow, pose_covariance, systematic_floor
 from cell.core.errors import MoveFault, MoveTimeout
 from cell.runtime.coordinator import CellRuntime
 from cell.runtime.servo_loop import Goal, ServoLoop, ServoRequest, ServoResult
-from tests.cell.runtime.simcell import SMALL_CAMERAS, config, run, wait_ticks, world
+from tests.cell.runtime.simcell import (
+    RENDER_WORKERS,
+    SMALL_CAMERAS,
+    config,
+    run,
+    wait_ticks,
+    world,
+)
 
 
 async def _request(rt: CellRuntime, goal: Goal, duration_s: float = 1.0) -> ServoRequest:
@@ -51,7 +58,7 @@ def test_a_move_to_where_the_marker_is_settles_after_the_window(db: Path) -> Non
         q1 = (await rt.robot.state()).q.copy()
         return res, dict(req.progress), float(np.max(np.abs(q1 - q0)))
 
-    res, progress, moved = run(scenario, db, render_workers=True)
+    res, progress, moved = run(scenario, db, render_workers=RENDER_WORKERS)
     h = 1.0 / 50.0
     settle_ticks = round(config(db).control.settle_s / h)
     # The window opens at the trajectory's end and must span settle_s before arrival.

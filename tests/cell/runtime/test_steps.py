@@ -13,7 +13,7 @@ from cell.core.errors import ConfigError, NotCalibrated, RequestInvalid, TargetU
 from cell.runtime.coordinator import CellRuntime
 from cell.runtime.pipeline import Measurement
 from cell.runtime.steps import MoveStep, ReleaseStep, Via, check_ready, check_steps, parse_steps
-from tests.cell.runtime.simcell import run
+from tests.cell.runtime.simcell import RENDER_WORKERS, run
 
 
 def test_unknown_or_no_steps_are_refused_before_the_job() -> None:
@@ -115,7 +115,7 @@ def test_a_steps_job_passes_through_its_via_point_and_reports_each_steps_result(
         return {"result": rec.result, "seen": seen, "b": rt.store.get_target("b")}
 
     # a shorter settle than the default, and the cameras rendered side by side: quicker
-    out = run(scenario, db, render_workers=True, settle_s=1.0)
+    out = run(scenario, db, render_workers=RENDER_WORKERS, settle_s=1.0)
     steps = out["result"]["steps"]
     assert len(steps) == 6
     assert steps[0]["joints_deg"][5] == pytest.approx(-5.0, abs=0.05)
