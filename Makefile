@@ -12,8 +12,17 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[dev]"
 	touch $(STAMP)
 
+# Two passes: the tests that do not depend on the wall clock on two processes (pytest-xdist,
+# a test file to a process: its module fixtures are made once), then those marked serial
+# (real-time cells, deadlines, latency, sockets, the soak) on their own, so that no other
+# test's load runs beside them. Both share the session's calibrations (CELL_TEST_SHARED);
+# both run to the end, and the target fails if either failed. `pytest -q` runs them all in
+# one process.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	@shared=$$(mktemp -d) && trap 'rm -rf "$$shared"' EXIT && rc=0 && \
+	CELL_TEST_SHARED=$$shared $(BIN)/python -m pytest -q -m "not serial" -n 2 --dist loadfile || rc=1; \
+	CELL_TEST_SHARED=$$shared $(BIN)/python -m pytest -q -m serial || rc=1; \
+	exit $$rc
 
 demo: $(STAMP)
 	$(BIN)/cell demo

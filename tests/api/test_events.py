@@ -14,6 +14,8 @@ from api.events import STREAM_QUEUE, event_stream, format_dropped
 from cell.runtime.events import EventBus
 from tests.api.conftest import AUTH, Server
 
+pytestmark = pytest.mark.serial  # event streams with timeouts on the wall clock
+
 
 @pytest.fixture(scope="module")
 def srv(server_factory: Callable[..., Server]) -> Server:

@@ -12,6 +12,8 @@ from cell.config import parse_config
 from tests.api.conftest import Server, cell_config, error_of, start_server
 from tools.cameras import record
 
+pytestmark = pytest.mark.serial  # recordings replayed on the wall clock
+
 FRAMES = 15  # 0.5 s at 30 Hz
 
 

@@ -18,6 +18,8 @@ from cell.core.types import Frame
 from drivers.camera.config import GIGE_UNSUPPORTED, OpenCVCameraConfig
 from drivers.camera.opencv import OpenCVCamera
 
+pytestmark = pytest.mark.serial  # the camera's reader thread, with deadlines on the wall clock
+
 N_FRAMES = 24
 
 

@@ -28,6 +28,8 @@ from drivers.camera.recording import Recording
 from tools.bench.recording import codec_errors
 from tools.cameras import record
 
+pytestmark = pytest.mark.serial  # recordings replayed on the wall clock
+
 ROOT = Path(__file__).resolve().parents[2]
 SECONDS = 1.5
 WIGGLE_DEG = 3.0

@@ -23,6 +23,8 @@ from cell.core.errors import DriverUnavailable
 from drivers.sim import SimCell, inverse_kinematics, parse_scene
 from drivers.sim.timing import DT
 
+pytestmark = pytest.mark.serial  # realtime pacing: render workers on the wall clock
+
 ROOT = Path(__file__).resolve().parents[2]
 
 

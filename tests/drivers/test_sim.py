@@ -573,6 +573,7 @@ def test_camera_capture_gives_frames_on_the_cell_clock(cell: SimCell) -> None:
     assert f1.image.shape == (480, 640, 3) and f1.image.dtype == np.uint8
 
 
+@pytest.mark.serial  # paced to the wall clock
 def test_realtime_pacing_follows_the_wall_clock() -> None:
     scene = parse_scene({"cameras": [{**LEFT, "rate_hz": 20, "resolution": [160, 120]}]})
     with SimCell(scene, pacing="realtime") as c:

@@ -9,9 +9,13 @@ import os
 import signal
 import time
 
+import pytest
+
 from tests.api.conftest import error_of
 from tests.faults.conftest import WallCell
 from tests.faults.test_stop import start_move
+
+pytestmark = pytest.mark.serial  # the wall-time cell (faults/conftest.py), stalled
 
 # Allowed beyond stale_ms + one tick: a late tick and the stop's own latency on the shared
 # 2-core machine (the measured figure is printed).

@@ -16,7 +16,10 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import pytest
 import yaml
+
+pytestmark = pytest.mark.serial  # cell serve killed mid-move on the wall clock
 
 ENV = {k: v for k, v in os.environ.items() if k != "CELL_API_TOKEN"}
 

@@ -16,6 +16,8 @@ from cell.config import parse_config
 from tests.api.conftest import Server, error_of, start_server
 from tests.drivers.abb.test_e2e import EmulatorThread
 
+pytestmark = pytest.mark.serial  # the emulated IRC5 over loopback sockets, on the wall clock
+
 
 @pytest.fixture
 def abb(tmp_path: Path) -> Iterator[tuple[Server, EmulatorThread]]:

@@ -11,7 +11,11 @@ from __future__ import annotations
 import statistics
 import time
 
+import pytest
+
 from tests.faults.conftest import WallCell
+
+pytestmark = pytest.mark.serial  # the wall-time cell (faults/conftest.py): stop latency
 
 _MOVES = 3  # stops measured
 

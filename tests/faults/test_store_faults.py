@@ -14,7 +14,11 @@ import textwrap
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 from tests.api.conftest import cell_config, error_of, start_server
+
+pytestmark = pytest.mark.serial  # a lock held against the store's busy timeout, on the wall clock
 
 _CHILD = textwrap.dedent(
     """

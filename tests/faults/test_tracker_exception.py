@@ -7,7 +7,11 @@ import threading
 import time
 from typing import Any
 
+import pytest
+
 from tests.faults.conftest import WallCell
+
+pytestmark = pytest.mark.serial  # the wall-time cell (faults/conftest.py)
 
 _FAILURES = 5
 

@@ -7,6 +7,8 @@ import pytest
 from tools.bench import BENCHMARKS
 from tools.bench.abb import bench_abb
 
+pytestmark = pytest.mark.serial  # the link benchmarks measure latency
+
 
 def test_the_egm_benchmark_runs_the_loop_and_its_baseline(
     capsys: pytest.CaptureFixture[str],

@@ -11,6 +11,8 @@ import pytest
 
 from cell.runtime.clock import DedicatedWallClock, VirtualClock, WallClock
 
+pytestmark = pytest.mark.serial  # the wall clock's deadlines
+
 
 @pytest.mark.parametrize("cls", [WallClock, DedicatedWallClock])
 def test_a_wall_clock_never_wakes_before_its_deadline(cls: type[WallClock]) -> None:

@@ -10,6 +10,8 @@ import pytest
 
 from cell.runtime.rtthread import LoopThread
 
+pytestmark = pytest.mark.serial  # the loop thread's scheduling priority
+
 
 def test_coroutines_run_on_the_loop_thread_and_report_its_priority() -> None:
     lt = LoopThread(name="test-loop")

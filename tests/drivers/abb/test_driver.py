@@ -20,6 +20,8 @@ from drivers.abb.driver import AbbRobot
 from drivers.abb.emulator import AbbControllerEmulator
 from drivers.sim.model import IRB2000
 
+pytestmark = pytest.mark.serial  # the emulated IRC5 over loopback sockets, with timeouts
+
 T = TypeVar("T")
 HOME = IRB2000.home
 

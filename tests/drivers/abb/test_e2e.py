@@ -29,6 +29,8 @@ from drivers.sim.model import forward_kinematics
 from tests.api.conftest import Server, error_of, start_server
 from tests.api.test_flow import pose_error
 
+pytestmark = pytest.mark.serial  # the emulated IRC5 over loopback sockets, on the wall clock
+
 ROOT = Path(__file__).resolve().parents[3]
 TEACH_DELTA = [3.0, 2.0, -2.0, 0.0, 2.0, 4.0]
 

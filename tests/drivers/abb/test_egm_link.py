@@ -39,6 +39,8 @@ from drivers.abb.egm_emulator import AttributeArm, EgmRobotEmulator, EmulatedArm
 from drivers.abb.egm_link import EgmLink, EgmLinkProcess
 from drivers.sim.model import IRB2000
 
+pytestmark = pytest.mark.serial  # EGM's UDP link: rates and timeouts on the wall clock
+
 T = TypeVar("T")
 
 

@@ -16,6 +16,8 @@ from cell.runtime.store import Store
 from drivers.abb.driver import AbbRobot
 from drivers.abb.emulator import AbbControllerEmulator
 
+pytestmark = pytest.mark.serial  # the robot link's state on the wall clock
+
 
 def test_reset_leaves_link_lost_only_after_reconnection() -> None:
     async def body() -> None:
