@@ -13,14 +13,15 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 # Two passes: the tests that do not depend on the wall clock on two processes (pytest-xdist,
-# a test file to a process: its module fixtures are made once), then those marked serial
-# (real-time cells, deadlines, latency, sockets, the soak) on their own, so that no other
+# a test file to a process: its module fixtures are made once; files with a test marked slow
+# first, tests/conftest.py), then those marked serial
+# (real-time cells, deadlines, latency, loopback sockets) on their own, so that no other
 # test's load runs beside them. Both share the session's calibrations (CELL_TEST_SHARED);
 # both run to the end, and the target fails if either failed. `pytest -q` runs them all in
 # one process.
 test: $(STAMP)
 	@shared=$$(mktemp -d) && trap 'rm -rf "$$shared"' EXIT && rc=0 && \
-	CELL_TEST_SHARED=$$shared $(BIN)/python -m pytest -q -m "not serial" -n 2 --dist loadfile || rc=1; \
+	CELL_TEST_SHARED=$$shared $(BIN)/python -m pytest -q -m "not serial" -n 2 --dist loadfile --no-loadscope-reorder || rc=1; \
 	CELL_TEST_SHARED=$$shared $(BIN)/python -m pytest -q -m serial || rc=1; \
 	exit $$rc
 

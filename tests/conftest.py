@@ -33,6 +33,16 @@ settings.register_profile("cell", deadline=None)
 settings.load_profile("cell")
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """In a pytest-xdist worker (``make test``), the test files that hold a test marked
+    ``slow`` first (a stable sort, the same in every worker): the workers are handed whole
+    files in this order (``--dist loadfile --no-loadscope-reorder``), so the longest files
+    start first instead of last, beside an idle worker. Other runs keep the usual order."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        slow = {item.path for item in items if item.get_closest_marker("slow")}
+        items.sort(key=lambda item: item.path not in slow)
+
+
 def _calibrated(db: Path, cameras: list[dict[str, Any]] | None) -> Path:
     """Calibrate the built-in cell (with ``cameras``, if given) at home into ``db``, and
     teach target 'a' ``TEACH_DELTA_DEG`` away, the arm back home; the taught tool pose is

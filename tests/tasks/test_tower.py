@@ -86,6 +86,7 @@ def test_pick_place_puts_the_taught_die_on_the_pad(default_taught: Path, tmp_pat
     assert tower(out["truth"])[0][0] == "dice1"
 
 
+@pytest.mark.slow
 def test_tower_stands_on_the_default_scene(default_taught: Path, tmp_path: Path) -> None:
     db = copy_store(default_taught, tmp_path / "cell.db")
     _assert_tower(_build(db, None, 3), 3)

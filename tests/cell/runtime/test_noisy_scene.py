@@ -12,6 +12,7 @@ import asyncio
 import shutil
 from pathlib import Path
 
+import pytest
 import yaml
 
 from tests.cell.runtime.simcell import RENDER_WORKERS
@@ -32,6 +33,7 @@ def _scene(tmp: Path) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_a_move_on_a_noisy_scene_succeeds_on_the_taught_pose(tmp_path: Path) -> None:
     scene = _scene(tmp_path)
     db = tmp_path / "cell.db"
