@@ -29,6 +29,8 @@ from drivers.sim.model import forward_kinematics
 from tests.api.conftest import Server, error_of, start_server
 from tests.api.test_flow import pose_error
 
+pytestmark = pytest.mark.serial  # the emulated IRC5 over loopback sockets, on the wall clock
+
 ROOT = Path(__file__).resolve().parents[3]
 TEACH_DELTA = [3.0, 2.0, -2.0, 0.0, 2.0, 4.0]
 
@@ -102,6 +104,7 @@ def srv(emulator: EmulatorThread, tmp_path_factory: pytest.TempPathFactory) -> I
                 "mode": "forward",
                 "frames": 2,
                 "teach_frames": 5,
+                "teach_noise_px": None,  # five frames, not up to 10 s of them at 8 Hz
                 "accuracy_px": 0.2,  # the tracker on a quarter of the pixels
             },
             "store": {"path": str(tmp / "cell.db")},
