@@ -271,7 +271,9 @@ class Mailbox:
             self._cond.notify_all()
 
 
-def best_lead(delays: FloatArray, tick_s: float, margin_s: float = 0.0005) -> float:
+def best_lead(
+    delays: FloatArray, tick_s: float, margin_s: float = 0.0005, max_wait_s: float = math.inf
+) -> float:
     """The exposure lead (s) that gets frames tracked soonest before a tick, on average.
 
     A frame exposed ``lead`` before a tick of the grid ``k * tick_s`` and tracked ``d``
@@ -291,6 +293,13 @@ def best_lead(delays: FloatArray, tick_s: float, margin_s: float = 0.0005) -> fl
     would lose the phase of a delay longer than that. Delays spread over more than a
     period leave every phase about equally good.
 
+    ``max_wait_s`` bounds the wait of the median frame (s): among the phases that keep it
+    at most that long (at least the one that puts it ``margin_s`` before its tick), the
+    least mean wait. Without the bound, tracking times with a long tail (a busy 2-core
+    machine: p99 6–8 ms for a 1 ms tracker) put every frame about 5 ms before its tick to
+    save the slow ones a period, so the median waited that long and a frame that still
+    missed waited 15 ms.
+
     Returns the lead of that phase closest above the median delay (the frame's
     exposure-to-measurement allowance; every lead of one phase times frames alike).
 
@@ -304,7 +313,14 @@ def best_lead(delays: FloatArray, tick_s: float, margin_s: float = 0.0005) -> fl
     # is e − mean(p) + h·P(p > e), p the delays' phases.
     later = 1.0 - np.searchsorted(phase, phase, side="right") / phase.size
     mean_wait = phase - phase.mean() + tick_s * later
-    best = float(np.mod(phase[int(np.argmin(mean_wait))] + margin_s, tick_s))
+    # the median frame's wait at each candidate (its phase plus the margin)
+    median_wait = np.mod(phase - math.fmod(float(np.median(d)), tick_s) + 1e-12, tick_s)
+    bounded = median_wait + margin_s <= max(max_wait_s, margin_s) + 1e-12
+    # (an even count's median lies between two delays: none may be near enough)
+    pick = np.argmin(np.where(bounded, mean_wait, np.inf)) if bounded.any() else None
+    best = float(
+        np.mod(phase[int(np.argmin(median_wait) if pick is None else pick)] + margin_s, tick_s)
+    )
     return best + tick_s * math.ceil((float(np.median(d)) - best) / tick_s - 1e-9)
 
 
@@ -330,6 +346,8 @@ class TickAlignedTrigger:
         lead_s: the initial exposure-to-measurement time (s), until frames are observed.
         margin_s: how long before its tick a frame is meant to be tracked (s).
         window: how many recent frames the lead is chosen from.
+        max_wait_s: the longest the median frame may wait for its tick (s): a frame late
+            by more misses it and waits a period more, not every frame this long.
     """
 
     def __init__(
@@ -340,6 +358,7 @@ class TickAlignedTrigger:
         lead_s: float = 0.02,
         margin_s: float = 0.0005,
         window: int = 60,
+        max_wait_s: float = 0.003,
     ) -> None:
         if rate_hz <= 0 or tick_s <= 0:
             raise ValueError("rate_hz and tick_s must be positive")
@@ -347,6 +366,7 @@ class TickAlignedTrigger:
         self.tick_s = tick_s
         self.phase_s = phase_s
         self.margin_s = margin_s
+        self.max_wait_s = max_wait_s
         self._lead = lead_s
         self._observed: collections.deque[float] = collections.deque(maxlen=window)
         self._lock = threading.Lock()  # the tracker thread observes, the capture thread reads
@@ -358,7 +378,9 @@ class TickAlignedTrigger:
         frames, once 10 are observed)."""
         with self._lock:
             seen = np.array(self._observed) if len(self._observed) >= 10 else None
-        return self._lead if seen is None else best_lead(seen, self.tick_s, self.margin_s)
+        if seen is None:
+            return self._lead
+        return best_lead(seen, self.tick_s, self.margin_s, self.max_wait_s)
 
     def observe(self, seconds: float) -> None:
         """Record one frame's time from exposure to tracked measurement (s)."""

@@ -125,6 +125,45 @@ def test_best_lead_minimises_the_mean_wait(tick: float, delays: list[float], mar
     assert float(np.median(d)) - 1e-9 <= lead < float(np.median(d)) + tick + 1e-9
 
 
+@settings(max_examples=150, deadline=None)
+@given(
+    ticks,
+    st.lists(st.floats(0.0005, 0.06), min_size=1, max_size=80),
+    st.floats(0.0, 0.001),
+    st.floats(0.0, 0.01),
+)
+def test_best_lead_keeps_the_median_frames_wait_within_its_bound(
+    tick: float, delays: list[float], margin: float, max_wait: float
+) -> None:
+    """With ``max_wait_s`` the median frame waits no longer than that for its tick where
+    some observed frame's phase allows it, and the lead has the least mean wait of those
+    phases (brute force over every frame's phase)."""
+    d = np.array(delays)
+    lead = best_lead(d, tick, margin, max_wait)
+    med = float(np.median(d))
+
+    def median_wait(f: float) -> float:
+        return _mean_wait(np.array([med]), f, tick, margin)
+
+    allowed = [f for f in d + margin if median_wait(float(f)) <= max(max_wait, margin) + 1e-9]
+    if allowed:
+        assert median_wait(lead) <= max(max_wait, margin) + 1e-9
+        best = min(_mean_wait(d, float(f), tick, margin) for f in allowed)
+        assert _mean_wait(d, lead, tick, margin) <= best + 1e-9
+
+
+def test_a_bounded_lead_does_not_hold_every_frame_back_for_a_slow_tail() -> None:
+    """Exposure to tracked spread evenly over 6 ms at 100 Hz (a busy machine's tracking):
+    the mean wait alone puts the median frame 3.5 ms before its tick, so that every frame
+    makes it; bounded at 3 ms it waits no longer, and the slowest miss their tick."""
+    d = 0.025 + np.linspace(0.0005, 0.0065, 101)
+    free, bounded = best_lead(d, 0.01), best_lead(d, 0.01, max_wait_s=0.003)
+    med = np.array([float(np.median(d))])
+    assert _mean_wait(med, free, 0.01, 0.0005) > 0.0034
+    assert _mean_wait(med, bounded, 0.01, 0.0005) <= 0.003 + 1e-9
+    assert _mean_wait(d, bounded, 0.01, 0.0005) < 0.01
+
+
 def test_best_lead_refuses_no_delays() -> None:
     with pytest.raises(ValueError):
         best_lead(np.array([]), 0.01)
