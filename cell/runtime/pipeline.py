@@ -315,7 +315,7 @@ def best_lead(
     mean_wait = phase - phase.mean() + tick_s * later
     # the median frame's wait at each candidate (its phase plus the margin)
     median_wait = np.mod(phase - math.fmod(float(np.median(d)), tick_s) + 1e-12, tick_s)
-    bounded = median_wait + margin_s <= max(max_wait_s, margin_s) + 1e-12
+    bounded = median_wait + margin_s <= max(max_wait_s, margin_s) + 1e-9
     # (an even count's median lies between two delays: none may be near enough)
     pick = np.argmin(np.where(bounded, mean_wait, np.inf)) if bounded.any() else None
     best = float(
