@@ -316,11 +316,11 @@ def best_lead(
     # the median frame's wait at each candidate (its phase plus the margin)
     median_wait = np.mod(phase - math.fmod(float(np.median(d)), tick_s) + 1e-12, tick_s)
     bounded = median_wait + margin_s <= max(max_wait_s, margin_s) + 1e-9
-    # (an even count's median lies between two delays: none may be near enough)
-    pick = np.argmin(np.where(bounded, mean_wait, np.inf)) if bounded.any() else None
-    best = float(
-        np.mod(phase[int(np.argmin(median_wait) if pick is None else pick)] + margin_s, tick_s)
-    )
+    if bounded.any():
+        pick = int(np.argmin(np.where(bounded, mean_wait, np.inf)))
+    else:  # an even count's median lies between two delays: none may be near enough
+        pick = int(np.argmin(median_wait))
+    best = float(np.mod(phase[pick] + margin_s, tick_s))
     return best + tick_s * math.ceil((float(np.median(d)) - best) / tick_s - 1e-9)
 
 

@@ -1,11 +1,12 @@
 """The simulated cameras: pybullet's TinyRenderer over a pre-rendered static layer.
 
-Each camera's static layer (room, table, pedestal) is drawn once, when the world is built
-(:func:`build_scene`), then hidden from the renderer. A frame draws only the moving bodies
-(arm, marker decals, dice), and only inside the image window their bounding boxes project
-to, then lays them over the static layer pixel by pixel by depth: the same picture as
-drawing everything, at a fraction of the cost. Each marker dot's neighbourhood is supersampled
-(``antialias``) because a real sensor integrates light over each pixel's area.
+Each camera's static layer (room, table, pedestal, base housing) is drawn once, when the
+world is built (:func:`build_scene`), then hidden from the renderer. A frame draws only the
+moving bodies (arm, marker decals, dice), and only inside the image window their bounding
+boxes project to, then lays them over the static layer pixel by pixel by depth: the same
+picture as drawing everything, at a fraction of the cost. Each marker dot's neighbourhood
+is supersampled (``antialias``) because a real sensor integrates light over each pixel's
+area.
 
 The :class:`Renderer` is not locked: its world (:class:`~drivers.sim.world.SimCell`)
 calls it under the world's lock, a render worker from its only thread.
@@ -260,15 +261,7 @@ class Renderer:
         pc = pin.to_camera(self._moving_points())
         if (pc[:, 2] <= pin.near).any():
             return 0, 0, pin.width, pin.height
-        uv = pin.focal_px * pc[:, :2] / pc[:, 2:] + np.array([pin.cx, pin.cy])
-        # 2 px margin: the renderer's pixel grid sits up to a pixel from OpenCV's
-        x0 = max(int(np.floor(uv[:, 0].min())) - 2, 0)
-        y0 = max(int(np.floor(uv[:, 1].min())) - 2, 0)
-        x1 = min(int(np.ceil(uv[:, 0].max())) + 3, pin.width)
-        y1 = min(int(np.ceil(uv[:, 1].max())) + 3, pin.height)
-        if x1 <= x0 or y1 <= y0:
-            return None
-        return x0, y0, x1, y1
+        return _pixel_window(pin, pc)
 
     def dot_windows(self, cam: CameraState) -> list[tuple[int, int, int, int]]:
         """Each marker dot's image window (x0, y0, x1, y1), px, end-exclusive, as placed for
@@ -283,13 +276,11 @@ class Renderer:
             pc = pin.to_camera(c + r * (2.0 * _BOX_CORNERS - 1.0))
             if (pc[:, 2] <= pin.near).any():
                 return []
-            uv = pin.focal_px * pc[:, :2] / pc[:, 2:] + np.array([pin.cx, pin.cy])
-            x0 = max(int(np.floor(uv[:, 0].min())) - 2, 0)
-            y0 = max(int(np.floor(uv[:, 1].min())) - 2, 0)
-            x1 = min(int(np.ceil(uv[:, 0].max())) + 3, pin.width)
-            y1 = min(int(np.ceil(uv[:, 1].max())) + 3, pin.height)
-            if x1 - x0 >= 2 and y1 - y0 >= 2 and (x1 - x0) * (y1 - y0) <= 40000:
-                out.append((x0, y0, x1, y1))
+            win = _pixel_window(pin, pc)
+            if win is not None:
+                x0, y0, x1, y1 = win
+                if x1 - x0 >= 2 and y1 - y0 >= 2 and (x1 - x0) * (y1 - y0) <= 40000:
+                    out.append(win)
         return out
 
     def dot_patches(self, cam: CameraState) -> list[tuple[int, int, Image]]:
@@ -376,6 +367,21 @@ class Renderer:
                 obj.body, v[:3].tolist(), v[3:].tolist(), physicsClientId=cid
             )
         w.marker.state = "dirty"
+
+
+def _pixel_window(pin: PinholeCamera, pc: FloatArray) -> tuple[int, int, int, int] | None:
+    """The image window (x0, y0, x1, y1), px, end-exclusive, that holds the projections of
+    the camera-frame points ``pc`` (N×3, m, all in front of the camera), 2 px wider each
+    way (the renderer's pixel grid sits up to a pixel from OpenCV's) and clipped to the
+    image; None when that leaves nothing."""
+    uv = pin.focal_px * pc[:, :2] / pc[:, 2:] + np.array([pin.cx, pin.cy])
+    x0 = max(int(np.floor(uv[:, 0].min())) - 2, 0)
+    y0 = max(int(np.floor(uv[:, 1].min())) - 2, 0)
+    x1 = min(int(np.ceil(uv[:, 0].max())) + 3, pin.width)
+    y1 = min(int(np.ceil(uv[:, 1].max())) + 3, pin.height)
+    if x1 <= x0 or y1 <= y0:
+        return None
+    return x0, y0, x1, y1
 
 
 def compose(cam: CameraState, drawn: MovingLayer, out: Image | None = None) -> Image:

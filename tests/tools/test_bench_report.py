@@ -142,3 +142,8 @@ def test_a_bench_knob_that_is_not_a_number_is_named_with_its_value(
     assert bench.env_number("CELL_BENCH_SECONDS", 5.0) == 5.0
     monkeypatch.delenv("CELL_BENCH_SETTLE")
     assert bench.env_numbers("CELL_BENCH_SETTLE", "") == []
+    from tools.bench.runtime import _resolutions
+
+    assert _resolutions(" 640x480, 320X240 ") == [(640, 480), (320, 240)]
+    with pytest.raises(bench.BenchSettingError, match=r"'640x48o' is not a size"):
+        _resolutions("640x48o")

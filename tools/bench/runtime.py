@@ -199,6 +199,20 @@ async def realtime_run(
         await rt.close()
 
 
+def _resolutions(raw: str) -> list[tuple[int, int]]:
+    """``CELL_BENCH_RESOLUTIONS``' comma-separated WxH sizes; raises ``BenchSettingError``
+    naming the knob for anything else."""
+    out = []
+    for part in (p.strip().lower() for p in raw.split(",") if p.strip()):
+        w, _, h = part.partition("x")
+        if not (w.isdigit() and h.isdigit() and 16 <= int(w) <= 4096 and 16 <= int(h) <= 4096):
+            raise BenchSettingError(
+                f"CELL_BENCH_RESOLUTIONS={raw!r}: {part!r} is not a size such as 640x480"
+            )
+        out.append((int(w), int(h)))
+    return out
+
+
 def _fmt(x: Any, unit: str = "", digits: int = 3) -> str:
     return "n/a" if x is None else f"{x:.{digits}g}{unit}"
 
@@ -238,7 +252,14 @@ def bench_runtime(quick: bool = False) -> dict[str, Any]:
     clock (:func:`bare_sleep_loop`). ``quick``: 5 s runs (unless ``CELL_BENCH_SECONDS``
     says otherwise), 640×480 only, no single-camera precision runs.
     """
+    # every knob read before the first run, so that a typo stops the bench at once
     seconds = env_number("CELL_BENCH_SECONDS", 5.0 if quick else 60.0)
+    delay_ms = env_number("CELL_BENCH_DELAY_MS", 0.0)
+    delivery = os.environ.get("CELL_BENCH_DELIVERY", "").strip()
+    if delivery not in ("", "steady", "rendered"):
+        raise BenchSettingError(f"CELL_BENCH_DELIVERY={delivery!r}: give steady or rendered")
+    default_res = "640x480" if quick else "640x480,320x240"
+    sizes = _resolutions(os.environ.get("CELL_BENCH_RESOLUTIONS", default_res))
     figures: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
         stereo_db = Path(tmp) / "stereo.db"
@@ -275,8 +296,6 @@ def bench_runtime(quick: bool = False) -> dict[str, Any]:
             print(line)
         if "error" in stereo:
             return figures
-        default_res = "640x480" if quick else "640x480,320x240"
-        resolutions = os.environ.get("CELL_BENCH_RESOLUTIONS", default_res).split(",")
         for rate in (100.0, 250.0):
             bare = bare_sleep_loop(rate, min(seconds, 10.0))
             figures[f"baseline_sleep_loop_{int(rate)}"] = bare
@@ -286,13 +305,8 @@ def bench_runtime(quick: bool = False) -> dict[str, Any]:
                 f"{bare['period_error_p99_ms']:.3f} ms, period p50 {bare['period_p50_ms']:.3f} ms, "
                 f"max {bare['period_max_ms']:.3f} ms"
             )
-        delay_ms = env_number("CELL_BENCH_DELAY_MS", 0.0)
-        delivery = os.environ.get("CELL_BENCH_DELIVERY", "").strip()
-        if delivery not in ("", "steady", "rendered"):
-            raise BenchSettingError(f"CELL_BENCH_DELIVERY={delivery!r}: give steady or rendered")
         print(f"simulated cameras' delivery: {delivery or 'steady'} (CELL_BENCH_DELIVERY)")
-        for size in resolutions:
-            w, h = (int(v) for v in size.strip().lower().split("x"))
+        for w, h in sizes:
             db, cams = stereo_db, None
             if (w, h) != (640, 480):
                 db, cams = Path(tmp) / f"stereo{w}x{h}.db", stereo_cameras(w, h)
