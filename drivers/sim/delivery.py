@@ -22,13 +22,17 @@ as a ratchet: the 98th percentile (``STEADY_QUANTILE``) of the first ``window`` 
 raised to the recent ones' when more than a tenth of them come later, lowered only when
 ten windows in a row were all drawn 3 ms sooner. A latency that followed a moving
 percentile instead moved by 12 ms within 15 s, and the exposures' phase with it, and each
-raise shifts the phase that the loop's exposure lead has to learn again.
+raise shifts the phase that the loop's exposure lead has to learn again. A frame is never
+held beyond twice the recent renders' median: a latency learnt from a loaded machine's
+first frames (134 ms, once) otherwise held every frame of that camera too long for the
+loop's stale bound until ten quicker windows had passed.
 """
 
 from __future__ import annotations
 
 import collections
 import dataclasses
+import math
 import time
 from collections.abc import Callable
 from typing import Final, Protocol
@@ -107,14 +111,16 @@ class DeliveryLine:
         self._recent: collections.deque[float] = collections.deque(maxlen=window)
         self._sooner: collections.deque[float] = collections.deque(maxlen=10 * window)
         self._held: float | None = None  # the learnt latency (s)
+        self._cap = math.inf  # twice the recent renders' median (s)
 
     @property
     def latency_s(self) -> float:
         """Exposure to arrival (s) of a frame drawn by then: ``delay_s``, or with ``steady``
-        the larger of it and the latency learnt from the renders (once a window is seen)."""
+        the larger of it and the latency learnt from the renders (once a window is seen),
+        at most twice the recent renders' median."""
         if not self.steady or self._held is None:
             return self.delay_s
-        return max(self.delay_s, self._held)
+        return max(self.delay_s, min(self._held, self._cap))
 
     def _learn(self, drawn_after: float) -> None:
         """Ratchet the held latency on one more frame's exposure-to-drawn time (s)."""
@@ -123,6 +129,7 @@ class DeliveryLine:
         if len(self._recent) < (self._recent.maxlen or 1):
             return
         recent = np.array(self._recent)
+        self._cap = 2.0 * float(np.median(recent))
         if self._held is None or float(np.mean(recent > self._held)) > 0.1:
             self._held = float(np.quantile(recent, STEADY_QUANTILE))
             self._sooner.clear()

@@ -201,6 +201,18 @@ def test_a_steady_latency_rises_with_slower_renders_and_falls_only_after_ten_win
     assert lag[-40:] == pytest.approx(np.full(40, np.quantile(fast * 5, STEADY_QUANTILE)))
 
 
+def test_a_steady_latency_learnt_on_slow_first_frames_holds_no_frame_beyond_twice_the_median() -> (
+    None
+):
+    """A first window of 100 ms renders (a loaded machine at start), then 20 ms ones: once
+    the recent renders' median is 20 ms no frame is held past 40 ms, and after ten quick
+    windows the latency is theirs."""
+    lag = _lags([0.100] * 20 + [0.020] * 240, True, 260)
+    assert lag[20:30] == pytest.approx(np.full(10, 0.100))
+    assert lag[31:219] == pytest.approx(np.full(188, 0.040))
+    assert lag[-20:] == pytest.approx(np.full(20, 0.020))
+
+
 def test_a_delay_that_makes_every_frame_stale_is_refused_naming_the_keys() -> None:
     cams = _cameras({c.name: 0.0 for c in load_scene(None).cameras})
     cams[1]["delay_ms"] = 120.0
