@@ -156,6 +156,16 @@ class LoopStatsOut(BaseModel):
     )
     exposure_to_command_p99_ms: float | None = None
     stages_p50_ms: dict[str, float | None] = Field(default_factory=dict)
+    thread: str | None = Field(
+        None,
+        description="where the loop runs: 'SCHED_FIFO 50' (its own thread), 'normal (why "
+        "not)', or 'main event loop'",
+    )
+    camera_threads: str | None = Field(
+        None,
+        description="the cameras' capture and tracker threads on wall time: 'SCHED_FIFO 40', "
+        "'normal (why not)', or 'normal'",
+    )
 
 
 class CurrentJob(_Response):

@@ -126,6 +126,9 @@ log = logging.getLogger(__name__)
 
 
 _GIL_SWITCH_S = 0.0001  # wall time: the longest a thread waits for the GIL (s)
+# wall time with control.realtime_priority: the cameras' capture and tracker threads, just
+# below the control loop's SCHED_FIFO 50 (the loop must preempt a tracker, not wait on it)
+CAMERA_FIFO_PRIORITY = 40
 
 
 @dataclass
@@ -266,6 +269,7 @@ class CellRuntime:
         self._loop_thread: LoopThread | None = None
         self._loop_clock: Clock = clock
         self.loop_priority = "main event loop"
+        self.camera_priority = "normal"  # the capture and tracker threads (wall time)
 
     # --- construction -----------------------------------------------------------------------
 
@@ -306,6 +310,7 @@ class CellRuntime:
         else:
             h = 1.0 / self.config.control.rate_hz
             loop = asyncio.get_running_loop()
+            fifo = CAMERA_FIFO_PRIORITY if self.config.control.realtime_priority else None
             for i, (name, cam) in enumerate(self.cameras.items()):
                 trigger = None
                 if self.config.control.align_capture and cam.triggerable:
@@ -321,9 +326,15 @@ class CellRuntime:
                     trigger=trigger,
                     capture_triggered=cam.capture_triggered if trigger is not None else None,
                     on_fault=functools.partial(self._camera_fault_from_thread, loop, name),
+                    fifo_priority=fifo,
                 )
                 worker.start()
                 self._workers.append(worker)
+            if fifo is not None and self._workers:
+                self.camera_priority = self._workers[0].priority
+                self.events.publish(
+                    "info", message=f"camera capture and tracker threads: {self.camera_priority}"
+                )
         if not self.clock.virtual:
             tune_interpreter(_GIL_SWITCH_S)
             self._tuned = True
@@ -488,7 +499,11 @@ class CellRuntime:
             gripper_closed=js.gripper_closed,
             holding=js.holding,
             cameras=cams,
-            loop={**self.stats.report(), "thread": self.loop_priority},
+            loop={
+                **self.stats.report(),
+                "thread": self.loop_priority,
+                "camera_threads": self.camera_priority,
+            },
             job=job,
             calibration_id=None if cal is None else cal.id,
             faults=list(self.faults[-10:]),

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cell.core.types import FloatArray, Frame, MarkerDetection
+from cell.runtime.rtthread import set_fifo
 from cell.vision.image import ImageError, check_image
 from drivers.base import ExposureSchedule
 
@@ -272,7 +273,11 @@ class Mailbox:
 
 
 def best_lead(
-    delays: FloatArray, tick_s: float, margin_s: float = 0.0005, max_wait_s: float = math.inf
+    delays: FloatArray,
+    tick_s: float,
+    margin_s: float = 0.0005,
+    max_wait_s: float = math.inf,
+    tracking: FloatArray | None = None,
 ) -> float:
     """The exposure lead (s) that gets frames tracked soonest before a tick, on average.
 
@@ -293,33 +298,44 @@ def best_lead(
     would lose the phase of a delay longer than that. Delays spread over more than a
     period leave every phase about equally good.
 
-    ``max_wait_s`` bounds the wait of the median frame (s): among the phases that keep it
-    at most that long (at least the one that puts it ``margin_s`` before its tick), the
-    least mean wait. Without the bound, tracking times with a long tail (a busy 2-core
-    machine: p99 6–8 ms for a 1 ms tracker) put every frame about 5 ms before its tick to
-    save the slow ones a period, so the median waited that long and a frame that still
-    missed waited 15 ms.
+    ``max_wait_s`` bounds the median over the frames of each one's time from its arrival
+    at the host to its tick (s): its tracking time (``tracking``, s for each delay, the
+    part of it after the frame arrived; 0 where not given) plus its wait once tracked.
+    That is the latency the loop adds (the targets' arrival → command, less the tick's own
+    work). Among the phases that keep the median within it, the least mean wait; where
+    none does, the same among those of the least median. Without the bound, tracking
+    times with a long tail (a busy 2-core machine: p99 6–8 ms for a 1 ms tracker) put
+    every frame about 5 ms before its tick to save the slow ones a period, so the median
+    waited that long and a frame that still missed waited 15 ms. A frame that misses its
+    tick waits a period more than the median one: bounding the median bounds that tail.
 
     Returns the lead of that phase closest above the median delay (the frame's
     exposure-to-measurement allowance; every lead of one phase times frames alike).
 
-    Raises ``ValueError`` for no delays or a non-positive period.
+    Raises ``ValueError`` for no delays, a non-positive period, or ``tracking`` of
+    another length than ``delays``.
     """
     d = np.asarray(delays, dtype=float)
     if d.size == 0 or tick_s <= 0:
         raise ValueError("best_lead needs delays and a positive tick period")
-    phase = np.sort(np.mod(d, tick_s))
+    track = np.zeros_like(d) if tracking is None else np.asarray(tracking, dtype=float)
+    if track.shape != d.shape:
+        raise ValueError("best_lead needs one tracking time per delay")
+    p = np.mod(d, tick_s)
+    order = np.argsort(p, kind="stable")
+    phase, track = p[order], track[order]
     # With e = lead − margin_s a candidate phase, the mean over frames of (e − p) mod h
     # is e − mean(p) + h·P(p > e), p the delays' phases.
     later = 1.0 - np.searchsorted(phase, phase, side="right") / phase.size
     mean_wait = phase - phase.mean() + tick_s * later
-    # the median frame's wait at each candidate (its phase plus the margin)
-    median_wait = np.mod(phase - math.fmod(float(np.median(d)), tick_s) + 1e-12, tick_s)
-    bounded = median_wait + margin_s <= max(max_wait_s, margin_s) + 1e-9
-    if bounded.any():
-        pick = int(np.argmin(np.where(bounded, mean_wait, np.inf)))
-    else:  # an even count's median lies between two delays: none may be near enough
-        pick = int(np.argmin(median_wait))
+    # each frame's arrival-to-tick at each candidate: its tracking plus its wait (a frame
+    # within 1e-12 s of the edge counts as on time: rounding)
+    waits = np.mod(phase[:, None] - phase[None, :] + 1e-12, tick_s) + margin_s + track[None, :]
+    median_wait = np.median(waits, axis=1)
+    bounded = median_wait <= max_wait_s + 1e-9
+    if not bounded.any():  # the least median then, and the least mean wait among those
+        bounded = median_wait <= float(median_wait.min()) + 1e-9
+    pick = int(np.argmin(np.where(bounded, mean_wait, np.inf)))
     best = float(np.mod(phase[pick] + margin_s, tick_s))
     return best + tick_s * math.ceil((float(np.median(d)) - best) / tick_s - 1e-9)
 
@@ -346,8 +362,9 @@ class TickAlignedTrigger:
         lead_s: the initial exposure-to-measurement time (s), until frames are observed.
         margin_s: how long before its tick a frame is meant to be tracked (s).
         window: how many recent frames the lead is chosen from.
-        max_wait_s: the longest the median frame may wait for its tick (s): a frame late
-            by more misses it and waits a period more, not every frame this long.
+        max_wait_s: the longest the median frame may take from its arrival at the host
+            to its tick (s): a frame tracked later misses it and waits a period more, not
+            every frame this long.
     """
 
     def __init__(
@@ -368,7 +385,8 @@ class TickAlignedTrigger:
         self.margin_s = margin_s
         self.max_wait_s = max_wait_s
         self._lead = lead_s
-        self._observed: collections.deque[float] = collections.deque(maxlen=window)
+        # (exposure to tracked, arrival to tracked) of the recent frames (s)
+        self._observed: collections.deque[tuple[float, float]] = collections.deque(maxlen=window)
         self._lock = threading.Lock()  # the tracker thread observes, the capture thread reads
         self._n: int | None = None
 
@@ -380,13 +398,15 @@ class TickAlignedTrigger:
             seen = np.array(self._observed) if len(self._observed) >= 10 else None
         if seen is None:
             return self._lead
-        return best_lead(seen, self.tick_s, self.margin_s, self.max_wait_s)
+        return best_lead(seen[:, 0], self.tick_s, self.margin_s, self.max_wait_s, seen[:, 1])
 
-    def observe(self, seconds: float) -> None:
-        """Record one frame's time from exposure to tracked measurement (s)."""
+    def observe(self, seconds: float, tracking_s: float = 0.0) -> None:
+        """Record one frame's time from exposure to tracked measurement (s), and the part of
+        it after the frame arrived at the host (s: tracking, and the hand-over to it)."""
         if math.isfinite(seconds) and seconds >= 0:
+            track = tracking_s if math.isfinite(tracking_s) and tracking_s >= 0 else 0.0
             with self._lock:
-                self._observed.append(seconds)
+                self._observed.append((seconds, min(track, seconds)))
 
     def next_exposure(self, now: float) -> float:
         """The next exposure time (s, cell clock) at or after ``now``.
@@ -446,6 +466,12 @@ class CameraWorker:
     arrival is the camera's own ``Frame.t_arrival`` where it gives one, else the moment
     ``capture`` returned. ``on_fault(message)`` is called from the capture thread when
     ``capture`` starts failing (the message) and when frames flow again (None).
+
+    With ``fifo_priority`` both threads ask for SCHED_FIFO at that priority (below the
+    control loop's): a frame's path from arrival to measurement is then not queued behind
+    the host's other work. On 2 cores with two 640×480 simulated cameras that took
+    tracking's p99 from 8.5 to 3.8 ms for a tracker of about 1 ms. ``priority`` says what
+    the threads got (``SCHED_FIFO n``, ``normal (why)``, or ``normal``).
     """
 
     def __init__(
@@ -457,6 +483,7 @@ class CameraWorker:
         trigger: TickAlignedTrigger | None = None,
         capture_triggered: Callable[[ExposureSchedule], Frame] | None = None,
         on_fault: Callable[[str | None], None] | None = None,
+        fifo_priority: int | None = None,
     ) -> None:
         if trigger is not None and (capture_triggered is None or now is None):
             raise ValueError("a triggered camera needs capture_triggered and now")
@@ -472,6 +499,8 @@ class CameraWorker:
         self.capture_errors = 0
         self.last_error: str | None = None
         self._on_fault = on_fault
+        self.fifo_priority = fifo_priority
+        self.priority = "normal"
         self._threads = [
             threading.Thread(
                 target=self._capture_loop, name=f"capture-{stage.camera}", daemon=True
@@ -480,9 +509,17 @@ class CameraWorker:
         ]
 
     def start(self) -> None:
-        """Start both threads."""
+        """Start both threads (at ``fifo_priority`` where the OS allows it)."""
         for t in self._threads:
             t.start()
+        if self.fifo_priority is not None:
+            got = [
+                set_fifo(self.fifo_priority, t.native_id)
+                for t in self._threads
+                if t.native_id is not None  # set once started
+            ]
+            refused = [g for g in got if not g.startswith("SCHED_FIFO")]
+            self.priority = (refused or got or ["normal"])[0]
 
     def stop(self) -> None:
         """Stop both threads and wait for them."""
@@ -526,4 +563,4 @@ class CameraWorker:
             if got is not None:
                 m = self._stage.process(got.frame, got.t_received)
                 if self.trigger is not None:
-                    self.trigger.observe(m.t_done - m.t_capture)
+                    self.trigger.observe(m.t_done - m.t_capture, m.t_done - got.t_received)

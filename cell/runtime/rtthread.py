@@ -19,6 +19,18 @@ from typing import Any, TypeVar
 T = TypeVar("T")
 
 
+def set_fifo(priority: int, thread_id: int = 0) -> str:
+    """Put a thread (its native id; 0: the calling one) at SCHED_FIFO ``priority``;
+    returns ``SCHED_FIFO n``, or ``normal (...)`` saying why the OS refused (it then stays
+    at normal priority)."""
+    try:
+        # on Linux a thread's native id is the pid that sched_setscheduler takes
+        os.sched_setscheduler(thread_id, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError) as exc:
+        return f"normal (SCHED_FIFO not allowed: {exc})"
+    return f"SCHED_FIFO {priority}"
+
+
 class LoopThread:
     """An asyncio loop in its own thread; ``run`` executes a coroutine there."""
 
@@ -38,12 +50,7 @@ class LoopThread:
 
     def _main(self) -> None:
         if self.fifo_priority is not None:
-            try:
-                # pid 0 is the calling thread on Linux.
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.fifo_priority))
-                self.priority = f"SCHED_FIFO {self.fifo_priority}"
-            except (AttributeError, OSError) as exc:
-                self.priority = f"normal (SCHED_FIFO not allowed: {exc})"
+            self.priority = set_fifo(self.fifo_priority)
         loop = asyncio.new_event_loop()
         self._loop = loop
         self._ready.set()

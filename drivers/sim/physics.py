@@ -58,6 +58,9 @@ class Physics:
         self.trajectory: PointToPoint | None = None
         self.steps = 0
         self._presented: float | None = None  # the time the arm is shown at, off the grid
+        # what apply() last wrote: the arm is kinematic, so pybullet holds exactly this
+        self._q = self.servo.q.copy()
+        self._dq = np.zeros(6)
         self.apply(self.servo.q, np.zeros(6))
 
     @property
@@ -77,13 +80,18 @@ class Physics:
             p.resetJointState(rob.body, j, float(q[k]), float(dq[k]), physicsClientId=cid)
         for j in rob.fingers:
             p.resetJointState(rob.body, j, self.gripper.position, 0.0, physicsClientId=cid)
+        self._q = np.array(q, dtype=float)
+        self._dq = np.array(dq, dtype=float)
         self._w.marker.state = "dirty"
 
     def joint_state(self) -> tuple[FloatArray, FloatArray]:
-        """Arm joint positions (rad) and velocities (rad/s) as pybullet has them now."""
-        rob = self._w.robot
-        states = p.getJointStates(rob.body, rob.arm, physicsClientId=self._w.cid)
-        return np.array([s[0] for s in states]), np.array([s[1] for s in states])
+        """Arm joint positions (rad) and velocities (rad/s) as pybullet has them now.
+
+        The arm is kinematic: every change of its joints goes through :meth:`apply`, so
+        this is what that wrote, without a call into pybullet (the control loop reads the
+        joints at every tick).
+        """
+        return self._q.copy(), self._dq.copy()
 
     def validate(self, q: Any, what: str) -> FloatArray:
         """``q`` as 6 joint angles (rad) within the limits; raises ``LimitViolation``."""

@@ -94,6 +94,9 @@ class SimCell:
         # realtime pacing: camera -> (exposure time, the covered lens's image or None while
         # its worker draws it), from begin_capture to end_capture
         self._exposed: dict[str, tuple[float, Image | None]] = {}
+        # realtime pacing: the thread that takes the physics steps as wall time passes
+        self._stop_stepping = threading.Event()
+        self._stepper: threading.Thread | None = None
         cid = p.connect(p.DIRECT)
         if cid < 0:
             raise DriverUnavailable("the pybullet simulator could not be started")
@@ -117,6 +120,9 @@ class SimCell:
             p.disconnect(physicsClientId=cid)
             raise
         self._wall0 = _time.monotonic()  # realtime pacing starts once the cell stands
+        if pacing == "realtime":
+            self._stepper = threading.Thread(target=self._keep_up, name="sim-physics", daemon=True)
+            self._stepper.start()
 
     @classmethod
     def from_scene(
@@ -337,6 +343,23 @@ class SimCell:
             with self._lock:
                 self.advance_to(max(self._time, _time.monotonic() - self._wall0))
 
+    def _keep_up(self) -> None:
+        """Realtime pacing: take each 240 Hz physics step as the wall clock passes it, as a
+        robot controller's servo runs on its own. A reader (the control loop's joint read,
+        a camera's exposure) then finds the world stepped, instead of stepping it itself:
+        2–3 steps of 0.15 ms, and a wait for the cell's lock, at every control tick."""
+        while True:
+            with self._lock:
+                if self._closed:
+                    return
+                due = self._wall0 + (self.physics.steps + 1) * DT
+            if self._stop_stepping.wait(max(0.0, due - _time.monotonic())):
+                return
+            try:
+                self.sync_wall_clock()
+            except DriverUnavailable:
+                return  # closed meanwhile
+
     # --- seeing -------------------------------------------------------------------
 
     def render(self, camera_name: str) -> Image:
@@ -466,10 +489,13 @@ class SimCell:
 
     def close(self) -> None:
         """Stop the render workers, disconnect pybullet; later calls raise ``DriverUnavailable``."""
+        self._stop_stepping.set()
         with self._lock:
             if not self._closed:
                 self._closed = True
                 p.disconnect(physicsClientId=self._cid)
+        if self._stepper is not None and self._stepper is not threading.current_thread():
+            self._stepper.join(timeout=1.0)
         self._stop_renderers()
 
     def __enter__(self) -> SimCell:

@@ -34,7 +34,7 @@ from drivers.sim import (
 from drivers.sim.gripper import CUBE_ROTATIONS, squareness_deg
 from drivers.sim.optics import PinholeCamera
 from drivers.sim.rendering import compose, tiny_render
-from drivers.sim.timing import DT
+from drivers.sim.timing import DT, PHYSICS_HZ
 
 LEFT = {"name": "left", "position": [3.2, -0.96, 1.3], "look_at": [0.9, 0.0, 0.8], "fov_deg": 30}
 RIGHT = {"name": "right", "position": [3.2, 0.96, 1.3], "look_at": [0.9, 0.0, 0.8], "fov_deg": 30}
@@ -650,7 +650,22 @@ def test_realtime_pacing_follows_the_wall_clock() -> None:
         gaps = np.diff([f.t_capture for f in frames])
         assert np.all(gaps >= 1 / 20 - 0.005)  # paced to rate_hz, never faster
         assert wall >= 3 / 20 - 0.005
-        assert c.time == pytest.approx(frames[-1].t_capture)
+        assert c.time >= frames[-1].t_capture  # the clock went on after the last frame
+
+
+@pytest.mark.serial  # paced to the wall clock
+def test_realtime_physics_steps_on_its_own_as_wall_time_passes() -> None:
+    # a robot's servo does not wait for someone to read its joints
+    with SimCell(clean_scene(), pacing="realtime") as c:
+        steps0 = c.physics.steps
+        time.sleep(0.2)
+        stepped = c.physics.steps - steps0
+        assert 0.15 * PHYSICS_HZ <= stepped <= 0.3 * PHYSICS_HZ
+        assert c.time == pytest.approx(time.monotonic() - c.wall_origin, abs=0.05)
+        c.close()
+        after = c.physics.steps
+        time.sleep(0.05)
+        assert c.physics.steps == after  # the stepper stopped with the cell
 
 
 def test_cells_are_independent_and_close_cleanly() -> None:
@@ -892,3 +907,33 @@ def test_squareness_is_the_angle_to_the_nearest_cube_symmetry(
     ang, sym = squareness_deg(r)
     assert ang == pytest.approx(angle_deg, abs=1e-6)
     assert np.allclose(sym, CUBE_ROTATIONS[k])
+
+
+def test_joint_state_is_what_pybullet_holds_through_steps_presents_and_teleports() -> None:
+    # joint_state() answers without calling pybullet; it must never differ from it
+    with SimCell(clean_scene()) as c:
+        ph, rob, cid = c.physics, c.bodies.robot, c.bodies.cid
+
+        def pybullet_state() -> tuple[np.ndarray, np.ndarray]:
+            states = p.getJointStates(rob.body, rob.arm, physicsClientId=cid)
+            return np.array([s[0] for s in states]), np.array([s[1] for s in states])
+
+        def same() -> None:
+            q, dq = c.joint_state()
+            q_pb, dq_pb = pybullet_state()
+            np.testing.assert_allclose(q, q_pb, atol=1e-12)
+            np.testing.assert_allclose(dq, dq_pb, atol=1e-12)
+
+        same()
+        ph.start_move(c.home_q + np.radians([10, -5, 5, 20, 10, 15]), 0.5)
+        for _ in range(40):
+            c.step(DT)
+            same()
+        c.advance_to(c.time + DT / 3)  # off the grid: the arm is presented in between
+        same()
+        assert np.any(c.joint_state()[1] != 0.0)  # moving: the velocities count too
+        c.set_joints(c.home_q + 0.1)
+        same()
+        q, _ = c.joint_state()
+        q[0] += 1.0  # a copy: the caller cannot change the cell's state
+        same()

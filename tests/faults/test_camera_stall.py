@@ -53,6 +53,11 @@ def test_a_stalled_camera_holds_the_robot_within_stale_ms_and_a_tick(wall_cell: 
         assert st["faults"][-1]["code"] == "MARKER_NOT_VISIBLE"
         assert "left" in st["faults"][-1]["message"]
         assert cell.server.get("/health").json()["ready"] is False
+        # the cameras' threads run at real-time priority below the loop's, where allowed
+        threads = (st["loop"]["thread"], st["loop"]["camera_threads"])
+        assert threads in (("SCHED_FIFO 50", "SCHED_FIFO 40"),) or all(
+            t.startswith("normal (SCHED_FIFO not allowed") for t in threads
+        ), threads
         for path, body in (("/move", {"target": "a"}), ("/jog", {"delta_deg": [1, 0, 0, 0, 0, 0]})):
             refused = cell.server.post(path, json=body)
             assert refused.status_code == 409 and error_of(refused)["code"] == "HALTED", path

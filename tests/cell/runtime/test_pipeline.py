@@ -125,43 +125,85 @@ def test_best_lead_minimises_the_mean_wait(tick: float, delays: list[float], mar
     assert float(np.median(d)) - 1e-9 <= lead < float(np.median(d)) + tick + 1e-9
 
 
-@settings(max_examples=150, deadline=None)
+def _arrival_to_tick(
+    delays: np.ndarray, tracking: np.ndarray, lead: float, tick: float, margin: float
+) -> float:
+    """The median over frames of each one's time from arrival to the tick that uses it:
+    its tracking plus its wait once tracked (brute force)."""
+    return float(np.median(np.mod(lead - margin - delays + 1e-12, tick) + margin + tracking))
+
+
+@settings(max_examples=300, deadline=None)
 @given(
     ticks,
-    st.lists(st.floats(0.0005, 0.06), min_size=1, max_size=80),
+    st.lists(st.tuples(st.floats(0.0005, 0.06), st.floats(0.0, 1.0)), min_size=1, max_size=80),
     st.floats(0.0, 0.001),
     st.floats(0.0, 0.01),
 )
-def test_best_lead_keeps_the_median_frames_wait_within_its_bound(
-    tick: float, delays: list[float], margin: float, max_wait: float
+def test_best_lead_keeps_the_median_frames_arrival_to_tick_within_its_bound(
+    tick: float, frames: list[tuple[float, float]], margin: float, max_wait: float
 ) -> None:
-    """With ``max_wait_s`` the median frame waits no longer than that for its tick where
-    some observed frame's phase allows it, and the lead has the least mean wait of those
-    phases (brute force over every frame's phase)."""
-    d = np.array(delays)
-    lead = best_lead(d, tick, margin, max_wait)
-    med = float(np.median(d))
+    """With ``max_wait_s`` the median frame takes no longer than that from its arrival to
+    its tick where some observed frame's phase allows it, and the lead has the least mean
+    wait of those phases; where none does, the least median (brute force over every
+    frame's phase). Each frame's tracking is a share of its delay."""
+    d = np.array([f[0] for f in frames])
+    track = d * np.array([f[1] for f in frames])
+    lead = best_lead(d, tick, margin, max_wait, track)
 
-    def median_wait(f: float) -> float:
-        return _mean_wait(np.array([med]), f, tick, margin)
+    def median(f: float) -> float:
+        return _arrival_to_tick(d, track, f, tick, margin)
 
-    allowed = [f for f in d + margin if median_wait(float(f)) <= max(max_wait, margin) + 1e-9]
+    candidates = [float(f) for f in d + margin]
+    allowed = [f for f in candidates if median(f) <= max_wait + 1e-9]
     if allowed:
-        assert median_wait(lead) <= max(max_wait, margin) + 1e-9
-        best = min(_mean_wait(d, float(f), tick, margin) for f in allowed)
+        assert median(lead) <= max_wait + 1e-9
+        best = min(_mean_wait(d, f, tick, margin) for f in allowed)
         assert _mean_wait(d, lead, tick, margin) <= best + 1e-9
+    else:
+        assert median(lead) <= min(median(f) for f in candidates) + 1e-9
+
+
+def _steady_camera() -> tuple[np.ndarray, np.ndarray]:
+    """Delays (s) of frames that arrive 30 ms after exposure (a steady camera) and are
+    tracked in 1–1.5 ms, a third of them in 3–4 ms (queued behind the other camera's
+    frame on a busy 2-core machine) and a few in 4–9 ms, and the tracking times."""
+    rng = np.random.default_rng(3)
+    track = np.concatenate(
+        [
+            rng.uniform(0.001, 0.0015, 60),
+            rng.uniform(0.003, 0.004, 35),
+            rng.uniform(0.004, 0.009, 5),
+        ]
+    )
+    return 0.030 + track, track
 
 
 def test_a_bounded_lead_does_not_hold_every_frame_back_for_a_slow_tail() -> None:
-    """Exposure to tracked spread evenly over 6 ms at 100 Hz (a busy machine's tracking):
-    the mean wait alone puts the median frame 3.5 ms before its tick, so that every frame
-    makes it; bounded at 3 ms it waits no longer, and the slowest miss their tick."""
-    d = 0.025 + np.linspace(0.0005, 0.0065, 101)
-    free, bounded = best_lead(d, 0.01), best_lead(d, 0.01, max_wait_s=0.003)
-    med = np.array([float(np.median(d))])
-    assert _mean_wait(med, free, 0.01, 0.0005) > 0.0034
-    assert _mean_wait(med, bounded, 0.01, 0.0005) <= 0.003 + 1e-9
-    assert _mean_wait(d, bounded, 0.01, 0.0005) < 0.01
+    """The mean wait alone puts every frame's arrival more than 4 ms before its tick, so
+    that the slow third makes it too; bounded at 3 ms the median arrives at most that
+    early, and fewer than half the frames miss their tick."""
+    d, track = _steady_camera()
+    free = best_lead(d, 0.01, 0.0005, tracking=track)
+    bounded = best_lead(d, 0.01, 0.0005, 0.003, track)
+    assert _arrival_to_tick(d, track, free, 0.01, 0.0005) > 0.004
+    assert _arrival_to_tick(d, track, bounded, 0.01, 0.0005) <= 0.003 + 1e-9
+    missed = np.mod(bounded - 0.0005 - d + 1e-12, 0.01) + 0.0005 + track > 0.005
+    assert 0.0 < missed.mean() < 0.5
+
+
+def test_the_bound_counts_each_frames_tracking_after_its_arrival() -> None:
+    """The bound is on arrival to tick, the latency the loop adds. Told nothing of the
+    tracking times, the same delays read as frames that arrive late and are tracked at
+    once: bounded at 4 ms, the median frame then arrives more than 4 ms before its tick
+    (it waits 3 ms once tracked)."""
+    d, track = _steady_camera()
+    told = best_lead(d, 0.01, 0.0005, 0.004, track)
+    untold = best_lead(d, 0.01, 0.0005, 0.004)
+    assert _arrival_to_tick(d, track, told, 0.01, 0.0005) <= 0.004 + 1e-9
+    assert _arrival_to_tick(d, track, untold, 0.01, 0.0005) > 0.004
+    with pytest.raises(ValueError):
+        best_lead(d, 0.01, tracking=track[:-1])
 
 
 def test_best_lead_refuses_no_delays() -> None:

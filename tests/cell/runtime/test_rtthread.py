@@ -3,12 +3,19 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 import os
 import threading
+import time
 
+import numpy as np
 import pytest
 
+from cell.config import parse_config
+from cell.core.types import Frame
+from cell.runtime.pipeline import CameraWorker, Measurement, MeasurementStore, TrackerStage
 from cell.runtime.rtthread import LoopThread
+from cell.runtime.tracking import build_detector
 
 pytestmark = pytest.mark.serial  # the loop thread's scheduling priority
 
@@ -81,3 +88,50 @@ def test_interpreter_tuning_nests_and_the_last_release_restores() -> None:
     assert gc.get_freeze_count() == 0
     untune_interpreter()  # one too many does nothing
     assert sys.getswitchinterval() == before
+
+
+@pytest.mark.parametrize("fifo", [40, None])
+def test_a_cameras_capture_and_tracker_threads_run_at_the_priority_asked(
+    fifo: int | None,
+) -> None:
+    """With ``fifo_priority`` a camera's threads ask for SCHED_FIFO (the cell does so below
+    the loop's 50 when ``control.realtime_priority`` is on); ``priority`` says what they
+    got, and the frames still flow through the real tracker."""
+    policies: dict[str, set[int]] = {"capture": set(), "track": set()}
+    seq = itertools.count()
+
+    def capture() -> Frame:
+        time.sleep(0.01)
+        policies["capture"].add(os.sched_getscheduler(0))
+        return Frame("cam", next(seq), time.monotonic(), np.zeros((120, 160, 3), np.uint8))
+
+    def seen(frame: Frame, m: Measurement) -> None:
+        policies["track"].add(os.sched_getscheduler(0))
+
+    cfg = parse_config({})
+    store = MeasurementStore(["cam"])
+    stage = TrackerStage(
+        "cam", build_detector(cfg, "cam", camera_rate_hz=30.0), store, time.monotonic, seen
+    )
+    worker = CameraWorker(capture, stage, fifo_priority=fifo)
+    worker.start()
+    try:
+        limit = time.monotonic() + 5.0
+        while store.newest_seq("cam") < 5 and time.monotonic() < limit:
+            time.sleep(0.01)
+    finally:
+        worker.stop()
+    assert store.newest_seq("cam") >= 5
+    latest = store.latest("cam")
+    assert latest is not None and latest.points is None  # a blank image: no marker
+    if fifo is None:
+        assert worker.priority == "normal"
+        expected = os.SCHED_OTHER
+    else:
+        assert worker.priority == "SCHED_FIFO 40" or worker.priority.startswith(
+            "normal (SCHED_FIFO not allowed"
+        )
+        expected = os.SCHED_FIFO if worker.priority.startswith("SCHED_FIFO") else os.SCHED_OTHER
+    # the first frame may have been taken before the priority was set
+    assert expected in policies["capture"] and expected in policies["track"]
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the caller's own thread is untouched
