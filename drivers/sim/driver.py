@@ -4,7 +4,9 @@ On virtual time (the default) a command that takes time, ``move_joints`` or
 ``set_gripper``, advances the cell's clock itself until it is done, yielding to the event
 loop every 0.1 s of virtual time; ``stream`` only sets the servo's set-point and leaves
 the clock to whoever runs it (``SimCell.advance_to``). In realtime pacing the same
-commands wait on the wall clock while the cell catches its physics up to it.
+commands wait on the wall clock while the cell's physics thread steps it; ``state`` reads
+what that thread published after its last step, and ``stream`` hands it the set-point
+for its next step (``SimCell.state_now``, ``SimCell.stream``).
 """
 
 from __future__ import annotations
@@ -54,6 +56,8 @@ class SimWorld(Protocol):
     def holding(self) -> str | None: ...
     def check_open(self) -> None: ...
     def sync_wall_clock(self) -> None: ...
+    def state_now(self) -> tuple[float, FloatArray, FloatArray, bool, bool, bool]: ...
+    def stream(self, q: FloatArray) -> None: ...
     def step(self, dt: float = DT) -> None: ...
     def joint_state(self) -> tuple[FloatArray, FloatArray]: ...
     def start_move(self, q: FloatArray, duration: float) -> float: ...
@@ -112,6 +116,11 @@ class SimRobot(RobotDriver):
     async def state(self) -> JointState:
         self._check()
         cell = self._cell
+        if cell.pacing == "realtime":  # from the physics thread's last step, lock-free
+            t, q, dq, moving, closed, holding = cell.state_now()
+            return JointState(
+                q=q, dq=dq, t=t, moving=moving, gripper_closed=closed, holding=holding
+            )
         cell.sync_wall_clock()
         q, dq = cell.joint_state()
         return JointState(
@@ -160,10 +169,16 @@ class SimRobot(RobotDriver):
         await self._wait(lambda: cell.move_done(), cid, t0 + dur + _MOVE_TIMEOUT_S)
 
     async def stream(self, q: FloatArray) -> None:
-        """Set the servo's set-point (rad) for this tick; the arm follows within its limits."""
+        """Set the servo's set-point (rad) for this tick; the arm follows within its limits.
+
+        In realtime pacing the set-point takes effect at the cell's next physics step
+        (within 1/240 s), as a robot controller's servo cycle takes it."""
         self._check()
-        self._cell.sync_wall_clock()
-        self._cell.command(q)
+        if self._cell.pacing == "realtime":
+            self._cell.stream(q)
+        else:
+            self._cell.sync_wall_clock()
+            self._cell.command(q)
         self._command_id += 1
 
     async def stop(self) -> None:

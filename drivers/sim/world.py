@@ -3,7 +3,10 @@
 :class:`SimCell` owns a pybullet client of its own (``p.DIRECT``, every call passes its
 ``physicsClientId``), so several cells live side by side in one process. Physics runs at
 240 Hz on a virtual clock that only :meth:`SimCell.advance_to` and :meth:`SimCell.step`
-move; in ``realtime`` pacing the clock follows the wall clock instead.
+move; in ``realtime`` pacing the clock follows the wall clock instead, and a physics
+thread of the cell's own takes each step as wall time passes (:meth:`SimCell._keep_up`),
+as a robot controller's servo runs: the robot driver reads the state it publishes and
+hands it set-points without stepping the cell itself.
 
 The cell is a facade over parts, each in a module of its own:
 
@@ -23,7 +26,10 @@ public for tests and benchmarks; they are not locked.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import logging
 import math
+import os
 import threading
 import time as _time
 from collections.abc import Mapping
@@ -48,6 +54,32 @@ from drivers.sim.timing import DT, PHYSICS_HZ
 from drivers.sim.truth import ground_truth
 
 __all__ = ["DT", "PHYSICS_HZ", "SimCell"]
+
+log = logging.getLogger(__name__)
+
+# Realtime pacing: a joint state published by the physics thread is read without the
+# cell's lock for this long after its step (s); older (the thread starved), a read steps
+# the cell itself.
+_FRESH_S = 2 * DT
+# ... and its thread's SCHED_FIFO priority where the OS allows it (a robot controller's
+# servo is real-time): below the cell's camera threads (40) and control loop (50), above
+# every normal thread. At normal priority a render process preempted it while it held the
+# GIL, and every Python thread waited for it (overruns at 250 Hz).
+PHYSICS_FIFO_PRIORITY = 30
+
+
+@dataclasses.dataclass(frozen=True)
+class _Published:
+    """The arm as the last physics step left it (realtime pacing): ``version`` is the
+    cell's change count then; a command or teleport since makes it out of date."""
+
+    t: float
+    version: int
+    q: FloatArray
+    dq: FloatArray
+    moving: bool
+    gripper_closed: bool
+    holding: bool
 
 
 class SimCell:
@@ -94,9 +126,14 @@ class SimCell:
         # realtime pacing: camera -> (exposure time, the covered lens's image or None while
         # its worker draws it), from begin_capture to end_capture
         self._exposed: dict[str, tuple[float, Image | None]] = {}
-        # realtime pacing: the thread that takes the physics steps as wall time passes
+        # realtime pacing (see _keep_up): the physics thread, the set-point streamed and
+        # not yet stepped (time, q) behind a lock of its own, and the published arm
         self._stop_stepping = threading.Event()
         self._stepper: threading.Thread | None = None
+        self._slot = threading.Lock()
+        self._setpoint: tuple[float, FloatArray] | None = None
+        self._version = 0  # counts the changes of the arm's state outside a physics step
+        self._published: _Published | None = None
         cid = p.connect(p.DIRECT)
         if cid < 0:
             raise DriverUnavailable("the pybullet simulator could not be started")
@@ -220,6 +257,7 @@ class SimCell:
         q = self.physics.validate(q, "set_joints")
         with self._lock:
             self.check_open()
+            self._supersede()
             self.physics.teleport(q)
 
     def command(self, q: FloatArray) -> None:
@@ -227,6 +265,7 @@ class SimCell:
         q = self.physics.validate(q, "set-point")
         with self._lock:
             self.check_open()
+            self._supersede()
             self.physics.command(q)
 
     def start_move(self, q: FloatArray, duration: float) -> float:
@@ -240,6 +279,7 @@ class SimCell:
             raise LimitViolation(f"move_joints: duration must be ≥ 0 s, got {duration!r}")
         with self._lock:
             self.check_open()
+            self._supersede()
             return self.physics.start_move(q, duration)
 
     def move_done(self) -> bool:
@@ -247,9 +287,58 @@ class SimCell:
         with self._lock:
             return self.physics.move_done()
 
+    def _supersede(self) -> None:
+        """A command or teleport (under the lock): a set-point streamed before it is
+        dropped, and the published state is out of date."""
+        with self._slot:
+            self._setpoint = None
+        self._version += 1
+
+    def stream(self, q: FloatArray) -> None:
+        """Realtime pacing: set-point ``q`` (rad) for the servo from now on, as a robot
+        controller takes one: at its next physics step, which the physics thread takes
+        on time (``_keep_up``). The caller never waits for the cell's lock, nor for a step.
+        Raises ``LimitViolation`` before anything moves."""
+        q = self.physics.validate(q, "set-point")
+        self.check_open()
+        with self._slot:
+            self._setpoint = (_time.monotonic() - self._wall0, q)
+
+    def state_now(self) -> tuple[float, FloatArray, FloatArray, bool, bool, bool]:
+        """Realtime pacing: (time s, q rad, dq rad/s, moving, gripper closed, holding) now,
+        from the state the last physics step published, moved on by its velocity to now
+        (at most ``_FRESH_S``: a small fraction of a degree within one step), without the
+        cell's lock. When that state is older, or a command changed the arm since, the
+        cell is stepped to now and read under its lock."""
+        now = _time.monotonic() - self._wall0
+        pub = self._published
+        if pub is not None and pub.version == self._version and 0.0 <= now - pub.t <= _FRESH_S:
+            return (
+                now,
+                pub.q + pub.dq * (now - pub.t),
+                pub.dq.copy(),
+                pub.moving or self._setpoint is not None,
+                pub.gripper_closed,
+                pub.holding,
+            )
+        self.sync_wall_clock()
+        with self._lock:
+            self.check_open()
+            self.physics.present(self._time)
+            q, dq = self.physics.joint_state()
+            return (
+                self._time,
+                q,
+                dq,
+                self.physics.moving or self._setpoint is not None,
+                self.gripper.closed,
+                self.gripper.held is not None,
+            )
+
     def halt(self) -> None:
         """Stop: brake at full deceleration and hold where the arm comes to rest."""
         with self._lock:
+            self._supersede()
             self.physics.halt()
 
     @property
@@ -280,6 +369,7 @@ class SimCell:
         with self._lock:
             self.check_open()
             self.physics.restore_grid()
+            self._version += 1
             self.gripper.command(closed)
             if self.physics.instant:
                 self.gripper.snap()
@@ -323,9 +413,28 @@ class SimCell:
                 raise ValueError(f"advance_to: time must not go back (now {self._time}, asked {t})")
             physics = self.physics
             physics.restore_grid()
+            with self._slot:
+                pending, self._setpoint = self._setpoint, None
             while (physics.steps + 1) * DT <= t + 1e-12:
+                # a streamed set-point counts from the first step that ends after it
+                if pending is not None and (physics.steps + 1) * DT > pending[0]:
+                    physics.command(pending[1])
+                    pending = None
                 physics.step()
+            if pending is not None:
+                physics.command(pending[1])
             self._time = max(t, physics.steps * DT)
+            if self.pacing == "realtime":
+                q, dq = physics.joint_state()
+                self._published = _Published(
+                    t=physics.steps * DT,
+                    version=self._version,
+                    q=q,
+                    dq=dq,
+                    moving=physics.moving,
+                    gripper_closed=self.gripper.closed,
+                    holding=self.gripper.held is not None,
+                )
 
     def step(self, dt: float = DT) -> None:
         """Advance the clock by ``dt`` s."""
@@ -344,10 +453,16 @@ class SimCell:
                 self.advance_to(max(self._time, _time.monotonic() - self._wall0))
 
     def _keep_up(self) -> None:
-        """Realtime pacing: take each 240 Hz physics step as the wall clock passes it, as a
-        robot controller's servo runs on its own. A reader (the control loop's joint read,
-        a camera's exposure) then finds the world stepped, instead of stepping it itself:
-        2–3 steps of 0.15 ms, and a wait for the cell's lock, at every control tick."""
+        """Realtime pacing: take each 240 Hz physics step as the wall clock passes it, as
+        a robot controller's servo runs on its own, and publish the arm's state after it.
+        The control loop then reads the joints (:meth:`state_now`) and streams set-points
+        (:meth:`stream`) without stepping the cell or waiting for its lock: stepping it at
+        every tick cost 2–3 steps of 0.15 ms plus waits for the lock, about 1 ms of a
+        100 Hz tick. Anyone else who needs the cell at this moment (a camera's exposure)
+        still brings it up to the wall clock under the lock. Runs at
+        ``PHYSICS_FIFO_PRIORITY`` where the OS allows it."""
+        with contextlib.suppress(AttributeError, OSError):  # else at normal priority
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(PHYSICS_FIFO_PRIORITY))
         while True:
             with self._lock:
                 if self._closed:
@@ -359,6 +474,9 @@ class SimCell:
                 self.sync_wall_clock()
             except DriverUnavailable:
                 return  # closed meanwhile
+            except Exception:  # readers step the cell themselves once the state is stale
+                log.exception("the simulated cell's physics thread stopped")
+                return
 
     # --- seeing -------------------------------------------------------------------
 

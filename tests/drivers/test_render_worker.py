@@ -77,7 +77,7 @@ def test_worker_images_are_identical_to_in_process_renders() -> None:
             ]
         }
     )
-    with SimCell(scene) as local, SimCell(scene, pacing="realtime") as remote:
+    with SimCell(scene) as local, SimCell(scene, render_workers=True) as remote:
         assert set(remote.render_workers) == {"left", "right"} and not local.render_workers
 
         def same(what: str) -> None:

@@ -653,19 +653,59 @@ def test_realtime_pacing_follows_the_wall_clock() -> None:
         assert c.time >= frames[-1].t_capture  # the clock went on after the last frame
 
 
+def _small_cams() -> SceneConfig:
+    return parse_scene({"cameras": [{**LEFT, "rate_hz": 10, "resolution": [160, 120]}]})
+
+
 @pytest.mark.serial  # paced to the wall clock
 def test_realtime_physics_steps_on_its_own_as_wall_time_passes() -> None:
     # a robot's servo does not wait for someone to read its joints
-    with SimCell(clean_scene(), pacing="realtime") as c:
+    with SimCell(_small_cams(), pacing="realtime") as c:
         steps0 = c.physics.steps
-        time.sleep(0.2)
+        time.sleep(0.2)  # nothing is asked of the cell meanwhile
         stepped = c.physics.steps - steps0
         assert 0.15 * PHYSICS_HZ <= stepped <= 0.3 * PHYSICS_HZ
         assert c.time == pytest.approx(time.monotonic() - c.wall_origin, abs=0.05)
         c.close()
         after = c.physics.steps
         time.sleep(0.05)
-        assert c.physics.steps == after  # the stepper stopped with the cell
+        assert c.physics.steps == after  # the physics thread stopped with the cell
+
+
+@pytest.mark.serial  # paced to the wall clock
+def test_realtime_streaming_reads_and_commands_the_arm_without_stepping_it() -> None:
+    """In realtime pacing ``state()`` reads what the physics thread published, moved on
+    to now, and ``stream`` hands the set-point to its next step: the same arm as the
+    cell's locked read, a set-point that moves it, a stop that drops a streamed one, and
+    a set-point beyond the limits refused before anything moves."""
+    with SimCell(_small_cams(), pacing="realtime") as c:
+        robot = c.robot
+        goal = c.home_q + np.radians([4.0, -2.0, 2.0, 5.0, 3.0, 6.0])
+        run(robot.stream(goal))
+        time.sleep(0.1)
+        for _ in range(20):  # moving: the lock-free read is the locked one, to a step
+            js = run(robot.state())
+            q_locked, dq_locked = c.joint_state()
+            step_deg = np.degrees(np.abs(dq_locked)) * 2 * DT + 1e-6
+            assert js.moving
+            assert np.all(np.abs(np.degrees(js.q - q_locked)) <= step_deg)
+            time.sleep(0.003)
+        deadline = time.monotonic() + 5.0
+        while run(robot.state()).moving and time.monotonic() < deadline:
+            time.sleep(0.02)
+        js = run(robot.state())
+        assert not js.moving and np.allclose(js.q, goal, atol=1e-6)
+        # a streamed set-point, then a stop at once: the arm holds near where it was
+        far = goal + np.radians([20.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+        run(robot.stream(far))
+        run(robot.stop())
+        time.sleep(0.3)
+        assert np.degrees(abs(run(robot.state()).q[0] - goal[0])) < 1.0
+        hi = c.joint_limits[1]
+        with pytest.raises(LimitViolation):
+            run(robot.stream(np.where(np.arange(6) == 0, hi + 0.1, goal)))
+        time.sleep(0.05)
+        assert np.degrees(abs(run(robot.state()).q[0] - goal[0])) < 1.0
 
 
 def test_cells_are_independent_and_close_cleanly() -> None:
