@@ -977,3 +977,21 @@ def test_joint_state_is_what_pybullet_holds_through_steps_presents_and_teleports
         q, _ = c.joint_state()
         q[0] += 1.0  # a copy: the caller cannot change the cell's state
         same()
+
+
+@pytest.mark.serial  # paced to the wall clock
+def test_realtime_state_never_serves_a_stale_or_overtaken_publication() -> None:
+    """A teleport is seen by the very next read, not one step later; and with the physics
+    thread stopped (a starved one), a read steps the cell itself to now."""
+    with SimCell(_small_cams(), pacing="realtime") as c:
+        time.sleep(0.05)
+        q2 = c.home_q + np.radians([3.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+        c.set_joints(q2)
+        assert np.allclose(run(c.robot.state()).q, q2, atol=1e-9)
+        c._stop_stepping.set()  # the physics thread starves
+        time.sleep(0.1)
+        steps = c.physics.steps
+        js = run(c.robot.state())
+        assert c.physics.steps > steps  # the read stepped the cell itself
+        assert js.t == pytest.approx(time.monotonic() - c.wall_origin, abs=0.01)
+        assert np.allclose(js.q, q2, atol=1e-9) and not js.moving
