@@ -36,6 +36,7 @@ Usage in the loop, after the trajectory (t_s = time since its end)::
 from __future__ import annotations
 
 import collections
+import functools
 import math
 from dataclasses import dataclass
 
@@ -73,6 +74,12 @@ def chi2_quantile(p: float, dof: int) -> float:
         raise ConfigError("a confidence must lie in (0, 1)", key="confidence")
     if dof < 1:
         raise ConfigError("χ² needs at least one degree of freedom", key="dof")
+    return _chi2_ppf(float(p), int(dof))
+
+
+@functools.lru_cache(maxsize=64)
+def _chi2_ppf(p: float, dof: int) -> float:
+    # scipy's ppf takes 0.25 ms; the settle asks for the same bound at every tick
     return float(chi2.ppf(p, dof))
 
 
@@ -212,6 +219,12 @@ class SettleWindow:
         self._samples: list[collections.deque[_Sample]] = [
             collections.deque() for _ in range(self.k)
         ]
+        # per camera, the window's sums of errors and of joints: the estimate at every
+        # tick then costs the same whatever the window holds
+        self._sum_e = np.zeros((self.k, 6))
+        self._sum_q = np.zeros((self.k, N_JOINTS))
+        self._adds = [0] * self.k
+        self._sd_for: tuple[tuple[int, ...], FloatArray] | None = None
 
     def add(self, camera: int, t: float, error: ArrayLike, q: ArrayLike) -> None:
         """One new frame of camera ``camera`` at time ``t`` (s): its error e = A* − A (6,)
@@ -224,13 +237,23 @@ class SettleWindow:
             raise ConfigError("a settle sample contains NaN or infinite values", key="error")
         window = self._samples[camera]
         window.append(_Sample(float(t), e, qq))
+        self._sum_e[camera] += e
+        self._sum_q[camera] += qq
         while window and window[0].t <= t - self.window_s:
-            window.popleft()
+            old = window.popleft()
+            self._sum_e[camera] -= old.error
+            self._sum_q[camera] -= old.q
+        self._adds[camera] += 1
+        if len(window) == 1 or self._adds[camera] % 256 == 0:  # no rounding builds up
+            self._sum_e[camera] = np.sum([s.error for s in window], axis=0)
+            self._sum_q[camera] = np.sum([s.q for s in window], axis=0)
 
     def clear(self) -> None:
         """Forget every frame (the cameras in use changed)."""
         for w in self._samples:
             w.clear()
+        self._sum_e[:] = 0.0
+        self._sum_q[:] = 0.0
 
     @property
     def counts(self) -> NDArray[np.int64]:
@@ -245,8 +268,8 @@ class SettleWindow:
         for c, window in enumerate(self._samples):
             if not window:
                 continue
-            e = np.mean([s.error for s in window], axis=0)
-            q_mean = np.mean([s.q for s in window], axis=0)
+            e = self._sum_e[c] / len(window)
+            q_mean = self._sum_q[c] / len(window)
             out[6 * c : 6 * c + 6] = e - self.jacobian[6 * c : 6 * c + 6] @ (qq - q_mean)
         return out
 
@@ -268,9 +291,14 @@ class SettleWindow:
 
     def correction_sd(self) -> FloatArray:
         """Standard deviation (6, rad) of each joint's correction read from the window."""
-        n = np.repeat(np.maximum(self.counts, 1).astype(np.float64), 6)
-        b = self.jacobian / self._standard_error(n)[:, None]
-        return np.asarray(np.sqrt(np.diag(np.linalg.pinv(b.T @ b))), dtype=np.float64)
+        counts = tuple(int(c) for c in np.maximum(self.counts, 1))
+        if self._sd_for is None or self._sd_for[0] != counts:
+            # it depends on the frame counts only, which a full window keeps for a while
+            n = np.repeat(np.array(counts, dtype=np.float64), 6)
+            b = self.jacobian / self._standard_error(n)[:, None]
+            sd = np.asarray(np.sqrt(np.diag(np.linalg.pinv(b.T @ b))), dtype=np.float64)
+            self._sd_for = (counts, sd)
+        return self._sd_for[1].copy()
 
     def _standard_error(self, n: FloatArray) -> FloatArray:
         return np.asarray(np.sqrt(self.sigma**2 / n + self.floor**2), dtype=np.float64)

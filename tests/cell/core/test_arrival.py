@@ -77,6 +77,45 @@ def test_the_window_forgets_frames_older_than_its_span() -> None:
     assert win.counts.tolist() == [0, 0]
 
 
+@settings(max_examples=30, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    frames=st.integers(1, 1200),
+    window_s=st.floats(0.05, 5.0),
+    scale=st.sampled_from([1e-3, 1.0, 300.0]),
+)
+def test_the_window_reads_the_mean_of_the_frames_it_holds(
+    seed: int, frames: int, window_s: float, scale: float
+) -> None:
+    # The window keeps running sums; after any number of frames (well past its span, and
+    # past its resummation every 256 frames) it reads what the plain mean of its frames
+    # gives, and its correction's deviation follows its frame counts.
+    j = _jacobian(seed)
+    rng = np.random.default_rng(seed)
+    win = SettleWindow(j, SIGMA, window_s=window_s)
+    kept: list[list[tuple[float, np.ndarray, np.ndarray]]] = [[], []]
+    for i in range(frames):
+        t = i / 30.0
+        c = int(rng.integers(0, 2))
+        e, q = rng.normal(scale=scale, size=6), rng.normal(scale=0.1, size=6)
+        win.add(c, t, e, q)
+        kept[c] = [f for f in kept[c] + [(t, e, q)] if f[0] > t - window_s]
+    q_now = rng.normal(scale=0.1, size=6)
+    expected = np.zeros(12)
+    for c in range(2):
+        if kept[c]:
+            e_mean = np.mean([f[1] for f in kept[c]], axis=0)
+            q_mean = np.mean([f[2] for f in kept[c]], axis=0)
+            expected[6 * c : 6 * c + 6] = e_mean - j[6 * c : 6 * c + 6] @ (q_now - q_mean)
+    assert win.counts.tolist() == [len(k) for k in kept]
+    np.testing.assert_allclose(win.estimate(q_now), expected, rtol=1e-9, atol=1e-9 * scale)
+    fresh = SettleWindow(j, SIGMA, window_s=window_s)
+    for c in range(2):
+        for t, e, q in kept[c]:
+            fresh.add(c, t, e, q)
+    np.testing.assert_allclose(win.correction_sd(), fresh.correction_sd(), rtol=1e-12)
+
+
 def _still(seed: int, n: int, offset_q: np.ndarray) -> tuple[SettleWindow, np.ndarray]:
     """n still frames per camera of a marker whose joints are ``offset_q`` off the goal."""
     j = _jacobian(seed)
