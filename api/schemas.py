@@ -164,7 +164,7 @@ class LoopStatsOut(BaseModel):
     camera_threads: str | None = Field(
         None,
         description="the cameras' capture and tracker threads on wall time: 'SCHED_FIFO 40', "
-        "'normal (why not)', or 'normal'",
+        "'normal (why not)', or 'normal'; 'none (virtual time)' where the clock captures",
     )
 
 

@@ -269,7 +269,8 @@ class CellRuntime:
         self._loop_thread: LoopThread | None = None
         self._loop_clock: Clock = clock
         self.loop_priority = "main event loop"
-        self.camera_priority = "normal"  # the capture and tracker threads (wall time)
+        # the cameras' capture and tracker threads (wall time only)
+        self.camera_priority = "none (virtual time)"
 
     # --- construction -----------------------------------------------------------------------
 
@@ -311,6 +312,7 @@ class CellRuntime:
             h = 1.0 / self.config.control.rate_hz
             loop = asyncio.get_running_loop()
             fifo = CAMERA_FIFO_PRIORITY if self.config.control.realtime_priority else None
+            self.camera_priority = "normal"
             for i, (name, cam) in enumerate(self.cameras.items()):
                 trigger = None
                 if self.config.control.align_capture and cam.triggerable:
@@ -331,7 +333,9 @@ class CellRuntime:
                 worker.start()
                 self._workers.append(worker)
             if fifo is not None and self._workers:
-                self.camera_priority = self._workers[0].priority
+                got = [w.priority for w in self._workers]
+                refused = [g for g in got if not g.startswith("SCHED_FIFO")]
+                self.camera_priority = (refused or got)[0]  # a refusal says why
                 self.events.publish(
                     "info", message=f"camera capture and tracker threads: {self.camera_priority}"
                 )

@@ -70,6 +70,11 @@ def test_status_before_anything(srv: Server) -> None:
     assert len(st["joints_deg"]) == 6
     assert set(st["cameras"]) == {"left", "right"}
     assert all(c["marker_visible"] for c in st["cameras"].values()), st["cameras"]
+    # on virtual time the clock captures: no loop or camera threads of their own
+    assert (st["loop"]["thread"], st["loop"]["camera_threads"]) == (
+        "main event loop",
+        "none (virtual time)",
+    )
 
 
 def test_calibration_is_reported(srv: Server, calibrated: dict[str, Any]) -> None:

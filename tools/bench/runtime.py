@@ -37,6 +37,9 @@ TEACH_DELTA_DEG = (5.0, -3.0, 4.0, 10.0, 8.0, 8.0)
 REALTIME_DELTA_DEG = (1.0, -0.5, 0.5, 1.0, 1.0, 1.0)
 # Where exposure-to-command latency goes: camera (exposure to host), tracker, loop.
 _LATENCY_PARTS = ("frame_delivery", "tracking", "measurement_wait", "arrival_to_command")
+# The tick's own work, as the loop times it: reading the cameras (and the joints, for the
+# delay compensation), the control law, sending the command.
+_TICK_STAGES = ("measure", "control", "command")
 # The latency targets (issue #16) apply to frame arrival at the host -> command.
 LATENCY_TARGET_P50_MS = 5.0
 LATENCY_TARGET_P99_MS = 15.0
@@ -178,8 +181,9 @@ async def realtime_run(
 
         return {
             "loop_thread": st.loop["thread"],
+            "camera_threads": st.loop.get("camera_threads"),
             "residual_px": (rec.result or {}).get("residual_px"),
-            **{f"{k}_p{q}_ms": ms(k, q) for k in _LATENCY_PARTS for q in (50, 99)},
+            **{f"{k}_p{q}_ms": ms(k, q) for k in _LATENCY_PARTS + _TICK_STAGES for q in (50, 99)},
             "state": rec.state,
             "error": rec.error,
             "ticks": loop["ticks"],
@@ -359,8 +363,14 @@ def _print_realtime(rate: float, w: int, h: int, seconds: float, res: dict[str, 
         for k in _LATENCY_PARTS
     )
     leads = ", ".join(f"{k} {v:.2f} ms" for k, v in res.get("capture_lead_ms", {}).items())
+    stages = ", ".join(
+        f"{k} {_fmt(res.get(f'{k}_p50_ms'))}/{_fmt(res.get(f'{k}_p99_ms'), ' ms')}"
+        for k in _TICK_STAGES
+    )
     print(
         f"  latency p50/p99 by part: {parts}; loop thread: {res['loop_thread']}; "
+        f"camera threads: {res.get('camera_threads')}; "
         f"exposure lead before a tick: {leads or 'none (cameras free-running)'}; "
         f"final residual {_fmt(res['residual_px'], ' px')}"
     )
+    print(f"  the tick's work p50/p99: {stages}")
