@@ -236,7 +236,43 @@ class SafetyConfig(Section):
     max_accel_deg_s2: float = Field(300.0, gt=0)
     divergence_factor: float = Field(3.0, gt=1)
     divergence_ticks: int = Field(100, ge=2)
-    overrun_ticks: int = Field(10, ge=1)
+    overrun_ticks: int = Field(
+        10,
+        ge=1,
+        description="ticks in a row that overran their period, or started later than "
+        "late_tick_ms, before the loop holds the robot (fault OVERRUN)",
+    )
+    late_tick_ms: float | None = Field(
+        None,
+        gt=0,
+        description="a tick that starts later than this after its deadline is late (ms); "
+        "null: half the control period",
+    )
+    following_error: bool = Field(
+        True,
+        description="compare every tick's joint reading with the set-point the loop "
+        "commanded, on streaming drivers (fault FOLLOWING_ERROR)",
+    )
+    following_latency_ms: float = Field(
+        20.0,
+        ge=0,
+        le=1000,
+        description="the driver's latency from a set-point to the reading that shows it "
+        "(ms): the following bound is speed·(latency + h) + following_margin_deg per joint",
+    )
+    following_margin_deg: float = Field(
+        1.0, gt=0, le=30, description="margin added to each joint's following bound (deg)"
+    )
+    joint_noise_deg: float = Field(
+        0.01,
+        gt=0,
+        le=5,
+        description="the joint readings' noise (deg, 1 sigma): a joint commanded more than "
+        "3x this over stall_s that moves less than 20 % of it has stalled",
+    )
+    stall_s: float = Field(
+        0.3, gt=0, le=10, description="the window of the stalled-joint check (s)"
+    )
 
 
 class TrackerSection(Section):

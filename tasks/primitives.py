@@ -172,7 +172,7 @@ class TaughtGrasp:
                 '{"name": ..., "object": "dice"} at a grasp pose',
                 name=name,
             )
-        cams = rt._active_calibration().cameras
+        cams = rt.active_calibration().cameras
         missing = [c for c in cams if c not in rec.cameras or c not in rec.object["views"]]
         if missing:
             raise TargetUnknown(
@@ -503,7 +503,7 @@ class Primitives:
         self.progress = progress
         self.moves: list[MoveReport] = []
         self.grasps: list[GraspReport] = []
-        self.cameras = rt._active_calibration().cameras
+        self.cameras = rt.active_calibration().cameras
         self.layout: FloatArray = np.asarray(rt.config.tracker.marker.dots, dtype=float)
 
     # 10 J = do_testmovements
@@ -513,7 +513,7 @@ class Primitives:
         if fresh:
             self.progress("do_testmovements")
             await self.rt.calibrate_now({})
-        return self.rt._active_calibration().estimate
+        return self.rt.active_calibration().estimate
 
     # 20 object = vision_find_gripper
     async def find_gripper(self, frames: int = 1) -> FloatArray:
@@ -627,7 +627,7 @@ class Primitives:
                     f"{what} is out of reach: the marker would leave camera {cam}'s image there",
                     camera=cam,
                 )
-        cal = rt._active_calibration()
+        cal = rt.active_calibration()
         now = await self.find_gripper()
         marker = now if start is None else start
         q = (await rt.robot.state()).q
@@ -806,7 +806,7 @@ class Primitives:
         """How the held die's top centre moves in the images (2k, 3) px/rad along the
         orientation-holding joint directions (:data:`HOLD_DIRECTIONS`), from J: each
         direction's predicted marker motion, carried to the held point."""
-        cal = self.rt._active_calibration()
+        cal = self.rt.active_calibration()
         now = control.affine_pose(cal.reference, marker)
         base = self.held(grasp, marker).reshape(-1)
         eps = 1e-3

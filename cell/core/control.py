@@ -712,6 +712,7 @@ class Controller:
         ref_next: ArrayLike,
         *,
         q: ArrayLike | None = None,
+        period: float | None = None,
     ) -> tuple[FloatArray, ControlState, StepInfo]:
         """One control tick.
 
@@ -722,6 +723,9 @@ class Controller:
             ref_next: A_ref(t + h + Δt) (6k,), see :meth:`feed_forward_time`.
             q: optional joint reading (rad) at the time of ``measured``; only the online
                 refinement uses it (without it, the commanded dq are integrated).
+            period: the time since the previous tick (s) where it is not h (a loop that
+                skipped a missed period); None: h. The feedback, integral, derivative and
+                speed clamp use it, up to 2·h.
 
         Returns:
             dq (6,) rad to add to the joint set-point this tick, the new state, and a
@@ -736,8 +740,14 @@ class Controller:
         rn = _shaped(ref_next, n, "ref_next")
         cfg = self.config
         h = cfg.h
+        pinv, feedback_h, vmax_h = self._pinv, self._feedback_h, self._vmax_h
+        if period is not None:
+            if not (math.isfinite(period) and period > 0.0):
+                raise ConfigError("the tick period must be a positive number", key="period")
+            h = min(period, 2.0 * cfg.h)
+            feedback_h = feedback_h * (h / cfg.h)
+            vmax_h = vmax_h * (h / cfg.h)
 
-        pinv, feedback_h = self._pinv, self._feedback_h
         bstate = state.broyden
         bstatus = "off"
         slow_path = cfg.broyden.enabled or cfg.error == "group"
@@ -770,7 +780,7 @@ class Controller:
         else:
             dq_ff = np.zeros(N_JOINTS)
         dq = dq_fb + dq_ff
-        ratio = float((np.abs(dq) / self._vmax_h).max())
+        ratio = float((np.abs(dq) / vmax_h).max())
         if not math.isfinite(ratio):
             # NaN and inf reach dq through the matrix products; name the culprit.
             for key, v in (("measured", a), ("ref_now", r), ("ref_next", rn)):

@@ -34,6 +34,8 @@
                │                                           quiet mid-move (also a MarkerNotVisible)
                ├── Diverged             DIVERGED           the tracking error kept growing
                ├── Overrun              OVERRUN            the loop missed its period too often
+               ├── FollowingError       FOLLOWING_ERROR    a joint strayed from its set-point
+               │                                           or did not move when commanded
                └── MoveTimeout          MOVE_TIMEOUT       not settled within control.timeout_s
 
 A ``MoveFault`` is a fault of the cell (it enters the FAULT state and needs a reset), not of
@@ -181,6 +183,13 @@ class Overrun(MoveFault):
     """The loop overran its period h on too many consecutive ticks (wall time)."""
 
     code = "OVERRUN"
+
+
+class FollowingError(MoveFault):
+    """A joint's reading strayed beyond its bound from the set-point the loop commanded,
+    or did not move while commanded to: the arm does not follow the loop."""
+
+    code = "FOLLOWING_ERROR"
 
 
 class MoveTimeout(MoveFault):

@@ -81,6 +81,13 @@ from cell.runtime.clock import Clock, DedicatedWallClock, VirtualClock, WallCloc
 from cell.runtime.dice_view import DiceView
 from cell.runtime.events import CellEvent, EventBus
 from cell.runtime.loopstats import LoopStats
+from cell.runtime.motion_loop import (
+    FollowingBounds,
+    JointTrajectoryController,
+    MotionContext,
+    MotionController,
+    MotionLoop,
+)
 from cell.runtime.pipeline import (
     CameraWorker,
     Measurement,
@@ -264,6 +271,8 @@ class CellRuntime:
             max_speed=np.asarray(robot.max_joint_speed, dtype=float),
             max_accel=np.full(6, math.radians(config.safety.max_accel_deg_s2)),
         )
+        # The one motion loop: every motion (servo, jog, test movement) runs through it.
+        self.motion = MotionLoop(self._motion_context(clock))
         self._started = False
         self._tuned = False  # tune_interpreter() was called (wall time)
         self._loop_thread: LoopThread | None = None
@@ -290,12 +299,13 @@ class CellRuntime:
         if self.telemetry.enabled:
             # the calibration in force, so a viewer opened later still sees its health
             with contextlib.suppress(NotCalibrated):
-                self.telemetry.calibration(self._active_calibration().estimate.diagnostics)
+                self.telemetry.calibration(self.active_calibration().estimate.diagnostics)
         await self.robot.connect()
         if self.config.control.realtime_priority and isinstance(self.clock, WallClock):
             self._loop_clock = DedicatedWallClock(self.clock.origin)
             self._loop_thread = LoopThread()
             self.loop_priority = self._loop_thread.start()
+            self.motion.ctx.clock = self._loop_clock
             self.events.publish("info", message=f"control loop thread: {self.loop_priority}")
         if isinstance(self.clock, VirtualClock):
             vclock = self.clock
@@ -720,7 +730,7 @@ class CellRuntime:
         """The active calibration: Jacobian, singular values, condition number, weak modes."""
         return calibration_info(self.store)
 
-    def _active_calibration(self) -> ActiveCalibration:
+    def active_calibration(self) -> ActiveCalibration:
         return active_calibration(self.store, list(self.cameras))
 
     # --- jog and teach ----------------------------------------------------------------------
@@ -740,7 +750,11 @@ class CellRuntime:
             self._check_can_move(locked=True)  # a halt may have come while we waited
             self.machine.apply(Event.JOG, "jog")
             try:
-                await self._move_joints(q)
+                try:
+                    await self._move_joints(q)
+                except MoveFault as exc:  # the arm did not follow: a fault of the cell
+                    self._fault(exc)
+                    raise
                 await self.stills.settle()
                 await self.look_for_dice()
                 if self.halt_latch.is_set:  # the halt superseded the move: it returned early
@@ -787,7 +801,7 @@ class CellRuntime:
         gripper, in its last unoccluded view, is stored with the marker's image, the
         relation between the two (see :meth:`_teach`).
         """
-        self._active_calibration()
+        self.active_calibration()
         if self._motion_lock.locked():
             raise Busy("cannot teach while the robot is moving")
         return await self._teach(name, obj)
@@ -875,7 +889,7 @@ class CellRuntime:
     async def _teach(self, name: str, obj: str | None = None) -> TargetRecord:
         """Teach ``name`` from the current images; the caller owns the motion lock or knows
         the robot stands still."""
-        cal = self._active_calibration()
+        cal = self.active_calibration()
         cameras = cal.cameras
         if obj not in (None, "dice"):
             raise ConfigError(f"unknown object {obj!r}; known: dice", key="object")
@@ -925,7 +939,7 @@ class CellRuntime:
         via point), ``ConfigError`` for a malformed goal, ``UnstableGain`` for gains
         outside the stability bound.
         """
-        cal = self._active_calibration()
+        cal = self.active_calibration()
         goal = self._goal(cal, target, affine, relative, via)
         try:
             trajectory.split_duration(duration_s, [v.share for v in via])
@@ -977,7 +991,7 @@ class CellRuntime:
     ) -> ServoResult:
         """A servo move inside a running job (which holds the motion lock), through the
         ``via`` poses when given."""
-        cal = self._active_calibration()
+        cal = self.active_calibration()
         goal = self._goal(cal, target, affine, relative, via)
         ctl = self._controller(cal.estimate, len(cal.cameras))
         return await self._servo_to(cal, goal, ctl, duration_s, profile, progress)
@@ -995,7 +1009,7 @@ class CellRuntime:
         calibration's camera order: a goal built from the images (teach-by-showing at an
         object, eq. 3.8), like a taught target's, so no reach refusal beyond J's range.
         ``settle_s``: the move's own ``control.settle_s`` (a via point's), None the config's."""
-        cal = self._active_calibration()
+        cal = self.active_calibration()
         pts = np.asarray(points, dtype=float)
         if pts.shape != (len(cal.cameras), 4, 2) or not np.isfinite(pts).all():
             raise ConfigError(
@@ -1130,6 +1144,47 @@ class CellRuntime:
         )
         return control.Controller(cfg, est)
 
+    def _motion_context(self, clock: Clock) -> MotionContext:
+        """The motion loop's context: this cell's robot, limits, halt and timing keys."""
+        c, s = self.config.control, self.config.safety
+        h = 1.0 / c.rate_hz
+        following = None
+        if s.following_error:
+            following = FollowingBounds.derive(
+                speed=self._joint_speed(),
+                h=h,
+                latency_s=s.following_latency_ms / 1e3,
+                margin=math.radians(s.following_margin_deg),
+                noise=math.radians(s.joint_noise_deg),
+                stall_s=s.stall_s,
+            )
+        return MotionContext(
+            robot=self.robot,
+            clock=clock,
+            limits=self.limits,
+            halt=self.halt_latch,
+            stats=self.stats,
+            rate_hz=c.rate_hz,
+            following=following,
+            late_s=0.5 * h if s.late_tick_ms is None else s.late_tick_ms / 1e3,
+            overrun_ticks=s.overrun_ticks,
+        )
+
+    def _joint_speed(self) -> FloatArray:
+        """Every motion's joint speed limit (rad/s): the configured one, within the
+        robot's."""
+        speed = math.radians(self.config.control.max_joint_speed_deg_s)
+        out: FloatArray = np.minimum(np.full(6, speed), self.limits.max_speed)
+        return out
+
+    async def run_motion(self, controller: MotionController) -> None:
+        """Run ``controller`` in the motion loop, in the real-time loop thread when there
+        is one; the robot holds after it. The caller owns the motion lock."""
+        if self._loop_thread is not None:
+            await self._loop_thread.run(self.motion.run(controller))
+        else:
+            await self.motion.run(controller)
+
     def servo_loop(self, request: ServoRequest) -> ServoLoop:
         """A servo loop for ``request`` on this cell's robot, measurements and clock."""
         # On its own thread the loop may block while it waits for a tick.
@@ -1147,17 +1202,15 @@ class CellRuntime:
             controller_for=self._controller,
             publish=self.events.publish,
             accuracy_px=self.config.calibration.accuracy_px,
+            loop=self.motion,
         )
         return ServoLoop(ctx, request)
 
     async def _run_loop(self, loop: ServoLoop) -> ServoResult:
-        """Run one servo move, in the real-time loop thread when there is one.
-
-        The loop owns the ticks; the caller records what it returns or raises.
-        """
-        if self._loop_thread is not None:
-            return await self._loop_thread.run(loop.run())
-        return await loop.run()
+        """Run one servo move in the motion loop; the caller records what it returns or
+        raises."""
+        await self.run_motion(loop)
+        return loop.result()
 
     # --- gripper ----------------------------------------------------------------------------
 
@@ -1244,10 +1297,14 @@ class CellRuntime:
         return (await self.robot.state()).q.copy()
 
     async def _move_joints(self, q: FloatArray) -> None:
-        q_now = (await self.robot.state()).q
-        speed = math.radians(self.config.control.max_joint_speed_deg_s)
-        duration = max(0.2, float(np.max(np.abs(q - q_now))) / speed)
-        await self.robot.move_joints(q, duration)
+        """A point-to-point joint move (rad) through the motion loop, at the configured
+        joint speed; returns once the arm rests at ``q``."""
+        check_joint_target(self.limits, q, what="the joint target")
+        ctl = JointTrajectoryController(self.robot, q, self.limits, speed=self._joint_speed())
+        try:
+            await self.run_motion(ctl)
+        except Halted:
+            return  # the halt ended the move early, the robot holding: the caller reports it
         if self.telemetry.enabled:
             self.telemetry.joints(self.clock.now(), (await self.robot.state()).q)
 

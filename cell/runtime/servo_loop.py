@@ -1,26 +1,24 @@
-"""The servo loop: one visual-servo move at the control rate h, and nothing else.
+"""The servo law's controller: one visual-servo move, run by the cell's motion loop.
 
-Shaped like ros2_control's ``controller_manager``: the loop owns time (absolute deadlines
-on the cell clock, the overrun count) and calls the same named stages every tick::
+The motion loop (:mod:`cell.runtime.motion_loop`) owns time, the robot's reading, the
+supervision and the write; each tick it asks this controller for a set-point and then lets
+it watch the outcome::
 
-    wait for the tick ─▶ measure ─▶ step ─▶ command ─▶ watch ─▶ arrival
-                          │          │        │          │        │
-                          │          │        │          │        └ settled on the goal?
-                          │          │        │          └ divergence and overrun watchdogs
-                          │          │        └ safety.limit_command, robot.stream(q)
-                          │          └ the pure Controller.step on the affine pose
-                          └ newest measurement per camera; stale → degrade or fault
+    loop: read ─▶ supervise ─▶ update ──────────────────▶ write ─▶ after
+                                 │                                   │
+                                 ├ measure: newest measurement per   ├ divergence watchdog
+                                 │  camera; stale → degrade or fault ├ progress, telemetry
+                                 ├ predict: the delay compensation   └ arrival: settled on
+                                 └ step: the pure Controller.step       the goal?
 
 The coordinator builds a :class:`ServoRequest` (what to servo to and with which Jacobian),
-starts a :class:`ServoLoop` on it, cancels it through its task, and records the
-:class:`ServoResult` or the :class:`~cell.core.errors.MoveFault` it raises. The loop never
+runs a :class:`ServoLoop` on it, cancels it through its task, and records the
+:class:`ServoResult` or the :class:`~cell.core.errors.MoveFault` it raises. It never
 touches the state machine, the store or a job.
 """
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 import dataclasses
 import math
 import time
@@ -33,26 +31,22 @@ import numpy as np
 from cell.config import ControlConfig, SafetyConfig
 from cell.core import arrival, control, delay, jacobian, lie, trajectory
 from cell.core.errors import (
-    CellError,
     Diverged,
-    Halted,
     MoveTimeout,
-    Overrun,
     StaleMeasurement,
     TargetUnreachable,
 )
 from cell.core.safety import (
     DivergenceWatchdog,
     HaltLatch,
-    OverrunWatchdog,
     SafetyLimits,
-    limit_command,
     stale_cameras,
 )
-from cell.core.types import FloatArray
+from cell.core.types import FloatArray, JointState
 from cell.runtime.clock import Clock
 from cell.runtime.joint_history import JointHistory
 from cell.runtime.loopstats import LoopStats
+from cell.runtime.motion_loop import LoopTick, MotionContext, MotionLoop, Setpoint
 from cell.runtime.pipeline import Measurement, MeasurementStore
 from cell.runtime.telemetry import Telemetry
 from drivers.base import RobotDriver
@@ -194,6 +188,8 @@ class ServoContext:
         controller_for: builds controllers (the settle law, degraded subsets).
         publish: the event bus (``CAMERA_DROPPED``).
         accuracy_px: the tracker's systematic accuracy (``calibration.accuracy_px``), px.
+        loop: the cell's motion loop, which runs the move as its controller; None builds
+            one from this context (a loop of its own, as the tests and benchmarks use).
     """
 
     robot: RobotDriver
@@ -208,6 +204,7 @@ class ServoContext:
     controller_for: ControllerFactory
     publish: Callable[..., object]
     accuracy_px: float = 0.05
+    loop: MotionLoop | None = None
 
 
 @dataclass
@@ -251,7 +248,6 @@ class ServoLoop:
             factor=ctx.safety.divergence_factor,
             floor=_DIVERGENCE_FLOOR_PX,
         )
-        self.overrun = OverrunWatchdog(ctx.safety.overrun_ticks)
         # Arrival from the noise calibration measured (cell.core.arrival).
         self.settle_s = c.settle_s if request.settle_s is None else request.settle_s
         self.criterion = arrival.ArrivalCriterion(settle_s=self.settle_s, converge_px=c.converge_px)
@@ -267,6 +263,8 @@ class ServoLoop:
         self.v_prev = np.zeros(6)
         self._last_seq = {name: -1 for name in cams}
         self._last_tick: float | None = None
+        self._tick: _Tick | None = None  # the tick update() read, for after()
+        self._t_end = 0.0  # the last tick's start (cell time, s)
         self.traj: trajectory.AffineTrajectory | None = None
         self.goal_points = np.zeros((0, 4, 2))
         self._ref_now: tuple[FloatArray | None, list[int]] = (None, [])
@@ -300,59 +298,86 @@ class ServoLoop:
         out: FloatArray = self.goal_points[self.req.cameras.index(camera)]
         return out
 
-    # --- the loop: timing and nothing else ----------------------------------------------
+    # --- the move as the motion loop's controller ----------------------------------------
+
+    name = "servo"
 
     async def run(self) -> ServoResult:
-        """Run the move to arrival; the robot holds at the end, and on any fault."""
-        try:
-            await self.begin()
-            clock = self.ctx.clock
-            deadline = self.t0
-            while True:
-                deadline += self.h
-                await clock.sleep_until(deadline)
-                tick = self._tick_start(deadline)
-                w0 = time.perf_counter()
-                if not self.measure(tick):
-                    continue  # degraded: the next tick runs on fewer cameras
-                if self.refining or self.compensate:
-                    await self.read_joints(tick)
-                if self.compensate:
-                    self.predict(tick)
-                w1 = time.perf_counter()
-                dq = self.step(tick)
-                w2 = time.perf_counter()
-                t_cmd = await self.command(dq)
-                w3 = time.perf_counter()
-                self._record_latency(tick, t_cmd)
-                self.ticks += 1
-                tracking = self.watch(tick, w0)
-                self.ctx.stats.stage("measure", w1 - w0)
-                self.ctx.stats.stage("control", w2 - w1)
-                self.ctx.stats.stage("command", w3 - w2)
-                w4 = time.perf_counter()
-                self._report(tick, tracking)
-                self.ctx.stats.stage("report", time.perf_counter() - w4)  # telemetry's share
-                if tick.t >= self.duration:
-                    settled = self.arrival(tick.t)
-                    if settled is not None:
-                        self.residual = settled
-                        break
-        except (CellError, asyncio.CancelledError):
-            # Cancelled (a /stop, a job cancel) the loop holds the robot itself too: on its
-            # own thread a set-point it was sending may reach the robot after the canceller's
-            # stop, and the loop's stop must be the last word.
-            await self._hold()
-            raise
-        await self._hold()
+        """Run the move to arrival in the cell's motion loop; the robot holds at the end,
+        and on any fault."""
+        loop = self.ctx.loop if self.ctx.loop is not None else MotionLoop(self._motion_context())
+        await loop.run(self)
+        return self.result()
+
+    def _motion_context(self) -> MotionContext:
+        ctx = self.ctx
+        return MotionContext(
+            robot=ctx.robot,
+            clock=ctx.clock,
+            limits=ctx.limits,
+            halt=ctx.halt,
+            stats=ctx.stats,
+            rate_hz=ctx.control.rate_hz,
+            following=None,
+            late_s=0.5 * self.h,
+            overrun_ticks=ctx.safety.overrun_ticks,
+        )
+
+    def result(self) -> ServoResult:
+        """How the move ended, once the loop has run it to arrival."""
         b = self.state.broyden
         return ServoResult(
             self.residual,
             self.ticks,
-            self.ctx.clock.now() - self.t0,
+            self._t_end - self.t0,
             self.cameras,
             jacobian_updates=0 if b is None else b.updates,
         )
+
+    def update(self, tick: LoopTick, q_cmd: FloatArray) -> Setpoint:
+        """Measure, predict and step: the set-point q_cmd + dq (rad); nothing on a tick
+        that dropped a stale camera (degraded mode: the next tick runs on fewer)."""
+        self.q_cmd = q_cmd
+        t = self._tick = _Tick(start=tick.start, t=tick.start - self.t0, late=tick.late, seen={})
+        w0 = time.perf_counter()
+        if not self.measure(t):
+            return Setpoint(None)
+        t.joints = tick.joints.q.copy()
+        self.history.append(tick.joints.t, t.joints)
+        if self.compensate:
+            self.predict(t)
+        w1 = time.perf_counter()
+        # the period actually measured, where the loop's clock says it differs from h
+        period = None if abs(tick.period - self.h) < 1e-6 else tick.period
+        dq = self.step(t, period)
+        w2 = time.perf_counter()
+        self.ctx.stats.stage("measure", w1 - w0)
+        self.ctx.stats.stage("control", w2 - w1)
+        return Setpoint(q_cmd + dq)
+
+    def end(self) -> None:
+        """Nothing to release: the loop holds the robot."""
+
+    def after(self, tick: LoopTick, q_cmd: FloatArray, t_cmd: float | None) -> bool:
+        """The watchdogs, the report and the arrival check, once the set-point is out."""
+        t = self._tick
+        self.q_cmd = q_cmd
+        if t is None or t.measured is None:
+            return False
+        if t_cmd is not None:
+            self._record_latency(t, t_cmd)
+        self.ticks += 1
+        tracking = self.watch(t)
+        w4 = time.perf_counter()
+        self._report(t, tracking)
+        self.ctx.stats.stage("report", time.perf_counter() - w4)  # telemetry's share
+        self._t_end = tick.start
+        if t.t >= self.duration:
+            settled = self.arrival(t.t)
+            if settled is not None:
+                self.residual = settled
+                return True
+        return False
 
     @property
     def refining(self) -> bool:
@@ -372,12 +397,17 @@ class ServoLoop:
         """The reference trajectory's length (s); arrival is checked after it."""
         return math.inf if self.traj is None else self.traj.duration
 
-    async def begin(self) -> None:
+    async def begin(
+        self, joints: JointState | None = None, now: float | None = None, h: float | None = None
+    ) -> float:
         """Resolve the goal against the start image, build the trajectory, start the clock.
 
-        :meth:`run` calls it first. Raises ``TargetUnreachable`` for a given affine goal
-        that no joint motion reaches.
+        The motion loop calls it first, with the robot's reading ``joints`` and the cell
+        time ``now`` (s); without them it reads both itself. Returns the cell time the
+        ticks count from. Raises ``TargetUnreachable`` for a given affine goal that no
+        joint motion reaches.
         """
+        del h  # the loop's period is the control rate's, as self.h
         req, c = self.req, self.ctx.control
         start = self.meter(req.start_points)
         goal = req.goal
@@ -396,22 +426,16 @@ class ServoLoop:
             [start, *(v.affine for v in goal.via), goal.affine], durations, profile=req.profile
         )
         self.goal_points = goal.points
-        js = await self.ctx.robot.state()
+        js = joints if joints is not None else await self.ctx.robot.state()
         self.q_cmd = js.q.copy()
         self.history.append(js.t, js.q)  # where the frames exposed before the move saw it
-        t0 = self.ctx.clock.now()
+        t0 = self.ctx.clock.now() if now is None else now
         if not self.ctx.clock.virtual:
             # Ticks on the grid k·h of the cell clock, the grid triggered cameras aim at.
             t0 = math.ceil(t0 / self.h) * self.h
-        self.t0 = t0
+        self.t0 = self._t_end = t0
         self.ctx.stats.restart()
-
-    def _tick_start(self, deadline: float) -> _Tick:
-        now = self.ctx.clock.now()
-        self.ctx.stats.tick(now, deadline)
-        if self.ctx.halt.is_set:
-            raise Halted(f"halted: {self.ctx.halt.reason}")
-        return _Tick(start=now, t=now - self.t0, late=max(0.0, now - deadline), seen={})
+        return t0
 
     # --- the stages -------------------------------------------------------------------------
 
@@ -472,14 +496,6 @@ class ServoLoop:
             cameras=bad,
         )
 
-    async def read_joints(self, tick: _Tick) -> None:
-        """Read the robot's joints into ``tick``: the secant of the online refinement is
-        taken over the motion that happened (after limit_command and the robot's own
-        tracking), not over the controller's unlimited dq."""
-        js = await self.ctx.robot.state()
-        tick.joints = js.q.copy()
-        self.history.append(js.t, tick.joints)
-
     def predict(self, tick: _Tick) -> None:
         """Delay compensation: ``tick.predicted``, the measured pose moved by J·Δq, Δq each
         camera's joint motion since its frame's exposure (:func:`cell.core.delay.predict_pose`).
@@ -499,8 +515,10 @@ class ServoLoop:
         jac = self.law.estimate.jacobian if b is None else b.jacobian
         tick.predicted = delay.predict_pose(tick.measured, jac, dq)
 
-    def step(self, tick: _Tick) -> FloatArray:
-        """One pure controller step on the tick's affine pose: the joint increment dq (rad)."""
+    def step(self, tick: _Tick, period: float | None = None) -> FloatArray:
+        """One pure controller step on the tick's affine pose: the joint increment dq (rad).
+
+        ``period``: the time since the previous tick (s) where it is not h."""
         assert self.traj is not None and tick.measured is not None
         law = self.law
         # the law acts on the pose predicted for now where delay compensation is on
@@ -508,13 +526,17 @@ class ServoLoop:
         tick.ref_now = _rows(self.traj.sample(tick.t), self.active)
         ref_next = _rows(self.traj.sample(law.feed_forward_time(tick.t)), self.active)
         if tick.t < self.traj.duration:
-            dq, self.state, _info = law.step(self.state, a, tick.ref_now, ref_next, q=tick.joints)
+            dq, self.state, _info = law.step(
+                self.state, a, tick.ref_now, ref_next, q=tick.joints, period=period
+            )
             return dq
         # Settling: the settle law, its gain falling as k/(1 + k·t) so that the arm holds
         # the mean of every frame since the trajectory ended, not the last few frames'
         # noise (cell.core.arrival.averaging_gain).
         self._add_to_window(tick)
-        dq, self.state, _info = self.fine.step(self.state, a, tick.ref_now, ref_next, q=tick.joints)
+        dq, self.state, _info = self.fine.step(
+            self.state, a, tick.ref_now, ref_next, q=tick.joints, period=period
+        )
         k = self.fine.config.p
         if self.settle_start is None:
             self.settle_start = tick.t
@@ -555,32 +577,10 @@ class ServoLoop:
             self.settle.add(j, m.t_capture, e, self.q_cmd)
             self.averaged[j] += 1
 
-    async def command(self, dq: FloatArray) -> float:
-        """Limit the set-point q_cmd + dq and stream it; returns the cell time it was sent.
+    def watch(self, tick: _Tick) -> float:
+        """The divergence watchdog on the tracking error (the loop watches the period).
 
-        Raises ``LimitViolation`` for a set-point beyond the limits less the margin, and
-        ``Halted`` when the halt latch is set before or while the set-point is sent.
-        """
-        cmd = limit_command(self.ctx.limits, self.q_cmd, self.q_cmd + dq, self.v_prev, self.h)
-        halt = self.ctx.halt
-        if halt.is_set:  # a /stop since the tick's halt check: send nothing
-            raise Halted(f"halted: {halt.reason}")
-        await self.ctx.robot.stream(cmd.q)
-        if halt.is_set:
-            # The /stop came while the set-point was on its way (another thread, or an
-            # await inside the driver): its robot.stop() may have gone first and the
-            # set-point would override it for a tick. halt() latches before it stops the
-            # robot, so stopping again here leaves a stop as the robot's last command.
-            await self._hold()
-            raise Halted(f"halted: {halt.reason}")
-        t_cmd = self.ctx.clock.now()
-        self.q_cmd, self.v_prev = cmd.q, cmd.velocity
-        return t_cmd
-
-    def watch(self, tick: _Tick, w0: float) -> float:
-        """The watchdogs: divergence of the tracking error, and overruns of the period h.
-
-        Returns the tracking error (px); raises ``Diverged`` or ``Overrun``.
+        Returns the tracking error (px); raises ``Diverged``.
         """
         assert tick.points is not None and tick.ref_now is not None
         ref = self.req.reference[self.active]
@@ -589,13 +589,6 @@ class ServoLoop:
         reason = self.dog.update(tracking)
         if reason is not None:
             raise Diverged(f"the move diverged: {reason}; the robot is holding")
-        if not self.ctx.clock.virtual and time.perf_counter() - w0 > self.h:
-            self.ctx.stats.overrun()
-            why = self.overrun.update(True)
-            if why is not None:
-                raise Overrun(why)
-        else:
-            self.overrun.update(False)
         return tracking
 
     def reset_arrival(self) -> None:
@@ -698,10 +691,6 @@ class ServoLoop:
             )
             self._ref_now = (tick.ref_now, list(self.active))
         self._last_tick = tick.start
-
-    async def _hold(self) -> None:
-        with contextlib.suppress(Exception):
-            await self.ctx.robot.stop()
 
 
 def check_reachable(

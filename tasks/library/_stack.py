@@ -161,7 +161,7 @@ async def stack(
     place_rec = runtime.store.get_target(params.place)
     if place_rec is None:
         raise TargetUnknown(f"there is no taught target named {params.place!r}", name=params.place)
-    place = taught_goal(place_rec, runtime._active_calibration()).points
+    place = taught_goal(place_rec, runtime.active_calibration()).points
     assert place is not None
     await p.do_testmovements()
     progress("find_dice")

@@ -144,7 +144,7 @@ async def prepare(scene: Path, db: Path) -> dict[str, Any]:
         await rt.clock.sleep(0.3)
         truth = sim.truth()
         await rt.teach("bench-noisy")
-        active = rt._active_calibration()
+        active = rt.active_calibration()
         ref, est = active.reference, active.estimate
         rate = min(cam.rate_hz for cam in rt.cameras.values())
         tool = np.asarray(truth["tool_pose"], float)

@@ -102,7 +102,7 @@ async def _sweep(
         cal = await cellrun.calibrate(cell)
         if "error" in cal:
             return [], None, None, cal
-        active = rt._active_calibration()
+        active = rt.active_calibration()
         est, j_true = active.estimate, _true_jacobian(cams, active.reference)
         goal = [h + d for h, d in zip(geometry.HOME_DEG, GOAL_DELTA_DEG, strict=True)]
         pose = await cellrun.teach_at(cell, "goal", goal, geometry.HOME_DEG)
@@ -112,7 +112,7 @@ async def _sweep(
             rt.gain = p
             res = await cellrun.move(cell, "goal", pose, ramp_s)
             t0 = res.ticks[0][0] if res.ticks else 0.0
-            ref = rt._active_calibration().reference
+            ref = rt.active_calibration().reference
             after = [
                 rms_px(pose_points(ref, m) - pose_points(ref, r))
                 for t, m, r, _ in res.ticks

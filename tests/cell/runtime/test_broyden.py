@@ -22,8 +22,17 @@ class RecordingController(control.Controller):
         super().__init__(*args, **kw)
         self.calls: list[tuple[np.ndarray | None, np.ndarray]] = []
 
-    def step(self, state: Any, measured: Any, ref_now: Any, ref_next: Any, *, q: Any = None) -> Any:
-        dq, new, info = super().step(state, measured, ref_now, ref_next, q=q)
+    def step(
+        self,
+        state: Any,
+        measured: Any,
+        ref_now: Any,
+        ref_next: Any,
+        *,
+        q: Any = None,
+        period: float | None = None,
+    ) -> Any:
+        dq, new, info = super().step(state, measured, ref_now, ref_next, q=q, period=period)
         self.calls.append((None if q is None else np.array(q, dtype=float), dq.copy()))
         return dq, new, info
 
