@@ -226,7 +226,7 @@ class CellRuntime:
         telemetry_scene: TelemetryScene | None = None,
     ) -> None:
         self.config = config
-        self.robot = robot
+        self._robot = robot
         self.cameras = cameras
         self.clock = clock
         self.store = store
@@ -280,6 +280,17 @@ class CellRuntime:
         self.loop_priority = "main event loop"
         # the cameras' capture and tracker threads (wall time only)
         self.camera_priority = "none (virtual time)"
+
+    @property
+    def robot(self) -> RobotDriver:
+        """The robot driver this cell owns: the only path to the robot."""
+        return self._robot
+
+    @robot.setter
+    def robot(self, robot: RobotDriver) -> None:
+        # a driver wrapped after construction (a recording one) is the motion loop's too
+        self._robot = robot
+        self.motion.ctx.robot = robot
 
     # --- construction -----------------------------------------------------------------------
 
