@@ -16,11 +16,12 @@ from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from api.auth import ApiToken, AuthGate, FailureLimiter, resolve_token
+from api.auth import ApiToken, AuthGate, FailureLimiter, check_token, resolve_token
 from api.errors import ERROR_CODES, error_response, install_error_handlers
 from api.routes import build_router
 from api.truth import TruthLog
 from cell.config import CellConfig
+from cell.core.credentials import secret_values
 from cell.runtime.coordinator import BuiltCell, build_runtime
 from tasks.sequence import catalogue
 
@@ -50,7 +51,7 @@ def create_app(
             and stores one when none is configured).
     """
     factory = runtime_factory or build_runtime
-    api_token = token or resolve_token(config)
+    api_token = check_token(token) if token is not None else resolve_token(config)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -86,6 +87,10 @@ def create_app(
     app.state.truth = None
     app.state.truth_log = None
     app.state.token = api_token
+    # every secret the config holds, masked wherever /status could show one
+    app.state.secrets = secret_values(
+        {"token": api_token.value, "config": config.model_dump(mode="json")}
+    )
     # the users' sequence files are checked now: a bad one stops the server, with its path
     app.state.tasks = catalogue(config.tasks.dirs)
     install_error_handlers(app)
@@ -241,9 +246,12 @@ The cell controller's REST API, for a cell PLC or an MES: visual servoing of a 6
 with uncalibrated cameras, on the Lie group of 2-D affine maps.
 
 **Auth.** Every endpoint except `/health` and the documentation needs
-`Authorization: Bearer <token>`, checked before the body is read. A client (by its address)
-that fails `api.auth_max_failures` times within `api.auth_failure_window_s` seconds gets 429
-`RATE_LIMITED` with `Retry-After` on every such endpoint until the oldest failure ages out.
+`Authorization: Bearer <token>`, checked before the body is read; no credentials get 401.
+A client (by its address) that sent a wrong token `api.auth_max_failures` times within
+`api.auth_failure_window_s` seconds gets 429 `RATE_LIMITED` with `Retry-After` for each
+further wrong token until the oldest failure ages out. The right token is always served,
+from a locked-out client too: `/stop` stays reachable. A missing or malformed header is not
+counted.
 
 **Jobs.** `POST /calibrate`, `POST /move` and `POST /jobs` answer 202 with `{{job_id, href}}`;
 poll `href`, or cancel with `POST /jobs/{{id}}/cancel`. One motion job runs at a time; a

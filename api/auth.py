@@ -4,12 +4,15 @@ The token is, in this order: ``CELL_API_TOKEN`` (``load_config`` puts it into ``
 and it is read here too for configs built in code), ``api.token`` from the config file, the
 token file ``api.token_file`` from an earlier start, or a new random token that is written to
 the token file with mode 0600. The token itself is never printed or logged: only where it is
-(:func:`describe_token`).
+(:func:`describe_token`). Wherever it comes from, it must carry at least 128 random bits
+(:func:`check_token`, the rule of :mod:`cell.core.credentials`).
 
 :class:`AuthGate` is the ASGI middleware that checks every request but the public ones (the
-health probe and the documentation) before anything else, the body-size limit included, and
-refuses a client that keeps failing with 429 (:class:`FailureLimiter`). The routes check the
-token once more (:func:`check_request`), so a route is protected even without the gate.
+health probe and the documentation) before anything else, the body-size limit included.
+A client that keeps sending wrong tokens gets 429 for each further wrong one
+(:class:`FailureLimiter`); the right token is always served, so ``/stop`` stays reachable
+from a client that is locked out. The routes check the token once more
+(:func:`check_request`), so a route is protected even without the gate.
 """
 
 from __future__ import annotations
@@ -34,11 +37,10 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 
 from api.errors import ApiError, error_response
 from cell.config import CellConfig
+from cell.core.credentials import GENERATE_HINT, token_problem
 from cell.core.errors import ConfigError
 
 log = logging.getLogger(__name__)
-
-MIN_TOKEN_LENGTH = 16
 
 # Only documents the scheme in OpenAPI; the check itself is ``check_request`` so that it runs
 # before the body is parsed (a client without a token gets 401, whatever it sent).
@@ -75,21 +77,39 @@ def resolve_token(config: CellConfig, env: dict[str, str] | None = None) -> ApiT
     env = dict(os.environ) if env is None else env
     from_env = env.get("CELL_API_TOKEN")
     if from_env:
-        if len(from_env) < MIN_TOKEN_LENGTH:
-            raise ConfigError(
-                f"CELL_API_TOKEN must be at least {MIN_TOKEN_LENGTH} characters",
-                key="api.token",
-            )
-        return ApiToken(from_env, "env")
+        return check_token(ApiToken(from_env, "env"))
     if config.api.token:
-        return ApiToken(config.api.token, "config")
+        return check_token(ApiToken(config.api.token, "config"))
     path = Path(config.api.token_file)
     existing = _read_token_file(path)
     if existing is not None:
-        return ApiToken(existing, "file", path)
+        return check_token(ApiToken(existing, "file", path))
     token = secrets.token_urlsafe(32)
     _write_token_file(path, token)
     return ApiToken(token, "generated", path)
+
+
+def check_token(token: ApiToken) -> ApiToken:
+    """``token`` when it is unguessable (at least 128 random bits, not visibly patterned).
+
+    The right token is never locked out (:class:`AuthGate`), so its strength is all that
+    stands against guessing.
+
+    Raises:
+        ConfigError: naming where the token came from (``CELL_API_TOKEN``, ``api.token``
+            or the token file), why it is weak, and how to generate a good one.
+    """
+    problem = token_problem(token.value)
+    if problem is None:
+        return token
+    where = {
+        "env": "CELL_API_TOKEN",
+        "config": "api.token",
+        "file": f"the token file {token.path} (api.token_file)",
+        "generated": "the generated token",
+    }[token.source]
+    key = "api.token_file" if token.source == "file" else "api.token"
+    raise ConfigError(f"{where}: the token {problem}; {GENERATE_HINT}", key=key)
 
 
 def describe_token(token: ApiToken) -> str:
@@ -115,7 +135,7 @@ def _read_token_file(path: Path) -> str | None:
         text = path.read_text(encoding="utf-8").strip()
     except OSError:
         return None
-    return text if len(text) >= MIN_TOKEN_LENGTH else None
+    return text or None  # empty: none yet; a weak one is refused by check_token
 
 
 def _write_token_file(path: Path, token: str) -> None:
@@ -231,13 +251,24 @@ class FailureLimiter:
 
 class AuthGate:
     """ASGI middleware: the bearer token on every request except ``public`` paths, checked
-    before the body is read, and per-client lockout after repeated failures.
+    before the body is read, and per-client lockout after repeated wrong tokens.
 
     It stands outside the body-size limit, so an anonymous client gets 401 whatever it
     sends, never 413; and outside routing, so a route added later is protected whether or
-    not it checks the token itself. A locked-out client gets 429 ``RATE_LIMITED`` with
-    ``Retry-After`` on every protected path, the right token or not (so the lockout cannot
-    be used to test guesses); ``public`` paths still answer it.
+    not it checks the token itself.
+
+    The lockout applies to wrong tokens only, so that ``/stop`` is always reachable:
+
+    - the right token is served, from a locked-out client too (safe because the token has
+      at least 128 random bits: :func:`check_token`);
+    - no credentials, or an ``Authorization`` header that is not ``Bearer <token>``, gets
+      401 and is not counted: it guesses nothing, and a client that merely forgot its
+      token (or a fuzzer probing without one) must not lock out the operator beside it;
+    - a wrong bearer token counts as a failure and gets 401, or, once the client has
+      ``max_failures`` in the window, 429 ``RATE_LIMITED`` with ``Retry-After``.
+
+    The token is compared first (in constant time) and the limiter read only after a
+    mismatch, so a valid request never waits on the limiter's table.
     """
 
     def __init__(
@@ -256,39 +287,61 @@ class AuthGate:
         if scope["type"] != "http" or scope["path"] in self.public:
             await self.app(scope, receive, send)
             return
-        client = _client(scope)
-        wait = self.limiter.retry_after(client)
-        if wait:
-            self.limiter.refused += 1
-            response = error_response(
-                "RATE_LIMITED",
-                f"too many failed authentications from {client}: try again in {wait} s",
-                {
-                    "retry_after_s": wait,
-                    "max_failures": self.limiter.max_failures,
-                    "window_s": self.limiter.window_s,
-                },
-                status=429,
-                headers={"Retry-After": str(wait)},
-            )
-            await response(scope, receive, send)
-            return
+        header = Headers(scope=scope).get("authorization")
         try:
-            check_header(Headers(scope=scope).get("authorization"), self.token)
+            check_header(header, self.token)
         except ApiError as exc:
-            self.limiter.failed(client)
-            log.info("refused a request from %s to %s: %s", client, scope["path"], exc.message)
-            if self.limiter.retry_after(client):
-                log.warning(
-                    "%s failed authentication %d times within %g s: locked out",
-                    client,
-                    self.limiter.max_failures,
-                    self.limiter.window_s,
-                )
+            if _presents_token(header):
+                client = _client(scope)
+                wait = self.limiter.retry_after(client)
+                if wait:
+                    await self._locked_out(client, wait, scope, receive, send)
+                    return
+                self._count_failure(client, scope)
+            else:
+                log.info("refused a request to %s: %s", scope["path"], exc.message)
             response = error_response(exc.api_code, exc.message, exc.details, headers=exc.headers)
             await response(scope, receive, send)
             return
         await self.app(scope, receive, send)
+
+    def _count_failure(self, client: str, scope: Scope) -> None:
+        self.limiter.failed(client)
+        log.info("refused a request from %s to %s: a wrong token", client, scope["path"])
+        if self.limiter.retry_after(client):
+            log.warning(
+                "%s failed authentication %d times within %g s: locked out",
+                client,
+                self.limiter.max_failures,
+                self.limiter.window_s,
+            )
+
+    async def _locked_out(
+        self, client: str, wait: int, scope: Scope, receive: Receive, send: Send
+    ) -> None:
+        self.limiter.refused += 1
+        response = error_response(
+            "RATE_LIMITED",
+            f"too many failed authentications from {client}: a wrong token is refused for "
+            f"{wait} s more (the right token is still served)",
+            {
+                "retry_after_s": wait,
+                "max_failures": self.limiter.max_failures,
+                "window_s": self.limiter.window_s,
+            },
+            status=429,
+            headers={"Retry-After": str(wait)},
+        )
+        await response(scope, receive, send)
+
+
+def _presents_token(header: str | None) -> bool:
+    """Whether an ``Authorization`` value is ``Bearer <something>``: a token that was tried
+    (and, if wrong, counts toward the lockout), not a missing or malformed header."""
+    if not header:
+        return False
+    scheme, _, given = header.partition(" ")
+    return scheme.lower() == "bearer" and bool(given.strip())
 
 
 def _client(scope: Mapping[str, object]) -> str:

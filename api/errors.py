@@ -40,7 +40,8 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
     "PAYLOAD_TOO_LARGE": (413, "the request body is over `api.max_body_bytes`"),
     "RATE_LIMITED": (
         429,
-        "too many failed authentications from this client: wait `Retry-After` seconds",
+        "a wrong token from a client with too many failed authentications: wait "
+        "`Retry-After` seconds (the right token is still served)",
     ),
     "UNSUPPORTED_MEDIA_TYPE": (415, "the request body is not sent as `application/json`"),
     "TARGET_UNKNOWN": (404, "no taught target of that name"),

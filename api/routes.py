@@ -16,6 +16,7 @@ from api import schemas as s
 from api.auth import bearer_scheme, check_request
 from api.errors import ERROR_CODES, ApiError, jsonable
 from api.events import EventStreamResponse, event_stream
+from cell.core.credentials import mask_strings
 from cell.core.errors import DriverUnavailable, TargetUnknown
 from cell.core.states import State
 from cell.runtime.coordinator import CellRuntime
@@ -228,7 +229,12 @@ def build_router(*, with_sim: bool) -> APIRouter:
     @p.get("/status", tags=["cell"], summary="State, joints, cameras, loop, job, faults")
     async def status(request: Request) -> s.Status:
         st = await _runtime(request).status()
-        return s.Status.model_validate(st, from_attributes=True)
+        out = s.Status.model_validate(st, from_attributes=True)
+        # A secret could reach a fault or link message (a driver's error quoting its
+        # request, a reason an operator typed): mask every one the config holds.
+        raw = out.model_dump(mode="json")
+        masked = mask_strings(raw, request.app.state.secrets)
+        return out if masked == raw else s.Status.model_validate(masked)
 
     @p.post(
         "/calibrate",

@@ -42,6 +42,7 @@ from pydantic_settings import BaseSettings, EnvSettingsSource, SettingsConfigDic
 from pydantic_settings.sources.utils import parse_env_vars
 
 from cell.core.control import BroydenConfig, ErrorMode, Gain, GainDiagonal, LookaheadS
+from cell.core.credentials import GENERATE_HINT, token_problem
 from cell.core.errors import ConfigError
 from cell.core.schema import Section, config_error, unique_names
 from cell.vision.filter import FilterConfig
@@ -287,14 +288,24 @@ class ApiConfig(Section):
 
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
-    token: str | None = Field(None, min_length=16)
+    # Never locked out when right, so it must be unguessable (cell.core.credentials).
+    token: str | None = None
     token_file: str = "var/api-token"
     max_body_bytes: int = Field(65536, ge=1024)
     cors_origins: list[str] = Field(default_factory=list)
-    # Failed authentications a client (its IP address) may make within the window before
-    # every request it sends is refused with 429 until the oldest failure ages out.
+    # Wrong tokens a client (its IP address) may send within the window before each further
+    # wrong token is refused with 429 until the oldest failure ages out. The right token is
+    # always served, and a request without credentials is a 401 that does not count.
     auth_max_failures: int = Field(10, ge=1)
     auth_failure_window_s: float = Field(60.0, gt=0.0, le=86400.0)
+
+    @field_validator("token")
+    @classmethod
+    def _strong_token(cls, v: str | None) -> str | None:
+        problem = None if v is None else token_problem(v)
+        if problem is not None:
+            raise ValueError(f"the token {problem}; {GENERATE_HINT}")
+        return v
 
 
 class RerunServe(Section):

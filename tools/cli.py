@@ -52,11 +52,15 @@ def _cmd_config_check(args: argparse.Namespace) -> int:
     config = _load_cell(args.file, "cell config check")
     if config is None:
         return 2
+    from cell.core.credentials import redact
+
     data = config.model_dump(mode="json")
     if data["api"]["token"] is not None:
-        # a secret: say that it is set, never print it
+        # unset in the output, so that it loads again with the token from where it came
         data["api"]["token"] = None
         print("cell config check: api.token is set (not shown)", file=sys.stderr)
+    # every other secret (robot.rws.password, ...): masked, never printed
+    data = redact(data)
     if args.format == "json":
         print(json.dumps(data, indent=2))
     else:

@@ -517,13 +517,16 @@ class CellRuntime:
     # --- operator commands ------------------------------------------------------------------
 
     async def halt(self, reason: str = "stop requested by the operator") -> None:
-        """Halt now: latch the halt, cancel the motion job and tell the robot to stop."""
+        """Halt now: latch the halt, cancel the motion job and tell the robot to stop.
+
+        Nothing here waits before the driver's stop: no store, no other driver call. The
+        job is cancelled first, so that a stop that raises still ends it."""
         self.halt_latch.set(reason)
         if self.machine.allowed(Event.HALT) and self.state is not State.HALTED:
             self.machine.apply(Event.HALT, reason)
-        await self.robot.stop()
         if self._job is not None and not self._job.task.done():
             self._job.task.cancel()
+        await self.robot.stop()
 
     async def reset(self) -> None:
         """Clear the halt latch and the faults; the cell returns to idle."""

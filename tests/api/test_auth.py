@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import secrets
 import stat
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -12,8 +13,8 @@ import pytest
 from fastapi.routing import APIRoute
 from starlette.routing import BaseRoute
 
-from api.app import public_paths
-from api.auth import ApiToken, describe_token, resolve_token
+from api.app import create_app, public_paths
+from api.auth import ApiToken, check_token, describe_token, resolve_token
 from api.routes import ProtectedRoute
 from cell.config import ApiConfig, load_config
 from cell.core.errors import ConfigError
@@ -199,21 +200,68 @@ def test_the_default_bind_is_localhost(tmp_path: Path) -> None:
 # --- where the token comes from -----------------------------------------------------------
 
 
+# Tokens as secrets.token_urlsafe makes them (the rule needs >= 128 random bits).
+CONFIG_TOKEN = "q3Vd9LmTzx1PaR0w8YbN6c"
+ENV_TOKEN = "Hk2s7DfQw9XeLr4TbZ1yUm"
+
+
 def test_token_from_the_environment_wins(tmp_path: Path) -> None:
-    cfg = cell_config(tmp_path, api={"token": "c" * 20})
-    tok = resolve_token(cfg, env={"CELL_API_TOKEN": "e" * 20})
-    assert (tok.value, tok.source) == ("e" * 20, "env")
+    cfg = cell_config(tmp_path, api={"token": CONFIG_TOKEN})
+    tok = resolve_token(cfg, env={"CELL_API_TOKEN": ENV_TOKEN})
+    assert (tok.value, tok.source) == (ENV_TOKEN, "env")
     assert not (tmp_path / "api-token").exists()
 
 
-def test_a_short_environment_token_is_refused(tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match="CELL_API_TOKEN"):
-        resolve_token(cell_config(tmp_path), env={"CELL_API_TOKEN": "short"})
+@pytest.mark.parametrize(
+    ("weak", "why"),
+    [
+        ("short", "has at most 30 random bits"),
+        ("0123456789abcdef0123456789abcd", "at most 120 random bits"),  # 30 hex: 120 bits
+        ("q3Vd9LmTzx1PaR0w8YbN6", "at most 126 random bits"),  # 21 base64url: 126 bits
+        ("a" * 64, "mostly one character"),
+        ("xK4q" * 8, "one short unit repeated"),
+        ("abcdefghijklmnopqrstuvwxyz0123456789", "neighbouring characters"),
+        ("token with spaces in it, long enough", "printable ASCII without spaces"),
+    ],
+)
+def test_a_weak_environment_token_is_refused_naming_the_variable(
+    tmp_path: Path, weak: str, why: str
+) -> None:
+    with pytest.raises(ConfigError) as info:
+        resolve_token(cell_config(tmp_path), env={"CELL_API_TOKEN": weak})
+    msg = info.value.message
+    assert msg.startswith("CELL_API_TOKEN: the token ") and why in msg
+    assert "secrets.token_urlsafe(32)" in msg  # how to make a good one
+    assert weak not in msg  # even a weak token is not echoed
+    assert not (tmp_path / "api-token").exists()  # no token was generated instead
+
+
+def test_a_weak_token_file_is_refused_not_replaced(tmp_path: Path) -> None:
+    cfg = cell_config(tmp_path)
+    path = Path(cfg.api.token_file)
+    path.write_text("letmein-letmein\n")
+    os.chmod(path, 0o600)
+    with pytest.raises(ConfigError) as info:
+        resolve_token(cfg, env={})
+    assert info.value.details["key"] == "api.token_file"
+    assert str(path) in info.value.message and "letmein" not in info.value.message
+    assert path.read_text() == "letmein-letmein\n"  # the operator's file is left alone
+
+
+def test_a_weak_token_given_to_the_app_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"api\.token: the token is mostly one character"):
+        create_app(cell_config(tmp_path), token=ApiToken("t" * 30, "config"))
+
+
+def test_random_tokens_pass_the_rule() -> None:
+    for _ in range(200):
+        for tok in (secrets.token_urlsafe(16), secrets.token_hex(16), secrets.token_urlsafe(32)):
+            assert check_token(ApiToken(tok, "env")).value == tok
 
 
 def test_token_from_the_config(tmp_path: Path) -> None:
-    tok = resolve_token(cell_config(tmp_path, api={"token": "c" * 20}), env={})
-    assert (tok.value, tok.source) == ("c" * 20, "config")
+    tok = resolve_token(cell_config(tmp_path, api={"token": CONFIG_TOKEN}), env={})
+    assert (tok.value, tok.source) == (CONFIG_TOKEN, "config")
 
 
 def test_a_generated_token_is_stored_0600_never_printed_and_reused(

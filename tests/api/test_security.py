@@ -18,10 +18,10 @@ import pytest
 import yaml
 from starlette.routing import BaseRoute
 
-from api.app import create_app
+from api.app import create_app, public_paths
 from api.auth import ApiToken, FailureLimiter
 from cell.config import parse_config
-from tests.api.conftest import AUTH, Server, error_of
+from tests.api.conftest import AUTH, TOKEN, Server, error_of
 from tests.api.test_auth import routes_of
 
 WRONG = {"Authorization": "Bearer wrong-token-0123456789abcdef"}
@@ -67,11 +67,12 @@ def _from(address: str) -> httpx.Client:
     return httpx.Client(transport=httpx.HTTPTransport(local_address=address), timeout=30.0)
 
 
-def test_failed_authentication_is_rate_limited_per_client(limited: Server) -> None:
+def test_wrong_tokens_are_rate_limited_per_client(limited: Server) -> None:
     with _from("127.0.0.3") as attacker, _from("127.0.0.4") as operator:
         for _ in range(3):
             assert attacker.get(limited.url + "/status", headers=WRONG).status_code == 401
-        for headers in (WRONG, {}, AUTH):  # locked out: even the right token is refused
+        # Locked out: each further wrong token gets 429, with when to try again.
+        for headers in (WRONG, {"Authorization": f"Bearer {TOKEN}x"}):
             resp = attacker.get(limited.url + "/status", headers=headers)
             assert resp.status_code == 429, resp.text
             err = error_of(resp)
@@ -79,17 +80,72 @@ def test_failed_authentication_is_rate_limited_per_client(limited: Server) -> No
             wait = int(resp.headers["retry-after"])
             assert 0 < wait <= 600 and err["details"]["retry_after_s"] == wait
             assert err["details"]["max_failures"] == 3
+        # No credentials (or a header that is not a bearer token) is still a plain 401.
+        for headers in ({}, {"Authorization": TOKEN}, {"Authorization": "Bearer"}):
+            resp = attacker.get(limited.url + "/status", headers=headers)
+            assert resp.status_code == 401, resp.text
+            assert error_of(resp)["code"] == "UNAUTHORIZED"
+        # The right token is served to the locked-out client.
+        assert attacker.get(limited.url + "/status", headers=AUTH).status_code == 200
         # The probe still answers the locked-out client; another client is not affected.
         assert attacker.get(limited.url + "/health").status_code == 200
         assert operator.get(limited.url + "/status", headers=AUTH).status_code == 200
         assert operator.get(limited.url + "/status", headers=WRONG).status_code == 401
-    assert limited.thread.app.state.auth_limiter.refused == 3
-    # Documented on every protected operation, with its header.
+    assert limited.thread.app.state.auth_limiter.refused == 2
+
+
+def test_requests_without_credentials_do_not_count_toward_the_lockout(limited: Server) -> None:
+    """A missing or malformed header guesses nothing: a fuzzer or a client that forgot its
+    token gets 401 every time, and never locks out its address."""
+    with _from("127.0.0.5") as client:
+        for headers in ({}, {"Authorization": "Basic dXNlcjpwYXNz"}, {"Authorization": "Bearer"}):
+            for _ in range(10):
+                resp = client.post(limited.url + "/stop", headers=headers)
+                assert resp.status_code == 401, resp.text
+        # Three wrong tokens are still allowed before the lockout: nothing was counted.
+        for _ in range(3):
+            assert client.get(limited.url + "/status", headers=WRONG).status_code == 401
+        assert client.get(limited.url + "/status", headers=WRONG).status_code == 429
+    assert limited.get("/status").json()["state"] == "idle"  # none of the stops was served
+
+
+def test_a_locked_out_client_with_the_right_token_can_stop_the_cell(limited: Server) -> None:
+    """The stop is always reachable: 20 wrong tokens from one client, then /stop with the
+    right token from that same client is served and halts the cell."""
+    with _from("127.0.0.6") as client:
+        codes = [client.get(limited.url + "/status", headers=WRONG).status_code for _ in range(20)]
+        assert codes == [401] * 3 + [429] * 17
+        resp = client.post(limited.url + "/stop", headers=AUTH, json={"reason": "locked out"})
+        assert resp.status_code == 200, resp.text
+        assert resp.json()["halted"] and resp.json()["state"] == "halted"
+        status = client.get(limited.url + "/status", headers=AUTH).json()
+        assert status["state"] == "halted" and status["halt_reason"] == "locked out"
+        # A wrong token from it is still refused, with Retry-After.
+        resp = client.post(limited.url + "/reset", headers=WRONG)
+        assert resp.status_code == 429 and int(resp.headers["retry-after"]) > 0
+        assert client.post(limited.url + "/reset", headers=AUTH).status_code == 200
+    assert limited.get("/status").json()["state"] == "idle"
+
+
+def test_429_is_documented_on_every_protected_operation(limited: Server) -> None:
     doc = limited.client.get("/openapi.json").json()
-    for path, item in doc["paths"].items():
-        for method, op in item.items():
-            if path != "/health":
-                assert "Retry-After" in op["responses"]["429"]["headers"], (method, path)
+    public = public_paths(limited.thread.app)
+    operations = [
+        (path, method, op)
+        for path, item in doc["paths"].items()
+        for method, op in item.items()
+        if path not in public
+    ]
+    assert len(operations) >= 19
+    for path, method, op in operations:
+        assert op.get("security"), (method, path)
+        resp = op["responses"]["429"]
+        assert "RATE_LIMITED" in resp["description"], (method, path)
+        assert "Retry-After" in resp["headers"], (method, path)
+        assert resp["content"]["application/json"]["schema"] == {
+            "$ref": "#/components/schemas/ErrorBody"
+        }
+        assert "401" in op["responses"], (method, path)
 
 
 # --- authentication before the body limit -------------------------------------------------
@@ -156,8 +212,8 @@ def _paths(routes: list[BaseRoute]) -> set[str]:
 def test_sim_endpoints_are_absent_with_real_drivers(
     tmp_path: Path, cell: dict[str, object]
 ) -> None:
-    raw = {"store": {"path": str(tmp_path / "cell.db")}, "api": {"token": "t" * 20}, **cell}
-    app = create_app(parse_config(raw), token=ApiToken("t" * 20, "config"))
+    raw = {"store": {"path": str(tmp_path / "cell.db")}, "api": {"token": TOKEN}, **cell}
+    app = create_app(parse_config(raw), token=ApiToken(TOKEN, "config"))
     paths = _paths(app.routes)
     assert "/status" in paths
     assert not {p for p in paths if p.startswith("/sim")}
@@ -166,7 +222,7 @@ def test_sim_endpoints_are_absent_with_real_drivers(
 
 def test_sim_endpoints_are_served_on_the_simulated_cell(tmp_path: Path) -> None:
     raw = {"store": {"path": str(tmp_path / "cell.db")}}
-    app = create_app(parse_config(raw), token=ApiToken("t" * 20, "config"))
+    app = create_app(parse_config(raw), token=ApiToken(TOKEN, "config"))
     assert "/sim/truth" in _paths(app.routes)
 
 
@@ -219,10 +275,12 @@ def test_cell_serve_logs_where_the_token_is_never_the_token(tmp_path: Path) -> N
         # Requests that succeed, fail, and fail with the token in the wrong place.
         assert httpx.get(url + "/status", headers=auth).status_code == 200
         assert httpx.post(url + "/jog", json={"x": token}, headers=auth).status_code == 422
-        assert httpx.get(url + "/status", headers=WRONG).status_code == 401
         assert httpx.get(url + "/status", headers={"Authorization": token}).status_code == 401
         assert httpx.get(url + "/status", params={"token": token}).status_code == 401
-        assert httpx.get(url + "/status", headers=auth).status_code == 429  # locked out
+        for _ in range(3):
+            assert httpx.get(url + "/status", headers=WRONG).status_code == 401
+        assert httpx.get(url + "/status", headers=WRONG).status_code == 429  # locked out
+        assert httpx.get(url + "/status", headers=auth).status_code == 200  # yet served
     finally:
         proc.send_signal(signal.SIGINT)
         try:
@@ -234,3 +292,21 @@ def test_cell_serve_logs_where_the_token_is_never_the_token(tmp_path: Path) -> N
     assert token not in logs, "the token reached the logs"
     assert f"generated an API token into {token_file} (mode 0600)" in err
     assert "127.0.0.1 failed authentication 3 times within 60 s: locked out" in err
+
+
+# --- secrets never shown -------------------------------------------------------------------
+
+
+def test_status_never_shows_the_token(limited: Server) -> None:
+    """A secret that reaches a message /status shows (here the halt reason, which an
+    operator typed) is masked there."""
+    resp = limited.post("/stop", json={"reason": f"pasted {TOKEN} by mistake"})
+    assert resp.status_code == 200, resp.text
+    try:
+        text = limited.get("/status").text
+        assert TOKEN not in text
+        assert (
+            limited.get("/status").json()["halt_reason"] == "pasted <secret, not shown> by mistake"
+        )
+    finally:
+        assert limited.post("/reset").status_code == 200

@@ -253,14 +253,46 @@ def test_loading_imports_no_simulator_and_no_driver(tmp_path: Path, text: str | 
 # --- environment overrides (pydantic-settings) -------------------------------------------
 
 
+# As secrets.token_urlsafe(24) makes them: the token rule needs >= 128 random bits.
+STRONG_TOKEN = "b7Qz2LxV0pNc9RkT4mWy1HsJ6dFe3GaU"
+
+
+@pytest.mark.parametrize(
+    ("token", "why"),
+    [
+        ("0123456789abcdef", "has at most 64 random bits (16 characters)"),
+        ("passwordpassword1234", "has at most 120 random bits"),
+        ("Z" * 40, "is mostly one character"),
+        ("abcd" * 10, "is one short unit repeated"),
+        ("ABCDEFGHIJKLMNOPQRSTUVWXYZ", "is a run of equal or neighbouring characters"),
+    ],
+)
+def test_a_weak_api_token_in_the_file_is_refused_with_how_to_make_one(
+    tmp_path: Path, token: str, why: str
+) -> None:
+    path = _write(tmp_path, f"api: {{token: '{token}'}}\n")
+    with pytest.raises(ConfigError) as info:
+        load_config(path, env={})
+    msg = info.value.message
+    assert info.value.details["key"] == "api.token"
+    assert f"api.token: the token {why}" in msg, msg
+    assert 'python -c "import secrets; print(secrets.token_urlsafe(32))"' in msg
+    assert token not in msg
+
+
+def test_a_strong_api_token_in_the_file_loads(tmp_path: Path) -> None:
+    path = _write(tmp_path, f"api: {{token: {STRONG_TOKEN}}}\n")
+    assert load_config(path, env={}).api.token == STRONG_TOKEN
+
+
 def test_environment_is_read_from_the_process(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("CELL_API_TOKEN", "t" * 20)
+    monkeypatch.setenv("CELL_API_TOKEN", STRONG_TOKEN)
     monkeypatch.setenv("CELL_API_HOST", "0.0.0.0")
     monkeypatch.setenv("CELL_API_PORT", "8123")
     monkeypatch.setenv("CELL_TELEMETRY", "spawn")
     monkeypatch.setenv("CELL_STORE_PATH", "")  # empty: not set
     cfg = load_config(None)
-    assert (cfg.api.token, cfg.api.host, cfg.api.port) == ("t" * 20, "0.0.0.0", 8123)
+    assert (cfg.api.token, cfg.api.host, cfg.api.port) == (STRONG_TOKEN, "0.0.0.0", 8123)
     assert cfg.telemetry.rerun.mode == "spawn" and cfg.store.path == "var/cell.db"
 
 
@@ -280,7 +312,10 @@ def test_environment_overrides_a_short_form(tmp_path: Path) -> None:
             "the built-in configuration: control.rate_hz: Input should be less than or "
             "equal to 250 (set by CELL_CONTROL_RATE_HZ)",
         ),
-        ({"CELL_API_TOKEN": "short"}, "api.token: String should have at least 16 characters"),
+        (
+            {"CELL_API_TOKEN": "short"},
+            "api.token: the token has at most 30 random bits (5 characters); it needs 128",
+        ),
     ],
 )
 def test_bad_environment_values_name_the_variable(env: dict[str, str], message: str) -> None:
@@ -338,6 +373,29 @@ def test_config_check_prints_the_resolved_config_that_loads_again(tmp_path: Path
 
     as_json = _cell("config", "check", str(path), "--format", "json")
     assert json.loads(as_json.stdout)["cameras"][1]["noise_px"] == 0.2
+
+
+def test_config_check_never_prints_a_password_or_token(tmp_path: Path) -> None:
+    """An ABB cell with an RWS password and an API token in the file: neither string is in
+    the output of the real CLI, yaml or json; the output still says which keys are set."""
+    password, token = "rws-Pa55word-not-robotics", "Fq7nW2cX9vB4zL1kJ8sD3hG6"
+    path = _write(
+        tmp_path,
+        "robot:\n  driver: abb\n"
+        f"  rws: {{url: 'http://127.0.0.1:8080', username: operator, password: '{password}'}}\n"
+        "cameras:\n  - {name: left, source: sim, position: [3.2, -0.96, 1.3]}\n"
+        f"api: {{token: {token}}}\n",
+    )
+    for fmt in ("yaml", "json"):
+        out = _cell("config", "check", str(path), "--format", fmt)
+        assert out.returncode == 0, out.stderr
+        assert password not in out.stdout + out.stderr
+        assert token not in out.stdout + out.stderr
+        data = yaml.safe_load(out.stdout)  # JSON is YAML too
+        assert data["robot"]["rws"]["password"] == "<secret, not shown>"
+        assert data["robot"]["rws"]["username"] == "operator"  # not a secret
+        assert data["api"]["token"] is None and data["api"]["token_file"] == "var/api-token"
+        assert "api.token is set (not shown)" in out.stderr
 
 
 def test_config_check_never_prints_the_token() -> None:
