@@ -39,12 +39,15 @@ class RecordingRobot(RobotDriver):
     the log's order is the order the arm received them in. ``before_stream``, when set, is
     called on the loop's thread just before a set-point is passed on (fault injection: what
     arrives between the loop's halt check and the set-point reaching the robot).
+    ``stop_fails``, when set, is raised by every stop instead of passing it on (a driver
+    whose stop fails), logged as ``stop refused``.
     """
 
     def __init__(self, inner: RobotDriver) -> None:
         self.inner = inner
         self.calls: list[tuple[float, str]] = []
         self.before_stream: Callable[[], None] | None = None
+        self.stop_fails: Exception | None = None
         self.now: Callable[[], float] = time.monotonic  # the cell clock, once it is known
         self._lock = threading.Lock()
 
@@ -90,6 +93,11 @@ class RecordingRobot(RobotDriver):
             self.calls.append((self.now(), "stream"))
 
     async def stop(self) -> None:
+        failure = self.stop_fails
+        if failure is not None:  # fault injection: the controller refuses the stop
+            with self._lock:
+                self.calls.append((self.now(), "stop refused"))
+            raise failure
         with self._lock:
             await self.inner.stop()
             self.calls.append((self.now(), "stop"))
@@ -143,6 +151,7 @@ class WallCell:
     def reset(self) -> None:
         """Back to idle, the fault injection undone."""
         self.robot.before_stream = None
+        self.robot.stop_fails = None
         resp = self.server.post("/reset")
         assert resp.status_code == 200, resp.text
         assert self.server.get("/status").json()["state"] == "idle"

@@ -11,8 +11,11 @@ from __future__ import annotations
 import statistics
 import time
 
+import httpx
 import pytest
 
+from cell.core.errors import DriverUnavailable
+from tests.api.conftest import AUTH, TOKEN
 from tests.faults.conftest import WallCell
 
 pytestmark = pytest.mark.serial  # the wall-time cell (faults/conftest.py): stop latency
@@ -95,4 +98,49 @@ def test_a_stop_between_the_halt_check_and_the_set_point_is_not_overridden(
     assert after and after[0][1] == "stream", after  # the set-point in flight got through...
     assert after[-1][1] == "stop", after  # ... and the loop stopped the robot after it
     cell.assert_stays_at_rest()
+    cell.reset()
+
+
+def test_a_stop_that_raises_still_ends_the_job(wall_cell: WallCell) -> None:
+    """halt() cancels the job before it stops the robot: a driver whose stop fails leaves
+    the cell halted and the job ended, not a job still running with the halt latched."""
+    cell = wall_cell
+    job_id = start_move(cell, 10)
+    cell.robot.stop_fails = DriverUnavailable("the controller refused the stop")
+    try:
+        resp = cell.server.post("/stop", json={"reason": "stop refused"})
+        assert resp.status_code == 503, resp.text
+        assert resp.json()["error"]["code"] == "DRIVER_UNAVAILABLE"
+        job = cell.server.wait_job(job_id, 30)
+        assert job["state"] == "cancelled" and job["error"]["message"] == "stop refused"
+        status = cell.server.get("/status").json()
+        assert status["state"] == "halted" and status["job"] is None
+    finally:
+        cell.robot.stop_fails = None
+    assert cell.server.post("/stop").status_code == 200  # the stop gets through now
+    cell.assert_stays_at_rest()
+    cell.reset()
+
+
+def test_a_locked_out_client_with_the_right_token_stops_a_move(wall_cell: WallCell) -> None:
+    """20 wrong tokens from one client during a move, then /stop with the right token from
+    the same client: served, the job ends and the arm comes to rest."""
+    cell = wall_cell
+    job_id = start_move(cell, 10)
+    wrong = {"Authorization": f"Bearer {TOKEN}-wrong"}
+    url = cell.server.url
+    with httpx.Client(base_url=url, timeout=30.0) as client:  # the same address as the rest
+        codes = [client.get("/status", headers=wrong).status_code for _ in range(20)]
+        assert codes[-1] == 429, codes  # locked out (api.auth_max_failures, default 10)
+        t0 = cell.now()
+        resp = client.post("/stop", headers=AUTH, json={"reason": "under lockout"})
+        assert resp.status_code == 200, resp.text
+        assert resp.json()["state"] == "halted"
+        retry = client.get("/status", headers=wrong)
+        assert retry.status_code == 429 and int(retry.headers["retry-after"]) > 0
+    assert [k for _, k in cell.robot.since(t0)].count("stop") >= 1
+    job = cell.server.wait_job(job_id, 30)
+    assert job["state"] == "cancelled" and job["error"]["message"] == "under lockout"
+    cell.assert_stays_at_rest()
+    assert cell.server.get("/status").json()["state"] == "halted"
     cell.reset()
