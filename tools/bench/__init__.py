@@ -45,6 +45,7 @@ BENCHMARKS: dict[str, str] = {
     "dice-elevation": "tools.bench.elevation:bench_elevation",
     "tasks": "tools.bench.tasks:bench_tasks",
     "soak": "tools.bench.soak:bench_soak",
+    "safety": "tools.bench.safety:bench_safety",
 }
 #: Left out of ``all`` (the soak lasts 30 minutes by default); run by name, or in its
 #: quick mode (one minute) by ``cell bench`` with no name.
