@@ -289,7 +289,7 @@ class ApiConfig(Section):
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
     # Never locked out when right, so it must be unguessable (cell.core.credentials).
-    token: str | None = None
+    token: str | None = Field(None, repr=False)
     token_file: str = "var/api-token"
     max_body_bytes: int = Field(65536, ge=1024)
     cors_origins: list[str] = Field(default_factory=list)

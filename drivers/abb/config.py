@@ -38,7 +38,7 @@ class RwsConfig(Section):
 
     url: str | None = None
     username: str = "Default User"
-    password: str = "robotics"
+    password: str = Field("robotics", repr=False)  # a secret: not in a repr or a log
     gripper_signal: str | None = Field(None, pattern=r"^[A-Za-z0-9_]{1,32}$")
     network: str = "Local"
     unit: str = "DRV_1"

@@ -40,7 +40,8 @@ from tests.api.conftest import AUTH, Server
 EXAMPLES_PER_MODE = 10
 MIN_CASES = 300
 CALIBRATED_EXAMPLES = 12
-# schemathesis checks that auth is not ignored: hundreds of anonymous requests
+# schemathesis probes every operation with a wrong token and expects 401 or 403, not the
+# lockout's 429 (which the right token never gets): no lockout here
 NO_LOCKOUT = {"auth_max_failures": 100_000}
 
 

@@ -99,16 +99,19 @@ def test_redact_masks_set_secrets_and_leaves_the_rest() -> None:
     assert data["robot"]["rws"]["password"] == "hunter2"  # a copy
 
 
-def test_the_default_abb_config_dump_has_its_password_masked() -> None:
+def test_an_abb_config_has_its_password_and_token_masked() -> None:
     cfg = parse_config(
         {
             "robot": {"driver": "abb", "rws": {"password": "Pa55-rws"}},
+            "api": {"token": "Wd8sLq2Zr5Xn1Kc7Bv4Tm9"},
             "cameras": [{"name": "left", "source": "sim", "position": [3.2, -0.96, 1.3]}],
         }
     )
     dumped = cfg.model_dump(mode="json")
-    assert secret_values(dumped) == ["Pa55-rws"]
+    assert secret_values(dumped) == ["Wd8sLq2Zr5Xn1Kc7Bv4Tm9", "Pa55-rws"]
     assert "Pa55-rws" not in json.dumps(redact(dumped))
+    # nor in a repr that a log or a traceback shows
+    assert "Pa55-rws" not in repr(cfg) and "Wd8sLq2Zr5Xn1Kc7Bv4Tm9" not in repr(cfg)
 
 
 def test_mask_strings_masks_secrets_inside_text_longest_first() -> None:
