@@ -188,7 +188,7 @@ def part_stop(cell: SafetyCell, quick: bool) -> dict[str, Any]:
             if report:
                 got["load"] = report
                 codes = ", ".join(f"{c}: {k}" for c, k in sorted(report["codes"].items()))
-                line += f" (load sent {report['rate_hz']:.0f} req/s; answers {codes})"
+                line += f" (load due at {report['rate_hz']:.0f} req/s; outcomes {codes})"
             print(line)
     return figures
 
@@ -271,7 +271,8 @@ def _time_driver_stop(runtime: Any, stamps: list[float]) -> None:
 
 def _generate(url: str, address: str, token: str, rate_hz: float, limit_s: float) -> dict[str, Any]:
     """GET /status at ``rate_hz`` from ``address`` on absolute deadlines until SIGTERM (or
-    ``limit_s``), up to 64 in flight; the rate sent and the status codes answered."""
+    ``limit_s``), up to 64 in flight: the rate of requests that fell due, and their
+    outcomes (status codes answered; ``not sent`` while 64 were unanswered)."""
     return asyncio.run(_generate_async(url, address, token, rate_hz, limit_s))
 
 
