@@ -1,10 +1,14 @@
 """The routes of DESIGN.md's contract table. Each handler validates, then asks the runtime.
 
 Handlers never touch a driver: they call ``CellRuntime`` coroutines and read its store.
+They never wait on the store on the event loop: writes go to the store's writer thread
+(``await store.write``), reads to a worker thread, and ``/status``, ``/health`` and
+``/stop`` read nothing from the database.
 """
 
 from __future__ import annotations
 
+import asyncio
 import math
 from collections.abc import Callable, Coroutine
 from typing import Annotated, Any
@@ -140,7 +144,10 @@ def _job_out(rec: JobRecord) -> s.Job:
     )
 
 
-def _accepted(rec: JobRecord, response: Response) -> s.JobAccepted:
+async def _accepted(rt: CellRuntime, rec: JobRecord, response: Response) -> s.JobAccepted:
+    """The 202 for a job just started, once its record is committed (503
+    ``STORE_UNAVAILABLE`` when it cannot be: the job then never moves)."""
+    await rt.job_recorded(rec)
     href = f"/jobs/{rec.id}"
     response.headers["Location"] = href
     return s.JobAccepted(job_id=rec.id, href=href)
@@ -238,7 +245,8 @@ def build_router(*, with_sim: bool) -> APIRouter:
         responses={**_ACCEPTED, **_errors(*_MOTION)},
     )
     async def calibrate(request: Request, response: Response) -> s.JobAccepted:
-        return _accepted(_runtime(request).start_calibration(), response)
+        rt = _runtime(request)
+        return await _accepted(rt, rt.start_calibration(), response)
 
     @p.get(
         "/calibration",
@@ -294,19 +302,20 @@ def build_router(*, with_sim: bool) -> APIRouter:
 
     @p.get("/targets", tags=["teaching"], summary="Taught targets")
     async def targets(request: Request) -> s.TargetList:
-        recs = _runtime(request).store.list_targets()
+        recs = await asyncio.to_thread(_runtime(request).store.list_targets)
         return s.TargetList(targets=[_target_out(r) for r in recs])
 
     @p.get("/targets/{name}", tags=["teaching"], responses=_errors("TARGET_UNKNOWN"))
     async def target(request: Request, name: Annotated[str, Path()]) -> s.Target:
-        rec = _runtime(request).store.get_target(name)
+        rec = await asyncio.to_thread(_runtime(request).store.get_target, name)
         if rec is None:
             raise TargetUnknown(f"there is no taught target named {name!r}", name=name)
         return _target_out(rec)
 
     @p.delete("/targets/{name}", tags=["teaching"], responses=_errors("TARGET_UNKNOWN"))
     async def delete_target(request: Request, name: Annotated[str, Path()]) -> s.Deleted:
-        if not _runtime(request).store.delete_target(name):
+        store = _runtime(request).store
+        if not await store.write(store.delete_target, name):
             raise TargetUnknown(f"there is no taught target named {name!r}", name=name)
         return s.Deleted(deleted=name)
 
@@ -378,7 +387,7 @@ def build_router(*, with_sim: bool) -> APIRouter:
             profile=body.profile,
             via=[Via.model_validate(v.model_dump()) for v in body.via],
         )
-        return _accepted(rec, response)
+        return await _accepted(rt, rec, response)
 
     @p.post(
         "/jobs",
@@ -409,7 +418,7 @@ def build_router(*, with_sim: bool) -> APIRouter:
         rt = _runtime(request)
         if isinstance(body, s.TaskJob):
             rec = start_task(rt, body.task, body.params, request.app.state.tasks)
-            return _accepted(rec, response)
+            return await _accepted(rt, rec, response)
         steps = [st.model_dump(exclude_none=True) for st in body.steps]
         for i, st in enumerate(steps):
             for field in ("affine", "relative"):
@@ -417,7 +426,7 @@ def build_router(*, with_sim: bool) -> APIRouter:
                     _check_goal(rt, st[field], f"body.steps.{i}.{field}")
             for j, v in enumerate(st.get("via", [])):
                 _check_goal(rt, v.get("affine"), f"body.steps.{i}.via.{j}.affine")
-        return _accepted(rt.start_steps(steps), response)
+        return await _accepted(rt, rt.start_steps(steps), response)
 
     @p.get("/tasks", tags=["jobs"], summary="The tasks POST /jobs runs, with their parameters")
     async def tasks(request: Request) -> s.TaskList:
@@ -435,14 +444,15 @@ def build_router(*, with_sim: bool) -> APIRouter:
         limit: Annotated[int, Query(ge=1, le=1000, description="at most this many")] = 50,
         state: Annotated[s.JobState | None, Query(description="only jobs in this state")] = None,
     ) -> s.JobList:
-        recs = _runtime(request).store.list_jobs(limit if state is None else 1000)
+        store = _runtime(request).store
+        recs = await asyncio.to_thread(store.list_jobs, limit if state is None else 1000)
         if state is not None:
             recs = [r for r in recs if r.state == state][:limit]
         return s.JobList(jobs=[_job_out(r) for r in recs])
 
     @p.get("/jobs/{job_id}", tags=["jobs"], responses=_errors("NOT_FOUND"))
     async def job(request: Request, job_id: Annotated[str, Path()]) -> s.Job:
-        rec = _runtime(request).store.get_job(job_id)
+        rec = await asyncio.to_thread(_runtime(request).store.get_job, job_id)
         if rec is None:
             raise ApiError("NOT_FOUND", f"there is no job {job_id!r}", job_id=job_id)
         return _job_out(rec)
@@ -455,7 +465,7 @@ def build_router(*, with_sim: bool) -> APIRouter:
     )
     async def cancel(request: Request, job_id: Annotated[str, Path()]) -> s.Job:
         rt = _runtime(request)
-        if rt.store.get_job(job_id) is None:
+        if await asyncio.to_thread(rt.store.get_job, job_id) is None:
             raise ApiError("NOT_FOUND", f"there is no job {job_id!r}", job_id=job_id)
         return _job_out(await rt.cancel_job(job_id))
 

@@ -389,11 +389,12 @@ class StoreConfig(Section):
 
     path: str = "var/cell.db"
     busy_timeout_s: float = Field(
-        5.0,
+        0.5,
         gt=0,
-        le=60,
+        le=1.0,
         description="how long a write waits for another program's lock on the database "
-        "before it fails STORE_UNAVAILABLE",
+        "before it fails STORE_UNAVAILABLE (at most 1 s: a locked store answers 503 within "
+        "a second)",
     )
 
 

@@ -336,7 +336,7 @@ async def calibrate(
             warnings=[w.to_dict() for w in diag.warnings],
         )
     record = {"estimate": estimate.to_dict(), "reference_points": meter.reference.tolist()}
-    rec = store.save_calibration(cameras, q0.tolist(), record)
+    rec = await store.write(store.save_calibration, cameras, q0.tolist(), record)
     result = CalibrationResult(
         calibration_id=rec.id,
         condition_number=cond,

@@ -31,7 +31,7 @@ import functools
 import logging
 import math
 import time
-from collections.abc import Awaitable, Callable, Mapping, Sequence
+from collections.abc import Awaitable, Callable, Coroutine, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -137,9 +137,17 @@ class _ActiveJob:
     task: asyncio.Task[None]
     progress: dict[str, Any] = field(default_factory=dict)
     started: bool = False  # its coroutine has begun (a task cancelled before never runs)
+    # the record's insert on the store's writer thread: the job moves only once it committed
+    recorded: asyncio.Future[JobRecord] | None = None
 
 
 Truth = Callable[[], dict[str, Any]]
+
+
+def _retrieved(fut: asyncio.Future[Any]) -> None:
+    """Mark a future's exception as seen (asyncio logs one nobody read)."""
+    if not fut.cancelled():
+        fut.exception()
 
 
 @dataclass(frozen=True)
@@ -255,6 +263,7 @@ class CellRuntime:
         self._dice_looked_at: tuple[Any, ...] | None = None
         self._workers: list[CameraWorker] = []
         self._job: _ActiveJob | None = None
+        self._background: set[asyncio.Task[None]] = set()  # job records still being written
         self._motion_lock = asyncio.Lock()
         lo, hi = robot.joint_limits
         self.limits = SafetyLimits(
@@ -281,7 +290,7 @@ class CellRuntime:
 
     async def start(self) -> None:
         """Connect the robot, start the cameras, and fail jobs a crash left behind."""
-        interrupted = self.store.fail_interrupted_jobs()
+        interrupted = await self.store.write(self.store.fail_interrupted_jobs)
         for job_id in interrupted:
             self.events.publish("job", job_id=job_id, state="failed", reason="interrupted")
         self.telemetry.start(list(self.cameras), self.robot.joint_limits)
@@ -353,6 +362,8 @@ class CellRuntime:
                 await self._job.task
         with contextlib.suppress(Exception):
             await self.robot.stop()
+        if self._background:
+            await asyncio.gather(*self._background, return_exceptions=True)
         for w in self._workers:
             w.stop()
         if self._tuned:
@@ -367,7 +378,8 @@ class CellRuntime:
         if self._release is not None:
             self._release()
         self.telemetry.close()
-        self.store.close()
+        # finishes the writes still queued (a job's last record) off the loop
+        await asyncio.to_thread(self.store.close)
 
     # --- telemetry --------------------------------------------------------------------------
 
@@ -489,7 +501,6 @@ class CellRuntime:
                 bad_frame=stage.last_bad_frame,
                 tracker_error=stage.last_error,
             )
-        cal = self.store.active_calibration()
         job = None
         if self._job is not None and not self._job.task.done():
             job = CurrentJob(self._job.record.id, self._job.record.kind, dict(self._job.progress))
@@ -509,7 +520,7 @@ class CellRuntime:
                 "camera_threads": self.camera_priority,
             },
             job=job,
-            calibration_id=None if cal is None else cal.id,
+            calibration_id=self.store.active_calibration_id(),  # from memory: never waits
             faults=list(self.faults[-10:]),
             robot_link=self.robot.link_report(),
         )
@@ -571,30 +582,47 @@ class CellRuntime:
         body: Callable[[_ActiveJob], Awaitable[Any]],
     ) -> JobRecord:
         self._check_can_move()
-        record = self.store.create_job(kind, request)
+        # The record is inserted on the store's writer thread; the job holds the cell (BUSY
+        # to others) from now on, and moves only once the insert committed. The API's 202
+        # waits for that commit too (job_recorded).
+        record = self.store.new_job(kind, request)
+        loop = asyncio.get_running_loop()
+        recorded = asyncio.wrap_future(self.store.submit(self.store.insert_job, record), loop=loop)
+        recorded.add_done_callback(_retrieved)  # a refusal is the route's to report
         holder: dict[str, _ActiveJob] = {}
 
         async def run() -> None:
             active = holder["job"]
             active.started = True
             try:
+                await asyncio.shield(recorded)
+            except StoreUnavailable as exc:
+                log.warning(
+                    "job %s not started: its record could not be stored: %s", record.id, exc
+                )
+                return  # never moved, never recorded: the request that asked is told 503
+            except asyncio.CancelledError:
+                await self._record_cancelled(record)
+                return
+            try:
                 async with self._motion_lock:
                     if self.halt_latch.is_set:
                         # halted between the request and the job's start: it never moves
                         raise asyncio.CancelledError
                     self.machine.apply(event, f"{kind} job {record.id}")
-                    self.store.update_job(record.id, "running")  # unrecordable: never moves
+                    # unrecordable: never moves
+                    await self.store.write(self.store.update_job, record.id, "running")
                     self.events.publish("job", job_id=record.id, kind=kind, state="running")
                     result = await body(active)
             except asyncio.CancelledError:
                 await self._hold()
-                self._record_cancelled(record)
+                await self._record_cancelled(record)
                 self._done()
                 return
             except (CellError, TransitionError) as exc:
                 err = exc if isinstance(exc, CellError) else InvalidState(str(exc))
                 await self._hold()
-                self._record_job(
+                await self._record_job(
                     record.id,
                     "failed",
                     error={
@@ -614,34 +642,52 @@ class CellRuntime:
             except Exception as exc:  # a bug: fail the job loudly, hold the robot
                 log.exception("job %s crashed", record.id)
                 await self._hold()
-                self._record_job(
+                await self._record_job(
                     record.id,
                     "failed",
                     error={"code": "INTERNAL", "message": f"internal error: {exc}", "details": {}},
                 )
                 self._fault(CellError(f"internal error in {kind} job: {exc}"))
                 return
-            self._record_job(record.id, "succeeded", result=jsonable(result))
+            await self._record_job(record.id, "succeeded", result=jsonable(result))
             self.events.publish("job", job_id=record.id, state="succeeded")
             self._done()
 
         def unstarted(task: asyncio.Task[None]) -> None:
             # A task cancelled before its first step never runs run(): end its job here.
             if task.cancelled() and not holder["job"].started:
-                self._record_cancelled(record)
+                self._spawn(self._record_cancelled(record))
 
-        task = asyncio.get_running_loop().create_task(run(), name=f"job-{record.id}")
+        task = loop.create_task(run(), name=f"job-{record.id}")
         task.add_done_callback(unstarted)
-        holder["job"] = self._job = _ActiveJob(record, task)
+        holder["job"] = self._job = _ActiveJob(record, task, recorded=recorded)
         return record
 
-    def _record_job(self, job_id: str, state: str, **outcome: Any) -> None:
+    async def job_recorded(self, record: JobRecord) -> JobRecord:
+        """Wait until the record of a job just started is committed: the promise a 202
+        makes. Raises ``StoreUnavailable`` when it cannot be stored; that job then never
+        moves nor holds the cell."""
+        active = self._job
+        if active is not None and active.record.id == record.id and active.recorded is not None:
+            return await asyncio.shield(active.recorded)
+        return record  # not the job in hand: it ran, so its record was stored
+
+    def _spawn(self, coro: Coroutine[Any, Any, None]) -> None:
+        """Run ``coro`` as a task the runtime keeps until it ends (``close`` awaits it)."""
+        task = asyncio.get_running_loop().create_task(coro)
+        self._background.add(task)
+        task.add_done_callback(self._background.discard)
+
+    async def _record_job(self, job_id: str, state: str, **outcome: Any) -> None:
         """Record how a job ended. A database that cannot be written then (locked, disk
         full) is a fault entry in ``/status``, not a crash of the job's task: the robot
         holds already and the state machine moves on as usual. The record keeps its last
         state; one left ``running`` is marked failed (``INTERRUPTED``) at the next start."""
         try:
-            self.store.update_job(job_id, state, **outcome)
+            await self.store.write(self.store.update_job, job_id, state, **outcome)
+        except KeyError:
+            # cancelled before its record could be stored: there is no record to end
+            log.warning("job %s ended %s before its record was stored", job_id, state)
         except StoreUnavailable as exc:
             log.error("job %s ended %s but could not be recorded: %s", job_id, state, exc)
             entry = FaultEntry(exc.code, exc.message, time.time())
@@ -649,9 +695,9 @@ class CellRuntime:
             del self.faults[:-50]
             self.events.publish("fault", code=entry.code, message=entry.message, t=entry.t)
 
-    def _record_cancelled(self, record: JobRecord) -> None:
+    async def _record_cancelled(self, record: JobRecord) -> None:
         reason = self.halt_latch.reason or "cancelled by the operator"
-        self._record_job(
+        await self._record_job(
             record.id,
             "cancelled",
             error={"code": "CANCELLED", "message": reason, "details": {}},
@@ -671,6 +717,7 @@ class CellRuntime:
         if self._job is not None and self._job.record.id == job_id:
             with contextlib.suppress(BaseException):
                 await asyncio.shield(self._job.task)
+        await self.store.drain()  # its last record, if written after the task ended
         job = self.store.get_job(job_id)
         if job is None:
             raise KeyError(job_id)
@@ -900,7 +947,7 @@ class CellRuntime:
             joints=[float(x) for x in js.q],
             object=shown,
         )
-        self.store.save_target(rec)
+        await self.store.write(self.store.save_target, rec)
         self.events.publish("info", message=f"taught target {name}")
         return rec
 
@@ -1033,16 +1080,18 @@ class CellRuntime:
         await self.look_for_dice()
         refined = loop.refined_estimate()
         if refined is not None:
-            result.refined_calibration_id = self._store_refined(cal, refined)
+            result.refined_calibration_id = await self._store_refined(cal, refined)
         return result
 
-    def _store_refined(self, cal: ActiveCalibration, refined: jacobian.JacobianEstimate) -> str:
+    async def _store_refined(
+        self, cal: ActiveCalibration, refined: jacobian.JacobianEstimate
+    ) -> str:
         """Store the J refined during a move as the active calibration, around the same
         reference image; returns its id."""
         rec = self.store.active_calibration()
         joints = rec.joints if rec is not None and rec.id == cal.id else []
         record = {"estimate": refined.to_dict(), "reference_points": cal.reference.tolist()}
-        new = self.store.save_calibration(cal.cameras, joints, record)
+        new = await self.store.write(self.store.save_calibration, cal.cameras, joints, record)
         self.events.publish(
             "info", message="stored the refined Jacobian", calibration_id=new.id, source=cal.id
         )

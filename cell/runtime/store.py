@@ -1,35 +1,53 @@
-"""Persistence in SQLite (WAL): calibrations, taught targets and job records.
+"""Persistence in SQLite (WAL): calibrations, taught targets, job records, the cell's own
+state (``holding``, ``interrupted_job``), idempotency keys and the audit trail.
 
-Every write is its own committed transaction, so a record that ``save_*`` returned is on disk
-and survives a restart or a ``kill -9``. WAL mode lets the API read while the runtime writes.
-The store is used from one thread at a time per connection; the runtime owns one ``Store``.
+Every write is its own committed transaction, so a record that a write returned is on disk
+and survives a restart or a ``kill -9``. WAL mode lets reads go on while a write waits for
+a lock. The event loop never writes: it hands each write to the store's one writer thread
+(:meth:`Store.write`) and awaits its commit; a write attempted on a thread that runs an
+event loop raises ``RuntimeError``. Reads use a second connection, so a read never queues
+behind a write that waits for another program's lock. What ``/status`` shows (the active
+calibration's id, the cell's state) is kept in memory, refreshed by the writers, so it
+never waits on the database.
+
+The schema is versioned (``meta.schema_version``, mirrored in ``PRAGMA user_version``):
+opening an older store migrates it, step by step, in one transaction; a store written by a
+newer cell refuses to open.
 """
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import json
 import sqlite3
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ParamSpec, TypeVar
 
 from cell.core.errors import StoreUnavailable
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
-#: How long a write waits for another program's lock on the database (s), by default.
-BUSY_TIMEOUT_S = 5.0
+#: How long a write waits for another program's lock on the database (s), by default: a
+#: locked store answers 503 within a second, and starts nothing.
+BUSY_TIMEOUT_S = 0.5
 
 # SQLite's primary result codes (the low byte of an extended one) that say why a write failed.
 _SQLITE_BUSY, _SQLITE_LOCKED, _SQLITE_READONLY, _SQLITE_IOERR, _SQLITE_FULL = 5, 6, 8, 10, 13
 
-_SCHEMA = """
+_P = ParamSpec("_P")
+_T = TypeVar("_T")
+
+# Version 1: calibrations, targets, target objects, jobs (the tables as they were first
+# shipped; a fresh store is built by running every step from here).
+_V1 = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS calibrations (
     id          TEXT PRIMARY KEY,
@@ -63,6 +81,40 @@ CREATE TABLE IF NOT EXISTS jobs (
     error       TEXT                -- JSON {code, message, details}
 );
 """
+
+# Version 2: the cell's own state across restarts, idempotency keys, the audit trail.
+_V2 = """
+CREATE TABLE IF NOT EXISTS cell_state (
+    key         TEXT PRIMARY KEY,   -- holding | interrupted_job
+    value       TEXT NOT NULL       -- JSON
+);
+CREATE TABLE IF NOT EXISTS idempotency (
+    key           TEXT PRIMARY KEY,
+    method        TEXT NOT NULL,
+    path          TEXT NOT NULL,
+    body_sha256   TEXT NOT NULL,    -- hex digest of the request body
+    status_code   INTEGER,          -- the answer, once there is one
+    response_json TEXT,
+    job_id        TEXT,
+    created_at    REAL NOT NULL,
+    state         TEXT NOT NULL CHECK (state IN ('in_flight', 'done'))
+);
+CREATE TABLE IF NOT EXISTS audit (
+    id              INTEGER PRIMARY KEY AUTOINCREMENT,
+    t               REAL NOT NULL,  -- Unix time (s)
+    who             TEXT NOT NULL,
+    role            TEXT NOT NULL,
+    action          TEXT NOT NULL,
+    request_json    TEXT NOT NULL,
+    outcome         TEXT NOT NULL,
+    idempotency_key TEXT
+);
+"""
+
+#: The migration chain: (the version a step reaches, its DDL), in order. A store at version
+#: v runs every step above v; add a step here (never edit one) to change the schema.
+MIGRATIONS: tuple[tuple[int, str], ...] = ((1, _V1), (2, _V2))
+assert MIGRATIONS[-1][0] == SCHEMA_VERSION
 
 JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")
 
@@ -139,13 +191,80 @@ class JobRecord:
     error: dict[str, Any] | None
 
 
+@dataclass(frozen=True)
+class CellStateRecord:
+    """What the cell must remember across a restart (item 8's recovery reads it).
+
+    Attributes:
+        holding: the gripper holds a part (persisted before the lift that depends on it).
+        interrupted_job: id of the job a stop or a crash interrupted while it ran, until the
+            operator has recovered the cell; None when there is none.
+    """
+
+    holding: bool = False
+    interrupted_job: str | None = None
+
+
+@dataclass(frozen=True)
+class IdempotencyRecord:
+    """A request's idempotency key and, once answered, its answer.
+
+    Attributes:
+        key: the client's key.
+        method, path: the request it came with.
+        body_sha256: hex SHA-256 of that request's body (a reuse with another body differs).
+        status_code, response: the answer (HTTP status, JSON body), None while in flight.
+        job_id: the job it started, if any.
+        created_at: Unix time (s).
+        state: ``in_flight`` or ``done``.
+    """
+
+    key: str
+    method: str
+    path: str
+    body_sha256: str
+    status_code: int | None
+    response: Any
+    job_id: str | None
+    created_at: float
+    state: str
+
+
+@dataclass(frozen=True)
+class AuditRecord:
+    """One entry of the audit trail: who asked for what, and how it ended.
+
+    Attributes:
+        id: increasing with time.
+        t: Unix time (s).
+        who, role: the client and its role.
+        action: what was asked (a route, a command).
+        request: the request as received (JSON).
+        outcome: how it ended (a status, an error code).
+        idempotency_key: the request's key, if it had one.
+    """
+
+    id: int
+    t: float
+    who: str
+    role: str
+    action: str
+    request: Any
+    outcome: str
+    idempotency_key: str | None
+
+
 class Store:
     """The cell's SQLite database. Open with a path, or ``":memory:"`` for a throwaway.
 
     A read or write that SQLite cannot do (another program holds the lock beyond
     ``busy_timeout_s`` seconds, the disk is full or read-only, a write fails) raises
     ``StoreUnavailable`` with a sentence saying what to do; the transaction is rolled back,
-    so nothing is half-written and what was stored before stays as it was.
+    so nothing is half-written and what was stored before stays as it was. Opening a store
+    older than :data:`SCHEMA_VERSION` migrates it; a newer one raises ``StoreUnavailable``.
+
+    The methods are synchronous (for tools, tests and threads). Code on an event loop calls
+    the writing ones through :meth:`write`, which runs them on the store's writer thread.
     """
 
     def __init__(self, path: str | Path, *, busy_timeout_s: float = BUSY_TIMEOUT_S) -> None:
@@ -153,29 +272,124 @@ class Store:
         self.busy_timeout_s = busy_timeout_s
         if self.path != ":memory:":
             Path(self.path).parent.mkdir(parents=True, exist_ok=True)
-        self._lock = threading.Lock()
-        self._db = sqlite3.connect(
-            self.path, timeout=busy_timeout_s, check_same_thread=False, isolation_level=None
-        )
-        self._db.row_factory = sqlite3.Row
+        self._lock = threading.Lock()  # the writing connection's
+        self._db = self._connect()
         self._db.execute("PRAGMA journal_mode=WAL")
         # FULL: a committed row reaches the disk before the call returns (kill -9 safe).
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.execute("PRAGMA foreign_keys=ON")
-        self._db.executescript(_SCHEMA)  # idempotent; executescript commits on its own
-        with self._tx() as db:
+        self._migrate()
+        if self.path == ":memory:":
+            # a second connection would open another, empty database
+            self._rdb, self._rlock = self._db, self._lock
+        else:
+            self._rdb, self._rlock = self._connect(), threading.Lock()
+            self._rdb.execute("PRAGMA query_only=ON")
+        self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cell-store-writer")
+        # What /status reads, kept here by the writers (never read from the file then).
+        self._active: sqlite3.Row | None = None
+        self._state = CellStateRecord()
+        self._load_caches()
+
+    def _connect(self) -> sqlite3.Connection:
+        db = sqlite3.connect(
+            self.path, timeout=self.busy_timeout_s, check_same_thread=False, isolation_level=None
+        )
+        db.row_factory = sqlite3.Row
+        return db
+
+    def _version(self) -> int:
+        """The schema version stored in the file; 0 for a new (empty) one."""
+        has_meta = self._db.execute(
+            "SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'meta'"
+        ).fetchone()
+        if has_meta is None:
+            return 0
+        row = self._db.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+        return 0 if row is None else int(row[0])
+
+    def _migrate(self) -> None:
+        """Bring the file to :data:`SCHEMA_VERSION`, every step in one transaction (so a
+        failed migration leaves the store as it was). An up-to-date store takes no write
+        lock here, so it opens while another program holds one."""
+        try:
+            version = self._version()
+        except sqlite3.OperationalError as exc:
+            raise self._unavailable(exc) from exc
+        if version > SCHEMA_VERSION:
+            raise self._too_new(version)
+        if version == SCHEMA_VERSION:
+            return
+        with self._tx(opening=True) as db:  # at start-up, before any request is served
+            version = self._version()  # another process may have migrated it meanwhile
+            if version > SCHEMA_VERSION:
+                raise self._too_new(version)
+            for reaches, ddl in MIGRATIONS:
+                if reaches > version:
+                    # execute(), not executescript(): that would commit half-way
+                    for statement in _statements(ddl):
+                        db.execute(statement)
             db.execute(
-                "INSERT OR IGNORE INTO meta (key, value) VALUES ('schema_version', ?)",
+                "INSERT OR REPLACE INTO meta (key, value) VALUES ('schema_version', ?)",
                 (str(SCHEMA_VERSION),),
             )
+            db.execute(f"PRAGMA user_version = {SCHEMA_VERSION:d}")
+
+    def _too_new(self, version: int) -> StoreUnavailable:
+        return StoreUnavailable(
+            f"the cell's database {self.path} has schema version {version}, written by a "
+            f"newer cell; this one knows versions up to {SCHEMA_VERSION} and does not open "
+            "it. Run the newer cell, or set store.path to another file",
+            path=self.path,
+            schema_version=version,
+            supported=SCHEMA_VERSION,
+        )
+
+    def _load_caches(self) -> None:
+        rows = self._query("SELECT * FROM calibrations WHERE active = 1")
+        self._active = rows[0] if rows else None
+        values = {r["key"]: json.loads(r["value"]) for r in self._query("SELECT * FROM cell_state")}
+        self._state = CellStateRecord(
+            holding=bool(values.get("holding", False)),
+            interrupted_job=values.get("interrupted_job"),
+        )
 
     def close(self) -> None:
-        """Close the database."""
+        """Finish the writes handed to the writer thread, then close the database."""
+        self._writer.shutdown(wait=True)
         with self._lock:
             self._db.close()
+        if self._rdb is not self._db:
+            with self._rlock:
+                self._rdb.close()
+
+    # --- off the event loop ----------------------------------------------------------------
+
+    def submit(self, fn: Callable[_P, _T], *args: _P.args, **kwargs: _P.kwargs) -> Future[_T]:
+        """Run ``fn`` (a method of this store) on the store's writer thread; writes run
+        there one after another, in the order submitted."""
+        return self._writer.submit(fn, *args, **kwargs)
+
+    async def write(self, fn: Callable[_P, _T], *args: _P.args, **kwargs: _P.kwargs) -> _T:
+        """Run ``fn`` on the writer thread and wait, without blocking the event loop, until
+        it has returned (its transaction committed) or raised (``StoreUnavailable``).
+
+        Example: ``job = await store.write(store.insert_job, job)``.
+        """
+        loop = asyncio.get_running_loop()
+        return await asyncio.wrap_future(self.submit(fn, *args, **kwargs), loop=loop)
+
+    async def drain(self) -> None:
+        """Wait until every write submitted so far has ended."""
+        await self.write(_nothing)
 
     @contextmanager
-    def _tx(self) -> Iterator[sqlite3.Connection]:
+    def _tx(self, *, opening: bool = False) -> Iterator[sqlite3.Connection]:
+        if not opening and _on_event_loop():
+            # a write here would block every request for up to busy_timeout_s
+            raise RuntimeError(
+                "a store write on an event loop's thread; use `await store.write(...)`"
+            )
         with self._lock:
             try:
                 self._db.execute("BEGIN IMMEDIATE")
@@ -194,9 +408,9 @@ class Store:
                 raise
 
     def _query(self, sql: str, args: tuple[Any, ...] = ()) -> list[sqlite3.Row]:
-        with self._lock:
+        with self._rlock:
             try:
-                return list(self._db.execute(sql, args).fetchall())
+                return list(self._rdb.execute(sql, args).fetchall())
             except sqlite3.OperationalError as exc:
                 raise self._unavailable(exc) from exc
 
@@ -259,12 +473,21 @@ class Store:
                     json.dumps(estimate),
                 ),
             )
+            row = db.execute("SELECT * FROM calibrations WHERE id = ?", (rec.id,)).fetchone()
+        self._active = row  # committed: what readers of the cache see from now on
         return rec
 
     def active_calibration(self) -> CalibrationRecord | None:
-        """The calibration in use, or None before the first one."""
-        rows = self._query("SELECT * FROM calibrations WHERE active = 1")
-        return _calibration(rows[0]) if rows else None
+        """The calibration in use, or None before the first one: from memory (the last one
+        this store saved, or the file's at opening), so reading it never waits on the
+        database. Each call returns a fresh copy."""
+        row = self._active
+        return None if row is None else _calibration(row)
+
+    def active_calibration_id(self) -> str | None:
+        """The id of the calibration in use (from memory, as :meth:`active_calibration`)."""
+        row = self._active
+        return None if row is None else str(row["id"])
 
     def get_calibration(self, cal_id: str) -> CalibrationRecord | None:
         """A calibration by id."""
@@ -321,17 +544,25 @@ class Store:
 
     # --- jobs ------------------------------------------------------------------------------
 
-    def create_job(self, kind: str, request: dict[str, Any]) -> JobRecord:
-        """Record a new job in state ``queued``."""
+    @staticmethod
+    def new_job(kind: str, request: dict[str, Any]) -> JobRecord:
+        """A new job record in state ``queued``, not yet stored (see :meth:`insert_job`)."""
         now = time.time()
-        job = JobRecord(uuid.uuid4().hex[:12], now, now, kind, request, "queued", None, None)
+        return JobRecord(uuid.uuid4().hex[:12], now, now, kind, request, "queued", None, None)
+
+    def insert_job(self, job: JobRecord) -> JobRecord:
+        """Store a record made by :meth:`new_job`; committed when this returns."""
         with self._tx() as db:
             db.execute(
                 "INSERT INTO jobs (id, created_at, updated_at, kind, request, state)"
                 " VALUES (?, ?, ?, ?, ?, 'queued')",
-                (job.id, now, now, kind, json.dumps(request)),
+                (job.id, job.created_at, job.updated_at, job.kind, json.dumps(job.request)),
             )
         return job
+
+    def create_job(self, kind: str, request: dict[str, Any]) -> JobRecord:
+        """Record a new job in state ``queued``."""
+        return self.insert_job(self.new_job(kind, request))
 
     def update_job(
         self,
@@ -394,6 +625,151 @@ class Store:
                 (error, time.time()),
             )
         return ids
+
+    # --- the cell's own state --------------------------------------------------------------
+
+    def cell_state(self) -> CellStateRecord:
+        """``holding`` and ``interrupted_job``, from memory (kept by :meth:`set_holding` and
+        :meth:`set_interrupted_job`, read from the file at opening): never waits."""
+        return self._state
+
+    def set_holding(self, holding: bool) -> CellStateRecord:
+        """Record whether the gripper holds a part; committed when this returns."""
+        self._put_state("holding", bool(holding))
+        self._state = CellStateRecord(bool(holding), self._state.interrupted_job)
+        return self._state
+
+    def set_interrupted_job(self, job_id: str | None) -> CellStateRecord:
+        """Record the job a stop or a crash interrupted (None: recovered); committed when
+        this returns."""
+        self._put_state("interrupted_job", job_id)
+        self._state = CellStateRecord(self._state.holding, job_id)
+        return self._state
+
+    def _put_state(self, key: str, value: Any) -> None:
+        with self._tx() as db:
+            db.execute(
+                "INSERT OR REPLACE INTO cell_state (key, value) VALUES (?, ?)",
+                (key, json.dumps(value)),
+            )
+
+    # --- idempotency keys ------------------------------------------------------------------
+
+    def begin_idempotent(
+        self, key: str, method: str, path: str, body_sha256: str
+    ) -> IdempotencyRecord | None:
+        """Claim ``key`` for a request (state ``in_flight``); None when it was new. When the
+        key was used before, nothing is written and its record is returned: the caller
+        answers from it (or refuses a reuse with another request)."""
+        now = time.time()
+        with self._tx() as db:
+            row = db.execute("SELECT * FROM idempotency WHERE key = ?", (key,)).fetchone()
+            if row is not None:
+                return _idempotency(row)
+            db.execute(
+                "INSERT INTO idempotency (key, method, path, body_sha256, created_at, state)"
+                " VALUES (?, ?, ?, ?, ?, 'in_flight')",
+                (key, method, path, body_sha256, now),
+            )
+        return None
+
+    def finish_idempotent(
+        self, key: str, status_code: int, response: Any, job_id: str | None = None
+    ) -> IdempotencyRecord:
+        """Record the answer to the request that claimed ``key`` (state ``done``).
+
+        Raises:
+            KeyError: no request claimed ``key``.
+        """
+        with self._tx() as db:
+            cur = db.execute(
+                "UPDATE idempotency SET status_code = ?, response_json = ?, job_id = ?,"
+                " state = 'done' WHERE key = ?",
+                (int(status_code), json.dumps(response), job_id, key),
+            )
+            if cur.rowcount == 0:
+                raise KeyError(key)
+            row = db.execute("SELECT * FROM idempotency WHERE key = ?", (key,)).fetchone()
+        return _idempotency(row)
+
+    def get_idempotent(self, key: str) -> IdempotencyRecord | None:
+        """The record of an idempotency key, or None."""
+        rows = self._query("SELECT * FROM idempotency WHERE key = ?", (key,))
+        return _idempotency(rows[0]) if rows else None
+
+    # --- audit trail -----------------------------------------------------------------------
+
+    def append_audit(
+        self,
+        who: str,
+        role: str,
+        action: str,
+        request: Any,
+        outcome: str,
+        idempotency_key: str | None = None,
+    ) -> AuditRecord:
+        """Append an entry to the audit trail (entries are never changed or removed)."""
+        t = time.time()
+        with self._tx() as db:
+            cur = db.execute(
+                "INSERT INTO audit (t, who, role, action, request_json, outcome,"
+                " idempotency_key) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (t, who, role, action, json.dumps(request), outcome, idempotency_key),
+            )
+            entry_id = cur.lastrowid
+        assert entry_id is not None  # an INSERT into a rowid table always gives one
+        return AuditRecord(entry_id, t, who, role, action, request, outcome, idempotency_key)
+
+    def list_audit(self, limit: int = 100) -> list[AuditRecord]:
+        """The newest audit entries first, at most ``limit``."""
+        rows = self._query("SELECT * FROM audit ORDER BY id DESC LIMIT ?", (limit,))
+        return [_audit(r) for r in rows]
+
+
+def _nothing() -> None:
+    """A write that writes nothing (:meth:`Store.drain` waits for it)."""
+
+
+def _on_event_loop() -> bool:
+    """Whether this thread is running an asyncio event loop now."""
+    try:
+        asyncio.get_running_loop()
+    except RuntimeError:
+        return False
+    return True
+
+
+def _statements(ddl: str) -> list[str]:
+    """The statements of a DDL script (no triggers, so ``;`` ends each one)."""
+    lines = [line.split("--", 1)[0] for line in ddl.splitlines()]
+    return [st.strip() for st in "\n".join(lines).split(";") if st.strip()]
+
+
+def _idempotency(r: sqlite3.Row) -> IdempotencyRecord:
+    return IdempotencyRecord(
+        key=r["key"],
+        method=r["method"],
+        path=r["path"],
+        body_sha256=r["body_sha256"],
+        status_code=r["status_code"],
+        response=None if r["response_json"] is None else json.loads(r["response_json"]),
+        job_id=r["job_id"],
+        created_at=r["created_at"],
+        state=r["state"],
+    )
+
+
+def _audit(r: sqlite3.Row) -> AuditRecord:
+    return AuditRecord(
+        id=r["id"],
+        t=r["t"],
+        who=r["who"],
+        role=r["role"],
+        action=r["action"],
+        request=json.loads(r["request_json"]),
+        outcome=r["outcome"],
+        idempotency_key=r["idempotency_key"],
+    )
 
 
 def _calibration(r: sqlite3.Row) -> CalibrationRecord:
