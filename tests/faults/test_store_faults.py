@@ -11,11 +11,16 @@ import sqlite3
 import subprocess
 import sys
 import textwrap
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from cell.runtime.coordinator import CellRuntime
+from cell.runtime.store import BUSY_TIMEOUT_S
 from tests.api.conftest import cell_config, error_of, start_server
 
 pytestmark = pytest.mark.serial  # a lock held against the store's busy timeout, on the wall clock
@@ -96,6 +101,86 @@ def test_a_locked_database_answers_503_with_what_to_do_and_loses_nothing(
         assert srv.get("/targets/a").json() == target_a
     finally:
         locker.close()
+        srv.client.close()
+        srv.thread.stop()
+
+
+def test_a_locked_store_refuses_jobs_within_a_second_and_stop_status_health_answer(
+    db: Path, tmp_path: Path
+) -> None:
+    srv = start_server(cell_config(tmp_path))  # the default busy timeout
+    locker = sqlite3.connect(db, isolation_level=None)
+    try:
+        joints = srv.get("/sim/truth").json()["joints_deg"]
+        jobs = srv.get("/jobs").json()["jobs"]
+        calibration = srv.get("/status").json()["calibration_id"]
+        assert calibration is not None
+        locker.execute("BEGIN EXCLUSIVE")  # another program writing, and not letting go
+        steps = {"steps": [{"step": "move", "target": "a", "duration_s": 1.0}]}
+        for path, body in (("/calibrate", None), ("/jobs", steps)):
+            t0 = time.monotonic()
+            resp = srv.post(path, json=body)
+            waited = time.monotonic() - t0
+            assert resp.status_code == 503, resp.text
+            err = error_of(resp)
+            assert err["code"] == "STORE_UNAVAILABLE", path
+            assert f"(waited {BUSY_TIMEOUT_S:g} s)" in err["message"]
+            assert waited < 5.0  # the busy timeout is 0.5 s; loose against a loaded machine
+            # /status, /health and the job list answer from memory or WAL reads
+            st = srv.get("/status").json()
+            assert st["state"] == "idle" and st["job"] is None, path
+            assert st["calibration_id"] == calibration
+            assert srv.get("/health").json()["ready"] is True
+            assert srv.get("/jobs").json()["jobs"] == jobs  # the refused job was never made
+        assert srv.get("/sim/truth").json()["joints_deg"] == joints  # nothing moved
+        # /stop halts the cell while the store is still locked, and so does /reset clear it
+        stop = srv.post("/stop", json={"reason": "store test"})
+        assert stop.status_code == 200 and stop.json()["state"] == "halted"
+        assert srv.get("/health").json()["ready"] is False
+        assert srv.post("/reset").status_code == 200
+    finally:
+        locker.close()
+        srv.client.close()
+        srv.thread.stop()
+
+
+def test_stop_status_and_health_answer_while_a_jobs_record_waits_on_the_store(
+    db: Path, tmp_path: Path
+) -> None:
+    srv = start_server(cell_config(tmp_path))
+    rt: CellRuntime = srv.thread.app.state.runtime
+    # The store's writer thread held up, as by a disk that takes its time: every write
+    # queued behind this waits until the test lets it go.
+    gate = threading.Event()
+    held = rt.store.submit(gate.wait, 60.0)
+    pool = ThreadPoolExecutor(1)
+    try:
+        joints = srv.get("/sim/truth").json()["joints_deg"]
+        pending = pool.submit(srv.post, "/calibrate")
+        end = time.monotonic() + 60.0
+        while (st := srv.get("/status").json())["job"] is None:  # /status answers meanwhile
+            assert time.monotonic() < end, "the calibrate request never arrived"
+            time.sleep(0.02)
+        job_id = st["job"]["id"]
+        assert st["state"] == "idle"  # the job does not start before its record commits
+        assert srv.get("/health").status_code == 200
+        busy = srv.post("/calibrate")  # the job holds the cell from its request on
+        assert busy.status_code == 409 and error_of(busy)["code"] == "BUSY"
+        assert not pending.done()  # no 202 before the record is committed
+        stop = srv.post("/stop", json={"reason": "store test"})  # never waits on the store
+        assert stop.status_code == 200 and stop.json()["state"] == "halted"
+        assert not pending.done() and not held.done()
+        gate.set()
+        accepted = pending.result(timeout=60)
+        assert accepted.status_code == 202, accepted.text
+        assert accepted.json()["job_id"] == job_id
+        job = srv.wait_job(job_id, timeout_s=60)
+        assert job["state"] == "cancelled"  # halted before it could move
+        assert srv.get("/sim/truth").json()["joints_deg"] == joints
+        assert srv.post("/reset").status_code == 200
+    finally:
+        gate.set()
+        pool.shutdown(wait=True)
         srv.client.close()
         srv.thread.stop()
 
