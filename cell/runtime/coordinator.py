@@ -725,12 +725,13 @@ class CellRuntime:
 
     async def cancel_job(self, job_id: str) -> JobRecord:
         """Stop the job's motion and cancel it; a finished job is returned as it is."""
+        if self._job is not None and self._job.record.id == job_id and not self._job.task.done():
+            # first: its record may still be on its way to the store
+            self._job.task.cancel()
+            return await self.wait_job(job_id)
         job = self.store.get_job(job_id)
         if job is None:
             raise KeyError(job_id)
-        if self._job is not None and self._job.record.id == job_id and not self._job.task.done():
-            self._job.task.cancel()
-            return await self.wait_job(job_id)
         return job
 
     # --- calibrate --------------------------------------------------------------------------
