@@ -17,7 +17,7 @@ from api.auth import bearer_scheme, check_request
 from api.errors import ERROR_CODES, ApiError, jsonable
 from api.events import EventStreamResponse, event_stream
 from cell.core.errors import DriverUnavailable, TargetUnknown
-from cell.core.states import State
+from cell.core.states import health_ready
 from cell.runtime.coordinator import CellRuntime
 from cell.runtime.steps import Via
 from cell.runtime.store import JobRecord, TargetRecord
@@ -169,9 +169,6 @@ def _cell_state(rt: CellRuntime) -> s.CellState:
     )
 
 
-# The cell answers in these but cannot move until an operator resets it.
-_NOT_READY = (State.HALTED, State.FAULT, State.LINK_LOST)
-
 # The last four of each camera's six modes are rotation and log-scales: beyond this they
 # mean a marker turned inside out or scaled a hundredfold, never a reachable goal.
 _MODE_LIMIT = 3.0
@@ -223,7 +220,7 @@ def build_router(*, with_sim: bool) -> APIRouter:
     )
     async def health(request: Request) -> s.Health:
         state = _runtime(request).state
-        return s.Health(ready=state not in _NOT_READY, state=state.value)
+        return s.Health(ready=health_ready(state), state=state.value)
 
     @p.get("/status", tags=["cell"], summary="State, joints, cameras, loop, job, faults")
     async def status(request: Request) -> s.Status:

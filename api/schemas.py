@@ -50,7 +50,19 @@ Duration = Annotated[
 ]
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 CellStateName = Literal[
-    "idle", "calibrating", "moving", "running_task", "jogging", "halted", "fault", "link_lost"
+    "idle",
+    "calibrating",
+    "moving",
+    "running_task",
+    "jogging",
+    "teaching",
+    "gripping",
+    "halted",
+    "fault",
+    "link_lost",
+    "estop",
+    "motors_off",
+    "recovery_needed",
 ]
 
 

@@ -6,6 +6,7 @@ image points, radians and rad/s for joints, seconds for times.
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -86,6 +87,71 @@ class DiceDetection:
     centroid: FloatArray | None = None
 
 
+class ControllerFault(enum.StrEnum):
+    """Stable codes for what a robot controller reports as wrong (``ControllerStatus.faults``).
+
+    Manual mode is no fault: it is the ``manual`` flag.
+    """
+
+    ESTOP = "ESTOP"  # an emergency stop is engaged
+    MOTORS_OFF = "MOTORS_OFF"  # the drives are not powered
+    CONTROLLER_ERROR = "CONTROLLER_ERROR"  # the controller reports an error of its own
+    MOTION_IMPOSSIBLE = "MOTION_IMPOSSIBLE"  # it says it cannot move (any reason)
+    RAPID_STOPPED = "RAPID_STOPPED"  # the RAPID program does not execute
+    MCI_STOPPED = "MCI_STOPPED"  # EGM's motion-control interface is stopped or in error
+
+
+@dataclass(frozen=True)
+class ControllerStatus:
+    """The robot controller's own state, as its driver decoded it (None: not reported).
+
+    Attributes:
+        e_stopped: an emergency stop is engaged.
+        motors_on: the drives are powered.
+        manual: the controller is in manual mode (the pendant's key switch; reduced speed).
+        in_error: the controller reports an error (``error_code`` says which, where known).
+        motion_possible: the controller says it can execute motion now.
+        rapid_running: the RAPID program executes.
+        mci_state: EGM's motion-control interface (``running``, ``stopped``, ``error``,
+            ``undefined``), None for a driver without EGM.
+        error_code: the controller's error number, or None.
+        source: which message said it (``simple_message STATUS``, ``EGM``,
+            ``simulated controller``), or ``none`` before any did.
+    """
+
+    e_stopped: bool | None = None
+    motors_on: bool | None = None
+    manual: bool | None = None
+    in_error: bool | None = None
+    motion_possible: bool | None = None
+    rapid_running: bool | None = None
+    mci_state: str | None = None
+    error_code: int | None = None
+    source: str = "none"
+
+    @property
+    def faults(self) -> tuple[ControllerFault, ...]:
+        """The stable codes of what is wrong now; empty when nothing (known) is."""
+        out: list[ControllerFault] = []
+        if self.e_stopped:
+            out.append(ControllerFault.ESTOP)
+        if self.motors_on is False:
+            out.append(ControllerFault.MOTORS_OFF)
+        if self.in_error:
+            out.append(ControllerFault.CONTROLLER_ERROR)
+        if self.motion_possible is False:
+            out.append(ControllerFault.MOTION_IMPOSSIBLE)
+        if self.rapid_running is False:
+            out.append(ControllerFault.RAPID_STOPPED)
+        if self.mci_state in ("stopped", "error"):
+            out.append(ControllerFault.MCI_STOPPED)
+        return tuple(out)
+
+
+#: What a driver that reports nothing of its controller says.
+UNKNOWN_CONTROLLER = ControllerStatus()
+
+
 @dataclass(frozen=True)
 class JointState:
     """The robot's joint state as its driver reports it.
@@ -99,6 +165,8 @@ class JointState:
         holding: an object is held by the gripper (known in simulation; on a real cell,
             what the gripper's sensor says, or False when it has none).
         faults: driver-reported fault texts; empty when healthy.
+        controller: the controller's own state (e-stop, drives, mode, error), as the
+            driver decoded it; all None for a driver that cannot tell.
     """
 
     q: FloatArray
@@ -108,3 +176,4 @@ class JointState:
     gripper_closed: bool = False
     holding: bool = False
     faults: tuple[str, ...] = field(default_factory=tuple)
+    controller: ControllerStatus = UNKNOWN_CONTROLLER
