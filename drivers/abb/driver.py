@@ -33,7 +33,8 @@ from typing import Any, TypeVar
 import numpy as np
 
 from cell.core.errors import DriverUnavailable, LimitViolation, LinkLost
-from cell.core.types import FloatArray, JointState
+from cell.core.types import UNKNOWN_CONTROLLER, ControllerStatus, FloatArray, JointState
+from drivers.abb import simple_message as sm
 from drivers.abb.client import AbbClient
 from drivers.abb.config import AbbRobotConfig
 from drivers.abb.joints import move_time
@@ -199,6 +200,7 @@ class AbbRobot(RobotDriver):
             gripper_closed=self._gripper_closed,
             holding=False,
             faults=tuple(faults),
+            controller=controller_status(s.status),
         )
 
     def _check_limits(self, q: FloatArray, what: str) -> FloatArray:
@@ -394,6 +396,30 @@ class AbbRobot(RobotDriver):
         got = self._rws.get_digital_io(signal, rws.network, rws.unit)
         if int(got) != int(value):
             raise RuntimeError(f"{signal} reads {got} after being set to {int(value)}")
+
+
+def _tri(v: int) -> bool | None:
+    """A STATUS tri-state as a bool; None for unknown (or a value outside −1, 0, 1)."""
+    return True if v == sm.TriState.TRUE else False if v == sm.TriState.FALSE else None
+
+
+def controller_status(status: sm.Status | None) -> ControllerStatus:
+    """The controller's state from its latest simple_message STATUS (all unknown before
+    the first one). The RAPID server sends no RAPID execution state: ``rapid_running`` is
+    None."""
+    if status is None:
+        return UNKNOWN_CONTROLLER
+    modes = {int(sm.Mode.MANUAL): True, int(sm.Mode.AUTO): False}
+    in_error = _tri(status.in_error)
+    return ControllerStatus(
+        e_stopped=_tri(status.e_stopped),
+        motors_on=_tri(status.drives_powered),
+        manual=modes.get(status.mode),
+        in_error=in_error,
+        motion_possible=_tri(status.motion_possible),
+        error_code=status.error_code if in_error else None,
+        source="simple_message STATUS",
+    )
 
 
 async def _make_client(config: AbbRobotConfig) -> AbbClient:

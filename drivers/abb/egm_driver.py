@@ -36,18 +36,35 @@ from typing import Final
 import numpy as np
 
 from cell.core.errors import ConfigError, DriverUnavailable, LimitViolation
-from cell.core.types import N_JOINTS, FloatArray, JointState
+from cell.core.types import N_JOINTS, ControllerStatus, FloatArray, JointState
+from drivers.abb.egm import RobotMessage
 from drivers.abb.egm_config import EgmRobotConfig
 from drivers.abb.egm_link import EgmLink, EgmLinkProcess
 from drivers.base import DriverCapabilities, GripperResult, RobotDriver
 from drivers.sim.model import IRB2000
 
-__all__ = ["EgmDriver"]
+__all__ = ["EgmDriver", "egm_controller_status"]
 
 log = logging.getLogger(__name__)
 
 _POLL_S: Final = 0.004  # how often an awaiting coroutine looks at the link
 _ARRIVE_TIMEOUT_S: Final = 5.0  # beyond a move's planned end
+
+
+def egm_controller_status(msg: RobotMessage) -> ControllerStatus:
+    """The controller's state as one EgmRobot message tells it: the motors, the RAPID
+    execution and the motion-control interface. EGM carries no e-stop, mode or error
+    flags; motion is possible only with the motors on and the interface running."""
+    possible: bool | None = None
+    if msg.motors_on is not None and msg.mci_state != "undefined":
+        possible = msg.motors_on and msg.mci_state == "running"
+    return ControllerStatus(
+        motors_on=msg.motors_on,
+        rapid_running=msg.rapid_running,
+        mci_state=msg.mci_state,
+        motion_possible=possible,
+        source="EGM",
+    )
 
 
 class EgmDriver(RobotDriver):
@@ -195,8 +212,10 @@ class EgmDriver(RobotDriver):
     async def state(self) -> JointState:
         """The freshest feedback: q (rad), dq (rad/s), t (s, cell clock, at its arrival).
 
-        ``faults`` says when the robot has gone silent, its motors are off or its
-        motion-control interface is not running; ``feedback_age_s`` gives the age.
+        ``faults`` says when the robot has gone silent, its motors are off, its RAPID
+        program stopped or its motion-control interface is not running; ``controller``
+        carries the same flags as decoded (EGM says nothing of the e-stop or the mode:
+        those stay None); ``feedback_age_s`` gives the age.
         """
         link = self.link
         fb = link.feedback()
@@ -212,12 +231,15 @@ class EgmDriver(RobotDriver):
         moving = bool(np.max(np.abs(fb.dq)) > 1e-3) or (
             ref is not None and bool(np.max(np.abs(ref - fb.q)) > math.radians(0.01))
         )
+        if fb.msg.rapid_running is False:
+            faults.append("RAPID program stopped")
         return JointState(
             q=fb.q.copy(),
             dq=fb.dq.copy(),
             t=fb.t - self.origin,
             moving=moving,
             faults=tuple(faults),
+            controller=egm_controller_status(fb.msg),
         )
 
     def feedback_age_s(self) -> float:

@@ -17,7 +17,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Literal, Protocol
 
 from cell.core.errors import DriverUnavailable
-from cell.core.types import FloatArray, Frame, Image, JointState
+from cell.core.types import ControllerStatus, FloatArray, Frame, Image, JointState
 from drivers.base import Camera, DriverCapabilities, ExposureSchedule, GripperResult, RobotDriver
 from drivers.sim.delivery import DeliveryLine
 from drivers.sim.timing import DT, PHYSICS_HZ
@@ -76,13 +76,119 @@ class SimWorld(Protocol):
     def close_camera(self, camera_name: str) -> None: ...
 
 
+class SimPendant:
+    """The simulated controller's pendant and safety circuit: what an operator does at a
+    real controller, for the tests of how the cell reacts to it.
+
+    Not a mock of the driver: it changes the simulated controller, which then behaves as
+    an IRC5 does. Nominal until used (drives on, no e-stop, auto, no error).
+
+    - ``press_estop``: the e-stop is engaged and the drives go off; the arm brakes at
+      full deceleration to rest and holds (a category 1 stop). ``release_estop`` only
+      releases the button: the drives stay off until ``motors(True)``, as the IRC5's
+      motors-on button must be pressed after an e-stop.
+    - ``motors(False)``: the drives go off; the arm brakes to rest and holds.
+    - With the e-stop engaged, the drives off or an error, the controller takes no
+      motion: ``move_joints`` raises ``DriverUnavailable``, streamed set-points are
+      ignored (the arm stays where it stopped).
+    - ``set_manual``: the key switch; the simulated controller does not limit the speed
+      itself (the cell's manual speed is the cell's to enforce).
+    - ``set_error(code)``: a controller error (``in_error``); 0 clears it.
+
+    Every change shows in the next ``SimRobot.state().controller``.
+    """
+
+    def __init__(self, robot: SimRobot) -> None:
+        self._robot = robot
+        self.e_stopped = False
+        self.drives_on = True
+        self.manual = False
+        self.error_code = 0
+
+    @property
+    def motion_possible(self) -> bool:
+        """Drives on, no e-stop, no error."""
+        return self.drives_on and not self.e_stopped and self.error_code == 0
+
+    def press_estop(self) -> None:
+        """Engage the e-stop: drives off, the arm brakes to rest and holds."""
+        self.e_stopped = True
+        self.drives_on = False
+        self._robot._brake()
+
+    def release_estop(self) -> None:
+        """Release the e-stop button; the drives stay off until ``motors(True)``."""
+        self.e_stopped = False
+
+    def motors(self, on: bool) -> None:
+        """Switch the drives on or off (off: the arm brakes to rest and holds).
+
+        Raises:
+            DriverUnavailable: switching on while the e-stop is engaged.
+        """
+        if on and self.e_stopped:
+            raise DriverUnavailable(
+                "the simulated controller cannot switch its drives on while the e-stop is "
+                "engaged: release it first"
+            )
+        self.drives_on = on
+        if not on:
+            self._robot._brake()
+
+    def set_manual(self, manual: bool) -> None:
+        """Turn the key switch: manual (True) or auto (False)."""
+        self.manual = manual
+
+    def set_error(self, code: int) -> None:
+        """Raise a controller error ``code`` (0 clears it); the arm brakes to rest."""
+        self.error_code = int(code)
+        if code:
+            self._robot._brake()
+
+    def status(self) -> ControllerStatus:
+        """The controller's state now."""
+        return ControllerStatus(
+            e_stopped=self.e_stopped,
+            motors_on=self.drives_on,
+            manual=self.manual,
+            in_error=self.error_code != 0,
+            motion_possible=self.motion_possible,
+            rapid_running=True,
+            error_code=self.error_code or None,
+            source="simulated controller",
+        )
+
+
 class SimRobot(RobotDriver):
-    """The simulated arm as a ``RobotDriver``; joint angles in rad, times on the cell clock."""
+    """The simulated arm as a ``RobotDriver``; joint angles in rad, times on the cell clock.
+
+    ``pendant`` is the simulated controller's pendant (:class:`SimPendant`): e-stop,
+    drives, key switch and errors for the tests.
+    """
 
     def __init__(self, cell: SimWorld) -> None:
         self._cell = cell
         self._connected = True
         self._command_id = 0
+        self.pendant = SimPendant(self)
+
+    def _brake(self) -> None:
+        """The controller stops the arm itself (e-stop, drives off, error): full
+        deceleration to rest, and any waiting move ends."""
+        self._cell.halt()
+        self._command_id += 1
+
+    def _check_motion(self, what: str) -> None:
+        if not self.pendant.motion_possible:
+            p = self.pendant
+            why = (
+                "the e-stop is engaged"
+                if p.e_stopped
+                else "its drives are off"
+                if not p.drives_on
+                else f"it reports error {p.error_code}"
+            )
+            raise DriverUnavailable(f"the simulated controller cannot {what}: {why}")
 
     @property
     def capabilities(self) -> DriverCapabilities:
@@ -119,7 +225,13 @@ class SimRobot(RobotDriver):
         if cell.pacing == "realtime":  # from the physics thread's last step, lock-free
             t, q, dq, moving, closed, holding = cell.state_now()
             return JointState(
-                q=q, dq=dq, t=t, moving=moving, gripper_closed=closed, holding=holding
+                q=q,
+                dq=dq,
+                t=t,
+                moving=moving,
+                gripper_closed=closed,
+                holding=holding,
+                controller=self.pendant.status(),
             )
         cell.sync_wall_clock()
         q, dq = cell.joint_state()
@@ -130,6 +242,7 @@ class SimRobot(RobotDriver):
             moving=cell.moving,
             gripper_closed=cell.gripper_closed,
             holding=cell.holding is not None,
+            controller=self.pendant.status(),
         )
 
     async def _wait(self, done: Callable[[], bool], command_id: int, t_end: float) -> None:
@@ -153,9 +266,12 @@ class SimRobot(RobotDriver):
 
         The move lasts longer than ``duration`` when the speed and acceleration limits ask
         for it. A later ``stream``, ``move_joints`` or ``stop`` supersedes it; this call
-        then returns at once. Raises ``LimitViolation`` before any motion.
+        then returns at once. Raises ``LimitViolation`` before any motion, and
+        ``DriverUnavailable`` when the controller cannot move or stopped the arm during
+        the move (``pendant``: e-stop, drives off, an error).
         """
         self._check()
+        self._check_motion("move")
         cell = self._cell
         cell.sync_wall_clock()
         dur = cell.start_move(q, duration)
@@ -165,8 +281,9 @@ class SimRobot(RobotDriver):
         if cell.instant_motion:
             # the joints jump; the move still takes the time it was given
             await self._wait(lambda: False, cid, t0 + max(duration, 0.0) + 1e-9)
-            return
-        await self._wait(lambda: cell.move_done(), cid, t0 + dur + _MOVE_TIMEOUT_S)
+        else:
+            await self._wait(lambda: cell.move_done(), cid, t0 + dur + _MOVE_TIMEOUT_S)
+        self._check_motion("finish the move")  # it stopped the arm on its own meanwhile
 
     async def stream(self, q: FloatArray) -> None:
         """Set the servo's set-point (rad) for this tick; the arm follows within its limits.
@@ -174,6 +291,8 @@ class SimRobot(RobotDriver):
         In realtime pacing the set-point takes effect at the cell's next physics step
         (within 1/240 s), as a robot controller's servo cycle takes it."""
         self._check()
+        if not self.pendant.motion_possible:
+            return  # the controller takes no set-point: the arm holds where it stopped
         if self._cell.pacing == "realtime":
             self._cell.stream(q)
         else:

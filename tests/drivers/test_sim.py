@@ -20,7 +20,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cell.core.errors import ConfigError, DriverUnavailable, LimitViolation
-from cell.core.types import Frame
+from cell.core.types import ControllerFault, Frame
 from drivers.base import Camera, RobotDriver
 from drivers.sim import (
     IRB2000,
@@ -624,6 +624,71 @@ def test_state_stream_stop_and_limit_violations() -> None:
         run(r.close())
         with pytest.raises(DriverUnavailable):
             run(r.state())
+
+
+def test_the_simulated_pendant_stops_the_arm_and_shows_in_the_state() -> None:
+    with SimCell(_small_cams()) as c:
+        r = c.robot
+        s0 = run(r.state())
+        ok = s0.controller
+        assert (ok.e_stopped, ok.motors_on, ok.manual, ok.motion_possible) == (
+            False,
+            True,
+            False,
+            True,
+        )
+        assert ok.faults == () and ok.source == "simulated controller"
+        run(r.stream(c.home_q + 0.3))
+        c.advance_to(c.time + 0.2)
+        assert run(r.state()).moving
+        r.pendant.press_estop()
+        c.advance_to(c.time + 1.0)
+        s1 = run(r.state())
+        assert not s1.moving and np.allclose(s1.dq, 0.0)
+        assert s1.controller.e_stopped and s1.controller.motors_on is False
+        assert s1.controller.faults == (
+            ControllerFault.ESTOP,
+            ControllerFault.MOTORS_OFF,
+            ControllerFault.MOTION_IMPOSSIBLE,
+        )
+        run(r.stream(c.home_q))  # ignored: the controller takes no set-point
+        c.advance_to(c.time + 0.5)
+        assert np.allclose(run(r.state()).q, s1.q)
+        with pytest.raises(DriverUnavailable, match="e-stop is engaged"):
+            run(r.move_joints(c.home_q, 1.0))
+        with pytest.raises(DriverUnavailable, match="release it first"):
+            r.pendant.motors(True)
+        r.pendant.release_estop()
+        with pytest.raises(DriverUnavailable, match="drives are off"):
+            run(r.move_joints(c.home_q, 1.0))
+        r.pendant.motors(True)
+        r.pendant.set_manual(True)
+        s2 = run(r.state())
+        assert s2.controller.manual and s2.controller.motion_possible
+        run(r.move_joints(c.home_q, 1.0))
+        assert np.allclose(run(r.state()).q, c.home_q, atol=1e-4)
+        r.pendant.set_error(4711)
+        assert run(r.state()).controller.faults == (
+            ControllerFault.CONTROLLER_ERROR,
+            ControllerFault.MOTION_IMPOSSIBLE,
+        )
+        assert run(r.state()).controller.error_code == 4711
+
+
+def test_drives_going_off_mid_move_end_the_move_with_driver_unavailable() -> None:
+    with SimCell(_small_cams()) as c:
+        r = c.robot
+
+        async def main() -> None:
+            move = asyncio.ensure_future(r.move_joints(c.home_q + 0.4, 3.0))
+            await asyncio.sleep(0)  # the move has started and advances the clock
+            r.pendant.motors(False)
+            with pytest.raises(DriverUnavailable, match="drives are off"):
+                await move
+
+        run(main())
+        q = run(r.state()).q
+        assert not np.allclose(q, c.home_q + 0.4, atol=1e-3)  # it stopped short
 
 
 def test_camera_capture_gives_frames_on_the_cell_clock(cell: SimCell) -> None:
