@@ -2,7 +2,9 @@
 
 With no arguments it listens on 127.0.0.1: motion 11000, state 11002, RWS 8080, and its EGM
 robot (:mod:`drivers.abb.egm_emulator`) sends EgmRobot every 4 ms to 127.0.0.1:6510, moving
-the same arm. Fault injection flags set :class:`drivers.abb.emulator.Faults` from the start.
+the same arm. Fault injection flags set :class:`drivers.abb.emulator.Faults` and the
+controller's faults (``--fault``) from the start; ``POST /emulator/fault`` on the RWS port
+changes them while it runs.
 It prints one line when it listens and runs until interrupted (Ctrl-C or SIGTERM).
 """
 
@@ -16,7 +18,7 @@ import signal
 import sys
 from collections.abc import Callable
 
-from drivers.abb.emulator import AbbControllerEmulator, Faults
+from drivers.abb.emulator import FAULT_NAMES, AbbControllerEmulator, FaultError, Faults
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +49,10 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     f.add_argument("--corrupt-every", type=int, metavar="N", help="corrupt every n-th frame sent")
     f.add_argument("--stall-state", action="store_true", help="never broadcast the state")
     f.add_argument("--power-off", action="store_true", help="start with the drives off")
+    f.add_argument("--fault", action="append", default=[], metavar="FAULT",
+                   help="a controller fault from the start (repeatable): estop, motors-off, "
+                   "manual, controller-error[=CODE], stall-joint=N, lag-joint=N:MS; at run "
+                   "time: POST /emulator/fault on the RWS port")  # fmt: skip
     e = p.add_argument_group("EGM")
     e.add_argument("--egm-sensor", default="127.0.0.1:6510", metavar="HOST:PORT",
                    help="where the EGM robot sends (driver abb-egm); 'off': none")  # fmt: skip
@@ -77,11 +83,45 @@ def build(args: argparse.Namespace) -> AbbControllerEmulator:
     )
     if args.power_off:
         emu.power_off()
+    for spec in args.fault:
+        name, joint, value = parse_fault(spec)
+        emu.set_fault(name, True, joint=joint, value=value)
     return emu
 
 
+def parse_fault(spec: str) -> tuple[str, int | None, float | None]:
+    """``--fault``'s text as (name, joint 1..6 or None, value or None): ``stall-joint=3``,
+    ``lag-joint=2:150`` (ms; the value returned in s), ``controller-error=50204``.
+
+    Raises:
+        FaultError: an unknown fault or a malformed argument.
+    """
+    name, _, arg = spec.partition("=")
+    if name not in FAULT_NAMES:
+        raise FaultError(f"unknown fault {name!r}; one of {', '.join(FAULT_NAMES)}")
+    try:
+        if name == "stall-joint":
+            return name, int(arg), None
+        if name == "lag-joint":
+            joint, _, ms = arg.partition(":")
+            return name, int(joint), float(ms) / 1e3
+        if name == "controller-error" and arg:
+            return name, None, float(int(arg))
+    except ValueError:
+        raise FaultError(
+            f"--fault {spec!r}: write stall-joint=N, lag-joint=N:MS or controller-error=CODE"
+        ) from None
+    if arg:
+        raise FaultError(f"--fault {name} takes no argument, got {spec!r}")
+    return name, None, None
+
+
 async def _serve(args: argparse.Namespace) -> int:
-    emu = build(args)
+    try:
+        emu = build(args)
+    except FaultError as err:
+        print(f"cell emulate-abb: {err}", file=sys.stderr)
+        return 2
     try:
         await emu.start()
     except OSError as err:

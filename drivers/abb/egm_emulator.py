@@ -27,7 +27,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Final, Protocol
+from typing import Any, Final, Protocol
 
 import numpy as np
 
@@ -50,13 +50,16 @@ _RTTS: Final = 20_000  # last round trips kept (80 s at 250 Hz)
 
 
 class ArmJoints(Protocol):
-    """The joints an emulated controller drives: positions in rad; motors on or off."""
+    """The joints an emulated controller drives: positions in rad; motors on or off; the
+    RAPID program's execution and the motion-control interface's state."""
 
     def position(self) -> FloatArray: ...
 
     def servo(self, q_ref: FloatArray, dt: float) -> None: ...
 
     def motors_on(self) -> bool: ...
+
+    def execution(self) -> tuple[bool, str]: ...
 
 
 class HasJoints(Protocol):
@@ -99,6 +102,10 @@ class EmulatedArm:
         """Whether the drives are on (``powered``)."""
         return self.powered
 
+    def execution(self) -> tuple[bool, str]:
+        """(RAPID running, MCI state): always running; this arm has no controller faults."""
+        return True, "running"
+
 
 class AttributeArm:
     """The joints of another emulated part of the controller, kept in its ``q`` (rad).
@@ -119,16 +126,36 @@ class AttributeArm:
         return np.array(self.owner.q, dtype=float)
 
     def servo(self, q_ref: FloatArray, dt: float) -> None:
-        """Move the owner's joints toward ``q_ref`` (rad) within the speed limits."""
-        if not self.motors_on():
+        """Move the owner's joints toward ``q_ref`` (rad) within the speed limits.
+
+        An owner with ``commanded()`` and ``drive(q)`` (the simple_message emulator) is
+        commanded through them, so that its stalled and lagging joints apply to EGM too.
+        """
+        if not self.motors_on() or not self.execution()[0]:
+            return
+        lim = self.max_speed * dt
+        owner: Any = self.owner
+        if hasattr(owner, "drive") and hasattr(owner, "commanded"):
+            q = np.array(owner.commanded(), dtype=float)
+            owner.drive(q + np.clip(q_ref - q, -lim, lim))
             return
         q = np.array(self.owner.q, dtype=float)
-        lim = self.max_speed * dt
         self.owner.q = q + np.clip(q_ref - q, -lim, lim)  # one reference swap: atomic
 
     def motors_on(self) -> bool:
         """The owner's ``drives_powered`` (True when it has none)."""
         return bool(getattr(self.owner, "drives_powered", True))
+
+    def execution(self) -> tuple[bool, str]:
+        """(RAPID running, MCI state) from the owner's ``e_stopped``, ``error_code`` and
+        drives: the program stops on an e-stop, an error or the drives off, and the
+        interface is then ``error`` (an error) or ``stopped``. Running for an owner
+        without them."""
+        error = bool(getattr(self.owner, "error_code", 0))
+        stopped = bool(getattr(self.owner, "e_stopped", False)) or not self.motors_on()
+        if error:
+            return False, "error"
+        return (False, "stopped") if stopped else (True, "running")
 
 
 @dataclass
@@ -253,6 +280,7 @@ class EgmRobotEmulator:
         q = self.arm.position()
         ref = self._reference
         err = 0.0 if ref is None else float(np.max(np.abs(ref - q)))
+        rapid, mci = self.arm.execution()
         return encode_robot(
             RobotMessage(
                 seqno=seqno,
@@ -260,8 +288,8 @@ class EgmRobotEmulator:
                 q=q,
                 q_planned=q if ref is None else ref,
                 motors_on=self.arm.motors_on(),
-                rapid_running=True,
-                mci_state="running",
+                rapid_running=rapid,
+                mci_state=mci,
                 convergence_met=err < math.radians(0.1),
                 feedback_time_s=t,
             )

@@ -21,8 +21,10 @@ The arm's joints (``q``, rad, the model's convention) and the drives' flags
 part of the emulated controller (the EGM robot) shares them.
 
 Fault injection (:class:`Faults`, settable while running): drop the connections after N
-messages, delay every reply and broadcast, corrupt sent bytes, stall the state stream,
-power the drives off.
+messages, delay every reply and broadcast, corrupt sent bytes, stall the state stream.
+The controller's own faults (:meth:`AbbControllerEmulator.set_fault`, also over HTTP at
+``POST /emulator/fault`` on the RWS port, emulator-only): an e-stop, the drives off,
+manual mode, a controller error, a joint that stalls or lags. See :data:`FAULT_NAMES`.
 
 What it does not reproduce is listed in docs/abb.md.
 """
@@ -35,10 +37,12 @@ import json
 import logging
 import math
 import random
+import threading
 import time
+from collections import deque
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Final
 from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
@@ -66,12 +70,38 @@ class Faults:
         delay_s: added before every reply and every state broadcast.
         corrupt_every: corrupt one random byte in every n-th frame sent (None: never).
         stall_state: the state port stops broadcasting (its connection stays open).
+        stalled_joints: joints (1..6) that do not move when commanded (a seized axis or
+            a brake that did not release); the others follow.
+        lag_s: joint (1..6) -> extra delay (s) with which it follows its commanded
+            position (a drive that lags).
     """
 
     drop_after: int | None = None
     delay_s: float = 0.0
     corrupt_every: int | None = None
     stall_state: bool = False
+    stalled_joints: set[int] = field(default_factory=set)
+    lag_s: dict[int, float] = field(default_factory=dict)
+
+
+#: The controller faults of :meth:`AbbControllerEmulator.set_fault` (and ``--fault``).
+FAULT_NAMES: Final = (
+    "estop",
+    "motors-off",
+    "manual",
+    "controller-error",
+    "stall-joint",
+    "lag-joint",
+)
+#: The error number a ``controller-error`` raises unless given one (an IRC5 motion
+#: supervision error's number, as an example).
+DEFAULT_ERROR_CODE: Final = 50204
+#: The longest lag a joint may be given (s): the history kept for it.
+MAX_LAG_S: Final = 5.0
+
+
+class FaultError(ValueError):
+    """A fault request the emulator cannot take (unknown name, bad joint or value)."""
 
 
 @dataclass
@@ -141,10 +171,17 @@ class AbbControllerEmulator:
         self.faults = faults or Faults()
         self.stats = EmulatorStats()
         # --- the shared controller state ---
-        self.q: FloatArray = params.home.copy()
+        self._q: FloatArray = params.home.copy()  # where the arm is (measured)
         self.drives_powered = True
         self.e_stopped = False
         self.error_code = 0
+        self.manual = False
+        # what the servo commands; the arm follows it unless a joint stalls or lags
+        self._desired: FloatArray = self._q.copy()
+        self._history: deque[tuple[float, FloatArray]] = deque()
+        self._catching_up: set[int] = set()  # 0-based joints released from a fault
+        self._t_follow = time.monotonic()
+        self._follow_lock = threading.Lock()  # the EGM robot drives from its own thread
         self.signals: dict[str, int] = dict(signals or {"DO_GRIPPER": 0})
         # ---
         self._lo, self._hi = params.limits
@@ -172,14 +209,197 @@ class AbbControllerEmulator:
         """Drives on, no emergency stop, no error."""
         return self.drives_powered and not self.e_stopped and self.error_code == 0
 
+    @property
+    def rapid_running(self) -> bool:
+        """The RAPID program executes: it stops on an e-stop, with the drives off or on an
+        error, until the operator starts it again (here: the fault cleared)."""
+        return self.motion_possible
+
     def power_off(self) -> None:
         """Fault injection: the drives go off; the arm stops where it is."""
         self.drives_powered = False
-        self._plan.clear()
+        self._halt_hard()
 
-    def power_on(self) -> None:
-        """The drives come back on."""
-        self.drives_powered = True
+    def power_on(self) -> bool:
+        """The drives come back on (refused while the e-stop is engaged, as the IRC5's
+        motors-on button is); whether they are on now."""
+        if not self.e_stopped:
+            self.drives_powered = True
+        return self.drives_powered
+
+    def _halt_hard(self) -> None:
+        """A category 0 stop: the trajectory is dropped and the brakes hold every joint
+        where it is now; the commanded position becomes the measured one."""
+        self._plan.clear()
+        with self._follow_lock:
+            self._desired = self._q.copy()
+            self._history.clear()
+            self._catching_up.clear()
+
+    # --- the controller's faults ---------------------------------------------------------
+
+    def set_fault(
+        self, name: str, on: bool, *, joint: int | None = None, value: float | None = None
+    ) -> None:
+        """Inject (``on``) or clear a controller fault (one of :data:`FAULT_NAMES`).
+
+        - ``estop``: e-stop engaged, drives off, the arm stops at once (category 0, the
+          IRC5's default for its emergency stop). Clearing it releases the button only:
+          the drives stay off until ``motors-off`` is cleared.
+        - ``motors-off``: the drives go off and the arm stops at once; clearing it
+          switches them on (refused while the e-stop is engaged).
+        - ``manual``: the operating mode is manual (the key switch); the emulator does
+          not reduce the speed itself.
+        - ``controller-error``: an error (``value``: its number, default
+          :data:`DEFAULT_ERROR_CODE`); the arm stops, motion is not possible.
+        - ``stall-joint`` (``joint`` 1..6): that joint no longer moves when commanded.
+        - ``lag-joint`` (``joint`` 1..6, ``value`` the lag in s, up to ``MAX_LAG_S``): it
+          follows its commanded position that much later.
+
+        Raises:
+            FaultError: an unknown name, a joint outside 1..6, a bad value, or motors on
+                while the e-stop is engaged.
+        """
+        if name == "estop":
+            if on:
+                self.e_stopped = True
+                self.drives_powered = False
+                self._halt_hard()
+            else:
+                self.e_stopped = False
+        elif name == "motors-off":
+            if on:
+                self.power_off()
+            elif self.e_stopped:
+                raise FaultError("the drives cannot be switched on while the e-stop is engaged")
+            else:
+                self.drives_powered = True
+        elif name == "manual":
+            self.manual = on
+        elif name == "controller-error":
+            code = DEFAULT_ERROR_CODE if value is None else int(value)
+            if on and code == 0:
+                raise FaultError("a controller error needs a non-zero error number")
+            self.error_code = code if on else 0
+            if on:
+                self._halt_hard()
+        elif name in ("stall-joint", "lag-joint"):
+            if joint is None or not 1 <= joint <= len(self.q):
+                raise FaultError(f"{name} needs a joint 1..{len(self.q)}, got {joint!r}")
+            with self._follow_lock:
+                if name == "stall-joint":
+                    self._set_stall(joint, on)
+                else:
+                    self._set_lag(joint, on, value)
+        else:
+            raise FaultError(f"unknown fault {name!r}; one of {', '.join(FAULT_NAMES)}")
+
+    def _set_stall(self, joint: int, on: bool) -> None:
+        if on:
+            self.faults.stalled_joints.add(joint)
+        elif joint in self.faults.stalled_joints:
+            self.faults.stalled_joints.discard(joint)
+            self._catching_up.add(joint - 1)  # it resumes within its speed limit
+
+    def _set_lag(self, joint: int, on: bool, value: float | None) -> None:
+        if on:
+            lag = 0.0 if value is None else float(value)
+            if not (math.isfinite(lag) and 0.0 < lag <= MAX_LAG_S):
+                raise FaultError(f"lag-joint needs a lag in (0, {MAX_LAG_S:g}] s, got {value!r}")
+            if not self._history:
+                self._history.append((time.monotonic(), self._desired.copy()))
+            self.faults.lag_s[joint] = lag
+        elif self.faults.lag_s.pop(joint, None) is not None:
+            self._catching_up.add(joint - 1)
+
+    def active_faults(self) -> dict[str, Any]:
+        """The faults injected now (``GET /emulator/faults``)."""
+        f = self.faults
+        return {
+            "estop": self.e_stopped,
+            "motors_off": not self.drives_powered,
+            "manual": self.manual,
+            "controller_error": self.error_code or None,
+            "stalled_joints": sorted(f.stalled_joints),
+            "lag_ms": {str(j): round(lag * 1e3, 3) for j, lag in sorted(f.lag_s.items())},
+            "drop_after": f.drop_after,
+            "delay_ms": round(f.delay_s * 1e3, 3),
+            "corrupt_every": f.corrupt_every,
+            "stall_state": f.stall_state,
+        }
+
+    # --- the arm's joints ------------------------------------------------------------------
+
+    @property
+    def q(self) -> FloatArray:
+        """Where the arm is (rad, model joints)."""
+        return self._q
+
+    @q.setter
+    def q(self, value: FloatArray) -> None:
+        """Put the arm at ``value`` (rad) at once, commanded there too (a teleport)."""
+        with self._follow_lock:
+            self._q = np.array(value, dtype=float)
+            self._desired = self._q.copy()
+            self._history.clear()
+            self._catching_up.clear()
+
+    def commanded(self) -> FloatArray:
+        """Where the servo commands the arm (rad, model joints); ``q`` is where it is."""
+        with self._follow_lock:
+            return self._desired.copy()
+
+    def drive(self, q_des: FloatArray) -> None:
+        """The servo's output: command ``q_des`` (rad); the arm follows it, except a
+        stalled joint (which stays) and a lagging one (which follows late)."""
+        with self._follow_lock:
+            now = time.monotonic()
+            self._desired = np.array(q_des, dtype=float)
+            if self.faults.lag_s:
+                self._history.append((now, self._desired.copy()))
+            self._follow(now)
+
+    def _follow(self, now: float) -> None:
+        """Move the measured joints after the commanded ones (under ``_follow_lock``)."""
+        f = self.faults
+        dt = max(now - self._t_follow, 0.0)
+        self._t_follow = now
+        if not f.stalled_joints and not f.lag_s and not self._catching_up:
+            self._q = self._desired.copy()
+            return
+        target = self._desired.copy()
+        if f.lag_s:
+            horizon = now - max(f.lag_s.values()) - 0.1
+            while len(self._history) > 1 and self._history[1][0] <= horizon:
+                self._history.popleft()
+            for j, lag in f.lag_s.items():
+                target[j - 1] = self._desired_at(now - lag)[j - 1]
+        q = self._q
+        for j in f.stalled_joints:
+            target[j - 1] = q[j - 1]
+        for j in list(self._catching_up):
+            step = self._vmax[j] * max(dt, MOTION_TICK_S)
+            target[j] = q[j] + min(max(target[j] - q[j], -step), step)
+            if abs(target[j] - self._desired[j]) < 1e-9:
+                self._catching_up.discard(j)
+        self._q = target  # one reference swap: readers on other threads see old or new
+
+    def _desired_at(self, t: float) -> FloatArray:
+        """The commanded joints at time ``t`` (the latest entry not after it)."""
+        best = self._history[0][1] if self._history else self._desired
+        for ti, qi in self._history:
+            if ti > t:
+                break
+            best = qi
+        return best
+
+    async def _joint_faults(self) -> None:
+        """While a joint lags or catches up, its position moves on with no new command."""
+        while True:
+            await asyncio.sleep(MOTION_TICK_S)
+            if self.faults.lag_s or self._catching_up:
+                with self._follow_lock:
+                    self._follow(time.monotonic())
 
     def status(self) -> sm.Status:
         """The STATUS message the controller broadcasts now."""
@@ -190,7 +410,7 @@ class AbbControllerEmulator:
             error_code=self.error_code,
             in_error=t.TRUE if self.error_code else t.FALSE,
             in_motion=t.TRUE if self.in_motion else t.FALSE,
-            mode=sm.Mode.AUTO,
+            mode=sm.Mode.MANUAL if self.manual else sm.Mode.AUTO,
             motion_possible=t.TRUE if self.motion_possible else t.FALSE,
         )
 
@@ -198,7 +418,7 @@ class AbbControllerEmulator:
         """Replace the running motion with ``points`` (controller joints), MoveAbsJ by
         MoveAbsJ from where the arm stands."""
         segs: list[Segment] = []
-        here = self.q.copy()
+        here = self.commanded()  # the controller plans from where it commands the arm
         for i, pt in enumerate(points):
             target = np.clip(from_controller(pt.joints, self.coupled), self._lo, self._hi)
             if i == 0 and float(np.max(np.abs(target - here))) <= FIRST_POINT_NEAR_RAD:
@@ -226,7 +446,7 @@ class AbbControllerEmulator:
                 t0 = time.monotonic()
                 while self._plan and self._plan[0] is seg:
                     s = (time.monotonic() - t0) / seg.duration if seg.duration > 0 else 1.0
-                    self.q = seg.q0 + (seg.q1 - seg.q0) * _smoothstep(s)
+                    self.drive(seg.q0 + (seg.q1 - seg.q0) * _smoothstep(s))
                     if s >= 1.0:
                         self._plan.pop(0)
                         self.stats.points_executed += 1
@@ -234,7 +454,8 @@ class AbbControllerEmulator:
                     await asyncio.sleep(MOTION_TICK_S)
                 if self._plan and self._plan[0] is not seg:
                     # replaced mid-move: the new plan starts where the arm is now
-                    self._plan[0] = Segment(self.q.copy(), self._plan[0].q1, self._plan[0].duration)
+                    nxt = self._plan[0]
+                    self._plan[0] = Segment(self.commanded(), nxt.q1, nxt.duration)
 
     # --- the sockets --------------------------------------------------------------------
 
@@ -250,6 +471,7 @@ class AbbControllerEmulator:
             await self.rws.start()
             self.rws_port = self.rws.port
         self._spawn(self._motion())
+        self._spawn(self._joint_faults())
         log.info(
             "emulated IRC5 on %s: motion %d, state %d, RWS %s",
             self.host,
@@ -434,6 +656,9 @@ class RwsEmulator:
     ``GET /rw/iosystem/signals/{network}/{unit}/{name}`` and the same with
     ``POST ...?action=set`` (form body ``lvalue=0|1``). Answers in RWS's JSON
     (``?json=1``). Authentication is not checked.
+
+    Beside them, emulator-only: ``GET /emulator/faults`` and ``POST /emulator/fault``
+    (:meth:`_emulator`), the fault injection of a running emulator.
     """
 
     def __init__(self, controller: AbbControllerEmulator, host: str, port: int) -> None:
@@ -506,7 +731,10 @@ class RwsEmulator:
             )
             return 200, {"_embedded": {"_state": [{"ctrlstate": state}]}}
         if method == "GET" and parts == ["rw", "panel", "opmode"]:
-            return 200, {"_embedded": {"_state": [{"opmode": "AUTO"}]}}
+            mode = "MANR" if c.manual else "AUTO"
+            return 200, {"_embedded": {"_state": [{"opmode": mode}]}}
+        if parts[:1] == ["emulator"]:
+            return self._emulator(method, parts, body)
         if len(parts) == 6 and parts[:3] == ["rw", "iosystem", "signals"]:
             name = parts[5]
             if name not in c.signals:
@@ -522,6 +750,42 @@ class RwsEmulator:
                 c.signals[name] = int(value)
                 return 204, None
         return 404, _rws_error(-1073442810, f"no resource {url.path}")
+
+    def _emulator(self, method: str, parts: list[str], body: str) -> tuple[int, Any]:
+        """The emulator's own fault endpoint (no RWS resource; a real IRC5 has none).
+
+        ``GET /emulator/faults``: the faults injected now. ``POST /emulator/fault`` with
+        a JSON body ``{"fault": name, "on": bool, "joint": 1..6, "ms": lag, "code": n}``
+        (``joint`` for stall-joint and lag-joint, ``ms`` for lag-joint, ``code`` for
+        controller-error): 200 and the faults now, or 400 ``{"error": sentence}``.
+        """
+        c = self.controller
+        if method == "GET" and parts == ["emulator", "faults"]:
+            return 200, c.active_faults()
+        if method == "POST" and parts == ["emulator", "fault"]:
+            try:
+                req = json.loads(body or "{}")
+                if not isinstance(req, dict) or not isinstance(req.get("fault"), str):
+                    raise FaultError('give a JSON object {"fault": name, "on": true|false}')
+                on = req.get("on", True)
+                joint = req.get("joint")
+                ms = req.get("ms")
+                code = req.get("code")
+                if not isinstance(on, bool):
+                    raise FaultError('"on" is true or false')
+                if joint is not None and (isinstance(joint, bool) or not isinstance(joint, int)):
+                    raise FaultError('"joint" is a joint number 1..6')
+                for key, v in (("ms", ms), ("code", code)):
+                    if v is not None and (isinstance(v, bool) or not isinstance(v, int | float)):
+                        raise FaultError(f'"{key}" is a number')
+                value = None if ms is None else float(ms) / 1e3
+                if req["fault"] == "controller-error":
+                    value = None if code is None else float(code)
+                c.set_fault(req["fault"], on, joint=joint, value=value)
+            except ValueError as err:  # FaultError, and json's JSONDecodeError
+                return 400, {"error": str(err)}
+            return 200, c.active_faults()
+        return 404, _rws_error(-1073442810, f"no resource /{'/'.join(parts)}")
 
 
 def _rws_error(code: int, msg: str) -> dict[str, Any]:
