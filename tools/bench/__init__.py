@@ -42,6 +42,7 @@ BENCHMARKS: dict[str, str] = {
     "telemetry": "tools.bench.telemetry:bench_telemetry",
     "abb-sm": "tools.bench.abb_sm:bench_abb_sm",
     "abb": "tools.bench.abb:bench_abb",
+    "abb-faults": "tools.bench.abb_faults:bench_abb_faults",
     "dice-elevation": "tools.bench.elevation:bench_elevation",
     "tasks": "tools.bench.tasks:bench_tasks",
     "soak": "tools.bench.soak:bench_soak",
