@@ -182,7 +182,8 @@ class AbbRobot(RobotDriver):
 
     async def state(self) -> JointState:
         """The latest joint state; ``t`` is when it arrived (cell clock). While the link is
-        lost this is the last state read, with the loss in ``faults``."""
+        lost this is the last state read, with the loss in ``faults``. ``controller`` is
+        the latest STATUS decoded (e-stop, drives, mode, error, motion possible)."""
         _, client = self._need()
         s = client.latest
         if s is None:
@@ -190,8 +191,13 @@ class AbbRobot(RobotDriver):
         faults: list[str] = []
         if not client.link_up:
             faults.append(f"link lost: {client.last_error}")
-        if s.status is not None and s.status.in_error == 1:
-            faults.append(f"controller error {s.status.error_code}")
+        if s.status is not None:
+            if s.status.e_stopped == sm.TriState.TRUE:
+                faults.append("emergency stop engaged")
+            elif s.status.drives_powered == sm.TriState.FALSE:
+                faults.append("drives off")
+            if s.status.in_error == sm.TriState.TRUE:
+                faults.append(f"controller error {s.status.error_code}")
         return JointState(
             q=s.q.copy(),
             dq=s.dq.copy(),
@@ -251,8 +257,19 @@ class AbbRobot(RobotDriver):
         here = client.latest
         assert here is not None
         if not here.motion_possible:
+            c = controller_status(here.status)
+            why = (
+                "its emergency stop is engaged"
+                if c.e_stopped
+                else "its drives are off"
+                if c.motors_on is False
+                else f"it reports error {c.error_code}"
+                if c.in_error
+                else "it says motion is not possible"
+            )
             raise DriverUnavailable(
-                "the ABB controller cannot move now (drives off, emergency stop or an error)"
+                f"the ABB controller cannot move now: {why}",
+                faults=[f.value for f in c.faults],
             )
         start = here.q
         per = self.config.max_points - 1

@@ -222,3 +222,25 @@ def test_the_api_names_every_state() -> None:
     from api.schemas import CellStateName
 
     assert set(get_args(CellStateName)) == {s.value for s in State}
+
+
+def test_every_state_is_reachable_and_none_is_a_dead_end() -> None:
+    """From idle the table reaches every state, and from every state some events lead
+    back to idle: no state the cell could be left in forever."""
+    edges: dict[State, set[State]] = {s: set() for s in State}
+    for _ev, srcs, dst in TRANSITIONS:
+        for src in srcs:
+            edges[src].add(dst)
+    seen, todo = {State.IDLE}, [State.IDLE]
+    while todo:
+        for nxt in edges[todo.pop()] - seen:
+            seen.add(nxt)
+            todo.append(nxt)
+    assert seen == set(State)
+    for start in State:
+        seen, todo = {start}, [start]
+        while todo:
+            for nxt in edges[todo.pop()] - seen:
+                seen.add(nxt)
+                todo.append(nxt)
+        assert State.IDLE in seen, start

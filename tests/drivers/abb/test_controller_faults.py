@@ -174,8 +174,9 @@ def test_an_estop_mid_move_stops_the_arm_at_once_and_nothing_moves_until_reset()
             assert abs(stopped[0] - goal[0]) > math.radians(1.0)
             await asyncio.sleep(0.3)
             np.testing.assert_array_equal(emu.q, stopped)  # category 0: it stopped there
-            with pytest.raises(DriverUnavailable, match="cannot move now"):
+            with pytest.raises(DriverUnavailable, match="cannot move now: its emergency stop"):
                 await robot.move_joints(goal, 0.5)
+            assert "emergency stop engaged" in (await robot.state()).faults
             status, payload = await asyncio.to_thread(
                 _http, emu.url() + "/emulator/fault", {"fault": "motors-off", "on": False}
             )
