@@ -306,7 +306,8 @@ class AbbControllerEmulator:
             lag = 0.0 if value is None else float(value)
             if not (math.isfinite(lag) and 0.0 < lag <= MAX_LAG_S):
                 raise FaultError(f"lag-joint needs a lag in (0, {MAX_LAG_S:g}] s, got {value!r}")
-            if not self._history:
+            if not self.faults.lag_s:  # the history is kept only while a joint lags
+                self._history.clear()
                 self._history.append((time.monotonic(), self._desired.copy()))
             self.faults.lag_s[joint] = lag
         elif self.faults.lag_s.pop(joint, None) is not None:

@@ -100,25 +100,48 @@ class SimPendant:
 
     def __init__(self, robot: SimRobot) -> None:
         self._robot = robot
-        self.e_stopped = False
-        self.drives_on = True
-        self.manual = False
-        self.error_code = 0
+        self._e_stopped = False
+        self._drives_on = True
+        self._manual = False
+        self._error_code = 0
+        self._status = self._build()
+
+    @property
+    def e_stopped(self) -> bool:
+        """The e-stop is engaged."""
+        return self._e_stopped
+
+    @property
+    def drives_on(self) -> bool:
+        """The drives are powered."""
+        return self._drives_on
+
+    @property
+    def manual(self) -> bool:
+        """The key switch is at manual."""
+        return self._manual
+
+    @property
+    def error_code(self) -> int:
+        """The controller's error number; 0 for none."""
+        return self._error_code
 
     @property
     def motion_possible(self) -> bool:
         """Drives on, no e-stop, no error."""
-        return self.drives_on and not self.e_stopped and self.error_code == 0
+        return self._drives_on and not self._e_stopped and self._error_code == 0
 
     def press_estop(self) -> None:
         """Engage the e-stop: drives off, the arm brakes to rest and holds."""
-        self.e_stopped = True
-        self.drives_on = False
+        self._e_stopped = True
+        self._drives_on = False
+        self._changed()
         self._robot._brake()
 
     def release_estop(self) -> None:
         """Release the e-stop button; the drives stay off until ``motors(True)``."""
-        self.e_stopped = False
+        self._e_stopped = False
+        self._changed()
 
     def motors(self, on: bool) -> None:
         """Switch the drives on or off (off: the arm brakes to rest and holds).
@@ -126,35 +149,45 @@ class SimPendant:
         Raises:
             DriverUnavailable: switching on while the e-stop is engaged.
         """
-        if on and self.e_stopped:
+        if on and self._e_stopped:
             raise DriverUnavailable(
                 "the simulated controller cannot switch its drives on while the e-stop is "
                 "engaged: release it first"
             )
-        self.drives_on = on
+        self._drives_on = on
+        self._changed()
         if not on:
             self._robot._brake()
 
     def set_manual(self, manual: bool) -> None:
         """Turn the key switch: manual (True) or auto (False)."""
-        self.manual = manual
+        self._manual = manual
+        self._changed()
 
     def set_error(self, code: int) -> None:
         """Raise a controller error ``code`` (0 clears it); the arm brakes to rest."""
-        self.error_code = int(code)
+        self._error_code = int(code)
+        self._changed()
         if code:
             self._robot._brake()
 
     def status(self) -> ControllerStatus:
-        """The controller's state now."""
+        """The controller's state now (built once per change: ``state()`` is on the
+        control tick's path)."""
+        return self._status
+
+    def _changed(self) -> None:
+        self._status = self._build()
+
+    def _build(self) -> ControllerStatus:
         return ControllerStatus(
-            e_stopped=self.e_stopped,
-            motors_on=self.drives_on,
-            manual=self.manual,
-            in_error=self.error_code != 0,
+            e_stopped=self._e_stopped,
+            motors_on=self._drives_on,
+            manual=self._manual,
+            in_error=self._error_code != 0,
             motion_possible=self.motion_possible,
             rapid_running=True,
-            error_code=self.error_code or None,
+            error_code=self._error_code or None,
             source="simulated controller",
         )
 
