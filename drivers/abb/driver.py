@@ -33,7 +33,8 @@ from typing import Any, TypeVar
 import numpy as np
 
 from cell.core.errors import DriverUnavailable, LimitViolation, LinkLost
-from cell.core.types import FloatArray, JointState
+from cell.core.types import UNKNOWN_CONTROLLER, ControllerStatus, FloatArray, JointState
+from drivers.abb import simple_message as sm
 from drivers.abb.client import AbbClient
 from drivers.abb.config import AbbRobotConfig
 from drivers.abb.joints import move_time
@@ -181,7 +182,8 @@ class AbbRobot(RobotDriver):
 
     async def state(self) -> JointState:
         """The latest joint state; ``t`` is when it arrived (cell clock). While the link is
-        lost this is the last state read, with the loss in ``faults``."""
+        lost this is the last state read, with the loss in ``faults``. ``controller`` is
+        the latest STATUS decoded (e-stop, drives, mode, error, motion possible)."""
         _, client = self._need()
         s = client.latest
         if s is None:
@@ -189,8 +191,13 @@ class AbbRobot(RobotDriver):
         faults: list[str] = []
         if not client.link_up:
             faults.append(f"link lost: {client.last_error}")
-        if s.status is not None and s.status.in_error == 1:
-            faults.append(f"controller error {s.status.error_code}")
+        if s.status is not None:
+            if s.status.e_stopped == sm.TriState.TRUE:
+                faults.append("emergency stop engaged")
+            elif s.status.drives_powered == sm.TriState.FALSE:
+                faults.append("drives off")
+            if s.status.in_error == sm.TriState.TRUE:
+                faults.append(f"controller error {s.status.error_code}")
         return JointState(
             q=s.q.copy(),
             dq=s.dq.copy(),
@@ -199,6 +206,7 @@ class AbbRobot(RobotDriver):
             gripper_closed=self._gripper_closed,
             holding=False,
             faults=tuple(faults),
+            controller=controller_status(s.status),
         )
 
     def _check_limits(self, q: FloatArray, what: str) -> FloatArray:
@@ -249,8 +257,19 @@ class AbbRobot(RobotDriver):
         here = client.latest
         assert here is not None
         if not here.motion_possible:
+            c = controller_status(here.status)
+            why = (
+                "its emergency stop is engaged"
+                if c.e_stopped
+                else "its drives are off"
+                if c.motors_on is False
+                else f"it reports error {c.error_code}"
+                if c.in_error
+                else "it says motion is not possible"
+            )
             raise DriverUnavailable(
-                "the ABB controller cannot move now (drives off, emergency stop or an error)"
+                f"the ABB controller cannot move now: {why}",
+                faults=[f.value for f in c.faults],
             )
         start = here.q
         per = self.config.max_points - 1
@@ -394,6 +413,30 @@ class AbbRobot(RobotDriver):
         got = self._rws.get_digital_io(signal, rws.network, rws.unit)
         if int(got) != int(value):
             raise RuntimeError(f"{signal} reads {got} after being set to {int(value)}")
+
+
+def _tri(v: int) -> bool | None:
+    """A STATUS tri-state as a bool; None for unknown (or a value outside −1, 0, 1)."""
+    return True if v == sm.TriState.TRUE else False if v == sm.TriState.FALSE else None
+
+
+def controller_status(status: sm.Status | None) -> ControllerStatus:
+    """The controller's state from its latest simple_message STATUS (all unknown before
+    the first one). The RAPID server sends no RAPID execution state: ``rapid_running`` is
+    None."""
+    if status is None:
+        return UNKNOWN_CONTROLLER
+    modes = {int(sm.Mode.MANUAL): True, int(sm.Mode.AUTO): False}
+    in_error = _tri(status.in_error)
+    return ControllerStatus(
+        e_stopped=_tri(status.e_stopped),
+        motors_on=_tri(status.drives_powered),
+        manual=modes.get(status.mode),
+        in_error=in_error,
+        motion_possible=_tri(status.motion_possible),
+        error_code=status.error_code if in_error else None,
+        source="simple_message STATUS",
+    )
 
 
 async def _make_client(config: AbbRobotConfig) -> AbbClient:

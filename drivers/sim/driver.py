@@ -17,7 +17,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Literal, Protocol
 
 from cell.core.errors import DriverUnavailable
-from cell.core.types import FloatArray, Frame, Image, JointState
+from cell.core.types import ControllerStatus, FloatArray, Frame, Image, JointState
 from drivers.base import Camera, DriverCapabilities, ExposureSchedule, GripperResult, RobotDriver
 from drivers.sim.delivery import DeliveryLine
 from drivers.sim.timing import DT, PHYSICS_HZ
@@ -76,13 +76,152 @@ class SimWorld(Protocol):
     def close_camera(self, camera_name: str) -> None: ...
 
 
+class SimPendant:
+    """The simulated controller's pendant and safety circuit: what an operator does at a
+    real controller, for the tests of how the cell reacts to it.
+
+    Not a mock of the driver: it changes the simulated controller, which then behaves as
+    an IRC5 does. Nominal until used (drives on, no e-stop, auto, no error).
+
+    - ``press_estop``: the e-stop is engaged and the drives go off; the arm brakes at
+      full deceleration to rest and holds (a category 1 stop). ``release_estop`` only
+      releases the button: the drives stay off until ``motors(True)``, as the IRC5's
+      motors-on button must be pressed after an e-stop.
+    - ``motors(False)``: the drives go off; the arm brakes to rest and holds.
+    - With the e-stop engaged, the drives off or an error, the controller takes no
+      motion: ``move_joints`` raises ``DriverUnavailable``, streamed set-points are
+      ignored (the arm stays where it stopped).
+    - ``set_manual``: the key switch; the simulated controller does not limit the speed
+      itself (the cell's manual speed is the cell's to enforce).
+    - ``set_error(code)``: a controller error (``in_error``); 0 clears it.
+
+    Every change shows in the next ``SimRobot.state().controller``.
+    """
+
+    def __init__(self, robot: SimRobot) -> None:
+        self._robot = robot
+        self._e_stopped = False
+        self._drives_on = True
+        self._manual = False
+        self._error_code = 0
+        self._status = self._build()
+
+    @property
+    def e_stopped(self) -> bool:
+        """The e-stop is engaged."""
+        return self._e_stopped
+
+    @property
+    def drives_on(self) -> bool:
+        """The drives are powered."""
+        return self._drives_on
+
+    @property
+    def manual(self) -> bool:
+        """The key switch is at manual."""
+        return self._manual
+
+    @property
+    def error_code(self) -> int:
+        """The controller's error number; 0 for none."""
+        return self._error_code
+
+    @property
+    def motion_possible(self) -> bool:
+        """Drives on, no e-stop, no error."""
+        return self._drives_on and not self._e_stopped and self._error_code == 0
+
+    def press_estop(self) -> None:
+        """Engage the e-stop: drives off, the arm brakes to rest and holds."""
+        self._e_stopped = True
+        self._drives_on = False
+        self._changed()
+        self._robot._brake()
+
+    def release_estop(self) -> None:
+        """Release the e-stop button; the drives stay off until ``motors(True)``."""
+        self._e_stopped = False
+        self._changed()
+
+    def motors(self, on: bool) -> None:
+        """Switch the drives on or off (off: the arm brakes to rest and holds).
+
+        Raises:
+            DriverUnavailable: switching on while the e-stop is engaged.
+        """
+        if on and self._e_stopped:
+            raise DriverUnavailable(
+                "the simulated controller cannot switch its drives on while the e-stop is "
+                "engaged: release it first"
+            )
+        self._drives_on = on
+        self._changed()
+        if not on:
+            self._robot._brake()
+
+    def set_manual(self, manual: bool) -> None:
+        """Turn the key switch: manual (True) or auto (False)."""
+        self._manual = manual
+        self._changed()
+
+    def set_error(self, code: int) -> None:
+        """Raise a controller error ``code`` (0 clears it); the arm brakes to rest."""
+        self._error_code = int(code)
+        self._changed()
+        if code:
+            self._robot._brake()
+
+    def status(self) -> ControllerStatus:
+        """The controller's state now (built once per change: ``state()`` is on the
+        control tick's path)."""
+        return self._status
+
+    def _changed(self) -> None:
+        self._status = self._build()
+
+    def _build(self) -> ControllerStatus:
+        return ControllerStatus(
+            e_stopped=self._e_stopped,
+            motors_on=self._drives_on,
+            manual=self._manual,
+            in_error=self._error_code != 0,
+            motion_possible=self.motion_possible,
+            rapid_running=True,
+            error_code=self._error_code or None,
+            source="simulated controller",
+        )
+
+
 class SimRobot(RobotDriver):
-    """The simulated arm as a ``RobotDriver``; joint angles in rad, times on the cell clock."""
+    """The simulated arm as a ``RobotDriver``; joint angles in rad, times on the cell clock.
+
+    ``pendant`` is the simulated controller's pendant (:class:`SimPendant`): e-stop,
+    drives, key switch and errors for the tests.
+    """
 
     def __init__(self, cell: SimWorld) -> None:
         self._cell = cell
         self._connected = True
         self._command_id = 0
+        self.pendant = SimPendant(self)
+
+    def _brake(self) -> None:
+        """The controller stops the arm itself (e-stop, drives off, error): full
+        deceleration to rest, and any waiting move ends."""
+        self._cell.halt()
+        self._command_id += 1
+
+    def _check_motion(self, what: str) -> None:
+        if not self.pendant.motion_possible:
+            p = self.pendant
+            why = (
+                "the e-stop is engaged"
+                if p.e_stopped
+                else "its drives are off"
+                if not p.drives_on
+                else f"it reports error {p.error_code}"
+            )
+            raise DriverUnavailable(f"the simulated controller cannot {what}: {why}")
 
     @property
     def capabilities(self) -> DriverCapabilities:
@@ -119,7 +258,13 @@ class SimRobot(RobotDriver):
         if cell.pacing == "realtime":  # from the physics thread's last step, lock-free
             t, q, dq, moving, closed, holding = cell.state_now()
             return JointState(
-                q=q, dq=dq, t=t, moving=moving, gripper_closed=closed, holding=holding
+                q=q,
+                dq=dq,
+                t=t,
+                moving=moving,
+                gripper_closed=closed,
+                holding=holding,
+                controller=self.pendant.status(),
             )
         cell.sync_wall_clock()
         q, dq = cell.joint_state()
@@ -130,6 +275,7 @@ class SimRobot(RobotDriver):
             moving=cell.moving,
             gripper_closed=cell.gripper_closed,
             holding=cell.holding is not None,
+            controller=self.pendant.status(),
         )
 
     async def _wait(self, done: Callable[[], bool], command_id: int, t_end: float) -> None:
@@ -153,9 +299,12 @@ class SimRobot(RobotDriver):
 
         The move lasts longer than ``duration`` when the speed and acceleration limits ask
         for it. A later ``stream``, ``move_joints`` or ``stop`` supersedes it; this call
-        then returns at once. Raises ``LimitViolation`` before any motion.
+        then returns at once. Raises ``LimitViolation`` before any motion, and
+        ``DriverUnavailable`` when the controller cannot move or stopped the arm during
+        the move (``pendant``: e-stop, drives off, an error).
         """
         self._check()
+        self._check_motion("move")
         cell = self._cell
         cell.sync_wall_clock()
         dur = cell.start_move(q, duration)
@@ -165,8 +314,9 @@ class SimRobot(RobotDriver):
         if cell.instant_motion:
             # the joints jump; the move still takes the time it was given
             await self._wait(lambda: False, cid, t0 + max(duration, 0.0) + 1e-9)
-            return
-        await self._wait(lambda: cell.move_done(), cid, t0 + dur + _MOVE_TIMEOUT_S)
+        else:
+            await self._wait(lambda: cell.move_done(), cid, t0 + dur + _MOVE_TIMEOUT_S)
+        self._check_motion("finish the move")  # it stopped the arm on its own meanwhile
 
     async def stream(self, q: FloatArray) -> None:
         """Set the servo's set-point (rad) for this tick; the arm follows within its limits.
@@ -174,6 +324,8 @@ class SimRobot(RobotDriver):
         In realtime pacing the set-point takes effect at the cell's next physics step
         (within 1/240 s), as a robot controller's servo cycle takes it."""
         self._check()
+        if not self.pendant.motion_possible:
+            return  # the controller takes no set-point: the arm holds where it stopped
         if self._cell.pacing == "realtime":
             self._cell.stream(q)
         else:
