@@ -256,6 +256,16 @@ class Status(_Response):
     robot_link: RobotLink | None = Field(
         None, description="the robot link's health (a networked robot, e.g. ABB); null in sim"
     )
+    manual: bool = Field(
+        False,
+        description="the robot controller is in manual mode: every motion runs at "
+        "safety.manual_speed_percent, and task jobs are refused unless safety.manual_jobs",
+    )
+    controller_faults: list[str] = Field(
+        default_factory=list,
+        description="what the robot controller reports wrong now (ESTOP, MOTORS_OFF, "
+        "CONTROLLER_ERROR, MOTION_IMPOSSIBLE, RAPID_STOPPED, MCI_STOPPED); empty when nothing",
+    )
 
 
 class CellState(_Response):

@@ -274,6 +274,24 @@ class SafetyConfig(Section):
     stall_s: float = Field(
         0.3, gt=0, le=10, description="the window of the stalled-joint check (s)"
     )
+    manual_speed_percent: float = Field(
+        25.0,
+        gt=0,
+        le=100,
+        description="in the controller's manual mode every motion runs at this share of "
+        "control.max_joint_speed_deg_s (%)",
+    )
+    manual_jobs: bool = Field(
+        False, description="allow task jobs while the controller is in manual mode"
+    )
+    watch_period_ms: float = Field(
+        50.0,
+        gt=0,
+        le=1000,
+        description="wall time: how often the runtime reads the robot's link and the "
+        "controller's state while no motion runs (ms); during a motion the loop reads "
+        "them every tick",
+    )
 
 
 class TrackerSection(Section):

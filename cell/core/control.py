@@ -233,6 +233,49 @@ def pose_points(reference_points: ArrayLike, pose: ArrayLike) -> FloatArray:
     return out
 
 
+class DotDistance:
+    """RMS pixel distance of measured dots from the dots an affine pose puts the reference
+    at: ``rms_px(points − pose_points(reference, pose))``, on plain floats.
+
+    The servo loop's divergence watchdog reads it every tick; numpy's per-call overhead is
+    most of the cost for 4 dots a camera, as in :class:`AffinePoseMeter`.
+
+    Args:
+        reference: the reference dots (k, N, 2) px.
+    """
+
+    def __init__(self, reference: ArrayLike) -> None:
+        ref = np.asarray(reference, dtype=np.float64)
+        if ref.ndim != 3 or ref.shape[2] != 2 or ref.shape[0] == 0:
+            raise AffineError(f"expected (k, N, 2) reference points, got {ref.shape}")
+        self.shape = ref.shape
+        centres = ref.mean(axis=1)
+        self._plain = [
+            (float(c[0]), float(c[1]), (r - c).tolist()) for r, c in zip(ref, centres, strict=True)
+        ]
+        self._inv_n = 1.0 / (ref.shape[0] * ref.shape[1])
+
+    def __call__(self, points: ArrayLike, pose: ArrayLike) -> float:
+        """The RMS distance (px) of ``points`` (k, N, 2) from ``pose``'s (6k,) dots."""
+        pts = np.asarray(points, dtype=np.float64)
+        a = np.asarray(pose, dtype=np.float64)
+        if pts.shape != self.shape or a.shape != (6 * self.shape[0],):
+            raise AffineError(
+                f"expected points {self.shape} and a {6 * self.shape[0]}-pose, got "
+                f"{pts.shape} and {a.shape}"
+            )
+        total = 0.0
+        al = a.tolist()
+        for c, (cam, (cx, cy, rel)) in enumerate(zip(pts.tolist(), self._plain, strict=True)):
+            a00, a01, a02, a10, a11, a12 = lie.exp_parts(*al[6 * c : 6 * c + 6])
+            ox, oy = a02 + cx, a12 + cy
+            for (x, y), (rx, ry) in zip(cam, rel, strict=True):
+                dx = x - (a00 * rx + a01 * ry + ox)
+                dy = y - (a10 * rx + a11 * ry + oy)
+                total += dx * dx + dy * dy
+        return math.sqrt(total * self._inv_n)
+
+
 def unreachable_part(
     reference_points: ArrayLike,
     start: ArrayLike,

@@ -29,6 +29,7 @@
           ├── InvalidState              INVALID_STATE      the state machine refused the event
           │    └── MeasurementOnly      INVALID_STATE      a replayed cell never moves
           │                                                (details: reason MEASUREMENT_ONLY)
+          ├── ManualMode                MANUAL_MODE        a task job refused in manual mode
           └── MoveFault                 FAULT              the servo loop stopped; robot holding
                ├── StaleMeasurement     MARKER_NOT_VISIBLE a camera lost the marker or went
                │                                           quiet mid-move (also a MarkerNotVisible)
@@ -36,6 +37,9 @@
                ├── Overrun              OVERRUN            the loop missed its period too often
                ├── FollowingError       FOLLOWING_ERROR    a joint strayed from its set-point
                │                                           or did not move when commanded
+               ├── EmergencyStop        ESTOP              the robot controller reports an
+               │                                           emergency stop (cell state estop)
+               ├── MotorsOff            MOTORS_OFF         its drives are off (motors_off)
                └── MoveTimeout          MOVE_TIMEOUT       not settled within control.timeout_s
 
 A ``MoveFault`` is a fault of the cell (it enters the FAULT state and needs a reset), not of
@@ -190,6 +194,25 @@ class FollowingError(MoveFault):
     or did not move while commanded to: the arm does not follow the loop."""
 
     code = "FOLLOWING_ERROR"
+
+
+class EmergencyStop(MoveFault):
+    """The robot controller reports an emergency stop: the cell enters ``estop``."""
+
+    code = "ESTOP"
+
+
+class MotorsOff(MoveFault):
+    """The robot controller's drives are off: the cell enters ``motors_off``."""
+
+    code = "MOTORS_OFF"
+
+
+class ManualMode(CellError):
+    """The controller is in manual mode, where task jobs are refused unless
+    ``safety.manual_jobs`` allows them."""
+
+    code = "MANUAL_MODE"
 
 
 class MoveTimeout(MoveFault):

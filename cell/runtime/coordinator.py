@@ -44,11 +44,14 @@ from cell.core.errors import (
     CellError,
     ConfigError,
     DriverUnavailable,
+    EmergencyStop,
     GraspFailed,
     Halted,
     InvalidState,
     LinkLost,
+    ManualMode,
     MeasurementOnly,
+    MotorsOff,
     MoveFault,
     NotCalibrated,
     ObjectNotFound,
@@ -64,7 +67,14 @@ from cell.core.safety import (
     check_joint_target,
 )
 from cell.core.states import Event, State, StateMachine, Transition, TransitionError
-from cell.core.types import FloatArray, Frame, Image, MarkerDetection
+from cell.core.types import (
+    UNKNOWN_CONTROLLER,
+    ControllerStatus,
+    FloatArray,
+    Frame,
+    Image,
+    MarkerDetection,
+)
 from cell.runtime.calibration import (
     TEACH_MIN_FRAMES,
     TEACH_S_MAX,
@@ -87,6 +97,7 @@ from cell.runtime.motion_loop import (
     MotionContext,
     MotionController,
     MotionLoop,
+    controller_fault,
 )
 from cell.runtime.pipeline import (
     CameraWorker,
@@ -282,6 +293,10 @@ class CellRuntime:
         )
         # The one motion loop: every motion (servo, jog, test movement) runs through it.
         self.motion = MotionLoop(self._motion_context(clock))
+        # what the robot controller last said of itself: its mode and its faults
+        self.controller_status: ControllerStatus = UNKNOWN_CONTROLLER
+        self._stop_error: CellError | None = None  # why the running job was stopped, if not /stop
+        self._watcher: asyncio.Task[None] | None = None
         self._started = False
         self._tuned = False  # tune_interpreter() was called (wall time)
         self._loop_thread: LoopThread | None = None
@@ -372,11 +387,21 @@ class CellRuntime:
         if not self.clock.virtual:
             tune_interpreter(_GIL_SWITCH_S)
             self._tuned = True
+            # Health pushed, not polled: the link and the controller's own state are read
+            # while no motion runs too (on virtual time nothing changes between motions).
+            self._watcher = asyncio.get_running_loop().create_task(
+                self._watch_robot(), name="robot-watch"
+            )
         self._started = True
         self.events.publish("info", message="cell controller started")
 
     async def close(self) -> None:
         """Cancel any job, hold the robot, stop the cameras and close the store."""
+        if self._watcher is not None:
+            self._watcher.cancel()
+            with contextlib.suppress(BaseException):
+                await self._watcher
+            self._watcher = None
         if self._job is not None and not self._job.task.done():
             self._job.task.cancel()
             with contextlib.suppress(BaseException):
@@ -469,7 +494,11 @@ class CellRuntime:
         self.faults.append(entry)
         del self.faults[:-50]
         self.events.publish("fault", code=entry.code, message=entry.message, t=entry.t)
-        if isinstance(err, LinkLost) or not self.robot.link_up:
+        if isinstance(err, EmergencyStop | MotorsOff):
+            ev = Event.ESTOP if isinstance(err, EmergencyStop) else Event.MOTORS_OFF
+            if self.machine.allowed(ev) and self.state is not State(ev.value):
+                self.machine.apply(ev, err.message)
+        elif isinstance(err, LinkLost) or not self.robot.link_up:
             if self.machine.allowed(Event.LINK_LOST) and self.state is not State.LINK_LOST:
                 self.machine.apply(Event.LINK_LOST, err.message)
         elif self.machine.allowed(Event.FAULT):
@@ -493,6 +522,53 @@ class CellRuntime:
         if not self.robot.link_up and self.state not in (State.LINK_LOST, State.HALTED):
             self._fault(LinkLost("the link to the robot controller is down"))
 
+    def observe_controller(self, status: ControllerStatus) -> None:
+        """Act on what the robot controller says of itself: its manual mode is a flag; an
+        emergency stop or drives off stop the running job with that code, hold the robot
+        and enter ``estop`` or ``motors_off``."""
+        self.controller_status = status
+        fault = controller_fault(status)
+        if fault is None or self.state is State.ESTOP:
+            return
+        if self.state is State.MOTORS_OFF and isinstance(fault, MotorsOff):
+            return
+        self._fault(fault)
+        if self._job is not None and not self._job.task.done():
+            self._stop_error = fault
+            self._job.task.cancel()
+        asyncio.get_running_loop().create_task(self._hold())
+
+    async def _watch_robot(self) -> None:
+        """Wall time: the link and the controller's state every ``safety.watch_period_ms``."""
+        period = self.config.safety.watch_period_ms / 1e3
+        while True:
+            await asyncio.sleep(period)
+            try:
+                self._watch_link()
+                if self.robot.link_up:
+                    self.observe_controller((await self.robot.state()).controller)
+            except Exception:  # a read that fails is the link's business; keep watching
+                log.debug("robot watch: reading the robot failed", exc_info=True)
+
+    @property
+    def manual(self) -> bool:
+        """The robot controller is in manual mode (the pendant's key switch)."""
+        return self.controller_status.manual is True
+
+    def _speed_factor(self) -> float:
+        """The share of the configured speeds every motion runs at now (manual mode)."""
+        return self.config.safety.manual_speed_percent / 100.0 if self.manual else 1.0
+
+    def _check_manual_jobs(self) -> None:
+        """Refuse a task job in the controller's manual mode unless ``safety.manual_jobs``."""
+        if self.manual and not self.config.safety.manual_jobs:
+            raise ManualMode(
+                "the robot controller is in manual mode: task jobs need auto mode (or "
+                "safety.manual_jobs: true); jogs and moves run at "
+                f"{self.config.safety.manual_speed_percent:g} % speed",
+                manual_speed_percent=self.config.safety.manual_speed_percent,
+            )
+
     def capture_leads(self) -> dict[str, float]:
         """Each tick-aligned camera's exposure lead now (s): how long before a control tick
         its frames are exposed (:class:`~cell.runtime.pipeline.TickAlignedTrigger`). Empty
@@ -503,6 +579,7 @@ class CellRuntime:
         """State, joints, per-camera marker visibility and age, loop stats, job, faults."""
         self._watch_link()
         js = await self.robot.state()
+        self.observe_controller(js.controller)
         now = self.clock.now()
         dropped = {w.camera: w.mailbox.dropped for w in self._workers}
         camera_faults = {w.camera: w.last_error for w in self._workers}
@@ -544,6 +621,8 @@ class CellRuntime:
             calibration_id=self.store.active_calibration_id(),  # from memory: never waits
             faults=list(self.faults[-10:]),
             robot_link=self.robot.link_report(),
+            manual=self.manual,
+            controller_faults=[f.value for f in js.controller.faults],
         )
 
     # --- operator commands ------------------------------------------------------------------
@@ -569,8 +648,16 @@ class CellRuntime:
                 "the link to the robot controller is still down; the driver is reconnecting, "
                 "reset once it is back"
             )
+        if self.state in (State.ESTOP, State.MOTORS_OFF):
+            # leaves only once the controller is back: the e-stop released, the drives on
+            status = (await self.robot.state()).controller
+            self.controller_status = status
+            still = controller_fault(status)
+            if still is not None:
+                raise type(still)(f"cannot reset yet: {still.message}", **still.details)
         self.halt_latch.reset()
         self.faults.clear()
+        self._stop_error = None
         if self.state is not State.IDLE:
             self.machine.apply(Event.RESET, "reset by the operator")
 
@@ -582,6 +669,13 @@ class CellRuntime:
                 reason="MEASUREMENT_ONLY",
             )
         self._watch_link()
+        if self.state is State.ESTOP:
+            raise EmergencyStop(
+                "the robot controller reported an emergency stop: release it, switch the "
+                "motors on, then reset the cell"
+            )
+        if self.state is State.MOTORS_OFF:
+            raise MotorsOff("the robot controller's drives are off: switch them on, then reset")
         if self.state is State.LINK_LOST:
             raise LinkLost(
                 "the link to the robot controller was lost"
@@ -640,6 +734,11 @@ class CellRuntime:
                     result = await body(active)
             except asyncio.CancelledError:
                 await self._hold()
+                stopped_by = self._stop_error
+                if stopped_by is not None:  # the controller stopped it, not an operator
+                    self._stop_error = None
+                    await self._record_stopped(record, stopped_by)
+                    return
                 await self._record_cancelled(record)
                 self._done()
                 return
@@ -718,6 +817,17 @@ class CellRuntime:
             self.faults.append(entry)
             del self.faults[:-50]
             self.events.publish("fault", code=entry.code, message=entry.message, t=entry.t)
+
+    async def _record_stopped(self, record: JobRecord, err: CellError) -> None:
+        """A job ended from outside by a fault of the cell (the controller's e-stop)."""
+        await self._record_job(
+            record.id,
+            "failed",
+            error={"code": err.code, "message": err.message, "details": jsonable(err.details)},
+        )
+        self.events.publish(
+            "job", job_id=record.id, state="failed", code=err.code, message=err.message
+        )
 
     async def _record_cancelled(self, record: JobRecord) -> None:
         reason = self.halt_latch.reason or "cancelled by the operator"
@@ -1197,7 +1307,7 @@ class CellRuntime:
             gmat = gmat[rows]
         cfg = control.ControlConfig(
             h=1.0 / c.rate_hz,
-            max_joint_speed=(math.radians(c.max_joint_speed_deg_s),) * 6,
+            max_joint_speed=(math.radians(c.max_joint_speed_deg_s) * self._speed_factor(),) * 6,
             p=c.gains.p * p_scale,
             i=c.gains.i,
             d=c.gains.d,
@@ -1237,7 +1347,7 @@ class CellRuntime:
     def _joint_speed(self) -> FloatArray:
         """Every motion's joint speed limit (rad/s): the configured one, within the
         robot's."""
-        speed = math.radians(self.config.control.max_joint_speed_deg_s)
+        speed = math.radians(self.config.control.max_joint_speed_deg_s) * self._speed_factor()
         out: FloatArray = np.minimum(np.full(6, speed), self.limits.max_speed)
         return out
 
@@ -1301,6 +1411,7 @@ class CellRuntime:
         (``NotCalibrated``, ``TargetUnknown``, ``RequestInvalid``).
         """
         self._check_can_move()
+        self._check_manual_jobs()
         typed = parse_steps(steps)
         check_ready(
             typed,
@@ -1348,6 +1459,7 @@ class CellRuntime:
 
             return await body(progress)
 
+        self._check_manual_jobs()
         return self._launch(name, request, Event.RUN_TASK, run)
 
     async def wait_now(self, seconds: float) -> WaitResult:

@@ -11,7 +11,8 @@ error, the limits and the loop's timing watchdogs are written once and apply to 
        skipped, not replayed)  │        │            │         │          watchdogs, arrival
                                │        │            │         └ limit_command, robot.stream
                                │        │            └ the controller's next set-point
-                               │        └ halt latch, lateness, following error
+                               │        └ halt latch, lateness, the robot controller's
+                               │          e-stop and drives, following error
                                └ robot.state() once per tick
 
 Between motions the robot holds on its own controller (the driver's ``stop``): the hold
@@ -32,9 +33,18 @@ from typing import Protocol
 
 import numpy as np
 
-from cell.core.errors import FollowingError, Halted, MoveTimeout, Overrun
+from cell.core.errors import (
+    EmergencyStop,
+    FollowingError,
+    Halted,
+    MotorsOff,
+    MoveFault,
+    MoveTimeout,
+    Overrun,
+)
 from cell.core.safety import HaltLatch, OverrunWatchdog, SafetyLimits, limit_command
-from cell.core.types import FloatArray, JointState
+from cell.core.states import Event, controller_event
+from cell.core.types import ControllerStatus, FloatArray, JointState
 from cell.runtime.clock import Clock
 from cell.runtime.loopstats import LoopStats
 from drivers.base import RobotDriver
@@ -203,6 +213,25 @@ class FollowingSupervisor:
             )
 
 
+def controller_fault(status: ControllerStatus) -> MoveFault | None:
+    """The fault the robot controller's own state is (pure): ``EmergencyStop`` while it
+    reports an emergency stop, ``MotorsOff`` while its drives are off, else None."""
+    ev = controller_event(status)
+    if ev is Event.ESTOP:
+        return EmergencyStop(
+            f"the robot controller reports an emergency stop ({status.source}); release it, "
+            "switch the motors on and reset the cell",
+            source=status.source,
+        )
+    if ev is Event.MOTORS_OFF:
+        return MotorsOff(
+            f"the robot controller's drives are off ({status.source}); switch them on and "
+            "reset the cell",
+            source=status.source,
+        )
+    return None
+
+
 class LatenessWatchdog:
     """Holds the robot when ticks start late, several in a row (wall time).
 
@@ -318,6 +347,9 @@ class MotionLoop:
             last_start = now
             tick = LoopTick(index, deadline, now, period, max(0.0, now - deadline), skipped, js)
             index += 1
+            fault = controller_fault(js.controller)
+            if fault is not None:
+                raise fault
             if supervisor is not None and streaming:
                 supervisor.check(self.q_cmd, js.q)
             sp = controller.update(tick, self.q_cmd)

@@ -99,6 +99,8 @@ class CellStatus:
         calibration_id: the active calibration, if any.
         faults: the last ten faults, oldest first.
         robot_link: the robot link's health (a network driver's ``link_report``), or None.
+        manual: the robot controller is in manual mode (reduced speed).
+        controller_faults: the controller's own fault codes now (``ControllerStatus.faults``).
     """
 
     state: str
@@ -115,3 +117,5 @@ class CellStatus:
     calibration_id: str | None
     faults: list[FaultEntry]
     robot_link: dict[str, Any] | None = None
+    manual: bool = False
+    controller_faults: list[str] = field(default_factory=list)

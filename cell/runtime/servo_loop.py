@@ -240,6 +240,8 @@ class ServoLoop:
         cams = request.cameras
         self.active = list(range(len(cams)))  # indices into request.cameras still in use
         self.meter = control.AffinePoseMeter(request.reference)
+        self.tracking_px = control.DotDistance(request.reference)
+        self._goal_plain: list[list[list[float]]] = []  # the goal's dots in use, as floats
         self.law = request.controller
         self.fine = ctx.controller_for(request.controller.estimate, len(cams), None, c.settle_gain)
         self.state = self.law.initial_state()
@@ -426,6 +428,7 @@ class ServoLoop:
             [start, *(v.affine for v in goal.via), goal.affine], durations, profile=req.profile
         )
         self.goal_points = goal.points
+        self._goal_plain = goal.points[self.active].tolist()
         js = joints if joints is not None else await self.ctx.robot.state()
         self.q_cmd = js.q.copy()
         self.history.append(js.t, js.q)  # where the frames exposed before the move saw it
@@ -477,6 +480,8 @@ class ServoLoop:
             self.fine = self.ctx.controller_for(sub, len(cams), rows, c.settle_gain)
             self.state = self.law.initial_state()
             self.meter = control.AffinePoseMeter(self.req.reference[self.active])
+            self.tracking_px = control.DotDistance(self.req.reference[self.active])
+            self._goal_plain = self.goal_points[self.active].tolist()
             self.reset_arrival()
             self.ctx.publish(
                 "fault",
@@ -583,9 +588,13 @@ class ServoLoop:
         Returns the tracking error (px); raises ``Diverged``.
         """
         assert tick.points is not None and tick.ref_now is not None
-        ref = self.req.reference[self.active]
-        self.residual = control.rms_px(tick.points - self.goal_points[self.active])
-        tracking = control.rms_px(tick.points - control.pose_points(ref, tick.ref_now))
+        total, n = 0.0, 0
+        for cam, goal in zip(tick.points.tolist(), self._goal_plain, strict=True):
+            for (x, y), (gx, gy) in zip(cam, goal, strict=True):
+                total += (x - gx) ** 2 + (y - gy) ** 2
+                n += 1
+        self.residual = math.sqrt(total / n)
+        tracking = self.tracking_px(tick.points, tick.ref_now)
         reason = self.dog.update(tracking)
         if reason is not None:
             raise Diverged(f"the move diverged: {reason}; the robot is holding")

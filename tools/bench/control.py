@@ -28,9 +28,10 @@ from cell.core import control
 from cell.core.jacobian import JacobianEstimate
 from cell.core.safety import HaltLatch, SafetyLimits, limit_command
 from cell.core.trajectory import AffineTrajectory, split_duration
-from cell.core.types import FloatArray
+from cell.core.types import FloatArray, JointState
 from cell.runtime.clock import Clock
 from cell.runtime.loopstats import LoopStats
+from cell.runtime.motion_loop import FollowingBounds, FollowingSupervisor, LoopTick
 from cell.runtime.pipeline import Measurement, MeasurementStore
 from cell.runtime.servo_loop import Goal, ServoContext, ServoLoop, ServoRequest
 from cell.runtime.telemetry import Telemetry, TelemetrySettings
@@ -131,6 +132,7 @@ def build_loop() -> tuple[ServoLoop, Callable[[], FloatArray]]:
     # What begin() does, without the robot: the trajectory from the start image, t0.
     loop.traj = AffineTrajectory([start, goal], split_duration(3.0, []), profile="min_jerk")
     loop.goal_points = control.pose_points(ref, goal)
+    loop._goal_plain = loop.goal_points.tolist()
     loop.q_cmd = np.radians([0.0, 10.0, 10.0, 0.0, 30.0, 0.0])
     loop.t0 = t0
 
@@ -139,16 +141,32 @@ def build_loop() -> tuple[ServoLoop, Callable[[], FloatArray]]:
     for k in range(20):
         loop.history.append(t0 + 1.0 + 0.02 * k, q_now - np.radians(0.01) * (19 - k))
 
+    js = JointState(q=q_now.copy(), dq=np.zeros(6), t=t0 + 1.2)
+    speed = np.full(6, math.radians(cfg.max_joint_speed_deg_s))
+    supervisor = FollowingSupervisor(
+        FollowingBounds.derive(speed, h, 0.02, math.radians(1.0), math.radians(0.01), 0.3)
+    )
+    halt = ctx.halt
+    # The bench's clock creeps along the trajectory, so the tracking error may grow at every
+    # call: the divergence watchdog still runs, its verdict is not wanted here.
+    loop.dog.grow_ticks = 2**62
+    loop.dog.factor = math.inf
+
     def tick() -> FloatArray:
-        deadline = loop.t0 + 1.234
-        t = loop._tick_start(deadline)
-        loop.measure(t)
-        if loop.compensate:  # the joints' read itself is the driver's, like its stream
-            t.joints = q_now
-            loop.predict(t)
-        dq = loop.step(t)
-        limit_command(limits, loop.q_cmd, loop.q_cmd + dq, loop.v_prev, h)
-        return dq
+        # What MotionLoop runs each tick between the driver's read and its stream: the
+        # halt check, the following-error supervision, the controller's update, the
+        # limiter, and the controller's after (watchdogs, report, arrival).
+        start = clock.now()
+        ctx.stats.tick(start, t0 + 1.234)
+        if halt.is_set:
+            raise RuntimeError("halted")
+        lt = LoopTick(0, t0 + 1.234, start, h, 0.0, 0, js)
+        supervisor.check(q_now, js.q)
+        sp = loop.update(lt, q_now)
+        assert sp.q is not None
+        cmd = limit_command(limits, q_now, sp.q, loop.v_prev, h)
+        loop.after(lt, q_now, start)
+        return cmd.q
 
     return loop, tick
 
@@ -164,8 +182,9 @@ def bench_control(quick: bool = False) -> dict[str, Any]:
     assert loop.traj is not None
     traj, law = loop.traj, loop.law
     state = loop.state
-    probe = loop._tick_start(loop.t0 + 1.234)
-    loop.measure(probe)
+    tick()
+    probe = loop._tick
+    assert probe is not None
     assert probe.points is not None and probe.measured is not None
     points, measured = probe.points, probe.measured
     r0 = traj.sample(1.234)
@@ -173,7 +192,6 @@ def bench_control(quick: bool = False) -> dict[str, Any]:
     dq = law.step(state, measured, r0, r1)[0]
     limits, h = loop.ctx.limits, loop.h
     meter = loop.meter
-    ref = loop.req.reference
 
     # The baseline: e = A_ref − A, one 6×12 product, a clip (on the same arrays).
     gain_pinv = 4.0 * h * law.estimate.pinv
@@ -184,9 +202,10 @@ def bench_control(quick: bool = False) -> dict[str, Any]:
         dq = gain_pinv @ (r0 - measured)
         return q + np.clip(dq, -vmax_h, vmax_h)
 
+    probe.ref_now = r0
+
     def watch() -> float:
-        loop.residual = control.rms_px(points - loop.goal_points)
-        return control.rms_px(points - control.pose_points(ref, r0))
+        return loop.watch(probe)
 
     def tc(fn: Callable[[], object], clock: Callable[[], float] = time.perf_counter) -> float:
         return time_calls(fn, min_time_s=min_time, clock=clock) * 1e6
@@ -236,7 +255,6 @@ def _law_variants(quick: bool) -> dict[str, float]:
     min_time = 0.05 if quick else 0.2
     loop, _ = build_loop()
     est = loop.law.estimate
-    ref = loop.req.reference
     pts = ref + 0.3
     a_now = affine_pose(ref, pts)
     assert loop.traj is not None
