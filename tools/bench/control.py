@@ -255,6 +255,7 @@ def _law_variants(quick: bool) -> dict[str, float]:
     min_time = 0.05 if quick else 0.2
     loop, _ = build_loop()
     est = loop.law.estimate
+    ref = loop.req.reference
     pts = ref + 0.3
     a_now = affine_pose(ref, pts)
     assert loop.traj is not None
