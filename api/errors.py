@@ -53,6 +53,15 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
     "JACOBIAN_ILL_CONDITIONED": (409, "the calibration's Jacobian is (near) singular"),
     "GRASP_FAILED": (409, "the gripper closed on nothing"),
     "LIMIT_VIOLATION": (422, "the requested joints are beyond the limits less the margin"),
+    "KEEP_OUT": (
+        422,
+        "the target is in a `safety.keep_out` box, or the straight joint path crosses one "
+        "(as a job's error: a servo tick would have entered one; the robot holds)",
+    ),
+    "CAMERA_MOVED": (
+        409,
+        "a camera moved since calibration: re-calibrate, then teach its targets again",
+    ),
     "TARGET_UNREACHABLE": (422, "the affine goal is not a motion the marker can make"),
     "TARGET_NEEDS_OBJECT": (
         422,

@@ -43,6 +43,7 @@ from pydantic_settings.sources.utils import parse_env_vars
 
 from cell.core.control import BroydenConfig, ErrorMode, Gain, GainDiagonal, LookaheadS
 from cell.core.errors import ConfigError
+from cell.core.keepout import KeepOutBox, boxes_from_degrees
 from cell.core.schema import Section, config_error, unique_names
 from cell.vision.filter import FilterConfig
 from cell.vision.marker import TrackerConfig
@@ -229,6 +230,32 @@ class CalibrationConfig(Section):
         return v
 
 
+Bound = float | None
+
+
+class KeepOutConfig(Section):
+    """One ``safety.keep_out`` entry: the joint vectors with every joint inside
+    [``lower_deg``, ``upper_deg``]; a null bound leaves that side of the joint unbounded."""
+
+    name: str = Field(min_length=1, description="shown in every refusal")
+    lower_deg: list[Bound] = Field(description="6 lower bounds (deg), null: unbounded below")
+    upper_deg: list[Bound] = Field(description="6 upper bounds (deg), null: unbounded above")
+
+    @model_validator(mode="after")
+    def _bounds(self) -> KeepOutConfig:
+        for key, vals in (("lower_deg", self.lower_deg), ("upper_deg", self.upper_deg)):
+            if len(vals) != 6:
+                raise ValueError(f"{key}: give 6 values (null for an unbounded joint)")
+            if any(v is not None and not -720.0 <= v <= 720.0 for v in vals):
+                raise ValueError(f"{key}: bounds must be finite angles within ±720°")
+        for j, (lo, hi) in enumerate(zip(self.lower_deg, self.upper_deg, strict=True)):
+            if lo is not None and hi is not None and lo > hi:
+                raise ValueError(f"J{j + 1}: lower bound {lo}° is above upper bound {hi}°")
+        if all(v is None for v in [*self.lower_deg, *self.upper_deg]):
+            raise ValueError("a box unbounded on every joint would refuse every pose")
+        return self
+
+
 class SafetyConfig(Section):
     """``safety``: limits and watchdogs."""
 
@@ -237,6 +264,21 @@ class SafetyConfig(Section):
     divergence_factor: float = Field(3.0, gt=1)
     divergence_ticks: int = Field(100, ge=2)
     overrun_ticks: int = Field(10, ge=1)
+    keep_out: list[KeepOutConfig] = Field(
+        default_factory=list,
+        description="joint-space boxes no command enters and no point-to-point move "
+        "crosses (refused KEEP_OUT); Cartesian zones belong in the robot controller",
+    )
+
+    @field_validator("keep_out")
+    @classmethod
+    def _unique_boxes(cls, v: list[KeepOutConfig]) -> list[KeepOutConfig]:
+        unique_names([b.name for b in v], "safety.keep_out")
+        return v
+
+    def keep_out_boxes(self) -> tuple[KeepOutBox, ...]:
+        """The keep-out boxes, in rad (:class:`cell.core.keepout.KeepOutBox`)."""
+        return boxes_from_degrees([(b.name, b.lower_deg, b.upper_deg) for b in self.keep_out])
 
 
 class TrackerSection(Section):

@@ -8,11 +8,16 @@
           ├── RequestInvalid            VALIDATION_ERROR   a request's values do not fit
           │                                           together (the message names the field)
           ├── LimitViolation            LIMIT_VIOLATION    a move beyond joint/speed limits
+          │    └── KeepOut              KEEP_OUT           a target in, or a straight joint
+          │                                                path through, a keep-out box
           ├── DriverUnavailable         DRIVER_UNAVAILABLE robot or camera link down
           │    └── LinkLost             DRIVER_UNAVAILABLE the robot's link dropped; the
           │                                                cell enters link_lost
           ├── MarkerNotVisible          MARKER_NOT_VISIBLE the tracker lost the marker
           ├── NotCalibrated             NOT_CALIBRATED     no Jacobian yet
+          │    └── CameraMoved          CAMERA_MOVED       a camera moved since calibration:
+          │                                                its calibration and targets are
+          │                                                invalid until redone
           ├── JacobianIllConditioned    JACOBIAN_ILL_CONDITIONED
           ├── UnstableGain              UNSTABLE_GAIN      h·G·P outside (0, 2)
           ├── GraspFailed               GRASP_FAILED       the gripper closed on nothing
@@ -34,6 +39,8 @@
                │                                           quiet mid-move (also a MarkerNotVisible)
                ├── Diverged             DIVERGED           the tracking error kept growing
                ├── Overrun              OVERRUN            the loop missed its period too often
+               ├── KeepOutEntered       KEEP_OUT           a servo tick would enter a
+               │                                           keep-out box
                └── MoveTimeout          MOVE_TIMEOUT       not settled within control.timeout_s
 
 A ``MoveFault`` is a fault of the cell (it enters the FAULT state and needs a reset), not of
@@ -79,6 +86,14 @@ class LimitViolation(CellError):
     code = "LIMIT_VIOLATION"
 
 
+class KeepOut(LimitViolation):
+    """A joint target inside a configured keep-out box (``safety.keep_out``), or a
+    straight joint-space path from the current joints to it that crosses one; refused
+    before any motion."""
+
+    code = "KEEP_OUT"
+
+
 class DriverUnavailable(CellError):
     code = "DRIVER_UNAVAILABLE"
 
@@ -96,6 +111,14 @@ class MarkerNotVisible(CellError):
 
 class NotCalibrated(CellError):
     code = "NOT_CALIBRATED"
+
+
+class CameraMoved(NotCalibrated):
+    """A camera's background no longer matches the reference stored at calibration: the
+    camera moved (was bumped), so its calibration and the targets taught with it are
+    invalid until the cell is re-calibrated and they are taught again."""
+
+    code = "CAMERA_MOVED"
 
 
 class JacobianIllConditioned(CellError):
@@ -181,6 +204,12 @@ class Overrun(MoveFault):
     """The loop overran its period h on too many consecutive ticks (wall time)."""
 
     code = "OVERRUN"
+
+
+class KeepOutEntered(MoveFault):
+    """A servo tick's set-point would enter a keep-out box; the robot holds short of it."""
+
+    code = "KEEP_OUT"
 
 
 class MoveTimeout(MoveFault):

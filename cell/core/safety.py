@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cell.core.errors import LimitViolation
+from cell.core.keepout import KeepOutBox, check_keep_out, check_keep_out_path
 from cell.core.types import FloatArray
 
 JOINT_NAMES = ("J1", "J2", "J3", "J4", "J5", "J6")
@@ -27,6 +28,8 @@ class SafetyLimits:
         margin: kept clear of those limits (rad); commands inside the margin are refused.
         max_speed: per-joint speed limit (rad/s).
         max_accel: per-joint acceleration limit (rad/s²).
+        keep_out: joint-space boxes no command may enter (``safety.keep_out``), nor a
+            point-to-point move cross (:mod:`cell.core.keepout`).
     """
 
     lower: FloatArray
@@ -34,6 +37,7 @@ class SafetyLimits:
     margin: float
     max_speed: FloatArray
     max_accel: FloatArray
+    keep_out: tuple[KeepOutBox, ...] = ()
 
     @property
     def safe_lower(self) -> FloatArray:
@@ -47,16 +51,20 @@ class SafetyLimits:
 
 
 def check_joint_target(limits: SafetyLimits, q: FloatArray, what: str = "the target") -> None:
-    """Refuse, before any motion, a joint target outside the limits less the margin.
+    """Refuse, before any motion, a joint target outside the limits less the margin, or
+    inside a keep-out box.
 
     Raises:
         LimitViolation: naming the first offending joint, its value and its range in degrees.
+        KeepOut: (a ``LimitViolation``) naming the keep-out box the target is in.
     """
     q = np.asarray(q, dtype=np.float64)
     if q.shape != (6,) or not np.isfinite(q).all():
         raise LimitViolation(f"{what} must be 6 finite joint values", joints=q.tolist())
     lo, hi = limits.safe_lower, limits.safe_upper
     if ((q >= lo) & (q <= hi)).all():
+        if limits.keep_out:
+            check_keep_out(limits.keep_out, q, what)
         return  # the usual case, checked in one pass (this runs every control tick)
     for i in range(6):
         if not lo[i] <= q[i] <= hi[i]:
@@ -100,6 +108,8 @@ def limit_command(
     Raises:
         LimitViolation: when the limited set-point would leave the joint limits less the
             margin; the caller holds the robot and raises a fault.
+        KeepOut: when the step from ``q_now`` to the limited set-point ends in, or
+            crosses, a keep-out box.
     """
     v = (np.asarray(q_cmd, dtype=np.float64) - q_now) / h
     dv_max = limits.max_accel * h
@@ -109,7 +119,11 @@ def limit_command(
     v_lim = np.minimum(np.maximum(v_lim, -limits.max_speed), limits.max_speed)
     limited = bool((np.abs(v_lim - v) > 1e-12).any())
     q = q_now + v_lim * h
-    check_joint_target(limits, q, what="the controller's next set-point")
+    what = "the controller's next set-point"
+    check_joint_target(limits, q, what=what)
+    if limits.keep_out:
+        # the step itself, not only where it ends: a thin box between two ticks counts
+        check_keep_out_path(limits.keep_out, q_now, q, what)
     return CommandCheck(q=q, velocity=v_lim, limited=limited)
 
 

@@ -22,6 +22,7 @@ import numpy as np
 from cell.config import CalibrationConfig
 from cell.core import arrival, control, jacobian
 from cell.core.errors import JacobianIllConditioned, MarkerNotVisible, NotCalibrated
+from cell.core.keepout import check_keep_out_path
 from cell.core.safety import SafetyLimits
 from cell.core.types import FloatArray, Image, MarkerDetection
 from cell.runtime.clock import Clock
@@ -290,6 +291,7 @@ async def calibrate(
         JacobianIllConditioned: the weighted J is rank-deficient or worse than
             ``cfg.max_condition``; nothing is stored.
         MarkerNotVisible: a camera lost the marker at a stop.
+        KeepOut: a test movement would end in, or cross, a keep-out box (before any motion).
     """
     q0 = (await joints()).copy()
     steps = cfg.step_deg if isinstance(cfg.step_deg, list) else [cfg.step_deg] * 6
@@ -312,6 +314,9 @@ async def calibrate(
         start_frames=start_frames,
     )
     stops = plan.stops(q0, limits.safe_lower, limits.safe_upper)
+    # every test movement against the keep-out boxes before the first one is made
+    for i, stop in enumerate(stops[1:], start=1):
+        check_keep_out_path(limits.keep_out, stops[i - 1].q, stop.q, f"calibration stop {i}")
     samples: list[FloatArray] = [start_modes]
     reached: list[FloatArray] = [(await joints()).copy()]
     for i, stop in enumerate(stops[1:], start=1):

@@ -58,6 +58,7 @@ from cell.core.errors import (
     TargetUnknown,
 )
 from cell.core.jsonable import jsonable
+from cell.core.keepout import check_keep_out_path
 from cell.core.safety import (
     HaltLatch,
     SafetyLimits,
@@ -263,6 +264,7 @@ class CellRuntime:
             margin=math.radians(config.safety.joint_margin_deg),
             max_speed=np.asarray(robot.max_joint_speed, dtype=float),
             max_accel=np.full(6, math.radians(config.safety.max_accel_deg_s2)),
+            keep_out=config.safety.keep_out_boxes(),
         )
         self._started = False
         self._tuned = False  # tune_interpreter() was called (wall time)
@@ -1245,6 +1247,8 @@ class CellRuntime:
 
     async def _move_joints(self, q: FloatArray) -> None:
         q_now = (await self.robot.state()).q
+        # every point-to-point move (jog, calibration, alignment): refused before it starts
+        check_keep_out_path(self.limits.keep_out, q_now, q, "the point-to-point move")
         speed = math.radians(self.config.control.max_joint_speed_deg_s)
         duration = max(0.2, float(np.max(np.abs(q - q_now))) / speed)
         await self.robot.move_joints(q, duration)

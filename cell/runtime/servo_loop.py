@@ -36,6 +36,8 @@ from cell.core.errors import (
     CellError,
     Diverged,
     Halted,
+    KeepOut,
+    KeepOutEntered,
     MoveTimeout,
     Overrun,
     StaleMeasurement,
@@ -558,10 +560,15 @@ class ServoLoop:
     async def command(self, dq: FloatArray) -> float:
         """Limit the set-point q_cmd + dq and stream it; returns the cell time it was sent.
 
-        Raises ``LimitViolation`` for a set-point beyond the limits less the margin, and
-        ``Halted`` when the halt latch is set before or while the set-point is sent.
+        Raises ``LimitViolation`` for a set-point beyond the limits less the margin,
+        ``KeepOutEntered`` for one that would enter a keep-out box, and ``Halted`` when
+        the halt latch is set before or while the set-point is sent.
         """
-        cmd = limit_command(self.ctx.limits, self.q_cmd, self.q_cmd + dq, self.v_prev, self.h)
+        try:
+            cmd = limit_command(self.ctx.limits, self.q_cmd, self.q_cmd + dq, self.v_prev, self.h)
+        except KeepOut as exc:
+            # mid-move: a fault of the cell (it halts), not a refused request
+            raise KeepOutEntered(f"{exc.message}; the robot holds", **exc.details) from exc
         halt = self.ctx.halt
         if halt.is_set:  # a /stop since the tick's halt check: send nothing
             raise Halted(f"halted: {halt.reason}")
