@@ -218,6 +218,13 @@ class CalibrationConfig(Section):
         le=5,
         description="tracker accuracy (px): floor of the noise σ that weights the Jacobian",
     )
+    camera_moved_px: float | None = Field(
+        2.0,
+        gt=0,
+        le=50,
+        description="a camera whose background shifted more than this (px) since "
+        "calibration raises CAMERA_MOVED at start and before each job; null: no check",
+    )
 
     @field_validator("step_deg")
     @classmethod

@@ -162,10 +162,12 @@ class TaughtGrasp:
 
         Raises:
             TargetUnknown: no such target, or it was not taught at a die.
+            CameraMoved: it was taught before one of its cameras moved.
         """
         rec = rt.store.get_target(name)
         if rec is None:
             raise TargetUnknown(f"there is no taught target named {name!r}", name=name)
+        rt.camera_guard.require_target(rec)  # CAMERA_MOVED: taught before a camera moved
         if rec.object is None or rec.object.get("kind") != "dice":
             raise TargetUnknown(
                 f"target {name!r} was not taught at a die: teach it with "

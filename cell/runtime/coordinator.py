@@ -78,6 +78,7 @@ from cell.runtime.calibration import (
     calibration_info,
     teach_frame_count,
 )
+from cell.runtime.camera_guard import CameraGuard
 from cell.runtime.clock import Clock, DedicatedWallClock, VirtualClock, WallClock
 from cell.runtime.dice_view import DiceView
 from cell.runtime.events import CellEvent, EventBus
@@ -266,6 +267,8 @@ class CellRuntime:
             max_accel=np.full(6, math.radians(config.safety.max_accel_deg_s2)),
             keep_out=config.safety.keep_out_boxes(),
         )
+        self.camera_guard = CameraGuard(store, config.calibration.camera_moved_px)
+        self._camera_check: asyncio.Task[None] | None = None  # wall time, at start
         self._started = False
         self._tuned = False  # tune_interpreter() was called (wall time)
         self._loop_thread: LoopThread | None = None
@@ -341,6 +344,11 @@ class CellRuntime:
                 self.events.publish(
                     "info", message=f"camera capture and tracker threads: {self.camera_priority}"
                 )
+        if self.robot.capabilities.motion:  # a replay never moves: nothing to misplace
+            if self.clock.virtual:
+                await self._check_cameras_at_start()  # every camera has its first frame
+            else:
+                self._camera_check = asyncio.create_task(self._check_cameras_at_start())
         if not self.clock.virtual:
             tune_interpreter(_GIL_SWITCH_S)
             self._tuned = True
@@ -349,6 +357,8 @@ class CellRuntime:
 
     async def close(self) -> None:
         """Cancel any job, hold the robot, stop the cameras and close the store."""
+        if self._camera_check is not None:
+            self._camera_check.cancel()
         if self._job is not None and not self._job.task.done():
             self._job.task.cancel()
             with contextlib.suppress(BaseException):
@@ -573,6 +583,8 @@ class CellRuntime:
         body: Callable[[_ActiveJob], Awaitable[Any]],
     ) -> JobRecord:
         self._check_can_move()
+        if kind != "calibrate":  # calibrating is how a moved camera is put right
+            self.check_cameras()
         record = self.store.create_job(kind, request)
         holder: dict[str, _ActiveJob] = {}
 
@@ -711,6 +723,8 @@ class CellRuntime:
             views=self._latest_views,
         )
         self.telemetry.calibration(estimate.diagnostics)
+        # the robot is back at the start pose: the background the cameras are checked against
+        self.camera_guard.remember(result.calibration_id, self._latest_images())
         await self.look_for_dice()
         self.events.publish("info", message="calibrated", calibration_id=result.calibration_id)
         for w in result.warnings:
@@ -723,7 +737,35 @@ class CellRuntime:
         return calibration_info(self.store)
 
     def _active_calibration(self) -> ActiveCalibration:
+        self.camera_guard.require_calibration()  # CAMERA_MOVED: its camera moved since
         return active_calibration(self.store, list(self.cameras))
+
+    # --- a moved camera (camera_guard.py) ---------------------------------------------------
+
+    def _latest_images(self) -> dict[str, Image]:
+        return {name: image for name, (image, _) in self._latest_views().items()}
+
+    def check_cameras(self) -> None:
+        """Compare each camera's newest frame with its calibration's background reference.
+
+        Raises:
+            CameraMoved: a camera was found moved now (a fault: the cell enters ``fault``),
+                or one was before and the active calibration has not been redone since.
+        """
+        moved = self.camera_guard.check(self._latest_images())
+        for err in moved:
+            self._fault(err)
+        if moved:
+            raise moved[0]
+        self.camera_guard.require_calibration()
+
+    async def _check_cameras_at_start(self) -> None:
+        for _ in range(100):  # wall time: the first frames come in after start() returned
+            if all(stage.last is not None for stage in self.stages.values()):
+                break
+            await asyncio.sleep(0.05)
+        with contextlib.suppress(CellError):  # a fault entry and an event; start goes on
+            self.check_cameras()
 
     # --- jog and teach ----------------------------------------------------------------------
 
@@ -1081,6 +1123,7 @@ class CellRuntime:
                 name=name,
                 object=rec.object["kind"],
             )
+        self.camera_guard.require_target(rec)
         return taught_goal(rec, cal)
 
     def _affine_vector(

@@ -66,6 +66,28 @@ CREATE TABLE IF NOT EXISTS jobs (
 
 JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")
 
+# The cameras' background references (grayscale PNG) taken at calibration, and the cameras
+# found moved since (cell.runtime.camera_guard). Tables of their own, created idempotently:
+# a store of any schema version gains them on open, and nothing else reads them.
+_CAMERA_SCHEMA = """
+CREATE TABLE IF NOT EXISTS camera_reference (
+    calibration_id TEXT NOT NULL,
+    camera         TEXT NOT NULL,
+    width          INTEGER NOT NULL,  -- the camera's full resolution (px)
+    height         INTEGER NOT NULL,
+    image          BLOB NOT NULL,     -- PNG, gray, at most 640 px wide
+    created_at     REAL NOT NULL,
+    PRIMARY KEY (calibration_id, camera)
+);
+CREATE TABLE IF NOT EXISTS camera_moved (
+    camera         TEXT PRIMARY KEY,
+    calibration_id TEXT NOT NULL,     -- the calibration it invalidated
+    dx_px          REAL,              -- NULL: the background no longer matched at all
+    dy_px          REAL,
+    detected_at    REAL NOT NULL      -- Unix time (s); older targets of it are invalid
+);
+"""
+
 
 @dataclass(frozen=True)
 class CalibrationRecord:
@@ -163,6 +185,7 @@ class Store:
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.execute("PRAGMA foreign_keys=ON")
         self._db.executescript(_SCHEMA)  # idempotent; executescript commits on its own
+        self._db.executescript(_CAMERA_SCHEMA)
         with self._tx() as db:
             db.execute(
                 "INSERT OR IGNORE INTO meta (key, value) VALUES ('schema_version', ?)",
@@ -370,6 +393,54 @@ class Store:
             "SELECT * FROM jobs ORDER BY created_at DESC, rowid DESC LIMIT ?", (limit,)
         )
         return [_job(r) for r in rows]
+
+    # --- camera references and moves (cell.runtime.camera_guard) -------------------------
+
+    def save_camera_reference(
+        self, calibration_id: str, camera: str, width: int, height: int, png: bytes
+    ) -> None:
+        """Store a camera's background reference (PNG bytes) for a calibration."""
+        with self._tx() as db:
+            db.execute(
+                "INSERT OR REPLACE INTO camera_reference"
+                " (calibration_id, camera, width, height, image, created_at)"
+                " VALUES (?, ?, ?, ?, ?, ?)",
+                (calibration_id, camera, int(width), int(height), png, time.time()),
+            )
+
+    def camera_reference(self, camera: str) -> tuple[str, int, int, bytes] | None:
+        """The newest background reference of a camera: (calibration id, width, height,
+        PNG bytes), or None."""
+        rows = self._query(
+            "SELECT * FROM camera_reference WHERE camera = ? ORDER BY created_at DESC LIMIT 1",
+            (camera,),
+        )
+        if not rows:
+            return None
+        r = rows[0]
+        return r["calibration_id"], r["width"], r["height"], bytes(r["image"])
+
+    def mark_camera_moved(
+        self, camera: str, calibration_id: str, dx_px: float | None, dy_px: float | None
+    ) -> float:
+        """Record that ``camera`` moved (by (dx, dy) px, None: unknown); returns the time
+        (Unix, s) it was recorded at."""
+        t = time.time()
+        with self._tx() as db:
+            db.execute(
+                "INSERT OR REPLACE INTO camera_moved"
+                " (camera, calibration_id, dx_px, dy_px, detected_at) VALUES (?, ?, ?, ?, ?)",
+                (camera, calibration_id, dx_px, dy_px, t),
+            )
+        return t
+
+    def camera_moves(self) -> dict[str, tuple[str, float | None, float | None, float]]:
+        """Every camera recorded moved: camera -> (calibration id, dx, dy, detected at)."""
+        rows = self._query("SELECT * FROM camera_moved")
+        return {
+            r["camera"]: (r["calibration_id"], r["dx_px"], r["dy_px"], r["detected_at"])
+            for r in rows
+        }
 
     def fail_interrupted_jobs(self) -> list[str]:
         """Mark jobs left queued or running by a crash as failed; returns their ids.

@@ -57,6 +57,7 @@ class CameraState:
         default_factory=lambda: np.zeros((0, 0), np.float32)
     )
     covered: bool = False  # fault injection: the lens is covered, the image is black
+    bump_px: tuple[float, float] | None = None  # fault injection: the camera was knocked
 
 
 @dataclass

@@ -36,6 +36,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
+import cv2
 import numpy as np
 import pybullet as p
 
@@ -49,7 +50,7 @@ from drivers.sim.gripper import Gripper
 from drivers.sim.optics import PinholeCamera
 from drivers.sim.physics import Physics
 from drivers.sim.render_worker import RenderWorker
-from drivers.sim.rendering import build_scene, compose
+from drivers.sim.rendering import CameraState, build_scene, compose
 from drivers.sim.timing import DT, PHYSICS_HZ
 from drivers.sim.truth import ground_truth
 
@@ -514,10 +515,10 @@ class SimCell:
             if prepared is not None and worker.pending:
                 image = worker.collect()
                 if prepared == snapshot:
-                    return image, t
+                    return _bumped(cam, image), t
                 # the world changed since prepare (a teleport): that frame is not this one
-            return worker.render(snapshot), t
-        return compose(cam, drawn), t
+            return _bumped(cam, worker.render(snapshot)), t
+        return _bumped(cam, compose(cam, drawn)), t
 
     def begin_capture(self, camera_name: str) -> None:
         """Realtime pacing: expose ``camera_name`` now and have its render worker draw the
@@ -561,7 +562,8 @@ class SimCell:
         t, image = exposed
         if image is not None:
             return image, t
-        return self._renderers[camera_name].collect(), t
+        cam = self.renderer.camera(camera_name)
+        return _bumped(cam, self._renderers[camera_name].collect()), t
 
     def prepare(self, camera_name: str) -> None:
         """A frame of ``camera_name`` is to be captured at this moment: on virtual time with
@@ -586,6 +588,14 @@ class SimCell:
     def set_covered(self, camera_name: str, covered: bool) -> None:
         """Fault injection: cover (black image) or uncover a camera's lens."""
         self.renderer.camera(camera_name).covered = bool(covered)
+
+    def set_bumped(self, camera_name: str, dx_px: float, dy_px: float) -> None:
+        """Fault injection: the camera was knocked. From now on its images slide by
+        (``dx_px``, ``dy_px``) px (+x right, +y down), the background and the arm alike, as
+        a small pan or tilt of θ rad slides them by f·θ px; (0, 0) puts it back. The
+        ground truth (:meth:`truth`) keeps the camera where it was configured."""
+        d = (float(dx_px), float(dy_px))
+        self.renderer.camera(camera_name).bump_px = None if d == (0.0, 0.0) else d
 
     def truth(self) -> dict[str, Any]:
         """Ground truth at the current time, noise-free: see
@@ -626,3 +636,13 @@ class SimCell:
         # at interpreter shutdown pybullet may already be gone
         with contextlib.suppress(Exception):
             self.close()
+
+
+def _bumped(cam: CameraState, image: Image) -> Image:
+    """``image`` as the knocked camera ``cam`` sees it (:meth:`SimCell.set_bumped`)."""
+    if cam.bump_px is None:
+        return image
+    dx, dy = cam.bump_px
+    m = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy]])
+    size = (image.shape[1], image.shape[0])
+    return np.asarray(cv2.warpAffine(image, m, size, borderMode=cv2.BORDER_REPLICATE), np.uint8)

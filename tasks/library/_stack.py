@@ -78,6 +78,7 @@ def check(runtime: CellRuntime, params: StackParams) -> None:
     rec = runtime.store.get_target(params.place)
     if rec is None:
         raise TargetUnknown(f"there is no taught target named {params.place!r}", name=params.place)
+    runtime.camera_guard.require_target(rec)
 
 
 def _near(dice: list[Die], points: np.ndarray, cams: list[str], within: float) -> list[Die]:
@@ -161,6 +162,7 @@ async def stack(
     place_rec = runtime.store.get_target(params.place)
     if place_rec is None:
         raise TargetUnknown(f"there is no taught target named {params.place!r}", name=params.place)
+    runtime.camera_guard.require_target(place_rec)
     place = taught_goal(place_rec, runtime._active_calibration()).points
     assert place is not None
     await p.do_testmovements()
