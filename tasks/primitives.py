@@ -64,6 +64,7 @@ from pydantic import BaseModel
 from cell.core import control, jacobian
 from cell.core.errors import (
     GraspFailed,
+    KeepOut,
     LimitViolation,
     ObjectNotFound,
     TargetUnknown,
@@ -655,6 +656,8 @@ class Primitives:
             )
         try:
             check_joint_target(rt.limits, q + dq, what=what)
+        except KeepOut:
+            raise  # reachable, but forbidden: the operator's zone, not the arm's reach
         except LimitViolation as exc:
             raise TargetUnreachable(
                 f"{what} is out of reach: {exc.message}",
