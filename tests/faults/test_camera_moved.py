@@ -26,7 +26,7 @@ def test_an_unmoved_camera_does_not_trip_whatever_the_arm_pose(small_db: Path) -
     async def scenario(rt: CellRuntime) -> list[float]:
         assert rt.state is State.IDLE and not rt.faults  # checked at start: nothing found
         shifts = []
-        for delta in ([15, -10, 10, 20, -15, 30], [-20, 12, -8, -25, 20, -40]):
+        for delta in ([15.0, -10, 10, 20, -15, 30], [-20.0, 12, -8, -25, 20, -40]):
             await rt.jog(delta_deg=delta)  # the arm far from its calibration pose
             await _frames(rt)
             for _cal, shift in rt.camera_guard.compare(rt._latest_images()).values():
@@ -62,15 +62,13 @@ def test_a_camera_moved_5px_is_refused_before_any_motion(small_db: Path) -> None
         # put back (or not), the calibration stays invalid until it is redone
         world(rt).set_bumped("left", 0.0, 0.0)
         await _frames(rt)
-        for attempt in (
-            lambda: rt.start_move(target="a"),
-            lambda: rt.start_steps([{"step": "wait", "seconds": 0.05}]),
-        ):
-            with pytest.raises(CameraMoved, match="re-calibrated"):
-                attempt()
+        with pytest.raises(CameraMoved, match="re-calibrated"):
+            rt.start_move(target="a")
+        with pytest.raises(CameraMoved, match="re-calibrated"):
+            rt.start_steps([{"step": "wait", "seconds": 0.05}])
         with pytest.raises(CameraMoved):
             await rt.teach("b")
-        assert rt.state is State.IDLE  # known already: refused, not a new fault
+        assert rt.machine.state is State.IDLE  # known already: refused, not a new fault
         assert np.allclose(truth(rt)["joints"], q0, atol=1e-6)
 
     run(scenario, small_db, SMALL_CAMERAS)
