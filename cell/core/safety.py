@@ -38,6 +38,21 @@ class SafetyLimits:
     max_speed: FloatArray
     max_accel: FloatArray
     keep_out: tuple[KeepOutBox, ...] = ()
+    # the boxes' bounds stacked (B×6), for the per-tick test of all boxes in one pass
+    _ko_lower: FloatArray = field(init=False, repr=False, compare=False)
+    _ko_upper: FloatArray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        stack = [b.lower for b in self.keep_out], [b.upper for b in self.keep_out]
+        lo, hi = (np.array(x, dtype=np.float64).reshape(-1, 6) for x in stack)
+        object.__setattr__(self, "_ko_lower", lo)
+        object.__setattr__(self, "_ko_upper", hi)
+
+    def near_keep_out(self, q0: FloatArray, q1: FloatArray) -> bool:
+        """Whether the joint-space box spanned by ``q0`` and ``q1`` (rad) overlaps any
+        keep-out box: False clears the segment between them of every box at once."""
+        lo, hi = np.minimum(q0, q1), np.maximum(q0, q1)
+        return bool(((hi >= self._ko_lower) & (lo <= self._ko_upper)).all(axis=1).any())
 
     @property
     def safe_lower(self) -> FloatArray:
@@ -59,12 +74,17 @@ def check_joint_target(limits: SafetyLimits, q: FloatArray, what: str = "the tar
         KeepOut: (a ``LimitViolation``) naming the keep-out box the target is in.
     """
     q = np.asarray(q, dtype=np.float64)
+    _check_limits(limits, q, what)
+    if limits.keep_out:
+        check_keep_out(limits.keep_out, q, what)
+
+
+def _check_limits(limits: SafetyLimits, q: FloatArray, what: str) -> None:
+    """The joint limits less the margin (rad); raises ``LimitViolation``."""
     if q.shape != (6,) or not np.isfinite(q).all():
         raise LimitViolation(f"{what} must be 6 finite joint values", joints=q.tolist())
     lo, hi = limits.safe_lower, limits.safe_upper
     if ((q >= lo) & (q <= hi)).all():
-        if limits.keep_out:
-            check_keep_out(limits.keep_out, q, what)
         return  # the usual case, checked in one pass (this runs every control tick)
     for i in range(6):
         if not lo[i] <= q[i] <= hi[i]:
@@ -120,9 +140,10 @@ def limit_command(
     limited = bool((np.abs(v_lim - v) > 1e-12).any())
     q = q_now + v_lim * h
     what = "the controller's next set-point"
-    check_joint_target(limits, q, what=what)
-    if limits.keep_out:
-        # the step itself, not only where it ends: a thin box between two ticks counts
+    _check_limits(limits, q, what)
+    if limits.keep_out and limits.near_keep_out(q_now, q):
+        # the step itself, not only where it ends: a thin box between two ticks counts;
+        # box by box only when the step's bounding box overlaps one (rarely: one pass)
         check_keep_out_path(limits.keep_out, q_now, q, what)
     return CommandCheck(q=q, velocity=v_lim, limited=limited)
 

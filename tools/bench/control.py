@@ -16,6 +16,7 @@ the real tick is from it on this machine, whatever else the machine is doing.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -26,6 +27,7 @@ import numpy as np
 from cell.config import ControlConfig, SafetyConfig
 from cell.core import control
 from cell.core.jacobian import JacobianEstimate
+from cell.core.keepout import KeepOutBox
 from cell.core.safety import HaltLatch, SafetyLimits, limit_command
 from cell.core.trajectory import AffineTrajectory, split_duration
 from cell.core.types import FloatArray
@@ -206,6 +208,9 @@ def bench_control(quick: bool = False) -> dict[str, Any]:
     f["trajectory_sample_us"] = tc(lambda: traj.sample(1.234))
     f["law_step_us"] = tc(lambda: law.step(state, measured, r0, r1))
     f["limit_command_us"] = tc(lambda: limit_command(limits, q, q + dq, loop.v_prev, h))
+    # the same with four keep-out boxes (safety.keep_out) that the tick stays clear of
+    fenced = dataclasses.replace(limits, keep_out=_far_boxes(q, 4))
+    f["limit_command_keep_out_us"] = tc(lambda: limit_command(fenced, q, q + dq, loop.v_prev, h))
     f["watch_us"] = tc(watch)
     f["cameras"] = len(CAMERAS)
     f["target_tick_us"] = 100.0
@@ -224,9 +229,20 @@ def bench_control(quick: bool = False) -> dict[str, Any]:
     print(f"  trajectory sample, k=2 (×2 a tick)  : {f['trajectory_sample_us']:7.2f} µs")
     print(f"  law step (vector error, PI)         : {f['law_step_us']:7.2f} µs")
     print(f"  limit_command                       : {f['limit_command_us']:7.2f} µs")
+    print(f"    with 4 keep-out boxes             : {f['limit_command_keep_out_us']:7.2f} µs")
     print(f"rest of the tick: the watchdogs' stage: {f['watch_us']:7.2f} µs")
     f.update(_law_variants(quick))
     return f
+
+
+def _far_boxes(q: FloatArray, n: int) -> tuple[KeepOutBox, ...]:
+    """``n`` keep-out boxes 10° beyond ``q`` on one joint each, bounded on every joint."""
+    out = []
+    for i in range(n):
+        lo, hi = q - 0.5, q + 0.5
+        lo[i], hi[i] = q[i] + math.radians(10), q[i] + math.radians(30)
+        out.append(KeepOutBox(f"box{i}", lo, hi))
+    return tuple(out)
 
 
 def _law_variants(quick: bool) -> dict[str, float]:
