@@ -26,7 +26,12 @@ import numpy as np
 from cell.core.errors import CameraMoved
 from cell.core.types import Image
 from cell.runtime.store import Store, TargetRecord
-from cell.vision.camera_shift import CameraShift, measure_shift, reference_image
+from cell.vision.camera_shift import (
+    BackgroundReference,
+    CameraShift,
+    measure_shift,
+    reference_image,
+)
 
 __all__ = ["CameraGuard"]
 
@@ -44,7 +49,7 @@ class CameraGuard:
         self.store = store
         self.bound_px = bound_px
         # camera -> (calibration id, reference image), decoded once per reference
-        self._refs: dict[str, tuple[str, np.ndarray]] = {}
+        self._refs: dict[str, tuple[str, BackgroundReference]] = {}
 
     def remember(self, calibration_id: str, images: Mapping[str, Image]) -> list[str]:
         """Store each camera's background reference for a new calibration (the robot at
@@ -57,11 +62,13 @@ class CameraGuard:
                 continue
             h, w = image.shape[:2]
             self.store.save_camera_reference(calibration_id, camera, w, h, png.tobytes())
-            self._refs[camera] = (calibration_id, ref)
+            self._refs[camera] = (calibration_id, BackgroundReference.of(ref))
             out.append(camera)
         return out
 
-    def _reference(self, camera: str, width: int, height: int) -> tuple[str, np.ndarray] | None:
+    def _reference(
+        self, camera: str, width: int, height: int
+    ) -> tuple[str, BackgroundReference] | None:
         stored = self.store.camera_reference(camera)
         if stored is None or (stored[1], stored[2]) != (width, height):
             return None  # never calibrated with it, or not at this resolution
@@ -69,11 +76,13 @@ class CameraGuard:
         cached = self._refs.get(camera)
         if cached is not None and cached[0] == cal_id:
             return cached
-        ref = cv2.imdecode(np.frombuffer(stored[3], np.uint8), cv2.IMREAD_GRAYSCALE)
-        if ref is None:
+        decoded = cv2.imdecode(np.frombuffer(stored[3], np.uint8), cv2.IMREAD_GRAYSCALE)
+        if decoded is None:
             return None
-        self._refs[camera] = (cal_id, ref)
-        return cal_id, ref
+        ref = np.asarray(decoded, dtype=np.uint8)
+        found = (cal_id, BackgroundReference.of(ref))
+        self._refs[camera] = found
+        return found
 
     def compare(self, images: Mapping[str, Image]) -> dict[str, tuple[str, CameraShift]]:
         """Each camera's shift against its newest reference: camera -> (that reference's

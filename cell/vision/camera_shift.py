@@ -19,9 +19,10 @@ still camera within 0.01 px and a 5 px bump within 0.25 px (README, "Camera move
 It measures a translation of the image: a pan or tilt bump (the usual knock), f·θ px for
 θ rad. A roll about the optical axis or a change of zoom shifts the image by different
 amounts across it; the matches then agree less, and too few in agreement
-(:data:`MIN_AGREEING`) is reported as a moved camera too, as is a background with too
-few corners to tell (a covered lens, a blank wall): better a refusal than a silent
-misplacement.
+(:data:`MIN_AGREEING`) is reported as a moved camera too: better a refusal than a silent
+misplacement. A frame with too few features to compare at all (:data:`MIN_FEATURES`: a
+covered lens, darkness) is not called moved: the camera cannot be vouched for, and the
+marker tracker meets that case (``MARKER_NOT_VISIBLE``) without invalidating anything.
 
 Pure: numpy and OpenCV, no I/O.
 """
@@ -41,7 +42,9 @@ from cell.core.types import FloatArray, Image
 __all__ = [
     "AGREE_PX",
     "MIN_AGREEING",
+    "MIN_FEATURES",
     "REFERENCE_WIDTH",
+    "BackgroundReference",
     "CameraShift",
     "measure_shift",
     "reference_image",
@@ -53,6 +56,9 @@ REFERENCE_WIDTH: Final = 640
 AGREE_PX: Final = 1.5
 #: Fewer matches in agreement than this: the background cannot vouch for the camera.
 MIN_AGREEING: Final = 12
+#: A frame with fewer features than this shows too little to compare (a covered lens,
+#: darkness): it is not called moved; the tracker meets it (MARKER_NOT_VISIBLE).
+MIN_FEATURES: Final = 2 * MIN_AGREEING
 _FEATURES: Final = 1000
 
 Gray = NDArray[np.uint8]
@@ -67,12 +73,20 @@ class CameraShift:
             camera's full-resolution px (+x right, +y down); NaN when not found.
         matches: features matched both ways between the two images.
         agreeing: the matches that agree on the shift.
+        features: the features found in the current image.
     """
 
     dx_px: float
     dy_px: float
     matches: int
     agreeing: int
+    features: int
+
+    @property
+    def blind(self) -> bool:
+        """Whether the current image shows too little to compare (fewer than
+        :data:`MIN_FEATURES` features: a covered lens, darkness)."""
+        return self.features < MIN_FEATURES
 
     @property
     def found(self) -> bool:
@@ -85,12 +99,16 @@ class CameraShift:
         return math.hypot(self.dx_px, self.dy_px) if self.found else math.inf
 
     def moved(self, bound_px: float) -> bool:
-        """Whether the camera counts as moved: shifted beyond ``bound_px`` (px), or no
-        longer recognisable against its reference."""
+        """Whether the camera counts as moved: shifted beyond ``bound_px`` (px), or its
+        view, rich enough to compare, no longer recognisable against its reference."""
+        if self.blind:
+            return False
         return not self.found or self.shift_px > bound_px
 
     def describe(self) -> str:
         """The shift in words, for an operator."""
+        if self.blind:
+            return f"its image shows too little to compare ({self.features} features)"
         if not self.found:
             return (
                 f"its background no longer matches the calibration's reference "
@@ -111,40 +129,72 @@ def reference_image(image: Image) -> Gray:
     return np.asarray(cv2.resize(gray, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
 
 
-def measure_shift(reference: Gray, image: Image) -> CameraShift:
+@dataclass(frozen=True)
+class BackgroundReference:
+    """A reference image (:func:`reference_image`) and its ORB features, found once.
+
+    Attributes:
+        image: the gray reference, at most :data:`REFERENCE_WIDTH` px wide.
+        points: the features' positions (N×2, reference px).
+        descriptors: their ORB descriptors (N×32 uint8), None when none were found.
+    """
+
+    image: Gray
+    points: FloatArray
+    descriptors: NDArray[np.uint8] | None
+
+    @classmethod
+    def of(cls, reference: Gray) -> BackgroundReference:
+        """The features of ``reference`` (a :func:`reference_image`)."""
+        points, descriptors = _features(reference)
+        return cls(reference, points, descriptors)
+
+
+def _features(gray: Gray) -> tuple[FloatArray, NDArray[np.uint8] | None]:
+    keys, found = cv2.ORB.create(_FEATURES).detectAndCompute(gray, None)
+    points = np.array([k.pt for k in keys], dtype=np.float64).reshape(-1, 2)
+    return points, None if found is None else np.asarray(found, dtype=np.uint8)
+
+
+def measure_shift(reference: Gray | BackgroundReference, image: Image) -> CameraShift:
     """The shift of ``image`` (the camera's current full-resolution frame) against its
-    ``reference`` (:func:`reference_image` of a frame at calibration), in full-resolution
-    px. The two must be of the same camera: the reference's width sets the scale."""
+    ``reference`` (:func:`reference_image` of a frame at calibration, or its
+    :class:`BackgroundReference`), in full-resolution px. The two must be of the same
+    camera: the reference's width sets the scale."""
+    ref = (
+        reference
+        if isinstance(reference, BackgroundReference)
+        else BackgroundReference.of(reference)
+    )
     current = reference_image(image)
     scale = image.shape[1] / current.shape[1]  # full-resolution px per reference px
-    if current.shape != reference.shape:
-        return CameraShift(math.nan, math.nan, 0, 0)  # another resolution: not comparable
-    orb = cv2.ORB.create(_FEATURES)
-    ka, da = orb.detectAndCompute(reference, None)
-    kb, db = orb.detectAndCompute(current, None)
-    if da is None or db is None:
-        return CameraShift(math.nan, math.nan, 0, 0)
-    pairs = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(da, db)
+    if current.shape != ref.image.shape:
+        return CameraShift(math.nan, math.nan, 0, 0, 0)  # another resolution: not comparable
+    points, descriptors = _features(current)
+    n = len(points)
+    if ref.descriptors is None or descriptors is None:
+        return CameraShift(math.nan, math.nan, 0, 0, n)
+    pairs = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(ref.descriptors, descriptors)
     if not pairs:
-        return CameraShift(math.nan, math.nan, 0, 0)
-    d: FloatArray = np.array(
-        [np.subtract(kb[m.trainIdx].pt, ka[m.queryIdx].pt) for m in pairs], dtype=np.float64
-    )
+        return CameraShift(math.nan, math.nan, 0, 0, n)
+    ia = np.array([m.queryIdx for m in pairs])
+    ib = np.array([m.trainIdx for m in pairs])
+    d: FloatArray = points[ib] - ref.points[ia]
     agree, shift = _consensus(d)
     if agree < MIN_AGREEING:
-        return CameraShift(math.nan, math.nan, len(pairs), agree)
-    return CameraShift(float(shift[0] * scale), float(shift[1] * scale), len(pairs), agree)
+        return CameraShift(math.nan, math.nan, len(pairs), agree, n)
+    return CameraShift(float(shift[0] * scale), float(shift[1] * scale), len(pairs), agree, n)
 
 
 def _consensus(d: FloatArray) -> tuple[int, FloatArray]:
     """The displacement most of ``d`` (N×2, px) agree on within :data:`AGREE_PX`: how many
     agree, and their mean. Every displacement is tried as the centre (N is a few hundred)."""
-    dist = np.linalg.norm(d[:, None, :] - d[None, :, :], axis=2)
-    close = dist <= AGREE_PX
+    diff = d[:, None, :] - d[None, :, :]
+    close = np.einsum("ijk,ijk->ij", diff, diff) <= AGREE_PX**2
     best = int(np.argmax(close.sum(axis=1)))
     members = close[best]
     # re-centre on the group's mean once, so the group is the one around the consensus
-    centre = d[members].mean(axis=0)
-    members = np.linalg.norm(d - centre, axis=1) <= AGREE_PX
+    off = d - d[members].mean(axis=0)
+    members = np.einsum("ij,ij->i", off, off) <= AGREE_PX**2
     mean: FloatArray = d[members].mean(axis=0)
     return int(members.sum()), mean

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cell.vision.camera_shift import CameraShift, measure_shift, reference_image
+from cell.vision.camera_shift import BackgroundReference, measure_shift, reference_image
 
 
 def scene(seed: int, w: int = 640, h: int = 480) -> np.ndarray:
@@ -52,12 +52,13 @@ def with_arm(img: np.ndarray, x: int, y: int) -> np.ndarray:
 
 BASE = scene(7)
 REF = reference_image(BASE)
+REF_FEATURES = BackgroundReference.of(REF)  # the same reference, its features found once
 
 
 @settings(max_examples=40)
 @given(st.floats(-8.0, 8.0), st.floats(-8.0, 8.0), st.integers(0, 10_000))
 def test_a_shift_is_measured_within_a_third_of_a_pixel(dx: float, dy: float, seed: int) -> None:
-    got = measure_shift(REF, noisy(shifted(BASE, dx, dy), seed))
+    got = measure_shift(REF_FEATURES, noisy(shifted(BASE, dx, dy), seed))
     assert got.found
     assert got.dx_px == pytest.approx(dx, abs=0.35)
     assert got.dy_px == pytest.approx(dy, abs=0.35)
@@ -83,10 +84,14 @@ def test_a_bump_is_found_with_the_arm_elsewhere(r: float, angle: float, x: int) 
     assert got.dx_px == pytest.approx(dx, abs=0.35) and got.dy_px == pytest.approx(dy, abs=0.35)
 
 
-def test_a_blank_view_counts_as_moved() -> None:
-    got = measure_shift(REF, np.full_like(BASE, 90))
-    assert not got.found and got.moved(100.0) and math.isinf(got.shift_px)
-    assert "no longer matches" in got.describe()
+def test_another_view_counts_as_moved_a_blank_one_does_not() -> None:
+    elsewhere = measure_shift(REF, scene(8))  # knocked round to another view entirely
+    assert not elsewhere.blind and not elsewhere.found
+    assert elsewhere.moved(100.0) and math.isinf(elsewhere.shift_px)
+    assert "no longer matches" in elsewhere.describe()
+    covered = measure_shift(REF, np.zeros_like(BASE))  # a covered lens: nothing to compare
+    assert covered.blind and not covered.moved(2.0)
+    assert "too little to compare" in covered.describe()
 
 
 def test_a_wide_camera_is_downscaled_and_measured_in_its_own_pixels() -> None:
@@ -99,4 +104,4 @@ def test_a_wide_camera_is_downscaled_and_measured_in_its_own_pixels() -> None:
 
 def test_another_resolution_is_not_comparable() -> None:
     got = measure_shift(REF, BASE[:240, :320])
-    assert got == CameraShift(math.nan, math.nan, 0, 0) or not got.found
+    assert not got.found and got.matches == 0
