@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from typing import Any
 
 import cv2
 import numpy as np
@@ -33,7 +34,19 @@ from cell.vision.camera_shift import (
     reference_image,
 )
 
-__all__ = ["CameraGuard"]
+__all__ = ["CameraGuard", "recalibrates"]
+
+
+def recalibrates(kind: str, request: Mapping[str, Any]) -> bool:
+    """Whether a job of ``kind`` with ``request`` begins by calibrating (a ``calibrate``
+    job, or a ``steps`` job whose first step is one): the check before it is skipped, as
+    calibrating is what puts a moved camera right."""
+    if kind == "calibrate":
+        return True
+    steps = request.get("steps") if kind == "steps" else None
+    if not isinstance(steps, list) or not steps or not isinstance(steps[0], Mapping):
+        return False
+    return bool(steps[0].get("step") == "calibrate")
 
 
 class CameraGuard:

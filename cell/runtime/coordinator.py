@@ -78,7 +78,7 @@ from cell.runtime.calibration import (
     calibration_info,
     teach_frame_count,
 )
-from cell.runtime.camera_guard import CameraGuard
+from cell.runtime.camera_guard import CameraGuard, recalibrates
 from cell.runtime.clock import Clock, DedicatedWallClock, VirtualClock, WallClock
 from cell.runtime.dice_view import DiceView
 from cell.runtime.events import CellEvent, EventBus
@@ -583,7 +583,7 @@ class CellRuntime:
         body: Callable[[_ActiveJob], Awaitable[Any]],
     ) -> JobRecord:
         self._check_can_move()
-        if kind != "calibrate":  # calibrating is how a moved camera is put right
+        if not recalibrates(kind, request):  # calibrating is how a moved camera is put right
             self.check_cameras()
         record = self.store.create_job(kind, request)
         holder: dict[str, _ActiveJob] = {}

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from cell.core.errors import CameraMoved, NotCalibrated
-from cell.runtime.camera_guard import CameraGuard
+from cell.runtime.camera_guard import CameraGuard, recalibrates
 from cell.runtime.store import Store, TargetRecord
 from tests.cell.vision.test_camera_shift import scene, shifted
 
@@ -89,3 +89,12 @@ def test_the_tables_are_made_once_and_a_store_reopens(tmp_path: Path) -> None:
     t = store.mark_camera_moved("left", "c1", None, None)
     assert store.camera_moves() == {"left": ("c1", None, None, t)}
     store.close()
+
+
+def test_only_a_job_that_begins_by_calibrating_skips_the_check() -> None:
+    assert recalibrates("calibrate", {})
+    assert recalibrates("steps", {"steps": [{"step": "calibrate"}, {"step": "teach"}]})
+    assert not recalibrates("steps", {"steps": [{"step": "move"}, {"step": "calibrate"}]})
+    assert not recalibrates("steps", {"steps": []})
+    assert not recalibrates("move", {"target": "a"})
+    assert not recalibrates("dice_tower", {"steps": [{"step": "calibrate"}]})
