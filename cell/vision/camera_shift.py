@@ -14,7 +14,7 @@ changed regions masked. Features do better: ORB corners matched both ways, each 
 displacement, and the shift is the displacement that most matches agree on (within
 :data:`AGREE_PX`), averaged over those. The arm's and the dice's matches disagree and drop
 out, whatever pose the arm is in; no mask is needed. On the same scenes this reads a
-still camera within 0.01 px and a 5 px bump within 0.25 px (README, "Camera moved").
+still camera within 0.03 px and a 5 px bump within 0.25 px (README, "A camera moved").
 
 It measures a translation of the image: a pan or tilt bump (the usual knock), f·θ px for
 θ rad. A roll about the optical axis or a change of zoom shifts the image by different
