@@ -64,6 +64,7 @@ from pydantic import BaseModel
 from cell.core import control, jacobian
 from cell.core.errors import (
     GraspFailed,
+    KeepOut,
     LimitViolation,
     ObjectNotFound,
     TargetUnknown,
@@ -162,10 +163,12 @@ class TaughtGrasp:
 
         Raises:
             TargetUnknown: no such target, or it was not taught at a die.
+            CameraMoved: it was taught before one of its cameras moved.
         """
         rec = rt.store.get_target(name)
         if rec is None:
             raise TargetUnknown(f"there is no taught target named {name!r}", name=name)
+        rt.camera_guard.require_target(rec)  # CAMERA_MOVED: taught before a camera moved
         if rec.object is None or rec.object.get("kind") != "dice":
             raise TargetUnknown(
                 f"target {name!r} was not taught at a die: teach it with "
@@ -653,6 +656,8 @@ class Primitives:
             )
         try:
             check_joint_target(rt.limits, q + dq, what=what)
+        except KeepOut:
+            raise  # reachable, but forbidden: the operator's zone, not the arm's reach
         except LimitViolation as exc:
             raise TargetUnreachable(
                 f"{what} is out of reach: {exc.message}",

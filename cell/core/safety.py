@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cell.core.errors import LimitViolation
+from cell.core.keepout import KeepOutBox, check_keep_out, check_keep_out_path
 from cell.core.types import FloatArray
 
 JOINT_NAMES = ("J1", "J2", "J3", "J4", "J5", "J6")
@@ -27,6 +28,8 @@ class SafetyLimits:
         margin: kept clear of those limits (rad); commands inside the margin are refused.
         max_speed: per-joint speed limit (rad/s).
         max_accel: per-joint acceleration limit (rad/s²).
+        keep_out: joint-space boxes no command may enter (``safety.keep_out``), nor a
+            point-to-point move cross (:mod:`cell.core.keepout`).
     """
 
     lower: FloatArray
@@ -34,6 +37,22 @@ class SafetyLimits:
     margin: float
     max_speed: FloatArray
     max_accel: FloatArray
+    keep_out: tuple[KeepOutBox, ...] = ()
+    # the boxes' bounds stacked (B×6), for the per-tick test of all boxes in one pass
+    _ko_lower: FloatArray = field(init=False, repr=False, compare=False)
+    _ko_upper: FloatArray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        stack = [b.lower for b in self.keep_out], [b.upper for b in self.keep_out]
+        lo, hi = (np.array(x, dtype=np.float64).reshape(-1, 6) for x in stack)
+        object.__setattr__(self, "_ko_lower", lo)
+        object.__setattr__(self, "_ko_upper", hi)
+
+    def near_keep_out(self, q0: FloatArray, q1: FloatArray) -> bool:
+        """Whether the joint-space box spanned by ``q0`` and ``q1`` (rad) overlaps any
+        keep-out box: False clears the segment between them of every box at once."""
+        lo, hi = np.minimum(q0, q1), np.maximum(q0, q1)
+        return bool(((hi >= self._ko_lower) & (lo <= self._ko_upper)).all(axis=1).any())
 
     @property
     def safe_lower(self) -> FloatArray:
@@ -47,12 +66,21 @@ class SafetyLimits:
 
 
 def check_joint_target(limits: SafetyLimits, q: FloatArray, what: str = "the target") -> None:
-    """Refuse, before any motion, a joint target outside the limits less the margin.
+    """Refuse, before any motion, a joint target outside the limits less the margin, or
+    inside a keep-out box.
 
     Raises:
         LimitViolation: naming the first offending joint, its value and its range in degrees.
+        KeepOut: (a ``LimitViolation``) naming the keep-out box the target is in.
     """
     q = np.asarray(q, dtype=np.float64)
+    _check_limits(limits, q, what)
+    if limits.keep_out:
+        check_keep_out(limits.keep_out, q, what)
+
+
+def _check_limits(limits: SafetyLimits, q: FloatArray, what: str) -> None:
+    """The joint limits less the margin (rad); raises ``LimitViolation``."""
     if q.shape != (6,) or not np.isfinite(q).all():
         raise LimitViolation(f"{what} must be 6 finite joint values", joints=q.tolist())
     lo, hi = limits.safe_lower, limits.safe_upper
@@ -100,6 +128,8 @@ def limit_command(
     Raises:
         LimitViolation: when the limited set-point would leave the joint limits less the
             margin; the caller holds the robot and raises a fault.
+        KeepOut: when the step from ``q_now`` to the limited set-point ends in, or
+            crosses, a keep-out box.
     """
     v = (np.asarray(q_cmd, dtype=np.float64) - q_now) / h
     dv_max = limits.max_accel * h
@@ -109,7 +139,12 @@ def limit_command(
     v_lim = np.minimum(np.maximum(v_lim, -limits.max_speed), limits.max_speed)
     limited = bool((np.abs(v_lim - v) > 1e-12).any())
     q = q_now + v_lim * h
-    check_joint_target(limits, q, what="the controller's next set-point")
+    what = "the controller's next set-point"
+    _check_limits(limits, q, what)
+    if limits.keep_out and limits.near_keep_out(q_now, q):
+        # the step itself, not only where it ends: a thin box between two ticks counts;
+        # box by box only when the step's bounding box overlaps one (rarely: one pass)
+        check_keep_out_path(limits.keep_out, q_now, q, what)
     return CommandCheck(q=q, velocity=v_lim, limited=limited)
 
 

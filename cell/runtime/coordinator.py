@@ -61,6 +61,7 @@ from cell.core.errors import (
     TargetUnknown,
 )
 from cell.core.jsonable import jsonable
+from cell.core.keepout import check_keep_out_path
 from cell.core.safety import (
     HaltLatch,
     SafetyLimits,
@@ -87,6 +88,7 @@ from cell.runtime.calibration import (
     calibration_info,
     teach_frame_count,
 )
+from cell.runtime.camera_guard import CameraGuard, recalibrates
 from cell.runtime.clock import Clock, DedicatedWallClock, VirtualClock, WallClock
 from cell.runtime.dice_view import DiceView
 from cell.runtime.events import CellEvent, EventBus
@@ -290,6 +292,7 @@ class CellRuntime:
             margin=math.radians(config.safety.joint_margin_deg),
             max_speed=np.asarray(robot.max_joint_speed, dtype=float),
             max_accel=np.full(6, math.radians(config.safety.max_accel_deg_s2)),
+            keep_out=config.safety.keep_out_boxes(),
         )
         # The one motion loop: every motion (servo, jog, test movement) runs through it.
         self.motion = MotionLoop(self._motion_context(clock))
@@ -297,6 +300,8 @@ class CellRuntime:
         self.controller_status: ControllerStatus = UNKNOWN_CONTROLLER
         self._stop_error: CellError | None = None  # why the running job was stopped, if not /stop
         self._watcher: asyncio.Task[None] | None = None
+        self.camera_guard = CameraGuard(store, config.calibration.camera_moved_px)
+        self._camera_check: asyncio.Task[None] | None = None  # wall time, at start
         self._started = False
         self._tuned = False  # tune_interpreter() was called (wall time)
         self._loop_thread: LoopThread | None = None
@@ -384,6 +389,11 @@ class CellRuntime:
                 self.events.publish(
                     "info", message=f"camera capture and tracker threads: {self.camera_priority}"
                 )
+        if self.robot.capabilities.motion:  # a replay never moves: nothing to misplace
+            if self.clock.virtual:
+                await self._check_cameras_at_start()  # every camera has its first frame
+            else:
+                self._camera_check = asyncio.create_task(self._check_cameras_at_start())
         if not self.clock.virtual:
             tune_interpreter(_GIL_SWITCH_S)
             self._tuned = True
@@ -402,6 +412,8 @@ class CellRuntime:
             with contextlib.suppress(BaseException):
                 await self._watcher
             self._watcher = None
+        if self._camera_check is not None:
+            self._camera_check.cancel()
         if self._job is not None and not self._job.task.done():
             self._job.task.cancel()
             with contextlib.suppress(BaseException):
@@ -700,6 +712,8 @@ class CellRuntime:
         body: Callable[[_ActiveJob], Awaitable[Any]],
     ) -> JobRecord:
         self._check_can_move()
+        if not recalibrates(kind, request):  # calibrating is how a moved camera is put right
+            self.check_cameras()
         # The record is inserted on the store's writer thread; the job holds the cell (BUSY
         # to others) from now on, and moves only once the insert committed. The API's 202
         # waits for that commit too (job_recorded).
@@ -891,6 +905,8 @@ class CellRuntime:
             views=self._latest_views,
         )
         self.telemetry.calibration(estimate.diagnostics)
+        # the robot is back at the start pose: the background the cameras are checked against
+        self.camera_guard.remember(result.calibration_id, self._latest_images())
         await self.look_for_dice()
         self.events.publish("info", message="calibrated", calibration_id=result.calibration_id)
         for w in result.warnings:
@@ -903,7 +919,38 @@ class CellRuntime:
         return calibration_info(self.store)
 
     def active_calibration(self) -> ActiveCalibration:
+        """The calibration in force, typed and checked against the cameras.
+
+        Raises ``NotCalibrated``, or ``CAMERA_MOVED`` when one of its cameras moved since."""
+        self.camera_guard.require_calibration()  # CAMERA_MOVED: its camera moved since
         return active_calibration(self.store, list(self.cameras))
+
+    # --- a moved camera (camera_guard.py) ---------------------------------------------------
+
+    def _latest_images(self) -> dict[str, Image]:
+        return {name: image for name, (image, _) in self._latest_views().items()}
+
+    def check_cameras(self) -> None:
+        """Compare each camera's newest frame with its calibration's background reference.
+
+        Raises:
+            CameraMoved: a camera was found moved now (a fault: the cell enters ``fault``),
+                or one was before and the active calibration has not been redone since.
+        """
+        moved = self.camera_guard.check(self._latest_images())
+        for err in moved:
+            self._fault(err)
+        if moved:
+            raise moved[0]
+        self.camera_guard.require_calibration()
+
+    async def _check_cameras_at_start(self) -> None:
+        for _ in range(100):  # wall time: the first frames come in after start() returned
+            if all(stage.last is not None for stage in self.stages.values()):
+                break
+            await asyncio.sleep(0.05)
+        with contextlib.suppress(CellError):  # a fault entry and an event; start goes on
+            self.check_cameras()
 
     # --- jog and teach ----------------------------------------------------------------------
 
@@ -1267,6 +1314,7 @@ class CellRuntime:
                 name=name,
                 object=rec.object["kind"],
             )
+        self.camera_guard.require_target(rec)
         return taught_goal(rec, cal)
 
     def _affine_vector(
@@ -1476,6 +1524,9 @@ class CellRuntime:
         """A point-to-point joint move (rad) through the motion loop, at the configured
         joint speed; returns once the arm rests at ``q``."""
         check_joint_target(self.limits, q, what="the joint target")
+        q_now = (await self.robot.state()).q
+        # every point-to-point move (jog, calibration, alignment): refused before it starts
+        check_keep_out_path(self.limits.keep_out, q_now, q, "the point-to-point move")
         ctl = JointTrajectoryController(self.robot, q, self.limits, speed=self._joint_speed())
         try:
             await self.run_motion(ctl)

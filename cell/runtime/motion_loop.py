@@ -37,6 +37,8 @@ from cell.core.errors import (
     EmergencyStop,
     FollowingError,
     Halted,
+    KeepOut,
+    KeepOutEntered,
     MotorsOff,
     MoveFault,
     MoveTimeout,
@@ -355,7 +357,11 @@ class MotionLoop:
             sp = controller.update(tick, self.q_cmd)
             t_cmd: float | None = None
             if sp.q is not None:
-                cmd = limit_command(ctx.limits, self.q_cmd, sp.q, v_prev, h)
+                try:
+                    cmd = limit_command(ctx.limits, self.q_cmd, sp.q, v_prev, h)
+                except KeepOut as exc:
+                    # mid-motion: a fault of the cell (it halts), not a refused request
+                    raise KeepOutEntered(f"{exc.message}; the robot holds", **exc.details) from exc
                 if ctx.halt.is_set:  # a /stop since the tick's check: send nothing
                     raise Halted(f"halted: {ctx.halt.reason}")
                 w2 = time.perf_counter()

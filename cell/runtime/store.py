@@ -33,7 +33,7 @@ from typing import Any, ParamSpec, TypeVar
 
 from cell.core.errors import StoreUnavailable
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 #: How long a write waits for another program's lock on the database (s), by default: a
 #: locked store answers 503 within a second, and starts nothing.
@@ -113,10 +113,33 @@ CREATE TABLE IF NOT EXISTS audit (
 
 #: The migration chain: (the version a step reaches, its DDL), in order. A store at version
 #: v runs every step above v; add a step here (never edit one) to change the schema.
-MIGRATIONS: tuple[tuple[int, str], ...] = ((1, _V1), (2, _V2))
+_CAMERA_SCHEMA = """
+CREATE TABLE IF NOT EXISTS camera_reference (
+    calibration_id TEXT NOT NULL,
+    camera         TEXT NOT NULL,
+    width          INTEGER NOT NULL,  -- the camera's full resolution (px)
+    height         INTEGER NOT NULL,
+    image          BLOB NOT NULL,     -- PNG, gray, at most 640 px wide
+    created_at     REAL NOT NULL,
+    PRIMARY KEY (calibration_id, camera)
+);
+CREATE TABLE IF NOT EXISTS camera_moved (
+    camera         TEXT PRIMARY KEY,
+    calibration_id TEXT NOT NULL,     -- the calibration it invalidated
+    dx_px          REAL,              -- NULL: the background no longer matched at all
+    dy_px          REAL,
+    detected_at    REAL NOT NULL      -- Unix time (s); older targets of it are invalid
+);
+"""
+
+MIGRATIONS: tuple[tuple[int, str], ...] = ((1, _V1), (2, _V2), (3, _CAMERA_SCHEMA))
 assert MIGRATIONS[-1][0] == SCHEMA_VERSION
 
 JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")
+
+# The cameras' background references (grayscale PNG) taken at calibration, and the cameras
+# found moved since (cell.runtime.camera_guard). Tables of their own, created idempotently:
+# a store of any schema version gains them on open, and nothing else reads them.
 
 
 @dataclass(frozen=True)
@@ -601,6 +624,54 @@ class Store:
             "SELECT * FROM jobs ORDER BY created_at DESC, rowid DESC LIMIT ?", (limit,)
         )
         return [_job(r) for r in rows]
+
+    # --- camera references and moves (cell.runtime.camera_guard) -------------------------
+
+    def save_camera_reference(
+        self, calibration_id: str, camera: str, width: int, height: int, png: bytes
+    ) -> None:
+        """Store a camera's background reference (PNG bytes) for a calibration."""
+        with self._tx() as db:
+            db.execute(
+                "INSERT OR REPLACE INTO camera_reference"
+                " (calibration_id, camera, width, height, image, created_at)"
+                " VALUES (?, ?, ?, ?, ?, ?)",
+                (calibration_id, camera, int(width), int(height), png, time.time()),
+            )
+
+    def camera_reference(self, camera: str) -> tuple[str, int, int, bytes] | None:
+        """The newest background reference of a camera: (calibration id, width, height,
+        PNG bytes), or None."""
+        rows = self._query(
+            "SELECT * FROM camera_reference WHERE camera = ? ORDER BY created_at DESC LIMIT 1",
+            (camera,),
+        )
+        if not rows:
+            return None
+        r = rows[0]
+        return r["calibration_id"], r["width"], r["height"], bytes(r["image"])
+
+    def mark_camera_moved(
+        self, camera: str, calibration_id: str, dx_px: float | None, dy_px: float | None
+    ) -> float:
+        """Record that ``camera`` moved (by (dx, dy) px, None: unknown); returns the time
+        (Unix, s) it was recorded at."""
+        t = time.time()
+        with self._tx() as db:
+            db.execute(
+                "INSERT OR REPLACE INTO camera_moved"
+                " (camera, calibration_id, dx_px, dy_px, detected_at) VALUES (?, ?, ?, ?, ?)",
+                (camera, calibration_id, dx_px, dy_px, t),
+            )
+        return t
+
+    def camera_moves(self) -> dict[str, tuple[str, float | None, float | None, float]]:
+        """Every camera recorded moved: camera -> (calibration id, dx, dy, detected at)."""
+        rows = self._query("SELECT * FROM camera_moved")
+        return {
+            r["camera"]: (r["calibration_id"], r["dx_px"], r["dy_px"], r["detected_at"])
+            for r in rows
+        }
 
     def fail_interrupted_jobs(self) -> list[str]:
         """Mark jobs left queued or running by a crash as failed; returns their ids.
