@@ -236,6 +236,8 @@ class ManualMode(CellError):
     ``safety.manual_jobs`` allows them."""
 
     code = "MANUAL_MODE"
+
+
 class KeepOutEntered(MoveFault):
     """A servo tick's set-point would enter a keep-out box; the robot holds short of it."""
 

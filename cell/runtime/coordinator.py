@@ -294,10 +294,10 @@ class CellRuntime:
             max_accel=np.full(6, math.radians(config.safety.max_accel_deg_s2)),
             keep_out=config.safety.keep_out_boxes(),
         )
-        # The one motion loop: every motion (servo, jog, test movement) runs through it.
-        self.motion = MotionLoop(self._motion_context(clock))
         # what the robot controller last said of itself: its mode and its faults
         self.controller_status: ControllerStatus = UNKNOWN_CONTROLLER
+        # The one motion loop: every motion (servo, jog, test movement) runs through it.
+        self.motion = MotionLoop(self._motion_context(clock))
         self._stop_error: CellError | None = None  # why the running job was stopped, if not /stop
         self._watcher: asyncio.Task[None] | None = None
         self.camera_guard = CameraGuard(store, config.calibration.camera_moved_px)

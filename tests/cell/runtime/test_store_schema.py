@@ -86,13 +86,13 @@ def _version(path: Path) -> tuple[str, int]:
         return meta, con.execute("PRAGMA user_version").fetchone()[0]
 
 
-def test_a_v1_store_migrates_to_v2_with_its_calibrations_and_targets(tmp_path: Path) -> None:
+def test_a_v1_store_migrates_to_the_current_version_with_its_calibrations_and_targets(tmp_path: Path) -> None:
     path = tmp_path / "v1.db"
     _v1_file(path)
     assert _version(path) == ("1", 0)
     store = Store(path)
     try:
-        assert SCHEMA_VERSION == 2 and _version(path) == ("2", 2)
+        assert _version(path) == (str(SCHEMA_VERSION), SCHEMA_VERSION)
         cal = store.active_calibration()
         assert cal is not None and cal.id == "cal1" and cal.estimate == ESTIMATE
         assert cal.cameras == ["left", "right"] and cal.joints == [0.1] * 6
@@ -112,7 +112,7 @@ def test_a_v1_store_migrates_to_v2_with_its_calibrations_and_targets(tmp_path: P
     # Opening again migrates nothing more and keeps what v2 stored.
     again = Store(path)
     try:
-        assert _version(path) == ("2", 2)
+        assert _version(path) == (str(SCHEMA_VERSION), SCHEMA_VERSION)
         assert again.cell_state().holding is True
         assert [t.name for t in again.list_targets()] == ["at_die", "pose"]
     finally:
@@ -121,7 +121,7 @@ def test_a_v1_store_migrates_to_v2_with_its_calibrations_and_targets(tmp_path: P
 
 def test_a_fresh_store_is_built_by_the_same_chain(tmp_path: Path) -> None:
     Store(tmp_path / "new.db").close()
-    assert _version(tmp_path / "new.db") == ("2", 2)
+    assert _version(tmp_path / "new.db") == (str(SCHEMA_VERSION), SCHEMA_VERSION)
     with sqlite3.connect(tmp_path / "new.db") as con:
         tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
     assert {"calibrations", "targets", "jobs", "cell_state", "idempotency", "audit"} <= tables
@@ -137,7 +137,7 @@ def test_a_store_from_a_newer_cell_refuses_to_open_and_is_left_alone(tmp_path: P
     assert "has schema version 7, written by a newer cell" in err.value.message
     assert f"knows versions up to {SCHEMA_VERSION}" in err.value.message
     assert err.value.details["schema_version"] == 7
-    assert _version(path) == ("7", 2)  # not touched
+    assert _version(path) == ("7", SCHEMA_VERSION)  # not touched
 
 
 @pytest.mark.serial  # a lock held against the busy timeout, on the wall clock
@@ -155,7 +155,7 @@ def test_a_failed_migration_leaves_the_v1_store_as_it_was(tmp_path: Path) -> Non
     assert _version(path) == ("1", 0)
     store = Store(path)  # and it migrates once the lock is gone
     try:
-        assert _version(path) == ("2", 2) and store.active_calibration_id() == "cal1"
+        assert _version(path) == (str(SCHEMA_VERSION), SCHEMA_VERSION) and store.active_calibration_id() == "cal1"
     finally:
         store.close()
 
