@@ -86,7 +86,9 @@ def _version(path: Path) -> tuple[str, int]:
         return meta, con.execute("PRAGMA user_version").fetchone()[0]
 
 
-def test_a_v1_store_migrates_to_the_current_version_with_its_calibrations_and_targets(tmp_path: Path) -> None:
+def test_a_v1_store_migrates_to_the_current_version_with_its_calibrations_and_targets(
+    tmp_path: Path,
+) -> None:
     path = tmp_path / "v1.db"
     _v1_file(path)
     assert _version(path) == ("1", 0)
@@ -155,7 +157,10 @@ def test_a_failed_migration_leaves_the_v1_store_as_it_was(tmp_path: Path) -> Non
     assert _version(path) == ("1", 0)
     store = Store(path)  # and it migrates once the lock is gone
     try:
-        assert _version(path) == (str(SCHEMA_VERSION), SCHEMA_VERSION) and store.active_calibration_id() == "cal1"
+        assert (
+            _version(path) == (str(SCHEMA_VERSION), SCHEMA_VERSION)
+            and store.active_calibration_id() == "cal1"
+        )
     finally:
         store.close()
 
