@@ -371,7 +371,7 @@ def test_an_estop_mid_move_fails_the_job_enters_estop_and_resets_only_once_relea
             await rt.reset()  # released, but the drives are still off
         pendant.motors(True)
         await rt.reset()
-        assert rt.state is State.IDLE
+        assert rt.machine.state.value == "idle"  # (mypy narrowed rt.state above)
         assert np.allclose((await rt.robot.state()).q, q0)
 
     run(scenario, small_db, SMALL_CAMERAS)
