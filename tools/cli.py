@@ -119,6 +119,17 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return bench.run(args.name, quick=quick, json_path=args.json)
 
 
+def _cmd_scenes_generate(args: argparse.Namespace) -> int:
+    from tools.scenes import scene_yaml
+
+    text = scene_yaml(args.seed)
+    if args.out is None:
+        sys.stdout.write(text)
+    else:
+        Path(args.out).write_text(text, encoding="utf-8")
+    return 0
+
+
 def _cmd_sim_snapshot(args: argparse.Namespace) -> int:
     from cell.core.errors import ConfigError
     from tools.sim import snapshot
@@ -228,6 +239,13 @@ def build_parser() -> argparse.ArgumentParser:
     snap.add_argument("--out", required=True, help="directory for <camera>.png")
     snap.add_argument("--seed", type=int, default=0, help="random seed (camera noise)")
     snap.set_defaults(func=_cmd_sim_snapshot)
+
+    scenes = sub.add_parser("scenes", help="random cells inside issue 24's envelope")
+    scenes_sub = scenes.add_subparsers(dest="scenes_command", required=True, metavar="ACTION")
+    gen = scenes_sub.add_parser("generate", help="print (or write) the cell config of one seed")
+    gen.add_argument("--seed", type=int, required=True, help="the draw's seed")
+    gen.add_argument("--out", default=None, help="write the YAML here (default: stdout)")
+    gen.set_defaults(func=_cmd_scenes_generate)
     return parser
 
 
