@@ -181,7 +181,7 @@ def generate(seed: int) -> dict[str, Any]:
     azimuths = [centre - spread / 2, centre + spread / 2]
     cameras = [_camera(rng, f"c{i + 1}", az) for i, az in enumerate(azimuths)]
     objects = _objects(rng)
-    loop = int(round(_draw(rng, "loop_hz")))
+    loop = round(_draw(rng, "loop_hz"))
     return {
         "robot": {"driver": "sim"},
         "cameras": cameras,
