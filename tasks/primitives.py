@@ -72,7 +72,7 @@ from cell.core.errors import (
 from cell.core.safety import check_joint_target
 from cell.core.types import FloatArray
 from cell.runtime.coordinator import CellRuntime
-from cell.runtime.dice_view import Die
+from cell.runtime.dice_view import Die, DieView
 
 __all__ = [
     "GraspReport",
@@ -81,17 +81,21 @@ __all__ = [
     "Primitives",
     "TaughtGrasp",
     "apply_homography",
+    "camera_die_turn",
     "carried_point",
     "depth_ratios",
+    "die_turn",
     "face_yaw",
     "grasp_goal",
     "held_point",
     "marker_basis",
     "marker_scale",
+    "mean_quarter",
     "relative_yaw",
     "sight_homography",
     "tool_offset",
     "translated_point",
+    "wrap_quarter",
 ]
 
 ProgressFn = Callable[..., None]
@@ -259,7 +263,7 @@ def relative_yaw(corners0: FloatArray, corners: FloatArray) -> tuple[float, floa
     return best
 
 
-def face_yaw(corners: FloatArray) -> float:
+def face_yaw(corners: FloatArray, edge: FloatArray | None = None) -> float:
     """The yaw (rad, modulo 90°, in [−45°, 45°)) of a horizontal square seen by a camera
     without roll, from its image ``corners`` (4, 2) px: counter-clockwise from above,
     from the image's right towards the camera's line of sight.
@@ -269,23 +273,101 @@ def face_yaw(corners: FloatArray) -> float:
     corners lie at φ = ψ + 45° + k·90°. For each ψ (0.25° steps) r and r·σ are linear
     least squares; the best fit is kept. The horizontal positions, which the elevation
     does not foreshorten, carry the yaw: a 4 cm top face seen 15° from the horizontal is
-    13 px wide and 3 px tall, so a free 2×2 map of it (:func:`relative_yaw`) was 10° off."""
+    13 px wide and 3 px tall, so a free 2×2 map of it (:func:`relative_yaw`) was 10° off.
+
+    ``edge``: the image (2,) px of the die's vertical edge, where known. Off the image's
+    centre a pitched camera sees the vertical tilted (the verticals meet at a vanishing
+    point): 200 px to the side of a camera 15° down with f = 900 px, by 3.4°, which the
+    fit above reads as a yaw. The corners are first turned so that the edge points
+    straight down, into the frame of the die's own line of sight."""
     d = np.asarray(corners, dtype=float) - np.mean(corners, axis=0)
+    if edge is not None and float(np.hypot(edge[0], edge[1])) > 0.0:
+        tilt = math.atan2(float(edge[0]), float(edge[1]))  # the edge's turn from image down
+        c, s = math.cos(tilt), math.sin(tilt)
+        d = d @ np.array([[c, -s], [s, c]]).T
     psi = np.radians(np.arange(-45.0, 45.0, 0.25))[:, None]  # (n, 1)
     best, best_err = 0.0, math.inf
     for shift in range(4):  # the corners in either order, from any one: the 8 labellings
         for sense in (1, -1):
             k = (shift + sense * np.arange(4)) % 4
             phi = psi + math.pi / 4 + (math.pi / 2) * k  # (n, 4)
-            c, sn = np.cos(phi), -np.sin(phi)
-            r = (c @ d[:, 0]) / np.sum(c * c, axis=1)
+            cs, sn = np.cos(phi), -np.sin(phi)
+            r = (cs @ d[:, 0]) / np.sum(cs * cs, axis=1)
             rs = (sn @ d[:, 1]) / np.sum(sn * sn, axis=1)
-            err = np.sum((d[:, 0] - r[:, None] * c) ** 2 + (d[:, 1] - rs[:, None] * sn) ** 2, 1)
+            err = np.sum((d[:, 0] - r[:, None] * cs) ** 2 + (d[:, 1] - rs[:, None] * sn) ** 2, 1)
             err = np.where((r > 0) & (rs >= 0), err, np.inf)
             i = int(np.argmin(err))
             if float(err[i]) < best_err:
                 best, best_err = float(psi[i, 0]), float(err[i])
     return best
+
+
+def wrap_quarter(angle: float) -> float:
+    """``angle`` (rad) modulo 90°, in (−45°, 45°]: a die's yaw, which has a 90° symmetry."""
+    out = math.remainder(angle, math.pi / 2)
+    return math.pi / 4 if out <= -math.pi / 4 + 1e-12 else out
+
+
+def mean_quarter(angles: Sequence[float], weights: Sequence[float]) -> float:
+    """The weighted mean (rad, in (−45°, 45°]) of angles known modulo 90°: the argument of
+    Σ w·e^{4iθ}, over 4. A plain mean of values wrapped apart (−44° and +44°, one die seen
+    from two cameras) is 0°, 45° off; this one is ±45°."""
+    z = sum(
+        w * complex(math.cos(4.0 * a), math.sin(4.0 * a))
+        for a, w in zip(angles, weights, strict=True)
+    )
+    if abs(z) == 0.0:
+        return wrap_quarter(float(np.mean(angles)) if len(angles) else 0.0)
+    return wrap_quarter(math.atan2(z.imag, z.real) / 4.0)
+
+
+def camera_die_turn(
+    view: DieView,
+    corners0: FloatArray,
+    center0: FloatArray,
+    edge0: FloatArray | None,
+    optics: tuple[float, FloatArray] | None,
+) -> float:
+    """One camera's estimate (rad, not wrapped) of the flange turn that squares the tool to
+    the die in ``view`` as it was to the taught die (top-face ``corners0`` (4, 2), centre
+    ``center0`` (2,), vertical edge ``edge0`` (2,) or None, px): the image angle between
+    the two top faces, each read in its own line of sight's frame (:func:`face_yaw`),
+    plus the turn of the line of sight between them (:func:`sight_azimuth`) where
+    ``optics`` (focal length px, principal point (2,) px) is known and both edges are seen.
+
+    Not wrapped, so that the sight-line term is added before the 90° ambiguity is resolved
+    (:func:`mean_quarter`): a die seen at −44° from one camera and, 5° of sight-line later,
+    at +41° from another, is one yaw."""
+    # the image angle (negative for a counter-clockwise turn seen from above)
+    theta = -math.remainder(
+        face_yaw(view.corners, view.edge) - face_yaw(corners0, edge0), math.pi / 2
+    )
+    if optics is not None and view.edge is not None and edge0 is not None:
+        f, c = optics
+        a0 = sight_azimuth(center0, f, c, cos_elevation(corners0, edge0))
+        a1 = sight_azimuth(view.centroid, f, c, cos_elevation(view.corners, view.edge))
+        theta += a1 - a0
+    return theta
+
+
+def die_turn(
+    views: Sequence[DieView],
+    corners0: FloatArray,
+    center0: FloatArray,
+    edge0: FloatArray,
+    optics: Sequence[tuple[float, FloatArray] | None],
+) -> float:
+    """The flange turn (rad, in (−45°, 45°]) that squares the tool to a die seen in
+    ``views`` (one per camera) as it was to the taught die, whose top-face corners
+    (k, 4, 2), centres (k, 2) and vertical edges (k, 2) px are given in the same camera
+    order: each camera's :func:`camera_die_turn` (with that camera's ``optics``, or None),
+    averaged modulo 90° by :func:`mean_quarter`, weighted by top-face area (a larger face
+    is read more precisely). The same for either order of the cameras."""
+    turns = [
+        camera_die_turn(v, corners0[i], center0[i], edge0[i], optics[i])
+        for i, v in enumerate(views)
+    ]
+    return mean_quarter(turns, [v.top_area_px for v in views])
 
 
 def sight_azimuth(
@@ -567,35 +649,26 @@ class Primitives:
 
     def die_yaw(self, die: Die, grasp: TaughtGrasp, *, sight: bool = True) -> float:
         """The flange-joint turn (rad) that squares the gripper to ``die`` as it was to the
-        taught die: the die's yaw relative to the taught die's, modulo 90°.
+        taught die: the die's yaw relative to the taught die's, modulo 90°, in (−45°, 45°].
 
         Per camera, the top-face images give the yaw relative to the line of sight
-        (:func:`relative_yaw`, negative for a counter-clockwise turn seen from above, as
+        (:func:`camera_die_turn`, negative for a counter-clockwise turn seen from above, as
         a camera above the table sees it); the line of sight to the die is turned from
         the one to the taught die by the difference of their :func:`sight_azimuth`
         (perspective: a die 0.3 m to the side at 2.5 m is seen 7° from another side).
-        The cameras' values are averaged, weighted by top-face area. A turn of J6 by +x
+        The cameras' values are averaged modulo 90° (:func:`mean_quarter`), weighted by
+        top-face area: a plain mean of one camera's −44° and another's +41° was 0°, the
+        die-yaw estimate 35–45° off on scene d's die turned −35°. A turn of J6 by +x
         turns a tool pointing down by −x about the vertical, the same sense as the image
         angle, so the turn is the image angle plus the sight-line correction.
         """
-        num = den = 0.0
-        for i, cam in enumerate(self.cameras):
-            v = die.views[cam]
-            # the image angle (negative for a counter-clockwise turn seen from above)
-            theta = -math.remainder(face_yaw(v.corners) - face_yaw(grasp.corners[i]), math.pi / 2)
-            if sight:
-                f = focal_px(self.rt, cam)
-                if f is not None and v.edge is not None:
-                    w, h = self.rt.cameras[cam].resolution
-                    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
-                    a0 = sight_azimuth(
-                        grasp.center[i], f, c, cos_elevation(grasp.corners[i], grasp.edge[i])
-                    )
-                    a1 = sight_azimuth(v.centroid, f, c, cos_elevation(v.corners, v.edge))
-                    theta += a1 - a0
-            num += v.top_area_px * theta
-            den += v.top_area_px
-        return num / den
+        optics: list[tuple[float, FloatArray] | None] = []
+        for cam in self.cameras:
+            f = focal_px(self.rt, cam) if sight else None
+            w, h = self.rt.cameras[cam].resolution
+            optics.append(None if f is None else (f, np.array([(w - 1) / 2.0, (h - 1) / 2.0])))
+        views = [die.views[cam] for cam in self.cameras]
+        return die_turn(views, grasp.corners, grasp.center, grasp.edge, optics)
 
     async def check_reach(
         self,
