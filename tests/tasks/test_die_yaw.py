@@ -81,6 +81,7 @@ def _off(got: float, want: float) -> float:
 
 
 def _in_view(cam: PinholeCamera, v: DieView, margin: float) -> bool:
+    assert v.edge is not None
     pts = np.vstack([v.corners, v.corners + v.edge])
     return bool(cam.contains(pts, margin=margin))
 
@@ -211,7 +212,8 @@ def test_a_noisy_sweep_stays_within_three_degrees() -> None:
         at0 = (rng.uniform(0.75, 1.15), rng.uniform(-0.38, 0.38))
         at = (rng.uniform(0.75, 1.15), rng.uniform(-0.38, 0.38))
         yaw0, yaw = rng.uniform(-math.pi, math.pi, 2)
-        taught, views = [], []
+        taught: list[DieView] = []
+        views: list[DieView] = []
         for c in cams:
             for out, where, y in ((taught, at0, yaw0), (views, at, yaw)):
                 v = _view(c, where, float(y))
