@@ -10,6 +10,7 @@ shading). Bad input never raises: it gives ``[]``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Annotated, Any
 
@@ -26,6 +27,11 @@ __all__ = ["DEFAULT_DICE_HUES", "DiceConfig", "find_dice"]
 
 # How far a blob's boundary pixel centres sit inside its true edge, px (see _refine_polygon).
 _EDGE_OFFSET = 0.5
+# A silhouette's column extent this far (px) from the fitted hexagon is an outlier.
+_OUTLINE_TRIM_PX = 1.5
+# The cost (px² of outline residual) per px² between a fitted cube's near vertical edge and
+# where the side faces' shadings meet.
+_NEAR_WEIGHT = 4.0
 
 
 # Hue ranges on OpenCV's 0..180 scale.
@@ -172,6 +178,9 @@ def _top_face(
 ) -> tuple[FloatArray, FloatArray | None] | None:
     """The top face's 4 corners (px) from a die's silhouette, and the image of its vertical
     edge when the silhouette is a cube's hexagon (else None), or ``None``."""
+    sides = _top_from_sides(contour, val)
+    if sides is not None:
+        return sides
     pts = contour.reshape(-1, 2).astype(np.float64)
     hull = cv2.convexHull(contour)
     peri = cv2.arcLength(hull, True)
@@ -257,6 +266,146 @@ def _top_from_hexagon(hexagon: FloatArray) -> FloatArray:
     return np.array([far, right, near, left])
 
 
+def _shading_levels(vals: FloatArray) -> list[float]:
+    """Up to three shading levels (grey levels, ascending) of a silhouette's values: 1-D
+    k-means from the 10th, 50th and 90th percentiles, levels closer than 15 merged."""
+    centres = np.percentile(vals, [10.0, 50.0, 90.0])
+    for _ in range(12):
+        label = np.argmin(np.abs(vals[:, None] - centres[None, :]), axis=1)
+        centres = np.array(
+            [vals[label == k].mean() if np.any(label == k) else centres[k] for k in range(3)]
+        )
+    levels: list[float] = []
+    for c in np.sort(centres):
+        if not levels or c - levels[-1] >= 15.0:
+            levels.append(float(c))
+    return levels
+
+
+def _cube_fit(
+    xs: FloatArray,
+    top_y: FloatArray,
+    bottom_y: FloatArray,
+    left: float,
+    right: float,
+    near_x: float | None = None,
+) -> tuple[FloatArray, FloatArray] | None:
+    """The top face (4×2 px) and vertical edge (2,) px of the cube whose silhouette best
+    fits a blob's column extents, or None.
+
+    Weak perspective, no roll: a top-face corner at angle φ on the face's circumcircle
+    (radius r) is seen at (r·cos φ, −r·sin ε·sin φ) from the face's centre, ε the line of
+    sight's elevation, the corners at φ = ψ + 45° + k·90°; the vertical edge is √2·r·cos ε
+    long. The silhouette's upper boundary runs through the leftmost, the far and the
+    rightmost corner, its lower boundary through the leftmost, near and rightmost ones one
+    edge lower. The blob's width fixes r and the centre's x for each yaw ψ; its height
+    (least squares) the centre's y; ψ (1°, then 0.25° steps) and ε (1° steps) are searched.
+    The candidates are compared by the squared residual truncated at
+    :data:`_OUTLINE_TRIM_PX` (the end column of a blob can be a sliver of antialiased
+    pixels, 10 px off the corner's height). ``near_x``: where the side faces' shadings
+    meet (px), the near vertical edge's x where known; a candidate pays
+    :data:`_NEAR_WEIGHT` per px² it puts that edge elsewhere (seen low, the outline's
+    bends are a pixel deep, and only the shading tells the near edge's side)."""
+    w = right - left
+    if w <= 0:
+        return None
+    y = np.concatenate([top_y, bottom_y])
+    eps = np.radians(np.arange(0.0, 61.0, 1.0))[:, None]  # (m, 1)
+    se, ce = np.sin(eps), np.cos(eps)
+    best: tuple[float, float, int, float] | None = None  # (cost, psi, eps index, cy)
+
+    def search(psis: FloatArray) -> None:
+        nonlocal best
+        for psi in psis:
+            phi = psi + math.pi / 4 + (math.pi / 2) * np.arange(4)
+            u, v = np.cos(phi), -np.sin(phi)
+            order = np.argsort(u)
+            a, b, c, d = order
+            far, near = (b, c) if v[b] < v[c] else (c, b)
+            r = w / (u[d] - u[a])
+            px = left + r * (u - u[a])  # the corners' x, px
+            up = np.interp(xs, px[[a, far, d]], v[[a, far, d]]) * r  # × sin ε
+            low = np.interp(xs, px[[a, near, d]], v[[a, near, d]]) * r
+            model = np.concatenate(
+                [se * up[None, :], se * low[None, :] + math.sqrt(2.0) * r * ce], axis=1
+            )  # (m, 2n), the centre's y left out
+            res = y[None, :] - model
+            cy = np.median(res, axis=1, keepdims=True)
+            err = np.minimum((res - cy) ** 2, _OUTLINE_TRIM_PX**2).sum(axis=1)
+            if near_x is not None:
+                err = err + _NEAR_WEIGHT * (float(px[near]) - near_x) ** 2
+            k = int(np.argmin(err))
+            if best is None or float(err[k]) < best[0]:
+                best = (float(err[k]), float(psi), k, float(cy[k, 0]))
+
+    search(np.radians(np.arange(-44.5, 45.0, 1.0)))
+    assert best is not None
+    search(best[1] + np.radians(np.arange(-0.75, 0.8, 0.25)))
+    _, psi, k, cy = best
+    phi = psi + math.pi / 4 + (math.pi / 2) * np.arange(4)
+    u, v = np.cos(phi), -np.sin(phi)
+    r = w / (u.max() - u.min())
+    sin_e, cos_e = float(se[k, 0]), float(ce[k, 0])
+    corners = np.column_stack([left + r * (u - u.min()), cy + r * sin_e * v])
+    edge = np.array([0.0, math.sqrt(2.0) * r * cos_e])
+    if edge[1] < 1.0:
+        return None
+    return corners, edge
+
+
+def _top_from_sides(
+    contour: NDArray[Any], val: NDArray[np.uint8]
+) -> tuple[FloatArray, FloatArray] | None:
+    """The top face's corners (4×2 px) and the vertical edge (2,) px of a cube's silhouette
+    from its outline (:func:`_cube_fit`) and where its side faces meet
+    (:func:`_sides_meet`), or None: the top face's own shading is not needed, so a die
+    seen low, whose top face is a sliver, is read as well as one seen from higher up.
+
+    The silhouette's left and right sides are the images of two vertical edges, and its
+    lowest point the foot of the third: the x positions of the top face's corners. The
+    side faces are the die's height tall at any elevation, where the top face's own
+    corners, 2 px tall at 10° (a camera 2° above the marker), and its shading, merged with
+    a side face's, gave yaws up to 45° off.
+    """
+    bx, by, w, h = cv2.boundingRect(contour)
+    if w < 5 or h < 5:
+        return None
+    blob = np.zeros((h, w), np.uint8)
+    cv2.drawContours(blob, [contour - [bx, by]], -1, 1, thickness=cv2.FILLED)
+    inside = blob > 0
+    if not inside.any(axis=0).all():
+        return None
+    xs = bx + np.arange(w, dtype=np.float64)  # column centres, image px
+    top_y = by + np.argmax(inside, axis=0) - 0.5  # the boundary's pixel edges
+    bottom_y = by + (h - 1 - np.argmax(inside[::-1], axis=0)) + 0.5
+    near_x = _sides_meet(inside, val[by : by + h, bx : bx + w], bx)
+    return _cube_fit(xs, top_y, bottom_y, bx - 0.5, bx + w - 0.5, near_x)
+
+
+def _sides_meet(inside: NDArray[np.bool_], val: NDArray[np.uint8], bx: int) -> float | None:
+    """Where a die's two side faces meet (image x, px): in the blob's rows below its top
+    face, the left edge plus the count of the left side face's pixels (median over rows);
+    None where the blob shows fewer than three shading levels (top and two sides)."""
+    v = val.astype(np.float64)
+    levels = np.asarray(_shading_levels(v[inside]))
+    if len(levels) < 3:
+        return None
+    face = np.argmin(np.abs(v[..., None] - levels[None, None, :]), axis=2)
+    mean_row = [float(np.nonzero((face == k) & inside)[0].mean()) for k in range(3)]
+    top = int(np.argmin(mean_row))
+    sides = [k for k in range(3) if k != top]
+    cols = [float(np.nonzero((face == k) & inside)[1].mean()) for k in sides]
+    first = sides[int(np.argmin(cols))]
+    meets = []
+    for r in range(inside.shape[0]):
+        row = inside[r]
+        j = np.nonzero(row)[0]
+        if len(j) < 3 or np.any(face[r][row] == top):
+            continue
+        meets.append(bx + float(j[0]) - 0.5 + float(np.sum(face[r][row] == first)))
+    return float(np.median(meets)) if len(meets) >= 2 else None
+
+
 def _upper_face(contour: NDArray[Any], val: NDArray[np.uint8]) -> NDArray[Any] | None:
     """The contour of the topmost of several differently lit faces in a silhouette, or None.
 
@@ -271,16 +420,7 @@ def _upper_face(contour: NDArray[Any], val: NDArray[np.uint8]) -> NDArray[Any] |
     vals = v[blob > 0]
     if vals.size < 16:
         return None
-    centres = np.percentile(vals, [10.0, 50.0, 90.0])
-    for _ in range(12):
-        label = np.argmin(np.abs(vals[:, None] - centres[None, :]), axis=1)
-        centres = np.array(
-            [vals[label == k].mean() if np.any(label == k) else centres[k] for k in range(3)]
-        )
-    levels: list[float] = []
-    for c in np.sort(centres):
-        if not levels or c - levels[-1] >= 15.0:
-            levels.append(float(c))
+    levels = _shading_levels(vals)
     if len(levels) < 2:
         return None
     lv = np.asarray(levels)
