@@ -29,6 +29,10 @@ __all__ = ["DEFAULT_DICE_HUES", "DiceConfig", "find_dice"]
 _EDGE_OFFSET = 0.5
 # A silhouette's column extent this far (px) from the fitted hexagon is an outlier.
 _OUTLINE_TRIM_PX = 1.5
+# The cube fit's elevations (deg): up to this high a die shows its side faces tall.
+_CUBE_MAX_ELEVATION_DEG = 50.0
+# The cube fit's largest RMS residual (px, truncated): a worse fit is left to the others.
+_CUBE_FIT_RMS_PX = 0.8
 # The cost (px² of outline residual) per px² between a fitted cube's near vertical edge and
 # where the side faces' shadings meet.
 _NEAR_WEIGHT = 4.0
@@ -299,7 +303,9 @@ def _cube_fit(
     long. The silhouette's upper boundary runs through the leftmost, the far and the
     rightmost corner, its lower boundary through the leftmost, near and rightmost ones one
     edge lower. The blob's width fixes r and the centre's x for each yaw ψ; its height
-    (least squares) the centre's y; ψ (1°, then 0.25° steps) and ε (1° steps) are searched.
+    (least squares) the centre's y; ψ (1°, then 0.25° steps) and ε (1° steps, up to
+    :data:`_CUBE_MAX_ELEVATION_DEG`) are searched; a fit worse than :data:`_CUBE_FIT_RMS_PX`
+    gives None.
     The candidates are compared by the squared residual truncated at
     :data:`_OUTLINE_TRIM_PX` (the end column of a blob can be a sliver of antialiased
     pixels, 10 px off the corner's height). ``near_x``: where the side faces' shadings
@@ -310,7 +316,7 @@ def _cube_fit(
     if w <= 0:
         return None
     y = np.concatenate([top_y, bottom_y])
-    eps = np.radians(np.arange(0.0, 61.0, 1.0))[:, None]  # (m, 1)
+    eps = np.radians(np.arange(0.0, _CUBE_MAX_ELEVATION_DEG + 0.5, 1.0))[:, None]  # (m, 1)
     se, ce = np.sin(eps), np.cos(eps)
     best: tuple[float, float, int, float] | None = None  # (cost, psi, eps index, cy)
 
@@ -341,7 +347,9 @@ def _cube_fit(
     search(np.radians(np.arange(-44.5, 45.0, 1.0)))
     assert best is not None
     search(best[1] + np.radians(np.arange(-0.75, 0.8, 0.25)))
-    _, psi, k, cy = best
+    cost, psi, k, cy = best
+    if cost / len(y) > _CUBE_FIT_RMS_PX**2:
+        return None  # not a cube's outline seen from this low: seen from above, or occluded
     phi = psi + math.pi / 4 + (math.pi / 2) * np.arange(4)
     u, v = np.cos(phi), -np.sin(phi)
     r = w / (u.max() - u.min())
