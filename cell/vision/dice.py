@@ -36,6 +36,8 @@ _CUBE_FIT_RMS_PX = 0.8
 # The cost (px² of outline residual) per px² between a fitted cube's near vertical edge and
 # where the side faces' shadings meet.
 _NEAR_WEIGHT = 4.0
+# Grey levels (of 255) within which a blob's pixels belong to its most common level.
+_SPLIT_LEVEL = 6
 
 
 # Hue ranges on OpenCV's 0..180 scale.
@@ -143,21 +145,25 @@ def _find_dice(
             )
         mask = cv2.bitwise_and(in_hue, colored)
         contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        for c in contours:
-            area = cv2.contourArea(c)
-            if not cfg.area_px[0] <= area <= cfg.area_px[1]:
-                continue
-            hull = cv2.convexHull(c)
-            hull_area = cv2.contourArea(hull)
-            if hull_area <= 0 or area / hull_area < cfg.solidity_min:
-                continue
+        pieces: list[tuple[NDArray[Any], bool]] = [(c, False) for c in contours]
+        while pieces:
+            c, split = pieces.pop()
             if any(
                 cv2.pointPolygonTest(c, (float(p[0]), float(p[1])), False) >= 0
                 for pts in marker_pts
                 for p in pts
             ):
                 continue
-            found = _top_face(c, raw_val)
+            area = cv2.contourArea(c)
+            hull = cv2.convexHull(c)
+            hull_area = cv2.contourArea(hull)
+            if area > cfg.area_px[1] or (hull_area > 0 and area / hull_area < cfg.solidity_min):
+                if not split:  # a die against something of its colour (the arm's orange)
+                    pieces.extend((p, True) for p in _split_off(c, raw_val, cfg.area_px[0]))
+                continue
+            if area < cfg.area_px[0] or hull_area <= 0:
+                continue
+            found = _top_from_sides(c, raw_val) if split else _top_face(c, raw_val)
             if found is None:
                 continue
             top, edge = found
@@ -174,6 +180,33 @@ def _find_dice(
                 )
             )
     out.sort(key=lambda d: float(d.center[0]))
+    return out
+
+
+def _split_off(
+    contour: NDArray[Any], val: NDArray[np.uint8], min_area: float
+) -> list[NDArray[Any]]:
+    """The pieces of a blob too large or too ragged to be one die, with its most common
+    grey level taken out: a die seen against the arm (both orange, 2° above the marker)
+    is one blob with the arm's face, which the renderer shades flat. Only pieces of at
+    least ``min_area`` px² that show two shading levels (a top and a side face) are kept,
+    and only the cube fit (:func:`_top_from_sides`) reads them."""
+    x, y, w, h = cv2.boundingRect(contour)
+    blob = np.zeros((h, w), np.uint8)
+    cv2.drawContours(blob, [contour - [x, y]], -1, 1, thickness=cv2.FILLED)
+    v = val[y : y + h, x : x + w]
+    counts = np.bincount(v[blob > 0], minlength=256)
+    mode = int(np.argmax(counts))
+    rest = ((blob > 0) & (np.abs(v.astype(np.int16) - mode) > _SPLIT_LEVEL)).astype(np.uint8)
+    cs, _ = cv2.findContours(rest, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    out = []
+    for c in cs:
+        if cv2.contourArea(c) < min_area:
+            continue
+        piece = np.zeros_like(rest)
+        cv2.drawContours(piece, [c], -1, 1, thickness=cv2.FILLED)
+        if len(_shading_levels(v[piece > 0].astype(np.float64))) >= 2:
+            out.append(c + np.array([x, y]))
     return out
 
 

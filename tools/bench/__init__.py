@@ -43,6 +43,7 @@ BENCHMARKS: dict[str, str] = {
     "abb-sm": "tools.bench.abb_sm:bench_abb_sm",
     "abb": "tools.bench.abb:bench_abb",
     "dice-elevation": "tools.bench.elevation:bench_elevation",
+    "dice-scenes": "tools.bench.dice_scenes:bench_dice_scenes",
     "tasks": "tools.bench.tasks:bench_tasks",
     "soak": "tools.bench.soak:bench_soak",
 }

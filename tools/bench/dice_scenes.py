@@ -30,7 +30,7 @@ from tasks.primitives import face_yaw
 from tools.scenes import generate
 from tools.scenes_seeds import TUNE_SEEDS
 
-__all__ = ["die_errors", "in_view", "measure", "run"]
+__all__ = ["bench_dice_scenes", "die_errors", "in_view", "measure"]
 
 # the finder's name of a hue range where the simulator names the colour otherwise
 _SIM_NAME = {"magenta": "purple"}
@@ -81,13 +81,15 @@ def die_errors(
 def measure(seeds: Sequence[int], config: DiceConfig | None = None) -> dict[str, Any]:
     """Found rate (die-camera views) and the centre and yaw errors over ``seeds``' scenes;
     ``misses`` lists (seed, camera, die, colour) of every die not found, ``outside`` (seed,
-    camera, die) of every die not wholly inside a camera's image (left out of the rate)."""
+    camera, die) of every die not wholly inside a camera's image (left out of the rate);
+    ``extra`` counts the detections that are no die's."""
     views = found = 0
     centre_err: list[float] = []
     yaw_err: list[float] = []
     misses: list[tuple[int, str, str, str]] = []
     worst: list[tuple[float, int, str, str]] = []
     outside: list[tuple[int, str, str]] = []
+    extra = 0
     for seed in seeds:
         with SimCell(parse_scene(generate(seed))) as cell:
             truth = cell.truth()
@@ -96,6 +98,11 @@ def measure(seeds: Sequence[int], config: DiceConfig | None = None) -> dict[str,
                 marker = MarkerTracker().detect(image)
                 dets = find_dice(image, config, exclude=[] if marker is None else [marker])
                 pin = cell.camera_model(cam)
+                # a detection that is no die's (within half a die of one of its colour)
+                extra += sum(
+                    not any(die_errors(pin, die, [d]) for die in truth["dice"].values())
+                    for d in dets
+                )
                 for name, die in truth["dice"].items():
                     if not in_view(pin, die):
                         outside.append((seed, cam, name))
@@ -120,11 +127,12 @@ def measure(seeds: Sequence[int], config: DiceConfig | None = None) -> dict[str,
         "yaw_deg_max": float(np.max(yaw_err)) if yaw_err else math.nan,
         "misses": misses,
         "outside": outside,
+        "extra": extra,
         "worst_yaw": worst[:5],
     }
 
 
-def run(quick: bool = False) -> dict[str, Any]:
+def bench_dice_scenes(quick: bool = False) -> dict[str, Any]:
     """The dice finder over the tuning seeds (5 in the quick run); prints the figures."""
     n = int(os.environ.get("CELL_BENCH_SCENES", "5" if quick else str(len(TUNE_SEEDS))))
     res = measure(TUNE_SEEDS[:n])
@@ -137,6 +145,7 @@ def run(quick: bool = False) -> dict[str, Any]:
         f"max {res['centre_px_max']:.2f}"
     )
     print(f"  yaw error deg: median {res['yaw_deg_median']:.2f}, max {res['yaw_deg_max']:.2f}")
+    print(f"  detections that are no die's: {res['extra']}")
     for seed, cam, die, colour in res["misses"]:
         print(f"  not found: seed {seed}, camera {cam}, {die} ({colour})")
     return res

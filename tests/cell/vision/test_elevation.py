@@ -163,5 +163,10 @@ def test_the_dice_elevation_bench_measures_the_finder_at_and_below_the_range() -
     assert good["centre_error_px_median"] < 1.0
     assert good["estimated_elevation_deg"] == pytest.approx(20.0, abs=4.0)
     assert good["warned"] == 0.0
-    low = measure(5.0, seeds=(1,))
-    assert low["detection_rate"] < 0.5  # edge-on: the top faces are lost
+    # below the warning's range the top face is a sliver, but the die's outline and side
+    # faces still give it (cell.vision.dice._cube_fit): every die at 7°, most at 5°
+    low = measure(7.0, seeds=(1,))
+    assert low["detection_rate"] == 1.0
+    assert low["centre_error_px_median"] < 1.0
+    lower = measure(5.0, seeds=(1,))
+    assert 0.5 < lower["detection_rate"] < 1.0
