@@ -30,12 +30,18 @@ _EDGE_OFFSET = 0.5
 # A silhouette's column extent this far (px) from the fitted hexagon is an outlier.
 _OUTLINE_TRIM_PX = 1.5
 # The cube fit's elevations (deg): up to this high a die shows its side faces tall.
-_CUBE_MAX_ELEVATION_DEG = 50.0
+_CUBE_MAX_ELEVATION_DEG = 55.0
+# ... and the highest it answers for (deg): above, the hexagon and shading paths read the
+# top face better (at 60° the cube fit's centres were 1.1 px off in the median, theirs 0.5).
+_CUBE_ACCEPT_ELEVATION_DEG = 40.0
 # The cube fit's largest RMS residual (px, truncated): a worse fit is left to the others.
 _CUBE_FIT_RMS_PX = 0.8
 # The cost (px² of outline residual) per px² between a fitted cube's near vertical edge and
 # where the side faces' shadings meet.
 _NEAR_WEIGHT = 4.0
+# A blob whose uppermost shading level holds more than this fraction of it is seen from
+# high up, and left to the hexagon and shading paths.
+_HIGH_VIEW_TOP_FRACTION = 0.5
 # Grey levels (of 255) within which a blob's pixels belong to its most common level.
 _SPLIT_LEVEL = 6
 
@@ -157,9 +163,11 @@ def _find_dice(
             area = cv2.contourArea(c)
             hull = cv2.convexHull(c)
             hull_area = cv2.contourArea(hull)
+            if area > cfg.area_px[1] and not split:
+                # a die against something of its colour (the arm's orange)
+                pieces.extend((p, True) for p in _split_off(c, raw_val, cfg.area_px[0]))
+                continue
             if area > cfg.area_px[1] or (hull_area > 0 and area / hull_area < cfg.solidity_min):
-                if not split:  # a die against something of its colour (the arm's orange)
-                    pieces.extend((p, True) for p in _split_off(c, raw_val, cfg.area_px[0]))
                 continue
             if area < cfg.area_px[0] or hull_area <= 0:
                 continue
@@ -337,8 +345,8 @@ def _cube_fit(
     rightmost corner, its lower boundary through the leftmost, near and rightmost ones one
     edge lower. The blob's width fixes r and the centre's x for each yaw ψ; its height
     (least squares) the centre's y; ψ (1°, then 0.25° steps) and ε (1° steps, up to
-    :data:`_CUBE_MAX_ELEVATION_DEG`) are searched; a fit worse than :data:`_CUBE_FIT_RMS_PX`
-    gives None.
+    :data:`_CUBE_MAX_ELEVATION_DEG`) are searched; a fit worse than :data:`_CUBE_FIT_RMS_PX`,
+    or one higher than :data:`_CUBE_ACCEPT_ELEVATION_DEG`, gives None.
     The candidates are compared by the squared residual truncated at
     :data:`_OUTLINE_TRIM_PX` (the end column of a blob can be a sliver of antialiased
     pixels, 10 px off the corner's height). ``near_x``: where the side faces' shadings
@@ -383,6 +391,8 @@ def _cube_fit(
     cost, psi, k, cy = best
     if cost / len(y) > _CUBE_FIT_RMS_PX**2:
         return None  # not a cube's outline seen from this low: seen from above, or occluded
+    if math.degrees(float(eps[k, 0])) > _CUBE_ACCEPT_ELEVATION_DEG:
+        return None  # seen from higher up, the top face's own corners are the better read
     phi = psi + math.pi / 4 + (math.pi / 2) * np.arange(4)
     u, v = np.cos(phi), -np.sin(phi)
     r = w / (u.max() - u.min())
@@ -419,8 +429,25 @@ def _top_from_sides(
     xs = bx + np.arange(w, dtype=np.float64)  # column centres, image px
     top_y = by + np.argmax(inside, axis=0) - 0.5  # the boundary's pixel edges
     bottom_y = by + (h - 1 - np.argmax(inside[::-1], axis=0)) + 0.5
-    near_x = _sides_meet(inside, val[by : by + h, bx : bx + w], bx)
+    crop = val[by : by + h, bx : bx + w]
+    if _top_fraction(inside, crop) > _HIGH_VIEW_TOP_FRACTION:
+        return None  # the top face is most of the silhouette: seen from high up
+    near_x = _sides_meet(inside, crop, bx)
     return _cube_fit(xs, top_y, bottom_y, bx - 0.5, bx + w - 0.5, near_x)
+
+
+def _top_fraction(inside: NDArray[np.bool_], val: NDArray[np.uint8]) -> float:
+    """The fraction of a blob's pixels in its uppermost shading level (the top face's),
+    0 for a blob of one level. A cube seen at 45° shows its top face as 45 % of its
+    silhouette, at 60° as 60 %; seen low, a sliver."""
+    v = val.astype(np.float64)
+    levels = np.asarray(_shading_levels(v[inside]))
+    if len(levels) < 2:
+        return 0.0
+    face = np.argmin(np.abs(v[..., None] - levels[None, None, :]), axis=2)
+    rows = [np.nonzero((face == k) & inside)[0] for k in range(len(levels))]
+    top = int(np.argmin([r.mean() if len(r) else math.inf for r in rows]))
+    return len(rows[top]) / max(int(inside.sum()), 1)
 
 
 def _sides_meet(inside: NDArray[np.bool_], val: NDArray[np.uint8], bx: int) -> float | None:
