@@ -91,6 +91,7 @@ __all__ = [
     "marker_basis",
     "marker_scale",
     "mean_quarter",
+    "plausible_edge",
     "relative_yaw",
     "sight_homography",
     "tool_offset",
@@ -100,6 +101,9 @@ __all__ = [
 
 ProgressFn = Callable[..., None]
 
+# The steepest camera pitch (rad) :func:`plausible_edge` allows for: the verticals' tilt
+# at an image point grows with it.
+_MAX_PITCH = math.radians(40.0)
 HOVER_EDGES = 2.0  # the hover via point: this many die edges above the grasp
 YAW_JOINT = 5  # J6, the flange joint: turns the tool about its own (vertical) axis
 # Joint directions (6, 3) that translate the tool without turning it, for an arm of the
@@ -279,7 +283,8 @@ def face_yaw(corners: FloatArray, edge: FloatArray | None = None) -> float:
     centre a pitched camera sees the vertical tilted (the verticals meet at a vanishing
     point): 200 px to the side of a camera 15° down with f = 900 px, by 3.4°, which the
     fit above reads as a yaw. The corners are first turned so that the edge points
-    straight down, into the frame of the die's own line of sight."""
+    straight down, into the frame of the die's own line of sight (:func:`plausible_edge`
+    tells a misread edge from the perspective's tilt)."""
     d = np.asarray(corners, dtype=float) - np.mean(corners, axis=0)
     if edge is not None and float(np.hypot(edge[0], edge[1])) > 0.0:
         tilt = math.atan2(float(edge[0]), float(edge[1]))  # the edge's turn from image down
@@ -300,6 +305,31 @@ def face_yaw(corners: FloatArray, edge: FloatArray | None = None) -> float:
             if float(err[i]) < best_err:
                 best, best_err = float(psi[i, 0]), float(err[i])
     return best
+
+
+def plausible_edge(
+    edge: FloatArray | None, point: FloatArray, optics: tuple[float, FloatArray] | None
+) -> FloatArray | None:
+    """``edge`` (2,) px, a die's vertical edge seen at image ``point`` (2,) px, or None when
+    its tilt cannot be the perspective's: a camera without roll looking down sees the
+    verticals converge on a point below the image's centre, so an edge left of the centre
+    leans right going down, by at most atan(|Δu|·tan(pitch)/f) for a pitch up to
+    :data:`_MAX_PITCH` (plus 1 px). Without ``optics`` (focal px, principal point (2,) px)
+    the edge is taken as it is. A misread hexagon's edge, leaning 21° the wrong way at an
+    image's corner, turned a die's face by as much."""
+    if edge is None or optics is None:
+        return edge
+    f, c = optics
+    du = float(point[0] - c[0])
+    length = float(np.hypot(edge[0], edge[1]))
+    if length <= 0.0 or edge[1] <= 0.0:
+        return None
+    lean = float(edge[0])  # towards +x going down
+    most = length * math.sin(math.atan(abs(du) * math.tan(_MAX_PITCH) / f)) + 1.0
+    toward_centre = -lean if du > 0 else lean
+    if toward_centre < -1.0 or abs(lean) > most:
+        return None
+    return edge
 
 
 def wrap_quarter(angle: float) -> float:
@@ -339,9 +369,9 @@ def camera_die_turn(
     (:func:`mean_quarter`): a die seen at −44° from one camera and, 5° of sight-line later,
     at +41° from another, is one yaw."""
     # the image angle (negative for a counter-clockwise turn seen from above)
-    theta = -math.remainder(
-        face_yaw(view.corners, view.edge) - face_yaw(corners0, edge0), math.pi / 2
-    )
+    tilt = plausible_edge(view.edge, view.centroid, optics)
+    tilt0 = plausible_edge(edge0, center0, optics)
+    theta = -math.remainder(face_yaw(view.corners, tilt) - face_yaw(corners0, tilt0), math.pi / 2)
     if optics is not None and view.edge is not None and edge0 is not None:
         f, c = optics
         a0 = sight_azimuth(center0, f, c, cos_elevation(corners0, edge0))

@@ -25,6 +25,9 @@ TABLE_Z = 0.40
 # envelope draws): 1.5° bounds it with room. With 0.15 px of corner noise on 10-15 px
 # faces, 3° is what the fingers can take (they clear a die turned by 5° and more).
 TOL_EXACT = math.radians(1.5)
+# At an image corner, with the camera turned down to 31° to put the die there, the
+# perspective left over a 4 cm face reaches 1.5°: 2° there.
+TOL_CORNER = math.radians(2.0)
 
 
 def _camera(
@@ -132,6 +135,7 @@ def test_the_turn_is_the_yaw_difference_for_every_yaw_and_both_camera_orders(
     elev=st.floats(2.0, 22.0),
     width=st.floats(30.0, 45.0),
     die_at=area,
+    taught_at=area,
     yaw0=st.floats(-math.pi, math.pi),
     yaw=st.floats(-math.pi, math.pi),
     corner=st.tuples(st.sampled_from([-1.0, 1.0]), st.sampled_from([-1.0, 1.0])),
@@ -143,13 +147,14 @@ def test_a_die_near_the_image_edge_has_the_right_turn(
     elev: float,
     width: float,
     die_at: tuple[float, float],
+    taught_at: tuple[float, float],
     yaw0: float,
     yaw: float,
     corner: tuple[float, float],
     inset: float,
 ) -> None:
     # the camera turned so that the die falls near a corner of its image, where a pitched
-    # camera sees the vertical tilted most; the taught die at the image's centre
+    # camera sees the vertical tilted most
     home = np.array(work_point())
     straight = _camera(dist, azimuth, elev, width, np.zeros(3))
     die = np.array([*die_at, TABLE_Z + DIE_M / 2])
@@ -161,15 +166,12 @@ def test_a_die_near_the_image_edge_has_the_right_turn(
     view = _view(cam, die_at, yaw)
     assume(_in_view(cam, view, 2.0))
     assume(bool(np.all(np.abs(view.center - [319.5, 239.5]) > [0.55 * 320, 0.55 * 240])))
-    # the taught die where the optical axis meets the plane of the dice's centres
-    eye, axis = cam.pose[:3, 3], cam.pose[:3, 2]
-    assume(axis[2] < -0.01)  # looking down: the axis meets the plane in front
-    t = (die[2] - eye[2]) / axis[2]
-    taught = _view(cam, (float(eye[0] + t * axis[0]), float(eye[1] + t * axis[1])), yaw0)
+    # the taught die elsewhere on the table, in view
+    taught = _view(cam, taught_at, yaw0)
     assume(_in_view(cam, taught, 2.0))
     got = _turn([cam], view, [taught])
     assert -math.pi / 4 < got <= math.pi / 4
-    assert _off(got, -(yaw - yaw0)) < TOL_EXACT
+    assert _off(got, -(yaw - yaw0)) < TOL_CORNER
 
 
 def test_the_mean_is_taken_modulo_90_degrees() -> None:

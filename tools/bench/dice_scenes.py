@@ -5,7 +5,8 @@ tracker and :func:`cell.vision.dice.find_dice` (the marker's plate excluded by i
 detection), as the runtime's :class:`~cell.runtime.dice_view.DiceView` does. A die counts
 as found in a camera when a detection of its colour lies within half its image size of
 the exact projection of its top-face centre. Its yaw error is how far the detection's top
-face, read by :func:`tasks.primitives.face_yaw` with its vertical edge, turns from the
+face, read by :func:`tasks.primitives.face_yaw` with its vertical edge (where
+:func:`tasks.primitives.plausible_edge` keeps it, as the die's turn does), turns from the
 exact projection of the die's top face read the same way (modulo 90°): the error the
 finder's corners put into the die's yaw, in the camera's own frame.
 
@@ -26,7 +27,7 @@ from cell.vision.dice import DiceConfig, find_dice
 from cell.vision.marker import MarkerTracker
 from drivers.sim import SimCell, parse_scene
 from drivers.sim.optics import PinholeCamera
-from tasks.primitives import face_yaw
+from tasks.primitives import face_yaw, plausible_edge
 from tools.scenes import generate
 from tools.scenes_seeds import TUNE_SEEDS
 
@@ -74,7 +75,9 @@ def die_errors(
         return None
     k = int(np.argmax(uv[:, 1]))
     want = face_yaw(uv, ub[k] - uv[k])
-    got = face_yaw(np.asarray(best.corners), None if best.edge is None else best.edge)
+    optics = (pin.focal_px, np.array([pin.cx, pin.cy]))
+    edge = plausible_edge(best.edge, np.asarray(best.center), optics)
+    got = face_yaw(np.asarray(best.corners), edge)
     return gap, abs(math.degrees(math.remainder(got - want, math.pi / 2)))
 
 
