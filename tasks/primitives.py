@@ -687,8 +687,8 @@ class Primitives:
         the one to the taught die by the difference of their :func:`sight_azimuth`
         (perspective: a die 0.3 m to the side at 2.5 m is seen 7° from another side).
         The cameras' values are averaged modulo 90° (:func:`mean_quarter`), weighted by
-        top-face area: a plain mean of one camera's −44° and another's +41° was 0°, the
-        die-yaw estimate 35–45° off on scene d's die turned −35°. A turn of J6 by +x
+        top-face area: a plain mean of one camera's −44° and another's +41° is 0°, 44°
+        off. A turn of J6 by +x
         turns a tool pointing down by −x about the vertical, the same sense as the image
         angle, so the turn is the image angle plus the sight-line correction.
         """

@@ -17,7 +17,17 @@ import pytest
 import tools.bench as bench
 
 # The benchmarks that take minutes at full length; each must have a quick mode.
-SLOW = ("runtime", "tracker", "api", "abb", "noisy", "telemetry", "dice-elevation", "tasks")
+SLOW = (
+    "runtime",
+    "tracker",
+    "api",
+    "abb",
+    "noisy",
+    "telemetry",
+    "dice-elevation",
+    "dice-scenes",
+    "tasks",
+)
 
 
 def broken_benchmark() -> dict[str, Any]:
