@@ -38,7 +38,7 @@ _CUBE_ACCEPT_ELEVATION_DEG = 40.0
 _CUBE_FIT_RMS_PX = 0.8
 # The cost (px² of outline residual) per px² between a fitted cube's near vertical edge and
 # where the side faces' shadings meet.
-_NEAR_WEIGHT = 4.0
+_NEAR_WEIGHT = 16.0
 # A blob whose uppermost shading level holds more than this fraction of it is seen from
 # high up, and left to the hexagon and shading paths.
 _HIGH_VIEW_TOP_FRACTION = 0.5

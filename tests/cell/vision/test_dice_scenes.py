@@ -18,7 +18,7 @@ from tools.scenes_seeds import TUNE_SEEDS
 # 90° apart, and red, blue, orange and purple dice among them.
 SEEDS = (1003, 1006, 1008, 1010, 1013, 1016)
 # Per camera, the face's yaw from the finder's corners against the exact projection's:
-# 1.75° median and 7.5° worst over the 20 tuning scenes (113 views), pixel steps on dice
+# 1.5° median and 6.5° worst over the 20 tuning scenes (113 views), pixel steps on dice
 # 10-20 px wide; the two cameras' mean (die_turn) halves the spread.
 YAW_MAX_DEG = 9.0
 YAW_MEDIAN_DEG = 3.0
