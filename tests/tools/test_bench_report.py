@@ -25,6 +25,7 @@ SLOW = (
     "noisy",
     "telemetry",
     "dice-elevation",
+    "dice-scenes",
     "tasks",
     "safety",
 )

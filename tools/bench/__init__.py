@@ -44,6 +44,7 @@ BENCHMARKS: dict[str, str] = {
     "abb": "tools.bench.abb:bench_abb",
     "abb-faults": "tools.bench.abb_faults:bench_abb_faults",
     "dice-elevation": "tools.bench.elevation:bench_elevation",
+    "dice-scenes": "tools.bench.dice_scenes:bench_dice_scenes",
     "tasks": "tools.bench.tasks:bench_tasks",
     "soak": "tools.bench.soak:bench_soak",
     "safety": "tools.bench.safety:bench_safety",
