@@ -300,6 +300,7 @@ class CellRuntime:
         self.motion = MotionLoop(self._motion_context(clock))
         self._stop_error: CellError | None = None  # why the running job was stopped, if not /stop
         self._watcher: asyncio.Task[None] | None = None
+        self._halt_signal = asyncio.Event()  # set with the halt latch: ends a grip's wait
         self.camera_guard = CameraGuard(store, config.calibration.camera_moved_px)
         self._camera_check: asyncio.Task[None] | None = None  # wall time, at start
         self._started = False
@@ -645,6 +646,7 @@ class CellRuntime:
         Nothing here waits before the driver's stop: no store, no other driver call. The
         job is cancelled first, so that a stop that raises still ends it."""
         self.halt_latch.set(reason)
+        self._halt_signal.set()
         if self.machine.allowed(Event.HALT) and self.state is not State.HALTED:
             self.machine.apply(Event.HALT, reason)
         if self._job is not None and not self._job.task.done():
@@ -668,6 +670,7 @@ class CellRuntime:
             if still is not None:
                 raise type(still)(f"cannot reset yet: {still.message}", **still.details)
         self.halt_latch.reset()
+        self._halt_signal.clear()
         self.faults.clear()
         self._stop_error = None
         if self.state is not State.IDLE:
@@ -1023,7 +1026,15 @@ class CellRuntime:
         self.active_calibration()
         if self._motion_lock.locked():
             raise Busy("cannot teach while the robot is moving")
-        return await self._teach(name, obj)
+        # Teaching averages still frames: it holds the motion lock as a state of its own,
+        # so no jog, grip or job starts beside it.
+        async with self._motion_lock:
+            self._check_can_move(locked=True)
+            self.machine.apply(Event.TEACH, f"teach {name}")
+            try:
+                return await self._teach(name, obj)
+            finally:
+                self._done()
 
     async def teach_now(self, name: str, obj: str | None = None) -> TeachResult:
         """Teach inside a running job (the robot stands still between its steps)."""
@@ -1437,9 +1448,35 @@ class CellRuntime:
     # --- gripper ----------------------------------------------------------------------------
 
     async def grip(self, closed: bool) -> GripResult:
-        """Close or open the gripper; a close that grasps nothing raises ``GraspFailed``."""
+        """Close or open the gripper; a close that grasps nothing raises ``GraspFailed``.
+
+        The grip holds the motion lock as a state of its own (``gripping``): no jog or job
+        starts beside it, since the gripper's write and its wait can take seconds. A
+        ``/stop`` meanwhile ends the wait (``Halted``) and leaves the gripper as it was
+        commanded: a stop never opens it.
+        """
         self._check_can_move()
-        return await self.grip_now(closed)
+        async with self._motion_lock:
+            self._check_can_move(locked=True)
+            self.machine.apply(Event.GRIP, "close the gripper" if closed else "open the gripper")
+            try:
+                gripping = asyncio.ensure_future(self.grip_now(closed))
+                halted = asyncio.ensure_future(self._halt_signal.wait())
+                try:
+                    await asyncio.wait({gripping, halted}, return_when=asyncio.FIRST_COMPLETED)
+                finally:
+                    halted.cancel()
+                if not gripping.done():
+                    gripping.cancel()
+                    with contextlib.suppress(BaseException):
+                        await gripping
+                    raise Halted(
+                        f"the grip was halted ({self.halt_latch.reason}); the gripper was "
+                        "left as commanded: a stop never opens it"
+                    )
+                return gripping.result()
+            finally:
+                self._done()
 
     async def grip_now(self, closed: bool) -> GripResult:
         """The gripper command itself (also a step of a running job)."""

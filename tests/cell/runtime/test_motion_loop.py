@@ -399,3 +399,50 @@ def test_manual_mode_refuses_task_jobs_and_slows_every_motion(small_db: Any) -> 
     auto_s, manual_s = run(scenario, small_db, SMALL_CAMERAS)
     # at 25 % speed the same jog's path takes 4× as long (both also settle the stills)
     assert manual_s > 2.0 * auto_s
+
+
+# --- no motion beside motion -------------------------------------------------------------------
+
+
+def test_teaching_and_gripping_hold_the_motion_lock_and_a_stop_never_opens_the_gripper(
+    small_db: Any,
+) -> None:
+    from cell.core.errors import Busy, Halted
+    from cell.core.states import State
+    from cell.runtime.coordinator import CellRuntime
+    from tests.cell.runtime.simcell import SMALL_CAMERAS, run
+
+    async def until(cond: Any) -> None:
+        for _ in range(100_000):
+            if cond():
+                return
+            await asyncio.sleep(0)
+        raise AssertionError("never came")
+
+    async def scenario(rt: CellRuntime) -> None:
+        # a jog during a teach, and a teach during a jog: 409 BUSY
+        teach = asyncio.ensure_future(rt.teach("t1"))
+        await until(lambda: rt.state is State.TEACHING)
+        with pytest.raises(Busy):
+            await rt.jog(delta_deg=[1.0, 0, 0, 0, 0, 0])
+        with pytest.raises(Busy):
+            await rt.grip(True)
+        await teach
+        assert rt.state is State.IDLE
+        jog = asyncio.ensure_future(rt.jog(delta_deg=[3.0, 0, 0, 0, 0, 0]))
+        await until(lambda: rt.state is State.JOGGING)
+        with pytest.raises(Busy):
+            await rt.teach("t2")
+        await jog
+        # a jog during a grip: 409; a stop during the grip ends its wait, gripper closed
+        grip = asyncio.ensure_future(rt.grip(True))
+        await until(lambda: rt.state is State.GRIPPING)
+        with pytest.raises(Busy):
+            await rt.jog(delta_deg=[1.0, 0, 0, 0, 0, 0])
+        await rt.halt("stop during the grip")
+        with pytest.raises(Halted, match="never opens it"):
+            await grip
+        assert rt.state is State.HALTED
+        assert (await rt.robot.state()).gripper_closed  # the stop did not open it
+
+    run(scenario, small_db, SMALL_CAMERAS)
