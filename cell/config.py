@@ -178,6 +178,13 @@ class ControlConfig(Section):
         description="act on each camera's pose moved forward by J·Δq, the joint motion since "
         "its frame's exposure (cell.core.delay); no effect while the robot stands still",
     )
+    joint_moves: Literal["driver", "stream"] = Field(
+        "driver",
+        description="point-to-point moves (jogs, calibration test movements, a task's "
+        "alignment): 'driver' hands each whole move to the robot's own interpolator, the "
+        "loop supervising it; 'stream' streams a min-jerk path through the loop, the "
+        "following error supervised (streaming drivers only)",
+    )
     realtime_priority: bool = Field(
         True,
         description="wall time only: run the loop in its own thread, at SCHED_FIFO if allowed",

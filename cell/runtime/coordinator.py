@@ -1564,7 +1564,13 @@ class CellRuntime:
         q_now = (await self.robot.state()).q
         # every point-to-point move (jog, calibration, alignment): refused before it starts
         check_keep_out_path(self.limits.keep_out, q_now, q, "the point-to-point move")
-        ctl = JointTrajectoryController(self.robot, q, self.limits, speed=self._joint_speed())
+        ctl = JointTrajectoryController(
+            self.robot,
+            q,
+            self.limits,
+            speed=self._joint_speed(),
+            download=self.config.control.joint_moves == "driver",
+        )
         try:
             await self.run_motion(ctl)
         except Halted:

@@ -106,6 +106,7 @@ class MotionController(Protocol):
     """
 
     name: str
+    streams: bool  # writes set-points each tick (the following error is supervised then)
 
     async def begin(self, joints: JointState, now: float, h: float) -> float: ...
 
@@ -321,7 +322,7 @@ class MotionLoop:
         supervisor = None if ctx.following is None else FollowingSupervisor(ctx.following)
         late_dog = LatenessWatchdog(ctx.late_s, ctx.overrun_ticks)
         work_dog = OverrunWatchdog(ctx.overrun_ticks)
-        streaming = ctx.robot.capabilities.streaming
+        streaming = controller.streams
         wall = not ctx.clock.virtual
         deadline, last_start, index = t0, None, 0
         while True:
@@ -414,9 +415,11 @@ class JointTrajectoryController:
     stands to ``target`` (rad), then arrival once the arm rests within ``tolerance``.
 
     ``speed``: the joints' speed limits for the path (rad/s; the configured speed), at
-    most the limits'. On a streaming driver the loop streams the path tick by tick. A
-    driver that cannot stream gets the whole move once (``move_joints``); the loop then
-    only supervises it, at its feedback rate, until the driver reports arrival.
+    most the limits'. On a streaming driver the loop streams the path tick by tick. With
+    ``download`` (``control.joint_moves: driver``), or on a driver that cannot stream, the
+    driver gets the whole move once (``move_joints``, its own interpolator); the loop then
+    supervises it (halt, the controller's e-stop and drives, its timing) until the driver
+    reports arrival, without a following error: the driver's own profile is not known.
 
     Raises (from the loop): ``MoveTimeout`` when the arm has not come to rest within
     ``settle_timeout_s`` after the path's end.
@@ -431,9 +434,10 @@ class JointTrajectoryController:
         limits: SafetyLimits,
         *,
         speed: FloatArray | None = None,
+        download: bool = False,
         min_duration_s: float = 0.2,
-        tolerance: float = math.radians(0.05),
-        rest_speed: float = math.radians(0.5),
+        tolerance: float = math.radians(0.002),
+        rest_speed: float = math.radians(0.02),
         settle_timeout_s: float = 3.0,
     ) -> None:
         self.robot = robot
@@ -444,6 +448,9 @@ class JointTrajectoryController:
         self.tolerance = tolerance
         self.rest_speed = rest_speed
         self.settle_timeout_s = settle_timeout_s
+        # the driver runs the path itself (its own interpolator), or cannot stream at all
+        self.download = download or not robot.capabilities.streaming
+        self.streams = not self.download
         self.q0 = np.zeros(6)
         self.t0 = 0.0
         self.duration = 0.0
@@ -452,14 +459,17 @@ class JointTrajectoryController:
     async def begin(self, joints: JointState, now: float, h: float) -> float:
         """Plan the path from the reading; a non-streaming driver gets it downloaded."""
         self.q0 = joints.q.copy()
-        self.duration = min_jerk_duration(
-            self.target - self.q0,
-            self.speed,
-            self.limits.max_accel,
-            self.min_duration_s,
-        )
+        dq = self.target - self.q0
+        if self.download:
+            # The driver's own interpolator plans the profile: it gets the duration of the
+            # configured speed on average, as a point-to-point move always has here.
+            self.duration = max(self.min_duration_s, float(np.max(np.abs(dq) / self.speed)))
+        else:
+            self.duration = min_jerk_duration(
+                dq, self.speed, self.limits.max_accel, self.min_duration_s
+            )
         self.t0 = now
-        if not self.robot.capabilities.streaming:
+        if self.download:
             self._download = asyncio.ensure_future(
                 self.robot.move_joints(self.target, self.duration)
             )

@@ -303,6 +303,7 @@ class ServoLoop:
     # --- the move as the motion loop's controller ----------------------------------------
 
     name = "servo"
+    streams = True
 
     async def run(self) -> ServoResult:
         """Run the move to arrival in the cell's motion loop; the robot holds at the end,
