@@ -47,6 +47,11 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
     "TARGET_UNKNOWN": (404, "no taught target of that name"),
     "TASK_UNKNOWN": (404, "no task of that name in the task library"),
     "BUSY": (409, "another motion job is running"),
+    "RECOVERY_NEEDED": (
+        409,
+        "a part may be held after a halt or a restart: only a jog, then `POST /recover`",
+    ),
+    "GRIPPER_HOLDING": (409, "the gripper holds a part; a job that grasps one needs it empty"),
     "HALTED": (409, "the halt latch is set, or the cell has a fault: `POST /reset` first"),
     "INVALID_STATE": (409, "the cell's state does not allow this now"),
     "NOT_CALIBRATED": (409, "no Jacobian yet, or it does not fit the cameras or the target"),
@@ -68,6 +73,7 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
     "FAULT": (409, "job: the servo loop stopped on a fault; the message says which"),
     "CANCELLED": (409, "job: cancelled, or ended by `/stop`"),
     "INTERRUPTED": (409, "job: the server stopped while the job ran"),
+    "SHUTDOWN": (409, "job: the server was stopped (SIGTERM) mid-job; the robot held"),
     # The server's fault, never the client's: fix the config file and restart.
     "CONFIG_ERROR": (503, "the server's config cannot serve this: the message names the key"),
     "UNSTABLE_GAIN": (503, "the configured gains are outside the stability bound"),

@@ -106,7 +106,7 @@ def _errors(*codes: str) -> dict[int | str, dict[str, Any]]:
 
 _AUTH = ("UNAUTHORIZED",)
 _BODY = ("UNAUTHORIZED", "VALIDATION_ERROR", "PAYLOAD_TOO_LARGE", "UNSUPPORTED_MEDIA_TYPE")
-_MOTION = ("BUSY", "HALTED", "DRIVER_UNAVAILABLE", "CONFIG_ERROR")
+_MOTION = ("BUSY", "HALTED", "RECOVERY_NEEDED", "DRIVER_UNAVAILABLE", "CONFIG_ERROR")
 # api.auth.AuthGate's answer to a client locked out after failed authentications.
 _RATE_LIMITED: dict[int | str, dict[str, Any]] = {
     429: {
@@ -297,7 +297,12 @@ def build_router(*, with_sim: bool) -> APIRouter:
         tags=["teaching"],
         summary="Store the current marker image, per camera, as a named target",
         responses=_errors(
-            *_BODY, "BUSY", "NOT_CALIBRATED", "MARKER_NOT_VISIBLE", "OBJECT_NOT_FOUND"
+            *_BODY,
+            "BUSY",
+            "RECOVERY_NEEDED",
+            "NOT_CALIBRATED",
+            "MARKER_NOT_VISIBLE",
+            "OBJECT_NOT_FOUND",
         ),
     )
     async def teach(request: Request, body: s.TeachRequest) -> s.Target:
@@ -399,7 +404,14 @@ def build_router(*, with_sim: bool) -> APIRouter:
         summary="Run a named task, or a sequence of steps, as one job",
         responses={
             **_ACCEPTED,
-            **_errors(*_BODY, *_MOTION, "TASK_UNKNOWN", "TARGET_UNKNOWN", "NOT_CALIBRATED"),
+            **_errors(
+                *_BODY,
+                *_MOTION,
+                "TASK_UNKNOWN",
+                "TARGET_UNKNOWN",
+                "NOT_CALIBRATED",
+                "GRIPPER_HOLDING",
+            ),
         },
     )
     async def start_job(
@@ -493,6 +505,17 @@ def build_router(*, with_sim: bool) -> APIRouter:
         rt = _runtime(request)
         await rt.reset()
         return _cell_state(rt)
+
+    @p.post(
+        "/recover",
+        tags=["cell"],
+        operation_id="recover",
+        summary="End a part recovery: open the gripper (release) or keep the part; then idle",
+        responses=_errors(*_BODY, "BUSY", "INVALID_STATE", "DRIVER_UNAVAILABLE"),
+    )
+    async def recover(request: Request, body: s.RecoverRequest) -> s.Recovered:
+        out = await _runtime(request).recover(body.release)
+        return s.Recovered.model_validate(out, from_attributes=True)
 
     @p.get(
         "/events",

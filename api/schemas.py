@@ -272,6 +272,24 @@ class StopRequest(_Request):
     reason: str = Field("stop requested over the API", min_length=1, max_length=200)
 
 
+class RecoverRequest(_Request):
+    """The operator's word at the end of a part recovery."""
+
+    release: bool = Field(
+        description="true: open the gripper now (the part is put down, or may drop where "
+        "it is); false: keep it closed (the part stays held, and a job that grasps refuses "
+        "until the gripper is opened)"
+    )
+
+
+class Recovered(_Response):
+    """The cell after ``POST /recover``."""
+
+    state: CellStateName
+    holding: bool = Field(description="the gripper holds a part, as the store records it")
+    gripper_closed: bool | None = Field(description="the gripper as the driver reports it")
+
+
 # --- jobs -----------------------------------------------------------------------------------
 
 

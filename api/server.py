@@ -5,10 +5,15 @@ that port 0 gives a free port whose number is known before the first request.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import logging
+import signal
 import socket
 import sys
 import threading
 import time
+from types import FrameType
 
 import uvicorn
 from fastapi import FastAPI
@@ -20,6 +25,40 @@ from cell.core.errors import ConfigError
 
 # A stream (/events) that stays open must not hold shutdown up for long.
 GRACEFUL_SHUTDOWN_S = 3
+
+log = logging.getLogger(__name__)
+
+
+class CellServer(uvicorn.Server):
+    """uvicorn's server, which on SIGTERM or SIGINT first has the cell hold the robot and
+    fail its job (:meth:`~cell.runtime.coordinator.CellRuntime.shutdown`), at once: uvicorn
+    itself waits up to ``GRACEFUL_SHUTDOWN_S`` for open connections before the lifespan
+    closes the runtime, and the arm must not go on moving meanwhile."""
+
+    def __init__(self, config: uvicorn.Config, app: FastAPI) -> None:
+        super().__init__(config)
+        self._app = app
+        self._stopping: set[asyncio.Task[None]] = set()
+
+    def handle_exit(self, sig: int, frame: FrameType | None) -> None:
+        super().handle_exit(sig, frame)
+        runtime = getattr(self._app.state, "runtime", None)
+        if runtime is None:
+            return  # not started yet: nothing moves
+        try:
+            loop = asyncio.get_running_loop()  # a signal handler runs on the loop's thread
+        except RuntimeError:
+            return
+        name = signal.Signals(sig).name
+
+        def begin() -> None:
+            log.warning("%s: holding the robot and ending any job before the server stops", name)
+            task = loop.create_task(runtime.shutdown(name))
+            self._stopping.add(task)
+            task.add_done_callback(self._stopping.discard)
+
+        with contextlib.suppress(RuntimeError):  # the loop has closed
+            loop.call_soon_threadsafe(begin)
 
 
 def bind(host: str, port: int) -> socket.socket:
@@ -67,7 +106,7 @@ def serve(config: CellConfig) -> int:
     sock = bind(config.api.host, config.api.port)
     print(f"cell api: listening on {_url(sock)} (docs at {_url(sock)}/docs)", flush=True)
     print(f"cell api: {describe_token(app.state.token)}", file=sys.stderr, flush=True)
-    server = uvicorn.Server(_uvicorn_config(app, "info"))
+    server = CellServer(_uvicorn_config(app, "info"), app)
     server.run(sockets=[sock])
     return 0 if server.started else 1
 

@@ -274,6 +274,13 @@ class SafetyConfig(Section):
     stall_s: float = Field(
         0.3, gt=0, le=10, description="the window of the stalled-joint check (s)"
     )
+    recovery_speed_percent: float = Field(
+        25.0,
+        gt=0,
+        le=100,
+        description="in recovery_needed (a part held after a halt or a restart), jogs run "
+        "at this percentage of the configured joint speed",
+    )
 
 
 class TrackerSection(Section):

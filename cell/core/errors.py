@@ -18,6 +18,10 @@
           ├── GraspFailed               GRASP_FAILED       the gripper closed on nothing
           ├── Halted                    HALTED             the halt latch is set
           ├── Busy                      BUSY               a motion job is running
+          ├── RecoveryNeeded            RECOVERY_NEEDED    a part may be held after a halt or
+          │                                           a restart: jog, then POST /recover
+          ├── GripperHolding            GRIPPER_HOLDING    a job that grasps, with a part
+          │                                           already in the gripper
           ├── TargetUnknown             TARGET_UNKNOWN     no taught target of that name
           ├── TargetUnreachable         TARGET_UNREACHABLE the goal is no motion the marker makes
           ├── TargetNeedsObject         TARGET_NEEDS_OBJECT a target taught at a die, moved to
@@ -118,6 +122,21 @@ class Halted(CellError):
 
 class Busy(CellError):
     code = "BUSY"
+
+
+class RecoveryNeeded(CellError):
+    """The cell is in ``recovery_needed``: a job was interrupted by a restart, or the cell
+    halted while the gripper held a part. Only a jog (at reduced speed) and
+    ``POST /recover`` are allowed."""
+
+    code = "RECOVERY_NEEDED"
+
+
+class GripperHolding(CellError):
+    """A job that grasps parts was asked for while the gripper holds one (the operator
+    kept it at ``POST /recover {"release": false}``)."""
+
+    code = "GRIPPER_HOLDING"
 
 
 class TargetUnknown(CellError):

@@ -45,6 +45,7 @@ from cell.core.errors import (
     ConfigError,
     DriverUnavailable,
     GraspFailed,
+    GripperHolding,
     Halted,
     InvalidState,
     LinkLost,
@@ -52,6 +53,7 @@ from cell.core.errors import (
     MoveFault,
     NotCalibrated,
     ObjectNotFound,
+    RecoveryNeeded,
     RequestInvalid,
     StoreUnavailable,
     TargetNeedsObject,
@@ -102,6 +104,7 @@ from cell.runtime.results import (
     FaultEntry,
     GripResult,
     JointsResult,
+    RecoverResult,
 )
 from cell.runtime.rtthread import LoopThread, tune_interpreter, untune_interpreter
 from cell.runtime.servo_loop import (
@@ -124,7 +127,7 @@ from cell.runtime.steps import (
     check_ready,
     parse_steps,
 )
-from cell.runtime.store import JobRecord, Store, TargetRecord
+from cell.runtime.store import CellStateRecord, JobRecord, Store, TargetRecord
 from cell.runtime.telemetry import Telemetry, TelemetryScene, TelemetrySettings, next_step
 from cell.vision.elevation import ELEVATION_CODES
 from drivers.base import Camera, RobotDriver
@@ -283,6 +286,9 @@ class CellRuntime:
         # The one motion loop: every motion (servo, jog, test movement) runs through it.
         self.motion = MotionLoop(self._motion_context(clock))
         self._started = False
+        # set once the process is being stopped (SIGTERM): a job it ends fails SHUTDOWN
+        self._shutdown: str | None = None
+        self._recovery_reason = ""  # why the cell needs (or last needed) a part recovery
         self._tuned = False  # tune_interpreter() was called (wall time)
         self._loop_thread: LoopThread | None = None
         self._loop_clock: Clock = clock
@@ -309,10 +315,20 @@ class CellRuntime:
         return build_runtime(config, store=store).runtime
 
     async def start(self) -> None:
-        """Connect the robot, start the cameras, and fail jobs a crash left behind."""
+        """Connect the robot, start the cameras, and fail jobs a crash left behind.
+
+        The cell starts in ``recovery_needed`` (not idle) when the store says a job was
+        interrupted (a crash, or a stop mid-job) or the gripper holds a part."""
         interrupted = await self.store.write(self.store.fail_interrupted_jobs)
         for job_id in interrupted:
             self.events.publish("job", job_id=job_id, state="failed", reason="interrupted")
+        held = self.store.cell_state()
+        if interrupted and held.interrupted_job is None:
+            # killed before the job's own mark was written: keep it until the recovery
+            held = await self.store.write(self.store.set_interrupted_job, interrupted[-1])
+        why = _recovery_reason(held)
+        if why is not None:
+            self._need_recovery(why)
         self.telemetry.start(list(self.cameras), self.robot.joint_limits)
         for problem in self.telemetry.problems:
             self.events.publish("info", message=f"telemetry: {problem}; running without it")
@@ -375,8 +391,25 @@ class CellRuntime:
         self._started = True
         self.events.publish("info", message="cell controller started")
 
+    async def shutdown(self, signal_name: str | None = None) -> None:
+        """The process is being stopped (``signal_name``: SIGTERM from systemd, SIGINT):
+        hold the robot now and end any job as failed ``SHUTDOWN``. What a restart needs
+        (the interrupted job, ``holding``) stays in the store, so the cell starts in
+        ``recovery_needed``. ``close`` calls it first; the server calls it on the signal
+        itself, before its graceful wait for open connections."""
+        if self._shutdown is not None:
+            return
+        how = f" ({signal_name})" if signal_name else ""
+        self._shutdown = f"the cell controller was stopped{how} mid-job"
+        job_running = self._job is not None and not self._job.task.done()
+        if job_running or self._motion_lock.locked():
+            await self.halt(f"the cell controller was stopped{how}")
+
     async def close(self) -> None:
-        """Cancel any job, hold the robot, stop the cameras and close the store."""
+        """Hold the robot and fail any job (:meth:`shutdown`), stop the cameras, and close
+        the store once every write queued (the job's record, its state) has committed."""
+        with contextlib.suppress(Exception):
+            await self.shutdown()
         if self._job is not None and not self._job.task.done():
             self._job.task.cancel()
             with contextlib.suppress(BaseException):
@@ -556,6 +589,9 @@ class CellRuntime:
         self.halt_latch.set(reason)
         if self.machine.allowed(Event.HALT) and self.state is not State.HALTED:
             self.machine.apply(Event.HALT, reason)
+        if self.store.cell_state().holding:  # from memory: no wait
+            # reset then leads to recovery_needed, never straight to idle
+            self._need_recovery(f"the cell halted while the gripper held a part ({reason})")
         if self._job is not None and not self._job.task.done():
             self._job.task.cancel()
         await self.robot.stop()
@@ -574,7 +610,50 @@ class CellRuntime:
         if self.state is not State.IDLE:
             self.machine.apply(Event.RESET, "reset by the operator")
 
-    def _check_can_move(self, *, locked: bool = False) -> None:
+    def _need_recovery(self, reason: str) -> None:
+        """A part may be held where no job will put it down: enter ``recovery_needed`` (or
+        latch it under a stronger state, so that reset leads there)."""
+        if self.machine.recovery_pending and self.machine.target(Event.RECOVERY_NEEDED) in (
+            self.state,
+            None,
+        ):
+            return  # owed already: the first reason stands, and no repeated state event
+        self._recovery_reason = reason
+        if self.machine.allowed(Event.RECOVERY_NEEDED):
+            self.machine.apply(Event.RECOVERY_NEEDED, reason)
+
+    def _recovery_refused(self) -> RecoveryNeeded:
+        return RecoveryNeeded(
+            f"the cell needs a part recovery ({self._recovery_reason or 'a part may be held'}):"
+            " only jogs run (at reduced speed); once the part is put down, or kept on "
+            'purpose, POST /recover {"release": true} or {"release": false}',
+            reason=self._recovery_reason,
+        )
+
+    def _check_not_recovering(self) -> None:
+        if self.state is State.RECOVERY_NEEDED:
+            raise self._recovery_refused()
+
+    def check_gripper_empty(self, task: str) -> None:
+        """Refuse, before any motion, a job that grasps parts while the gripper holds one
+        (kept at a recovery), or while the cell needs a recovery.
+
+        Raises:
+            RecoveryNeeded: the cell is in ``recovery_needed``.
+            GripperHolding: the store says the gripper holds a part.
+        """
+        self._check_not_recovering()
+        if self.store.cell_state().holding:
+            raise GripperHolding(
+                f"the gripper holds a part (kept at the last recovery); {task} starts with "
+                "an empty gripper: jog to where the part may go and open the gripper "
+                '(POST /grip {"closed": false}) first',
+                task=task,
+            )
+
+    def _check_can_move(self, *, locked: bool = False, jog: bool = False) -> None:
+        """Refuse a motion now (``jog``: a jog, the one motion ``recovery_needed``
+        allows)."""
         if not self.robot.capabilities.motion:
             raise MeasurementOnly(
                 "this cell is measurement only (a replay): it tracks and measures, and "
@@ -592,6 +671,8 @@ class CellRuntime:
         if self.state is State.FAULT:
             last = self.faults[-1].message if self.faults else "a fault"
             raise Halted(f"the cell has a fault ({last}); reset it first")
+        if not jog:
+            self._check_not_recovering()
         busy_lock = self._motion_lock.locked() and not locked
         if busy_lock or (self._job is not None and not self._job.task.done()):
             raise Busy("another motion job is running; wait for it or cancel it")
@@ -636,12 +717,15 @@ class CellRuntime:
                     self.machine.apply(event, f"{kind} job {record.id}")
                     # unrecordable: never moves
                     await self.store.write(self.store.update_job, record.id, "running")
+                    # until it ends here: a restart that finds it set needs a recovery
+                    await self.store.write(self.store.set_interrupted_job, record.id)
                     self.events.publish("job", job_id=record.id, kind=kind, state="running")
                     result = await body(active)
             except asyncio.CancelledError:
                 await self._hold()
                 await self._record_cancelled(record)
                 self._done()
+                await self._job_ended(record.id, "cancelled")
                 return
             except (CellError, TransitionError) as exc:
                 err = exc if isinstance(exc, CellError) else InvalidState(str(exc))
@@ -662,6 +746,7 @@ class CellRuntime:
                     self._fault(err)
                 else:
                     self._done()
+                await self._job_ended(record.id, f"failed {err.code}")
                 return
             except Exception as exc:  # a bug: fail the job loudly, hold the robot
                 log.exception("job %s crashed", record.id)
@@ -672,10 +757,12 @@ class CellRuntime:
                     error={"code": "INTERNAL", "message": f"internal error: {exc}", "details": {}},
                 )
                 self._fault(CellError(f"internal error in {kind} job: {exc}"))
+                await self._job_ended(record.id, "failed INTERNAL")
                 return
             await self._record_job(record.id, "succeeded", result=jsonable(result))
             self.events.publish("job", job_id=record.id, state="succeeded")
             self._done()
+            await self._job_ended(record.id, "succeeded")
 
         def unstarted(task: asyncio.Task[None]) -> None:
             # A task cancelled before its first step never runs run(): end its job here.
@@ -719,7 +806,35 @@ class CellRuntime:
             del self.faults[:-50]
             self.events.publish("fault", code=entry.code, message=entry.message, t=entry.t)
 
+    async def _job_ended(self, job_id: str, how: str) -> None:
+        """A job that moved ended in this process (``how``: its outcome). It is no longer
+        interrupted, unless the process is stopping (SIGTERM): then the mark stays and the
+        next start needs a recovery. A job that ended with a part in the gripper leaves it
+        where no job will put it down: the cell needs a recovery."""
+        if self._shutdown is None:
+            try:
+                await self.store.write(self.store.set_interrupted_job, None)
+            except StoreUnavailable as exc:  # the next start asks for a recovery: safe
+                log.error("job %s ended but its interrupted mark stays: %s", job_id, exc)
+        if how != "succeeded" and self.store.cell_state().holding:
+            self._need_recovery(f"job {job_id} ended ({how}) with a part in the gripper")
+
     async def _record_cancelled(self, record: JobRecord) -> None:
+        if self._shutdown is not None:
+            # SIGTERM mid-job: the robot held (shutdown halted it); the job failed
+            js = None
+            with contextlib.suppress(Exception):
+                js = await self.robot.state()
+            details = {} if js is None else {"joints_deg": [math.degrees(x) for x in js.q]}
+            await self._record_job(
+                record.id,
+                "failed",
+                error={"code": "SHUTDOWN", "message": self._shutdown, "details": details},
+            )
+            self.events.publish(
+                "job", job_id=record.id, state="failed", code="SHUTDOWN", message=self._shutdown
+            )
+            return
         reason = self.halt_latch.reason or "cancelled by the operator"
         await self._record_job(
             record.id,
@@ -806,14 +921,17 @@ class CellRuntime:
         """
         if (joints_deg is None) == (delta_deg is None):
             raise ConfigError("give exactly one of joints_deg or delta_deg")
-        self._check_can_move()
+        self._check_can_move(jog=True)
         q = await self._jog_target(joints_deg, delta_deg)
         async with self._motion_lock:
-            self._check_can_move(locked=True)  # a halt may have come while we waited
-            self.machine.apply(Event.JOG, "jog")
+            self._check_can_move(locked=True, jog=True)  # a halt may have come meanwhile
+            # a part recovery: the operator moves a part nobody planned for, slowly
+            recovering = self.state is State.RECOVERY_NEEDED
+            factor = self.config.safety.recovery_speed_percent / 100 if recovering else 1.0
+            self.machine.apply(Event.JOG, "jog at reduced speed" if recovering else "jog")
             try:
                 try:
-                    await self._move_joints(q)
+                    await self._move_joints(q, speed_factor=factor)
                 except MoveFault as exc:  # the arm did not follow: a fault of the cell
                     self._fault(exc)
                     raise
@@ -864,6 +982,7 @@ class CellRuntime:
         relation between the two (see :meth:`_teach`).
         """
         self.active_calibration()
+        self._check_not_recovering()
         if self._motion_lock.locked():
             raise Busy("cannot teach while the robot is moving")
         return await self._teach(name, obj)
@@ -1284,11 +1403,62 @@ class CellRuntime:
         return await self.grip_now(closed)
 
     async def grip_now(self, closed: bool) -> GripResult:
-        """The gripper command itself (also a step of a running job)."""
-        res = await self.robot.set_gripper(closed)
+        """The gripper command itself (also a step of a running job). Whether the gripper
+        holds a part is committed to the store before this returns, so before the lift
+        that follows a grasp (closed on a part, or closed where the driver cannot tell)."""
+        try:
+            res = await self.robot.set_gripper(closed)
+        except asyncio.CancelledError:
+            if closed:
+                # a halt cut the grasp short: the fingers may close on the part all the same
+                self.store.submit(self.store.set_holding, True)
+                self._need_recovery("a grasp was cut short: the gripper may hold a part")
+            raise
+        holding = res.closed and res.holding is not False
+        if holding != self.store.cell_state().holding:
+            try:
+                await self.store.write(self.store.set_holding, holding)
+            except StoreUnavailable:
+                if holding:  # unrecorded: a restart would not know; this process does
+                    self._need_recovery("a grasp could not be recorded in the store")
+                raise
         if closed and res.holding is False:
             raise GraspFailed(f"the gripper closed on nothing: {res.reason}")
         return GripResult(res.closed, res.holding, res.reason)
+
+    async def recover(self, release: bool) -> RecoverResult:
+        """End a part recovery on the operator's word: ``release`` opens the gripper now
+        (the part put down, or to be dropped where it is), else the part stays held (the
+        store keeps ``holding``, and a job that grasps refuses until it is opened). The
+        interrupted job is forgotten; the cell goes to idle.
+
+        Raises:
+            InvalidState: the cell is not in ``recovery_needed``.
+            Busy: a jog is running.
+            LinkLost: the robot's link is down.
+            StoreUnavailable: the outcome cannot be recorded (the cell stays in
+                ``recovery_needed``; the gripper may have opened).
+        """
+        if self.state is not State.RECOVERY_NEEDED:
+            later = " (reset it first: that leads to recovery_needed)"
+            raise InvalidState(
+                f"the cell is {self.state.value}, not recovery_needed: there is no part "
+                "recovery to end" + (later if self.machine.recovery_pending else ""),
+                state=self.state.value,
+            )
+        if not self.robot.link_up:
+            raise LinkLost("the link to the robot controller is down; recover once it is back")
+        if self._motion_lock.locked():
+            raise Busy("a jog is running; recover once it has ended")
+        async with self._motion_lock:
+            if release:
+                await self.robot.set_gripper(False)
+                await self.store.write(self.store.set_holding, False)
+            await self.store.write(self.store.set_interrupted_job, None)
+            kept = " (the part released)" if release else " (the gripper kept as it is)"
+            self.machine.apply(Event.RECOVER, "recovered by the operator" + kept)
+        js = await self.robot.state()
+        return RecoverResult(self.state.value, self.store.cell_state().holding, js.gripper_closed)
 
     # --- steps ------------------------------------------------------------------------------
 
@@ -1360,17 +1530,28 @@ class CellRuntime:
     async def _joints(self) -> FloatArray:
         return (await self.robot.state()).q.copy()
 
-    async def _move_joints(self, q: FloatArray) -> None:
+    async def _move_joints(self, q: FloatArray, *, speed_factor: float = 1.0) -> None:
         """A point-to-point joint move (rad) through the motion loop, at the configured
-        joint speed; returns once the arm rests at ``q``."""
+        joint speed times ``speed_factor`` (0, 1]; returns once the arm rests at ``q``."""
         check_joint_target(self.limits, q, what="the joint target")
-        ctl = JointTrajectoryController(self.robot, q, self.limits, speed=self._joint_speed())
+        speed = self._joint_speed() * speed_factor
+        ctl = JointTrajectoryController(self.robot, q, self.limits, speed=speed)
         try:
             await self.run_motion(ctl)
         except Halted:
             return  # the halt ended the move early, the robot holding: the caller reports it
         if self.telemetry.enabled:
             self.telemetry.joints(self.clock.now(), (await self.robot.state()).q)
+
+
+def _recovery_reason(held: CellStateRecord) -> str | None:
+    """Why a cell starting with this stored state needs a part recovery, or None."""
+    if held.interrupted_job is not None:
+        what = f"job {held.interrupted_job} was interrupted by a stop of the controller"
+        return what + (" with a part in the gripper" if held.holding else "")
+    if held.holding:
+        return "the gripper held a part when the controller stopped"
+    return None
 
 
 def taught_goal(rec: TargetRecord, cal: ActiveCalibration) -> Goal:

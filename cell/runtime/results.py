@@ -20,6 +20,21 @@ class JointsResult:
 
 
 @dataclass(frozen=True)
+class RecoverResult:
+    """The cell after a part recovery.
+
+    Attributes:
+        state: the cell's state (``idle``).
+        holding: the gripper holds a part, as the store records it.
+        gripper_closed: the gripper as the driver reports it.
+    """
+
+    state: str
+    holding: bool
+    gripper_closed: bool | None
+
+
+@dataclass(frozen=True)
 class GripResult:
     """The gripper after a command.
 

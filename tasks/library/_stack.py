@@ -71,7 +71,9 @@ class StackResult(BaseModel):
 
 
 def check(runtime: CellRuntime, params: StackParams) -> None:
-    """At submission: a calibration, a grasp taught at a die and a taught place."""
+    """At submission: no part in the gripper (and no recovery owed), a calibration, a
+    grasp taught at a die and a taught place."""
+    runtime.check_gripper_empty("a job that stacks dice")
     if runtime.store.active_calibration() is None:
         raise NotCalibrated("the job servos on the Jacobian: calibrate the cell first")
     TaughtGrasp.load(runtime, params.grasp)
