@@ -981,8 +981,8 @@ class CellRuntime:
         gripper, in its last unoccluded view, is stored with the marker's image, the
         relation between the two (see :meth:`_teach`).
         """
-        self.active_calibration()
         self._check_not_recovering()
+        self.active_calibration()
         if self._motion_lock.locked():
             raise Busy("cannot teach while the robot is moving")
         return await self._teach(name, obj)
