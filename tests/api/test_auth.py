@@ -20,7 +20,8 @@ from cell.config import ApiConfig, load_config
 from cell.core.errors import ConfigError
 from tests.api.conftest import AUTH, TOKEN, Server, cell_config, error_of
 
-# DESIGN.md's contract table (plus POST /grip and GET /tasks): every row must be served.
+# DESIGN.md's contract table (plus POST /grip, GET /tasks and POST /recover): every row must
+# be served.
 CONTRACT = {
     ("GET", "/health"),
     ("GET", "/status"),
@@ -38,6 +39,7 @@ CONTRACT = {
     ("POST", "/jobs/{job_id}/cancel"),
     ("POST", "/stop"),
     ("POST", "/reset"),
+    ("POST", "/recover"),
     ("GET", "/events"),
     ("GET", "/sim/truth"),
     ("POST", "/grip"),

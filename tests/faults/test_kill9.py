@@ -1,7 +1,7 @@
 """``cell serve`` killed with SIGKILL in the middle of a task job, as a real subprocess on a
 calibrated store: after a restart the job is failed (``INTERRUPTED``), never resumed, and
-the calibration and the taught targets are as they were (SQLite in WAL mode,
-``synchronous=FULL``)."""
+the cell starts in ``recovery_needed``, and the calibration and the taught targets are as
+they were (SQLite in WAL mode, ``synchronous=FULL``)."""
 
 from __future__ import annotations
 
@@ -119,7 +119,9 @@ def test_a_kill_9_mid_task_fails_the_job_and_keeps_calibration_and_targets(
         assert job["state"] == "failed"
         assert job["error"]["code"] == "INTERRUPTED"
         st = httpx.get(url + "/status", headers=auth).json()
-        assert st["state"] == "idle" and st["calibration_id"] == cal_id
+        # an interrupted job: the operator checks the cell before anything moves again
+        assert st["state"] == "recovery_needed" and st["calibration_id"] == cal_id
+        assert httpx.get(url + "/health").json()["ready"] is False
         targets = httpx.get(url + "/targets", headers=auth).json()["targets"]
         assert [t["name"] for t in targets] == ["a"]
         assert _rows(db) == before  # the calibration and the target, byte for byte
