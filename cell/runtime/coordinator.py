@@ -1434,7 +1434,7 @@ class CellRuntime:
 
         Raises:
             InvalidState: the cell is not in ``recovery_needed``.
-            Busy: a jog is running.
+            Busy: a jog is running, or a job still ends.
             LinkLost: the robot's link is down.
             StoreUnavailable: the outcome cannot be recorded (the cell stays in
                 ``recovery_needed``; the gripper may have opened).
@@ -1448,8 +1448,8 @@ class CellRuntime:
             )
         if not self.robot.link_up:
             raise LinkLost("the link to the robot controller is down; recover once it is back")
-        if self._motion_lock.locked():
-            raise Busy("a jog is running; recover once it has ended")
+        if self._motion_lock.locked() or (self._job is not None and not self._job.task.done()):
+            raise Busy("a jog or a job is still running; recover once it has ended")
         async with self._motion_lock:
             if release:
                 await self.robot.set_gripper(False)
