@@ -96,7 +96,8 @@ def test_serve_generates_a_token_and_a_killed_job_is_failed_on_restart(tmp_path:
         job = httpx.get(url + f"/jobs/{job_id}", headers=auth).json()
         assert job["state"] == "failed"
         assert job["error"]["code"] == "INTERRUPTED"
-        assert httpx.get(url + "/status", headers=auth).json()["state"] == "idle"
+        # the operator checks the cell first: POST /recover before anything moves again
+        assert httpx.get(url + "/status", headers=auth).json()["state"] == "recovery_needed"
     finally:
         proc.send_signal(signal.SIGINT)
         try:
