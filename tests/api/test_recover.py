@@ -7,6 +7,7 @@ the reset leads to ``recovery_needed``, where only a jog runs, at
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Iterator
 
 import numpy as np
@@ -141,3 +142,32 @@ def test_a_part_kept_at_recovery_stays_held_and_a_dice_job_refuses_until_it_is_o
     assert _held(srv) is False
     tower = srv.post("/jobs", {"task": "dice_tower"})
     assert error_of(tower)["code"] == "NOT_CALIBRATED"  # now refused for what it lacks
+
+
+def test_a_job_cancelled_with_a_die_in_the_gripper_leaves_the_cell_in_recovery(
+    srv: Server,
+) -> None:
+    dice = srv.get("/sim/truth").json()["dice"]
+    name, die = next((n, d) for n, d in sorted(dice.items()) if d["grasp_joints_deg"])
+    steps = [
+        {"step": "jog", "joints_deg": die["approach_joints_deg"]},
+        {"step": "jog", "joints_deg": die["grasp_joints_deg"]},
+        {"step": "grip", "closed": True},
+        {"step": "jog", "joints_deg": die["approach_joints_deg"]},
+        {"step": "wait", "seconds": 600},
+    ]
+    job_id = srv.post("/jobs", {"steps": steps}).json()["job_id"]
+    end = time.monotonic() + 120
+    while (srv.get("/status").json()["job"] or {}).get("progress", {}).get("step") != 5:
+        assert time.monotonic() < end, srv.get(f"/jobs/{job_id}").json()
+    store = Store(srv.config.store.path)  # what a kill -9 now would leave
+    try:
+        assert store.cell_state().interrupted_job == job_id
+        assert store.cell_state().holding is True
+    finally:
+        store.close()
+    assert srv.post(f"/jobs/{job_id}/cancel").json()["state"] == "cancelled"
+    st = srv.get("/status").json()
+    assert st["state"] == "recovery_needed" and st["halted"] is False
+    assert srv.get("/sim/truth").json()["gripper"]["holding"] == name  # lifted, still held
+    assert srv.post("/recover", {"release": True}).json()["holding"] is False
