@@ -349,6 +349,14 @@ class SafetyConfig(Section):
         """The keep-out boxes, in rad (:class:`cell.core.keepout.KeepOutBox`)."""
         return boxes_from_degrees([(b.name, b.lower_deg, b.upper_deg) for b in self.keep_out])
 
+    recovery_speed_percent: float = Field(
+        25.0,
+        gt=0,
+        le=100,
+        description="in recovery_needed (a part held after a halt or a restart), jogs run "
+        "at this percentage of the configured joint speed",
+    )
+
 
 class TrackerSection(Section):
     """``tracker``: the marker tracker (``marker``, the dot layout included) and its
