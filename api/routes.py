@@ -483,6 +483,15 @@ def build_router(*, with_sim: bool) -> APIRouter:
         await rt.halt(body.reason if body is not None else "stop requested over the API")
         return _cell_state(rt)
 
+    @p.put(
+        "/override",
+        tags=["cell"],
+        summary="Set the speed override (1..100 %); the running motion ramps to it",
+        responses=_errors(*_BODY),
+    )
+    async def set_override(request: Request, body: s.OverrideRequest) -> s.Override:
+        return s.Override(percent=_runtime(request).set_override(body.percent))
+
     @p.post(
         "/reset",
         tags=["cell"],

@@ -256,6 +256,9 @@ class Status(_Response):
     robot_link: RobotLink | None = Field(
         None, description="the robot link's health (a networked robot, e.g. ABB); null in sim"
     )
+    override_percent: int = Field(
+        100, ge=1, le=100, description="the speed override (%) every motion runs at"
+    )
 
 
 class CellState(_Response):
@@ -264,6 +267,22 @@ class CellState(_Response):
     state: CellStateName
     halted: bool
     halt_reason: str | None
+
+
+class OverrideRequest(_Request):
+    """The speed override to set, as the pendant's: every motion's speed, in percent."""
+
+    model_config = ConfigDict(
+        extra="forbid", strict=True, json_schema_extra={"examples": [{"percent": 30}]}
+    )
+
+    percent: int = Field(ge=1, le=100, description="1..100 % of the programmed speed")
+
+
+class Override(_Response):
+    """The speed override in force."""
+
+    percent: int = Field(ge=1, le=100, description="1..100 % of the programmed speed")
 
 
 class StopRequest(_Request):

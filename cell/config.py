@@ -168,6 +168,13 @@ class ControlConfig(Section):
         0.3, gt=0, le=1, description="gain factor after the trajectory ends (noise averaging)"
     )
     timeout_s: float = Field(30.0, gt=0, description="a move not arrived by then fails")
+    override_percent: int = Field(
+        100,
+        ge=1,
+        le=100,
+        description="the speed override (%) at start; PUT /override changes it in memory: "
+        "every motion's trajectory time and speed clamp scale by it",
+    )
     broyden: BroydenConfig = Field(
         BroydenConfig(), description="online Jacobian refinement; true: on, with the defaults"
     )

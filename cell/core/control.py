@@ -689,9 +689,11 @@ class Controller:
         self._use_ilim = bool(np.isfinite(self._ilim).any())
         self._cond0 = estimate.diagnostics.condition_number
 
-    def feed_forward_time(self, t: float) -> float:
-        """Where to sample the reference for ``ref_next``: t + h + Δt (s)."""
-        return t + self.config.h + self.config.lookahead_s
+    def feed_forward_time(self, t: float, rate: float = 1.0) -> float:
+        """Where to sample the reference for ``ref_next``: t + s·(h + Δt) (s), with ``t``
+        the reference's own time and ``rate`` = s the speed override's fraction, at which
+        that time advances (:mod:`cell.core.override`); 1: t + h + Δt."""
+        return t + rate * (self.config.h + self.config.lookahead_s)
 
     def initial_state(self) -> ControlState:
         """A fresh state: zero integral, no history. Start one per move."""
@@ -713,6 +715,7 @@ class Controller:
         *,
         q: ArrayLike | None = None,
         period: float | None = None,
+        speed_scale: float = 1.0,
     ) -> tuple[FloatArray, ControlState, StepInfo]:
         """One control tick.
 
@@ -726,6 +729,8 @@ class Controller:
             period: the time since the previous tick (s) where it is not h (a loop that
                 skipped a missed period); None: h. The feedback, integral, derivative and
                 speed clamp use it, up to 2·h.
+            speed_scale: the speed override's fraction s (0, 1]: the velocity clamp is
+                ``max_joint_speed · s``; values above 1 count as 1.
 
         Returns:
             dq (6,) rad to add to the joint set-point this tick, the new state, and a
@@ -747,6 +752,8 @@ class Controller:
             h = min(period, 2.0 * cfg.h)
             feedback_h = feedback_h * (h / cfg.h)
             vmax_h = vmax_h * (h / cfg.h)
+        if speed_scale < 1.0:
+            vmax_h = vmax_h * speed_scale  # the override's clamp; never above the config's
 
         bstate = state.broyden
         bstatus = "off"

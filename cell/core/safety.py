@@ -87,7 +87,12 @@ class CommandCheck:
 
 
 def limit_command(
-    limits: SafetyLimits, q_now: FloatArray, q_cmd: FloatArray, v_prev: FloatArray, h: float
+    limits: SafetyLimits,
+    q_now: FloatArray,
+    q_cmd: FloatArray,
+    v_prev: FloatArray,
+    h: float,
+    speed_scale: float = 1.0,
 ) -> CommandCheck:
     """Speed- and acceleration-limit one streamed set-point, and refuse one beyond the limits.
 
@@ -96,6 +101,11 @@ def limit_command(
         q_cmd: the controller's next set-point (rad).
         v_prev: the joint velocity of the previous tick (rad/s).
         h: the control period (s).
+        speed_scale: the speed override's fraction s (:mod:`cell.core.override`): the speed
+            limit is ``max_speed · s``, reached at no more than ``max_accel`` (a joint
+            faster than it when the override drops slows down at the acceleration limit
+            rather than in one step); values above 1 count as 1, so the configured
+            speed and acceleration limits always hold.
 
     Raises:
         LimitViolation: when the limited set-point would leave the joint limits less the
@@ -105,7 +115,14 @@ def limit_command(
     dv_max = limits.max_accel * h
     # np.minimum/np.maximum: the same clamp as np.clip at a fraction of its call overhead
     # (this runs every control tick).
-    v_lim = np.minimum(np.maximum(v, v_prev - dv_max), v_prev + dv_max)
+    if speed_scale < 1.0:
+        # The override's speed first, then the acceleration bound, then the configured
+        # speed: both configured limits hold on every tick (|v_prev| ≤ max_speed).
+        vs = limits.max_speed * speed_scale
+        v_lim = np.minimum(np.maximum(v, -vs), vs)
+        v_lim = np.minimum(np.maximum(v_lim, v_prev - dv_max), v_prev + dv_max)
+    else:
+        v_lim = np.minimum(np.maximum(v, v_prev - dv_max), v_prev + dv_max)
     v_lim = np.minimum(np.maximum(v_lim, -limits.max_speed), limits.max_speed)
     limited = bool((np.abs(v_lim - v) > 1e-12).any())
     q = q_now + v_lim * h

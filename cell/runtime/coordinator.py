@@ -58,6 +58,7 @@ from cell.core.errors import (
     TargetUnknown,
 )
 from cell.core.jsonable import jsonable
+from cell.core.override import SpeedOverride
 from cell.core.safety import (
     HaltLatch,
     SafetyLimits,
@@ -280,6 +281,9 @@ class CellRuntime:
             max_speed=np.asarray(robot.max_joint_speed, dtype=float),
             max_accel=np.full(6, math.radians(config.safety.max_accel_deg_s2)),
         )
+        # The operator's speed override (PUT /override), in memory only: every motion's
+        # trajectory time and speed clamp scale by it, read by the loop once per tick.
+        self.override = SpeedOverride(config.control.override_percent)
         # The one motion loop: every motion (servo, jog, test movement) runs through it.
         self.motion = MotionLoop(self._motion_context(clock))
         self._started = False
@@ -544,6 +548,7 @@ class CellRuntime:
             calibration_id=self.store.active_calibration_id(),  # from memory: never waits
             faults=list(self.faults[-10:]),
             robot_link=self.robot.link_report(),
+            override_percent=self.override.percent,
         )
 
     # --- operator commands ------------------------------------------------------------------
@@ -1232,7 +1237,13 @@ class CellRuntime:
             following=following,
             late_s=0.5 * h if s.late_tick_ms is None else s.late_tick_ms / 1e3,
             overrun_ticks=s.overrun_ticks,
+            override=self.override,
         )
+
+    def set_override(self, percent: int) -> int:
+        """Set the speed override (%, 1..100); a running motion ramps to it within
+        :data:`cell.core.override.RAMP_S`. Returns it; raises ``RequestInvalid`` outside."""
+        return self.override.set(percent)
 
     def _joint_speed(self) -> FloatArray:
         """Every motion's joint speed limit (rad/s): the configured one, within the
@@ -1364,7 +1375,9 @@ class CellRuntime:
         """A point-to-point joint move (rad) through the motion loop, at the configured
         joint speed; returns once the arm rests at ``q``."""
         check_joint_target(self.limits, q, what="the joint target")
-        ctl = JointTrajectoryController(self.robot, q, self.limits, speed=self._joint_speed())
+        ctl = JointTrajectoryController(
+            self.robot, q, self.limits, speed=self._joint_speed(), override=self.override
+        )
         try:
             await self.run_motion(ctl)
         except Halted:

@@ -33,6 +33,7 @@ from typing import Protocol
 import numpy as np
 
 from cell.core.errors import FollowingError, Halted, MoveTimeout, Overrun
+from cell.core.override import SpeedOverride, TimeScale
 from cell.core.safety import HaltLatch, OverrunWatchdog, SafetyLimits, limit_command
 from cell.core.types import FloatArray, JointState
 from cell.runtime.clock import Clock
@@ -56,6 +57,11 @@ class LoopTick:
         late: how late it began after its deadline (s, >= 0).
         skipped: periods skipped before it because the previous tick overran.
         joints: the robot's reading at the tick's start (rad, rad/s).
+        tau: the motion's trajectory time at the tick's deadline (s from its start), which
+            advances at ``rate`` (:class:`~cell.core.override.TimeScale`): controllers
+            sample their references at it, not at the cell time.
+        rate: the speed override's fraction s in force this tick (0 < s ≤ 1): the
+            trajectory time advances at s, the loop's speed clamp is the limits' × s.
     """
 
     index: int
@@ -65,6 +71,13 @@ class LoopTick:
     late: float
     skipped: int
     joints: JointState
+    tau: float = 0.0
+    rate: float = 1.0
+
+    @property
+    def tau_start(self) -> float:
+        """The trajectory time at the tick's start (s): ``tau`` moved on by its lateness."""
+        return self.tau + self.rate * self.late
 
 
 @dataclass(frozen=True)
@@ -240,6 +253,9 @@ class MotionContext:
         following: the following-error bounds at that rate; None turns supervision off.
         late_s: a tick that starts later than this is late (s).
         overrun_ticks: late or overrunning ticks in a row that hold the robot.
+        on_tick: called with each tick once it is written (tests, telemetry).
+        override: the operator's speed override, read once per tick: every motion's
+            trajectory time and speed clamp scale by it (None: 100 %).
     """
 
     robot: RobotDriver
@@ -252,6 +268,7 @@ class MotionContext:
     late_s: float
     overrun_ticks: int
     on_tick: Callable[[LoopTick], None] | None = field(default=None)
+    override: SpeedOverride | None = field(default=None)
 
 
 class MotionLoop:
@@ -292,6 +309,9 @@ class MotionLoop:
         work_dog = OverrunWatchdog(ctx.overrun_ticks)
         streaming = ctx.robot.capabilities.streaming
         wall = not ctx.clock.virtual
+        override = ctx.override
+        # The motion's trajectory time, from the override in force at its start.
+        scale = TimeScale(1.0 if override is None else override.fraction)
         deadline, last_start, index = t0, None, 0
         while True:
             deadline += h
@@ -316,14 +336,18 @@ class MotionLoop:
             js = await ctx.robot.state()
             period = h if last_start is None else now - last_start
             last_start = now
-            tick = LoopTick(index, deadline, now, period, max(0.0, now - deadline), skipped, js)
+            # A change of the override takes effect at this tick, ramped (TimeScale).
+            tau = scale.advance(deadline - t0, 1.0 if override is None else override.fraction)
+            rate = scale.rate
+            late = max(0.0, now - deadline)
+            tick = LoopTick(index, deadline, now, period, late, skipped, js, tau, rate)
             index += 1
             if supervisor is not None and streaming:
                 supervisor.check(self.q_cmd, js.q)
             sp = controller.update(tick, self.q_cmd)
             t_cmd: float | None = None
             if sp.q is not None:
-                cmd = limit_command(ctx.limits, self.q_cmd, sp.q, v_prev, h)
+                cmd = limit_command(ctx.limits, self.q_cmd, sp.q, v_prev, h, rate)
                 if ctx.halt.is_set:  # a /stop since the tick's check: send nothing
                     raise Halted(f"halted: {ctx.halt.reason}")
                 w2 = time.perf_counter()
@@ -380,8 +404,12 @@ class JointTrajectoryController:
     driver that cannot stream gets the whole move once (``move_joints``); the loop then
     only supervises it, at its feedback rate, until the driver reports arrival.
 
+    The path is sampled at the loop's trajectory time (``LoopTick.tau``), so the speed
+    override stretches it, also mid-move; a downloaded move runs at ``override`` as it is
+    when the move starts (its duration divided by the fraction), a later change not.
+
     Raises (from the loop): ``MoveTimeout`` when the arm has not come to rest within
-    ``settle_timeout_s`` after the path's end.
+    ``settle_timeout_s`` (real time) after the path's end.
     """
 
     name = "joint_trajectory"
@@ -397,6 +425,7 @@ class JointTrajectoryController:
         tolerance: float = math.radians(0.05),
         rest_speed: float = math.radians(0.5),
         settle_timeout_s: float = 3.0,
+        override: SpeedOverride | None = None,
     ) -> None:
         self.robot = robot
         self.target = np.asarray(target, dtype=float).copy()
@@ -406,13 +435,17 @@ class JointTrajectoryController:
         self.tolerance = tolerance
         self.rest_speed = rest_speed
         self.settle_timeout_s = settle_timeout_s
+        self.override = override
         self.q0 = np.zeros(6)
         self.t0 = 0.0
         self.duration = 0.0
+        self.t_path_end: float | None = None  # when the path ended (s after t0), once it has
         self._download: asyncio.Task[None] | None = None
+        self._download_s = 0.0  # the downloaded move's duration (s)
 
     async def begin(self, joints: JointState, now: float, h: float) -> float:
-        """Plan the path from the reading; a non-streaming driver gets it downloaded."""
+        """Plan the path from the reading; a non-streaming driver gets it downloaded,
+        stretched by the override."""
         self.q0 = joints.q.copy()
         self.duration = min_jerk_duration(
             self.target - self.q0,
@@ -421,9 +454,12 @@ class JointTrajectoryController:
             self.min_duration_s,
         )
         self.t0 = now
+        self.t_path_end = None
         if not self.robot.capabilities.streaming:
+            rate = 1.0 if self.override is None else self.override.fraction
+            self._download_s = self.duration / rate
             self._download = asyncio.ensure_future(
-                self.robot.move_joints(self.target, self.duration)
+                self.robot.move_joints(self.target, self._download_s)
             )
         return now
 
@@ -437,28 +473,33 @@ class JointTrajectoryController:
         """The path's next set-point; nothing on a driver that runs the move itself."""
         if self._download is not None:
             return Setpoint(None)
-        return Setpoint(self.reference(tick.deadline - self.t0))
+        return Setpoint(self.reference(tick.tau))
 
     def after(self, tick: LoopTick, q_cmd: FloatArray, t_cmd: float | None) -> bool:
         """Arrived once the path has ended and the arm rests at the target."""
         t = tick.start - self.t0
         if self._download is not None:
             if not self._download.done():
-                if t > self.duration + self.settle_timeout_s + 30.0:
+                if t > self._download_s + self.settle_timeout_s + 30.0:
                     raise MoveTimeout("the robot did not finish its joint move")
                 return False
             exc = self._download.exception()
             if exc is not None:
                 raise exc
             return True
-        if t < self.duration:
+        tau = tick.tau_start
+        if tau < self.duration:
             return False
+        if self.t_path_end is None:
+            # when τ reached the path's end (real time since the start): the settle
+            # timeout counts from there, so a move at a low override does not time out
+            self.t_path_end = t - (tau - self.duration) / tick.rate
         js = tick.joints
         err = float(np.max(np.abs(js.q - self.target)))
         resting = float(np.max(np.abs(js.dq))) <= self.rest_speed
         if err <= self.tolerance and resting:
             return True
-        if t > self.duration + self.settle_timeout_s:
+        if t > self.t_path_end + self.settle_timeout_s:
             raise MoveTimeout(
                 f"the joint move did not come to rest at its target within "
                 f"{self.settle_timeout_s:g} s of its end ({math.degrees(err):.3f}° off)",

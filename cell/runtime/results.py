@@ -99,6 +99,7 @@ class CellStatus:
         calibration_id: the active calibration, if any.
         faults: the last ten faults, oldest first.
         robot_link: the robot link's health (a network driver's ``link_report``), or None.
+        override_percent: the speed override (%, 1..100) every motion runs at.
     """
 
     state: str
@@ -115,3 +116,4 @@ class CellStatus:
     calibration_id: str | None
     faults: list[FaultEntry]
     robot_link: dict[str, Any] | None = None
+    override_percent: int = 100

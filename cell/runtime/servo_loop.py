@@ -36,6 +36,7 @@ from cell.core.errors import (
     StaleMeasurement,
     TargetUnreachable,
 )
+from cell.core.override import SpeedOverride
 from cell.core.safety import (
     DivergenceWatchdog,
     HaltLatch,
@@ -190,6 +191,7 @@ class ServoContext:
         accuracy_px: the tracker's systematic accuracy (``calibration.accuracy_px``), px.
         loop: the cell's motion loop, which runs the move as its controller; None builds
             one from this context (a loop of its own, as the tests and benchmarks use).
+        override: the speed override for a loop of its own (the cell's loop has its own).
     """
 
     robot: RobotDriver
@@ -205,6 +207,7 @@ class ServoContext:
     publish: Callable[..., object]
     accuracy_px: float = 0.05
     loop: MotionLoop | None = None
+    override: SpeedOverride | None = None
 
 
 @dataclass
@@ -213,6 +216,8 @@ class _Tick:
 
     start: float  # cell time (s)
     t: float  # since the move began (s)
+    tau: float  # the reference trajectory's time at the tick (s; t at a 100 % override)
+    rate: float  # the speed override's fraction in force (dτ/dt)
     late: float  # how late the tick began after its deadline (s)
     seen: dict[str, Measurement | None]
     points: FloatArray | None = None  # (k_active, 4, 2) px
@@ -265,6 +270,8 @@ class ServoLoop:
         self._last_tick: float | None = None
         self._tick: _Tick | None = None  # the tick update() read, for after()
         self._t_end = 0.0  # the last tick's start (cell time, s)
+        # when τ reached the trajectory's end (s since t0): settle and timeout count from it
+        self._t_traj_end: float | None = None
         self.traj: trajectory.AffineTrajectory | None = None
         self.goal_points = np.zeros((0, 4, 2))
         self._ref_now: tuple[FloatArray | None, list[int]] = (None, [])
@@ -321,6 +328,7 @@ class ServoLoop:
             following=None,
             late_s=0.5 * self.h,
             overrun_ticks=ctx.safety.overrun_ticks,
+            override=ctx.override,
         )
 
     def result(self) -> ServoResult:
@@ -338,7 +346,14 @@ class ServoLoop:
         """Measure, predict and step: the set-point q_cmd + dq (rad); nothing on a tick
         that dropped a stale camera (degraded mode: the next tick runs on fewer)."""
         self.q_cmd = q_cmd
-        t = self._tick = _Tick(start=tick.start, t=tick.start - self.t0, late=tick.late, seen={})
+        t = self._tick = _Tick(
+            start=tick.start,
+            t=tick.start - self.t0,
+            tau=tick.tau_start,
+            rate=tick.rate,
+            late=tick.late,
+            seen={},
+        )
         w0 = time.perf_counter()
         if not self.measure(t):
             return Setpoint(None)
@@ -372,7 +387,7 @@ class ServoLoop:
         self._report(t, tracking)
         self.ctx.stats.stage("report", time.perf_counter() - w4)  # telemetry's share
         self._t_end = tick.start
-        if t.t >= self.duration:
+        if t.tau >= self.duration:
             settled = self.arrival(t.t)
             if settled is not None:
                 self.residual = settled
@@ -434,6 +449,7 @@ class ServoLoop:
             # Ticks on the grid k·h of the cell clock, the grid triggered cameras aim at.
             t0 = math.ceil(t0 / self.h) * self.h
         self.t0 = self._t_end = t0
+        self._t_traj_end = None
         self.ctx.stats.restart()
         return t0
 
@@ -518,24 +534,41 @@ class ServoLoop:
     def step(self, tick: _Tick, period: float | None = None) -> FloatArray:
         """One pure controller step on the tick's affine pose: the joint increment dq (rad).
 
-        ``period``: the time since the previous tick (s) where it is not h."""
+        ``period``: the time since the previous tick (s) where it is not h. The reference
+        is sampled at the trajectory time ``tick.tau`` and the feed-forward s·(h + Δt)
+        ahead of it; the law's speed clamp scales by the override's s (``tick.rate``)."""
         assert self.traj is not None and tick.measured is not None
         law = self.law
         # the law acts on the pose predicted for now where delay compensation is on
         a = tick.measured if tick.predicted is None else tick.predicted
-        tick.ref_now = _rows(self.traj.sample(tick.t), self.active)
-        ref_next = _rows(self.traj.sample(law.feed_forward_time(tick.t)), self.active)
-        if tick.t < self.traj.duration:
+        tau, rate = tick.tau, tick.rate
+        tick.ref_now = _rows(self.traj.sample(tau), self.active)
+        ref_next = _rows(self.traj.sample(law.feed_forward_time(tau, rate)), self.active)
+        if tau < self.traj.duration:
             dq, self.state, _info = law.step(
-                self.state, a, tick.ref_now, ref_next, q=tick.joints, period=period
+                self.state,
+                a,
+                tick.ref_now,
+                ref_next,
+                q=tick.joints,
+                period=period,
+                speed_scale=rate,
             )
             return dq
+        if self._t_traj_end is None:
+            self._t_traj_end = tick.t - (tau - self.traj.duration) / rate
         # Settling: the settle law, its gain falling as k/(1 + k·t) so that the arm holds
         # the mean of every frame since the trajectory ended, not the last few frames'
         # noise (cell.core.arrival.averaging_gain).
         self._add_to_window(tick)
         dq, self.state, _info = self.fine.step(
-            self.state, a, tick.ref_now, ref_next, q=tick.joints, period=period
+            self.state,
+            a,
+            tick.ref_now,
+            ref_next,
+            q=tick.joints,
+            period=period,
+            speed_scale=rate,
         )
         k = self.fine.config.p
         if self.settle_start is None:
@@ -608,21 +641,23 @@ class ServoLoop:
         set, the dots' displacement from the goal that the window reads at the current
         set-point (:meth:`_settled_px`) must also be below it.
 
-        Returns that settled residual (px) on arrival, else None. Raises ``MoveTimeout``
-        ``timeout_s`` after the trajectory's end.
+        ``t``: real time since the move began (s). Returns that settled residual (px) on
+        arrival, else None. Raises ``MoveTimeout`` ``timeout_s`` after the trajectory's end
+        (the real time τ reached it: a move at a low override does not time out sooner).
         """
         c = self.ctx.control
         if self.settle is None:
             return None
         settled_px = self._settled_px()
-        since = t - (self.duration if self.settle_start is None else self.settle_start)
+        end = self.duration if self._t_traj_end is None else self._t_traj_end
+        since = t - (end if self.settle_start is None else self.settle_start)
         verdict = self.criterion.decide(
             since, self.settle, self.q_cmd, settled_px, int(self.averaged.min())
         )
         self.verdict = verdict
         if verdict.arrived:
             return settled_px
-        if t > self.duration + c.timeout_s:
+        if t > end + c.timeout_s:
             raise MoveTimeout(
                 f"the move did not settle within {c.timeout_s:g} s after its trajectory "
                 f"ended: {verdict.reason} (residual {settled_px:.3f} px, pixel noise "
