@@ -408,6 +408,12 @@ class ServoLoop:
         return self.law.refined_estimate(self.state)
 
     @property
+    def trajectory_end_s(self) -> float | None:
+        """When the reference trajectory ended (s after the move's start, real time), once
+        it has: its duration stretched by the speed override."""
+        return self._t_traj_end
+
+    @property
     def duration(self) -> float:
         """The reference trajectory's length (s); arrival is checked after it."""
         return math.inf if self.traj is None else self.traj.duration

@@ -37,6 +37,7 @@ CONTRACT = {
     ("GET", "/jobs/{job_id}"),
     ("POST", "/jobs/{job_id}/cancel"),
     ("POST", "/stop"),
+    ("PUT", "/override"),
     ("POST", "/reset"),
     ("GET", "/events"),
     ("GET", "/sim/truth"),
