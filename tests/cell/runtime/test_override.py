@@ -8,6 +8,7 @@ saw it (its trajectory time τ and rate s) through the loop's ``on_tick``.
 from __future__ import annotations
 
 import math
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -146,25 +147,44 @@ def test_a_change_mid_move_ramps_the_speed_with_no_velocity_step(tmp_path: Path)
     assert np.abs(v[ramping[-1] + 2 :, 0]).max() <= 0.3 * math.radians(30.0) + 1e-9
 
 
-def test_a_servo_move_at_30_percent_takes_1_over_0_3_as_long_and_arrives(
-    small_db: Path, small_calibrated_db: Path
+def test_a_servo_move_at_30_percent_takes_1_over_0_3_as_long_and_arrives_as_precisely(
+    small_db: Path, small_calibrated_db: Path, tmp_path: Path
 ) -> None:
-    duration = 1.5
+    duration = 3.0
 
-    async def scenario(rt: CellRuntime) -> tuple[dict[str, Any], float | None, Any]:
-        rt.set_override(30)
+    async def move(rt: CellRuntime, percent: int) -> tuple[dict[str, Any], float | None, Any]:
+        rt.set_override(percent)
         job = rt.start_move(target="a", duration_s=duration)
         rec = await rt.wait_job(job.id)
         assert rec.state == "succeeded", rec.error
         assert rt._servo is not None
         return rec.result or {}, rt._servo.trajectory_end_s, truth(rt)["tool_pose"]
 
-    # control.timeout_s 5: counted from the trajectory's end in real time (5 s at 30 %),
-    # not from its 1.5 s at 100 % (6.5 s, before the 3 s settle could end).
-    result, t_end, pose = run(scenario, small_db, SMALL_CAMERAS, timeout_s=5.0, settle_sd_deg=None)
-    assert t_end == pytest.approx(duration / 0.3, abs=2 * H)
-    assert result["duration_s"] > duration / 0.3 + 3.0 - 2 * H  # then settle_s
-    dp, ang = tool_error(pose, target_pose(small_calibrated_db))
-    assert result["residual_px"] < 0.2
-    assert dp < 1.0, f"tool position error {dp:.3f} mm"
-    assert ang < 0.2, f"tool orientation error {ang:.3f} deg"
+    # control.timeout_s 6 counts from the trajectory's end in real time (10 s at 30 %), not
+    # from its 3 s at 100 %: that would fault at 9 s, before the trajectory had even ended.
+    # Each move from the same start (home), on a copy of the same calibrated store.
+    runs = []
+    for percent in (30, 100):
+        copy = tmp_path / f"cell-{percent}.db"
+        shutil.copy(small_db, copy)
+        runs.append(
+            run(
+                lambda rt, p=percent: move(rt, p),
+                copy,
+                SMALL_CAMERAS,
+                timeout_s=6.0,
+                settle_max_s=4.5,
+            )
+        )
+    (slow, t_slow, pose_slow), (full, t_full, pose_full) = runs
+    assert t_full == pytest.approx(duration, abs=2 * H)
+    assert t_slow == pytest.approx(duration / 0.3, abs=2 * H)
+    assert slow["duration_s"] > duration / 0.3 + 3.0 - 2 * H  # then settle_s
+    errors = {}
+    for name, result, pose in (("30 %", slow, pose_slow), ("100 %", full, pose_full)):
+        dp, ang = tool_error(pose, target_pose(small_calibrated_db))
+        errors[name] = (result["residual_px"], dp, ang)
+        # the targets of the precision tests (test_coordinator's _assert_on_target)
+        assert result["residual_px"] < 0.2, errors
+        assert dp < 1.0, errors
+        assert ang < 0.2, errors
