@@ -32,7 +32,7 @@ from cell.core.types import FloatArray
 from cell.runtime.clock import Clock
 from cell.runtime.loopstats import LoopStats
 from cell.runtime.pipeline import Measurement, MeasurementStore
-from cell.runtime.servo_loop import Goal, ServoContext, ServoLoop, ServoRequest
+from cell.runtime.servo_loop import Goal, ServoContext, ServoLoop, ServoRequest, _Tick
 from cell.runtime.telemetry import Telemetry, TelemetrySettings
 from drivers.base import RobotDriver
 from drivers.sim.model import ArmParameters
@@ -61,7 +61,7 @@ class _TickClock(Clock):
         raise NotImplementedError("the benchmark calls the tick's stages, not run()")
 
 
-def build_loop() -> tuple[ServoLoop, Callable[[], FloatArray]]:
+def build_loop() -> tuple[ServoLoop, Callable[..., FloatArray]]:
     """A servo loop over two cameras, mid-move, with fresh measurements in its store.
 
     Returns the loop and the tick function that runs its stages once (returns dq).
@@ -139,18 +139,25 @@ def build_loop() -> tuple[ServoLoop, Callable[[], FloatArray]]:
     for k in range(20):
         loop.history.append(t0 + 1.0 + 0.02 * k, q_now - np.radians(0.01) * (19 - k))
 
-    def tick() -> FloatArray:
+    def tick(rate: float = 1.0) -> FloatArray:
         deadline = loop.t0 + 1.234
-        t = loop._tick_start(deadline)
+        t = tick_at(loop, deadline, rate)
         loop.measure(t)
         if loop.compensate:  # the joints' read itself is the driver's, like its stream
             t.joints = q_now
             loop.predict(t)
         dq = loop.step(t)
-        limit_command(limits, loop.q_cmd, loop.q_cmd + dq, loop.v_prev, h)
+        limit_command(limits, loop.q_cmd, loop.q_cmd + dq, loop.v_prev, h, rate)
         return dq
 
     return loop, tick
+
+
+def tick_at(loop: ServoLoop, start: float, rate: float = 1.0) -> _Tick:
+    """The servo loop's tick record as the motion loop's tick at ``start`` (cell time s)
+    makes it: on time, the trajectory time at the override's fraction ``rate``."""
+    t = start - loop.t0
+    return _Tick(start=start, t=t, tau=rate * t, rate=rate, late=0.0, seen={})
 
 
 def bench_control(quick: bool = False) -> dict[str, Any]:
@@ -164,7 +171,7 @@ def bench_control(quick: bool = False) -> dict[str, Any]:
     assert loop.traj is not None
     traj, law = loop.traj, loop.law
     state = loop.state
-    probe = loop._tick_start(loop.t0 + 1.234)
+    probe = tick_at(loop, loop.t0 + 1.234)
     loop.measure(probe)
     assert probe.points is not None and probe.measured is not None
     points, measured = probe.points, probe.measured
@@ -193,6 +200,7 @@ def bench_control(quick: bool = False) -> dict[str, Any]:
 
     f: dict[str, Any] = {}
     f["tick_us"] = tc(tick)
+    f["tick_override_30_us"] = tc(lambda: tick(0.3))
     f["baseline_bare_numpy_tick_us"] = tc(bare)
     f["ratio"] = f["tick_us"] / f["baseline_bare_numpy_tick_us"]
     f["tick_cpu_us"] = tc(tick, time.process_time)
@@ -210,6 +218,7 @@ def bench_control(quick: bool = False) -> dict[str, Any]:
     f["cameras"] = len(CAMERAS)
     f["target_tick_us"] = 100.0
     print(f"control tick, k=2 (the servo loop's)  : {f['tick_us']:7.2f} µs   (target ≤ 100 µs)")
+    print(f"  the same at a 30 % speed override   : {f['tick_override_30_us']:7.2f} µs")
     print(
         f"  baseline: bare numpy tick           : {f['baseline_bare_numpy_tick_us']:7.2f} µs"
         f"   ratio {f['ratio']:.1f}×  (e = A_ref − A, one 6×12 product, a clip)"

@@ -7,6 +7,7 @@ saw it (its trajectory time τ and rate s) through the loop's ``on_tick``.
 
 from __future__ import annotations
 
+import functools
 import math
 import shutil
 from dataclasses import dataclass, field
@@ -169,7 +170,7 @@ def test_a_servo_move_at_30_percent_takes_1_over_0_3_as_long_and_arrives_as_prec
         shutil.copy(small_db, copy)
         runs.append(
             run(
-                lambda rt, p=percent: move(rt, p),
+                functools.partial(move, percent=percent),
                 copy,
                 SMALL_CAMERAS,
                 timeout_s=6.0,
