@@ -64,6 +64,7 @@ from cell.core.errors import (
 )
 from cell.core.jsonable import jsonable
 from cell.core.keepout import check_keep_out_path
+from cell.core.override import SpeedOverride
 from cell.core.safety import (
     HaltLatch,
     SafetyLimits,
@@ -299,6 +300,9 @@ class CellRuntime:
         )
         # what the robot controller last said of itself: its mode and its faults
         self.controller_status: ControllerStatus = UNKNOWN_CONTROLLER
+        # The operator's speed override (PUT /override), in memory only: every motion's
+        # trajectory time and speed clamp scale by it, read by the loop once per tick.
+        self.override = SpeedOverride(config.control.override_percent)
         # The one motion loop: every motion (servo, jog, test movement) runs through it.
         self.motion = MotionLoop(self._motion_context(clock))
         self._stop_error: CellError | None = None  # why the running job was stopped, if not /stop
@@ -669,6 +673,7 @@ class CellRuntime:
             robot_link=self.robot.link_report(),
             manual=self.manual,
             controller_faults=[f.value for f in js.controller.faults],
+            override_percent=self.override.percent,
         )
 
     # --- operator commands ------------------------------------------------------------------
@@ -1520,7 +1525,13 @@ class CellRuntime:
             following=following,
             late_s=0.5 * h if s.late_tick_ms is None else s.late_tick_ms / 1e3,
             overrun_ticks=s.overrun_ticks,
+            override=self.override,
         )
+
+    def set_override(self, percent: int) -> int:
+        """Set the speed override (%, 1..100); a running motion ramps to it within
+        :data:`cell.core.override.RAMP_S`. Returns it; raises ``RequestInvalid`` outside."""
+        return self.override.set(percent)
 
     def _joint_speed(self) -> FloatArray:
         """Every motion's joint speed limit (rad/s): the configured one, within the
@@ -1740,6 +1751,7 @@ class CellRuntime:
             self.limits,
             speed=self._joint_speed() * speed_factor,
             download=self.config.control.joint_moves == "driver",
+            override=self.override,
         )
         try:
             await self.run_motion(ctl)

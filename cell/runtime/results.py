@@ -116,6 +116,7 @@ class CellStatus:
         robot_link: the robot link's health (a network driver's ``link_report``), or None.
         manual: the robot controller is in manual mode (reduced speed).
         controller_faults: the controller's own fault codes now (``ControllerStatus.faults``).
+        override_percent: the speed override (%, 1..100) every motion runs at.
     """
 
     state: str
@@ -134,3 +135,4 @@ class CellStatus:
     robot_link: dict[str, Any] | None = None
     manual: bool = False
     controller_faults: list[str] = field(default_factory=list)
+    override_percent: int = 100

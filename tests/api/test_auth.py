@@ -38,6 +38,7 @@ CONTRACT = {
     ("GET", "/jobs/{job_id}"),
     ("POST", "/jobs/{job_id}/cancel"),
     ("POST", "/stop"),
+    ("PUT", "/override"),
     ("POST", "/reset"),
     ("POST", "/recover"),
     ("GET", "/events"),

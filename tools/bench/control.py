@@ -64,7 +64,7 @@ class _TickClock(Clock):
         raise NotImplementedError("the benchmark calls the tick's stages, not run()")
 
 
-def build_loop() -> tuple[ServoLoop, Callable[[], FloatArray]]:
+def build_loop() -> tuple[ServoLoop, Callable[..., FloatArray]]:
     """A servo loop over two cameras, mid-move, with fresh measurements in its store.
 
     Returns the loop and the tick function that runs its stages once (returns dq).
@@ -154,19 +154,20 @@ def build_loop() -> tuple[ServoLoop, Callable[[], FloatArray]]:
     loop.dog.grow_ticks = 2**62
     loop.dog.factor = math.inf
 
-    def tick() -> FloatArray:
+    def tick(rate: float = 1.0) -> FloatArray:
         # What MotionLoop runs each tick between the driver's read and its stream: the
         # halt check, the following-error supervision, the controller's update, the
-        # limiter, and the controller's after (watchdogs, report, arrival).
+        # limiter, and the controller's after (watchdogs, report, arrival); ``rate``: the
+        # speed override's fraction.
         start = clock.now()
         ctx.stats.tick(start, t0 + 1.234)
         if halt.is_set:
             raise RuntimeError("halted")
-        lt = LoopTick(0, t0 + 1.234, start, h, 0.0, 0, js)
+        lt = LoopTick(0, t0 + 1.234, start, h, 0.0, 0, js, tau=rate * 1.234, rate=rate)
         supervisor.check(q_now, js.q)
         sp = loop.update(lt, q_now)
         assert sp.q is not None
-        cmd = limit_command(limits, q_now, sp.q, loop.v_prev, h)
+        cmd = limit_command(limits, q_now, sp.q, loop.v_prev, h, rate)
         loop.after(lt, q_now, start)
         return cmd.q
 
@@ -214,6 +215,7 @@ def bench_control(quick: bool = False) -> dict[str, Any]:
 
     f: dict[str, Any] = {}
     f["tick_us"] = tc(tick)
+    f["tick_override_30_us"] = tc(lambda: tick(0.3))
     f["baseline_bare_numpy_tick_us"] = tc(bare)
     f["ratio"] = f["tick_us"] / f["baseline_bare_numpy_tick_us"]
     f["tick_cpu_us"] = tc(tick, time.process_time)
@@ -234,6 +236,7 @@ def bench_control(quick: bool = False) -> dict[str, Any]:
     f["cameras"] = len(CAMERAS)
     f["target_tick_us"] = 100.0
     print(f"control tick, k=2 (the servo loop's)  : {f['tick_us']:7.2f} µs   (target ≤ 100 µs)")
+    print(f"  the same at a 30 % speed override   : {f['tick_override_30_us']:7.2f} µs")
     print(
         f"  baseline: bare numpy tick           : {f['baseline_bare_numpy_tick_us']:7.2f} µs"
         f"   ratio {f['ratio']:.1f}×  (e = A_ref − A, one 6×12 product, a clip)"
