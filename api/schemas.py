@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Discriminator, Field, Tag
 
 # --- shared value types ---------------------------------------------------------------------
 
@@ -279,6 +279,14 @@ class CellState(_Response):
     halt_reason: str | None
 
 
+def _whole_number(v: Any) -> Any:
+    """A JSON number with no fraction (``100.0``, an integer to JSON Schema) as an int; any
+    other value is left to the strict integer check (``30.5`` and ``"30"`` are refused)."""
+    if isinstance(v, float) and v.is_integer():
+        return int(v)
+    return v
+
+
 class OverrideRequest(_Request):
     """The speed override to set, as the pendant's: every motion's speed, in percent."""
 
@@ -286,7 +294,9 @@ class OverrideRequest(_Request):
         extra="forbid", strict=True, json_schema_extra={"examples": [{"percent": 30}]}
     )
 
-    percent: int = Field(ge=1, le=100, description="1..100 % of the programmed speed")
+    percent: Annotated[int, BeforeValidator(_whole_number)] = Field(
+        ge=1, le=100, description="1..100 % of the programmed speed"
+    )
 
 
 class Override(_Response):

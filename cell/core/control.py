@@ -102,6 +102,7 @@ __all__ = [
     "ControlConfig",
     "ControlState",
     "Controller",
+    "DotDistance",
     "Gain",
     "GainDiagonal",
     "LookaheadS",

@@ -19,7 +19,6 @@ towards the new fraction at the slope 1/``RAMP_S``: a change of any size complet
 from __future__ import annotations
 
 import math
-import threading
 from typing import Final
 
 from cell.core.errors import RequestInvalid
@@ -52,12 +51,11 @@ class SpeedOverride:
     """The operator's speed override, in memory only (it starts at ``control.override_percent``).
 
     Written from the API's thread, read by the motion loop's once per tick: the value is
-    one immutable int swapped under a lock, so a reader sees the old or the new value,
-    never a torn one.
+    one immutable int rebound in a single assignment (atomic in CPython), so a reader sees
+    the old or the new value, never a torn one.
     """
 
     def __init__(self, percent: int = MAX_PERCENT) -> None:
-        self._lock = threading.Lock()
         self._percent = _checked_percent(percent)
 
     @property
@@ -77,8 +75,7 @@ class SpeedOverride:
             RequestInvalid: outside 1..100 or not a whole number.
         """
         value = _checked_percent(percent)
-        with self._lock:
-            self._percent = value
+        self._percent = value
         return value
 
 

@@ -351,13 +351,19 @@ class MotionLoop:
             now = ctx.clock.now()
             skipped = 0
             if now - deadline >= h:
-                # Overran: skip the missed periods rather than replay them in a burst.
+                # Overran: skip the missed periods rather than replay them in a burst. On
+                # virtual time only a driver's own move (downloaded) runs the clock ahead:
+                # not an overrun.
                 skipped = int((now - deadline) // h)
                 deadline += skipped * h
-                self.skipped += skipped
-                for _ in range(skipped):
-                    ctx.stats.overrun()
-            ctx.stats.tick(now, deadline)
+                if wall:
+                    self.skipped += skipped
+                    for _ in range(skipped):
+                        ctx.stats.overrun()
+                else:
+                    skipped = 0
+            if controller.streams:  # the control loop's statistics: its streamed ticks
+                ctx.stats.tick(now, deadline)
             if ctx.halt.is_set:
                 raise Halted(f"halted: {ctx.halt.reason}")
             if wall:

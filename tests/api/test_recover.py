@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 
 from cell.config import parse_config
-from cell.runtime.motion_loop import min_jerk_duration
 from cell.runtime.store import Store
 from tests.api.conftest import Server, error_of, small_cell_config, start_server
 
@@ -95,14 +94,15 @@ def test_a_halt_while_holding_needs_a_recovery_that_only_a_jog_and_release_end(
     assert srv.get("/status").json()["state"] == "recovery_needed"
     config = parse_config({})
     speed = math.radians(config.control.max_joint_speed_deg_s)
-    slow = min_jerk_duration(
-        np.radians(np.subtract(above, at)),
-        np.full(6, speed * config.safety.recovery_speed_percent / 100),
-        np.full(6, math.radians(config.safety.max_accel_deg_s2)),
+    # the robot's own interpolator runs the jog (control.joint_moves: driver) at the
+    # reduced speed on average
+    slow = max(
         0.2,
+        float(np.max(np.abs(np.radians(np.subtract(above, at)))))
+        / (speed * config.safety.recovery_speed_percent / 100),
     )
     print(f"jog down {normal_s:.2f} s, up in recovery {recovery_s:.2f} s (at least {slow:.2f})")
-    assert normal_s < slow <= recovery_s, (normal_s, slow, recovery_s)
+    assert normal_s < recovery_s and slow <= recovery_s, (normal_s, slow, recovery_s)
     assert srv.get("/sim/truth").json()["gripper"]["holding"] == die  # carried along
 
     resp = srv.post("/recover", {"release": True})

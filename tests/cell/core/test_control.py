@@ -466,6 +466,7 @@ def test_public_names() -> None:
         control,
         {
             "AffinePoseMeter",
+            "DotDistance",
             "BroydenConfig",
             "BroydenState",
             "ControlConfig",
@@ -510,3 +511,22 @@ def test_unreachable_part_is_zero_along_the_jacobian_and_grows_off_it(seed: int)
     shifted[0] += 3.0
     off2, _ = unreachable_part(ref, start, shifted, j, pinv)
     assert off2 > 0.1
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    pose=st.lists(st.floats(-0.3, 0.3), min_size=12, max_size=12),  # per-mode scale below
+    noise=st.lists(st.floats(-3.0, 3.0), min_size=16, max_size=16),
+)
+def test_dot_distance_is_the_rms_distance_from_the_poses_dots(
+    pose: list[float], noise: list[float]
+) -> None:
+    from cell.core.control import DotDistance, rms_px
+
+    ref = np.stack(
+        [TRAPEZOID + np.array([300.0, 220.0]), 0.9 * TRAPEZOID + np.array([340.0, 240.0])]
+    )
+    a = np.asarray(pose) * np.tile([100.0, 100.0, 1.0, 1.0, 1.0, 1.0], 2)
+    pts = pose_points(ref, a) + np.asarray(noise).reshape(2, 4, 2)
+    want = rms_px(pts - pose_points(ref, a))
+    assert DotDistance(ref)(pts, a) == pytest.approx(want, rel=1e-9, abs=1e-9)

@@ -30,9 +30,9 @@ class RecordingController(control.Controller):
         ref_next: Any,
         *,
         q: Any = None,
-        period: float | None = None,
+        **kw: Any,
     ) -> Any:
-        dq, new, info = super().step(state, measured, ref_now, ref_next, q=q, period=period)
+        dq, new, info = super().step(state, measured, ref_now, ref_next, q=q, **kw)
         self.calls.append((None if q is None else np.array(q, dtype=float), dq.copy()))
         return dq, new, info
 

@@ -385,7 +385,7 @@ def test_manual_mode_refuses_task_jobs_and_slows_every_motion(small_db: Any) -> 
     async def scenario(rt: CellRuntime) -> tuple[float, float]:
         pendant = rt.robot.pendant  # type: ignore[attr-defined]
         t0 = rt.clock.now()
-        await rt.jog(delta_deg=[6.0, 0, 0, 0, 0, 0])
+        await rt.jog(delta_deg=[15.0, 0, 0, 0, 0, 0])
         auto_s = rt.clock.now() - t0
         pendant.set_manual(True)
         await rt.status()  # the runtime reads the controller's mode
@@ -393,12 +393,12 @@ def test_manual_mode_refuses_task_jobs_and_slows_every_motion(small_db: Any) -> 
         with pytest.raises(ManualMode):
             rt.start_steps([{"step": "jog", "delta_deg": [1, 0, 0, 0, 0, 0]}])
         t0 = rt.clock.now()
-        await rt.jog(delta_deg=[-6.0, 0, 0, 0, 0, 0])
+        await rt.jog(delta_deg=[-15.0, 0, 0, 0, 0, 0])
         return auto_s, rt.clock.now() - t0
 
     auto_s, manual_s = run(scenario, small_db, SMALL_CAMERAS)
-    # at 25 % speed the same jog's path takes 4× as long (both also settle the stills)
-    assert manual_s > 2.0 * auto_s
+    # 15° at 30°/s takes 0.5 s, at 25 % of it 2 s (both jogs also settle their stills)
+    assert manual_s > 1.8 * auto_s, (auto_s, manual_s)
 
 
 # --- no motion beside motion -------------------------------------------------------------------

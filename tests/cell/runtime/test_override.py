@@ -101,7 +101,10 @@ def test_30_percent_stretches_a_jog_by_1_over_0_3_and_exceeds_no_limit(tmp_path:
         back = (await rt.robot.state()).q.copy()
         return full, slow, rt.limits, at_full, back
 
-    full, slow, limits, at_full, back = run(scenario, tmp_path / "cell.db", SMALL_CAMERAS)
+    # the jogs streamed through the loop, where the override scales the path as it runs
+    full, slow, limits, at_full, back = run(
+        scenario, tmp_path / "cell.db", SMALL_CAMERAS, joint_moves="stream"
+    )
     speed = np.minimum(np.full(6, math.radians(30.0)), limits.max_speed)  # control's speed
     assert slow.rate == [0.3] * len(slow.rate)  # started at 30 %: no ramp
     assert slow.duration == pytest.approx(full.duration)  # the same path, only slower
@@ -129,7 +132,7 @@ def test_a_change_mid_move_ramps_the_speed_with_no_velocity_step(tmp_path: Path)
 
         return await _jog(rt, log, [20.0, 0.0, 0.0, 0.0, 0.0, 0.0], change), rt.limits
 
-    jog, limits = run(scenario, tmp_path / "cell.db", SMALL_CAMERAS)
+    jog, limits = run(scenario, tmp_path / "cell.db", SMALL_CAMERAS, joint_moves="stream")
     rate = np.asarray(jog.rate)
     assert (rate[:21] == 1.0).all()  # the change applies from the next tick on
     ramping = np.flatnonzero((rate > 0.3) & (rate < 1.0))
