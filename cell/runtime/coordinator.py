@@ -153,6 +153,8 @@ _GIL_SWITCH_S = 0.0001  # wall time: the longest a thread waits for the GIL (s)
 # wall time with control.realtime_priority: the cameras' capture and tracker threads, just
 # below the control loop's SCHED_FIFO 50 (the loop must preempt a tracker, not wait on it)
 CAMERA_FIFO_PRIORITY = 40
+# the arm "at the calibration pose" for the camera check: well under a test movement's step
+_SAME_POSE_RAD = math.radians(0.5)
 
 
 @dataclass
@@ -307,6 +309,7 @@ class CellRuntime:
         self.motion = MotionLoop(self._motion_context(clock))
         self._stop_error: CellError | None = None  # why the running job was stopped, if not /stop
         self._watcher: asyncio.Task[None] | None = None
+        self._q_seen: FloatArray | None = None  # the joints last read (rad)
         self._halt_signal = asyncio.Event()  # set with the halt latch: ends a grip's wait
         self.camera_guard = CameraGuard(store, config.calibration.camera_moved_px)
         self._camera_check: asyncio.Task[None] | None = None  # wall time, at start
@@ -596,7 +599,9 @@ class CellRuntime:
             try:
                 self._watch_link()
                 if self.robot.link_up:
-                    self.observe_controller((await self.robot.state()).controller)
+                    js = await self.robot.state()
+                    self._q_seen = js.q.copy()
+                    self.observe_controller(js.controller)
             except Exception:  # a read that fails is the link's business; keep watching
                 log.debug("robot watch: reading the robot failed", exc_info=True)
 
@@ -629,6 +634,7 @@ class CellRuntime:
         """State, joints, per-camera marker visibility and age, loop stats, job, faults."""
         self._watch_link()
         js = await self.robot.state()
+        self._q_seen = js.q.copy()
         self.observe_controller(js.controller)
         now = self.clock.now()
         dropped = {w.camera: w.mailbox.dropped for w in self._workers}
@@ -1028,7 +1034,11 @@ class CellRuntime:
             views=self._latest_views,
         )
         self.telemetry.calibration(estimate.diagnostics)
-        # the robot is back at the start pose: the background the cameras are checked against
+        # The robot is back at the start pose: the background the cameras are checked
+        # against, from frames exposed once it rests there (a driver that reports arrival
+        # on a slow state stream returns before its cameras show the arm at rest).
+        await self.stills.settle()
+        await self.stills.collect(1, list(self.cameras), within_s=TEACH_S_MAX)
         self.camera_guard.remember(result.calibration_id, self._latest_images())
         await self.look_for_dice()
         self.events.publish("info", message="calibrated", calibration_id=result.calibration_id)
@@ -1060,14 +1070,30 @@ class CellRuntime:
             CameraMoved: a camera was found moved now (a fault: the cell enters ``fault``),
                 or one was before and the active calibration has not been redone since.
         """
-        moved = self.camera_guard.check(self._latest_images())
+        moved = []
+        if self._at_calibration_pose():
+            moved = self.camera_guard.check(self._latest_images())
         for err in moved:
             self._fault(err)
         if moved:
             raise moved[0]
         self.camera_guard.require_calibration()
 
+    def _at_calibration_pose(self) -> bool:
+        """Whether the arm stands at the active calibration's start pose (within
+        :data:`_SAME_POSE_RAD` per joint, by the last reading): there the background is
+        the reference's, the arm's own image included. Elsewhere the arm can fill enough of
+        a small image for its features to outvote the background's (a false move: seen at
+        320×240 with the arm 3° away), so the comparison waits for that pose."""
+        rec = self.store.active_calibration()
+        q = self._q_seen
+        if rec is None or not rec.joints or q is None:
+            return False
+        return bool(np.max(np.abs(np.asarray(rec.joints, dtype=float) - q)) <= _SAME_POSE_RAD)
+
     async def _check_cameras_at_start(self) -> None:
+        with contextlib.suppress(Exception):
+            self._q_seen = (await self.robot.state()).q.copy()
         for _ in range(100):  # wall time: the first frames come in after start() returned
             if all(stage.last is not None for stage in self.stages.values()):
                 break
@@ -1543,10 +1569,14 @@ class CellRuntime:
     async def run_motion(self, controller: MotionController) -> None:
         """Run ``controller`` in the motion loop, in the real-time loop thread when there
         is one; the robot holds after it. The caller owns the motion lock."""
-        if self._loop_thread is not None:
-            await self._loop_thread.run(self.motion.run(controller))
-        else:
-            await self.motion.run(controller)
+        try:
+            if self._loop_thread is not None:
+                await self._loop_thread.run(self.motion.run(controller))
+            else:
+                await self.motion.run(controller)
+        finally:
+            with contextlib.suppress(Exception):
+                self._q_seen = (await self.robot.state()).q.copy()
 
     def servo_loop(self, request: ServoRequest) -> ServoLoop:
         """A servo loop for ``request`` on this cell's robot, measurements and clock."""
