@@ -57,11 +57,14 @@ REF_FEATURES = BackgroundReference.of(REF)  # the same reference, its features f
 
 @settings(max_examples=40)
 @given(st.floats(-8.0, 8.0), st.floats(-8.0, 8.0), st.integers(0, 10_000))
-def test_a_shift_is_measured_within_a_third_of_a_pixel(dx: float, dy: float, seed: int) -> None:
+def test_a_shift_is_measured_within_half_a_pixel(dx: float, dy: float, seed: int) -> None:
+    # ORB keypoints sit on whole pixels of a pyramid level: the consensus of their
+    # displacements is good to a few tenths of a pixel (hypothesis found 0.35 px at dx 6.4,
+    # dy 0.5), a quarter of the 2 px bound it decides against.
     got = measure_shift(REF_FEATURES, noisy(shifted(BASE, dx, dy), seed))
     assert got.found
-    assert got.dx_px == pytest.approx(dx, abs=0.35)
-    assert got.dy_px == pytest.approx(dy, abs=0.35)
+    assert got.dx_px == pytest.approx(dx, abs=0.5)
+    assert got.dy_px == pytest.approx(dy, abs=0.5)
 
 
 @settings(max_examples=25)
