@@ -165,6 +165,14 @@ class _ActiveJob:
     started: bool = False  # its coroutine has begun (a task cancelled before never runs)
     # the record's insert on the store's writer thread: the job moves only once it committed
     recorded: asyncio.Future[JobRecord] | None = None
+    # it has ended (held, its state left): only its record's write is still to come, and
+    # a client that reads that record may start the next motion at once
+    ended: bool = False
+
+    @property
+    def running(self) -> bool:
+        """The job still holds the cell."""
+        return not self.ended and not self.task.done()
 
 
 Truth = Callable[[], dict[str, Any]]
@@ -656,7 +664,7 @@ class CellRuntime:
                 tracker_error=stage.last_error,
             )
         job = None
-        if self._job is not None and not self._job.task.done():
+        if self._job is not None and self._job.running:
             job = CurrentJob(self._job.record.id, self._job.record.kind, dict(self._job.progress))
         return CellStatus(
             state=self.state.value,
@@ -702,7 +710,7 @@ class CellRuntime:
 
     async def reset(self) -> None:
         """Clear the halt latch and the faults; the cell returns to idle."""
-        if self._job is not None and not self._job.task.done():
+        if self._job is not None and self._job.running:
             raise Busy("a job is still running; cancel it before resetting")
         if not self.robot.link_up:
             raise LinkLost(
@@ -794,7 +802,7 @@ class CellRuntime:
         if not jog:
             self._check_not_recovering()
         busy_lock = self._motion_lock.locked() and not locked
-        if busy_lock or (self._job is not None and not self._job.task.done()):
+        if busy_lock or (self._job is not None and self._job.running):
             raise Busy("another motion job is running; wait for it or cancel it")
 
     # --- jobs -------------------------------------------------------------------------------
@@ -848,15 +856,23 @@ class CellRuntime:
                 stopped_by = self._stop_error
                 if stopped_by is not None:  # the controller stopped it, not an operator
                     self._stop_error = None
+                    active.ended = True
                     await self._record_stopped(record, stopped_by)
                     return
-                await self._record_cancelled(record)
                 self._done()
+                active.ended = True
                 await self._job_ended(record.id, "cancelled")
+                await self._record_cancelled(record)
                 return
             except (CellError, TransitionError) as exc:
                 err = exc if isinstance(exc, CellError) else InvalidState(str(exc))
                 await self._hold()
+                if isinstance(err, MoveFault | DriverUnavailable):
+                    self._fault(err)
+                else:
+                    self._done()
+                active.ended = True
+                await self._job_ended(record.id, f"failed {err.code}")
                 await self._record_job(
                     record.id,
                     "failed",
@@ -869,27 +885,26 @@ class CellRuntime:
                 self.events.publish(
                     "job", job_id=record.id, state="failed", code=err.code, message=err.message
                 )
-                if isinstance(err, MoveFault | DriverUnavailable):
-                    self._fault(err)
-                else:
-                    self._done()
-                await self._job_ended(record.id, f"failed {err.code}")
                 return
             except Exception as exc:  # a bug: fail the job loudly, hold the robot
                 log.exception("job %s crashed", record.id)
                 await self._hold()
+                self._fault(CellError(f"internal error in {kind} job: {exc}"))
+                active.ended = True
+                await self._job_ended(record.id, "failed INTERNAL")
                 await self._record_job(
                     record.id,
                     "failed",
                     error={"code": "INTERNAL", "message": f"internal error: {exc}", "details": {}},
                 )
-                self._fault(CellError(f"internal error in {kind} job: {exc}"))
-                await self._job_ended(record.id, "failed INTERNAL")
                 return
+            # The cell's state first and the record last: a client that reads the job's
+            # end may send the next motion at once, and finds the cell ready for it.
+            self._done()
+            active.ended = True
+            await self._job_ended(record.id, "succeeded")
             await self._record_job(record.id, "succeeded", result=jsonable(result))
             self.events.publish("job", job_id=record.id, state="succeeded")
-            self._done()
-            await self._job_ended(record.id, "succeeded")
 
         def unstarted(task: asyncio.Task[None]) -> None:
             # A task cancelled before its first step never runs run(): end its job here.
@@ -1684,7 +1699,7 @@ class CellRuntime:
             )
         if not self.robot.link_up:
             raise LinkLost("the link to the robot controller is down; recover once it is back")
-        if self._motion_lock.locked() or (self._job is not None and not self._job.task.done()):
+        if self._motion_lock.locked() or (self._job is not None and self._job.running):
             raise Busy("a jog or a job is still running; recover once it has ended")
         async with self._motion_lock:
             if release:
