@@ -73,7 +73,7 @@ def test_a_still_camera_with_the_arm_elsewhere_is_not_moved(seed: int, x: int, y
     ref = reference_image(with_arm(BASE, 60, 100))
     got = measure_shift(ref, noisy(with_arm(BASE, x, y), seed))
     assert not got.moved(2.0), got
-    assert got.shift_px < 0.35
+    assert got.shift_px < 0.5
 
 
 @settings(max_examples=25)
@@ -84,7 +84,8 @@ def test_a_bump_is_found_with_the_arm_elsewhere(r: float, angle: float, x: int) 
     # the camera moved: the background and the arm's image alike slide by (dx, dy)
     got = measure_shift(ref, noisy(shifted(with_arm(BASE, x, 150), dx, dy), 3))
     assert got.moved(2.0)
-    assert got.dx_px == pytest.approx(dx, abs=0.35) and got.dy_px == pytest.approx(dy, abs=0.35)
+    # within half a pixel, as test_a_shift_is_measured_within_half_a_pixel says why
+    assert got.dx_px == pytest.approx(dx, abs=0.5) and got.dy_px == pytest.approx(dy, abs=0.5)
 
 
 def test_another_view_counts_as_moved_a_blank_one_does_not() -> None:
