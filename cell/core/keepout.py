@@ -67,6 +67,11 @@ def box_contains(box: KeepOutBox, q: FloatArray) -> bool:
     return bool(((q >= box.lower) & (q <= box.upper)).all())
 
 
+# Joint motion below this is no motion (rad): far below any encoder's resolution, and a
+# division by it could overflow.
+_STILL_RAD = 1e-12
+
+
 def segment_hits(box: KeepOutBox, q0: FloatArray, q1: FloatArray) -> bool:
     """Whether the straight joint-space segment ``q0 -> q1`` (rad) meets ``box``.
 
@@ -79,7 +84,7 @@ def segment_hits(box: KeepOutBox, q0: FloatArray, q1: FloatArray) -> bool:
     t_lo, t_hi = 0.0, 1.0
     for i in range(len(d)):
         lo, hi = box.lower[i], box.upper[i]
-        if d[i] == 0.0:
+        if abs(d[i]) < _STILL_RAD:  # a joint that (all but) does not move: no overflow
             if not lo <= q0[i] <= hi:
                 return False
             continue

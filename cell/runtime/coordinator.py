@@ -873,6 +873,9 @@ class CellRuntime:
                     self._done()
                 active.ended = True
                 await self._job_ended(record.id, f"failed {err.code}")
+                self.events.publish(
+                    "job", job_id=record.id, state="failed", code=err.code, message=err.message
+                )
                 await self._record_job(
                     record.id,
                     "failed",
@@ -881,9 +884,6 @@ class CellRuntime:
                         "message": err.message,
                         "details": jsonable(err.details),
                     },
-                )
-                self.events.publish(
-                    "job", job_id=record.id, state="failed", code=err.code, message=err.message
                 )
                 return
             except Exception as exc:  # a bug: fail the job loudly, hold the robot
@@ -903,8 +903,9 @@ class CellRuntime:
             self._done()
             active.ended = True
             await self._job_ended(record.id, "succeeded")
-            await self._record_job(record.id, "succeeded", result=jsonable(result))
+            # the event before the record: a client that saw the record may read the event
             self.events.publish("job", job_id=record.id, state="succeeded")
+            await self._record_job(record.id, "succeeded", result=jsonable(result))
 
         def unstarted(task: asyncio.Task[None]) -> None:
             # A task cancelled before its first step never runs run(): end its job here.
