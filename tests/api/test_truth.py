@@ -70,7 +70,11 @@ def test_sim_truth_at_a_job_event_is_the_previous_steps_end(tmp_path: Path) -> N
     app = create_app(config, token=ApiToken(TOKEN, "config"))
     with ServerThread(app) as srv, httpx.Client(base_url=srv.url, timeout=120.0) as client:
         job = client.post("/jobs", json={"steps": steps}, headers=AUTH).json()
-        while client.get(f"/jobs/{job['job_id']}", headers=AUTH).json()["state"] == "running":
+        # until it has ended: a job is "queued" until its first step starts
+        while client.get(f"/jobs/{job['job_id']}", headers=AUTH).json()["state"] in (
+            "queued",
+            "running",
+        ):
             time.sleep(0.05)
         now = client.get("/sim/truth", headers=AUTH).json()
         text = client.get("/events", params={"since": 0, "timeout_s": 0.3}, headers=AUTH).text

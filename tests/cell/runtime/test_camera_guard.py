@@ -68,6 +68,7 @@ def test_the_bound_and_the_resolution_decide_what_is_compared(tmp_path: Path) ->
     store = Store(tmp_path / "cell.db")
     cal = store.save_calibration(["left"], [0.0] * 6, {})
     CameraGuard(store, 2.0).remember(cal.id, {"left": VIEW})
+    store.submit(store.cell_state).result()  # the writer thread has stored the reference
     bumped = {"left": shifted(VIEW, 1.0, -1.0)}  # 1.4 px: within a 2 px bound
     assert CameraGuard(store, 2.0).check(bumped) == []
     assert len(CameraGuard(store, 1.0).check(bumped)) == 1
