@@ -597,7 +597,7 @@ class CellRuntime:
         if self._job is not None and not self._job.task.done():
             self._stop_error = fault
             self._job.task.cancel()
-        asyncio.get_running_loop().create_task(self._hold())
+        self._spawn(self._hold())  # kept until it ends: an unreferenced task may be collected
 
     async def _watch_robot(self) -> None:
         """Wall time: the link and the controller's state every ``safety.watch_period_ms``."""
